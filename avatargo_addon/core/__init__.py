@@ -1,0 +1,1 @@
+"""AvatarGo's maths: log I/O, humanoid mapping, calibration, the per-frame solve. Never imports bpy."""

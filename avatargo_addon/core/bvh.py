@@ -1,0 +1,166 @@
+"""A small Biovision (BVH) reader and forward kinematics, vectorised over frames (no bpy).
+
+Used by the synthesiser to turn mocap into device trajectories; Blender's own BVH importer is used
+for rigs. Both give the same joint positions (a test checks it). Output is in Blender space (the
+BVH Y-up axes converted as ``(x, y, z) -> (x, -z, y)``, the same change of basis as SteamVR's).
+"""
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import rotations as rq
+from .conventions import C
+from .errors import RigError
+
+#: metres per file unit, candidates tried in order of preference when guessing a clip's unit
+UNIT_CANDIDATES = (("m", 1.0), ("cm", 0.01), ("cmu", 0.056444), ("inch", 0.0254), ("mm", 0.001), ("dm", 0.1))
+
+
+@dataclass
+class BvhClip:
+    names: list[str]
+    parents: np.ndarray
+    offsets: np.ndarray  # (J, 3) file units, file axes
+    channels: list[list[str]]
+    end_sites: dict[int, np.ndarray]  # joint -> end offset (file units)
+    motion: np.ndarray  # (F, C)
+    frame_time: float
+    path: str = ""
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.motion.shape[0])
+
+
+def read_bvh(path: str | os.PathLike) -> BvhClip:
+    path = os.fspath(path)
+    try:
+        with open(path, encoding="utf-8", errors="replace") as fh:
+            text = fh.read()
+    except OSError as exc:
+        raise RigError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    tokens_lines = text.split("\n")
+    names: list[str] = []
+    parents: list[int] = []
+    offsets: list[list[float]] = []
+    channels: list[list[str]] = []
+    end_sites: dict[int, np.ndarray] = {}
+    stack: list[int] = []
+    i = 0
+    in_end = False
+    pending_end: list[float] | None = None
+    try:
+        while i < len(tokens_lines):
+            parts = tokens_lines[i].split()
+            i += 1
+            if not parts:
+                continue
+            key = parts[0].upper()
+            if key in ("ROOT", "JOINT"):
+                names.append(" ".join(parts[1:]))
+                parents.append(stack[-1] if stack else -1)
+                offsets.append([0.0, 0.0, 0.0])
+                channels.append([])
+            elif key == "END":
+                in_end = True
+            elif key == "{":
+                if not in_end:
+                    stack.append(len(names) - 1)
+            elif key == "}":
+                if in_end:
+                    in_end = False
+                    if pending_end is not None:
+                        end_sites[stack[-1]] = np.array(pending_end)
+                        pending_end = None
+                else:
+                    stack.pop()
+            elif key == "OFFSET":
+                vals = [float(x) for x in parts[1:4]]
+                if in_end:
+                    pending_end = vals
+                else:
+                    offsets[-1] = vals
+            elif key == "CHANNELS":
+                channels[-1] = parts[2 : 2 + int(parts[1])]
+            elif key == "MOTION":
+                break
+        n_frames = int(tokens_lines[i].split(":")[1])
+        frame_time = float(tokens_lines[i + 1].split(":")[1])
+        data = " ".join(tokens_lines[i + 2 :]).split()
+        nch = sum(len(c) for c in channels)
+        motion = np.array(data[: n_frames * nch], dtype=np.float64).reshape(n_frames, nch)
+    except (ValueError, IndexError) as exc:
+        raise RigError(f"{path}: not a readable BVH file ({exc})") from None
+    if not names:
+        raise RigError(f"{path}: no joints in the BVH hierarchy")
+    return BvhClip(names, np.array(parents), np.array(offsets), channels, end_sites, motion, frame_time, path)
+
+
+def _axis_quat(axis: str, ang: np.ndarray) -> np.ndarray:
+    v = {"X": [1.0, 0, 0], "Y": [0, 1.0, 0], "Z": [0, 0, 1.0]}[axis]
+    return rq.qfrom_axis_angle(np.array(v), ang)
+
+
+def local_rotations(clip: BvhClip, frames: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Per-joint local rotations (F, J, 4) in file axes, and root translation (F, 3) in file units."""
+    m = clip.motion if frames is None else clip.motion[frames]
+    F = m.shape[0]
+    J = len(clip.names)
+    q = np.zeros((F, J, 4))
+    q[..., 0] = 1.0
+    root_t = np.zeros((F, 3))
+    col = 0
+    for j, chs in enumerate(clip.channels):
+        r = np.tile(np.array([1.0, 0, 0, 0]), (F, 1))
+        for ch in chs:
+            v = m[:, col]
+            col += 1
+            kind = ch[1:].lower()
+            if kind == "rotation":
+                r = rq.qmul(r, _axis_quat(ch[0].upper(), np.radians(v)))
+            elif kind == "position" and j == 0:
+                root_t[:, "XYZ".index(ch[0].upper())] = v
+        q[:, j] = r
+    return q, root_t
+
+
+def fk_world(clip: BvhClip, local_q: np.ndarray, root_t: np.ndarray, unit: float) -> tuple[np.ndarray, np.ndarray]:
+    """World joint positions (F, J, 3) metres and orientations (F, J, 4), in Blender space."""
+    F, J = local_q.shape[:2]
+    wq = np.empty_like(local_q)
+    wp = np.empty((F, J, 3))
+    for j in range(J):
+        p = clip.parents[j]
+        off = clip.offsets[j]
+        if p < 0:
+            wq[:, j] = local_q[:, j]
+            wp[:, j] = off + root_t
+        else:
+            wq[:, j] = rq.qmul(wq[:, p], local_q[:, j])
+            wp[:, j] = wp[:, p] + rq.qrot(wq[:, p], off)
+    cq = rq.qfrommat(C)
+    return (wp @ C.T) * unit, rq.qmul(rq.qmul(cq, wq), rq.qconj(cq))
+
+
+def rest_positions(clip: BvhClip) -> tuple[np.ndarray, dict[int, np.ndarray]]:
+    """Rest joint positions (J, 3) and end sites, file units and file axes."""
+    J = len(clip.names)
+    p = np.zeros((J, 3))
+    for j in range(J):
+        par = clip.parents[j]
+        p[j] = clip.offsets[j] + (p[par] if par >= 0 else 0.0)
+    ends = {j: p[j] + e for j, e in clip.end_sites.items()}
+    return p, ends
+
+
+def guess_unit(clip: BvhClip) -> tuple[str, float]:
+    """Metres per file unit: the candidate that makes the rest skeleton closest to 1.7 m tall."""
+    p, ends = rest_positions(clip)
+    allp = np.concatenate([p] + [e[None] for e in ends.values()]) if ends else p
+    height = float(allp[:, 1].max() - allp[:, 1].min())
+    if height <= 0:
+        return "m", 1.0
+    return min(UNIT_CANDIDATES, key=lambda c: abs(np.log(height * c[1] / 1.7)))

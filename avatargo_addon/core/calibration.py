@@ -1,0 +1,338 @@
+"""Walk-In-Avatar calibration (paper 3.2-3.3): roles, scale, mannequin placement, offsets (no bpy).
+
+Two moments in the log matter: the T-pose press (roles, forward, eye height -> scale, and where the
+scaled avatar is shown) and the capture press, after the user has walked into the avatar (the exact
+offsets between every device and its joint: eq. 1-3). All quantities are in Blender world space.
+"""
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from . import rotations as rq
+from .conventions import DEVICE_FORWARD
+from .errors import CalibrationError
+from .logio import TrackerLog
+from .sampling import mean_pose, sample_track
+from .skeleton import UP, Rig, TPose, right_of
+
+DEVICE_ROLES = ("head", "left_hand", "right_hand", "waist", "left_foot", "right_foot")
+#: the joint (humanoid role) each device drives
+JOINT_OF = {"head": "head", "left_hand": "left_hand", "right_hand": "right_hand", "waist": "hips",
+            "left_foot": "left_foot", "right_foot": "right_foot"}
+CLASS_OF = {"head": "hmd", "left_hand": "controller", "right_hand": "controller", "waist": "tracker",
+            "left_foot": "tracker", "right_foot": "tracker"}
+
+#: ``--offsets fixed``: the paper's baseline, no per-user measurement. Joint = device + offset, the
+#: offset fixed in the device's own frame (Blender device axes: +Y forward, +Z up) for the HMD and
+#: controllers, and in the body frame of the T-pose press (forward, right, up) for the trackers.
+FIXED_DEVICE_OFFSETS = {
+    "head": np.array([0.0, -0.08, -0.09]),  # head joint 8 cm behind and 9 cm below the HMD
+    "left_hand": np.array([0.0, -0.10, 0.0]),  # wrist 10 cm behind the controller origin
+    "right_hand": np.array([0.0, -0.10, 0.0]),
+}
+FIXED_BODY_OFFSETS = {  # (forward, right, up) metres
+    "waist": np.array([0.0, 0.0, 0.0]),  # root at the back tracker
+    "left_foot": np.array([-0.09, 0.0, 0.0]),  # ankle 9 cm behind the tracker on the instep
+    "right_foot": np.array([-0.09, 0.0, 0.0]),
+}
+
+
+@dataclass
+class Identification:
+    roles: dict[str, str]  # role -> device id
+    forward: np.ndarray  # user's forward, horizontal unit
+    normal: np.ndarray  # oriented plane normal
+    hmd_height: float
+    warnings: list[str] = field(default_factory=list)
+
+
+def identify_roles(points: dict[str, tuple[str, np.ndarray, np.ndarray]], hints: dict[str, str] | None = None) -> Identification:
+    """Identify device roles from one T-pose sample (paper 3.2), for any facing direction.
+
+    ``points``: device id -> (class, position (3,), quaternion (4,)) in Blender space.
+    A plane is fitted through all devices by SVD; its normal is oriented with the HMD's forward
+    (|cos| < 0.5 is refused); controllers split by side; the waist is the tracker in the torso band
+    nearest the HMD's vertical; the feet are the low trackers, split by side.
+    """
+    hints = hints or {}
+    hmds = [d for d, (c, _, _) in points.items() if c == "hmd"]
+    ctrls = [d for d, (c, _, _) in points.items() if c == "controller"]
+    trks = [d for d, (c, _, _) in points.items() if c == "tracker"]
+    if len(hmds) != 1 or len(ctrls) < 2 or len(trks) < 3:
+        raise CalibrationError(f"T-pose needs 1 hmd, 2 controllers and 3 trackers; found {len(hmds)}, {len(ctrls)}, {len(trks)}")
+    hmd = hmds[0]
+    P = np.array([points[d][1] for d in points])
+    c = P.mean(axis=0)
+    _, _, vt = np.linalg.svd(P - c)
+    n = vt[-1]
+    p_h, q_h = points[hmd][1], points[hmd][2]
+    look = rq.qrot(q_h, DEVICE_FORWARD)
+    cos = float(np.dot(n, look))
+    if abs(cos) < 0.5:
+        raise CalibrationError(
+            f"T-pose: the head is not facing the way the body faces (|cos| = {abs(cos):.2f} < 0.5): "
+            "stand in a T-pose, arms out to the sides, looking straight ahead")
+    if cos < 0:
+        n = -n
+    fwd = n - UP * np.dot(n, UP)
+    if np.linalg.norm(fwd) < 0.5:
+        raise CalibrationError("T-pose: the devices do not form an upright plane (arms out to the sides, standing)")
+    fwd = fwd / np.linalg.norm(fwd)
+    right = right_of(fwd)
+    h = float(p_h[2])
+    if h < 0.8:
+        raise CalibrationError(f"T-pose: the HMD is {h:.2f} m above the floor; stand up straight (is the floor calibrated?)")
+    u = {d: float(np.dot(points[d][1] - p_h, right)) for d in points}
+    roles: dict[str, str] = {"head": hmd}
+    lefts = [d for d in ctrls if u[d] < 0]
+    rights = [d for d in ctrls if u[d] >= 0]
+    if len(ctrls) > 2:
+        lefts = sorted(lefts, key=lambda d: u[d])[:1]
+        rights = sorted(rights, key=lambda d: -u[d])[:1]
+    if len(lefts) != 1 or len(rights) != 1:
+        raise CalibrationError("T-pose: both controllers are on the same side of the body; hold one in each hand, arms out")
+    roles["left_hand"], roles["right_hand"] = lefts[0], rights[0]
+    horiz = {d: float(np.linalg.norm((points[d][1] - p_h)[:2])) for d in trks}
+    zs = {d: float(points[d][1][2]) for d in trks}
+    band = [d for d in trks if 0.3 * h <= zs[d] <= 0.85 * h]
+    if not band:
+        raise CalibrationError("T-pose: no tracker at waist height (between 30 % and 85 % of the HMD's height)")
+    waist = min(band, key=lambda d: horiz[d])
+    roles["waist"] = waist
+    low = [d for d in trks if d != waist and zs[d] < 0.3 * h]
+    lf = [d for d in low if u[d] < 0]
+    rf = [d for d in low if u[d] >= 0]
+    if len(lf) != 1 or len(rf) != 1:
+        raise CalibrationError(
+            f"T-pose: need one tracker on each foot; found {len(lf)} on the left and {len(rf)} on the right foot")
+    roles["left_foot"], roles["right_foot"] = lf[0], rf[0]
+    warnings = []
+    for d, hint in hints.items():
+        if not hint or d not in points:
+            continue
+        got = next((r for r, dd in roles.items() if dd == d), None)
+        if got != hint:
+            warnings.append(f"device {d}: the log says '{hint}', the T-pose geometry says '{got or 'unused'}'; using the geometry")
+    return Identification(roles=roles, forward=fwd, normal=n, hmd_height=h, warnings=warnings)
+
+
+def find_presses(log: TrackerLog, threshold: float = 0.5) -> list[float]:
+    """Times of the rising edges of ``trigger >= threshold`` over all controllers, in order."""
+    times: list[float] = []
+    for d in log.by_class("controller"):
+        if d.trigger is None:
+            continue
+        tr = np.nan_to_num(d.trigger, nan=0.0) >= threshold
+        prev = np.concatenate(([False], tr[:-1]))
+        times.extend(float(x) for x in d.t[tr & ~prev])
+    times.sort()
+    # one physical press seen on two controllers within 0.3 s counts once; inputs blocked 1 s after
+    out: list[float] = []
+    for t in times:
+        if not out or t - out[-1] > 1.0:
+            out.append(t)
+    return out
+
+
+def find_still_tpose(log: TrackerLog, min_duration: float = 1.0) -> tuple[float, float] | None:
+    """A window where every device is still and the arms are out (a T-pose), or None."""
+    rate = 30.0
+    times = np.arange(log.t0, log.t1, 1.0 / rate)
+    if times.size < int(min_duration * rate) + 2:
+        return None
+    pos = {}
+    for d in log.devices.values():
+        p, _, _ = sample_track(d, times)
+        pos[d.id] = p
+    speed = np.zeros(times.size)
+    for p in pos.values():
+        v = np.linalg.norm(np.gradient(p, 1.0 / rate, axis=0), axis=1)
+        speed = np.maximum(speed, v)
+    hmd = log.by_class("hmd")
+    ctrls = log.by_class("controller")
+    if not hmd or len(ctrls) < 2:
+        return None
+    h = pos[hmd[0].id][:, 2]
+    a, b = pos[ctrls[0].id], pos[ctrls[1].id]
+    span = np.linalg.norm((a - b)[:, :2], axis=1)
+    armsout = (span > 0.75 * h) & (np.abs(a[:, 2] - 0.8 * h) < 0.2 * h) & (np.abs(b[:, 2] - 0.8 * h) < 0.2 * h)
+    ok = (speed < 0.05) & armsout & (h > 0.8)
+    need = int(min_duration * rate)
+    run = 0
+    for k, flag in enumerate(ok):
+        run = run + 1 if flag else 0
+        if run >= need:
+            start = k - run + 1
+            end = k
+            while end + 1 < ok.size and ok[end + 1]:
+                end += 1
+            return float(times[start]), float(times[end])
+    return None
+
+
+@dataclass
+class Placement:
+    """Where the scaled avatar stands: ``x_world = centre + Rz(yaw) s (x - anchor)``."""
+
+    scale: float
+    yaw: float
+    centre: np.ndarray  # on the floor below the HMD at the T-pose press
+    anchor: np.ndarray  # the avatar's eye point dropped to its floor
+
+    def rotation(self) -> np.ndarray:
+        return rq.qfrom_axis_angle(UP, np.array(self.yaw))
+
+    def apply_points(self, x: np.ndarray) -> np.ndarray:
+        return self.centre + rq.qrot(self.rotation(), self.scale * (x - self.anchor))
+
+    def apply_rotations(self, q: np.ndarray) -> np.ndarray:
+        return rq.qmul(self.rotation(), q)
+
+
+def place_avatar(tpose: TPose, ident: Identification, scale: float | None = None, hmd_pos: np.ndarray | None = None) -> Placement:
+    """Scale the avatar to the user's eye height and stand it where the user stands, facing forward.
+
+    The avatar's eye point goes to the HMD's position, its feet to the floor, its forward to the
+    calibrated forward: the user then walks into it (paper 3.2).
+    """
+    eye_h = tpose.eye_height
+    if eye_h <= 0.1:
+        raise CalibrationError(f"the avatar's eye height is {eye_h:.3f} m; is the rig upright and in metres?")
+    s = float(scale) if scale is not None else ident.hmd_height / eye_h
+    f0, f1 = tpose.forward, ident.forward
+    yaw = float(np.arctan2(f0[0] * f1[1] - f0[1] * f1[0], f0[0] * f1[0] + f0[1] * f1[1]))
+    anchor = np.array([tpose.eye[0], tpose.eye[1], tpose.floor])
+    hp = hmd_pos if hmd_pos is not None else np.zeros(3)
+    centre = np.array([hp[0], hp[1], 0.0])
+    return Placement(scale=s, yaw=yaw, centre=centre, anchor=anchor)
+
+
+def mannequin(tpose: TPose, placement: Placement) -> tuple[np.ndarray, np.ndarray]:
+    """World bone heads (B, 3) and orientations (B, 4) of the scaled, placed T-pose avatar."""
+    return placement.apply_points(tpose.pos), placement.apply_rotations(tpose.rot)
+
+
+@dataclass
+class Calibration:
+    """Everything the per-frame solve needs from the walk-in, independent of Blender.
+
+    ``offsets[role] = (o, Q)``: the joint is at ``p_T + R_T o`` with orientation ``R_T Q`` (eq. 2-3,
+    with ``o = R_0(T)^-1 v_0(TJ)`` and ``Q = R_0(T)^-1 R_0(J)`` precomputed).
+    """
+
+    mode: str
+    roles: dict[str, str]
+    placement: Placement
+    forward: np.ndarray
+    offsets: dict[str, tuple[np.ndarray, np.ndarray]]
+    w0: np.ndarray
+    t_tpose: float
+    t_capture: float
+    rig_name: str = ""
+    warnings: list[str] = field(default_factory=list)
+
+    @property
+    def scale(self) -> float:
+        return self.placement.scale
+
+    def to_json(self) -> dict:
+        pl = self.placement
+        return {
+            "format": "avatargo-calibration", "version": 1, "mode": self.mode, "rig": self.rig_name,
+            "roles": dict(self.roles), "scale": pl.scale, "yaw": pl.yaw,
+            "centre": pl.centre.tolist(), "anchor": pl.anchor.tolist(), "forward": self.forward.tolist(),
+            "offsets": {r: {"position": o.tolist(), "rotation": q.tolist()} for r, (o, q) in self.offsets.items()},
+            "w0": self.w0.tolist(), "t_tpose": self.t_tpose, "t_capture": self.t_capture,
+            "space": "blender world (Z up, metres); offsets in each device's frame",
+            "warnings": list(self.warnings),
+        }
+
+    @classmethod
+    def from_json(cls, d: dict, source: str = "calibration") -> "Calibration":
+        try:
+            if d.get("format") != "avatargo-calibration":
+                raise KeyError("format")
+            pl = Placement(scale=float(d["scale"]), yaw=float(d["yaw"]), centre=np.array(d["centre"], float),
+                           anchor=np.array(d["anchor"], float))
+            offs = {r: (np.array(v["position"], float).reshape(3), rq.qnormalize(np.array(v["rotation"], float).reshape(4)))
+                    for r, v in d["offsets"].items()}
+            missing = [r for r in DEVICE_ROLES if r not in offs or r not in d["roles"]]
+            if missing:
+                raise KeyError(", ".join(missing))
+            return cls(mode=str(d["mode"]), roles={k: str(v) for k, v in d["roles"].items()}, placement=pl,
+                       forward=np.array(d["forward"], float), offsets=offs, w0=np.array(d["w0"], float),
+                       t_tpose=float(d["t_tpose"]), t_capture=float(d["t_capture"]), rig_name=str(d.get("rig", "")))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise CalibrationError(f"{source}: not a valid avatargo calibration ({exc})") from None
+
+    def dumps(self) -> str:
+        return json.dumps(self.to_json(), indent=1)
+
+
+def calibrate(log: TrackerLog, rig: Rig, tpose: TPose, mode: str = "exact", scale: float | None = None,
+              t_tpose: float | None = None, t_capture: float | None = None) -> Calibration:
+    """Run the whole walk-in on a recorded log: presses -> roles, scale, placement -> offsets."""
+    if mode not in ("exact", "fixed"):
+        raise CalibrationError(f"unknown offsets mode '{mode}' (exact or fixed)")
+    log.require_full_set()
+    presses = find_presses(log)
+    if t_tpose is None or t_capture is None:
+        if t_tpose is None and t_capture is None and len(presses) >= 2:
+            t_tpose, t_capture = presses[0], presses[1]
+        elif t_tpose is not None and t_capture is None:
+            later = [p for p in presses if p > t_tpose + 0.5]
+            t_capture = later[0] if later else t_tpose
+        elif t_capture is not None and t_tpose is None:
+            earlier = [p for p in presses if p < t_capture - 0.5]
+            t_tpose = earlier[0] if earlier else t_capture
+        else:
+            win = find_still_tpose(log)
+            if win is None:
+                n = len(presses)
+                raise CalibrationError(
+                    f"{log.path}: found {n} trigger press{'es' if n != 1 else ''} (needs 2: T-pose, then capture) and no still "
+                    "T-pose; pass --tpose-at SEC (and --capture-at SEC) with the times of the T-pose")
+            a, b = win
+            t_tpose, t_capture = a + (b - a) / 3.0, a + 2.0 * (b - a) / 3.0
+    for name, t in (("T-pose", t_tpose), ("capture", t_capture)):
+        if not (log.t0 - 1e-9 <= t <= log.t1 + 1e-9):
+            raise CalibrationError(f"{log.path}: the {name} time {t:g} s is outside the log ({log.t0:g} .. {log.t1:g} s)")
+    if t_capture < t_tpose:
+        raise CalibrationError(f"{log.path}: capture ({t_capture:g} s) comes before the T-pose ({t_tpose:g} s)")
+    pts = {}
+    for d in log.devices.values():
+        p, q = mean_pose(d, t_tpose)
+        pts[d.id] = (d.cls, p, q)
+    ident = identify_roles(pts, {d.id: d.role for d in log.devices.values() if d.role})
+    roles = ident.roles
+    placement = place_avatar(tpose, ident, scale=scale, hmd_pos=pts[roles["head"]][1])
+    man_pos, man_rot = mannequin(tpose, placement)
+    offsets: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    right = right_of(ident.forward)
+    for role in DEVICE_ROLES:
+        track = log.devices[roles[role]]
+        j = rig.idx(JOINT_OF[role])
+        pJ, qJ = man_pos[j], man_rot[j]
+        if mode == "exact":
+            pT, qT = mean_pose(track, t_capture)
+            o = rq.qrot(rq.qconj(qT), pJ - pT)
+        else:
+            pT, qT = pts[track.id][1], pts[track.id][2]
+            if role in FIXED_DEVICE_OFFSETS:
+                o = FIXED_DEVICE_OFFSETS[role].copy()
+            else:
+                f, r, u = FIXED_BODY_OFFSETS[role]
+                o = rq.qrot(rq.qconj(qT), f * ident.forward + r * right + u * UP)
+        Q = rq.qmul(rq.qconj(qT), qJ)
+        offsets[role] = (o, Q)
+    w0 = man_pos[rig.idx("head")] - man_pos[rig.idx("hips")]
+    return Calibration(mode=mode, roles=dict(roles), placement=placement, forward=ident.forward, offsets=offsets,
+                       w0=w0, t_tpose=float(t_tpose), t_capture=float(t_capture), rig_name=rig.name,
+                       warnings=list(ident.warnings))
+
+
+def as_dict(obj) -> dict:  # pragma: no cover - convenience for debugging
+    return asdict(obj)

@@ -1,0 +1,29 @@
+"""The error tree. Messages name the file, line, device or bone at fault; the CLI prints them as one
+line and exits 2, the add-on reports them in the UI."""
+from __future__ import annotations
+
+
+class AvatarGoError(Exception):
+    """Base of every error the user can cause and fix."""
+
+    exit_code = 2
+
+
+class LogFormatError(AvatarGoError):
+    """A tracker log that cannot be read: the message names the file and line."""
+
+
+class CalibrationError(AvatarGoError):
+    """Roles, scale or offsets cannot be determined from the log."""
+
+
+class MappingError(AvatarGoError):
+    """The rig cannot be mapped to the humanoid roles."""
+
+
+class RigError(AvatarGoError):
+    """The rig file cannot be imported or has no usable armature."""
+
+
+class OutputError(AvatarGoError):
+    """An output path that cannot be written."""

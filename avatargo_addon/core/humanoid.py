@@ -1,0 +1,364 @@
+"""Humanoid bone mapping: find the roles (hips, spine, head, limbs, fingers) in any rig (no bpy).
+
+Bone names are normalised (namespace prefixes such as ``mixamorig1:``, Rigify's ``DEF-``, VRM's
+``J_Bip_`` stripped; side markers ``Left``/``L``/``.L``/``_l``/``l_`` split off), then scored
+against the naming conventions below; the best one is checked against the hierarchy. When no
+convention maps the limbs, the rig's structure (leaves, branch points and heights) is used. The spine
+chain is always the chain of bones between the hips and the head.
+"""
+from __future__ import annotations
+
+import difflib
+import re
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import MappingError
+
+SIDES = ("left", "right")
+LIMB_ROLES = ("upper_leg", "lower_leg", "foot", "upper_arm", "lower_arm", "hand")
+OPTIONAL_SIDED = ("shoulder", "toes", "eye")
+FINGERS = ("thumb", "index", "middle", "ring", "little")
+REQUIRED = ("hips", "spine", "head") + tuple(f"{s}_{r}" for s in SIDES for r in LIMB_ROLES)
+
+# Per convention: role -> accepted normalised base names (sided roles). Order matters only for ties.
+CONVENTIONS: dict[str, dict[str, tuple[str, ...]]] = {
+    "mixamo": {"upper_leg": ("upleg",), "lower_leg": ("leg",), "foot": ("foot",), "toes": ("toebase",),
+               "shoulder": ("shoulder",), "upper_arm": ("arm",), "lower_arm": ("forearm",), "hand": ("hand",)},
+    "unity": {"upper_leg": ("upperleg",), "lower_leg": ("lowerleg",), "foot": ("foot",), "toes": ("toes", "toebase"),
+              "shoulder": ("shoulder",), "upper_arm": ("upperarm",), "lower_arm": ("lowerarm",), "hand": ("hand",)},
+    "unreal": {"upper_leg": ("thigh",), "lower_leg": ("calf",), "foot": ("foot",), "toes": ("ball",),
+               "shoulder": ("clavicle",), "upper_arm": ("upperarm",), "lower_arm": ("lowerarm",), "hand": ("hand",)},
+    "rigify": {"upper_leg": ("thigh",), "lower_leg": ("shin",), "foot": ("foot",), "toes": ("toe",),
+               "shoulder": ("shoulder",), "upper_arm": ("upperarm",), "lower_arm": ("forearm",), "hand": ("hand",)},
+    "makehuman": {"upper_leg": ("upperleg1",), "lower_leg": ("lowerleg1",), "foot": ("foot",), "toes": ("toe",),
+                  "shoulder": ("clavicle",), "upper_arm": ("upperarm1",), "lower_arm": ("lowerarm1",), "hand": ("wrist",)},
+    "biovision": {"upper_leg": ("hip",), "lower_leg": ("knee",), "foot": ("ankle",), "toes": ("toe", "toes"),
+                  "shoulder": ("collar", "clavicle"), "upper_arm": ("shoulder",), "lower_arm": ("elbow",), "hand": ("wrist",)},
+    "anatomical": {"upper_leg": ("hip", "thigh", "femur"), "lower_leg": ("knee", "shin"), "foot": ("ankle", "foot"),
+                   "toes": ("toe", "toes"), "shoulder": ("clavicle", "collar"), "upper_arm": ("shoulder", "humerus"),
+                   "lower_arm": ("elbow", "forearm"), "hand": ("wrist", "hand")},
+    "3dsmax": {"upper_leg": ("thigh",), "lower_leg": ("calf",), "foot": ("foot",), "toes": ("toe0", "toe"),
+               "shoulder": ("clavicle",), "upper_arm": ("upperarm",), "lower_arm": ("forearm",), "hand": ("hand",)},
+}
+HEAD_NAMES = ("head",)
+EYE_NAMES = ("eye", "faceeye", "eyeball")
+FINGER_KEYS = {
+    "thumb": ("thumb", "finger1", "pollex"),
+    "index": ("index", "pointer", "finger2", "indexfinger"),
+    "middle": ("middle", "finger3"),
+    "ring": ("ring", "finger4"),
+    "little": ("pinky", "little", "finger5", "small"),
+}
+
+
+@dataclass
+class BoneInfo:
+    """What the mapper needs of each bone: name, parent index (-1 root), head and tail in metres."""
+
+    names: list[str]
+    parents: np.ndarray
+    heads: np.ndarray
+    tails: np.ndarray
+
+    def children(self) -> list[list[int]]:
+        ch: list[list[int]] = [[] for _ in self.names]
+        for i, p in enumerate(self.parents):
+            if p >= 0:
+                ch[p].append(i)
+        return ch
+
+    def ancestors(self, i: int) -> list[int]:
+        out = []
+        p = int(self.parents[i])
+        while p >= 0:
+            out.append(p)
+            p = int(self.parents[p])
+        return out
+
+
+@dataclass
+class HumanoidMap:
+    """role -> bone index. ``spine_chain`` lists the bones between hips and head, bottom up.
+    ``fingers[side][finger]`` lists that finger's bones from the hand outwards."""
+
+    roles: dict[str, int]
+    spine_chain: list[int]
+    fingers: dict[str, dict[str, list[int]]] = field(default_factory=dict)
+    convention: str = ""
+    names: list[str] = field(default_factory=list)
+
+    def name(self, role: str) -> str:
+        return self.names[self.roles[role]]
+
+    def as_names(self) -> dict[str, str]:
+        return {r: self.names[i] for r, i in self.roles.items()}
+
+
+_SIDE_SUFFIX = re.compile(r"^(?P<base>.+?)[\s._\-]*(?:(?P<s>left|right)|[\s._\-](?P<c>[lLrR]))(?P<num>[\s._\-]*\d+)?$", re.IGNORECASE)
+_SIDE_PREFIX = re.compile(r"^(?:(?P<s>[Ll]eft|[Rr]ight|LEFT|RIGHT)|(?P<c>[lLrR])(?:[\s._\-]+|(?=[A-Z])))(?P<base>.+)$")
+
+
+def normalise(name: str) -> tuple[str, str]:
+    """Split a bone name into (side, base): side in {'left', 'right', ''}, base lower-case alphanumerics.
+
+    >>> normalise("mixamorig:LeftUpLeg"), normalise("thigh_l"), normalise("DEF-upper_arm.L.001")
+    (('left', 'upleg'), ('left', 'thigh'), ('left', 'upperarm1'))
+    """
+    n = name.strip()
+    n = re.sub(r"^.*[:|]", "", n)
+    n = re.sub(r"^(?:DEF|ORG|MCH)[-_.]", "", n)
+    n = re.sub(r"^(?:Bip\d*|Bone)[\s_]+(?=[LR][\s_])", "", n)
+    side = ""
+    m = re.match(r"^J_(?:Bip|Adj|Sec|Opt)_(?P<c>[CLR])_(?P<base>.+)$", n)
+    if m:
+        side = {"C": "", "L": "left", "R": "right"}[m.group("c")]
+        n = m.group("base")
+    else:
+        m = _SIDE_PREFIX.match(n)
+        if m and len(m.group("base")) >= 2:
+            s = m.group("s") or m.group("c")
+            side = "left" if s.lower().startswith("l") else "right"
+            n = m.group("base")
+        else:
+            m = _SIDE_SUFFIX.match(n)
+            if m:
+                s = m.group("s") or m.group("c")
+                side = "left" if s.lower().startswith("l") else "right"
+                n = m.group("base") + (m.group("num") or "")
+    base = re.sub(r"[^0-9a-z]+", "", n.lower())
+    base = re.sub(r"(?<![0-9])0+(?=[0-9])", "", base)
+    return side, base
+
+
+def _chain_ok(info: BoneInfo, a: int, b: int) -> bool:
+    return a in info.ancestors(b)
+
+
+def _by_names(info: BoneInfo, table: dict[str, tuple[str, ...]]) -> dict[str, int]:
+    norm = [normalise(n) for n in info.names]
+    found: dict[str, int] = {}
+    for i, (side, base) in enumerate(norm):
+        if not side and base in HEAD_NAMES and "head" not in found:
+            found["head"] = i
+    for role, bases in table.items():
+        for side in SIDES:
+            key = f"{side}_{role}"
+            for want in bases:
+                hits = [i for i, (s, b) in enumerate(norm) if s == side and b == want]
+                if hits:
+                    # the one nearest the root when a name repeats (twist copies come later)
+                    found[key] = min(hits, key=lambda i: len(info.ancestors(i)))
+                    break
+    return found
+
+
+def _validate_limbs(info: BoneInfo, found: dict[str, int]) -> dict[str, int]:
+    """Drop roles that break the hierarchy (upper -> lower -> end)."""
+    out = dict(found)
+    for side in SIDES:
+        for chain in (("upper_leg", "lower_leg", "foot", "toes"), ("shoulder", "upper_arm", "lower_arm", "hand")):
+            keys = [f"{side}_{r}" for r in chain]
+            prev = None
+            for k in keys:
+                if k not in out:
+                    continue
+                if prev is not None and not _chain_ok(info, out[prev], out[k]):
+                    del out[k]
+                    continue
+                prev = k
+    return out
+
+
+def _score(found: dict[str, int]) -> int:
+    return sum(1 for r in REQUIRED if r in found) * 10 + len(found)
+
+
+def _lca(info: BoneInfo, bones: list[int]) -> int:
+    paths = [[b] + info.ancestors(b) for b in bones]
+    common = set(paths[0]).intersection(*map(set, paths[1:]))
+    for b in paths[0]:
+        if b in common:
+            return b
+    return -1
+
+
+def _structural(info: BoneInfo) -> dict[str, int]:
+    """Find the limbs from structure when names fail: leaves, heights and lateral extent."""
+    heads = info.heads
+    pts = np.concatenate((heads, info.tails))
+    zmin, zmax = float(pts[:, 2].min()), float(pts[:, 2].max())
+    stature = zmax - zmin
+    if stature <= 1e-6:
+        return {}
+    ch = info.children()
+    leaves = [i for i in range(len(info.names)) if not ch[i]]
+    if len(leaves) < 5:
+        return {}
+    tip = {i: info.tails[i] for i in leaves}
+    cx = float(np.median(heads[:, 0]))
+    rel = lambda v: (v[2] - zmin) / stature  # noqa: E731
+    low = sorted(leaves, key=lambda i: tip[i][2])
+    feet_l = [i for i in low if tip[i][0] > cx + 0.02 * stature and rel(tip[i]) < 0.1]
+    feet_r = [i for i in low if tip[i][0] < cx - 0.02 * stature and rel(tip[i]) < 0.1]
+    tops = [i for i in sorted(leaves, key=lambda i: -tip[i][2]) if abs(tip[i][0] - cx) < 0.05 * stature and rel(tip[i]) > 0.85]
+    if not (feet_l and feet_r and tops):
+        return {}
+    top = tops[0]
+    hips = _lca(info, [feet_l[0], feet_r[0], top])
+    if hips < 0:
+        return {}
+    out: dict[str, int] = {"hips": hips}
+    # head: the deepest real bone on the top path (not an end nub) whose head is below 94 % of stature
+    top_path = [b for b in [top] + info.ancestors(top) if b != hips and hips in info.ancestors(b)]
+    length = lambda b: float(np.linalg.norm(info.tails[b] - heads[b])) / stature  # noqa: E731
+    cands = [b for b in top_path if rel(heads[b]) < 0.94 and length(b) > 0.04]
+    if not cands:
+        return {}
+    out["head"] = cands[0]
+    for side, cand, sign in (("left", feet_l, 1.0), ("right", feet_r, -1.0)):
+        path = [b for b in [cand[0]] + info.ancestors(cand[0]) if hips in info.ancestors(b)][::-1]
+        path = [b for b in path if rel(heads[b]) < rel(heads[hips]) - 0.02 or b == path[-1]]
+        if len(path) < 3:
+            return {}
+        pick = lambda h, excl: min((b for b in path if b not in excl), key=lambda b: abs(rel(heads[b]) - h))  # noqa: E731
+        ul = pick(0.50, ())
+        ll = pick(0.28, (ul,))
+        ft = pick(0.045, (ul, ll))
+        if not (_chain_ok(info, ul, ll) and _chain_ok(info, ll, ft)):
+            return {}
+        out.update({f"{side}_upper_leg": ul, f"{side}_lower_leg": ll, f"{side}_foot": ft})
+    head_anc = set(info.ancestors(out["head"]))
+    for side, sign in (("left", 1.0), ("right", -1.0)):
+        lat = [i for i in leaves if sign * (tip[i][0] - cx) > 0.25 * stature and rel(tip[i]) > 0.4]
+        if not lat:
+            return {}
+        far = max(lat, key=lambda i: sign * (tip[i][0] - cx))
+        path = [b for b in [far] + info.ancestors(far)][::-1]
+        root = next((b for b in path[::-1] if b in head_anc), -1)
+        if root < 0:
+            return {}
+        arm = path[path.index(root) + 1 :]
+        if len(arm) < 3:
+            return {}
+        base = heads[arm[0]]
+        dist = lambda b: float(np.linalg.norm(heads[b] - base)) / stature  # noqa: E731
+        ua = min(arm, key=lambda b: abs(dist(b) - 0.09))
+        la = min((b for b in arm if b != ua and _chain_ok(info, ua, b)), key=lambda b: abs(dist(b) - 0.27), default=-1)
+        hd = min((b for b in arm if la >= 0 and b not in (ua, la) and _chain_ok(info, la, b)), key=lambda b: abs(dist(b) - 0.42), default=-1)
+        if la < 0 or hd < 0:
+            return {}
+        out.update({f"{side}_upper_arm": ua, f"{side}_lower_arm": la, f"{side}_hand": hd})
+        if arm.index(ua) > 0:
+            out[f"{side}_shoulder"] = arm[arm.index(ua) - 1]
+    return out
+
+
+def _fingers(info: BoneInfo, hand: int) -> dict[str, list[int]]:
+    ch = info.children()
+    out: dict[str, list[int]] = {}
+    stack = list(ch[hand])
+    while stack:
+        b = stack.pop()
+        side, base = normalise(info.names[b])
+        kind = next((f for f, keys in FINGER_KEYS.items()
+                     if any(base.startswith(k) or ("hand" in base and k in base and not k.startswith("finger")) for k in keys)), None)
+        if base.startswith("metacarpal") or base.startswith("palm") or base.startswith("carpal"):
+            kind = None
+        if kind is None:
+            stack.extend(ch[b])
+            continue
+        chain = [b]
+        while len(ch[chain[-1]]) == 1:
+            chain.append(ch[chain[-1]][0])
+        # drop end/nub bones without deformation meaning (e.g. '..._end', '4')
+        chain = [c for c in chain if not normalise(info.names[c])[1].endswith("end")][:4]
+        out.setdefault(kind, chain)
+    return out
+
+
+def _spine_chain(info: BoneInfo, hips: int, head: int) -> list[int]:
+    anc = info.ancestors(head)
+    if hips not in anc:
+        return []
+    return anc[: anc.index(hips)][::-1]
+
+
+def map_humanoid(info: BoneInfo, overrides: dict[str, str] | None = None, rig_name: str = "rig") -> HumanoidMap:
+    """Map ``info`` to humanoid roles. ``overrides`` is {role: bone name} from ``--bone-map``.
+
+    Raises :class:`MappingError` naming the missing roles and the nearest candidate bones.
+    """
+    name_index = {n: i for i, n in enumerate(info.names)}
+    best: dict[str, int] = {}
+    best_conv = ""
+    for conv, table in CONVENTIONS.items():
+        found = _validate_limbs(info, _by_names(info, table))
+        if _score(found) > _score(best):
+            best, best_conv = found, conv
+    limbs_ok = all(f"{s}_{r}" in best for s in SIDES for r in LIMB_ROLES)
+    if not limbs_ok:
+        struct = _structural(info)
+        if struct and _score(struct) > _score(best):
+            best, best_conv = struct, "structure"
+    if overrides:
+        for role, bone in overrides.items():
+            if role not in name_index and bone not in name_index:
+                raise MappingError(f"{rig_name}: --bone-map names bone '{bone}' for role '{role}', but the rig has no such bone")
+            best[role] = name_index[bone]
+        best_conv = (best_conv + "+map") if best_conv else "map"
+    # hips = lowest common ancestor of the legs and the head (handles Root -> pelvis and Rigify)
+    if "head" in best and "left_upper_leg" in best and "right_upper_leg" in best and not (overrides and "hips" in overrides):
+        lca = _lca(info, [best["left_upper_leg"], best["right_upper_leg"], best["head"]])
+        if lca >= 0:
+            best["hips"] = lca
+    chain: list[int] = []
+    if "hips" in best and "head" in best:
+        chain = _spine_chain(info, best["hips"], best["head"])
+        if overrides and "spine" in overrides:
+            s = best["spine"]
+            if s in chain:
+                chain = chain[chain.index(s) :]
+        if chain:
+            best["spine"] = chain[0]
+            if overrides is None or "neck" not in overrides:
+                necks = [b for b in chain if normalise(info.names[b])[1].startswith("neck")]
+                if necks:
+                    best["neck"] = necks[0]
+            arms = [best.get(f"{s}_upper_arm") for s in SIDES]
+            if all(a is not None for a in arms):
+                c = _lca(info, arms)  # type: ignore[arg-type]
+                if c in chain and c != chain[0]:
+                    best["chest"] = c
+    missing = [r for r in REQUIRED if r not in best]
+    if missing:
+        raise MappingError(_missing_message(info, missing, rig_name))
+    norm = [normalise(n) for n in info.names]
+    for side in SIDES:
+        # shoulders and toes when the convention did not name them: the bone between chest and upper arm
+        ua = best[f"{side}_upper_arm"]
+        p = int(info.parents[ua])
+        if f"{side}_shoulder" not in best and p >= 0 and p not in chain and p != best["hips"]:
+            best[f"{side}_shoulder"] = p
+        ft = best[f"{side}_foot"]
+        kids = info.children()[ft]
+        if f"{side}_toes" not in best and len(kids) == 1:
+            best[f"{side}_toes"] = kids[0]
+        eyes = [i for i, (s, b) in enumerate(norm) if s == side and b in EYE_NAMES and best["head"] in info.ancestors(i)]
+        if eyes:
+            best[f"{side}_eye"] = eyes[0]
+    fingers = {side: _fingers(info, best[f"{side}_hand"]) for side in SIDES}
+    return HumanoidMap(roles=best, spine_chain=chain, fingers=fingers, convention=best_conv, names=list(info.names))
+
+
+def _missing_message(info: BoneInfo, missing: list[str], rig_name: str) -> str:
+    norm = {n: normalise(n)[1] for n in info.names}
+    hints = []
+    for role in missing:
+        base = role.split("_", 1)[1] if role.startswith(("left_", "right_")) else role
+        want = [base.replace("_", "")] + [b for t in CONVENTIONS.values() for b in t.get(base, ())]
+        scored = sorted(info.names, key=lambda n: -max(difflib.SequenceMatcher(None, norm[n], w).ratio() for w in want))
+        hints.append(f"{role} (nearest: {', '.join(scored[:3]) if scored else 'none'})")
+    return (f"{rig_name}: not a humanoid rig this tool can map; missing roles: " + "; ".join(hints)
+            + ". Pass --bone-map MAP.json ({role: bone}) to name them")

@@ -1,0 +1,345 @@
+"""Tracker log format, version 1: a reader and a writer (no bpy).
+
+A log is UTF-8 CSV. Leading ``# key: value`` lines are metadata, the first being
+``# avatargo-log: 1``. Then one header row and one row per device per sample::
+
+    t,device,class,role,px,py,pz,qw,qx,qy,qz,valid,trigger,grip
+
+``t`` seconds; ``device`` a stable id (the serial); ``class`` hmd | controller | tracker; ``role``
+optional (head, left_hand, right_hand, waist, left_foot, right_foot or empty); ``px, py, pz`` metres
+and ``qw..qz`` orientation, both in the SteamVR standing universe; ``valid`` 1/0 (default 1);
+``trigger`` and ``grip`` 0..1 (controllers, optional). Devices may be sampled at different times.
+
+Positions and orientations are kept here as written (SteamVR space); see
+:mod:`avatargo_addon.core.conventions` for Blender space.
+"""
+from __future__ import annotations
+
+import csv
+import io
+import os
+import tempfile
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import LogFormatError
+
+VERSION = "1"
+CLASSES = ("hmd", "controller", "tracker")
+ROLES = ("head", "left_hand", "right_hand", "waist", "left_foot", "right_foot")
+REQUIRED_COLUMNS = ("t", "device", "class", "px", "py", "pz", "qw", "qx", "qy", "qz")
+OPTIONAL_COLUMNS = ("role", "valid", "trigger", "grip")
+ALL_COLUMNS = ("t", "device", "class", "role", "px", "py", "pz", "qw", "qx", "qy", "qz", "valid", "trigger", "grip")
+NEEDED = {"hmd": 1, "controller": 2, "tracker": 3}
+
+
+@dataclass
+class DeviceTrack:
+    """The samples of one device, in time order. Arrays share the first axis (n samples)."""
+
+    id: str
+    cls: str
+    role: str = ""
+    t: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    p: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    q: np.ndarray = field(default_factory=lambda: np.zeros((0, 4)))
+    valid: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    trigger: np.ndarray | None = None
+    grip: np.ndarray | None = None
+    lines: np.ndarray | None = None  # source line numbers (1-based), for messages
+
+    @property
+    def n(self) -> int:
+        return int(self.t.shape[0])
+
+
+@dataclass
+class TrackerLog:
+    """A whole log: metadata (ordered), devices keyed by id (in first-seen order)."""
+
+    meta: dict[str, str]
+    devices: dict[str, DeviceTrack]
+    path: str = "<memory>"
+
+    @property
+    def rows(self) -> int:
+        return sum(d.n for d in self.devices.values())
+
+    @property
+    def t0(self) -> float:
+        return min(float(d.t[0]) for d in self.devices.values() if d.n)
+
+    @property
+    def t1(self) -> float:
+        return max(float(d.t[-1]) for d in self.devices.values() if d.n)
+
+    def by_class(self, cls: str) -> list[DeviceTrack]:
+        return [d for d in self.devices.values() if d.cls == cls]
+
+    def require_full_set(self) -> None:
+        """Raise unless the log has at least 1 HMD, 2 controllers and 3 trackers."""
+        have = {c: len(self.by_class(c)) for c in CLASSES}
+        if any(have[c] < NEEDED[c] for c in CLASSES):
+            raise LogFormatError(
+                f"{self.path}: too few devices: needs 1 hmd, 2 controllers, 3 trackers; found "
+                f"{have['hmd']} hmd, {have['controller']} controllers, {have['tracker']} trackers"
+            )
+
+
+def _fail(path: str, line: int | None, msg: str) -> LogFormatError:
+    where = f"{path}:{line}" if line else path
+    return LogFormatError(f"{where}: {msg}")
+
+
+def _parse_float_column(path: str, name: str, col: np.ndarray, lines: np.ndarray, optional: bool) -> np.ndarray:
+    """Strings -> float64, vectorised; on failure find the first offending line for the message."""
+    empty = col == ""
+    if optional and empty.any():
+        col = np.where(empty, "nan", col)
+    elif empty.any():
+        i = int(np.argmax(empty))
+        raise _fail(path, int(lines[i]), f"column '{name}': empty value")
+    try:
+        vals = col.astype(np.float64)
+    except ValueError:
+        for i, s in enumerate(col):
+            try:
+                float(s)
+            except ValueError:
+                raise _fail(path, int(lines[i]), f"column '{name}': cannot parse '{s}' as a number") from None
+        raise
+    bad = ~np.isfinite(vals)
+    if optional:
+        bad &= ~empty
+    if bad.any():
+        i = int(np.argmax(bad))
+        raise _fail(path, int(lines[i]), f"column '{name}': non-finite value '{col[i]}'")
+    return vals
+
+
+def read_log(path: str | os.PathLike, require_full_set: bool = False) -> TrackerLog:
+    """Read a version-1 tracker log. Raises :class:`LogFormatError` with file and line on bad input.
+
+    Vectorised: the rows are split once and every numeric column is converted in one numpy call.
+    Non-unit quaternions are normalised; zero quaternions, NaN/inf, time going backwards for a
+    device, unknown classes or roles and missing or unknown columns are errors.
+    """
+    path = os.fspath(path)
+    try:
+        with open(path, "rb") as fh:
+            raw = fh.read()
+    except OSError as exc:
+        raise LogFormatError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    try:
+        text = raw.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise LogFormatError(f"{path}: not UTF-8 text (byte {exc.start})") from None
+    if not text.strip():
+        raise LogFormatError(f"{path}: empty file")
+    all_lines = text.splitlines()
+
+    meta: dict[str, str] = {}
+    i = 0
+    while i < len(all_lines) and (all_lines[i].startswith("#") or not all_lines[i].strip()):
+        s = all_lines[i]
+        if s.startswith("#"):
+            body = s[1:].strip()
+            if ":" in body:
+                k, v = body.split(":", 1)
+                meta[k.strip()] = v.strip()
+            elif body:
+                raise _fail(path, i + 1, f"metadata line is not '# key: value': {s!r}")
+        i += 1
+    if meta.get("avatargo-log") is None:
+        raise _fail(path, 1, "not an avatargo tracker log (the first line must be '# avatargo-log: 1')")
+    if meta["avatargo-log"] != VERSION:
+        raise _fail(path, 1, f"unsupported log version '{meta['avatargo-log']}' (this reader knows version {VERSION})")
+    if next(iter(meta)) != "avatargo-log":
+        raise _fail(path, 1, "'# avatargo-log: 1' must be the first metadata line")
+    if i >= len(all_lines):
+        raise _fail(path, None, "no header row and no samples")
+    header_line = i + 1
+    header = [h.strip() for h in all_lines[i].split(",")]
+    unknown = [h for h in header if h not in ALL_COLUMNS]
+    if unknown:
+        raise _fail(path, header_line, f"unknown column(s): {', '.join(unknown)} (known: {', '.join(ALL_COLUMNS)})")
+    missing = [c for c in REQUIRED_COLUMNS if c not in header]
+    if missing:
+        raise _fail(path, header_line, f"missing column(s): {', '.join(missing)}")
+    dup = sorted({h for h in header if header.count(h) > 1})
+    if dup:
+        raise _fail(path, header_line, f"duplicated column(s): {', '.join(dup)}")
+
+    body = all_lines[i + 1 :]
+    line_no = np.arange(header_line + 1, header_line + 1 + len(body))
+    keep = np.array([bool(s.strip()) for s in body], dtype=bool) if body else np.zeros(0, bool)
+    body = [s for s, k in zip(body, keep) if k]
+    line_no = line_no[keep]
+    if not body:
+        raise _fail(path, None, "no samples after the header")
+    if any('"' in s for s in body):
+        rows = list(csv.reader(body))
+    else:
+        rows = [s.split(",") for s in body]
+    ncol = len(header)
+    lens = np.fromiter((len(r) for r in rows), dtype=np.int64, count=len(rows))
+    if (lens != ncol).any():
+        j = int(np.argmax(lens != ncol))
+        raise _fail(path, int(line_no[j]), f"expected {ncol} fields, got {int(lens[j])}")
+    table = np.array(rows, dtype=str)
+    if table.ndim != 2:
+        table = table.reshape(len(rows), ncol)
+    table = np.char.strip(table)
+    col = {h: table[:, k] for k, h in enumerate(header)}
+
+    num = {}
+    for name in ("t", "px", "py", "pz", "qw", "qx", "qy", "qz"):
+        num[name] = _parse_float_column(path, name, col[name], line_no, optional=False)
+    valid = np.ones(len(rows), dtype=bool)
+    if "valid" in col:
+        v = col["valid"]
+        ok = (v == "1") | (v == "0") | (v == "")
+        if not ok.all():
+            j = int(np.argmax(~ok))
+            raise _fail(path, int(line_no[j]), f"column 'valid': expected 1 or 0, got '{v[j]}'")
+        valid = v != "0"
+    analog = {}
+    for name in ("trigger", "grip"):
+        if name in col:
+            vals = _parse_float_column(path, name, col[name], line_no, optional=True)
+            bad = np.isfinite(vals) & ((vals < 0.0) | (vals > 1.0))
+            if bad.any():
+                j = int(np.argmax(bad))
+                raise _fail(path, int(line_no[j]), f"column '{name}': {col[name][j]} is outside 0..1")
+            analog[name] = vals
+
+    cls = col["class"]
+    okc = np.isin(cls, CLASSES)
+    if not okc.all():
+        j = int(np.argmax(~okc))
+        raise _fail(path, int(line_no[j]), f"unknown class '{cls[j]}' (expected hmd, controller or tracker)")
+    role = col.get("role", np.full(len(rows), "", dtype=str))
+    okr = np.isin(role, ROLES + ("",))
+    if not okr.all():
+        j = int(np.argmax(~okr))
+        raise _fail(path, int(line_no[j]), f"unknown role '{role[j]}' (expected one of {', '.join(ROLES)} or empty)")
+    dev = col["device"]
+    if (dev == "").any():
+        j = int(np.argmax(dev == ""))
+        raise _fail(path, int(line_no[j]), "empty device id")
+
+    q = np.stack((num["qw"], num["qx"], num["qy"], num["qz"]), axis=-1)
+    qn = np.linalg.norm(q, axis=-1)
+    if (qn < 1e-9).any():
+        j = int(np.argmax(qn < 1e-9))
+        raise _fail(path, int(line_no[j]), "zero quaternion (qw, qx, qy, qz are all 0)")
+    off = np.abs(qn - 1.0) > 1e-12  # leave unit quaternions bit-exact (round trips)
+    q[off] = q[off] / qn[off, None]
+    p = np.stack((num["px"], num["py"], num["pz"]), axis=-1)
+    t = num["t"]
+
+    ids, first, inverse = np.unique(dev, return_index=True, return_inverse=True)
+    order_ids = np.argsort(first)
+    devices: dict[str, DeviceTrack] = {}
+    for k in order_ids:
+        sel = np.nonzero(inverse == k)[0]
+        did = str(ids[k])
+        classes = np.unique(cls[sel])
+        if classes.size > 1:
+            j = sel[int(np.argmax(cls[sel] != cls[sel[0]]))]
+            raise _fail(path, int(line_no[j]), f"device '{did}' changes class from '{cls[sel[0]]}' to '{cls[j]}'")
+        roles = [r for r in np.unique(role[sel]) if r]
+        if len(roles) > 1:
+            raise _fail(path, int(line_no[sel[0]]), f"device '{did}' has several roles: {', '.join(roles)}")
+        tt = t[sel]
+        back = np.diff(tt) < 0
+        if back.any():
+            j = int(np.argmax(back)) + 1
+            raise _fail(path, int(line_no[sel[j]]), f"time goes backwards for device '{did}' ({tt[j]:g} s after {tt[j - 1]:g} s)")
+        devices[did] = DeviceTrack(
+            id=did,
+            cls=str(classes[0]),
+            role=roles[0] if roles else "",
+            t=tt,
+            p=p[sel],
+            q=q[sel],
+            valid=valid[sel],
+            trigger=analog["trigger"][sel] if "trigger" in analog else None,
+            grip=analog["grip"][sel] if "grip" in analog else None,
+            lines=line_no[sel],
+        )
+    log = TrackerLog(meta=meta, devices=devices, path=path)
+    if require_full_set:
+        log.require_full_set()
+    return log
+
+
+def _fmt(a: np.ndarray) -> list[str]:
+    """Shortest strings that read back to exactly the same float64 values."""
+    return [repr(float(x)) for x in a]
+
+
+def write_log(path: str | os.PathLike, log: TrackerLog) -> None:
+    """Write ``log`` as a version-1 CSV, atomically (temporary file, then rename).
+
+    Rows are ordered by time, then by device order. Values are written with Python's shortest
+    round-trip representation, so :func:`read_log` returns exactly the same arrays.
+    """
+    path = os.fspath(path)
+    text = format_log(log)
+    directory = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix=".avatargo-", suffix=".csv.part", dir=directory)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def format_header(meta: dict[str, str], has_analog: bool = True) -> str:
+    """Metadata lines and the header row of a log."""
+    buf = io.StringIO()
+    buf.write(f"# avatargo-log: {VERSION}\n")
+    for k, v in meta.items():
+        if k == "avatargo-log":
+            continue
+        if "\n" in str(v) or ":" in k:
+            raise ValueError(f"metadata {k!r} cannot be written on one line")
+        buf.write(f"# {k}: {v}\n")
+    cols = list(ALL_COLUMNS) if has_analog else [c for c in ALL_COLUMNS if c not in ("trigger", "grip")]
+    buf.write(",".join(cols) + "\n")
+    return buf.getvalue()
+
+
+def format_log(log: TrackerLog) -> str:
+    """The whole log as text (see :func:`write_log`)."""
+    for d in log.devices.values():
+        if any(c in d.id for c in ',"\n\r'):
+            raise ValueError(f"device id {d.id!r} contains a comma, quote or newline")
+    parts = [format_header(log.meta)]
+    recs = []
+    for k, d in enumerate(log.devices.values()):
+        n = d.n
+        trig = d.trigger if d.trigger is not None else np.full(n, np.nan)
+        grip = d.grip if d.grip is not None else np.full(n, np.nan)
+        cols = [
+            _fmt(d.t), [d.id] * n, [d.cls] * n, [d.role] * n,
+            _fmt(d.p[:, 0]), _fmt(d.p[:, 1]), _fmt(d.p[:, 2]),
+            _fmt(d.q[:, 0]), _fmt(d.q[:, 1]), _fmt(d.q[:, 2]), _fmt(d.q[:, 3]),
+            ["1" if v else "0" for v in d.valid],
+            ["" if not np.isfinite(x) else repr(float(x)) for x in trig],
+            ["" if not np.isfinite(x) else repr(float(x)) for x in grip],
+        ]
+        lines = [",".join(r) for r in zip(*cols)]
+        recs.append((d.t, np.full(n, k), lines))
+    t = np.concatenate([r[0] for r in recs])
+    kk = np.concatenate([r[1] for r in recs])
+    lines = [s for r in recs for s in r[2]]
+    order = np.lexsort((kk, t))
+    parts.append("\n".join(lines[i] for i in order))
+    parts.append("\n")
+    return "".join(parts)

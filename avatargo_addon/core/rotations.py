@@ -1,0 +1,204 @@
+"""Quaternion and rotation helpers, vectorised over leading axes.
+
+Conventions: quaternions are ``(w, x, y, z)``, unit, Hamilton product, active rotations
+(``qrot(q, v)`` rotates the vector ``v``). Arrays carry any number of leading axes; the last axis
+is 4 for quaternions, 3 for vectors and ``(3, 3)`` for matrices. Nothing here imports bpy.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+_EPS = 1e-12
+
+
+def qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product ``a * b`` (apply ``b`` first, then ``a``). Shapes broadcast, (..., 4)."""
+    aw, ax, ay, az = np.moveaxis(np.asarray(a, dtype=np.float64), -1, 0)
+    bw, bx, by, bz = np.moveaxis(np.asarray(b, dtype=np.float64), -1, 0)
+    return np.stack(
+        (
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ),
+        axis=-1,
+    )
+
+
+def qconj(q: np.ndarray) -> np.ndarray:
+    """Conjugate (the inverse of a unit quaternion), (..., 4)."""
+    q = np.asarray(q, dtype=np.float64)
+    return q * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def qnormalize(q: np.ndarray) -> np.ndarray:
+    """Unit quaternions, (..., 4). Zero quaternions become identity."""
+    q = np.asarray(q, dtype=np.float64)
+    n = np.linalg.norm(q, axis=-1, keepdims=True)
+    out = np.where(n > _EPS, q / np.maximum(n, _EPS), np.array([1.0, 0.0, 0.0, 0.0]))
+    return out
+
+
+def qrot(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate vectors ``v`` (..., 3) by unit quaternions ``q`` (..., 4)."""
+    q = np.asarray(q, dtype=np.float64)
+    v = np.asarray(v, dtype=np.float64)
+    w = q[..., :1]
+    u = q[..., 1:]
+    t = 2.0 * np.cross(u, v)
+    return v + w * t + np.cross(u, t)
+
+
+def qtomat(q: np.ndarray) -> np.ndarray:
+    """Rotation matrices (..., 3, 3) from unit quaternions (..., 4)."""
+    q = np.asarray(q, dtype=np.float64)
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    m = np.empty(q.shape[:-1] + (3, 3))
+    m[..., 0, 0] = 1 - 2 * (y * y + z * z)
+    m[..., 0, 1] = 2 * (x * y - z * w)
+    m[..., 0, 2] = 2 * (x * z + y * w)
+    m[..., 1, 0] = 2 * (x * y + z * w)
+    m[..., 1, 1] = 1 - 2 * (x * x + z * z)
+    m[..., 1, 2] = 2 * (y * z - x * w)
+    m[..., 2, 0] = 2 * (x * z - y * w)
+    m[..., 2, 1] = 2 * (y * z + x * w)
+    m[..., 2, 2] = 1 - 2 * (x * x + y * y)
+    return m
+
+
+def qfrommat(m: np.ndarray) -> np.ndarray:
+    """Unit quaternions (..., 4, w >= 0) from rotation matrices (..., 3, 3).
+
+    Matrices with a uniform scale are accepted (the scale is divided out).
+    """
+    m = np.asarray(m, dtype=np.float64)
+    scale = np.cbrt(np.linalg.det(m))[..., None, None]
+    m = m / np.where(np.abs(scale) > _EPS, scale, 1.0)
+    tr = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
+    cand = np.stack(
+        (
+            np.stack((1 + tr, m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]), -1),
+            np.stack((m[..., 2, 1] - m[..., 1, 2], 1 + m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2], m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0]), -1),
+            np.stack((m[..., 0, 2] - m[..., 2, 0], m[..., 0, 1] + m[..., 1, 0], 1 - m[..., 0, 0] + m[..., 1, 1] - m[..., 2, 2], m[..., 1, 2] + m[..., 2, 1]), -1),
+            np.stack((m[..., 1, 0] - m[..., 0, 1], m[..., 0, 2] + m[..., 2, 0], m[..., 1, 2] + m[..., 2, 1], 1 - m[..., 0, 0] - m[..., 1, 1] + m[..., 2, 2]), -1),
+        ),
+        axis=-2,
+    )
+    diag = np.stack((tr, m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]), -1)
+    pick = np.argmax(diag, axis=-1)
+    q = np.take_along_axis(cand, pick[..., None, None], axis=-2)[..., 0, :]
+    q = qnormalize(q)
+    return np.where(q[..., :1] < 0, -q, q)
+
+
+def qfrom_axis_angle(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
+    """Quaternions from axes (..., 3, need not be unit) and angles in radians (...)."""
+    axis = np.asarray(axis, dtype=np.float64)
+    n = np.linalg.norm(axis, axis=-1, keepdims=True)
+    axis = axis / np.maximum(n, _EPS)
+    half = 0.5 * np.asarray(angle, dtype=np.float64)[..., None]
+    return np.concatenate((np.cos(half), np.sin(half) * axis), axis=-1)
+
+
+def qbetween(u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Shortest-arc rotation taking direction ``u`` onto direction ``v``, (..., 3) -> (..., 4).
+
+    Antiparallel inputs rotate by 180 degrees about an axis perpendicular to ``u``.
+    """
+    u = np.asarray(u, dtype=np.float64)
+    v = np.asarray(v, dtype=np.float64)
+    u = u / np.maximum(np.linalg.norm(u, axis=-1, keepdims=True), _EPS)
+    v = v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), _EPS)
+    d = np.sum(u * v, axis=-1, keepdims=True)
+    c = np.cross(u, v)
+    q = np.concatenate((1.0 + d, c), axis=-1)
+    # antiparallel: any axis perpendicular to u
+    anti = (1.0 + d[..., 0]) < 1e-9
+    if np.any(anti):
+        alt = np.cross(u, np.array([1.0, 0.0, 0.0]))
+        small = np.linalg.norm(alt, axis=-1) < 1e-6
+        alt = np.where(small[..., None], np.cross(u, np.array([0.0, 1.0, 0.0])), alt)
+        q = np.where(anti[..., None], np.concatenate((np.zeros_like(d), alt), axis=-1), q)
+    return qnormalize(q)
+
+
+def qangle(q: np.ndarray) -> np.ndarray:
+    """Rotation angle in radians, in [0, pi], (..., 4) -> (...)."""
+    q = np.asarray(q, dtype=np.float64)
+    return 2.0 * np.arctan2(np.linalg.norm(q[..., 1:], axis=-1), np.abs(q[..., 0]))
+
+
+def qpow(q: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """``q`` raised to the (real) power ``t``: the same axis, ``t`` times the angle."""
+    q = np.asarray(q, dtype=np.float64)
+    q = np.where(q[..., :1] < 0, -q, q)
+    ang = qangle(q)
+    axis = q[..., 1:]
+    return qfrom_axis_angle(axis, ang * np.asarray(t, dtype=np.float64))
+
+
+def qslerp(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Spherical interpolation from ``a`` to ``b`` (..., 4) at ``t`` (...) along the short arc."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    t = np.asarray(t, dtype=np.float64)[..., None]
+    d = np.sum(a * b, axis=-1, keepdims=True)
+    b = np.where(d < 0, -b, b)
+    d = np.abs(d)
+    theta = np.arccos(np.clip(d, -1.0, 1.0))
+    s = np.sin(theta)
+    near = s < 1e-6
+    safe_s = np.where(near, 1.0, s)
+    wa = np.where(near, 1.0 - t, np.sin((1.0 - t) * theta) / safe_s)
+    wb = np.where(near, t, np.sin(t * theta) / safe_s)
+    return qnormalize(wa * a + wb * b)
+
+
+def qcontinuous(q: np.ndarray, axis: int = 0) -> np.ndarray:
+    """Flip signs along ``axis`` so consecutive quaternions are on the same hemisphere.
+
+    Baked F-curves interpolate component-wise, so a sign flip between keys would spin the bone.
+    """
+    q = np.array(q, dtype=np.float64, copy=True)
+    q = np.moveaxis(q, axis, 0)
+    if q.shape[0] > 1:
+        d = np.sum(q[1:] * q[:-1], axis=-1)
+        flips = np.cumsum(d < 0, axis=0) % 2
+        sign = np.concatenate((np.ones((1,) + flips.shape[1:]), 1.0 - 2.0 * flips), axis=0)
+        q = q * sign[..., None]
+    return np.moveaxis(q, 0, axis)
+
+
+def qaverage(q: np.ndarray) -> np.ndarray:
+    """Average of quaternions (n, 4) by the principal eigenvector (Markley et al.)."""
+    q = np.asarray(q, dtype=np.float64)
+    m = q.T @ q
+    w, v = np.linalg.eigh(m)
+    out = v[:, np.argmax(w)]
+    return out if out[0] >= 0 else -out
+
+
+def basis_to_quat(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Quaternion of the right-handed frame whose columns are ``x``, ``y`` and ``x × y``.
+
+    ``y`` is orthogonalised against ``x`` first. Shapes (..., 3) -> (..., 4).
+    """
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
+    x = x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), _EPS)
+    y = y - np.sum(y * x, axis=-1, keepdims=True) * x
+    y = y / np.maximum(np.linalg.norm(y, axis=-1, keepdims=True), _EPS)
+    z = np.cross(x, y)
+    return qfrommat(np.stack((x, y, z), axis=-1))
+
+
+def compose(pa: np.ndarray, qa: np.ndarray, pb: np.ndarray, qb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Compose rigid transforms: (pa, qa) after (pb, qb) -> (pa + qa pb, qa qb)."""
+    return pa + qrot(qa, pb), qmul(qa, qb)
+
+
+def invert(p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Inverse of the rigid transform (p, q)."""
+    qi = qconj(q)
+    return -qrot(qi, p), qi

@@ -1,0 +1,75 @@
+"""Device poses at arbitrary times (no bpy): lerp/slerp between valid samples, hold on gaps.
+
+All poses returned here are in Blender world space (see :mod:`.conventions`).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from . import rotations as rq
+from .conventions import vr_to_blender_pos, vr_to_blender_quat
+from .logio import DeviceTrack
+
+
+def sample_track(track: DeviceTrack, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pose of ``track`` at ``times`` (F,): positions (F, 3), quaternions (F, 4), held (F,) bool.
+
+    Between two valid samples the pose is interpolated (lerp, slerp). Where the latest sample at or
+    before a time is invalid (``valid=0``), the device's last valid pose is held and ``held`` is True.
+    Before the first valid sample the first valid pose is used (also ``held``).
+    """
+    times = np.asarray(times, dtype=np.float64)
+    F = times.shape[0]
+    ok = np.nonzero(track.valid)[0]
+    if ok.size == 0:
+        raise ValueError(f"device '{track.id}' has no valid sample")
+    p_all = vr_to_blender_pos(track.p)
+    q_all = vr_to_blender_quat(track.q)
+    t = track.t
+    i = np.searchsorted(t, times, side="right") - 1  # last sample at or before each time
+    # index of the last valid sample at or before each sample index
+    last_valid = np.full(t.shape[0], -1, dtype=np.int64)
+    last_valid[ok] = ok
+    last_valid = np.maximum.accumulate(last_valid)
+    held = np.zeros(F, dtype=bool)
+    p = np.empty((F, 3))
+    q = np.empty((F, 4))
+    before = i < 0
+    ic = np.clip(i, 0, t.shape[0] - 1)
+    j = np.minimum(ic + 1, t.shape[0] - 1)
+    interp = (~before) & track.valid[ic] & track.valid[j] & (j > ic)
+    # interpolated frames
+    dt = np.where(interp, t[j] - t[ic], 1.0)
+    a = np.where(interp, np.clip((times - t[ic]) / np.where(dt > 0, dt, 1.0), 0.0, 1.0), 0.0)
+    p[:] = p_all[ic] + a[:, None] * (p_all[j] - p_all[ic])
+    q[:] = rq.qslerp(q_all[ic], q_all[j], a)
+    # exactly on (or after the last) valid sample: that sample
+    exact = (~before) & track.valid[ic] & ~interp
+    p[exact] = p_all[ic[exact]]
+    q[exact] = q_all[ic[exact]]
+    # invalid latest sample: hold the last valid one
+    hold = (~before) & ~track.valid[ic]
+    lv = last_valid[ic]
+    hold_ok = hold & (lv >= 0)
+    p[hold_ok] = p_all[lv[hold_ok]]
+    q[hold_ok] = q_all[lv[hold_ok]]
+    first = before | (hold & (lv < 0))
+    p[first] = p_all[ok[0]]
+    q[first] = q_all[ok[0]]
+    held[hold | first] = True
+    return p, q, held
+
+
+def mean_pose(track: DeviceTrack, t: float, window: float = 0.2) -> tuple[np.ndarray, np.ndarray]:
+    """Average pose over the valid samples in ``[t - window, t]`` (at least the pose at ``t``).
+
+    A press is a single instant, but trackers jitter by millimetres: averaging the still moment
+    before the press makes the capture less noisy than the single frame the original used.
+    """
+    sel = track.valid & (track.t >= t - window) & (track.t <= t)
+    if sel.sum() >= 2:
+        p = vr_to_blender_pos(track.p[sel]).mean(axis=0)
+        q = rq.qaverage(vr_to_blender_quat(track.q[sel]))
+        return p, q
+    p, q, _ = sample_track(track, np.array([t]))
+    return p[0], q[0]

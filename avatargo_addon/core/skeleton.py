@@ -1,0 +1,207 @@
+"""The rig as plain arrays: rest pose, forward kinematics in "delta" form, T-pose, eye point (no bpy).
+
+Poses are described by one world-space *delta* rotation per bone, relative to a reference pose
+(the rest pose, or the computed T-pose): the bone's world rotation is ``D_b R_b`` and its head is
+``p_parent + D_parent (P_b - P_parent)``. Bones that nothing drives take their parent's delta, i.e.
+they follow rigidly. Every function vectorises over leading frame axes.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import rotations as rq
+from .humanoid import BoneInfo, HumanoidMap, map_humanoid
+
+UP = np.array([0.0, 0.0, 1.0])
+
+
+@dataclass
+class Rig:
+    """A rig in world space at its imported transform (metres, Z up).
+
+    ``rest_pos`` (B, 3) bone heads and ``rest_rot`` (B, 4) bone orientations in world space;
+    ``rest_local`` (B, 4, 4) Blender ``Bone.matrix_local`` (armature space); ``object_matrix`` (4, 4)
+    the armature object's world matrix at import; ``floor`` the z of the soles.
+    """
+
+    name: str
+    names: list[str]
+    parents: np.ndarray
+    rest_local: np.ndarray
+    tails_local: np.ndarray
+    object_matrix: np.ndarray
+    floor: float
+    hmap: HumanoidMap | None = None
+    levels: list[np.ndarray] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.parents = np.asarray(self.parents, dtype=np.int64)
+        m = self.object_matrix
+        lin = m[:3, :3]
+        self.object_scale = float(np.cbrt(abs(np.linalg.det(lin))))
+        self.object_rot = rq.qfrommat(lin / self.object_scale)
+        heads_l = self.rest_local[:, :3, 3]
+        self.rest_pos = heads_l @ lin.T + m[:3, 3]
+        self.rest_tails = self.tails_local @ lin.T + m[:3, 3]
+        self.rest_local_rot = rq.qfrommat(self.rest_local[:, :3, :3])
+        self.rest_rot = rq.qmul(self.object_rot, self.rest_local_rot)
+        depth = np.zeros(len(self.names), dtype=np.int64)
+        for i in range(len(self.names)):
+            p, d = self.parents[i], 0
+            while p >= 0:
+                d += 1
+                p = self.parents[p]
+            depth[i] = d
+        self.depth = depth
+        self.levels = [np.nonzero(depth == d)[0] for d in range(1, int(depth.max()) + 1)] if len(depth) else []
+        self.roots = np.nonzero(self.parents < 0)[0]
+
+    @property
+    def info(self) -> BoneInfo:
+        return BoneInfo(self.names, self.parents, self.rest_pos, self.rest_tails)
+
+    def map(self, overrides: dict[str, str] | None = None) -> HumanoidMap:
+        self.hmap = map_humanoid(self.info, overrides, rig_name=self.name)
+        return self.hmap
+
+    def idx(self, role: str) -> int:
+        assert self.hmap is not None
+        return self.hmap.roles[role]
+
+    def has(self, role: str) -> bool:
+        return self.hmap is not None and role in self.hmap.roles
+
+    def subtree(self, b: int) -> np.ndarray:
+        """Indices of ``b`` and all its descendants."""
+        mask = np.zeros(len(self.names), dtype=bool)
+        mask[b] = True
+        for lvl in self.levels:
+            mask[lvl] |= mask[self.parents[lvl]]
+        return np.nonzero(mask)[0]
+
+
+def fk(rig: Rig, ref_pos: np.ndarray, deltas: np.ndarray, root_pos: np.ndarray | None = None) -> np.ndarray:
+    """Bone heads for world deltas ``deltas`` (..., B, 4) about the reference pose ``ref_pos`` (B, 3).
+
+    Root bones sit at ``root_pos`` (..., R, 3) when given, else at their reference positions.
+    Returns (..., B, 3).
+    """
+    lead = deltas.shape[:-2]
+    pos = np.broadcast_to(ref_pos, lead + ref_pos.shape).copy()
+    if root_pos is not None:
+        pos[..., rig.roots, :] = root_pos
+    for lvl in rig.levels:
+        par = rig.parents[lvl]
+        pos[..., lvl, :] = pos[..., par, :] + rq.qrot(deltas[..., par, :], ref_pos[lvl] - ref_pos[par])
+    return pos
+
+
+def propagate(rig: Rig, deltas: np.ndarray, driven: np.ndarray) -> np.ndarray:
+    """Copy each parent's delta onto bones that are not ``driven`` (B,) bool. In place; returns it."""
+    for lvl in rig.levels:
+        free = lvl[~driven[lvl]]
+        if free.size:
+            deltas[..., free, :] = deltas[..., rig.parents[free], :]
+    return deltas
+
+
+def forward_of(rig: Rig) -> np.ndarray:
+    """The rig's facing direction (unit, horizontal): from the feet towards the toes, else -Y."""
+    dirs = []
+    for side in ("left", "right"):
+        if rig.has(f"{side}_toes"):
+            d = rig.rest_pos[rig.idx(f"{side}_toes")] - rig.rest_pos[rig.idx(f"{side}_foot")]
+            dirs.append(d)
+    if dirs:
+        d = np.mean(dirs, axis=0)
+        d[2] = 0.0
+        if np.linalg.norm(d) > 1e-4:
+            return d / np.linalg.norm(d)
+    # knees bend forward: use the lateral axis from the hips (left minus right) crossed with up
+    if rig.has("left_upper_leg") and rig.has("right_upper_leg"):
+        lat = rig.rest_pos[rig.idx("left_upper_leg")] - rig.rest_pos[rig.idx("right_upper_leg")]
+        lat[2] = 0.0
+        if np.linalg.norm(lat) > 1e-4:
+            # left is -right; forward = up x right... with right = -lat: forward = cross(up, -lat)... see below
+            right = -lat / np.linalg.norm(lat)
+            return np.cross(UP, right)
+    return np.array([0.0, -1.0, 0.0])
+
+
+def right_of(forward: np.ndarray) -> np.ndarray:
+    """The character's right for a forward direction (Blender: right = forward x up)."""
+    r = np.cross(forward, UP)
+    return r / np.linalg.norm(r)
+
+
+@dataclass
+class TPose:
+    """The computed T-pose: world deltas from rest, bone heads and orientations, frame and eye point."""
+
+    deltas: np.ndarray  # (B, 4) from rest
+    pos: np.ndarray  # (B, 3)
+    rot: np.ndarray  # (B, 4)
+    forward: np.ndarray
+    right: np.ndarray
+    eye: np.ndarray  # (3,)
+    floor: float
+
+    @property
+    def eye_height(self) -> float:
+        return float(self.eye[2] - self.floor)
+
+
+def compute_tpose(rig: Rig) -> TPose:
+    """Bring arms horizontal and sideways, legs vertical, keeping hands with the forearms and feet flat.
+
+    Rigs already in a T-pose come back unchanged (to rounding). Only joint positions and the hierarchy
+    are used, so the same skeleton gives the same T-pose whatever its bone rolls.
+    """
+    B = len(rig.names)
+    fwd = forward_of(rig)
+    right = right_of(fwd)
+    D = np.tile(np.array([1.0, 0.0, 0.0, 0.0]), (B, 1))
+    driven = np.zeros(B, dtype=bool)
+    for b in rig.roots:
+        driven[b] = True
+
+    def apply(b: int, q: np.ndarray) -> None:
+        sub = rig.subtree(b)
+        D[sub] = rq.qmul(q, D[sub])
+
+    for side, sign in (("left", -1.0), ("right", 1.0)):
+        chains = ((f"{side}_upper_arm", f"{side}_lower_arm", f"{side}_hand", sign * right, True),
+                  (f"{side}_upper_leg", f"{side}_lower_leg", f"{side}_foot", -UP, False))
+        for a, m, e, want, is_arm in chains:
+            ia, im, ie = rig.idx(a), rig.idx(m), rig.idx(e)
+            for j, k in ((ia, im), (im, ie)):
+                pos = fk(rig, rig.rest_pos, D)
+                apply(j, rq.qbetween(pos[k] - pos[j], want))
+            if not is_arm:
+                # feet keep their rest orientation (flat on the floor); toes follow the feet
+                D[rig.subtree(ie)] = np.array([1.0, 0.0, 0.0, 0.0])
+    pos = fk(rig, rig.rest_pos, D)
+    rot = rq.qmul(D, rig.rest_rot)
+    floor = rig.floor
+    eye = eye_point(rig, pos, fwd)
+    return TPose(deltas=D, pos=pos, rot=rot, forward=fwd, right=right, eye=eye, floor=floor)
+
+
+#: Without eye bones the eye sits above and in front of the head joint, as fractions of the head
+#: joint's height above the floor: 5.2 % up and 4.5 % forward (a 1.75 m adult: head joint 1.52 m,
+#: eyes 1.60 m and 7 cm in front of it, close to the 0.936 x stature eye-height rule).
+EYE_UP_FRACTION = 0.052
+EYE_FORWARD_FRACTION = 0.045
+
+
+def eye_point(rig: Rig, pos: np.ndarray, forward: np.ndarray) -> np.ndarray:
+    """The point between the eyes for bone heads ``pos``: the eye bones' midpoint if the rig has
+    both, else the head joint raised and moved forward by :data:`EYE_UP_FRACTION` and
+    :data:`EYE_FORWARD_FRACTION` of its height above the floor."""
+    if rig.has("left_eye") and rig.has("right_eye"):
+        return 0.5 * (pos[rig.idx("left_eye")] + pos[rig.idx("right_eye")])
+    h = pos[rig.idx("head")]
+    height = float(h[2] - rig.floor)
+    return h + UP * EYE_UP_FRACTION * height + forward * EYE_FORWARD_FRACTION * height

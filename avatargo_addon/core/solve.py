@@ -1,0 +1,273 @@
+"""The per-frame solve (paper 3.4), one kernel for batch, live, tests and benchmark (no bpy).
+
+``solve(setup, dev_p, dev_q)`` takes device poses for F frames (F may be 1) and returns every bone's
+world delta, head position and the ``matrix_basis`` rotations Blender needs. Root and feet follow
+their trackers through the calibrated offsets (eq. 2-3); the spine bends so the head joint reaches
+its HMD target (eq. 4, spread over the spine chain and refined twice); the head turns with the HMD;
+arms and legs use analytic two-bone IK with elbow and knee pole directions.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import rotations as rq
+from .calibration import DEVICE_ROLES, JOINT_OF, Calibration, mannequin
+from .humanoid import normalise
+from .skeleton import UP, Rig, TPose
+
+IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
+REACH_SLACK = 1e-3  # metres beyond full extension before a frame counts as out of reach
+SPINE_ITERATIONS = 3
+
+
+@dataclass
+class Limb:
+    side: str
+    kind: str  # "arm" | "leg"
+    a: int
+    m: int
+    e: int
+    l1: float
+    l2: float
+    device: int  # index into DEVICE_ROLES
+    x0u: np.ndarray  # reference frame quats of the upper and lower segments
+    f0u: np.ndarray
+    f0l: np.ndarray
+    pole0: np.ndarray
+
+
+@dataclass
+class SolverSetup:
+    """Everything precomputed from the rig, its T-pose and the calibration; read-only per frame."""
+
+    rig: Rig
+    calib: Calibration
+    ref_pos: np.ndarray  # (B, 3) the placed mannequin
+    ref_rot: np.ndarray  # (B, 4)
+    offs_o: np.ndarray  # (6, 3)
+    offs_q: np.ndarray  # (6, 4)
+    hips: int
+    head: int
+    chain: np.ndarray
+    chain_frac: np.ndarray
+    chest: int
+    limbs: list[Limb]
+    driven: np.ndarray  # (B,) bool: bones whose delta the solve sets
+    keyed: np.ndarray  # indices of bones to key (rotation)
+    forward0: np.ndarray
+    # matrix_basis conversion
+    out_rot: np.ndarray  # armature object rotation (4,)
+    out_scale: float
+    out_loc: np.ndarray
+    rest_local_rot: np.ndarray
+    rest_local_pos: np.ndarray
+
+
+def _frame(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    return rq.basis_to_quat(x, y)
+
+
+def prepare(rig: Rig, tpose: TPose, calib: Calibration) -> SolverSetup:
+    """Precompute the solve for ``rig`` in its T-pose ``tpose`` under ``calib``."""
+    ref_pos, ref_rot = mannequin(tpose, calib.placement)
+    fwd0 = rq.qrot(calib.placement.rotation(), tpose.forward)
+    hips, head = rig.idx("hips"), rig.idx("head")
+    chain = np.array(rig.hmap.spine_chain, dtype=np.int64)
+    w = np.array([0.6 if normalise(rig.names[b])[1].startswith("neck") else 1.0 for b in chain])
+    frac = np.cumsum(w) / w.sum() if w.size else w
+    chest = rig.idx("chest") if rig.has("chest") else (int(chain[-1]) if chain.size else hips)
+    driven = np.zeros(len(rig.names), dtype=bool)
+    driven[[hips, head]] = True
+    driven[chain] = True
+    limbs = []
+    for side in ("left", "right"):
+        for kind, (ra, rm, re_), dev in (("arm", ("upper_arm", "lower_arm", "hand"), f"{side}_hand"),
+                                          ("leg", ("upper_leg", "lower_leg", "foot"), f"{side}_foot")):
+            a, m, e = rig.idx(f"{side}_{ra}"), rig.idx(f"{side}_{rm}"), rig.idx(f"{side}_{re_}")
+            driven[[a, m, e]] = True
+            if kind == "leg":
+                pole0 = fwd0.copy()
+            else:
+                pole0 = -0.5 * fwd0 - 0.85 * UP
+                pole0 /= np.linalg.norm(pole0)
+            xu = ref_pos[m] - ref_pos[a]
+            xl = ref_pos[e] - ref_pos[m]
+            fu = _frame(xu, pole0)
+            nz = rq.qrot(fu, np.array([0.0, 0.0, 1.0]))
+            fl = _frame(xl, np.cross(nz, xl / np.linalg.norm(xl)))
+            limbs.append(Limb(side, kind, a, m, e, float(np.linalg.norm(xu)), float(np.linalg.norm(xl)),
+                              DEVICE_ROLES.index(dev), xu, fu, fl, pole0))
+    offs_o = np.array([calib.offsets[r][0] for r in DEVICE_ROLES])
+    offs_q = np.array([calib.offsets[r][1] for r in DEVICE_ROLES])
+    keyed = np.nonzero(driven)[0]
+    s = calib.placement.scale
+    return SolverSetup(rig=rig, calib=calib, ref_pos=ref_pos, ref_rot=ref_rot, offs_o=offs_o, offs_q=offs_q,
+                       hips=hips, head=head, chain=chain, chain_frac=frac, chest=chest, limbs=limbs, driven=driven,
+                       keyed=keyed, forward0=fwd0, out_rot=rig.object_rot, out_scale=s * rig.object_scale,
+                       out_loc=s * rig.object_matrix[:3, 3], rest_local_rot=rig.rest_local_rot,
+                       rest_local_pos=rig.rest_local[:, :3, 3])
+
+
+@dataclass
+class Pose:
+    """Solve output for F frames."""
+
+    deltas: np.ndarray  # (F, B, 4) world deltas from the mannequin
+    pos: np.ndarray  # (F, B, 3) bone heads, world
+    rot: np.ndarray  # (F, B, 4) bone orientations, world
+    targets: np.ndarray  # (F, 6, 3) joint targets from the devices, DEVICE_ROLES order
+    target_rot: np.ndarray  # (F, 6, 4)
+    out_of_reach: np.ndarray  # (F, 4) bool, limbs in setup.limbs order
+
+
+def joint_targets(setup: SolverSetup, dev_p: np.ndarray, dev_q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Eq. 2-3 for all six devices: joint positions (F, 6, 3) and orientations (F, 6, 4)."""
+    pj = dev_p + rq.qrot(dev_q, setup.offs_o)
+    qj = rq.qmul(dev_q, setup.offs_q)
+    return pj, qj
+
+
+def _fk_anchor(rig: Rig, ref: np.ndarray, D: np.ndarray, anchor: int, anchor_pos: np.ndarray) -> np.ndarray:
+    lead = D.shape[:-2]
+    pos = np.broadcast_to(ref, lead + ref.shape).copy()
+    if rig.parents[anchor] < 0:
+        pos[..., anchor, :] = anchor_pos
+    for lvl in rig.levels:
+        par = rig.parents[lvl]
+        pos[..., lvl, :] = pos[..., par, :] + rq.qrot(D[..., par, :], ref[lvl] - ref[par])
+        if rig.depth[anchor] > 0 and anchor in lvl:
+            pos[..., anchor, :] = anchor_pos
+    return pos
+
+
+def _propagate(rig: Rig, D: np.ndarray, driven: np.ndarray) -> None:
+    for lvl in rig.levels:
+        free = lvl[~driven[lvl]]
+        if free.size:
+            D[..., free, :] = D[..., rig.parents[free], :]
+
+
+def _two_bone(a, l1, l2, t, pole, alt_pole):
+    d = t - a
+    dist = np.linalg.norm(d, axis=-1)
+    dhat = d / np.maximum(dist, 1e-9)[..., None]
+    reach = l1 + l2
+    out = dist > reach + REACH_SLACK
+    dc = np.clip(dist, abs(l1 - l2) + 1e-4, reach - 1e-4)
+    perp = pole - np.sum(pole * dhat, axis=-1, keepdims=True) * dhat
+    pn = np.linalg.norm(perp, axis=-1, keepdims=True)
+    alt = alt_pole - np.sum(alt_pole * dhat, axis=-1, keepdims=True) * dhat
+    perp = np.where(pn > 1e-3, perp, alt)
+    perp = perp / np.maximum(np.linalg.norm(perp, axis=-1, keepdims=True), 1e-9)
+    cos_a = np.clip((l1 * l1 + dc * dc - l2 * l2) / (2.0 * l1 * dc), -1.0, 1.0)
+    sin_a = np.sqrt(1.0 - cos_a * cos_a)
+    mid = a + l1 * (cos_a[..., None] * dhat + sin_a[..., None] * perp)
+    end = a + dc[..., None] * dhat
+    return mid, end, perp, out
+
+
+def solve(setup: SolverSetup, dev_p: np.ndarray, dev_q: np.ndarray) -> Pose:
+    """Solve F frames at once. ``dev_p`` (F, 6, 3) and ``dev_q`` (F, 6, 4): device poses in Blender
+    world space, in :data:`DEVICE_ROLES` order (head, left_hand, right_hand, waist, left_foot,
+    right_foot). Pure numpy; no state is kept between calls."""
+    rig = setup.rig
+    F = dev_p.shape[0]
+    B = len(rig.names)
+    ref_pos, ref_rot = setup.ref_pos, setup.ref_rot
+    pj, qj = joint_targets(setup, dev_p, dev_q)
+    D = np.empty((F, B, 4))
+    D[:] = IDENTITY
+    h = setup.hips
+    d_hips = rq.qmul(qj[:, 3], rq.qconj(ref_rot[h]))
+    D[:, h] = d_hips
+    chain = setup.chain
+    p_hips = pj[:, 3]
+    if chain.size:
+        D[:, chain] = d_hips[:, None, :]
+        head_t = pj[:, 0]
+        pts = np.concatenate(([h], chain, [setup.head]))
+        rel = ref_pos[pts[1:]] - ref_pos[pts[:-1]]  # (n+1, 3)
+        for _ in range(SPINE_ITERATIONS):
+            # joints along the chain for the current deltas
+            Dc = np.concatenate((d_hips[:, None, :], D[:, chain]), axis=1)  # rotation carrying each segment
+            seg = rq.qrot(Dc, rel)
+            cum = p_hips[:, None, :] + np.cumsum(seg, axis=1)  # heads of chain[0..] and head
+            base = cum[:, 0]
+            swing = rq.qbetween(cum[:, -1] - base, head_t - base)
+            steps = rq.qpow(swing[:, None, :], setup.chain_frac[None, :])
+            D[:, chain] = rq.qmul(steps, D[:, chain])
+    D[:, setup.head] = rq.qmul(qj[:, 0], rq.qconj(ref_rot[setup.head]))
+    first = setup.driven.copy()
+    for lb in setup.limbs:
+        first[[lb.a, lb.m, lb.e]] = False
+    _propagate(rig, D, first)
+    pos = _fk_anchor(rig, ref_pos, D, h, p_hips)
+    out = np.zeros((F, len(setup.limbs)), dtype=bool)
+    d_chest = D[:, setup.chest]
+    for k, lb in enumerate(setup.limbs):
+        a = pos[:, lb.a]
+        t = pj[:, lb.device]
+        d_end = rq.qmul(qj[:, lb.device], rq.qconj(ref_rot[lb.e]))
+        if lb.kind == "leg":
+            pole = 0.75 * rq.qrot(d_end, lb.pole0) + 0.25 * rq.qrot(d_hips, lb.pole0)
+            alt = rq.qrot(d_hips, setup.forward0)
+        else:
+            pole = 0.5 * rq.qrot(d_chest, lb.pole0) + 0.5 * rq.qrot(d_end, lb.pole0)
+            alt = rq.qrot(d_chest, -UP)
+        mid, end, perp, oor = _two_bone(a, lb.l1, lb.l2, t, pole, alt)
+        out[:, k] = oor
+        xu = mid - a
+        fu = rq.basis_to_quat(xu, perp)
+        D[:, lb.a] = rq.qmul(fu, rq.qconj(lb.f0u))
+        nz = rq.qrot(fu, np.array([0.0, 0.0, 1.0]))
+        xl = end - mid
+        xl_n = xl / np.maximum(np.linalg.norm(xl, axis=-1, keepdims=True), 1e-9)
+        fl = rq.basis_to_quat(xl, np.cross(nz, xl_n))
+        D[:, lb.m] = rq.qmul(fl, rq.qconj(lb.f0l))
+        D[:, lb.e] = d_end
+    _propagate(rig, D, setup.driven)
+    pos = _fk_anchor(rig, ref_pos, D, h, p_hips)
+    rot = rq.qmul(D, ref_rot)
+    return Pose(deltas=D, pos=pos, rot=rot, targets=pj, target_rot=qj, out_of_reach=out)
+
+
+def to_basis(setup: SolverSetup, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
+    """Blender ``matrix_basis`` of every bone: rotations (F, B, 4) and locations (F, B, 3).
+
+    The armature object keeps its imported rotation and location, scaled by the calibration scale.
+    """
+    rig = setup.rig
+    ro = setup.out_rot
+    A = rq.qmul(rq.qconj(ro), pose.rot)  # armature-space orientations
+    a = rq.qrot(rq.qconj(ro), pose.pos - setup.out_loc) / setup.out_scale
+    rl = setup.rest_local_rot
+    hl = setup.rest_local_pos
+    par = rig.parents
+    F, B = A.shape[:2]
+    Xr = np.empty((F, B, 4))
+    Xt = np.empty((F, B, 3))
+    roots = par < 0
+    kids = np.nonzero(~roots)[0]
+    rts = np.nonzero(roots)[0]
+    Xr[:, rts] = rl[rts]
+    Xt[:, rts] = hl[rts]
+    pk = par[kids]
+    m = rq.qmul(A[:, pk], rq.qconj(rl[pk]))
+    Xr[:, kids] = rq.qmul(m, rl[kids])
+    Xt[:, kids] = a[:, pk] + rq.qrot(m, hl[kids] - hl[pk])
+    ci = rq.qconj(Xr)
+    rot = rq.qmul(ci, A)
+    loc = rq.qrot(ci, a - Xt)
+    rot = np.where(rot[..., :1] < 0, -rot, rot)
+    return rot, loc
+
+
+def residuals(setup: SolverSetup, pose: Pose) -> dict[str, np.ndarray]:
+    """Distance (m, per frame) between each end effector and where its device puts it."""
+    out = {}
+    for k, role in enumerate(DEVICE_ROLES):
+        j = setup.rig.idx(JOINT_OF[role])
+        out[role] = np.linalg.norm(pose.pos[:, j] - pose.targets[:, k], axis=-1)
+    return out
