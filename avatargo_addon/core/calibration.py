@@ -233,6 +233,8 @@ class Calibration:
     t_capture: float
     rig_name: str = ""
     warnings: list[str] = field(default_factory=list)
+    #: device poses (p, q) the offsets were measured from, per role (needed to rescale)
+    device_poses: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
 
     @property
     def scale(self) -> float:
@@ -248,6 +250,7 @@ class Calibration:
             "w0": self.w0.tolist(), "t_tpose": self.t_tpose, "t_capture": self.t_capture,
             "space": "blender world (Z up, metres); offsets in each device's frame",
             "warnings": list(self.warnings),
+            "device_poses": {r: {"position": p.tolist(), "rotation": q.tolist()} for r, (p, q) in self.device_poses.items()},
         }
 
     @classmethod
@@ -264,9 +267,31 @@ class Calibration:
                 raise KeyError(", ".join(missing))
             return cls(mode=str(d["mode"]), roles={k: str(v) for k, v in d["roles"].items()}, placement=pl,
                        forward=np.array(d["forward"], float), offsets=offs, w0=np.array(d["w0"], float),
-                       t_tpose=float(d["t_tpose"]), t_capture=float(d["t_capture"]), rig_name=str(d.get("rig", "")))
+                       t_tpose=float(d["t_tpose"]), t_capture=float(d["t_capture"]), rig_name=str(d.get("rig", "")),
+                       device_poses={r: (np.array(v["position"], float).reshape(3), rq.qnormalize(np.array(v["rotation"], float).reshape(4)))
+                                     for r, v in d.get("device_poses", {}).items()})
         except (KeyError, TypeError, ValueError) as exc:
             raise CalibrationError(f"{source}: not a valid avatargo calibration ({exc})") from None
+
+    def rescaled(self, scale: float) -> "Calibration":
+        """The same calibration for the avatar at another scale: the joints (and so the offsets)
+        move with the avatar, scaled about the point on the floor below the user's eyes."""
+        import copy
+
+        c = copy.deepcopy(self)
+        k = scale / self.placement.scale
+        c.placement.scale = scale
+        if self.mode == "fixed":
+            return c  # fixed offsets are constants, not measurements
+        centre = self.placement.centre
+        for role, (o, Q) in self.offsets.items():
+            if role not in self.device_poses:
+                raise CalibrationError(f"calibration has no device pose for {role}; it cannot be rescaled")
+            pT, qT = self.device_poses[role]
+            joint = pT + rq.qrot(qT, o)
+            c.offsets[role] = (rq.qrot(rq.qconj(qT), centre + k * (joint - centre) - pT), Q)
+        c.w0 = self.w0 * k
+        return c
 
     def dumps(self) -> str:
         return json.dumps(self.to_json(), indent=1)
@@ -311,6 +336,7 @@ def calibrate(log: TrackerLog, rig: Rig, tpose: TPose, mode: str = "exact", scal
     placement = place_avatar(tpose, ident, scale=scale, hmd_pos=pts[roles["head"]][1])
     man_pos, man_rot = mannequin(tpose, placement)
     offsets: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    device_poses: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     right = right_of(ident.forward)
     for role in DEVICE_ROLES:
         track = log.devices[roles[role]]
@@ -328,10 +354,11 @@ def calibrate(log: TrackerLog, rig: Rig, tpose: TPose, mode: str = "exact", scal
                 o = rq.qrot(rq.qconj(qT), f * ident.forward + r * right + u * UP)
         Q = rq.qmul(rq.qconj(qT), qJ)
         offsets[role] = (o, Q)
+        device_poses[role] = (pT, qT)
     w0 = man_pos[rig.idx("head")] - man_pos[rig.idx("hips")]
     return Calibration(mode=mode, roles=dict(roles), placement=placement, forward=ident.forward, offsets=offsets,
                        w0=w0, t_tpose=float(t_tpose), t_capture=float(t_capture), rig_name=rig.name,
-                       warnings=list(ident.warnings))
+                       warnings=list(ident.warnings), device_poses=device_poses)
 
 
 def as_dict(obj) -> dict:  # pragma: no cover - convenience for debugging

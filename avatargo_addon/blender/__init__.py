@@ -1,0 +1,1 @@
+"""Blender glue: importers, baking, outputs, the extension's UI. Imports bpy."""

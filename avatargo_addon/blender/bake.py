@@ -1,0 +1,88 @@
+"""Baking: bulk F-curve writes into layered (slotted) actions, Blender 4.4+ and 5.x."""
+from __future__ import annotations
+
+import bpy
+import numpy as np
+from bpy_extras import anim_utils
+
+from ..core import rotations as rq
+
+LINEAR = 1  # enum value of 'LINEAR' in Keyframe.interpolation
+
+
+def channelbag_for(action: bpy.types.Action, slot) -> object:
+    ensure = getattr(anim_utils, "action_ensure_channelbag_for_slot", None)
+    if ensure is not None:
+        return ensure(action, slot)
+    layer = action.layers[0] if len(action.layers) else action.layers.new("Layer")
+    strip = layer.strips[0] if len(layer.strips) else layer.strips.new(type="KEYFRAME")
+    return strip.channelbag(slot, ensure=True)
+
+
+def new_action(obj: bpy.types.Object, name: str) -> tuple[bpy.types.Action, object]:
+    """A fresh action with one slot for ``obj``, assigned to it; returns (action, channelbag)."""
+    action = bpy.data.actions.new(name)
+    if obj.animation_data is None:
+        obj.animation_data_create()
+    obj.animation_data.action = action
+    slot = obj.animation_data.action_slot
+    if slot is None:
+        slot = action.slots.new(id_type="OBJECT", name=obj.name)
+        obj.animation_data.action_slot = slot
+    return action, channelbag_for(action, slot)
+
+
+def write_curves(bag, frames: np.ndarray, channels: list[tuple[str, int, str, np.ndarray]]) -> None:
+    """Bulk-fill F-curves: ``channels`` = [(data_path, index, group, values (F,))]."""
+    n = frames.shape[0]
+    co = np.empty(2 * n, dtype=np.float32)
+    co[0::2] = frames
+    interp = np.full(n, LINEAR, dtype=np.int32)
+    for path, index, group, values in channels:
+        fc = bag.fcurves.new(path, index=index, group_name=group)
+        fc.keyframe_points.add(n)
+        co[1::2] = values
+        fc.keyframe_points.foreach_set("co", co)
+        fc.keyframe_points.foreach_set("interpolation", interp)
+        fc.update()
+
+
+def bake_armature(obj: bpy.types.Object, bones: list[int], rot: np.ndarray, root: int, root_loc: np.ndarray,
+                  name: str) -> bpy.types.Action:
+    """Key quaternion channels for ``bones`` (rot (F, B, 4)) and the location of ``root`` (F, 3).
+
+    Quaternions are made sign-continuous first; curves are grouped per bone; frame 1 is the first.
+    """
+    F = rot.shape[0]
+    frames = np.arange(1, F + 1, dtype=np.float64)
+    names = [b.name for b in obj.data.bones]
+    for b in bones:
+        pb = obj.pose.bones[names[b]]
+        pb.rotation_mode = "QUATERNION"
+    action, bag = new_action(obj, name)
+    chans = []
+    for b in bones:
+        q = rq.qcontinuous(rot[:, b], axis=0)
+        path = f'pose.bones["{_esc(names[b])}"].rotation_quaternion'
+        chans += [(path, i, names[b], q[:, i]) for i in range(4)]
+    path = f'pose.bones["{_esc(names[root])}"].location'
+    chans += [(path, i, names[root], root_loc[:, i]) for i in range(3)]
+    write_curves(bag, frames, chans)
+    return action
+
+
+def bake_object(obj: bpy.types.Object, p: np.ndarray, q: np.ndarray, name: str) -> bpy.types.Action:
+    """Key an object's location (F, 3) and quaternion rotation (F, 4)."""
+    obj.rotation_mode = "QUATERNION"
+    F = p.shape[0]
+    frames = np.arange(1, F + 1, dtype=np.float64)
+    action, bag = new_action(obj, name)
+    q = rq.qcontinuous(q, axis=0)
+    chans = [("location", i, "Object Transforms", p[:, i]) for i in range(3)]
+    chans += [("rotation_quaternion", i, "Object Transforms", q[:, i]) for i in range(4)]
+    write_curves(bag, frames, chans)
+    return action
+
+
+def _esc(name: str) -> str:
+    return name.replace("\\", "\\\\").replace('"', '\\"')

@@ -1,0 +1,123 @@
+"""Rig import through Blender's own importers, and the Blender -> :class:`Rig` bridge."""
+from __future__ import annotations
+
+import contextlib
+import io
+import os
+
+import bpy
+import numpy as np
+
+from ..core.bvh import guess_unit, read_bvh
+from ..core.errors import RigError
+from ..core.skeleton import Rig
+
+RIG_EXTENSIONS = (".fbx", ".glb", ".gltf", ".bvh", ".blend")
+
+
+def fbx_light_shim() -> None:
+    """bpy 5.0.1's FBX importer fails on any file with a light ('cast_shadow'); give it the property."""
+    try:
+        import cycles.properties as cp  # type: ignore[import-not-found]
+
+        if not hasattr(cp.CyclesLightSettings, "cast_shadow") or "cast_shadow" not in cp.CyclesLightSettings.__annotations__:
+            cp.CyclesLightSettings.cast_shadow = bpy.props.BoolProperty(default=True)
+    except Exception:  # noqa: BLE001 - a shim must never break the import itself
+        pass
+
+
+def reset_scene() -> None:
+    """An empty scene (add-ons stay enabled)."""
+    bpy.ops.wm.read_homefile(use_empty=True)
+    fbx_light_shim()
+
+
+@contextlib.contextmanager
+def quiet():
+    """Silence the importers' and exporters' prints on stdout (they go to our progress otherwise)."""
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        yield buf
+
+
+def import_rig(path: str) -> bpy.types.Object:
+    """Import ``path`` into the current scene and return its armature (the one with most bones)."""
+    if not os.path.isfile(path):
+        raise RigError(f"{path}: no such file")
+    ext = os.path.splitext(path)[1].lower()
+    if ext not in RIG_EXTENSIONS:
+        raise RigError(f"{path}: unsupported rig format '{ext}' (use {', '.join(RIG_EXTENSIONS)})")
+    before = set(bpy.data.objects)
+    try:
+        with quiet():
+            if ext == ".fbx":
+                fbx_light_shim()
+                res = bpy.ops.import_scene.fbx(filepath=path, use_anim=False)
+            elif ext in (".glb", ".gltf"):
+                res = bpy.ops.import_scene.gltf(filepath=path)
+            elif ext == ".bvh":
+                clip = read_bvh(path)
+                _, unit = guess_unit(clip)
+                res = bpy.ops.import_anim.bvh(filepath=path, global_scale=unit, rotate_mode="NATIVE",
+                                              use_fps_scale=False, update_scene_fps=False, update_scene_duration=False)
+            else:
+                res = bpy.ops.wm.open_mainfile(filepath=path, load_ui=False)
+                before = set()
+                fbx_light_shim()
+    except RuntimeError as exc:
+        msg = str(exc).strip().splitlines()[-1] if str(exc).strip() else "import failed"
+        raise RigError(f"{path}: Blender could not import it: {msg}") from None
+    if "FINISHED" not in res:
+        raise RigError(f"{path}: Blender could not import it")
+    arms = [o for o in bpy.data.objects if o.type == "ARMATURE" and o not in before]
+    if not arms:
+        raise RigError(f"{path}: no armature in the file (a humanoid rig is needed)")
+    arm = max(arms, key=lambda o: len(o.data.bones))
+    if arm.animation_data is not None:
+        arm.animation_data.action = None
+    for pb in arm.pose.bones:
+        pb.matrix_basis.identity()
+    return arm
+
+
+def floor_of(arm: bpy.types.Object, heads: np.ndarray, tails: np.ndarray) -> float:
+    """z of the soles: the lowest point of the meshes the armature deforms, else of its bones."""
+    zs = []
+    for o in bpy.data.objects:
+        if o.type != "MESH":
+            continue
+        uses = o.parent == arm or any(m.type == "ARMATURE" and m.object == arm for m in o.modifiers)
+        if uses:
+            mw = np.array(o.matrix_world)
+            bb = np.array([list(c) + [1.0] for c in o.bound_box]) @ mw.T
+            zs.append(bb[:, 2].min())
+    if zs:
+        return float(min(zs))
+    return float(min(heads[:, 2].min(), tails[:, 2].min()))
+
+
+def rig_from_object(arm: bpy.types.Object, name: str | None = None) -> Rig:
+    """Read the armature's rest pose with bulk ``foreach_get`` calls."""
+    bones = arm.data.bones
+    B = len(bones)
+    if B == 0:
+        raise RigError(f"{name or arm.name}: the armature has no bones")
+    names = [b.name for b in bones]
+    index = {n: i for i, n in enumerate(names)}
+    parents = np.array([index[b.parent.name] if b.parent else -1 for b in bones])
+    ml = np.empty(B * 16, dtype=np.float32)
+    bones.foreach_get("matrix_local", ml)
+    rest = ml.reshape(B, 4, 4).transpose(0, 2, 1).astype(np.float64)
+    tl = np.empty(B * 3, dtype=np.float32)
+    bones.foreach_get("tail_local", tl)
+    tails = tl.reshape(B, 3).astype(np.float64)
+    # orthonormalise (float32 storage)
+    u, _, vt = np.linalg.svd(rest[:, :3, :3])
+    rest[:, :3, :3] = u @ vt
+    om = np.array(arm.matrix_world, dtype=np.float64)
+    lin = om[:3, :3]
+    heads_w = rest[:, :3, 3] @ lin.T + om[:3, 3]
+    tails_w = tails @ lin.T + om[:3, 3]
+    floor = floor_of(arm, heads_w, tails_w)
+    return Rig(name=name or arm.name, names=names, parents=parents, rest_local=rest, tails_local=tails,
+               object_matrix=om, floor=floor)

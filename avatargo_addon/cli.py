@@ -1,0 +1,103 @@
+"""The ``avatargo`` command line: retarget, synth, demo, bench.
+
+Errors the user can fix print one line (``avatargo: error: ...``) and exit 2; nothing is written.
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+from .core.errors import AvatarGoError
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="avatargo", description="AvatarGo: plug-and-play self-avatars from VR trackers.")
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    r = sub.add_parser("retarget", help="retarget a recorded tracker log onto a humanoid rig")
+    r.add_argument("rig", help="humanoid rig: .fbx, .glb/.gltf, .bvh or .blend")
+    r.add_argument("log", help="tracker log (AvatarGo CSV, version 1)")
+    r.add_argument("-o", "--out", required=True, help="output: .blend, .fbx or .bvh (by extension)")
+    r.add_argument("--offsets", choices=("exact", "fixed"), default="exact",
+                   help="exact: measured at the walk-in (default); fixed: the paper's constant-offset baseline")
+    r.add_argument("--fps", type=float, default=30.0, help="frames per second of the baked action (default 30)")
+    r.add_argument("--bone-map", metavar="MAP.json", help="JSON {role: bone} overriding the automatic mapping")
+    r.add_argument("--scale", type=float, help="avatar scale instead of eye height / avatar eye height")
+    r.add_argument("--tpose-at", type=float, metavar="SEC", help="time of the T-pose instead of the first trigger press")
+    r.add_argument("--capture-at", type=float, metavar="SEC", help="time of the walk-in capture instead of the second press")
+    r.add_argument("--calibration", metavar="CAL.json", help="reuse a saved calibration (a report holds one)")
+    r.add_argument("--report", metavar="REPORT.json", help="write residuals, roles, scale and timings as JSON")
+    r.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
+
+    s = sub.add_parser("synth", help="turn a mocap clip (BVH) into a realistic tracker log")
+    s.add_argument("mocap", help="BVH clip")
+    s.add_argument("-o", "--out", required=True, help="tracker log to write (.csv)")
+    s.add_argument("--seed", type=int, default=0, help="random seed of the device mounting (default 0)")
+    s.add_argument("--noise-mm", type=float, default=0.0, help="tracking noise, standard deviation in mm (default 0)")
+    s.add_argument("--rate", type=float, default=90.0, help="device sample rate in Hz (default 90)")
+    s.add_argument("--seconds", type=float, help="use at most this much of the clip")
+
+    d = sub.add_parser("demo", help="synthesise a log from a CMU clip, retarget it, render a picture")
+    d.add_argument("-o", "--out-dir", default="avatargo-demo", help="folder for the results (default ./avatargo-demo)")
+    d.add_argument("--rig", help="rig to use instead of the Mixamo-named sample rig")
+    d.add_argument("--no-render", action="store_true", help="skip the Cycles render (plots only)")
+
+    b = sub.add_parser("bench", help="benchmark: solve, bake and end-to-end against the naive keyframe_insert path")
+    b.add_argument("--rig", help="rig to use (default: the Mixamo-named sample rig)")
+    b.add_argument("--seconds", type=float, default=60.0, help="log length in seconds (default 60)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        if args.cmd == "retarget":
+            from .blender import retarget
+
+            opts = retarget.Options(offsets=args.offsets, fps=args.fps, bone_map=args.bone_map, scale=args.scale,
+                                    tpose_at=args.tpose_at, capture_at=args.capture_at, calibration=args.calibration,
+                                    report=args.report, quiet=args.quiet)
+            res = retarget.run(args.rig, args.log, args.out, opts)
+            rep = res.report
+            rc = rep["residual_cm"]
+            print(f"{args.out}: {rep['frames']} frames at {rep['fps']:g} fps, scale {rep['scale']:.3f}, {rep['offsets']} offsets; "
+                  f"residual cm (mean) root {rc['root']['mean']:.2f}, ankles {rc['left_ankle']['mean']:.2f}/{rc['right_ankle']['mean']:.2f}, "
+                  f"wrists {rc['left_wrist']['mean']:.2f}/{rc['right_wrist']['mean']:.2f}")
+            return 0
+        if args.cmd == "synth":
+            from .core.bvh import read_bvh
+            from .core.logio import write_log
+            from .core.synth import synthesize
+
+            if args.noise_mm < 0:
+                raise AvatarGoError(f"--noise-mm {args.noise_mm:g}: must be 0 or more")
+            if not (1.0 <= args.rate <= 2000.0):
+                raise AvatarGoError(f"--rate {args.rate:g}: must be between 1 and 2000 Hz")
+            if not os.path.isdir(os.path.dirname(os.path.abspath(args.out))):
+                raise AvatarGoError(f"{args.out}: the folder does not exist")
+            clip = read_bvh(args.mocap)
+            log = synthesize(clip, seed=args.seed, noise_mm=args.noise_mm, rate=args.rate, max_seconds=args.seconds)
+            write_log(args.out, log)
+            print(f"{args.out}: {log.rows} samples, {len(log.devices)} devices, {log.t1 - log.t0:.1f} s "
+                  f"(presses at {log.meta['presses']} s)")
+            return 0
+        if args.cmd == "demo":
+            from .demo import run_demo
+
+            return run_demo(args.out_dir, rig=args.rig, render=not args.no_render)
+        if args.cmd == "bench":
+            from .bench import run_bench
+
+            return run_bench(rig=args.rig, seconds=args.seconds)
+    except AvatarGoError as exc:
+        print(f"avatargo: error: {exc}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print("avatargo: interrupted", file=sys.stderr)
+        return 130
+    return 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
