@@ -30,7 +30,7 @@ CONVENTIONS: dict[str, dict[str, tuple[str, ...]]] = {
               "shoulder": ("shoulder",), "upper_arm": ("upperarm",), "lower_arm": ("lowerarm",), "hand": ("hand",)},
     "unreal": {"upper_leg": ("thigh",), "lower_leg": ("calf",), "foot": ("foot",), "toes": ("ball",),
                "shoulder": ("clavicle",), "upper_arm": ("upperarm",), "lower_arm": ("lowerarm",), "hand": ("hand",)},
-    "rigify": {"upper_leg": ("thigh",), "lower_leg": ("shin",), "foot": ("foot",), "toes": ("toe",),
+    "rigify": {"head": ("spine6", "head"), "upper_leg": ("thigh",), "lower_leg": ("shin",), "foot": ("foot",), "toes": ("toe",),
                "shoulder": ("shoulder",), "upper_arm": ("upperarm",), "lower_arm": ("forearm",), "hand": ("hand",)},
     "makehuman": {"upper_leg": ("upperleg1",), "lower_leg": ("lowerleg1",), "foot": ("foot",), "toes": ("toe",),
                   "shoulder": ("clavicle",), "upper_arm": ("upperarm1",), "lower_arm": ("lowerarm1",), "hand": ("wrist",)},
@@ -46,10 +46,10 @@ HEAD_NAMES = ("head",)
 EYE_NAMES = ("eye", "faceeye", "eyeball")
 FINGER_KEYS = {
     "thumb": ("thumb", "finger1", "pollex"),
-    "index": ("index", "pointer", "finger2", "indexfinger"),
-    "middle": ("middle", "finger3"),
-    "ring": ("ring", "finger4"),
-    "little": ("pinky", "little", "finger5", "small"),
+    "index": ("index", "pointer", "finger2", "indexfinger", "findex", "fingerbase", "handfinger"),
+    "middle": ("middle", "finger3", "fmiddle"),
+    "ring": ("ring", "finger4", "fring"),
+    "little": ("pinky", "little", "finger5", "small", "fpinky"),
 }
 
 
@@ -139,10 +139,14 @@ def _chain_ok(info: BoneInfo, a: int, b: int) -> bool:
 def _by_names(info: BoneInfo, table: dict[str, tuple[str, ...]]) -> dict[str, int]:
     norm = [normalise(n) for n in info.names]
     found: dict[str, int] = {}
-    for i, (side, base) in enumerate(norm):
-        if not side and base in HEAD_NAMES and "head" not in found:
-            found["head"] = i
+    for want in table.get("head", HEAD_NAMES):
+        hits = [i for i, (side, base) in enumerate(norm) if not side and base == want]
+        if hits:
+            found["head"] = min(hits, key=lambda i: len(info.ancestors(i)))
+            break
     for role, bases in table.items():
+        if role == "head":
+            continue
         for side in SIDES:
             key = f"{side}_{role}"
             for want in bases:
@@ -246,7 +250,10 @@ def _structural(info: BoneInfo) -> dict[str, int]:
         dist = lambda b: float(np.linalg.norm(heads[b] - base)) / stature  # noqa: E731
         ua = min(arm, key=lambda b: abs(dist(b) - 0.09))
         la = min((b for b in arm if b != ua and _chain_ok(info, ua, b)), key=lambda b: abs(dist(b) - 0.27), default=-1)
-        hd = min((b for b in arm if la >= 0 and b not in (ua, la) and _chain_ok(info, la, b)), key=lambda b: abs(dist(b) - 0.42), default=-1)
+        # the hand is where the arm branches into fingers; else the bone about 42 % of stature out
+        forks = [b for b in arm if la >= 0 and len(ch[b]) >= 2 and _chain_ok(info, la, b)]
+        hd = forks[0] if forks else min((b for b in arm if la >= 0 and b not in (ua, la) and _chain_ok(info, la, b)),
+                                        key=lambda b: abs(dist(b) - 0.42), default=-1)
         if la < 0 or hd < 0:
             return {}
         out.update({f"{side}_upper_arm": ua, f"{side}_lower_arm": la, f"{side}_hand": hd})

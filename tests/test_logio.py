@@ -1,0 +1,96 @@
+"""Tracker log format v1: exact round trip, holding invalid samples, every bad input named."""
+import numpy as np
+import pytest
+
+from avatargo_addon.core.errors import LogFormatError
+from avatargo_addon.core.logio import read_log, write_log
+from avatargo_addon.core.sampling import sample_track
+
+HEADER = "# avatargo-log: 1\nt,device,class,role,px,py,pz,qw,qx,qy,qz,valid,trigger,grip\n"
+
+
+def write(tmp_path, text, name="log.csv"):
+    p = tmp_path / name
+    p.write_text(text, encoding="utf-8")
+    return str(p)
+
+
+def test_round_trip_is_exact(tmp_path, cmu_log_path):
+    log = read_log(cmu_log_path, require_full_set=True)
+    out = tmp_path / "again.csv"
+    write_log(out, log)
+    again = read_log(out)
+    assert list(again.devices) == list(log.devices)
+    assert again.meta == log.meta
+    for k, d in log.devices.items():
+        e = again.devices[k]
+        for f in ("t", "p", "q", "valid"):
+            assert np.array_equal(getattr(d, f), getattr(e, f)), (k, f)
+        assert (d.cls, d.role) == (e.cls, e.role)
+        if d.trigger is not None:
+            assert np.array_equal(d.trigger, e.trigger, equal_nan=True)
+    assert out.read_text() == open(cmu_log_path).read()
+
+
+def test_devices_at_different_rates_and_non_unit_quaternions(tmp_path):
+    text = HEADER + "\n".join([
+        "0.0,A,tracker,,0,1,0,2,0,0,0,1,,",
+        "0.004,B,tracker,,1,1,0,1,0,0,0,1,,",
+        "0.011,A,tracker,,0,1,1,0,0,0,3,1,,",
+    ]) + "\n"
+    log = read_log(write(tmp_path, text))
+    a = log.devices["A"]
+    assert a.n == 2 and log.devices["B"].n == 1
+    assert np.allclose(np.linalg.norm(a.q, axis=1), 1.0)
+    assert np.allclose(a.q[0], [1, 0, 0, 0]) and np.allclose(a.q[1], [0, 0, 0, 1])
+
+
+def test_invalid_samples_hold_the_last_valid_pose(tmp_path):
+    text = HEADER + "\n".join([
+        "0.0,A,tracker,,0,1,0,1,0,0,0,1,,",
+        "0.1,A,tracker,,1,1,0,1,0,0,0,1,,",
+        "0.2,A,tracker,,9,9,9,1,0,0,0,0,,",
+        "0.3,A,tracker,,3,1,0,1,0,0,0,1,,",
+    ]) + "\n"
+    log = read_log(write(tmp_path, text))
+    p, _, held = sample_track(log.devices["A"], np.array([0.05, 0.1, 0.25, 0.3]))
+    # SteamVR x stays x in Blender
+    assert np.allclose(p[:, 0], [0.5, 1.0, 1.0, 3.0])
+    assert held.tolist() == [False, False, True, False]
+
+
+BAD = {
+    "empty": ("", "empty file"),
+    "no_version": ("t,device\n", "first line must be '# avatargo-log: 1'"),
+    "version_2": ("# avatargo-log: 2\nt\n", "unsupported log version '2'"),
+    "missing_column": ("# avatargo-log: 1\nt,device,class,px,py,pz,qw,qx,qy\n0,A,hmd,0,0,0,1,0,0\n", ":2: missing column(s): qz"),
+    "unknown_column": ("# avatargo-log: 1\nt,device,class,px,py,pz,qw,qx,qy,qz,speed\n", ":2: unknown column(s): speed"),
+    "bad_number": (HEADER + "0,A,hmd,,0,abc,0,1,0,0,0,1,,\n", ":3: column 'py': cannot parse 'abc' as a number"),
+    "nan": (HEADER + "0,A,hmd,,0,0,0,1,0,0,0,1,,\n0.1,A,hmd,,nan,0,0,1,0,0,0,1,,\n", ":4: column 'px': non-finite value 'nan'"),
+    "inf": (HEADER + "0,A,hmd,,0,0,inf,1,0,0,0,1,,\n", ":3: column 'pz': non-finite value 'inf'"),
+    "zero_quat": (HEADER + "0,A,hmd,,0,0,0,0,0,0,0,1,,\n", ":3: zero quaternion"),
+    "time_backwards": (HEADER + "1,A,hmd,,0,0,0,1,0,0,0,1,,\n0.5,A,hmd,,0,0,0,1,0,0,0,1,,\n", ":4: time goes backwards for device 'A'"),
+    "unknown_class": (HEADER + "0,A,phone,,0,0,0,1,0,0,0,1,,\n", ":3: unknown class 'phone'"),
+    "unknown_role": (HEADER + "0,A,hmd,nose,0,0,0,1,0,0,0,1,,\n", ":3: unknown role 'nose'"),
+    "short_row": (HEADER + "0,A,hmd,,0,0,0,1,0\n", ":3: expected 14 fields, got 9"),
+    "trigger_range": (HEADER + "0,A,controller,,0,0,0,1,0,0,0,1,1.5,\n", ":3: column 'trigger': 1.5 is outside 0..1"),
+    "header_only": (HEADER, "no samples after the header"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_input_is_named_with_file_and_line(tmp_path, case):
+    text, expect = BAD[case]
+    path = write(tmp_path, text, f"{case}.csv")
+    with pytest.raises(LogFormatError) as ei:
+        read_log(path)
+    msg = str(ei.value)
+    assert msg.startswith(path), msg
+    assert expect in msg, msg
+    assert "\n" not in msg
+
+
+def test_too_few_devices(tmp_path):
+    text = HEADER + "0,H,hmd,,0,1.6,0,1,0,0,0,1,,\n0,C1,controller,,0,1,0,1,0,0,0,1,0,0\n"
+    with pytest.raises(LogFormatError, match="too few devices: needs 1 hmd, 2 controllers, 3 trackers; found 1 hmd, 1 controllers, 0 trackers"):
+        read_log(write(tmp_path, text), require_full_set=True)
