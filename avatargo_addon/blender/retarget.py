@@ -44,6 +44,7 @@ class Result:
     report: dict
     rig: Rig
     setup: SolverSetup
+    pose: object
     armature: object
     times: np.ndarray
     dev_p: np.ndarray
@@ -216,7 +217,7 @@ def run(rig_path: str, log_path: str, out_path: str | None, opts: Options) -> Re
     if opts.report:
         write_json_atomic(opts.report, report)
         _progress(opts, f"wrote {opts.report}")
-    return Result(report=report, rig=rig, setup=setup, armature=arm, times=times, dev_p=P, dev_q=Q, timings=timings)
+    return Result(report=report, rig=rig, setup=setup, pose=pose, armature=arm, times=times, dev_p=P, dev_q=Q, timings=timings)
 
 
 def _concat(poses):

@@ -155,7 +155,7 @@ def _two_bone(a, l1, l2, t, pole, alt_pole):
     dhat = d / np.maximum(dist, 1e-9)[..., None]
     reach = l1 + l2
     out = dist > reach + REACH_SLACK
-    dc = np.clip(dist, abs(l1 - l2) + 1e-4, reach - 1e-4)
+    dc = np.clip(dist, abs(l1 - l2) + 1e-4, reach * (1.0 - 1e-6))
     perp = pole - np.sum(pole * dhat, axis=-1, keepdims=True) * dhat
     pn = np.linalg.norm(perp, axis=-1, keepdims=True)
     alt = alt_pole - np.sum(alt_pole * dhat, axis=-1, keepdims=True) * dhat

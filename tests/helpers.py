@@ -1,0 +1,55 @@
+"""Measuring helpers: ground truth from the synthesiser's metadata, knee angles, long-legged rigs."""
+from __future__ import annotations
+
+import re
+
+import numpy as np
+
+from avatargo_addon.core import rotations as rq
+from avatargo_addon.core.bvh import BvhClip, fk_world, guess_unit, local_rotations
+from avatargo_addon.core.conventions import vr_to_blender_pos
+from avatargo_addon.core.sampling import sample_track
+from avatargo_addon.core.synth import T_BLEND1, truth_offsets
+
+
+def truth_joints(log, times: np.ndarray) -> dict[str, np.ndarray]:
+    """joint name -> true world positions (F, 3) at ``times`` (device pose + true mounting)."""
+    out = {}
+    for dev, (_, joint, off, _) in truth_offsets(log).items():
+        p, q, _ = sample_track(log.devices[dev], times)
+        out[joint] = p + rq.qrot(q, vr_to_blender_pos(off))
+    return out
+
+
+def flexion_deg(hip: np.ndarray, knee: np.ndarray, ankle: np.ndarray) -> np.ndarray:
+    a = knee - hip
+    b = ankle - knee
+    c = np.sum(a * b, -1) / (np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1))
+    return np.degrees(np.arccos(np.clip(c, -1, 1)))
+
+
+def performer_knee_flexion(clip: BvhClip, times: np.ndarray, log_t0: float) -> np.ndarray:
+    """The performer's knee flexion (F, 2) [left, right] at log times (the clip starts at T_BLEND1)."""
+    idx = np.clip(np.round((times - T_BLEND1) / clip.frame_time).astype(int), 0, clip.n_frames - 1)
+    lq, rt = local_rotations(clip, idx)
+    wp, _ = fk_world(clip, lq, rt, guess_unit(clip)[1])
+    n = {k: clip.names.index(k) for k in ("LeftUpLeg", "LeftLeg", "LeftFoot", "RightUpLeg", "RightLeg", "RightFoot")}
+    return np.stack([flexion_deg(wp[:, n[f"{s}UpLeg"]], wp[:, n[f"{s}Leg"]], wp[:, n[f"{s}Foot"]]) for s in ("Left", "Right")], 1)
+
+
+def long_legged_bvh(src: str, dst: str, factor: float) -> None:
+    """Copy a CMU BVH with thighs and shins ``factor`` times longer (the paper's Figure 2 avatar)."""
+    out, joint = [], None
+    for line in open(src):
+        m = re.match(r"\s*(ROOT|JOINT)\s+(\S+)", line)
+        if m:
+            joint = m.group(2)
+        if line.strip().startswith("OFFSET") and joint in ("LeftLeg", "LeftFoot", "RightLeg", "RightFoot"):
+            vals = [float(v) * factor for v in line.split()[1:4]]
+            indent = line[: len(line) - len(line.lstrip())]
+            line = indent + "OFFSET " + " ".join(f"{v:.6f}" for v in vals) + "\n"
+        if line.strip().startswith("End Site"):
+            joint = None
+        out.append(line)
+    with open(dst, "w") as fh:
+        fh.writelines(out)

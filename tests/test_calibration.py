@@ -1,0 +1,159 @@
+"""Role identification, offsets (eq. 1-3), spine and two-bone IK on real CMU data (core, no bpy)."""
+import numpy as np
+import pytest
+
+from avatargo_addon.core import rotations as rq
+from avatargo_addon.core.bvh import guess_unit
+from avatargo_addon.core.calibration import DEVICE_ROLES, JOINT_OF, calibrate, identify_roles
+from avatargo_addon.core.errors import CalibrationError
+from avatargo_addon.core.logio import read_log
+from avatargo_addon.core.sampling import sample_track
+from avatargo_addon.core.skeleton import compute_tpose
+from avatargo_addon.core.solve import _two_bone, prepare, solve
+from avatargo_addon.core.synth import rig_from_bvh
+
+# The original's simulator layout (Unity: x right, y up, z forward) -> Blender (x, z, y)
+UNITY = {"hmd": ("hmd", (0, 1.75, 0.1)), "cl": ("controller", (-0.8, 1.5, 0)), "cr": ("controller", (0.8, 1.5, 0)),
+         "tw": ("tracker", (0, 1.0, -0.25)), "tl": ("tracker", (-0.2, 0.02, 0.3)), "tr": ("tracker", (0.2, 0.02, 0.3))}
+EXPECT = {"head": "hmd", "left_hand": "cl", "right_hand": "cr", "waist": "tw", "left_foot": "tl", "right_foot": "tr"}
+
+
+def layout(yaw_deg, head_yaw_deg=0.0, shift=(0.0, 0.0)):
+    q = rq.qfrom_axis_angle(np.array([0, 0, 1.0]), np.radians(yaw_deg))
+    qh = rq.qfrom_axis_angle(np.array([0, 0, 1.0]), np.radians(yaw_deg + head_yaw_deg))
+    pts = {}
+    for d, (cls, (x, y, z)) in UNITY.items():
+        p = rq.qrot(q, np.array([x, z, y])) + np.array([shift[0], shift[1], 0.0])
+        pts[d] = (cls, p, qh if cls == "hmd" else q)
+    return pts
+
+
+@pytest.mark.parametrize("yaw", [0, 37, 90, 180, 251, -60])
+def test_plane_fit_identifies_roles_for_any_facing(yaw):
+    ident = identify_roles(layout(yaw, shift=(1.3, -2.1)))
+    assert ident.roles == EXPECT
+    want = rq.qrot(rq.qfrom_axis_angle(np.array([0, 0, 1.0]), np.radians(yaw)), np.array([0, 1.0, 0]))
+    assert np.degrees(np.arccos(np.clip(ident.forward @ want, -1, 1))) < 5.0
+    assert ident.hmd_height == pytest.approx(1.75)
+
+
+def test_role_hints_are_cross_checked():
+    ident = identify_roles(layout(20), hints={"tl": "right_foot", "cl": "left_hand"})
+    assert ident.roles == EXPECT
+    assert len(ident.warnings) == 1 and "tl" in ident.warnings[0] and "right_foot" in ident.warnings[0]
+
+
+def test_head_turned_away_is_refused():
+    with pytest.raises(CalibrationError, match="not facing the way the body faces"):
+        identify_roles(layout(0, head_yaw_deg=80))
+
+
+def test_two_trackers_on_one_foot_are_refused():
+    pts = layout(0)
+    cls, p, q = pts["tr"]
+    pts["tr"] = (cls, p * np.array([-1, 1, 1]), q)
+    with pytest.raises(CalibrationError, match="one tracker on each foot; found 2 on the left and 0 on the right"):
+        identify_roles(pts)
+
+
+def test_controllers_on_one_side_are_refused():
+    pts = layout(0)
+    cls, p, q = pts["cr"]
+    pts["cr"] = (cls, p * np.array([-1, 1, 1]), q)
+    with pytest.raises(CalibrationError, match="same side"):
+        identify_roles(pts)
+
+
+@pytest.fixture(scope="module")
+def solved(cmu_clip, cmu_log_path):
+    rig = rig_from_bvh(cmu_clip, guess_unit(cmu_clip)[1], "cmu")
+    rig.map()
+    tp = compute_tpose(rig)
+    log = read_log(cmu_log_path)
+    cal = calibrate(log, rig, tp, "exact")
+    return rig, tp, log, cal
+
+
+def test_calibration_finds_the_presses_roles_and_scale(solved):
+    rig, tp, log, cal = solved
+    assert cal.t_tpose == pytest.approx(1.5, abs=0.02) and cal.t_capture == pytest.approx(5.5, abs=0.02)
+    hints = {d.role: d.id for d in log.devices.values() if d.role}
+    assert cal.roles["left_hand"] == hints["left_hand"] and cal.roles["right_hand"] == hints["right_hand"]
+    # the synthesiser puts the HMD at the eyes of the same skeleton: the scale is 1
+    assert cal.scale == pytest.approx(1.0, abs=1e-4)
+
+
+def test_exact_offsets_reproduce_the_mannequin_at_capture(solved):
+    """Eq. 2-3 at t = 0: the joints land on the walked-in avatar, every bone within 1 mm."""
+    rig, tp, log, cal = solved
+    setup = prepare(rig, tp, cal)
+    P, Q = [], []
+    for r in DEVICE_ROLES:
+        p, q, _ = sample_track(log.devices[cal.roles[r]], np.array([cal.t_capture]))
+        P.append(p)
+        Q.append(q)
+    pose = solve(setup, np.stack(P, 1), np.stack(Q, 1))
+    err = np.linalg.norm(pose.pos[0] - setup.ref_pos, axis=-1)
+    assert err.max() < 1e-3, (rig.names[int(err.argmax())], err.max())
+    # eq. 1: w0 is the root-to-head vector of the avatar at capture
+    assert np.allclose(cal.w0, setup.ref_pos[rig.idx("head")] - setup.ref_pos[rig.idx("hips")])
+
+
+def test_moving_a_device_rigidly_moves_its_joint_rigidly(solved):
+    rig, tp, log, cal = solved
+    setup = prepare(rig, tp, cal)
+    o, Q = cal.offsets["waist"]
+    p0, q0 = cal.device_poses["waist"]
+    turn = rq.qfrom_axis_angle(np.array([0.3, -0.2, 1.0]), np.array(0.7))
+    move = np.array([0.2, -0.4, 0.05])
+    j0 = p0 + rq.qrot(q0, o)
+    p1, q1 = rq.qrot(turn, p0) + move, rq.qmul(turn, q0)
+    j1 = p1 + rq.qrot(q1, o)
+    assert np.allclose(j1, rq.qrot(turn, j0) + move)
+    assert np.allclose(np.abs(rq.qmul(q1, Q) @ rq.qmul(turn, setup.ref_rot[rig.idx("hips")])), 1.0)
+
+
+def test_fixed_offsets_put_the_root_at_the_back_tracker(solved):
+    rig, tp, log, _ = solved
+    cal = calibrate(log, rig, tp, "fixed")
+    assert np.allclose(cal.offsets["waist"][0], 0.0)
+    assert np.linalg.norm(cal.offsets["left_hand"][0]) == pytest.approx(0.10)
+
+
+def test_two_bone_ik_reaches_keeps_lengths_and_bends_toward_the_pole():
+    rng = np.random.default_rng(1)
+    n = 500
+    a = rng.normal(size=(n, 3))
+    l1, l2 = 0.3, 0.25
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    t = a + d * rng.uniform(0.06, 0.54, size=(n, 1))
+    pole = rng.normal(size=(n, 3))
+    mid, end, perp, out = _two_bone(a, l1, l2, t, pole, pole)
+    assert not out.any()
+    assert np.allclose(end, t, atol=1e-6)
+    assert np.allclose(np.linalg.norm(mid - a, axis=1), l1)
+    assert np.allclose(np.linalg.norm(end - mid, axis=1), l2)
+    side = np.sum((mid - a) * (pole - np.sum(pole * d, axis=1, keepdims=True) * d), axis=1)
+    assert (side > 0).all()
+    far = a + d * 0.7
+    mid, end, _, out = _two_bone(a, l1, l2, far, pole, pole)
+    assert out.all()
+    assert np.allclose(np.linalg.norm(end - a, axis=1), l1 + l2, atol=2e-4)
+    assert np.allclose((end - a) / np.linalg.norm(end - a, axis=1, keepdims=True), d, atol=1e-6)
+
+
+def test_spine_bends_the_head_onto_its_target(solved):
+    rig, tp, log, cal = solved
+    setup = prepare(rig, tp, cal)
+    times = np.arange(log.t0, log.t1, 1 / 30)
+    P, Q = [], []
+    for r in DEVICE_ROLES:
+        p, q, _ = sample_track(log.devices[cal.roles[r]], times)
+        P.append(p)
+        Q.append(q)
+    pose = solve(setup, np.stack(P, 1), np.stack(Q, 1))
+    k = DEVICE_ROLES.index("head")
+    err = np.linalg.norm(pose.pos[:, rig.idx(JOINT_OF["head"])] - pose.targets[:, k], axis=-1)
+    # the spine cannot stretch, but it bends the head to within a couple of centimetres
+    assert np.mean(err) < 0.01 and np.percentile(err, 95) < 0.02

@@ -1,0 +1,148 @@
+"""End to end on real mocap (CMU 01_01): synthesised log -> retarget -> baked .blend, measured.
+
+The rig is the performer's own skeleton (Blender's BVH importer), so with exact offsets the avatar
+must land on the truth; fixed offsets show the paper's Figure 2 (bent knees on a long-legged avatar).
+"""
+import json
+import os
+
+import numpy as np
+import pytest
+
+from avatargo_addon.core.logio import read_log
+from avatargo_addon.core.synth import T_BLEND1, T_WALK0
+
+from conftest import CMU_CLIP, run_cli
+from helpers import flexion_deg, long_legged_bvh, performer_knee_flexion, truth_joints
+
+END_EFFECTORS = {"Hips": None, "LeftFoot": "left_leg", "RightFoot": "right_leg", "LeftHand": "left_arm", "RightHand": "right_arm"}
+
+
+@pytest.fixture(scope="module")
+def exact_run(tmp_path_factory, cmu_log_path):
+    from avatargo_addon.blender import retarget
+
+    d = tmp_path_factory.mktemp("e2e")
+    out = str(d / "exact.blend")
+    res = retarget.run(CMU_CLIP, cmu_log_path, out, retarget.Options(report=str(d / "exact.json"), quiet=True))
+    return res, out, str(d / "exact.json")
+
+
+def test_exact_offsets_match_the_truth_within_5mm_in_the_saved_blend(exact_run, cmu_log_path):
+    import bpy
+
+    from avatargo_addon.blender.retarget import joint_world_positions
+
+    res, out, _ = exact_run
+    log = read_log(cmu_log_path)
+    frames = list(range(1, len(res.times) + 1, 3))
+    times = res.times[np.array(frames) - 1]
+    truth = truth_joints(log, times)
+    bpy.ops.wm.open_mainfile(filepath=out)
+    arm = next(o for o in bpy.data.objects if o.type == "ARMATURE")
+    got = joint_world_positions(arm, list(END_EFFECTORS), frames)
+    limbs = [f"{lb.side}_{lb.kind}" for lb in res.setup.limbs]
+    for k, (joint, limb) in enumerate(END_EFFECTORS.items()):
+        err = np.linalg.norm(got[:, k] - truth[joint], axis=-1)
+        ok = np.ones(len(frames), bool) if limb is None else ~res.pose.out_of_reach[np.array(frames) - 1, limbs.index(limb)]
+        assert ok.mean() > 0.9, (joint, ok.mean())
+        assert err[ok].max() < 0.005, (joint, float(err[ok].max()))
+    # the empties for the six devices are in the file and animated
+    empties = [o for o in bpy.data.objects if o.get("avatargo_role")]
+    assert sorted(o["avatargo_role"] for o in empties) == sorted(["head", "left_hand", "right_hand", "waist", "left_foot", "right_foot"])
+    assert all(o.animation_data and o.animation_data.action for o in empties)
+    assert json.loads(arm["avatargo_calibration"])["mode"] == "exact"
+
+
+def test_report_holds_residuals_roles_scale_and_calibration(exact_run):
+    _, _, rep_path = exact_run
+    rep = json.load(open(rep_path))
+    assert rep["frames"] > 400 and rep["fps"] == 30 and rep["offsets"] == "exact"
+    assert set(rep["residual_cm"]) == {"root", "left_ankle", "right_ankle", "left_wrist", "right_wrist", "head"}
+    for k in ("root", "left_ankle", "right_ankle"):
+        assert rep["residual_cm"][k]["p95"] < 0.1
+    assert rep["scale"] == pytest.approx(1.0, abs=1e-3)
+    assert len(set(rep["roles"].values())) == 6
+    assert rep["calibration"]["format"] == "avatargo-calibration"
+    assert set(rep["timings"]) >= {"read_log_s", "solve_s", "bake_s", "total_s"}
+
+
+def test_the_baked_action_is_quaternion_grouped_and_sign_continuous(exact_run):
+    import bpy
+
+    _, out, _ = exact_run
+    bpy.ops.wm.open_mainfile(filepath=out)
+    arm = next(o for o in bpy.data.objects if o.type == "ARMATURE")
+    action = arm.animation_data.action
+    from avatargo_addon.blender.bake import channelbag_for
+
+    bag = channelbag_for(action, arm.animation_data.action_slot)
+    curves = {(fc.data_path, fc.array_index): fc for fc in bag.fcurves}
+    quat = [k for k in curves if k[0].endswith("rotation_quaternion")]
+    assert len(quat) >= 4 * 15 and any(k[0].endswith("location") for k in curves)
+    for (path, i), fc in curves.items():
+        assert fc.group is not None and fc.group.name in path
+    bones = {p for p, _ in quat}
+    for p in bones:
+        q = np.array([[kp.co[1] for kp in curves[(p, i)].keyframe_points] for i in range(4)]).T
+        assert np.all(np.sum(q[1:] * q[:-1], axis=1) > 0), p
+    assert curves[quat[0]].keyframe_points[0].co[0] == 1.0
+
+
+@pytest.fixture(scope="module")
+def figure2(tmp_path_factory, cmu_log_path, cmu_clip):
+    from avatargo_addon.blender import retarget
+
+    d = tmp_path_factory.mktemp("fig2")
+    long_rig = str(d / "long_legs.bvh")
+    long_legged_bvh(CMU_CLIP, long_rig, 1.12)
+    out = {}
+    for rig_name, rig in (("same", CMU_CLIP), ("long", long_rig)):
+        for mode in ("exact", "fixed"):
+            out[rig_name, mode] = retarget.run(rig, cmu_log_path, None, retarget.Options(offsets=mode, quiet=True))
+    return out
+
+
+def test_fixed_offsets_are_centimetres_off_where_exact_ones_are_not(figure2, cmu_log_path):
+    log = read_log(cmu_log_path)
+    errs = {}
+    for mode in ("exact", "fixed"):
+        res = figure2["same", mode]
+        truth = truth_joints(log, res.times)
+        errs[mode] = {j: float(np.mean(np.linalg.norm(res.pose.pos[:, res.rig.names.index(j)] - truth[j], axis=-1)))
+                      for j in END_EFFECTORS}
+    assert errs["exact"]["Hips"] < 0.001 and errs["fixed"]["Hips"] > 0.05  # root at the back tracker: ~10 cm behind
+    for j in ("LeftFoot", "RightFoot", "LeftHand", "RightHand"):
+        assert errs["fixed"][j] > 0.005 and errs["fixed"][j] > 10 * errs["exact"][j], (j, errs)
+
+
+def test_fixed_offsets_bend_the_knees_of_a_long_legged_avatar_figure_2(figure2, cmu_clip, cmu_log_path):
+    log = read_log(cmu_log_path)
+    flex = {}
+    for mode in ("exact", "fixed"):
+        res = figure2["long", mode]
+        rig, pos = res.rig, res.pose.pos
+        flex[mode] = np.stack([flexion_deg(pos[:, rig.idx(f"{s}_upper_leg")], pos[:, rig.idx(f"{s}_lower_leg")], pos[:, rig.idx(f"{s}_foot")])
+                               for s in ("left", "right")], 1)
+    times = figure2["long", "exact"].times
+    perf = performer_knee_flexion(cmu_clip, times, log.t0)
+    perf[times < T_BLEND1] = 0.0  # standing in the T-pose before the clip: straight legs
+    straight = (perf < 5.0) & ((times < T_WALK0) | (times > T_BLEND1))[:, None]
+    assert straight.sum() > 100
+    assert flex["exact"][straight].mean() < 3.0
+    assert flex["fixed"][straight].mean() > 15.0
+    assert flex["fixed"][straight].mean() > 5 * flex["exact"][straight].mean()
+
+
+def test_cli_retargets_to_fbx_and_bvh_and_reuses_a_calibration(tmp_path, cmu_log_path):
+    rep = tmp_path / "r.json"
+    r = run_cli("retarget", CMU_CLIP, cmu_log_path, "-o", str(tmp_path / "o.fbx"), "--report", str(rep), "-q")
+    assert r.returncode == 0, r.stderr
+    assert os.path.getsize(tmp_path / "o.fbx") > 10000
+    r = run_cli("retarget", CMU_CLIP, cmu_log_path, "-o", str(tmp_path / "o.bvh"), "--calibration", str(rep), "--fps", "24", "-q")
+    assert r.returncode == 0, r.stderr
+    text = (tmp_path / "o.bvh").read_text()
+    assert "HIERARCHY" in text and "Frame Time: 0.041667" in text
+    first = json.load(open(rep))
+    assert first["calibration"]["roles"] == first["roles"]
+    assert [f for f in os.listdir(tmp_path) if f.startswith(".avatargo")] == []
