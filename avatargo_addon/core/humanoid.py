@@ -304,6 +304,8 @@ def map_humanoid(info: BoneInfo, overrides: dict[str, str] | None = None, rig_na
         found = _validate_limbs(info, _by_names(info, table))
         if _score(found) > _score(best):
             best, best_conv = found, conv
+    if best_conv == "mixamo" and any(normalise(n)[1] in ("lowerback", "hipjoint") for n in info.names):
+        best_conv = "cmu"  # MotionBuilder / CMU names share Mixamo's limb names
     limbs_ok = all(f"{s}_{r}" in best for s in SIDES for r in LIMB_ROLES)
     if not limbs_ok:
         struct = _structural(info)
@@ -362,10 +364,11 @@ def map_humanoid(info: BoneInfo, overrides: dict[str, str] | None = None, rig_na
 def _missing_message(info: BoneInfo, missing: list[str], rig_name: str) -> str:
     norm = {n: normalise(n)[1] for n in info.names}
     hints = []
-    for role in missing:
+    for role in missing[:4]:
         base = role.split("_", 1)[1] if role.startswith(("left_", "right_")) else role
         want = [base.replace("_", "")] + [b for t in CONVENTIONS.values() for b in t.get(base, ())]
         scored = sorted(info.names, key=lambda n: -max(difflib.SequenceMatcher(None, norm[n], w).ratio() for w in want))
         hints.append(f"{role} (nearest: {', '.join(scored[:3]) if scored else 'none'})")
-    return (f"{rig_name}: not a humanoid rig this tool can map; missing roles: " + "; ".join(hints)
+    more = f" and {len(missing) - 4} more ({', '.join(missing[4:])})" if len(missing) > 4 else ""
+    return (f"{rig_name}: not a humanoid rig this tool can map; missing roles: " + "; ".join(hints) + more
             + ". Pass --bone-map MAP.json ({role: bone}) to name them")

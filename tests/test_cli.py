@@ -1,0 +1,131 @@
+"""The command line as a user meets it: sample rigs, refusals and bad input (exit 2, one line, no OUT)."""
+import json
+import os
+
+import pytest
+
+from conftest import CMU_CLIP, NON_HUMANOID, RIGS, run_cli
+from test_logio import BAD, HEADER
+
+CONVENTION = {"mixamo": "mixamo", "unreal": "unreal", "cmu": "cmu", "default": "makehuman"}
+
+
+def assert_clean_failure(r, out_dir, expect):
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    assert "Traceback" not in r.stderr
+    last = r.stderr.strip().splitlines()[-1]
+    assert last.startswith("avatargo: error: ") and expect in last, last
+    assert [f for f in os.listdir(out_dir) if f.startswith(("out", ".avatargo"))] in ([], ["out.blend"])
+
+
+@pytest.mark.parametrize("name", sorted(RIGS))
+def test_every_sample_rig_retargets(tmp_path, cmu_log_path, name):
+    rep = tmp_path / "r.json"
+    r = run_cli("retarget", RIGS[name], cmu_log_path, "-o", str(tmp_path / "out.blend"), "--report", str(rep))
+    assert r.returncode == 0, r.stderr
+    assert "out.blend" in r.stdout
+    data = json.load(open(rep))
+    assert data["mapping"]["convention"] == CONVENTION[name]
+    res = data["residual_cm"]
+    assert res["root"]["max"] < 0.01
+    for k in ("left_ankle", "right_ankle", "left_wrist", "right_wrist"):
+        assert res[k]["mean"] < 1.0, (k, res[k])
+    assert 0.7 < data["scale"] < 1.3
+    assert os.path.getsize(tmp_path / "out.blend") > 100_000
+
+
+@pytest.mark.parametrize("rig", NON_HUMANOID, ids=os.path.basename)
+def test_non_humanoid_rigs_are_refused(tmp_path, cmu_log_path, rig):
+    r = run_cli("retarget", rig, cmu_log_path, "-o", str(tmp_path / "out.blend"))
+    assert_clean_failure(r, tmp_path, "not a humanoid rig this tool can map; missing roles: hips")
+    assert not (tmp_path / "out.blend").exists()
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_every_bad_log_exits_2_and_leaves_no_out(tmp_path, case):
+    text, expect = BAD[case]
+    log = tmp_path / f"{case}.csv"
+    log.write_text(text)
+    r = run_cli("retarget", RIGS["mixamo"], str(log), "-o", str(tmp_path / "out.blend"))
+    assert_clean_failure(r, tmp_path, expect)
+    assert str(log) in r.stderr
+    assert not (tmp_path / "out.blend").exists()
+
+
+def test_too_few_devices_and_a_failed_run_keeps_the_old_out(tmp_path):
+    log = tmp_path / "few.csv"
+    log.write_text(HEADER + "0,H,hmd,,0,1.6,0,1,0,0,0,1,,\n")
+    out = tmp_path / "out.blend"
+    out.write_bytes(b"the user's earlier result")
+    r = run_cli("retarget", RIGS["mixamo"], str(log), "-o", str(out))
+    assert_clean_failure(r, tmp_path, "too few devices")
+    assert out.read_bytes() == b"the user's earlier result"
+
+
+def test_no_presses_and_no_still_tpose_asks_for_times(tmp_path, cmu_log_path):
+    text = open(cmu_log_path).read().splitlines()
+    head = [line for line in text if line.startswith("#")]
+    cols = text[len(head)].split(",")
+    ti = cols.index("trigger")
+    rows = []
+    for line in text[len(head) + 1:]:
+        f = line.split(",")
+        t = float(f[0])
+        if t < 6.6:  # drop the whole calibration phase: no presses, no still T-pose
+            continue
+        if f[ti]:
+            f[ti] = "0.0"
+        rows.append(",".join(f))
+    log = tmp_path / "nopress.csv"
+    log.write_text("\n".join(head + [text[len(head)]] + rows) + "\n")
+    r = run_cli("retarget", RIGS["mixamo"], str(log), "-o", str(tmp_path / "out.blend"))
+    assert_clean_failure(r, tmp_path, "pass --tpose-at SEC")
+    # with the times given, the same log retargets (the T-pose moment here is just the clip's start)
+    r = run_cli("retarget", RIGS["mixamo"], cmu_log_path, "-o", str(tmp_path / "out.blend"), "--tpose-at", "1.5", "--capture-at", "5.5")
+    assert r.returncode == 0, r.stderr
+
+
+@pytest.mark.parametrize("args,expect", [
+    (["--bone-map", "{missing}"], "cannot read the bone map"),
+    (["--bone-map", "{badjson}"], "not valid JSON"),
+    (["--bone-map", "{badrole}"], "unknown role(s) elbow_thing"),
+    (["--calibration", "{badjson}"], "not valid JSON"),
+    (["--calibration", "{badrole}"], "not a valid avatargo calibration"),
+    (["--fps", "0"], "--fps 0: must be between 0 and 1000"),
+    (["--tpose-at", "999"], "outside the log"),
+])
+def test_bad_options_exit_2(tmp_path, cmu_log_path, args, expect):
+    (tmp_path / "bad.json").write_text("{ nope")
+    (tmp_path / "role.json").write_text(json.dumps({"elbow_thing": "Bone"}))
+    args = [a.format(missing=str(tmp_path / "nope.json"), badjson=str(tmp_path / "bad.json"), badrole=str(tmp_path / "role.json")) for a in args]
+    r = run_cli("retarget", RIGS["mixamo"], cmu_log_path, "-o", str(tmp_path / "out.blend"), *args)
+    assert_clean_failure(r, tmp_path, expect)
+
+
+@pytest.mark.parametrize("rig,out,expect", [
+    ("missing.fbx", "out.blend", "no such file"),
+    (CMU_CLIP, "out.txt", "unsupported output format '.txt'"),
+    (CMU_CLIP, "nodir/out.blend", "does not exist"),
+])
+def test_bad_paths_exit_2(tmp_path, cmu_log_path, rig, out, expect):
+    r = run_cli("retarget", str(tmp_path / rig) if rig == "missing.fbx" else rig, cmu_log_path, "-o", str(tmp_path / out))
+    assert_clean_failure(r, tmp_path, expect)
+
+
+def test_bone_map_json_overrides(tmp_path, cmu_log_path):
+    m = tmp_path / "map.json"
+    m.write_text(json.dumps({"left_hand": "mixamorig:LeftHand", "right_hand": "mixamorig:RightHand"}))
+    rep = tmp_path / "r.json"
+    r = run_cli("retarget", RIGS["mixamo"], cmu_log_path, "-o", str(tmp_path / "out.blend"), "--bone-map", str(m), "--report", str(rep), "-q")
+    assert r.returncode == 0, r.stderr
+    assert json.load(open(rep))["mapping"]["convention"] == "mixamo+map"
+
+
+def test_synth_cli_writes_a_log_with_truth_and_presses(tmp_path):
+    out = tmp_path / "s.csv"
+    r = run_cli("synth", CMU_CLIP, "-o", str(out), "--seed", "5", "--noise-mm", "2", "--seconds", "3")
+    assert r.returncode == 0, r.stderr
+    text = out.read_text()
+    assert text.startswith("# avatargo-log: 1\n") and "# noise_mm: 2" in text and text.count("# truth.") == 6
+    r = run_cli("synth", str(tmp_path / "nope.bvh"), "-o", str(out))
+    assert r.returncode == 2 and "cannot read" in r.stderr and "Traceback" not in r.stderr
