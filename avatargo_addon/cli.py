@@ -43,6 +43,9 @@ def _parser() -> argparse.ArgumentParser:
     d.add_argument("--rig", help="rig to use instead of the Mixamo-named sample rig")
     d.add_argument("--no-render", action="store_true", help="skip the Cycles render (plots only)")
 
+    e = sub.add_parser("build-extension", help="validate the manifest and build the Blender extension zip")
+    e.add_argument("-o", "--out-dir", default="dist", help="folder for the zip (default ./dist)")
+
     b = sub.add_parser("bench", help="benchmark: solve, bake and end-to-end against the naive keyframe_insert path")
     b.add_argument("--rig", help="rig to use (default: the Mixamo-named sample rig)")
     b.add_argument("--seconds", type=float, default=60.0, help="log length in seconds (default 60)")
@@ -86,6 +89,11 @@ def main(argv: list[str] | None = None) -> int:
             from .demo import run_demo
 
             return run_demo(args.out_dir, rig=args.rig, render=not args.no_render)
+        if args.cmd == "build-extension":
+            from .extension import build
+
+            print(build(args.out_dir))
+            return 0
         if args.cmd == "bench":
             from .bench import run_bench
 

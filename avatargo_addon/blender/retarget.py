@@ -37,6 +37,7 @@ class Options:
     calibration: str | None = None
     report: str | None = None
     quiet: bool = False
+    own_scene: bool = True  # the CLI owns its scene (fps, frame range); the add-on never changes the user's
 
 
 @dataclass
@@ -125,9 +126,12 @@ def _stats(x: np.ndarray) -> dict:
     return {"mean": round(float(x.mean()), 3), "p95": round(float(np.percentile(x, 95)), 3), "max": round(float(x.max()), 3)}
 
 
-def run(rig_path: str, log_path: str, out_path: str | None, opts: Options) -> Result:
+def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options, armature=None) -> Result:
     """The whole retarget. Writes nothing until everything has been solved; OUT is written to a
-    temporary file and renamed, so a failure never leaves a partial OUT."""
+    temporary file and renamed, so a failure never leaves a partial OUT.
+
+    With ``armature`` (the add-on's case) that object in the current scene is retargeted instead of
+    importing ``rig_path`` into an empty scene."""
     timings: dict[str, float] = {}
     t_all = time.perf_counter()
     ext = check_output(out_path) if out_path else None
@@ -145,9 +149,14 @@ def run(rig_path: str, log_path: str, out_path: str | None, opts: Options) -> Re
     calib_in = load_calibration(opts.calibration) if opts.calibration else None
 
     t = time.perf_counter()
-    rigio.reset_scene()
-    arm = rigio.import_rig(rig_path)
-    rig = rigio.rig_from_object(arm, name=os.path.basename(rig_path))
+    if armature is None:
+        rigio.reset_scene()
+        arm = rigio.import_rig(rig_path)
+        rig_name = os.path.basename(rig_path)
+    else:
+        arm = armature
+        rig_name = arm.name
+    rig = rigio.rig_from_object(arm, name=rig_name)
     hmap = rig.map(overrides)
     tpose = compute_tpose(rig)
     timings["import_rig_s"] = time.perf_counter() - t
@@ -180,9 +189,10 @@ def run(rig_path: str, log_path: str, out_path: str | None, opts: Options) -> Re
 
     t = time.perf_counter()
     scene = bpy.context.scene
-    scene.render.fps = int(round(opts.fps))
-    scene.render.fps_base = scene.render.fps / opts.fps
-    scene.frame_start, scene.frame_end = 1, F
+    if opts.own_scene:
+        scene.render.fps = int(round(opts.fps))
+        scene.render.fps_base = scene.render.fps / opts.fps
+        scene.frame_start, scene.frame_end = 1, F
     arm.matrix_world = _scale_matrix(calib.scale) @ arm.matrix_world
     hips = rig.idx("hips")
     action = bake.bake_armature(arm, list(setup.keyed), rot, hips, loc[:, hips], name=f"AvatarGo {os.path.basename(log_path)}")

@@ -1,0 +1,87 @@
+"""Thin operators: validate, call the same code as the CLI, report. CANCELLED only when nothing changed."""
+from __future__ import annotations
+
+import os
+
+import bpy
+from bpy.props import EnumProperty, FloatProperty, StringProperty
+from bpy_extras.io_utils import ImportHelper
+
+from ..core.errors import AvatarGoError
+from . import retarget, rigio
+
+
+def _armature(context, name: str):
+    if name:
+        ob = bpy.data.objects.get(name)
+        return ob if ob is not None and ob.type == "ARMATURE" else None
+    ob = context.active_object
+    return ob if ob is not None and ob.type == "ARMATURE" else None
+
+
+class AVATARGO_OT_import_avatar(bpy.types.Operator, ImportHelper):
+    """Import a humanoid rig (FBX, glTF or BVH) and map its bones"""
+
+    bl_idname = "avatargo.import_avatar"
+    bl_label = "Import Avatar"
+    bl_options = {"REGISTER", "UNDO"}
+
+    filter_glob: StringProperty(default="*.fbx;*.glb;*.gltf;*.bvh", options={"HIDDEN"})
+
+    def execute(self, context):
+        path = bpy.path.abspath(self.filepath)
+        try:
+            arm = rigio.import_rig(path)
+        except AvatarGoError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        for o in context.view_layer.objects:
+            o.select_set(False)
+        arm.select_set(True)
+        context.view_layer.objects.active = arm
+        try:
+            rig = rigio.rig_from_object(arm, name=os.path.basename(path))
+            hmap = rig.map()
+        except AvatarGoError as exc:  # imported, but not usable as it is: say why, keep the import
+            self.report({"WARNING"}, str(exc))
+            return {"FINISHED"}
+        arm["avatargo_mapping"] = repr(hmap.as_names())
+        self.report({"INFO"}, f"Imported {arm.name}: {len(rig.names)} bones, mapped as {hmap.convention}")
+        return {"FINISHED"}
+
+
+class AVATARGO_OT_retarget_log(bpy.types.Operator, ImportHelper):
+    """Calibrate from a recorded tracker log and bake its motion onto the selected armature"""
+
+    bl_idname = "avatargo.retarget_log"
+    bl_label = "Retarget Log"
+    bl_options = {"REGISTER", "UNDO"}
+
+    filename_ext = ".csv"
+    filter_glob: StringProperty(default="*.csv", options={"HIDDEN"})
+    armature: StringProperty(name="Armature", description="Armature to drive (default: the active object)", default="")
+    offsets: EnumProperty(name="Offsets", items=(("exact", "Exact", "Measured at the walk-in (the paper's method)"),
+                                                 ("fixed", "Fixed", "Constant offsets (the paper's baseline)")), default="exact")
+    fps: FloatProperty(name="FPS", description="Frames per second of the baked action (0: the scene's)", default=0.0, min=0.0, max=1000.0)
+
+    @classmethod
+    def poll(cls, context):
+        return context.active_object is not None and context.active_object.type == "ARMATURE"
+
+    def execute(self, context):
+        arm = _armature(context, self.armature)
+        if arm is None:
+            self.report({"ERROR"}, "Select the avatar's armature first")
+            return {"CANCELLED"}
+        scene = context.scene
+        fps = self.fps or scene.render.fps / scene.render.fps_base
+        opts = retarget.Options(offsets=self.offsets, fps=fps, quiet=True, own_scene=False)
+        try:
+            res = retarget.run(None, bpy.path.abspath(self.filepath), None, opts, armature=arm)
+        except AvatarGoError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        rc = res.report["residual_cm"]
+        self.report({"INFO"}, f"Baked {res.report['frames']} frames onto {arm.name} (scale {res.report['scale']:.3f}); "
+                              f"mean residual wrists {rc['left_wrist']['mean']:.1f}/{rc['right_wrist']['mean']:.1f} cm")
+        return {"FINISHED"}
