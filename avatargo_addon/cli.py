@@ -104,6 +104,12 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("avatargo: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:  # a bug, not bad input: still one line, the traceback on request
+        if os.environ.get("AVATARGO_DEBUG"):
+            raise
+        print(f"avatargo: internal error: {type(exc).__name__}: {exc} (set AVATARGO_DEBUG=1 for the traceback; "
+              "please report it)", file=sys.stderr)
+        return 1
     return 1
 
 

@@ -38,8 +38,15 @@ def write_curves(bag, frames: np.ndarray, channels: list[tuple[str, int, str, np
     co = np.empty(2 * n, dtype=np.float32)
     co[0::2] = frames
     interp = np.full(n, LINEAR, dtype=np.int32)
+    groups: dict[str, object] = {}
     for path, index, group, values in channels:
-        fc = bag.fcurves.new(path, index=index, group_name=group)
+        try:
+            fc = bag.fcurves.new(path, index=index, group_name=group)
+        except TypeError:  # Blender 4.5: no group_name here; attach the group by hand
+            fc = bag.fcurves.new(path, index=index)
+            if group not in groups:
+                groups[group] = bag.groups.get(group) or bag.groups.new(group)
+            fc.group = groups[group]
         fc.keyframe_points.add(n)
         co[1::2] = values
         fc.keyframe_points.foreach_set("co", co)
@@ -49,7 +56,8 @@ def write_curves(bag, frames: np.ndarray, channels: list[tuple[str, int, str, np
 
 def bake_armature(obj: bpy.types.Object, bones: list[int], rot: np.ndarray, root: int, root_loc: np.ndarray,
                   name: str) -> bpy.types.Action:
-    """Key quaternion channels for ``bones`` (rot (F, B, 4)) and the location of ``root`` (F, 3).
+    """Key quaternion channels for ``bones`` (rot (F, K, 4), in ``bones`` order) and the location of
+    ``root`` (F, 3).
 
     Quaternions are made sign-continuous first; curves are grouped per bone; frame 1 is the first.
     """
@@ -61,8 +69,8 @@ def bake_armature(obj: bpy.types.Object, bones: list[int], rot: np.ndarray, root
         pb.rotation_mode = "QUATERNION"
     action, bag = new_action(obj, name)
     chans = []
-    for b in bones:
-        q = rq.qcontinuous(rot[:, b], axis=0)
+    for k, b in enumerate(bones):
+        q = rq.qcontinuous(rot[:, k], axis=0)
         path = f'pose.bones["{_esc(names[b])}"].rotation_quaternion'
         chans += [(path, i, names[b], q[:, i]) for i in range(4)]
     path = f'pose.bones["{_esc(names[root])}"].location'

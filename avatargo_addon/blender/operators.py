@@ -1,6 +1,7 @@
 """Thin operators: validate, call the same code as the CLI, report. CANCELLED only when nothing changed."""
 from __future__ import annotations
 
+import json
 import os
 
 import bpy
@@ -45,7 +46,7 @@ class AVATARGO_OT_import_avatar(bpy.types.Operator, ImportHelper):
         except AvatarGoError as exc:  # imported, but not usable as it is: say why, keep the import
             self.report({"WARNING"}, str(exc))
             return {"FINISHED"}
-        arm["avatargo_mapping"] = repr(hmap.as_names())
+        arm["avatargo_mapping"] = json.dumps(hmap.as_names())
         self.report({"INFO"}, f"Imported {arm.name}: {len(rig.names)} bones, mapped as {hmap.convention}")
         return {"FINISHED"}
 

@@ -92,29 +92,34 @@ def _fail(path: str, line: int | None, msg: str) -> LogFormatError:
     return LogFormatError(f"{where}: {msg}")
 
 
-def _parse_float_column(path: str, name: str, col: np.ndarray, lines: np.ndarray, optional: bool) -> np.ndarray:
-    """Strings -> float64, vectorised; on failure find the first offending line for the message."""
-    empty = col == ""
-    if optional and empty.any():
-        col = np.where(empty, "nan", col)
-    elif empty.any():
-        i = int(np.argmax(empty))
-        raise _fail(path, int(lines[i]), f"column '{name}': empty value")
+def _parse_float_column(path: str, name: str, col: list[str], lines: np.ndarray, optional: bool) -> np.ndarray:
+    """Strings -> float64 in one C-level pass; on failure find the first offending line for the message.
+
+    Empty fields of optional columns become NaN (missing); NaN or inf written in the file are errors.
+    """
+    empty_mark = -1.0e300  # stands for an empty field while parsing; never a valid value here
     try:
-        vals = col.astype(np.float64)
+        if optional:
+            vals = np.array([float(x) if x else empty_mark for x in col], dtype=np.float64)
+        else:
+            vals = np.fromiter(map(float, col), dtype=np.float64, count=len(col))
     except ValueError:
-        for i, s in enumerate(col):
+        for i, x in enumerate(col):
+            if not x.strip():
+                if optional:
+                    continue
+                raise _fail(path, int(lines[i]), f"column '{name}': empty value") from None
             try:
-                float(s)
+                float(x)
             except ValueError:
-                raise _fail(path, int(lines[i]), f"column '{name}': cannot parse '{s}' as a number") from None
+                raise _fail(path, int(lines[i]), f"column '{name}': cannot parse '{x.strip()}' as a number") from None
         raise
     bad = ~np.isfinite(vals)
     if optional:
-        bad &= ~empty
+        vals[vals == empty_mark] = np.nan
     if bad.any():
         i = int(np.argmax(bad))
-        raise _fail(path, int(lines[i]), f"column '{name}': non-finite value '{col[i]}'")
+        raise _fail(path, int(lines[i]), f"column '{name}': non-finite value '{col[i].strip()}'")
     return vals
 
 
@@ -173,37 +178,57 @@ def read_log(path: str | os.PathLike, require_full_set: bool = False) -> Tracker
 
     body = all_lines[i + 1 :]
     line_no = np.arange(header_line + 1, header_line + 1 + len(body))
-    keep = np.array([bool(s.strip()) for s in body], dtype=bool) if body else np.zeros(0, bool)
-    body = [s for s, k in zip(body, keep) if k]
-    line_no = line_no[keep]
+    if "" in body:  # blank lines (e.g. at the end) are skipped
+        keep = np.array([bool(x) for x in body], dtype=bool)
+        body = [x for x, k in zip(body, keep) if k]
+        line_no = line_no[keep]
     if not body:
         raise _fail(path, None, "no samples after the header")
-    if any('"' in s for s in body):
-        rows = list(csv.reader(body))
-    else:
-        rows = [s.split(",") for s in body]
     ncol = len(header)
-    lens = np.fromiter((len(r) for r in rows), dtype=np.int64, count=len(rows))
+    n = len(body)
+    if any('"' in x for x in body):
+        rows = list(csv.reader(body))
+        lens = np.fromiter((len(r) for r in rows), dtype=np.int64, count=n)
+        flat = [f for r in rows for f in r] if (lens == ncol).all() else []
+    else:
+        joined = "\n".join(body)
+        raw = np.frombuffer(joined.encode("utf-8"), dtype=np.uint8)
+        ends = np.concatenate((np.flatnonzero(raw == 10), [raw.size]))
+        commas = np.flatnonzero(raw == 44)
+        lens = np.diff(np.concatenate(([0], np.searchsorted(commas, ends)))) + 1
+        flat = joined.replace("\n", ",").split(",") if (lens == ncol).all() else []
+        del joined, raw
     if (lens != ncol).any():
         j = int(np.argmax(lens != ncol))
         raise _fail(path, int(line_no[j]), f"expected {ncol} fields, got {int(lens[j])}")
-    table = np.array(rows, dtype=str)
-    if table.ndim != 2:
-        table = table.reshape(len(rows), ncol)
-    table = np.char.strip(table)
-    col = {h: table[:, k] for k, h in enumerate(header)}
+    col = {h: flat[k::ncol] for k, h in enumerate(header)}
+    del flat
+
+    def codes(name: str, allowed: tuple[str, ...] | None) -> tuple[np.ndarray, list[str]]:
+        """Factorise a text column: (code per row, values); unknown values are errors."""
+        vals = col[name]
+        uniq = list(dict.fromkeys(vals))
+        if any(u != u.strip() for u in uniq):
+            vals = col[name] = [v.strip() for v in vals]
+            uniq = list(dict.fromkeys(vals))
+        if allowed is not None:
+            for u in uniq:
+                if u not in allowed:
+                    j = vals.index(u)
+                    what = {"class": f"unknown class '{u}' (expected hmd, controller or tracker)",
+                            "role": f"unknown role '{u}' (expected one of {', '.join(ROLES)} or empty)",
+                            "valid": f"column 'valid': expected 1 or 0, got '{u}'"}[name]
+                    raise _fail(path, int(line_no[j]), what)
+        index = {u: k for k, u in enumerate(uniq)}
+        return np.fromiter(map(index.__getitem__, vals), dtype=np.int64, count=n), uniq
 
     num = {}
     for name in ("t", "px", "py", "pz", "qw", "qx", "qy", "qz"):
         num[name] = _parse_float_column(path, name, col[name], line_no, optional=False)
-    valid = np.ones(len(rows), dtype=bool)
+    valid = np.ones(n, dtype=bool)
     if "valid" in col:
-        v = col["valid"]
-        ok = (v == "1") | (v == "0") | (v == "")
-        if not ok.all():
-            j = int(np.argmax(~ok))
-            raise _fail(path, int(line_no[j]), f"column 'valid': expected 1 or 0, got '{v[j]}'")
-        valid = v != "0"
+        vc, vu = codes("valid", ("1", "0", ""))
+        valid = np.array([u != "0" for u in vu])[vc]
     analog = {}
     for name in ("trigger", "grip"):
         if name in col:
@@ -211,22 +236,17 @@ def read_log(path: str | os.PathLike, require_full_set: bool = False) -> Tracker
             bad = np.isfinite(vals) & ((vals < 0.0) | (vals > 1.0))
             if bad.any():
                 j = int(np.argmax(bad))
-                raise _fail(path, int(line_no[j]), f"column '{name}': {col[name][j]} is outside 0..1")
+                raise _fail(path, int(line_no[j]), f"column '{name}': {col[name][j].strip()} is outside 0..1")
             analog[name] = vals
 
-    cls = col["class"]
-    okc = np.isin(cls, CLASSES)
-    if not okc.all():
-        j = int(np.argmax(~okc))
-        raise _fail(path, int(line_no[j]), f"unknown class '{cls[j]}' (expected hmd, controller or tracker)")
-    role = col.get("role", np.full(len(rows), "", dtype=str))
-    okr = np.isin(role, ROLES + ("",))
-    if not okr.all():
-        j = int(np.argmax(~okr))
-        raise _fail(path, int(line_no[j]), f"unknown role '{role[j]}' (expected one of {', '.join(ROLES)} or empty)")
-    dev = col["device"]
-    if (dev == "").any():
-        j = int(np.argmax(dev == ""))
+    cls_c, cls_u = codes("class", CLASSES)
+    if "role" in col:
+        role_c, role_u = codes("role", ROLES + ("",))
+    else:
+        role_c, role_u = np.zeros(n, dtype=np.int64), [""]
+    dev_c, dev_u = codes("device", None)
+    if "" in dev_u:
+        j = col["device"].index("")
         raise _fail(path, int(line_no[j]), "empty device id")
 
     q = np.stack((num["qw"], num["qx"], num["qy"], num["qz"]), axis=-1)
@@ -234,22 +254,21 @@ def read_log(path: str | os.PathLike, require_full_set: bool = False) -> Tracker
     if (qn < 1e-9).any():
         j = int(np.argmax(qn < 1e-9))
         raise _fail(path, int(line_no[j]), "zero quaternion (qw, qx, qy, qz are all 0)")
-    off = np.abs(qn - 1.0) > 1e-12  # leave unit quaternions bit-exact (round trips)
+    off = np.abs(qn - 1.0) > 1e-6  # leave (nearly) unit quaternions bit-exact, so logs round-trip
     q[off] = q[off] / qn[off, None]
     p = np.stack((num["px"], num["py"], num["pz"]), axis=-1)
     t = num["t"]
 
-    ids, first, inverse = np.unique(dev, return_index=True, return_inverse=True)
-    order_ids = np.argsort(first)
+    order = np.argsort(dev_c, kind="stable")
+    bounds = np.searchsorted(dev_c[order], np.arange(len(dev_u) + 1))
     devices: dict[str, DeviceTrack] = {}
-    for k in order_ids:
-        sel = np.nonzero(inverse == k)[0]
-        did = str(ids[k])
-        classes = np.unique(cls[sel])
-        if classes.size > 1:
-            j = sel[int(np.argmax(cls[sel] != cls[sel[0]]))]
-            raise _fail(path, int(line_no[j]), f"device '{did}' changes class from '{cls[sel[0]]}' to '{cls[j]}'")
-        roles = [r for r in np.unique(role[sel]) if r]
+    for k, did in enumerate(dev_u):
+        sel = order[bounds[k] : bounds[k + 1]]
+        dc = np.unique(cls_c[sel])
+        if dc.size > 1:
+            j = sel[int(np.argmax(cls_c[sel] != cls_c[sel[0]]))]
+            raise _fail(path, int(line_no[j]), f"device '{did}' changes class from '{cls_u[cls_c[sel[0]]]}' to '{cls_u[cls_c[j]]}'")
+        roles = [role_u[r] for r in np.unique(role_c[sel]) if role_u[r]]
         if len(roles) > 1:
             raise _fail(path, int(line_no[sel[0]]), f"device '{did}' has several roles: {', '.join(roles)}")
         tt = t[sel]
@@ -259,7 +278,7 @@ def read_log(path: str | os.PathLike, require_full_set: bool = False) -> Tracker
             raise _fail(path, int(line_no[sel[j]]), f"time goes backwards for device '{did}' ({tt[j]:g} s after {tt[j - 1]:g} s)")
         devices[did] = DeviceTrack(
             id=did,
-            cls=str(classes[0]),
+            cls=cls_u[int(dc[0])],
             role=roles[0] if roles else "",
             t=tt,
             p=p[sel],

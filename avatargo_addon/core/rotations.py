@@ -40,14 +40,26 @@ def qnormalize(q: np.ndarray) -> np.ndarray:
     return out
 
 
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product over the last axis (..., 3); broadcasts, and is much faster than ``np.cross``."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
+    b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0), axis=-1)
+
+
 def qrot(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Rotate vectors ``v`` (..., 3) by unit quaternions ``q`` (..., 4)."""
     q = np.asarray(q, dtype=np.float64)
     v = np.asarray(v, dtype=np.float64)
-    w = q[..., :1]
-    u = q[..., 1:]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
+    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
+    vx, vy, vz = v[..., 0], v[..., 1], v[..., 2]
+    # t = 2 u x v; v' = v + w t + u x t
+    tx = 2.0 * (y * vz - z * vy)
+    ty = 2.0 * (z * vx - x * vz)
+    tz = 2.0 * (x * vy - y * vx)
+    return np.stack((vx + w * tx + (y * tz - z * ty), vy + w * ty + (z * tx - x * tz), vz + w * tz + (x * ty - y * tx)), axis=-1)
 
 
 def qtomat(q: np.ndarray) -> np.ndarray:
@@ -67,14 +79,15 @@ def qtomat(q: np.ndarray) -> np.ndarray:
     return m
 
 
-def qfrommat(m: np.ndarray) -> np.ndarray:
+def qfrommat(m: np.ndarray, orthonormal: bool = False) -> np.ndarray:
     """Unit quaternions (..., 4, w >= 0) from rotation matrices (..., 3, 3).
 
-    Matrices with a uniform scale are accepted (the scale is divided out).
+    Matrices with a uniform scale are accepted (the scale is divided out) unless ``orthonormal``.
     """
     m = np.asarray(m, dtype=np.float64)
-    scale = np.cbrt(np.linalg.det(m))[..., None, None]
-    m = m / np.where(np.abs(scale) > _EPS, scale, 1.0)
+    if not orthonormal:
+        scale = np.cbrt(np.linalg.det(m))[..., None, None]
+        m = m / np.where(np.abs(scale) > _EPS, scale, 1.0)
     tr = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
     cand = np.stack(
         (
@@ -111,7 +124,7 @@ def qbetween(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     u = u / np.maximum(np.linalg.norm(u, axis=-1, keepdims=True), _EPS)
     v = v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), _EPS)
     d = np.sum(u * v, axis=-1, keepdims=True)
-    c = np.cross(u, v)
+    c = cross(u, v)
     q = np.concatenate((1.0 + d, c), axis=-1)
     # antiparallel: any axis perpendicular to u
     anti = (1.0 + d[..., 0]) < 1e-9
@@ -189,8 +202,8 @@ def basis_to_quat(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     x = x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), _EPS)
     y = y - np.sum(y * x, axis=-1, keepdims=True) * x
     y = y / np.maximum(np.linalg.norm(y, axis=-1, keepdims=True), _EPS)
-    z = np.cross(x, y)
-    return qfrommat(np.stack((x, y, z), axis=-1))
+    z = cross(x, y)
+    return qfrommat(np.stack((x, y, z), axis=-1), orthonormal=True)
 
 
 def compose(pa: np.ndarray, qa: np.ndarray, pb: np.ndarray, qb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

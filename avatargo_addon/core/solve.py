@@ -56,6 +56,9 @@ class SolverSetup:
     limbs: list[Limb]
     driven: np.ndarray  # (B,) bool: bones whose delta the solve sets
     keyed: np.ndarray  # indices of bones to key (rotation)
+    driver_pre: np.ndarray  # (B,) the driven bone (before the limbs) each bone's delta comes from; B = identity
+    driver: np.ndarray  # (B,) the same with the limbs driven
+    pre_levels: list[tuple[np.ndarray, np.ndarray]]  # (bones, parents) per level, only towards the limb roots
     forward0: np.ndarray
     # matrix_basis conversion
     out_rot: np.ndarray  # armature object rotation (4,)
@@ -63,6 +66,21 @@ class SolverSetup:
     out_loc: np.ndarray
     rest_local_rot: np.ndarray
     rest_local_pos: np.ndarray
+
+
+def _drivers(rig: Rig, driven: np.ndarray, hips_sub: set[int]) -> np.ndarray:
+    """For each bone, the nearest driven ancestor-or-self whose delta it takes; B (identity) for bones
+    outside the hips' subtree (e.g. a Root bone above the pelvis) or with no driven ancestor."""
+    B = len(rig.names)
+    out = np.full(B, B, dtype=np.int64)
+    for b in range(B):
+        if b not in hips_sub:
+            continue
+        a = b
+        while a >= 0 and not driven[a]:
+            a = int(rig.parents[a])
+        out[b] = a if a >= 0 else B
+    return out
 
 
 def _frame(x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -96,30 +114,65 @@ def prepare(rig: Rig, tpose: TPose, calib: Calibration) -> SolverSetup:
             xl = ref_pos[e] - ref_pos[m]
             fu = _frame(xu, pole0)
             nz = rq.qrot(fu, np.array([0.0, 0.0, 1.0]))
-            fl = _frame(xl, np.cross(nz, xl / np.linalg.norm(xl)))
+            fl = _frame(xl, rq.cross(nz, xl / np.linalg.norm(xl)))
             limbs.append(Limb(side, kind, a, m, e, float(np.linalg.norm(xu)), float(np.linalg.norm(xl)),
                               DEVICE_ROLES.index(dev), xu, fu, fl, pole0))
     offs_o = np.array([calib.offsets[r][0] for r in DEVICE_ROLES])
     offs_q = np.array([calib.offsets[r][1] for r in DEVICE_ROLES])
     keyed = np.nonzero(driven)[0]
+    pre = driven.copy()
+    for lb in limbs:
+        pre[[lb.a, lb.m, lb.e]] = False
+    hips_sub = set(rig.subtree(hips).tolist())
+    # bones needed to place the limb roots: the limb roots and their ancestors below the hips
+    need = set()
+    for lb in limbs:
+        b = lb.a
+        while b >= 0 and b != hips:
+            need.add(b)
+            b = int(rig.parents[b])
+    pre_levels = []
+    for lvl in rig.levels:
+        sel = np.array([b for b in lvl if b in need], dtype=np.int64)
+        if sel.size:
+            pre_levels.append((sel, rig.parents[sel]))
     s = calib.placement.scale
     return SolverSetup(rig=rig, calib=calib, ref_pos=ref_pos, ref_rot=ref_rot, offs_o=offs_o, offs_q=offs_q,
                        hips=hips, head=head, chain=chain, chain_frac=frac, chest=chest, limbs=limbs, driven=driven,
-                       keyed=keyed, forward0=fwd0, out_rot=rig.object_rot, out_scale=s * rig.object_scale,
+                       keyed=keyed, driver_pre=_drivers(rig, pre, hips_sub), driver=_drivers(rig, driven, hips_sub),
+                       pre_levels=pre_levels, forward0=fwd0, out_rot=rig.object_rot, out_scale=s * rig.object_scale,
                        out_loc=s * rig.object_matrix[:3, 3], rest_local_rot=rig.rest_local_rot,
                        rest_local_pos=rig.rest_local[:, :3, 3])
 
 
 @dataclass
 class Pose:
-    """Solve output for F frames."""
+    """Solve output for F frames. ``pos`` and ``rot`` (every bone, world) are computed on first use:
+    Blender needs only :func:`to_basis`, so the hot path never pays for a full forward pass."""
 
-    deltas: np.ndarray  # (F, B, 4) world deltas from the mannequin
-    pos: np.ndarray  # (F, B, 3) bone heads, world
-    rot: np.ndarray  # (F, B, 4) bone orientations, world
+    setup: "SolverSetup"
+    deltas: np.ndarray  # (F, B, 4) world deltas from the mannequin, every bone
+    hips_pos: np.ndarray  # (F, 3)
     targets: np.ndarray  # (F, 6, 3) joint targets from the devices, DEVICE_ROLES order
     target_rot: np.ndarray  # (F, 6, 4)
     out_of_reach: np.ndarray  # (F, 4) bool, limbs in setup.limbs order
+    _pos: np.ndarray | None = None
+
+    @property
+    def pos(self) -> np.ndarray:
+        """(F, B, 3) bone heads, world."""
+        if self._pos is None:
+            self._pos = _fk_anchor(self.setup.rig, self.setup.ref_pos, self.deltas, self.setup.hips, self.hips_pos)
+        return self._pos
+
+    @property
+    def rot(self) -> np.ndarray:
+        """(F, B, 4) bone orientations, world."""
+        return rq.qmul(self.deltas, self.setup.ref_rot)
+
+    def __getitem__(self, frames) -> "Pose":
+        return Pose(self.setup, self.deltas[frames], self.hips_pos[frames], self.targets[frames], self.target_rot[frames],
+                    self.out_of_reach[frames], None if self._pos is None else self._pos[frames])
 
 
 def joint_targets(setup: SolverSetup, dev_p: np.ndarray, dev_q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -142,11 +195,13 @@ def _fk_anchor(rig: Rig, ref: np.ndarray, D: np.ndarray, anchor: int, anchor_pos
     return pos
 
 
-def _propagate(rig: Rig, D: np.ndarray, driven: np.ndarray) -> None:
-    for lvl in rig.levels:
-        free = lvl[~driven[lvl]]
-        if free.size:
-            D[..., free, :] = D[..., rig.parents[free], :]
+def _gather(D: np.ndarray, driver: np.ndarray) -> np.ndarray:
+    """Every bone's delta from its driver; index B means identity."""
+    F, B = D.shape[:2]
+    ext = np.empty((F, B + 1, 4))
+    ext[:, :B] = D
+    ext[:, B] = IDENTITY
+    return ext[:, driver]
 
 
 def _two_bone(a, l1, l2, t, pole, alt_pole):
@@ -199,11 +254,12 @@ def solve(setup: SolverSetup, dev_p: np.ndarray, dev_q: np.ndarray) -> Pose:
             steps = rq.qpow(swing[:, None, :], setup.chain_frac[None, :])
             D[:, chain] = rq.qmul(steps, D[:, chain])
     D[:, setup.head] = rq.qmul(qj[:, 0], rq.qconj(ref_rot[setup.head]))
-    first = setup.driven.copy()
-    for lb in setup.limbs:
-        first[[lb.a, lb.m, lb.e]] = False
-    _propagate(rig, D, first)
-    pos = _fk_anchor(rig, ref_pos, D, h, p_hips)
+    # place the limb roots: FK only along the paths from the hips to the shoulders and hip joints
+    Dp = _gather(D, setup.driver_pre)
+    pos = np.empty((F, B, 3))
+    pos[:, h] = p_hips
+    for sel, par in setup.pre_levels:
+        pos[:, sel] = pos[:, par] + rq.qrot(Dp[:, par], ref_pos[sel] - ref_pos[par])
     out = np.zeros((F, len(setup.limbs)), dtype=bool)
     d_chest = D[:, setup.chest]
     for k, lb in enumerate(setup.limbs):
@@ -224,43 +280,49 @@ def solve(setup: SolverSetup, dev_p: np.ndarray, dev_q: np.ndarray) -> Pose:
         nz = rq.qrot(fu, np.array([0.0, 0.0, 1.0]))
         xl = end - mid
         xl_n = xl / np.maximum(np.linalg.norm(xl, axis=-1, keepdims=True), 1e-9)
-        fl = rq.basis_to_quat(xl, np.cross(nz, xl_n))
+        fl = rq.basis_to_quat(xl, rq.cross(nz, xl_n))
         D[:, lb.m] = rq.qmul(fl, rq.qconj(lb.f0l))
         D[:, lb.e] = d_end
-    _propagate(rig, D, setup.driven)
-    pos = _fk_anchor(rig, ref_pos, D, h, p_hips)
-    rot = rq.qmul(D, ref_rot)
-    return Pose(deltas=D, pos=pos, rot=rot, targets=pj, target_rot=qj, out_of_reach=out)
+    D = _gather(D, setup.driver)
+    return Pose(setup=setup, deltas=D, hips_pos=p_hips, targets=pj, target_rot=qj, out_of_reach=out)
 
 
 def to_basis(setup: SolverSetup, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
-    """Blender ``matrix_basis`` of every bone: rotations (F, B, 4) and locations (F, B, 3).
-
-    The armature object keeps its imported rotation and location, scaled by the calibration scale.
-    """
+    """Blender ``matrix_basis`` of the keyed bones: rotations (F, K, 4) in ``setup.keyed`` order and
+    the hips' location (F, 3). The armature object keeps its imported rotation and location, scaled by
+    the calibration scale; the other bones keep an identity basis (they follow their parents)."""
     rig = setup.rig
-    ro = setup.out_rot
-    A = rq.qmul(rq.qconj(ro), pose.rot)  # armature-space orientations
-    a = rq.qrot(rq.qconj(ro), pose.pos - setup.out_loc) / setup.out_scale
+    keyed = setup.keyed
+    ro_c = rq.qconj(setup.out_rot)
+    par = rig.parents[keyed]
     rl = setup.rest_local_rot
-    hl = setup.rest_local_pos
-    par = rig.parents
-    F, B = A.shape[:2]
-    Xr = np.empty((F, B, 4))
-    Xt = np.empty((F, B, 3))
-    roots = par < 0
-    kids = np.nonzero(~roots)[0]
-    rts = np.nonzero(roots)[0]
-    Xr[:, rts] = rl[rts]
-    Xt[:, rts] = hl[rts]
-    pk = par[kids]
-    m = rq.qmul(A[:, pk], rq.qconj(rl[pk]))
-    Xr[:, kids] = rq.qmul(m, rl[kids])
-    Xt[:, kids] = a[:, pk] + rq.qrot(m, hl[kids] - hl[pk])
-    ci = rq.qconj(Xr)
-    rot = rq.qmul(ci, A)
-    loc = rq.qrot(ci, a - Xt)
+    D = pose.deltas
+    A = rq.qmul(ro_c, rq.qmul(D[:, keyed], setup.ref_rot[keyed]))  # armature-space orientations
+    has_p = par >= 0
+    Xr = np.broadcast_to(rl[keyed], A.shape).copy()
+    pk = par[has_p]
+    Ap = rq.qmul(ro_c, rq.qmul(D[:, pk], setup.ref_rot[pk]))
+    m = rq.qmul(Ap, rq.qconj(rl[pk]))
+    Xr[:, has_p] = rq.qmul(m, rl[keyed[has_p]])
+    rot = rq.qmul(rq.qconj(Xr), A)
     rot = np.where(rot[..., :1] < 0, -rot, rot)
+    # the hips' location: its head relative to where its parent's pose puts its rest head
+    h = setup.hips
+    hl = setup.rest_local_pos
+    a_h = rq.qrot(ro_c, pose.hips_pos - setup.out_loc) / setup.out_scale
+    A_h = rq.qmul(ro_c, rq.qmul(D[:, h], setup.ref_rot[h]))
+    p = int(rig.parents[h])
+    if p < 0:
+        Xr_h = np.broadcast_to(rl[h], A_h.shape)
+        Xt_h = hl[h]
+    else:
+        # ancestors of the hips stay at their reference pose
+        A_p = rq.qmul(ro_c, rq.qmul(D[:, p], setup.ref_rot[p]))
+        a_p = rq.qrot(ro_c, setup.ref_pos[p] - setup.out_loc) / setup.out_scale
+        mp = rq.qmul(A_p, rq.qconj(rl[p]))
+        Xr_h = rq.qmul(mp, rl[h])
+        Xt_h = a_p + rq.qrot(mp, hl[h] - hl[p])
+    loc = rq.qrot(rq.qconj(Xr_h), a_h - Xt_h)
     return rot, loc
 
 

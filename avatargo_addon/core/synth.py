@@ -87,8 +87,11 @@ def _serial(rng: np.random.Generator) -> str:
 
 
 def synthesize(clip: BvhClip, seed: int = 0, noise_mm: float = 0.0, rate: float = RATE,
-               unit: float | None = None, max_seconds: float | None = None) -> TrackerLog:
-    """Turn ``clip`` into a tracker log (see the module docstring)."""
+               unit: float | None = None, max_seconds: float | None = None, min_seconds: float | None = None) -> TrackerLog:
+    """Turn ``clip`` into a tracker log (see the module docstring).
+
+    ``max_seconds`` cuts the clip; ``min_seconds`` plays it forwards and backwards until the motion
+    lasts that long (for long benchmark logs from a short clip)."""
     rng = np.random.default_rng(seed)
     unit_name, unit_v = guess_unit(clip) if unit is None else ("given", unit)
     rig = rig_from_bvh(clip, unit_v, name="performer")
@@ -144,7 +147,8 @@ def synthesize(clip: BvhClip, seed: int = 0, noise_mm: float = 0.0, rate: float 
     dur_clip = (clip.n_frames - 1) * clip.frame_time
     if max_seconds is not None:
         dur_clip = min(dur_clip, max_seconds)
-    total = T_BLEND1 + dur_clip
+    dur_motion = max(dur_clip, min_seconds or 0.0)
+    total = T_BLEND1 + dur_motion
     tracks: dict[str, DeviceTrack] = {}
     ids = {r: _serial(rng) for r in DEVICE_ROLES}
     for k, r in enumerate(DEVICE_ROLES):
@@ -162,7 +166,8 @@ def synthesize(clip: BvhClip, seed: int = 0, noise_mm: float = 0.0, rate: float 
             jr[pre] = rq.qmul(rr[:, None, :], trot[None])
         post = ~pre
         if post.any():
-            tc = np.clip(times[post] - T_BLEND1, 0.0, dur_clip)
+            tc = np.clip(times[post] - T_BLEND1, 0.0, dur_motion) % (2.0 * dur_clip)
+            tc = np.where(tc > dur_clip, 2.0 * dur_clip - tc, tc)  # ping-pong past the clip's end
             fidx = tc / clip.frame_time
             i0 = np.clip(np.floor(fidx).astype(int), 0, clip.n_frames - 1)
             i1 = np.clip(i0 + 1, 0, clip.n_frames - 1)
@@ -199,9 +204,11 @@ def synthesize(clip: BvhClip, seed: int = 0, noise_mm: float = 0.0, rate: float 
             if r == "right_hand":
                 for tpress in (T_PRESS1, T_PRESS2):
                     trig[(times >= tpress) & (times < tpress + 0.25)] = 1.0
+        # float32-like precision, as SteamVR reports poses: micrometres, 1e-8 on quaternion components
         tracks[ids[r]] = DeviceTrack(
             id=ids[r], cls=cls, role=r if cls == "controller" else "", t=np.round(times, 6),
-            p=blender_to_vr_pos(dp), q=blender_to_vr_quat(rq.qnormalize(dq)), valid=np.ones(times.size, dtype=bool),
+            p=np.round(blender_to_vr_pos(dp), 6), q=np.round(blender_to_vr_quat(rq.qnormalize(dq)), 8),
+            valid=np.ones(times.size, dtype=bool),
             trigger=trig, grip=grip)
     # tracks in a stable order: hmd, controllers, trackers
     order = sorted(tracks.values(), key=lambda d: ("hmd", "controller", "tracker").index(d.cls))

@@ -1,0 +1,122 @@
+"""Pictures for animators: a few frames of a baked result rendered with Cycles on the CPU."""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+
+import bpy
+import numpy as np
+
+from . import rigio
+
+
+def _material(name: str, rgba) -> bpy.types.Material:
+    m = bpy.data.materials.new(name)
+    m.diffuse_color = rgba
+    if hasattr(m, "use_nodes") and not m.use_nodes:
+        m.use_nodes = True
+    nt = m.node_tree
+    if nt is not None:
+        bsdf = next((n for n in nt.nodes if n.type == "BSDF_PRINCIPLED"), None)
+        if bsdf is not None:
+            bsdf.inputs["Base Color"].default_value = rgba
+            bsdf.inputs["Roughness"].default_value = 0.6
+    return m
+
+
+def _setup_scene(size: tuple[int, int], samples: int) -> tuple[bpy.types.Object, bpy.types.Object]:
+    scene = bpy.context.scene
+    scene.render.engine = "CYCLES"
+    scene.cycles.device = "CPU"
+    scene.cycles.samples = samples
+    if hasattr(scene.cycles, "use_denoising"):
+        scene.cycles.use_denoising = False
+    scene.render.resolution_x, scene.render.resolution_y = size
+    scene.render.resolution_percentage = 100
+    scene.render.film_transparent = False
+    world = bpy.data.worlds.new("AvatarGo demo") if scene.world is None else scene.world
+    scene.world = world
+    world.color = (0.55, 0.6, 0.68)
+    if hasattr(world, "use_nodes") and not world.use_nodes:
+        world.use_nodes = True
+    bg = next((n for n in world.node_tree.nodes if n.type == "BACKGROUND"), None) if world.node_tree else None
+    if bg is not None:
+        bg.inputs["Color"].default_value = (0.55, 0.6, 0.68, 1.0)
+        bg.inputs["Strength"].default_value = 0.7
+    bpy.ops.mesh.primitive_plane_add(size=40.0, location=(0, 0, 0))
+    floor = bpy.context.active_object
+    floor.data.materials.append(_material("floor", (0.30, 0.32, 0.30, 1.0)))
+    sun = bpy.data.objects.new("sun", bpy.data.lights.new("sun", "SUN"))
+    sun.data.energy = 3.5
+    sun.rotation_euler = (0.7, 0.15, 0.6)
+    scene.collection.objects.link(sun)
+    target = bpy.data.objects.new("look-at", None)
+    scene.collection.objects.link(target)
+    cam = bpy.data.objects.new("camera", bpy.data.cameras.new("camera"))
+    cam.data.lens = 40
+    scene.collection.objects.link(cam)
+    con = cam.constraints.new("TRACK_TO")
+    con.target = target
+    con.track_axis, con.up_axis = "TRACK_NEGATIVE_Z", "UP_Y"
+    scene.camera = cam
+    return cam, target
+
+
+def _device_markers() -> None:
+    """Small boxes on the device empties so the devices show in the render, as in the paper's view."""
+    mat = _material("device", (0.1, 0.1, 0.12, 1.0))
+    for e in [o for o in bpy.data.objects if o.get("avatargo_role")]:
+        bpy.ops.mesh.primitive_cube_add(size=0.06)
+        box = bpy.context.active_object
+        box.data.materials.append(mat)
+        box.parent = e
+        box.location = (0, 0, 0)
+
+
+def render_frames(blend: str, frames: list[int], forward: np.ndarray, size=(360, 480), samples: int = 8) -> np.ndarray:
+    """Render ``frames`` of a retargeted .blend; returns the images side by side (H, W, 4) float."""
+    with rigio.quiet():
+        bpy.ops.wm.open_mainfile(filepath=blend, load_ui=False)
+    rigio.fbx_light_shim()
+    cam, target = _setup_scene(size, samples)
+    _device_markers()
+    arm = next(o for o in bpy.data.objects if o.type == "ARMATURE")
+    names = [b.name for b in arm.data.bones]
+    hips = json_role(arm, "hips", names)
+    right = np.cross(forward, [0, 0, 1.0])
+    scene = bpy.context.scene
+    tiles = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for k, f in enumerate(frames):
+            scene.frame_set(f)
+            h = np.array(arm.matrix_world) @ np.array(list(arm.pose.bones[hips].head) + [1.0])
+            target.location = (h[0], h[1], 0.85)
+            c = np.array([h[0], h[1], 1.05]) + 2.7 * forward + 1.1 * right
+            cam.location = tuple(c)
+            path = os.path.join(tmp, f"f{k}.png")
+            scene.render.filepath = path
+            with rigio.quiet():
+                bpy.ops.render.render(write_still=True)
+            img = bpy.data.images.load(path)
+            px = np.array(img.pixels[:], dtype=np.float32).reshape(size[1], size[0], 4)
+            bpy.data.images.remove(img)
+            tiles.append(px)
+    return np.concatenate(tiles, axis=1)
+
+
+def json_role(arm, role: str, names: list[str]) -> str:
+    """The bone the retarget mapped to ``role`` (stored on the armature as JSON)."""
+    mapping = json.loads(arm.get("avatargo_mapping", "{}"))
+    return mapping.get(role, names[0])
+
+
+def save_png(pixels: np.ndarray, path: str) -> None:
+    """Write float RGBA pixels (H, W, 4), bottom row first as Blender stores them, to a PNG."""
+    h, w = pixels.shape[:2]
+    img = bpy.data.images.new("avatargo-picture", w, h, alpha=True)
+    img.pixels.foreach_set(np.ascontiguousarray(pixels, dtype=np.float32).ravel())
+    img.filepath_raw = path
+    img.file_format = "PNG"
+    img.save()
+    bpy.data.images.remove(img)

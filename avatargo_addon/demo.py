@@ -1,0 +1,124 @@
+"""``avatargo demo``: a real CMU clip -> tracker log -> avatar, exact vs fixed offsets, with pictures.
+
+No arguments, no network: the clip (CMU 01_01) and the rigs (MakeHuman, CC0) ship in the repository.
+"""
+from __future__ import annotations
+
+import os
+import sys
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+SAMPLES = os.path.join(os.path.dirname(HERE), "sample_rigs")
+CLIP = os.path.join(SAMPLES, "mocap", "cmu_01_01.bvh")
+RIG = os.path.join(SAMPLES, "mh_mixamo.fbx")
+
+
+def _say(msg: str) -> None:
+    print(f"avatargo demo: {msg}", file=sys.stderr, flush=True)
+
+
+def run_demo(out_dir: str, rig: str | None = None, render: bool = True) -> int:
+    from .blender import retarget
+    from .core.bvh import read_bvh
+    from .core.errors import AvatarGoError
+    from .core.logio import read_log, write_log
+    from .core.solve import residuals
+    from .core.synth import synthesize, truth_offsets
+
+    rig = rig or RIG
+    for need in (CLIP, rig):
+        if not os.path.isfile(need):
+            raise AvatarGoError(f"{need}: missing (run the demo from a clone of the repository)")
+    os.makedirs(out_dir, exist_ok=True)
+    log_path = os.path.join(out_dir, "cmu_01_01.csv")
+    _say(f"synthesising a tracker log from {os.path.relpath(CLIP)} (CMU mocap 01_01)")
+    write_log(log_path, synthesize(read_bvh(CLIP), seed=1, noise_mm=0.5))
+    log = read_log(log_path)
+
+    results = {}
+    outputs = {}
+    for mode in ("exact", "fixed"):
+        blend = os.path.join(out_dir, f"avatar_{mode}.blend")
+        rep = os.path.join(out_dir, f"report_{mode}.json")
+        _say(f"retargeting onto {os.path.basename(rig)} with {mode} offsets")
+        results[mode] = retarget.run(rig, log_path, blend, retarget.Options(offsets=mode, report=rep, quiet=True))
+        outputs[f"{mode} .blend"] = blend
+        outputs[f"{mode} report"] = rep
+    fbx = os.path.join(out_dir, "avatar_exact.fbx")
+    retarget.run(rig, log_path, fbx, retarget.Options(offsets="exact", quiet=True))
+    outputs["exact .fbx"] = fbx
+
+    # accuracy against the performer's own joints: the performer's skeleton as the avatar
+    truth_err = {}
+    from .core import rotations as rq
+    from .core.conventions import vr_to_blender_pos
+    from .core.sampling import sample_track
+
+    for mode in ("exact", "fixed"):
+        res = retarget.run(CLIP, log_path, None, retarget.Options(offsets=mode, quiet=True))
+        errs = {}
+        for dev, (role, joint, off, _) in truth_offsets(log).items():
+            p, q, _ = sample_track(log.devices[dev], res.times)
+            true = p + rq.qrot(q, vr_to_blender_pos(off))
+            errs[role] = np.linalg.norm(res.pose.pos[:, res.rig.names.index(joint)] - true, axis=-1) * 100
+        truth_err[mode] = (res.times, errs)
+
+    plot = os.path.join(out_dir, "residuals_exact_vs_fixed.png")
+    _plot(plot, results, truth_err, residuals)
+    outputs["plot"] = plot
+    if render:
+        from .blender.render import render_frames, save_png
+
+        _say("rendering frames with Cycles (CPU)")
+        ex = results["exact"]
+        F = len(ex.times)
+        from .core.synth import T_BLEND1
+
+        start = int(np.searchsorted(ex.times, T_BLEND1)) + 1  # the motion, after the calibration
+        frames = [int(f) for f in np.linspace(start, F, 5)[:-1].round()]
+        fwd = ex.setup.calib.forward
+        rows = [render_frames(outputs[f"{m} .blend"], frames, fwd) for m in ("fixed", "exact")]
+        pic = os.path.join(out_dir, "frames_exact_vs_fixed.png")
+        save_png(np.concatenate(rows, axis=0), pic)
+        outputs["picture (top: exact, bottom: fixed)"] = pic
+    print("AvatarGo demo: CMU 01_01 -> synthesised HMD + 2 controllers + 3 trackers -> " + os.path.basename(rig))
+    for mode in ("exact", "fixed"):
+        e = truth_err[mode][1]
+        print(f"  {mode:5s} offsets: error vs the performer's joints (cm, mean): root {e['waist'].mean():.2f}, "
+              f"ankles {e['left_foot'].mean():.2f}/{e['right_foot'].mean():.2f}, wrists {e['left_hand'].mean():.2f}/{e['right_hand'].mean():.2f}")
+    for k, v in outputs.items():
+        print(f"  {k:38s} {v}")
+    return 0
+
+
+def _plot(path, results, truth_err, residuals) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(2, 1, figsize=(10, 7), sharex=True)
+    colours = {"waist": "C0", "left_foot": "C1", "right_foot": "C2", "left_hand": "C3", "right_hand": "C4"}
+    label = {"waist": "root", "left_foot": "left ankle", "right_foot": "right ankle", "left_hand": "left wrist", "right_hand": "right wrist"}
+    for mode, ls in (("exact", "-"), ("fixed", ":")):
+        t, errs = truth_err[mode]
+        for role, c in colours.items():
+            axes[0].plot(t, errs[role], ls, color=c, lw=1.0, label=f"{label[role]} ({mode})")
+        res = results[mode]
+        r = residuals(res.setup, res.pose)
+        for role, c in colours.items():
+            axes[1].plot(res.times, r[role] * 100, ls, color=c, lw=1.0, label=f"{label[role]} ({mode})")
+    axes[0].set_title("Error against the performer's true joints (avatar = the performer's skeleton)")
+    axes[0].set_ylabel("cm")
+    axes[1].set_title("Tracking residual on the MakeHuman avatar: solved joint vs device + offset")
+    axes[1].set_ylabel("cm")
+    axes[1].set_xlabel("log time (s); solid: exact offsets, dotted: fixed offsets")
+    handles, labels = axes[0].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=5, fontsize=7, frameon=False)
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    fig.tight_layout(rect=(0, 0.07, 1, 1))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
