@@ -80,9 +80,9 @@ def import_rig(path: str) -> bpy.types.Object:
     return arm
 
 
-def floor_of(arm: bpy.types.Object, heads: np.ndarray, tails: np.ndarray) -> float:
-    """z of the soles: the lowest point of the meshes the armature deforms, else of its bones."""
-    zs = []
+def floor_and_top(arm: bpy.types.Object, heads: np.ndarray, tails: np.ndarray) -> tuple[float, float]:
+    """z of the soles and of the top of the head: the meshes the armature deforms, else its bones."""
+    zs, tops = [], []
     for o in bpy.data.objects:
         if o.type != "MESH":
             continue
@@ -91,9 +91,10 @@ def floor_of(arm: bpy.types.Object, heads: np.ndarray, tails: np.ndarray) -> flo
             mw = np.array(o.matrix_world)
             bb = np.array([list(c) + [1.0] for c in o.bound_box]) @ mw.T
             zs.append(bb[:, 2].min())
+            tops.append(bb[:, 2].max())
     if zs:
-        return float(min(zs))
-    return float(min(heads[:, 2].min(), tails[:, 2].min()))
+        return float(min(zs)), float(max(tops))
+    return float(min(heads[:, 2].min(), tails[:, 2].min())), float(max(heads[:, 2].max(), tails[:, 2].max()))
 
 
 def rig_from_object(arm: bpy.types.Object, name: str | None = None) -> Rig:
@@ -118,6 +119,6 @@ def rig_from_object(arm: bpy.types.Object, name: str | None = None) -> Rig:
     lin = om[:3, :3]
     heads_w = rest[:, :3, 3] @ lin.T + om[:3, 3]
     tails_w = tails @ lin.T + om[:3, 3]
-    floor = floor_of(arm, heads_w, tails_w)
+    floor, top = floor_and_top(arm, heads_w, tails_w)
     return Rig(name=name or arm.name, names=names, parents=parents, rest_local=rest, tails_local=tails,
-               object_matrix=om, floor=floor)
+               object_matrix=om, floor=floor, top=top)

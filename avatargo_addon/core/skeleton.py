@@ -33,6 +33,7 @@ class Rig:
     tails_local: np.ndarray
     object_matrix: np.ndarray
     floor: float
+    top: float | None = None  # z of the top of the head (mesh, else highest bone); None: from the bones
     hmap: HumanoidMap | None = None
     levels: list[np.ndarray] = field(default_factory=list)
 
@@ -57,6 +58,8 @@ class Rig:
         self.depth = depth
         self.levels = [np.nonzero(depth == d)[0] for d in range(1, int(depth.max()) + 1)] if len(depth) else []
         self.roots = np.nonzero(self.parents < 0)[0]
+        if self.top is None:
+            self.top = float(max(self.rest_pos[:, 2].max(), self.rest_tails[:, 2].max()))
 
     @property
     def info(self) -> BoneInfo:
@@ -189,19 +192,22 @@ def compute_tpose(rig: Rig) -> TPose:
     return TPose(deltas=D, pos=pos, rot=rot, forward=fwd, right=right, eye=eye, floor=floor)
 
 
-#: Without eye bones the eye sits above and in front of the head joint, as fractions of the head
-#: joint's height above the floor: 5.2 % up and 4.5 % forward (a 1.75 m adult: head joint 1.52 m,
-#: eyes 1.60 m and 7 cm in front of it, close to the 0.936 x stature eye-height rule).
-EYE_UP_FRACTION = 0.052
+#: Without eye bones the eyes are at this fraction of the avatar's height (floor to the top of the
+#: head), the anthropometric mean eye height (about 0.936 of stature), kept between 1 and 12 cm above
+#: the head joint, and in front of the head joint by 4.5 % of its height above the floor.
+EYE_HEIGHT_FRACTION = 0.935
+EYE_ABOVE_HEAD_JOINT = (0.01, 0.12)
 EYE_FORWARD_FRACTION = 0.045
 
 
 def eye_point(rig: Rig, pos: np.ndarray, forward: np.ndarray) -> np.ndarray:
     """The point between the eyes for bone heads ``pos``: the eye bones' midpoint if the rig has
-    both, else the head joint raised and moved forward by :data:`EYE_UP_FRACTION` and
-    :data:`EYE_FORWARD_FRACTION` of its height above the floor."""
+    both, else the rule of :data:`EYE_HEIGHT_FRACTION` (documented in the README)."""
     if rig.has("left_eye") and rig.has("right_eye"):
         return 0.5 * (pos[rig.idx("left_eye")] + pos[rig.idx("right_eye")])
     h = pos[rig.idx("head")]
-    height = float(h[2] - rig.floor)
-    return h + UP * EYE_UP_FRACTION * height + forward * EYE_FORWARD_FRACTION * height
+    lo, hi = EYE_ABOVE_HEAD_JOINT
+    z = float(np.clip(rig.floor + EYE_HEIGHT_FRACTION * (rig.top - rig.floor), h[2] + lo, h[2] + hi))
+    e = h + forward * EYE_FORWARD_FRACTION * float(h[2] - rig.floor)
+    e[2] = z
+    return e

@@ -1,0 +1,83 @@
+"""Rig import through Blender's importers (FBX, glTF, BVH, .blend) and the computed T-pose."""
+import numpy as np
+import pytest
+
+from conftest import CMU_CLIP, RIGS, run_cli
+
+
+def load(path):
+    from avatargo_addon.blender import rigio
+
+    rigio.reset_scene()
+    arm = rigio.import_rig(path)
+    rig = rigio.rig_from_object(arm)
+    rig.map()
+    return arm, rig
+
+
+@pytest.mark.parametrize("name", sorted(RIGS))
+def test_a_pose_rigs_get_a_t_pose_arms_level_legs_straight(name):
+    from avatargo_addon.core.skeleton import UP, compute_tpose
+
+    _, rig = load(RIGS[name])
+    tp = compute_tpose(rig)
+    for side, sign in (("left", -1.0), ("right", 1.0)):
+        ua, la, hd = (tp.pos[rig.idx(f"{side}_{r}")] for r in ("upper_arm", "lower_arm", "hand"))
+        rest_arm = rig.rest_pos[rig.idx(f"{side}_lower_arm")] - rig.rest_pos[rig.idx(f"{side}_upper_arm")]
+        assert np.degrees(np.arcsin(abs(rest_arm[2]) / np.linalg.norm(rest_arm))) > 20  # an A-pose at rest
+        for a, b in ((ua, la), (la, hd)):
+            d = (b - a) / np.linalg.norm(b - a)
+            assert np.degrees(np.arccos(np.clip(d @ (sign * tp.right), -1, 1))) < 0.5
+        ul, ll, ft = (tp.pos[rig.idx(f"{side}_{r}")] for r in ("upper_leg", "lower_leg", "foot"))
+        for a, b in ((ul, ll), (ll, ft)):
+            d = (b - a) / np.linalg.norm(b - a)
+            assert np.degrees(np.arccos(np.clip(-d @ UP, -1, 1))) < 0.5
+    # bone lengths are kept
+    for b in range(len(rig.names)):
+        p = rig.parents[b]
+        if p >= 0:
+            assert np.linalg.norm(tp.pos[b] - tp.pos[p]) == pytest.approx(np.linalg.norm(rig.rest_pos[b] - rig.rest_pos[p]), abs=1e-6)
+    assert 1.3 < tp.eye_height < 1.8
+
+
+def test_a_t_pose_rig_is_left_as_it_is():
+    from avatargo_addon.core.skeleton import compute_tpose
+
+    _, rig = load(CMU_CLIP)
+    tp = compute_tpose(rig)
+    arms = [rig.idx(f"{s}_{r}") for s in ("left", "right") for r in ("upper_arm", "lower_arm", "hand")]
+    assert np.abs(tp.pos[arms] - rig.rest_pos[arms]).max() < 0.01
+
+
+@pytest.mark.parametrize("ext", [".glb", ".blend"])
+def test_gltf_and_blend_rigs_import_and_retarget(tmp_path, cmu_log_path, ext):
+    import bpy
+
+    load(RIGS["unreal"])
+    path = str(tmp_path / f"rig{ext}")
+    if ext == ".glb":
+        bpy.ops.export_scene.gltf(filepath=path, export_format="GLB")
+    else:
+        bpy.ops.wm.save_as_mainfile(filepath=path)
+    r = run_cli("retarget", path, cmu_log_path, "-o", str(tmp_path / "out.blend"), "-q")
+    assert r.returncode == 0, r.stderr
+    assert "exact offsets" in r.stdout
+
+
+def test_mixamo_prefixes_of_any_number_map(tmp_path):
+    from avatargo_addon.core.humanoid import map_humanoid
+
+    _, rig = load(RIGS["mixamo"])
+    info = rig.info
+    info.names = [n.replace("mixamorig:", "mixamorig12:") for n in info.names]
+    hm = map_humanoid(info)
+    assert hm.convention == "mixamo" and info.names[hm.roles["left_hand"]] == "mixamorig12:LeftHand"
+
+
+def test_demo_runs_without_rendering(tmp_path):
+    r = run_cli("demo", "-o", str(tmp_path), "--no-render")
+    assert r.returncode == 0, r.stderr
+    assert "exact offsets: error vs the performer's joints" in r.stdout
+    for f in ("avatar_exact.blend", "avatar_fixed.blend", "avatar_exact.fbx", "report_exact.json", "report_fixed.json",
+              "residuals_exact_vs_fixed.png"):
+        assert (tmp_path / f).stat().st_size > 1000, f
