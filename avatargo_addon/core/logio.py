@@ -142,7 +142,21 @@ def read_log(path: str | os.PathLike, require_full_set: bool = False) -> Tracker
         raise LogFormatError(f"{path}: not UTF-8 text (byte {exc.start})") from None
     if not text.strip():
         raise LogFormatError(f"{path}: empty file")
-    all_lines = text.splitlines()
+    if "\r" in text:
+        text = text.replace("\r\n", "\n").replace("\r", "\n")
+    # metadata and header are at the top: split only those lines, keep the body as one string
+    head_end, k = 0, 0
+    while True:
+        nl = text.find("\n", head_end)
+        line = text[head_end:] if nl < 0 else text[head_end:nl]
+        k += 1
+        head_end = len(text) if nl < 0 else nl + 1
+        if not (line.startswith("#") or not line.strip()) or nl < 0:
+            break
+    all_lines = text[:head_end].split("\n")
+    if all_lines and all_lines[-1] == "":
+        all_lines.pop()
+    body_text = text[head_end:]
 
     meta: dict[str, str] = {}
     i = 0
@@ -176,28 +190,33 @@ def read_log(path: str | os.PathLike, require_full_set: bool = False) -> Tracker
     if dup:
         raise _fail(path, header_line, f"duplicated column(s): {', '.join(dup)}")
 
-    body = all_lines[i + 1 :]
-    line_no = np.arange(header_line + 1, header_line + 1 + len(body))
-    if "" in body:  # blank lines (e.g. at the end) are skipped
-        keep = np.array([bool(x) for x in body], dtype=bool)
-        body = [x for x, k in zip(body, keep) if k]
-        line_no = line_no[keep]
-    if not body:
+    body_text = body_text.rstrip("\n")
+    line_no: np.ndarray | None = None  # file line of each row, when blank lines were skipped
+    if "\n\n" in body_text or (body_text and not body_text.strip()):
+        body = body_text.split("\n")  # blank lines (rare) are skipped
+        keep = np.array([bool(x.strip()) for x in body], dtype=bool)
+        line_no = np.arange(header_line + 1, header_line + 1 + len(body))[keep]
+        body_text = "\n".join(x for x, k in zip(body, keep) if k)
+    if not body_text:
         raise _fail(path, None, "no samples after the header")
     ncol = len(header)
-    n = len(body)
-    if any('"' in x for x in body):
+    if '"' in body_text:
+        body = body_text.split("\n")
+        n = len(body)
         rows = list(csv.reader(body))
         lens = np.fromiter((len(r) for r in rows), dtype=np.int64, count=n)
         flat = [f for r in rows for f in r] if (lens == ncol).all() else []
     else:
-        joined = "\n".join(body)
+        joined = body_text
         raw = np.frombuffer(joined.encode("utf-8"), dtype=np.uint8)
         ends = np.concatenate((np.flatnonzero(raw == 10), [raw.size]))
         commas = np.flatnonzero(raw == 44)
         lens = np.diff(np.concatenate(([0], np.searchsorted(commas, ends)))) + 1
+        n = int(lens.size)
         flat = joined.replace("\n", ",").split(",") if (lens == ncol).all() else []
         del joined, raw
+    if line_no is None:
+        line_no = np.arange(header_line + 1, header_line + 1 + n)
     if (lens != ncol).any():
         j = int(np.argmax(lens != ncol))
         raise _fail(path, int(line_no[j]), f"expected {ncol} fields, got {int(lens[j])}")
