@@ -80,7 +80,7 @@ def test_the_baked_action_is_quaternion_grouped_and_sign_continuous(exact_run):
     curves = {(fc.data_path, fc.array_index): fc for fc in bag.fcurves}
     quat = [k for k in curves if k[0].endswith("rotation_quaternion")]
     assert len(quat) >= 4 * 15 and any(k[0].endswith("location") for k in curves)
-    for (path, i), fc in curves.items():
+    for (path, _), fc in curves.items():
         assert fc.group is not None and fc.group.name in path
     bones = {p for p, _ in quat}
     for p in bones:

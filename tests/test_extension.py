@@ -6,7 +6,7 @@ import textwrap
 
 import pytest
 
-from conftest import CMU_CLIP, RIGS, ROOT
+from conftest import RIGS, ROOT
 
 
 @pytest.fixture(scope="module")

@@ -195,7 +195,7 @@ def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options
         scene.frame_start, scene.frame_end = 1, F
     arm.matrix_world = _scale_matrix(calib.scale) @ arm.matrix_world
     hips = rig.idx("hips")
-    action = bake.bake_armature(arm, list(setup.keyed), rot, hips, loc, name=f"AvatarGo {os.path.basename(log_path)}")
+    bake.bake_armature(arm, list(setup.keyed), rot, hips, loc, name=f"AvatarGo {os.path.basename(log_path)}")
     arm["avatargo_calibration"] = calib.dumps()
     arm["avatargo_log"] = os.path.basename(log_path)
     arm["avatargo_mapping"] = json.dumps(hmap.as_names())
@@ -235,7 +235,7 @@ def _concat(poses):
     from ..core.solve import Pose
 
     return Pose(poses[0].setup, *(np.concatenate([getattr(p, f) for p in poses]) for f in
-                                  ("deltas", "hips_pos", "targets", "target_rot", "out_of_reach")))
+                                  ("driven", "hips_pos", "targets", "target_rot", "out_of_reach")))
 
 
 def _scale_matrix(s: float):

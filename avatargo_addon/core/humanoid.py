@@ -221,7 +221,7 @@ def _structural(info: BoneInfo) -> dict[str, int]:
     if not cands:
         return {}
     out["head"] = cands[0]
-    for side, cand, sign in (("left", feet_l, 1.0), ("right", feet_r, -1.0)):
+    for side, cand in (("left", feet_l), ("right", feet_r)):
         path = [b for b in [cand[0]] + info.ancestors(cand[0]) if hips in info.ancestors(b)][::-1]
         path = [b for b in path if rel(heads[b]) < rel(heads[hips]) - 0.02 or b == path[-1]]
         if len(path) < 3:

@@ -56,9 +56,11 @@ class SolverSetup:
     limbs: list[Limb]
     driven: np.ndarray  # (B,) bool: bones whose delta the solve sets
     keyed: np.ndarray  # indices of bones to key (rotation)
-    driver_pre: np.ndarray  # (B,) the driven bone (before the limbs) each bone's delta comes from; B = identity
-    driver: np.ndarray  # (B,) the same with the limbs driven
-    pre_levels: list[tuple[np.ndarray, np.ndarray]]  # (bones, parents) per level, only towards the limb roots
+    slot: np.ndarray  # (B + 1,) slot of each driven bone in the solve's delta array; K = identity
+    slot_pre: np.ndarray  # (B,) slot each bone takes its delta from before the limbs are solved
+    slot_fin: np.ndarray  # (B,) the same once the limbs are solved
+    pre_levels: list[tuple[np.ndarray, ...]]  # FK levels towards the limb roots: (rows, parent rows, bones, parents)
+    pre_row: dict[int, int]  # bone -> row in the limb-root FK array (the hips are row 0)
     forward0: np.ndarray
     # matrix_basis conversion
     out_rot: np.ndarray  # armature object rotation (4,)
@@ -131,16 +133,24 @@ def prepare(rig: Rig, tpose: TPose, calib: Calibration) -> SolverSetup:
         while b >= 0 and b != hips:
             need.add(b)
             b = int(rig.parents[b])
+    pre_row = {hips: 0}
     pre_levels = []
     for lvl in rig.levels:
-        sel = np.array([b for b in lvl if b in need], dtype=np.int64)
-        if sel.size:
-            pre_levels.append((sel, rig.parents[sel]))
+        sel = [int(b) for b in lvl if int(b) in need]
+        if sel:
+            for b in sel:
+                pre_row[b] = len(pre_row)
+            par = [int(rig.parents[b]) for b in sel]
+            pre_levels.append((np.array([pre_row[b] for b in sel]), np.array([pre_row[p] for p in par]),
+                               np.array(sel), np.array(par)))
+    B = len(rig.names)
+    slot = np.full(B + 1, keyed.size, dtype=np.int64)
+    slot[keyed] = np.arange(keyed.size)
     s = calib.placement.scale
     return SolverSetup(rig=rig, calib=calib, ref_pos=ref_pos, ref_rot=ref_rot, offs_o=offs_o, offs_q=offs_q,
                        hips=hips, head=head, chain=chain, chain_frac=frac, chest=chest, limbs=limbs, driven=driven,
-                       keyed=keyed, driver_pre=_drivers(rig, pre, hips_sub), driver=_drivers(rig, driven, hips_sub),
-                       pre_levels=pre_levels, forward0=fwd0, out_rot=rig.object_rot, out_scale=s * rig.object_scale,
+                       keyed=keyed, slot=slot, slot_pre=slot[_drivers(rig, pre, hips_sub)],
+                       slot_fin=slot[_drivers(rig, driven, hips_sub)], pre_levels=pre_levels, pre_row=pre_row, forward0=fwd0, out_rot=rig.object_rot, out_scale=s * rig.object_scale,
                        out_loc=s * rig.object_matrix[:3, 3], rest_local_rot=rig.rest_local_rot,
                        rest_local_pos=rig.rest_local[:, :3, 3])
 
@@ -151,12 +161,17 @@ class Pose:
     Blender needs only :func:`to_basis`, so the hot path never pays for a full forward pass."""
 
     setup: "SolverSetup"
-    deltas: np.ndarray  # (F, B, 4) world deltas from the mannequin, every bone
+    driven: np.ndarray  # (F, K + 1, 4) world deltas of the driven bones (setup.keyed order), then identity
     hips_pos: np.ndarray  # (F, 3)
     targets: np.ndarray  # (F, 6, 3) joint targets from the devices, DEVICE_ROLES order
     target_rot: np.ndarray  # (F, 6, 4)
     out_of_reach: np.ndarray  # (F, 4) bool, limbs in setup.limbs order
     _pos: np.ndarray | None = None
+
+    @property
+    def deltas(self) -> np.ndarray:
+        """(F, B, 4) world deltas from the mannequin, every bone (undriven bones take their driver's)."""
+        return self.driven[:, self.setup.slot_fin]
 
     @property
     def pos(self) -> np.ndarray:
@@ -171,7 +186,7 @@ class Pose:
         return rq.qmul(self.deltas, self.setup.ref_rot)
 
     def __getitem__(self, frames) -> "Pose":
-        return Pose(self.setup, self.deltas[frames], self.hips_pos[frames], self.targets[frames], self.target_rot[frames],
+        return Pose(self.setup, self.driven[frames], self.hips_pos[frames], self.targets[frames], self.target_rot[frames],
                     self.out_of_reach[frames], None if self._pos is None else self._pos[frames])
 
 
@@ -193,15 +208,6 @@ def _fk_anchor(rig: Rig, ref: np.ndarray, D: np.ndarray, anchor: int, anchor_pos
         if rig.depth[anchor] > 0 and anchor in lvl:
             pos[..., anchor, :] = anchor_pos
     return pos
-
-
-def _gather(D: np.ndarray, driver: np.ndarray) -> np.ndarray:
-    """Every bone's delta from its driver; index B means identity."""
-    F, B = D.shape[:2]
-    ext = np.empty((F, B + 1, 4))
-    ext[:, :B] = D
-    ext[:, B] = IDENTITY
-    return ext[:, driver]
 
 
 def _two_bone(a, l1, l2, t, pole, alt_pole):
@@ -227,43 +233,43 @@ def solve(setup: SolverSetup, dev_p: np.ndarray, dev_q: np.ndarray) -> Pose:
     """Solve F frames at once. ``dev_p`` (F, 6, 3) and ``dev_q`` (F, 6, 4): device poses in Blender
     world space, in :data:`DEVICE_ROLES` order (head, left_hand, right_hand, waist, left_foot,
     right_foot). Pure numpy; no state is kept between calls."""
-    rig = setup.rig
     F = dev_p.shape[0]
-    B = len(rig.names)
     ref_pos, ref_rot = setup.ref_pos, setup.ref_rot
     pj, qj = joint_targets(setup, dev_p, dev_q)
-    D = np.empty((F, B, 4))
-    D[:] = IDENTITY
+    S = setup.slot
+    K = setup.keyed.size
+    D = np.empty((F, K + 1, 4))  # deltas of the driven bones only; the last slot is the identity
+    D[:, K] = IDENTITY
     h = setup.hips
     d_hips = rq.qmul(qj[:, 3], rq.qconj(ref_rot[h]))
-    D[:, h] = d_hips
+    D[:, S[h]] = d_hips
     chain = setup.chain
+    cs = S[chain]
     p_hips = pj[:, 3]
     if chain.size:
-        D[:, chain] = d_hips[:, None, :]
+        D[:, cs] = d_hips[:, None, :]
         head_t = pj[:, 0]
         pts = np.concatenate(([h], chain, [setup.head]))
         rel = ref_pos[pts[1:]] - ref_pos[pts[:-1]]  # (n+1, 3)
         for _ in range(SPINE_ITERATIONS):
             # joints along the chain for the current deltas
-            Dc = np.concatenate((d_hips[:, None, :], D[:, chain]), axis=1)  # rotation carrying each segment
+            Dc = np.concatenate((d_hips[:, None, :], D[:, cs]), axis=1)  # rotation carrying each segment
             seg = rq.qrot(Dc, rel)
             cum = p_hips[:, None, :] + np.cumsum(seg, axis=1)  # heads of chain[0..] and head
             base = cum[:, 0]
             swing = rq.qbetween(cum[:, -1] - base, head_t - base)
             steps = rq.qpow(swing[:, None, :], setup.chain_frac[None, :])
-            D[:, chain] = rq.qmul(steps, D[:, chain])
-    D[:, setup.head] = rq.qmul(qj[:, 0], rq.qconj(ref_rot[setup.head]))
+            D[:, cs] = rq.qmul(steps, D[:, cs])
+    D[:, S[setup.head]] = rq.qmul(qj[:, 0], rq.qconj(ref_rot[setup.head]))
     # place the limb roots: FK only along the paths from the hips to the shoulders and hip joints
-    Dp = _gather(D, setup.driver_pre)
-    pos = np.empty((F, B, 3))
-    pos[:, h] = p_hips
-    for sel, par in setup.pre_levels:
-        pos[:, sel] = pos[:, par] + rq.qrot(Dp[:, par], ref_pos[sel] - ref_pos[par])
+    pos = np.empty((F, len(setup.pre_row), 3))
+    pos[:, 0] = p_hips
+    for rows, prows, sel, par in setup.pre_levels:
+        pos[:, rows] = pos[:, prows] + rq.qrot(D[:, setup.slot_pre[par]], ref_pos[sel] - ref_pos[par])
     out = np.zeros((F, len(setup.limbs)), dtype=bool)
-    d_chest = D[:, setup.chest]
+    d_chest = D[:, setup.slot_pre[setup.chest]]
     for k, lb in enumerate(setup.limbs):
-        a = pos[:, lb.a]
+        a = pos[:, setup.pre_row[lb.a]]
         t = pj[:, lb.device]
         d_end = rq.qmul(qj[:, lb.device], rq.qconj(ref_rot[lb.e]))
         if lb.kind == "leg":
@@ -276,15 +282,14 @@ def solve(setup: SolverSetup, dev_p: np.ndarray, dev_q: np.ndarray) -> Pose:
         out[:, k] = oor
         xu = mid - a
         fu = rq.basis_to_quat(xu, perp)
-        D[:, lb.a] = rq.qmul(fu, rq.qconj(lb.f0u))
+        D[:, S[lb.a]] = rq.qmul(fu, rq.qconj(lb.f0u))
         nz = rq.qrot(fu, np.array([0.0, 0.0, 1.0]))
         xl = end - mid
         xl_n = xl / np.maximum(np.linalg.norm(xl, axis=-1, keepdims=True), 1e-9)
         fl = rq.basis_to_quat(xl, rq.cross(nz, xl_n))
-        D[:, lb.m] = rq.qmul(fl, rq.qconj(lb.f0l))
-        D[:, lb.e] = d_end
-    D = _gather(D, setup.driver)
-    return Pose(setup=setup, deltas=D, hips_pos=p_hips, targets=pj, target_rot=qj, out_of_reach=out)
+        D[:, S[lb.m]] = rq.qmul(fl, rq.qconj(lb.f0l))
+        D[:, S[lb.e]] = d_end
+    return Pose(setup=setup, driven=D, hips_pos=p_hips, targets=pj, target_rot=qj, out_of_reach=out)
 
 
 def to_basis(setup: SolverSetup, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
@@ -296,12 +301,13 @@ def to_basis(setup: SolverSetup, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
     ro_c = rq.qconj(setup.out_rot)
     par = rig.parents[keyed]
     rl = setup.rest_local_rot
-    D = pose.deltas
-    A = rq.qmul(ro_c, rq.qmul(D[:, keyed], setup.ref_rot[keyed]))  # armature-space orientations
+    D = pose.driven
+    fin = setup.slot_fin
+    A = rq.qmul(ro_c, rq.qmul(D[:, : keyed.size], setup.ref_rot[keyed]))  # armature-space orientations
     has_p = par >= 0
     Xr = np.broadcast_to(rl[keyed], A.shape).copy()
     pk = par[has_p]
-    Ap = rq.qmul(ro_c, rq.qmul(D[:, pk], setup.ref_rot[pk]))
+    Ap = rq.qmul(ro_c, rq.qmul(D[:, fin[pk]], setup.ref_rot[pk]))
     m = rq.qmul(Ap, rq.qconj(rl[pk]))
     Xr[:, has_p] = rq.qmul(m, rl[keyed[has_p]])
     rot = rq.qmul(rq.qconj(Xr), A)
@@ -310,14 +316,14 @@ def to_basis(setup: SolverSetup, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
     h = setup.hips
     hl = setup.rest_local_pos
     a_h = rq.qrot(ro_c, pose.hips_pos - setup.out_loc) / setup.out_scale
-    A_h = rq.qmul(ro_c, rq.qmul(D[:, h], setup.ref_rot[h]))
+    A_h = rq.qmul(ro_c, rq.qmul(D[:, fin[h]], setup.ref_rot[h]))
     p = int(rig.parents[h])
     if p < 0:
         Xr_h = np.broadcast_to(rl[h], A_h.shape)
         Xt_h = hl[h]
     else:
         # ancestors of the hips stay at their reference pose
-        A_p = rq.qmul(ro_c, rq.qmul(D[:, p], setup.ref_rot[p]))
+        A_p = rq.qmul(ro_c, rq.qmul(D[:, fin[p]], setup.ref_rot[p]))
         a_p = rq.qrot(ro_c, setup.ref_pos[p] - setup.out_loc) / setup.out_scale
         mp = rq.qmul(A_p, rq.qconj(rl[p]))
         Xr_h = rq.qmul(mp, rl[h])

@@ -17,7 +17,7 @@ from .bvh import BvhClip, fk_world, guess_unit, local_rotations
 from .calibration import DEVICE_ROLES, CLASS_OF, JOINT_OF, identify_roles
 from .conventions import blender_to_vr_pos, blender_to_vr_quat
 from .logio import DeviceTrack, TrackerLog
-from .skeleton import UP, Rig, compute_tpose, right_of
+from .skeleton import UP, Rig, compute_tpose
 
 RATE = 90.0
 T_PRESS1, T_WALK0, T_WALK1, T_PRESS2, T_BLEND0, T_BLEND1 = 1.5, 2.5, 4.0, 5.5, 6.5, 8.0
@@ -151,7 +151,7 @@ def synthesize(clip: BvhClip, seed: int = 0, noise_mm: float = 0.0, rate: float 
     total = T_BLEND1 + dur_motion
     tracks: dict[str, DeviceTrack] = {}
     ids = {r: _serial(rng) for r in DEVICE_ROLES}
-    for k, r in enumerate(DEVICE_ROLES):
+    for r in DEVICE_ROLES:
         phase = rng.uniform(0, 1.0 / rate)
         times = np.arange(phase, total, 1.0 / rate)
         jp = np.empty((times.size, J, 3))
