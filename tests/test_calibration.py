@@ -157,3 +157,12 @@ def test_spine_bends_the_head_onto_its_target(solved):
     err = np.linalg.norm(pose.pos[:, rig.idx(JOINT_OF["head"])] - pose.targets[:, k], axis=-1)
     # the spine cannot stretch, but it bends the head to within a couple of centimetres
     assert np.mean(err) < 0.01 and np.percentile(err, 95) < 0.02
+
+
+def test_role_hints_are_used_when_the_geometry_cannot_decide():
+    pts = layout(0)
+    cls, p, q = pts["tr"]
+    pts["tr"] = (cls, p * np.array([-1, 1, 1]), q)  # both foot trackers on one side
+    hints = {d: r for r, d in EXPECT.items()}
+    ident = identify_roles(pts, hints=hints)
+    assert ident.roles == EXPECT and "using the roles named in the log" in ident.warnings[0]

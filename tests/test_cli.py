@@ -129,3 +129,28 @@ def test_synth_cli_writes_a_log_with_truth_and_presses(tmp_path):
     assert text.startswith("# avatargo-log: 1\n") and "# noise_mm: 2" in text and text.count("# truth.") == 6
     r = run_cli("synth", str(tmp_path / "nope.bvh"), "-o", str(out))
     assert r.returncode == 2 and "cannot read" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_invalid_samples_mid_session_are_held_and_counted(tmp_path, cmu_log_path):
+    lines = open(cmu_log_path).read().splitlines()
+    head = [line for line in lines if line.startswith("#")]
+    cols = lines[len(head)].split(",")
+    vi, di = cols.index("valid"), cols.index("device")
+    rows = [line.split(",") for line in lines[len(head) + 1:]]
+    victim = rows[len(rows) // 2][di]
+    dropped = 0
+    for f in rows:
+        if f[di] == victim and 9.0 < float(f[0]) < 9.5:  # half a second of lost tracking
+            f[vi] = "0"
+            f[4:7] = ["99", "99", "99"]  # garbage the solver must not use
+            dropped += 1
+    log = tmp_path / "lost.csv"
+    log.write_text("\n".join(head + [lines[len(head)]] + [",".join(f) for f in rows]) + "\n")
+    rep = tmp_path / "r.json"
+    r = run_cli("retarget", RIGS["mixamo"], str(log), "-o", str(tmp_path / "out.blend"), "--report", str(rep), "-q")
+    assert r.returncode == 0, r.stderr
+    data = json.load(open(rep))
+    role = next(k for k, v in data["roles"].items() if v == victim)
+    assert data["invalid_samples"][role] == dropped > 30
+    assert 10 <= data["held_frames"][role] <= 16  # 0.5 s at 30 fps
+    assert all(v["max"] < 50 for v in data["residual_cm"].values())  # nothing flew off to (99, 99, 99)

@@ -50,6 +50,24 @@ class Identification:
 
 
 def identify_roles(points: dict[str, tuple[str, np.ndarray, np.ndarray]], hints: dict[str, str] | None = None) -> Identification:
+    """Identify device roles from the T-pose geometry; when the geometry cannot decide but the log's
+    role hints name all six devices consistently, use the hints (with a warning)."""
+    try:
+        return _identify_geometric(points, hints)
+    except CalibrationError as exc:
+        hinted = {r: d for d, r in (hints or {}).items() if r and d in points}
+        if sorted(hinted) != sorted(DEVICE_ROLES) or any(points[d][0] != CLASS_OF[r] for r, d in hinted.items()):
+            raise
+        hmd = hinted["head"]
+        p_h, q_h = points[hmd][1], points[hmd][2]
+        fwd = rq.qrot(q_h, DEVICE_FORWARD)
+        fwd = fwd - UP * np.dot(fwd, UP)
+        fwd = fwd / max(np.linalg.norm(fwd), 1e-9)
+        return Identification(roles=hinted, forward=fwd, normal=fwd, hmd_height=float(p_h[2]),
+                              warnings=[f"the T-pose geometry was not usable ({exc}); using the roles named in the log"])
+
+
+def _identify_geometric(points: dict[str, tuple[str, np.ndarray, np.ndarray]], hints: dict[str, str] | None = None) -> Identification:
     """Identify device roles from one T-pose sample (paper 3.2), for any facing direction.
 
     ``points``: device id -> (class, position (3,), quaternion (4,)) in Blender space.
