@@ -28,6 +28,10 @@ def run_demo(out_dir: str, rig: str | None = None, render: bool = True) -> int:
     from .core.synth import synthesize, truth_offsets
 
     rig = rig or RIG
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        raise AvatarGoError("the demo draws its plot with matplotlib: pip install -e '.[demo]'") from None
     for need in (CLIP, rig):
         if not os.path.isfile(need):
             raise AvatarGoError(f"{need}: missing (run the demo from a clone of the repository)")
