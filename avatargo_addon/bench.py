@@ -71,7 +71,7 @@ def run_bench(rig: str | None = None, seconds: float = 60.0) -> int:
         t_basis, (rot, loc) = _t(lambda: to_basis(setup, pose), 3)
         F90 = len(times90)
         rows.append(("vectorised solve (body)", f"{t_solve / F90 * 1e6:.1f} us/frame", f"{F90} frames at 90 Hz, {len(r.names)} bones"))
-        rows.append(("  + matrix_basis for all bones", f"{(t_solve + t_basis) / F90 * 1e6:.1f} us/frame", ""))
+        rows.append(("  + matrix_basis of the keyed bones", f"{(t_solve + t_basis) / F90 * 1e6:.1f} us/frame", ""))
 
         # bake only (bulk F-curves), at 30 fps
         times30 = res.times

@@ -166,3 +166,24 @@ def test_role_hints_are_used_when_the_geometry_cannot_decide():
     hints = {d: r for r, d in EXPECT.items()}
     ident = identify_roles(pts, hints=hints)
     assert ident.roles == EXPECT and "using the roles named in the log" in ident.warnings[0]
+
+
+def test_rescaling_a_calibration_moves_the_joints_with_the_avatar(solved):
+    rig, tp, log, cal = solved
+    big = cal.rescaled(cal.scale * 1.1)
+    assert big.scale == pytest.approx(cal.scale * 1.1)
+    c = cal.placement.centre
+    for role in DEVICE_ROLES:
+        p, q = cal.device_poses[role]
+        j0 = p + rq.qrot(q, cal.offsets[role][0])
+        j1 = p + rq.qrot(q, big.offsets[role][0])
+        assert np.allclose(j1 - c, 1.1 * (j0 - c), atol=1e-9)
+    # and the rescaled calibration drives the rescaled avatar onto its own T-pose at capture
+    setup = prepare(rig, tp, big)
+    P, Q = [], []
+    for r in DEVICE_ROLES:
+        p, q, _ = sample_track(log.devices[big.roles[r]], np.array([big.t_capture]))
+        P.append(p)
+        Q.append(q)
+    pose = solve(setup, np.stack(P, 1), np.stack(Q, 1))
+    assert np.linalg.norm(pose.pos[0] - setup.ref_pos, axis=-1).max() < 2e-3

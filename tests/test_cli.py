@@ -154,3 +154,24 @@ def test_invalid_samples_mid_session_are_held_and_counted(tmp_path, cmu_log_path
     assert data["invalid_samples"][role] == dropped > 30
     assert 10 <= data["held_frames"][role] <= 16  # 0.5 s at 30 fps
     assert all(v["max"] < 50 for v in data["residual_cm"].values())  # nothing flew off to (99, 99, 99)
+
+
+def test_without_presses_a_still_t_pose_is_found(tmp_path, cmu_log_path):
+    lines = open(cmu_log_path).read().splitlines()
+    head = [line for line in lines if line.startswith("#")]
+    cols = lines[len(head)].split(",")
+    ti = cols.index("trigger")
+    rows = []
+    for line in lines[len(head) + 1:]:
+        f = line.split(",")
+        if f[ti]:
+            f[ti] = "0.0"
+        rows.append(",".join(f))
+    log = tmp_path / "nopress.csv"
+    log.write_text("\n".join(head + [lines[len(head)]] + rows) + "\n")
+    rep = tmp_path / "r.json"
+    r = run_cli("retarget", CMU_CLIP, str(log), "-o", str(tmp_path / "out.blend"), "--report", str(rep), "-q")
+    assert r.returncode == 0, r.stderr
+    cal = json.load(open(rep))["calibration"]
+    assert 0.0 <= cal["t_tpose"] < cal["t_capture"] <= 6.5  # inside the still T-pose before the clip
+    assert json.load(open(rep))["residual_cm"]["root"]["max"] < 0.01

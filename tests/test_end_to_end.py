@@ -139,6 +139,15 @@ def test_cli_retargets_to_fbx_and_bvh_and_reuses_a_calibration(tmp_path, cmu_log
     r = run_cli("retarget", CMU_CLIP, cmu_log_path, "-o", str(tmp_path / "o.fbx"), "--report", str(rep), "-q")
     assert r.returncode == 0, r.stderr
     assert os.path.getsize(tmp_path / "o.fbx") > 10000
+    import bpy
+
+    from avatargo_addon.blender import rigio
+
+    rigio.reset_scene()
+    bpy.ops.import_scene.fbx(filepath=str(tmp_path / "o.fbx"))
+    arm = next(o for o in bpy.data.objects if o.type == "ARMATURE")
+    start, end = arm.animation_data.action.frame_range
+    assert end - start >= json.load(open(rep))["frames"] - 2
     r = run_cli("retarget", CMU_CLIP, cmu_log_path, "-o", str(tmp_path / "o.bvh"), "--calibration", str(rep), "--fps", "24", "-q")
     assert r.returncode == 0, r.stderr
     text = (tmp_path / "o.bvh").read_text()
