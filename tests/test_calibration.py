@@ -64,6 +64,12 @@ def test_controllers_on_one_side_are_refused():
         identify_roles(pts)
 
 
+def device_poses(log, cal, times):
+    """(F, 6, 3) positions and (F, 6, 4) orientations of the six devices, DEVICE_ROLES order."""
+    P, Q = zip(*(sample_track(log.devices[cal.roles[r]], times)[:2] for r in DEVICE_ROLES))
+    return np.stack(P, 1), np.stack(Q, 1)
+
+
 @pytest.fixture(scope="module")
 def solved(cmu_clip, cmu_log_path):
     rig = rig_from_bvh(cmu_clip, guess_unit(cmu_clip)[1], "cmu")
@@ -87,12 +93,7 @@ def test_exact_offsets_reproduce_the_mannequin_at_capture(solved):
     """Eq. 2-3 at t = 0: the joints land on the walked-in avatar, every bone within 1 mm."""
     rig, tp, log, cal = solved
     setup = prepare(rig, tp, cal)
-    P, Q = [], []
-    for r in DEVICE_ROLES:
-        p, q, _ = sample_track(log.devices[cal.roles[r]], np.array([cal.t_capture]))
-        P.append(p)
-        Q.append(q)
-    pose = solve(setup, np.stack(P, 1), np.stack(Q, 1))
+    pose = solve(setup, *device_poses(log, cal, np.array([cal.t_capture])))
     err = np.linalg.norm(pose.pos[0] - setup.ref_pos, axis=-1)
     assert err.max() < 1e-3, (rig.names[int(err.argmax())], err.max())
     # eq. 1: w0 is the root-to-head vector of the avatar at capture
@@ -146,13 +147,7 @@ def test_two_bone_ik_reaches_keeps_lengths_and_bends_toward_the_pole():
 def test_spine_bends_the_head_onto_its_target(solved):
     rig, tp, log, cal = solved
     setup = prepare(rig, tp, cal)
-    times = np.arange(log.t0, log.t1, 1 / 30)
-    P, Q = [], []
-    for r in DEVICE_ROLES:
-        p, q, _ = sample_track(log.devices[cal.roles[r]], times)
-        P.append(p)
-        Q.append(q)
-    pose = solve(setup, np.stack(P, 1), np.stack(Q, 1))
+    pose = solve(setup, *device_poses(log, cal, np.arange(log.t0, log.t1, 1 / 30)))
     k = DEVICE_ROLES.index("head")
     err = np.linalg.norm(pose.pos[:, rig.idx(JOINT_OF["head"])] - pose.targets[:, k], axis=-1)
     # the spine cannot stretch, but it bends the head to within a couple of centimetres
@@ -180,10 +175,5 @@ def test_rescaling_a_calibration_moves_the_joints_with_the_avatar(solved):
         assert np.allclose(j1 - c, 1.1 * (j0 - c), atol=1e-9)
     # and the rescaled calibration drives the rescaled avatar onto its own T-pose at capture
     setup = prepare(rig, tp, big)
-    P, Q = [], []
-    for r in DEVICE_ROLES:
-        p, q, _ = sample_track(log.devices[big.roles[r]], np.array([big.t_capture]))
-        P.append(p)
-        Q.append(q)
-    pose = solve(setup, np.stack(P, 1), np.stack(Q, 1))
+    pose = solve(setup, *device_poses(log, big, np.array([big.t_capture])))
     assert np.linalg.norm(pose.pos[0] - setup.ref_pos, axis=-1).max() < 2e-3

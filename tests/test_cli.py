@@ -4,10 +4,29 @@ import os
 
 import pytest
 
+from avatargo_addon.core.logio import read_log
+
 from conftest import CMU_CLIP, NON_HUMANOID, RIGS, run_cli
 from test_logio import BAD, HEADER
 
 CONVENTION = {"mixamo": "mixamo", "unreal": "unreal", "cmu": "cmu", "default": "makehuman"}
+
+
+def rewrite_log(src, dst, edit):
+    """Copy a log, passing each row's fields (a list) through ``edit``; rows it returns None for are dropped."""
+    lines = open(src).read().splitlines()
+    head = [line for line in lines if line.startswith("#")]
+    cols = lines[len(head)].split(",")
+    rows = [edit(line.split(","), cols) for line in lines[len(head) + 1:]]
+    with open(dst, "w") as fh:
+        fh.write("\n".join(head + [lines[len(head)]] + [",".join(f) for f in rows if f is not None]) + "\n")
+
+
+def no_trigger(f, cols):
+    i = cols.index("trigger")
+    if f[i]:
+        f[i] = "0.0"
+    return f
 
 
 def assert_clean_failure(r, out_dir, expect):
@@ -63,21 +82,9 @@ def test_too_few_devices_and_a_failed_run_keeps_the_old_out(tmp_path):
 
 
 def test_no_presses_and_no_still_tpose_asks_for_times(tmp_path, cmu_log_path):
-    text = open(cmu_log_path).read().splitlines()
-    head = [line for line in text if line.startswith("#")]
-    cols = text[len(head)].split(",")
-    ti = cols.index("trigger")
-    rows = []
-    for line in text[len(head) + 1:]:
-        f = line.split(",")
-        t = float(f[0])
-        if t < 6.6:  # drop the whole calibration phase: no presses, no still T-pose
-            continue
-        if f[ti]:
-            f[ti] = "0.0"
-        rows.append(",".join(f))
     log = tmp_path / "nopress.csv"
-    log.write_text("\n".join(head + [text[len(head)]] + rows) + "\n")
+    # drop the whole calibration phase: no presses, no still T-pose
+    rewrite_log(cmu_log_path, log, lambda f, cols: None if float(f[0]) < 6.6 else no_trigger(f, cols))
     r = run_cli("retarget", RIGS["mixamo"], str(log), "-o", str(tmp_path / "out.blend"))
     assert_clean_failure(r, tmp_path, "pass --tpose-at SEC")
     # with the times given, the same log retargets (the T-pose moment here is just the clip's start)
@@ -132,20 +139,19 @@ def test_synth_cli_writes_a_log_with_truth_and_presses(tmp_path):
 
 
 def test_invalid_samples_mid_session_are_held_and_counted(tmp_path, cmu_log_path):
-    lines = open(cmu_log_path).read().splitlines()
-    head = [line for line in lines if line.startswith("#")]
-    cols = lines[len(head)].split(",")
-    vi, di = cols.index("valid"), cols.index("device")
-    rows = [line.split(",") for line in lines[len(head) + 1:]]
-    victim = rows[len(rows) // 2][di]
-    dropped = 0
-    for f in rows:
-        if f[di] == victim and 9.0 < float(f[0]) < 9.5:  # half a second of lost tracking
-            f[vi] = "0"
+    victim = read_log(cmu_log_path).by_class("tracker")[0].id
+    dropped = []
+
+    def lose(f, cols):
+        if f[cols.index("device")] == victim and 9.0 < float(f[0]) < 9.5:  # half a second of lost tracking
+            f[cols.index("valid")] = "0"
             f[4:7] = ["99", "99", "99"]  # garbage the solver must not use
-            dropped += 1
+            dropped.append(f[0])
+        return f
+
     log = tmp_path / "lost.csv"
-    log.write_text("\n".join(head + [lines[len(head)]] + [",".join(f) for f in rows]) + "\n")
+    rewrite_log(cmu_log_path, log, lose)
+    dropped = len(dropped)
     rep = tmp_path / "r.json"
     r = run_cli("retarget", RIGS["mixamo"], str(log), "-o", str(tmp_path / "out.blend"), "--report", str(rep), "-q")
     assert r.returncode == 0, r.stderr
@@ -157,18 +163,8 @@ def test_invalid_samples_mid_session_are_held_and_counted(tmp_path, cmu_log_path
 
 
 def test_without_presses_a_still_t_pose_is_found(tmp_path, cmu_log_path):
-    lines = open(cmu_log_path).read().splitlines()
-    head = [line for line in lines if line.startswith("#")]
-    cols = lines[len(head)].split(",")
-    ti = cols.index("trigger")
-    rows = []
-    for line in lines[len(head) + 1:]:
-        f = line.split(",")
-        if f[ti]:
-            f[ti] = "0.0"
-        rows.append(",".join(f))
     log = tmp_path / "nopress.csv"
-    log.write_text("\n".join(head + [lines[len(head)]] + rows) + "\n")
+    rewrite_log(cmu_log_path, log, no_trigger)
     rep = tmp_path / "r.json"
     r = run_cli("retarget", CMU_CLIP, str(log), "-o", str(tmp_path / "out.blend"), "--report", str(rep), "-q")
     assert r.returncode == 0, r.stderr

@@ -70,14 +70,19 @@ def check_output(path: str, allowed=OUT_EXTENSIONS) -> str:
     return ext
 
 
-def load_bone_map(path: str) -> dict[str, str]:
+def _read_json(path: str, what: str, error: type[AvatarGoError]):
     try:
         with open(path, encoding="utf-8") as fh:
-            data = json.load(fh)
+            return json.load(fh)
     except OSError as exc:
-        raise MappingError(f"{path}: cannot read the bone map: {exc.strerror or exc}") from None
-    except json.JSONDecodeError as exc:
-        raise MappingError(f"{path}:{exc.lineno}: not valid JSON: {exc.msg}") from None
+        raise error(f"{path}: cannot read the {what}: {exc.strerror or exc}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        line = getattr(exc, "lineno", None)
+        raise error(f"{path}{f':{line}' if line else ''}: not valid JSON: {getattr(exc, 'msg', exc)}") from None
+
+
+def load_bone_map(path: str) -> dict[str, str]:
+    data = _read_json(path, "bone map", MappingError)
     if not isinstance(data, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in data.items()):
         raise MappingError(f"{path}: the bone map must be a JSON object of role -> bone name strings")
     from ..core.humanoid import OPTIONAL_SIDED, REQUIRED, SIDES
@@ -90,13 +95,7 @@ def load_bone_map(path: str) -> dict[str, str]:
 
 
 def load_calibration(path: str) -> Calibration:
-    try:
-        with open(path, encoding="utf-8") as fh:
-            data = json.load(fh)
-    except OSError as exc:
-        raise AvatarGoError(f"{path}: cannot read the calibration: {exc.strerror or exc}") from None
-    except json.JSONDecodeError as exc:
-        raise AvatarGoError(f"{path}:{exc.lineno}: not valid JSON: {exc.msg}") from None
+    data = _read_json(path, "calibration", AvatarGoError)
     if isinstance(data, dict) and "calibration" in data and isinstance(data["calibration"], dict):
         data = data["calibration"]  # a report holds one
     return Calibration.from_json(data, source=path)
