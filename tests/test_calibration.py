@@ -177,3 +177,25 @@ def test_rescaling_a_calibration_moves_the_joints_with_the_avatar(solved):
     setup = prepare(rig, tp, big)
     pose = solve(setup, *device_poses(log, big, np.array([big.t_capture])))
     assert np.linalg.norm(pose.pos[0] - setup.ref_pos, axis=-1).max() < 2e-3
+
+
+def test_the_forearm_shares_the_hands_twist_without_moving_the_wrist(solved):
+    rig, tp, log, cal = solved
+    setup = prepare(rig, tp, cal)
+    P, Q = device_poses(log, cal, np.array([cal.t_capture]))
+    k = DEVICE_ROLES.index("left_hand")
+    axis = setup.ref_pos[rig.idx("left_hand")] - setup.ref_pos[rig.idx("left_lower_arm")]
+    turn = rq.qfrom_axis_angle(axis, np.array(np.radians(80.0)))
+    pivot = P[0, k] + rq.qrot(Q[0, k], cal.offsets["left_hand"][0])  # turn the controller about the wrist
+    Q2, P2 = Q.copy(), P.copy()
+    Q2[0, k] = rq.qmul(turn, Q[0, k])
+    P2[0, k] = pivot + rq.qrot(turn, P[0, k] - pivot)
+    pose = solve(setup, P2, Q2)
+    hand, fore, upper = rig.idx("left_hand"), rig.idx("left_lower_arm"), rig.idx("left_upper_arm")
+    assert np.linalg.norm(pose.pos[0, hand] - pivot) < 1e-3
+    tw = {b: np.degrees(rq.qangle(pose.deltas[0, b])) for b in (upper, fore, hand)}
+    # the twist grows along the arm: the upper arm turns with the elbow's pole, the forearm takes
+    # half of the rest, the hand all of it
+    assert tw[hand] == pytest.approx(80.0, abs=0.5)
+    assert tw[upper] < tw[fore] < tw[hand]
+    assert tw[fore] - tw[upper] == pytest.approx((tw[hand] - tw[upper]) / 2, abs=1.0)

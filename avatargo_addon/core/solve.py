@@ -18,6 +18,7 @@ from .humanoid import normalise
 from .skeleton import UP, Rig, TPose
 
 IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
+FOREARM_TWIST = 0.5  # share of the hand's twist about the forearm that the forearm takes (skinning)
 REACH_SLACK = 1e-3  # metres beyond full extension before a frame counts as out of reach
 SPINE_ITERATIONS = 3
 
@@ -32,7 +33,8 @@ class Limb:
     l1: float
     l2: float
     device: int  # index into DEVICE_ROLES
-    x0u: np.ndarray  # reference frame quats of the upper and lower segments
+    x0u: np.ndarray  # upper segment in the reference pose
+    xl0: np.ndarray  # unit lower segment direction in the reference pose
     f0u: np.ndarray
     f0l: np.ndarray
     pole0: np.ndarray
@@ -118,7 +120,7 @@ def prepare(rig: Rig, tpose: TPose, calib: Calibration) -> SolverSetup:
             nz = rq.qrot(fu, np.array([0.0, 0.0, 1.0]))
             fl = _frame(xl, rq.cross(nz, xl / np.linalg.norm(xl)))
             limbs.append(Limb(side, kind, a, m, e, float(np.linalg.norm(xu)), float(np.linalg.norm(xl)),
-                              DEVICE_ROLES.index(dev), xu, fu, fl, pole0))
+                              DEVICE_ROLES.index(dev), xu, xl / np.linalg.norm(xl), fu, fl, pole0))
     offs_o = np.array([calib.offsets[r][0] for r in DEVICE_ROLES])
     offs_q = np.array([calib.offsets[r][1] for r in DEVICE_ROLES])
     keyed = np.nonzero(driven)[0]
@@ -287,7 +289,15 @@ def solve(setup: SolverSetup, dev_p: np.ndarray, dev_q: np.ndarray) -> Pose:
         xl = end - mid
         xl_n = xl / np.maximum(np.linalg.norm(xl, axis=-1, keepdims=True), 1e-9)
         fl = rq.basis_to_quat(xl, rq.cross(nz, xl_n))
-        D[:, S[lb.m]] = rq.qmul(fl, rq.qconj(lb.f0l))
+        d_low = rq.qmul(fl, rq.qconj(lb.f0l))
+        if lb.kind == "arm":
+            # the forearm takes part of the hand's twist about its own axis, as the radius does
+            # (the wrist and the hand's orientation stay exactly where they are)
+            rel = rq.qmul(rq.qconj(d_low), d_end)
+            ax = lb.xl0
+            tw = np.concatenate((rel[:, :1], np.sum(rel[:, 1:] * ax, axis=-1, keepdims=True) * ax), axis=-1)
+            d_low = rq.qmul(d_low, rq.qpow(rq.qnormalize(tw), FOREARM_TWIST))
+        D[:, S[lb.m]] = d_low
         D[:, S[lb.e]] = d_end
     return Pose(setup=setup, driven=D, hips_pos=p_hips, targets=pj, target_rot=qj, out_of_reach=out)
 
