@@ -81,3 +81,34 @@ def test_demo_runs_without_rendering(tmp_path):
     for f in ("avatar_exact.blend", "avatar_fixed.blend", "avatar_exact.fbx", "report_exact.json", "report_fixed.json",
               "residuals_exact_vs_fixed.png"):
         assert (tmp_path / f).stat().st_size > 1000, f
+
+
+def test_an_armature_object_with_rotation_and_centimetre_scale_gives_the_same_motion(tmp_path, cmu_log_path):
+    """Like an FBX from a Y-up, centimetre tool: the object is rotated 90 degrees and scaled 0.01."""
+    import bpy
+    from mathutils import Matrix
+
+    from avatargo_addon.blender import retarget
+    from avatargo_addon.blender.retarget import joint_world_positions
+
+    arm, _ = load(RIGS["mixamo"])
+    m = Matrix.Rotation(np.radians(90.0), 4, "X") @ Matrix.Diagonal((0.01, 0.01, 0.01, 1.0))
+    arm.data.transform(m.inverted())  # bone data in centimetres, Y up ...
+    arm.matrix_world = m  # ... and the object puts it back: the world is unchanged
+    bpy.context.view_layer.update()
+    for ob in bpy.data.objects:
+        if ob.type == "MESH":
+            ob.data.transform(m.inverted())
+            ob.matrix_world = m
+    odd = str(tmp_path / "cm_rig.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=odd)
+    runs = {}
+    for name, rig in (("plain", RIGS["mixamo"]), ("cm", odd)):
+        out = str(tmp_path / f"{name}.blend")
+        runs[name] = retarget.run(rig, cmu_log_path, out, retarget.Options(quiet=True))
+        bpy.ops.wm.open_mainfile(filepath=out)
+        a = next(o for o in bpy.data.objects if o.type == "ARMATURE")
+        bones = [a.data.bones[i].name for i in (runs[name].rig.idx(r) for r in ("hips", "left_hand", "right_foot", "head"))]
+        runs[name] = (runs[name], joint_world_positions(a, bones, [1, 200, 400]))
+    assert runs["cm"][0].report["scale"] == pytest.approx(runs["plain"][0].report["scale"], rel=1e-4)
+    assert np.abs(runs["cm"][1] - runs["plain"][1]).max() < 1e-3
