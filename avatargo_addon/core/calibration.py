@@ -7,7 +7,7 @@ offsets between every device and its joint: eq. 1-3). All quantities are in Blen
 from __future__ import annotations
 
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -377,7 +377,3 @@ def calibrate(log: TrackerLog, rig: Rig, tpose: TPose, mode: str = "exact", scal
     return Calibration(mode=mode, roles=dict(roles), placement=placement, forward=ident.forward, offsets=offsets,
                        w0=w0, t_tpose=float(t_tpose), t_capture=float(t_capture), rig_name=rig.name,
                        warnings=list(ident.warnings), device_poses=device_poses)
-
-
-def as_dict(obj) -> dict:  # pragma: no cover - convenience for debugging
-    return asdict(obj)

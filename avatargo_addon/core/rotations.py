@@ -204,14 +204,3 @@ def basis_to_quat(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     y = y / np.maximum(np.linalg.norm(y, axis=-1, keepdims=True), _EPS)
     z = cross(x, y)
     return qfrommat(np.stack((x, y, z), axis=-1), orthonormal=True)
-
-
-def compose(pa: np.ndarray, qa: np.ndarray, pb: np.ndarray, qb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Compose rigid transforms: (pa, qa) after (pb, qb) -> (pa + qa pb, qa qb)."""
-    return pa + qrot(qa, pb), qmul(qa, qb)
-
-
-def invert(p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Inverse of the rigid transform (p, q)."""
-    qi = qconj(q)
-    return -qrot(qi, p), qi

@@ -101,15 +101,6 @@ def fk(rig: Rig, ref_pos: np.ndarray, deltas: np.ndarray, root_pos: np.ndarray |
     return pos
 
 
-def propagate(rig: Rig, deltas: np.ndarray, driven: np.ndarray) -> np.ndarray:
-    """Copy each parent's delta onto bones that are not ``driven`` (B,) bool. In place; returns it."""
-    for lvl in rig.levels:
-        free = lvl[~driven[lvl]]
-        if free.size:
-            deltas[..., free, :] = deltas[..., rig.parents[free], :]
-    return deltas
-
-
 def forward_of(rig: Rig) -> np.ndarray:
     """The rig's facing direction (unit, horizontal): from the feet towards the toes, else -Y."""
     dirs = []

@@ -6,7 +6,8 @@ proportions: a perfect walk-in), holds still and presses again (capture); then b
 Devices are mounted with randomised, realistic offsets: a tracker on the lower back, trackers on top
 of the feet, the HMD at the eyes (where SteamVR puts the head pose), controllers held in the palms.
 The true mounting is written into the metadata (``truth.<device>``) for measuring only; the solver
-never reads it.
+never reads it. (With ``noise_mm`` the noise is added to the device poses, so joints recovered from
+them and the mounting carry that noise too.)
 """
 from __future__ import annotations
 
@@ -140,9 +141,13 @@ def synthesize(clip: BvhClip, seed: int = 0, noise_mm: float = 0.0, rate: float 
     eye_w = dev_t["head"][0]
     pivot = np.array([eye_w[0], eye_w[1], 0.0])
 
-    def walk(x: np.ndarray, q: np.ndarray, a: float) -> tuple[np.ndarray, np.ndarray]:
-        r = rq.qfrom_axis_angle(UP, np.array(a * delta))
-        return pivot + rq.qrot(r, x - pivot), rq.qmul(r, q)
+    turn = rq.qfrom_axis_angle(UP, np.array(delta))
+
+    def walk(x: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The pose after the walk-in turn."""
+        return pivot + rq.qrot(turn, x - pivot), rq.qmul(turn, q)
+
+    tp_p, tp_r = walk(tpos, trot)
 
     dur_clip = (clip.n_frames - 1) * clip.frame_time
     if max_seconds is not None:
@@ -177,11 +182,10 @@ def synthesize(clip: BvhClip, seed: int = 0, noise_mm: float = 0.0, rate: float 
             lqi = rq.qslerp(lq0, lq1, np.broadcast_to(a, lq0.shape[:2]))
             rti = rt[i0] + a * (rt[i1] - rt[i0])
             cp, cr = fk_world(clip, lqi, rti, unit_v)
-            cp, cr = walk(cp, cr, 1.0)
+            cp, cr = walk(cp, cr)
             # blend from the walked-in T-pose to the clip's first frames
             b = np.clip((times[post] - T_BLEND0) / (T_BLEND1 - T_BLEND0), 0.0, 1.0)
             b = (0.5 - 0.5 * np.cos(np.pi * b))
-            tp_p, tp_r = walk(tpos, trot, 1.0)
             blend = b < 1.0
             if blend.any():
                 bb = b[blend]
