@@ -47,12 +47,13 @@ def run_demo(out_dir: str, rig: str | None = None, render: bool = True) -> int:
         blend = os.path.join(out_dir, f"avatar_{mode}.blend")
         rep = os.path.join(out_dir, f"report_{mode}.json")
         _say(f"retargeting onto {os.path.basename(rig)} with {mode} offsets")
-        results[mode] = retarget.run(rig, log_path, blend, retarget.Options(offsets=mode, report=rep, quiet=True))
+        results[mode] = res = retarget.run(rig, log_path, blend, retarget.Options(offsets=mode, report=rep, quiet=True))
         outputs[f"{mode} .blend"] = blend
         outputs[f"{mode} report"] = rep
-    fbx = os.path.join(out_dir, "avatar_exact.fbx")
-    retarget.run(rig, log_path, fbx, retarget.Options(offsets="exact", quiet=True))
-    outputs["exact .fbx"] = fbx
+        if mode == "exact":  # the same baked scene, exported for other tools
+            fbx = os.path.join(out_dir, "avatar_exact.fbx")
+            retarget.write_output(fbx, ".fbx", res.armature, len(res.times))
+            outputs["exact .fbx"] = fbx
 
     # accuracy against the performer's own joints: the performer's skeleton as the avatar
     truth_err = {}
@@ -83,7 +84,7 @@ def run_demo(out_dir: str, rig: str | None = None, render: bool = True) -> int:
         start = int(np.searchsorted(ex.times, T_BLEND1)) + 1  # the motion, after the calibration
         frames = [int(f) for f in np.linspace(start, F, 5)[:-1].round()]
         fwd = ex.setup.calib.forward
-        rows = [render_frames(outputs[f"{m} .blend"], frames, fwd) for m in ("fixed", "exact")]
+        rows = [render_frames(outputs[f"{m} .blend"], frames, fwd, label=f"{m} offsets") for m in ("fixed", "exact")]
         pic = os.path.join(out_dir, "frames_exact_vs_fixed.png")
         save_png(np.concatenate(rows, axis=0), pic)
         outputs["picture (top: exact, bottom: fixed)"] = pic

@@ -74,8 +74,22 @@ def _device_markers() -> None:
         box.location = (0, 0, 0)
 
 
-def render_frames(blend: str, frames: list[int], forward: np.ndarray, size=(360, 480), samples: int = 8) -> np.ndarray:
-    """Render ``frames`` of a retargeted .blend; returns the images side by side (H, W, 4) float."""
+def _label(cam: bpy.types.Object, text: str) -> None:
+    """A caption in the camera's top-left corner (a text object parented to the camera)."""
+    curve = bpy.data.curves.new("label", "FONT")
+    curve.body = text
+    curve.size = 0.045
+    ob = bpy.data.objects.new("label", curve)
+    bpy.context.scene.collection.objects.link(ob)
+    ob.parent = cam
+    ob.location = (-0.33, 0.36, -1.0)
+    ob.data.materials.append(_material("label", (0.02, 0.02, 0.03, 1.0)))
+
+
+def render_frames(blend: str, frames: list[int], forward: np.ndarray, size=(360, 480), samples: int = 8,
+                  label: str | None = None) -> np.ndarray:
+    """Render ``frames`` of a retargeted .blend; returns the images side by side (H, W, 4) float.
+    The first frame carries ``label`` in its corner."""
     with rigio.quiet():
         bpy.ops.wm.open_mainfile(filepath=blend, load_ui=False)
     rigio.fbx_light_shim()
@@ -94,6 +108,11 @@ def render_frames(blend: str, frames: list[int], forward: np.ndarray, size=(360,
             target.location = (h[0], h[1], 0.85)
             c = np.array([h[0], h[1], 1.05]) + 2.7 * forward + 1.1 * right
             cam.location = tuple(c)
+            if k == 0 and label:
+                _label(cam, label)
+            elif k == 1 and label:
+                for ob in [o for o in bpy.data.objects if o.name.startswith("label")]:
+                    bpy.data.objects.remove(ob)
             path = os.path.join(tmp, f"f{k}.png")
             scene.render.filepath = path
             with rigio.quiet():
