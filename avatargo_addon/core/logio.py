@@ -223,31 +223,37 @@ def read_log(path: str | os.PathLike, require_full_set: bool = False) -> Tracker
     col = {h: flat[k::ncol] for k, h in enumerate(header)}
     del flat
 
-    def codes(name: str, allowed: tuple[str, ...] | None) -> tuple[np.ndarray, list[str]]:
-        """Factorise a text column: (code per row, values); unknown values are errors."""
+    def text(name: str, allowed: tuple[str, ...] | None) -> list[str]:
+        """A text column, stripped, every value checked against ``allowed``."""
         vals = col[name]
-        uniq = list(dict.fromkeys(vals))
+        uniq = set(vals)
         if any(u != u.strip() for u in uniq):
             vals = col[name] = [v.strip() for v in vals]
-            uniq = list(dict.fromkeys(vals))
+            uniq = set(vals)
         if allowed is not None:
-            for u in uniq:
-                if u not in allowed:
-                    j = vals.index(u)
-                    what = {"class": f"unknown class '{u}' (expected hmd, controller or tracker)",
-                            "role": f"unknown role '{u}' (expected one of {', '.join(ROLES)} or empty)",
-                            "valid": f"column 'valid': expected 1 or 0, got '{u}'"}[name]
-                    raise _fail(path, int(line_no[j]), what)
-        index = {u: k for k, u in enumerate(uniq)}
-        return np.fromiter(map(index.__getitem__, vals), dtype=np.int64, count=n), uniq
+            for u in sorted(uniq - set(allowed)):
+                j = vals.index(u)
+                what = {"class": f"unknown class '{u}' (expected hmd, controller or tracker)",
+                        "role": f"unknown role '{u}' (expected one of {', '.join(ROLES)} or empty)",
+                        "valid": f"column 'valid': expected 1 or 0, got '{u}'"}[name]
+                raise _fail(path, int(line_no[j]), what)
+        return vals
+
+    def per_device(name: str, devs: list[str], vals: list[str]) -> dict[str, list[str]]:
+        """The distinct values of a column for each device (one pass over (device, value) pairs)."""
+        out: dict[str, list[str]] = {}
+        for d, v in set(zip(devs, vals)):
+            out.setdefault(d, []).append(v)
+        return out
 
     num = {}
     for name in ("t", "px", "py", "pz", "qw", "qx", "qy", "qz"):
         num[name] = _parse_float_column(path, name, col[name], line_no, optional=False)
     valid = np.ones(n, dtype=bool)
     if "valid" in col:
-        vc, vu = codes("valid", ("1", "0", ""))
-        valid = np.array([u != "0" for u in vu])[vc]
+        vv = text("valid", ("1", "0", ""))
+        if "0" in set(vv):
+            valid = np.fromiter(map("0".__ne__, vv), dtype=bool, count=n)
     analog = {}
     for name in ("trigger", "grip"):
         if name in col:
@@ -258,15 +264,15 @@ def read_log(path: str | os.PathLike, require_full_set: bool = False) -> Tracker
                 raise _fail(path, int(line_no[j]), f"column '{name}': {col[name][j].strip()} is outside 0..1")
             analog[name] = vals
 
-    cls_c, cls_u = codes("class", CLASSES)
-    if "role" in col:
-        role_c, role_u = codes("role", ROLES + ("",))
-    else:
-        role_c, role_u = np.zeros(n, dtype=np.int64), [""]
-    dev_c, dev_u = codes("device", None)
+    devs = text("device", None)
+    dev_u = list(dict.fromkeys(devs))
     if "" in dev_u:
-        j = col["device"].index("")
+        j = devs.index("")
         raise _fail(path, int(line_no[j]), "empty device id")
+    index = {u: k for k, u in enumerate(dev_u)}
+    dev_c = np.fromiter(map(index.__getitem__, devs), dtype=np.int64, count=n)
+    classes = per_device("class", devs, text("class", CLASSES))
+    roles_of = per_device("role", devs, text("role", ROLES + ("",))) if "role" in col else {}
 
     q = np.stack((num["qw"], num["qx"], num["qy"], num["qz"]), axis=-1)
     qn = np.linalg.norm(q, axis=-1)
@@ -283,11 +289,11 @@ def read_log(path: str | os.PathLike, require_full_set: bool = False) -> Tracker
     devices: dict[str, DeviceTrack] = {}
     for k, did in enumerate(dev_u):
         sel = order[bounds[k] : bounds[k + 1]]
-        dc = np.unique(cls_c[sel])
-        if dc.size > 1:
-            j = sel[int(np.argmax(cls_c[sel] != cls_c[sel[0]]))]
-            raise _fail(path, int(line_no[j]), f"device '{did}' changes class from '{cls_u[cls_c[sel[0]]]}' to '{cls_u[cls_c[j]]}'")
-        roles = [role_u[r] for r in np.unique(role_c[sel]) if role_u[r]]
+        if len(classes[did]) > 1:
+            cl = col["class"]
+            j = next(int(i) for i in sel if cl[i] != cl[sel[0]])
+            raise _fail(path, int(line_no[j]), f"device '{did}' changes class from '{cl[sel[0]]}' to '{cl[j]}'")
+        roles = sorted(r for r in roles_of.get(did, []) if r)
         if len(roles) > 1:
             raise _fail(path, int(line_no[sel[0]]), f"device '{did}' has several roles: {', '.join(roles)}")
         tt = t[sel]
@@ -297,7 +303,7 @@ def read_log(path: str | os.PathLike, require_full_set: bool = False) -> Tracker
             raise _fail(path, int(line_no[sel[j]]), f"time goes backwards for device '{did}' ({tt[j]:g} s after {tt[j - 1]:g} s)")
         devices[did] = DeviceTrack(
             id=did,
-            cls=cls_u[int(dc[0])],
+            cls=classes[did][0],
             role=roles[0] if roles else "",
             t=tt,
             p=p[sel],
