@@ -166,6 +166,11 @@ def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options
         calib = calib_in
         if opts.scale is not None and abs(opts.scale - calib.scale) > 1e-9:
             calib = calib.rescaled(opts.scale)
+        if calib.rig_name and calib.rig_name != rig.name:
+            msg = (f"the calibration was measured on {calib.rig_name}, not {rig.name}: its offsets point at that rig's "
+                   "joints; calibrate again for this avatar")
+            calib.warnings.append(msg)
+            _progress(opts, f"warning: {msg}")
     else:
         calib = calibrate(log, rig, tpose, mode=opts.offsets, scale=opts.scale, t_tpose=opts.tpose_at, t_capture=opts.capture_at)
     timings["calibrate_s"] = time.perf_counter() - t
