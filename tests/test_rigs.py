@@ -112,3 +112,22 @@ def test_an_armature_object_with_rotation_and_centimetre_scale_gives_the_same_mo
         runs[name] = (runs[name], joint_world_positions(a, bones, [1, 200, 400]))
     assert runs["cm"][0].report["scale"] == pytest.approx(runs["plain"][0].report["scale"], rel=1e-4)
     assert np.abs(runs["cm"][1] - runs["plain"][1]).max() < 1e-3
+
+
+def test_our_bvh_reader_agrees_with_blenders_bvh_importer(cmu_clip):
+    """The synthesiser's forward kinematics and Blender's importer put every joint at the same place."""
+    import bpy
+
+    from avatargo_addon.blender import rigio
+    from avatargo_addon.blender.retarget import joint_world_positions
+    from avatargo_addon.core.bvh import fk_world, guess_unit, local_rotations
+
+    rigio.reset_scene()
+    unit = guess_unit(cmu_clip)[1]
+    bpy.ops.import_anim.bvh(filepath=CMU_CLIP, global_scale=unit, rotate_mode="NATIVE", use_fps_scale=False)
+    arm = next(o for o in bpy.data.objects if o.type == "ARMATURE")
+    frames = [1, 500, 1400, 2700]
+    got = joint_world_positions(arm, cmu_clip.names, frames)
+    lq, rt = local_rotations(cmu_clip, np.array(frames) - 1)
+    want, _ = fk_world(cmu_clip, lq, rt, unit)
+    assert np.abs(got - want).max() < 1e-4
