@@ -72,6 +72,13 @@ def run_bench(rig: str | None = None, seconds: float = 60.0) -> int:
         F90 = len(times90)
         rows.append(("vectorised solve (body)", f"{t_solve / F90 * 1e6:.1f} us/frame", f"{F90} frames at 90 Hz, {len(r.names)} bones"))
         rows.append(("  + matrix_basis of the keyed bones", f"{(t_solve + t_basis) / F90 * 1e6:.1f} us/frame", ""))
+        one = []
+        for k in range(0, min(F90, 600)):
+            t0 = time.perf_counter()
+            to_basis(setup, solve(setup, P[k : k + 1], Q[k : k + 1]))
+            one.append(time.perf_counter() - t0)
+        one = np.array(one) * 1e6
+        rows.append(("one frame at a time (live), body", f"{np.median(one):.0f} us median", f"p99 {np.percentile(one, 99):.0f} us"))
 
         # bake only (bulk F-curves), at 30 fps
         times30 = res.times

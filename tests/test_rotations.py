@@ -75,3 +75,19 @@ def test_steamvr_to_blender_is_a_proper_rotation_matching_blender():
     # SteamVR -Z forward and +Y up become Blender +Y forward and +Z up
     assert np.allclose(vr_to_blender_pos(np.array([0.0, 0.0, -1.0])), [0, 1, 0])
     assert np.allclose(vr_to_blender_pos(np.array([0.0, 1.0, 0.0])), [0, 0, 1])
+
+
+def test_small_and_large_paths_agree():
+    """One frame (the live case) takes a path with few numpy calls; it must equal the batch path."""
+    for n in (1, 3, 50, 400):
+        a, b = random_quats(n), random_quats(n)
+        v = rng.normal(size=(n, 3))
+        ref_mul = np.stack([rq.qmul(np.repeat(a[i:i + 1], 100, 0), np.repeat(b[i:i + 1], 100, 0))[0] for i in range(n)])
+        ref_rot = np.stack([rq.qrot(np.repeat(a[i:i + 1], 100, 0), np.repeat(v[i:i + 1], 100, 0))[0] for i in range(n)])
+        assert np.allclose(rq.qmul(a, b), ref_mul, atol=1e-12)
+        assert np.allclose(rq.qrot(a, v), ref_rot, atol=1e-12)
+    # broadcasting in the small path: one rotation applied to several vectors
+    q = random_quats(1)[0]
+    vs = rng.normal(size=(5, 3))
+    assert np.allclose(rq.qrot(q, vs), vs @ rq.qtomat(q).T, atol=1e-12)
+    assert np.allclose(rq.qmul(q, random_quats(5)).shape, (5, 4))

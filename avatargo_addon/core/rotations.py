@@ -9,10 +9,39 @@ from __future__ import annotations
 import numpy as np
 
 _EPS = 1e-12
+#: Small arrays (one frame, the live case) take a path with few numpy calls: products as one
+#: outer product times a constant matrix. Large arrays (batch) take the component-wise path.
+_SMALL = 256
+
+
+def _product_tensor() -> tuple[np.ndarray, np.ndarray]:
+    t = np.zeros((4, 4, 4))
+    for i, j, k, s in ((0, 0, 0, 1), (1, 1, 0, -1), (2, 2, 0, -1), (3, 3, 0, -1), (0, 1, 1, 1), (1, 0, 1, 1), (2, 3, 1, 1),
+                       (3, 2, 1, -1), (0, 2, 2, 1), (1, 3, 2, -1), (2, 0, 2, 1), (3, 1, 2, 1), (0, 3, 3, 1), (1, 2, 3, 1),
+                       (2, 1, 3, -1), (3, 0, 3, 1)):
+        t[i, j, k] = s
+    # rotation matrix entries from q_i q_j: R = (q (x) q) @ r, laid out row-major (3 x 3)
+    r = np.zeros((4, 4, 9))
+    w, x, y, z = range(4)
+    entries = {0: [(w, w, 1), (x, x, 1), (y, y, -1), (z, z, -1)], 1: [(x, y, 2), (w, z, -2)], 2: [(x, z, 2), (w, y, 2)],
+               3: [(x, y, 2), (w, z, 2)], 4: [(w, w, 1), (x, x, -1), (y, y, 1), (z, z, -1)], 5: [(y, z, 2), (w, x, -2)],
+               6: [(x, z, 2), (w, y, -2)], 7: [(y, z, 2), (w, x, 2)], 8: [(w, w, 1), (x, x, -1), (y, y, -1), (z, z, 1)]}
+    for k, terms in entries.items():
+        for i, j, s in terms:
+            r[i, j, k] += s
+    return t.reshape(16, 4), r.reshape(16, 9)
+
+
+_QMUL16, _QROT16 = _product_tensor()
 
 
 def qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product ``a * b`` (apply ``b`` first, then ``a``). Shapes broadcast, (..., 4)."""
+    a = np.asarray(a, dtype=np.float64)
+    b = np.asarray(b, dtype=np.float64)
+    if a.size <= _SMALL and b.size <= _SMALL:
+        outer = a[..., :, None] * b[..., None, :]
+        return outer.reshape(outer.shape[:-2] + (16,)) @ _QMUL16
     aw, ax, ay, az = np.moveaxis(np.asarray(a, dtype=np.float64), -1, 0)
     bw, bx, by, bz = np.moveaxis(np.asarray(b, dtype=np.float64), -1, 0)
     return np.stack(
@@ -53,6 +82,10 @@ def qrot(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Rotate vectors ``v`` (..., 3) by unit quaternions ``q`` (..., 4)."""
     q = np.asarray(q, dtype=np.float64)
     v = np.asarray(v, dtype=np.float64)
+    if q.size <= _SMALL and v.size <= _SMALL:
+        outer = q[..., :, None] * q[..., None, :]
+        m = (outer.reshape(outer.shape[:-2] + (16,)) @ _QROT16).reshape(outer.shape[:-2] + (3, 3))
+        return (m @ v[..., None])[..., 0]
     w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
     vx, vy, vz = v[..., 0], v[..., 1], v[..., 2]
     # t = 2 u x v; v' = v + w t + u x t

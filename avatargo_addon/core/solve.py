@@ -63,6 +63,7 @@ class SolverSetup:
     slot_fin: np.ndarray  # (B,) the same once the limbs are solved
     pre_levels: list[tuple[np.ndarray, ...]]  # FK levels towards the limb roots: (rows, parent rows, bones, parents)
     pre_row: dict[int, int]  # bone -> row in the limb-root FK array (the hips are row 0)
+    limb_arrays: dict  # the four limbs stacked along one axis, for one vectorised IK pass
     forward0: np.ndarray
     # matrix_basis conversion
     out_rot: np.ndarray  # armature object rotation (4,)
@@ -148,11 +149,28 @@ def prepare(rig: Rig, tpose: TPose, calib: Calibration) -> SolverSetup:
     B = len(rig.names)
     slot = np.full(B + 1, keyed.size, dtype=np.int64)
     slot[keyed] = np.arange(keyed.size)
+    is_leg = np.array([lb.kind == "leg" for lb in limbs])
+    limb_arrays = {
+        "rows": np.array([pre_row[lb.a] for lb in limbs]),
+        "dev": np.array([lb.device for lb in limbs]),
+        "end": np.array([lb.e for lb in limbs]),
+        "sa": slot[[lb.a for lb in limbs]], "sm": slot[[lb.m for lb in limbs]], "se": slot[[lb.e for lb in limbs]],
+        "l1": np.array([lb.l1 for lb in limbs]), "l2": np.array([lb.l2 for lb in limbs]),
+        "f0u_c": rq.qconj(np.array([lb.f0u for lb in limbs])), "f0l_c": rq.qconj(np.array([lb.f0l for lb in limbs])),
+        "pole0": np.array([lb.pole0 for lb in limbs]), "xl0": np.array([lb.xl0 for lb in limbs]),
+        # knees: 0.75 along the foot, 0.25 along the hips; elbows: half chest, half hand
+        "w_end": np.where(is_leg, 0.75, 0.5)[:, None], "w_ref": np.where(is_leg, 0.25, 0.5)[:, None],
+        "ref": np.where(is_leg, 0, 1),  # 0: the hips' delta, 1: the chest's
+        "alt": np.where(is_leg[:, None], fwd0, -UP),
+        "twist": np.where(is_leg, 0.0, FOREARM_TWIST)[:, None],
+        "ref_rot_end_c": rq.qconj(ref_rot[[lb.e for lb in limbs]]),
+    }
     s = calib.placement.scale
     return SolverSetup(rig=rig, calib=calib, ref_pos=ref_pos, ref_rot=ref_rot, offs_o=offs_o, offs_q=offs_q,
                        hips=hips, head=head, chain=chain, chain_frac=frac, chest=chest, limbs=limbs, driven=driven,
                        keyed=keyed, slot=slot, slot_pre=slot[_drivers(rig, pre, hips_sub)],
-                       slot_fin=slot[_drivers(rig, driven, hips_sub)], pre_levels=pre_levels, pre_row=pre_row, forward0=fwd0, out_rot=rig.object_rot, out_scale=s * rig.object_scale,
+                       slot_fin=slot[_drivers(rig, driven, hips_sub)], pre_levels=pre_levels, pre_row=pre_row,
+                       limb_arrays=limb_arrays, forward0=fwd0, out_rot=rig.object_rot, out_scale=s * rig.object_scale,
                        out_loc=s * rig.object_matrix[:3, 3], rest_local_rot=rig.rest_local_rot,
                        rest_local_pos=rig.rest_local[:, :3, 3])
 
@@ -213,6 +231,11 @@ def _fk_anchor(rig: Rig, ref: np.ndarray, D: np.ndarray, anchor: int, anchor_pos
 
 
 def _two_bone(a, l1, l2, t, pole, alt_pole):
+    """Analytic two-bone IK. ``a`` root, ``t`` target, ``pole`` and ``alt_pole`` (used when the pole
+    is along the limb) bend directions, all (..., 3); ``l1``, ``l2`` segment lengths broadcasting
+    against the leading axes. Returns the middle joint, the end, the bend direction and out-of-reach."""
+    l1 = np.asarray(l1, dtype=np.float64)
+    l2 = np.asarray(l2, dtype=np.float64)
     d = t - a
     dist = np.linalg.norm(d, axis=-1)
     dhat = d / np.maximum(dist, 1e-9)[..., None]
@@ -226,7 +249,7 @@ def _two_bone(a, l1, l2, t, pole, alt_pole):
     perp = perp / np.maximum(np.linalg.norm(perp, axis=-1, keepdims=True), 1e-9)
     cos_a = np.clip((l1 * l1 + dc * dc - l2 * l2) / (2.0 * l1 * dc), -1.0, 1.0)
     sin_a = np.sqrt(1.0 - cos_a * cos_a)
-    mid = a + l1 * (cos_a[..., None] * dhat + sin_a[..., None] * perp)
+    mid = a + l1[..., None] * (cos_a[..., None] * dhat + sin_a[..., None] * perp)
     end = a + dc[..., None] * dhat
     return mid, end, perp, out
 
@@ -268,37 +291,29 @@ def solve(setup: SolverSetup, dev_p: np.ndarray, dev_q: np.ndarray) -> Pose:
     pos[:, 0] = p_hips
     for rows, prows, sel, par in setup.pre_levels:
         pos[:, rows] = pos[:, prows] + rq.qrot(D[:, setup.slot_pre[par]], ref_pos[sel] - ref_pos[par])
-    out = np.zeros((F, len(setup.limbs)), dtype=bool)
+    # the four limbs at once: analytic two-bone IK with pole directions
+    L = setup.limb_arrays
     d_chest = D[:, setup.slot_pre[setup.chest]]
-    for k, lb in enumerate(setup.limbs):
-        a = pos[:, setup.pre_row[lb.a]]
-        t = pj[:, lb.device]
-        d_end = rq.qmul(qj[:, lb.device], rq.qconj(ref_rot[lb.e]))
-        if lb.kind == "leg":
-            pole = 0.75 * rq.qrot(d_end, lb.pole0) + 0.25 * rq.qrot(d_hips, lb.pole0)
-            alt = rq.qrot(d_hips, setup.forward0)
-        else:
-            pole = 0.5 * rq.qrot(d_chest, lb.pole0) + 0.5 * rq.qrot(d_end, lb.pole0)
-            alt = rq.qrot(d_chest, -UP)
-        mid, end, perp, oor = _two_bone(a, lb.l1, lb.l2, t, pole, alt)
-        out[:, k] = oor
-        xu = mid - a
-        fu = rq.basis_to_quat(xu, perp)
-        D[:, S[lb.a]] = rq.qmul(fu, rq.qconj(lb.f0u))
-        nz = rq.qrot(fu, np.array([0.0, 0.0, 1.0]))
-        xl = end - mid
-        xl_n = xl / np.maximum(np.linalg.norm(xl, axis=-1, keepdims=True), 1e-9)
-        fl = rq.basis_to_quat(xl, rq.cross(nz, xl_n))
-        d_low = rq.qmul(fl, rq.qconj(lb.f0l))
-        if lb.kind == "arm":
-            # the forearm takes part of the hand's twist about its own axis, as the radius does
-            # (the wrist and the hand's orientation stay exactly where they are)
-            rel = rq.qmul(rq.qconj(d_low), d_end)
-            ax = lb.xl0
-            tw = np.concatenate((rel[:, :1], np.sum(rel[:, 1:] * ax, axis=-1, keepdims=True) * ax), axis=-1)
-            d_low = rq.qmul(d_low, rq.qpow(rq.qnormalize(tw), FOREARM_TWIST))
-        D[:, S[lb.m]] = d_low
-        D[:, S[lb.e]] = d_end
+    a = pos[:, L["rows"]]  # (F, 4, 3)
+    t = pj[:, L["dev"]]
+    d_end = rq.qmul(qj[:, L["dev"]], L["ref_rot_end_c"])
+    d_ref = np.stack((d_hips, d_chest), axis=1)[:, L["ref"]]
+    pole = L["w_end"] * rq.qrot(d_end, L["pole0"]) + L["w_ref"] * rq.qrot(d_ref, L["pole0"])
+    alt = rq.qrot(d_ref, L["alt"])
+    mid, end, perp, out = _two_bone(a, L["l1"], L["l2"], t, pole, alt)
+    fu = rq.basis_to_quat(mid - a, perp)
+    D[:, L["sa"]] = rq.qmul(fu, L["f0u_c"])
+    nz = rq.qrot(fu, np.array([0.0, 0.0, 1.0]))
+    xl = end - mid
+    xl_n = xl / np.maximum(np.linalg.norm(xl, axis=-1, keepdims=True), 1e-9)
+    d_low = rq.qmul(rq.basis_to_quat(xl, rq.cross(nz, xl_n)), L["f0l_c"])
+    # the forearm takes part of the hand's twist about its own axis, as the radius does (the wrist
+    # and the hand's orientation stay exactly where they are); legs take none
+    rel = rq.qmul(rq.qconj(d_low), d_end)
+    ax = L["xl0"]
+    tw = np.concatenate((rel[..., :1], np.sum(rel[..., 1:] * ax, axis=-1, keepdims=True) * ax), axis=-1)
+    D[:, L["sm"]] = rq.qmul(d_low, rq.qpow(rq.qnormalize(tw), L["twist"][..., 0]))
+    D[:, L["se"]] = d_end
     return Pose(setup=setup, driven=D, hips_pos=p_hips, targets=pj, target_rot=qj, out_of_reach=out)
 
 
