@@ -121,21 +121,38 @@ def qfrommat(m: np.ndarray, orthonormal: bool = False) -> np.ndarray:
     if not orthonormal:
         scale = np.cbrt(np.linalg.det(m))[..., None, None]
         m = m / np.where(np.abs(scale) > _EPS, scale, 1.0)
-    tr = m[..., 0, 0] + m[..., 1, 1] + m[..., 2, 2]
-    cand = np.stack(
-        (
-            np.stack((1 + tr, m[..., 2, 1] - m[..., 1, 2], m[..., 0, 2] - m[..., 2, 0], m[..., 1, 0] - m[..., 0, 1]), -1),
-            np.stack((m[..., 2, 1] - m[..., 1, 2], 1 + m[..., 0, 0] - m[..., 1, 1] - m[..., 2, 2], m[..., 0, 1] + m[..., 1, 0], m[..., 0, 2] + m[..., 2, 0]), -1),
-            np.stack((m[..., 0, 2] - m[..., 2, 0], m[..., 0, 1] + m[..., 1, 0], 1 - m[..., 0, 0] + m[..., 1, 1] - m[..., 2, 2], m[..., 1, 2] + m[..., 2, 1]), -1),
-            np.stack((m[..., 1, 0] - m[..., 0, 1], m[..., 0, 2] + m[..., 2, 0], m[..., 1, 2] + m[..., 2, 1], 1 - m[..., 0, 0] - m[..., 1, 1] + m[..., 2, 2]), -1),
-        ),
-        axis=-2,
-    )
-    diag = np.stack((tr, m[..., 0, 0], m[..., 1, 1], m[..., 2, 2]), -1)
-    pick = np.argmax(diag, axis=-1)
+    # Shepperd's method: four candidate (unnormalised) quaternions and the diagonal terms that pick
+    # the best conditioned one are all linear in the nine entries (plus 1): one matrix product.
+    flat = np.concatenate((m.reshape(m.shape[:-2] + (9,)), np.ones(m.shape[:-2] + (1,))), axis=-1)
+    both = flat @ _SHEPPERD
+    cand = both[..., :16].reshape(m.shape[:-2] + (4, 4))
+    pick = np.argmax(both[..., 16:], axis=-1)
     q = np.take_along_axis(cand, pick[..., None, None], axis=-2)[..., 0, :]
     q = qnormalize(q)
     return np.where(q[..., :1] < 0, -q, q)
+
+
+def _shepperd() -> np.ndarray:
+    w = np.zeros((10, 20))
+    e = lambda i, j: 3 * i + j  # noqa: E731  (row-major index of m[i, j])
+    one = 9
+    rows = [  # candidate k: 4 components, each a list of (entry, sign)
+        [[(one, 1), (e(0, 0), 1), (e(1, 1), 1), (e(2, 2), 1)], [(e(2, 1), 1), (e(1, 2), -1)], [(e(0, 2), 1), (e(2, 0), -1)], [(e(1, 0), 1), (e(0, 1), -1)]],
+        [[(e(2, 1), 1), (e(1, 2), -1)], [(one, 1), (e(0, 0), 1), (e(1, 1), -1), (e(2, 2), -1)], [(e(0, 1), 1), (e(1, 0), 1)], [(e(0, 2), 1), (e(2, 0), 1)]],
+        [[(e(0, 2), 1), (e(2, 0), -1)], [(e(0, 1), 1), (e(1, 0), 1)], [(one, 1), (e(0, 0), -1), (e(1, 1), 1), (e(2, 2), -1)], [(e(1, 2), 1), (e(2, 1), 1)]],
+        [[(e(1, 0), 1), (e(0, 1), -1)], [(e(0, 2), 1), (e(2, 0), 1)], [(e(1, 2), 1), (e(2, 1), 1)], [(one, 1), (e(0, 0), -1), (e(1, 1), -1), (e(2, 2), 1)]],
+    ]
+    for k, comps in enumerate(rows):
+        for c, terms in enumerate(comps):
+            for idx, sgn in terms:
+                w[idx, 4 * k + c] += sgn
+    for idx in (e(0, 0), e(1, 1), e(2, 2)):  # the trace picks candidate 0, m00..m22 the others
+        w[idx, 16] = 1.0
+    w[e(0, 0), 17] = w[e(1, 1), 18] = w[e(2, 2), 19] = 1.0
+    return w
+
+
+_SHEPPERD = _shepperd()
 
 
 def qfrom_axis_angle(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
