@@ -31,6 +31,9 @@ class AVATARGO_OT_import_avatar(bpy.types.Operator, ImportHelper):
 
     def execute(self, context):
         path = bpy.path.abspath(self.filepath)
+        if path.lower().endswith(".blend"):  # opening it would replace the user's file
+            self.report({"ERROR"}, f"{os.path.basename(path)}: use File > Append for rigs in .blend files")
+            return {"CANCELLED"}
         try:
             arm = rigio.import_rig(path)
         except AvatarGoError as exc:
