@@ -21,6 +21,7 @@ IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
 FOREARM_TWIST = 0.5  # share of the hand's twist about the forearm that the forearm takes (skinning)
 REACH_SLACK = 1e-3  # metres beyond full extension before a frame counts as out of reach
 SPINE_ITERATIONS = 3
+SHRUG_MAX_DEG = 20.0  # how far a clavicle may turn to bring a hand target within reach
 
 
 @dataclass
@@ -110,6 +111,8 @@ def prepare(rig: Rig, tpose: TPose, calib: Calibration) -> SolverSetup:
                                           ("leg", ("upper_leg", "lower_leg", "foot"), f"{side}_foot")):
             a, m, e = rig.idx(f"{side}_{ra}"), rig.idx(f"{side}_{rm}"), rig.idx(f"{side}_{re_}")
             driven[[a, m, e]] = True
+            if kind == "arm" and rig.has(f"{side}_shoulder") and rig.idx(f"{side}_shoulder") not in (hips, head):
+                driven[rig.idx(f"{side}_shoulder")] = True
             if kind == "leg":
                 pole0 = fwd0.copy()
             else:
@@ -126,8 +129,11 @@ def prepare(rig: Rig, tpose: TPose, calib: Calibration) -> SolverSetup:
     offs_q = np.array([calib.offsets[r][1] for r in DEVICE_ROLES])
     keyed = np.nonzero(driven)[0]
     pre = driven.copy()
+    shoulders = [rig.idx(f"{lb.side}_shoulder") for lb in limbs if lb.kind == "arm" and rig.has(f"{lb.side}_shoulder")
+                 and driven[rig.idx(f"{lb.side}_shoulder")]]
     for lb in limbs:
         pre[[lb.a, lb.m, lb.e]] = False
+    pre[shoulders] = False
     hips_sub = set(rig.subtree(hips).tolist())
     # bones needed to place the limb roots: the limb roots and their ancestors below the hips
     need = set()
@@ -164,6 +170,15 @@ def prepare(rig: Rig, tpose: TPose, calib: Calibration) -> SolverSetup:
         "alt": np.where(is_leg[:, None], fwd0, -UP),
         "twist": np.where(is_leg, 0.0, FOREARM_TWIST)[:, None],
         "ref_rot_end_c": rq.qconj(ref_rot[[lb.e for lb in limbs]]),
+    }
+    arms = [k for k, lb in enumerate(limbs) if lb.kind == "arm" and rig.has(f"{lb.side}_shoulder")
+            and driven[rig.idx(f"{lb.side}_shoulder")]]
+    limb_arrays["shrug"] = {
+        "limbs": np.array(arms, dtype=np.int64),
+        "rows": np.array([pre_row[rig.idx(f"{limbs[k].side}_shoulder")] for k in arms], dtype=np.int64),
+        "slots": slot[[rig.idx(f"{limbs[k].side}_shoulder") for k in arms]] if arms else np.zeros(0, np.int64),
+        "parent_slots": slot[_drivers(rig, pre, hips_sub)][[int(rig.parents[rig.idx(f"{limbs[k].side}_shoulder")]) for k in arms]]
+        if arms else np.zeros(0, np.int64),
     }
     s = calib.placement.scale
     return SolverSetup(rig=rig, calib=calib, ref_pos=ref_pos, ref_rot=ref_rot, offs_o=offs_o, offs_q=offs_q,
@@ -296,6 +311,24 @@ def solve(setup: SolverSetup, dev_p: np.ndarray, dev_q: np.ndarray) -> Pose:
     d_chest = D[:, setup.slot_pre[setup.chest]]
     a = pos[:, L["rows"]]  # (F, 4, 3)
     t = pj[:, L["dev"]]
+    sh = L["shrug"]
+    if sh["limbs"].size:
+        # a hand target beyond the arm's length: the shoulder follows, turning the clavicle toward
+        # the target just enough to bring it within reach (at most SHRUG_MAX_DEG)
+        k = sh["limbs"]
+        ps = pos[:, sh["rows"]]
+        v = a[:, k] - ps
+        w = t[:, k] - ps
+        R = (L["l1"] + L["l2"])[k] * (1.0 - 1e-6)
+        nv, nw = np.linalg.norm(v, axis=-1), np.linalg.norm(w, axis=-1)
+        theta = np.arccos(np.clip(np.sum(v * w, axis=-1) / np.maximum(nv * nw, 1e-12), -1.0, 1.0))
+        c = (nw * nw + nv * nv - R * R) / np.maximum(2.0 * nv * nw, 1e-12)
+        need = theta - np.arccos(np.clip(c, -1.0, 1.0))
+        phi = np.clip(need, 0.0, np.radians(SHRUG_MAX_DEG))
+        q_sh = rq.qpow(rq.qbetween(v, w), np.where(theta > 1e-9, phi / np.maximum(theta, 1e-9), 0.0))
+        D[:, sh["slots"]] = rq.qmul(q_sh, D[:, sh["parent_slots"]])
+        a = a.copy()
+        a[:, k] = ps + rq.qrot(q_sh, v)
     d_end = rq.qmul(qj[:, L["dev"]], L["ref_rot_end_c"])
     d_ref = np.stack((d_hips, d_chest), axis=1)[:, L["ref"]]
     pole = L["w_end"] * rq.qrot(d_end, L["pole0"]) + L["w_ref"] * rq.qrot(d_ref, L["pole0"])
