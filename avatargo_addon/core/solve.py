@@ -34,7 +34,6 @@ class Limb:
     l1: float
     l2: float
     device: int  # index into DEVICE_ROLES
-    x0u: np.ndarray  # upper segment in the reference pose
     xl0: np.ndarray  # unit lower segment direction in the reference pose
     f0u: np.ndarray
     f0l: np.ndarray
@@ -89,10 +88,6 @@ def _drivers(rig: Rig, driven: np.ndarray, hips_sub: set[int]) -> np.ndarray:
     return out
 
 
-def _frame(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    return rq.basis_to_quat(x, y)
-
-
 def prepare(rig: Rig, tpose: TPose, calib: Calibration) -> SolverSetup:
     """Precompute the solve for ``rig`` in its T-pose ``tpose`` under ``calib``."""
     ref_pos, ref_rot = mannequin(tpose, calib.placement)
@@ -120,11 +115,11 @@ def prepare(rig: Rig, tpose: TPose, calib: Calibration) -> SolverSetup:
                 pole0 /= np.linalg.norm(pole0)
             xu = ref_pos[m] - ref_pos[a]
             xl = ref_pos[e] - ref_pos[m]
-            fu = _frame(xu, pole0)
+            fu = rq.basis_to_quat(xu, pole0)
             nz = rq.qrot(fu, np.array([0.0, 0.0, 1.0]))
-            fl = _frame(xl, rq.cross(nz, xl / np.linalg.norm(xl)))
+            fl = rq.basis_to_quat(xl, rq.cross(nz, xl / np.linalg.norm(xl)))
             limbs.append(Limb(side, kind, a, m, e, float(np.linalg.norm(xu)), float(np.linalg.norm(xl)),
-                              DEVICE_ROLES.index(dev), xu, xl / np.linalg.norm(xl), fu, fl, pole0))
+                              DEVICE_ROLES.index(dev), xl / np.linalg.norm(xl), fu, fl, pole0))
     offs_o = np.array([calib.offsets[r][0] for r in DEVICE_ROLES])
     offs_q = np.array([calib.offsets[r][1] for r in DEVICE_ROLES])
     keyed = np.nonzero(driven)[0]
