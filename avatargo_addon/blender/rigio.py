@@ -4,6 +4,7 @@ from __future__ import annotations
 import contextlib
 import io
 import os
+import sys
 
 import bpy
 import numpy as np
@@ -34,10 +35,28 @@ def reset_scene() -> None:
 
 @contextlib.contextmanager
 def quiet():
-    """Silence the importers' and exporters' prints on stdout (they go to our progress otherwise)."""
-    buf = io.StringIO()
-    with contextlib.redirect_stdout(buf):
-        yield buf
+    """Silence what Blender's importers, exporters and renderer print on stdout, from Python and
+    from C alike, so the command's own output stays readable. Errors still reach stderr."""
+    sys.stdout.flush()
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, io.UnsupportedOperation):
+        fd = None
+    if fd is None:
+        with contextlib.redirect_stdout(io.StringIO()):
+            yield
+        return
+    saved = os.dup(fd)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, fd)
+        with contextlib.redirect_stdout(io.StringIO()):
+            yield
+    finally:
+        sys.stdout.flush()
+        os.dup2(saved, fd)
+        os.close(saved)
+        os.close(devnull)
 
 
 def import_rig(path: str) -> bpy.types.Object:
