@@ -75,6 +75,8 @@ BAD = {
     "short_row": (HEADER + "0,A,hmd,,0,0,0,1,0\n", ":3: expected 14 fields, got 9"),
     "trigger_range": (HEADER + "0,A,controller,,0,0,0,1,0,0,0,1,1.5,\n", ":3: column 'trigger': 1.5 is outside 0..1"),
     "header_only": (HEADER, "no samples after the header"),
+    # one row too long and the next too short: the totals agree, the lines do not
+    "hidden_misalignment": (HEADER + "0,A,hmd,,0,0,0,1,0,0,0,1,,,\n0.1,A,hmd,0,0,0,1,0,0,0,1,,\n", ":3: expected 14 fields, got 15"),
 }
 
 

@@ -126,10 +126,20 @@ def _parse_float_column(path: str, name: str, col: list[str], lines: np.ndarray,
 def read_log(path: str | os.PathLike, require_full_set: bool = False) -> TrackerLog:
     """Read a version-1 tracker log. Raises :class:`LogFormatError` with file and line on bad input.
 
-    Vectorised: the rows are split once and every numeric column is converted in one numpy call.
+    Vectorised: the body is split once and every numeric column is converted in one C-level pass.
     Non-unit quaternions are normalised; zero quaternions, NaN/inf, time going backwards for a
     device, unknown classes or roles and missing or unknown columns are errors.
     """
+    try:
+        return _read_log(path, require_full_set, verify_fields=False)
+    except LogFormatError:
+        # the fast path counts fields per line only when the total is off; a bad line can hide
+        # behind another one, so on any error read again, checking every line, for the right message
+        return _read_log(path, require_full_set, verify_fields=True)
+
+
+def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bool) -> TrackerLog:
+    """See :func:`read_log`."""
     path = os.fspath(path)
     try:
         with open(path, "rb") as fh:
@@ -207,14 +217,16 @@ def read_log(path: str | os.PathLike, require_full_set: bool = False) -> Tracker
         lens = np.fromiter((len(r) for r in rows), dtype=np.int64, count=n)
         flat = [f for r in rows for f in r] if (lens == ncol).all() else []
     else:
-        joined = body_text
-        raw = np.frombuffer(joined.encode("utf-8"), dtype=np.uint8)
-        ends = np.concatenate((np.flatnonzero(raw == 10), [raw.size]))
-        commas = np.flatnonzero(raw == 44)
-        lens = np.diff(np.concatenate(([0], np.searchsorted(commas, ends)))) + 1
-        n = int(lens.size)
-        flat = joined.replace("\n", ",").split(",") if (lens == ncol).all() else []
-        del joined, raw
+        n = body_text.count("\n") + 1
+        flat = body_text.replace("\n", ",").split(",")
+        if verify_fields or len(flat) != n * ncol:
+            raw = np.frombuffer(body_text.encode("utf-8"), dtype=np.uint8)
+            ends = np.concatenate((np.flatnonzero(raw == 10), [raw.size]))
+            commas = np.flatnonzero(raw == 44)
+            lens = np.diff(np.concatenate(([0], np.searchsorted(commas, ends)))) + 1
+            del raw
+        else:
+            lens = np.full(n, ncol)
     if line_no is None:
         line_no = np.arange(header_line + 1, header_line + 1 + n)
     if (lens != ncol).any():
