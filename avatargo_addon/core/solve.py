@@ -60,8 +60,9 @@ class SolverSetup:
     keyed: np.ndarray  # indices of bones to key (rotation)
     slot: np.ndarray  # (B + 1,) slot of each driven bone in the solve's delta array; K = identity
     slot_pre: np.ndarray  # (B,) slot each bone takes its delta from before the limbs are solved
+    spine_rel: np.ndarray  # (n + 1, 3) reference segments hips -> spine chain -> head
     slot_fin: np.ndarray  # (B,) the same once the limbs are solved
-    pre_levels: list[tuple[np.ndarray, ...]]  # FK levels towards the limb roots: (rows, parent rows, bones, parents)
+    pre_levels: list[tuple[np.ndarray, ...]]  # FK levels towards the limb roots: (rows, parent rows, parents, offsets)
     pre_row: dict[int, int]  # bone -> row in the limb-root FK array (the hips are row 0)
     limb_arrays: dict  # the four limbs stacked along one axis, for one vectorised IK pass
     forward0: np.ndarray
@@ -100,14 +101,16 @@ def prepare(rig: Rig, tpose: TPose, calib: Calibration) -> SolverSetup:
     driven = np.zeros(len(rig.names), dtype=bool)
     driven[[hips, head]] = True
     driven[chain] = True
+    # clavicles the solve may turn for reach: each side's shoulder bone, when it is not on the spine
+    shoulder_of = {side: rig.idx(f"{side}_shoulder") for side in ("left", "right")
+                   if rig.has(f"{side}_shoulder") and rig.idx(f"{side}_shoulder") not in (hips, head)}
+    driven[list(shoulder_of.values())] = True
     limbs = []
     for side in ("left", "right"):
         for kind, (ra, rm, re_), dev in (("arm", ("upper_arm", "lower_arm", "hand"), f"{side}_hand"),
                                           ("leg", ("upper_leg", "lower_leg", "foot"), f"{side}_foot")):
             a, m, e = rig.idx(f"{side}_{ra}"), rig.idx(f"{side}_{rm}"), rig.idx(f"{side}_{re_}")
             driven[[a, m, e]] = True
-            if kind == "arm" and rig.has(f"{side}_shoulder") and rig.idx(f"{side}_shoulder") not in (hips, head):
-                driven[rig.idx(f"{side}_shoulder")] = True
             if kind == "leg":
                 pole0 = fwd0.copy()
             else:
@@ -123,12 +126,10 @@ def prepare(rig: Rig, tpose: TPose, calib: Calibration) -> SolverSetup:
     offs_o = np.array([calib.offsets[r][0] for r in DEVICE_ROLES])
     offs_q = np.array([calib.offsets[r][1] for r in DEVICE_ROLES])
     keyed = np.nonzero(driven)[0]
-    pre = driven.copy()
-    shoulders = [rig.idx(f"{lb.side}_shoulder") for lb in limbs if lb.kind == "arm" and rig.has(f"{lb.side}_shoulder")
-                 and driven[rig.idx(f"{lb.side}_shoulder")]]
+    pre = driven.copy()  # what is driven before the limbs are solved
     for lb in limbs:
         pre[[lb.a, lb.m, lb.e]] = False
-    pre[shoulders] = False
+    pre[list(shoulder_of.values())] = False
     hips_sub = set(rig.subtree(hips).tolist())
     # bones needed to place the limb roots: the limb roots and their ancestors below the hips
     need = set()
@@ -146,15 +147,15 @@ def prepare(rig: Rig, tpose: TPose, calib: Calibration) -> SolverSetup:
                 pre_row[b] = len(pre_row)
             par = [int(rig.parents[b]) for b in sel]
             pre_levels.append((np.array([pre_row[b] for b in sel]), np.array([pre_row[p] for p in par]),
-                               np.array(sel), np.array(par)))
+                               np.array(par), ref_pos[sel] - ref_pos[par]))
     B = len(rig.names)
     slot = np.full(B + 1, keyed.size, dtype=np.int64)
     slot[keyed] = np.arange(keyed.size)
+    slot_pre = slot[_drivers(rig, pre, hips_sub)]
     is_leg = np.array([lb.kind == "leg" for lb in limbs])
     limb_arrays = {
         "rows": np.array([pre_row[lb.a] for lb in limbs]),
         "dev": np.array([lb.device for lb in limbs]),
-        "end": np.array([lb.e for lb in limbs]),
         "sa": slot[[lb.a for lb in limbs]], "sm": slot[[lb.m for lb in limbs]], "se": slot[[lb.e for lb in limbs]],
         "l1": np.array([lb.l1 for lb in limbs]), "l2": np.array([lb.l2 for lb in limbs]),
         "f0u_c": rq.qconj(np.array([lb.f0u for lb in limbs])), "f0l_c": rq.qconj(np.array([lb.f0l for lb in limbs])),
@@ -166,19 +167,19 @@ def prepare(rig: Rig, tpose: TPose, calib: Calibration) -> SolverSetup:
         "twist": np.where(is_leg, 0.0, FOREARM_TWIST)[:, None],
         "ref_rot_end_c": rq.qconj(ref_rot[[lb.e for lb in limbs]]),
     }
-    arms = [k for k, lb in enumerate(limbs) if lb.kind == "arm" and rig.has(f"{lb.side}_shoulder")
-            and driven[rig.idx(f"{lb.side}_shoulder")]]
+    arms = [(k, shoulder_of[lb.side]) for k, lb in enumerate(limbs) if lb.kind == "arm" and lb.side in shoulder_of]
+    bones = np.array([b for _, b in arms], dtype=np.int64)
     limb_arrays["shrug"] = {
-        "limbs": np.array(arms, dtype=np.int64),
-        "rows": np.array([pre_row[rig.idx(f"{limbs[k].side}_shoulder")] for k in arms], dtype=np.int64),
-        "slots": slot[[rig.idx(f"{limbs[k].side}_shoulder") for k in arms]] if arms else np.zeros(0, np.int64),
-        "parent_slots": slot[_drivers(rig, pre, hips_sub)][[int(rig.parents[rig.idx(f"{limbs[k].side}_shoulder")]) for k in arms]]
-        if arms else np.zeros(0, np.int64),
+        "limbs": np.array([k for k, _ in arms], dtype=np.int64),
+        "rows": np.array([pre_row[b] for b in bones], dtype=np.int64),
+        "slots": slot[bones],
+        "parent_slots": slot_pre[rig.parents[bones]],
     }
+    spine_pts = np.concatenate(([hips], chain, [head]))
     s = calib.placement.scale
     return SolverSetup(rig=rig, calib=calib, ref_pos=ref_pos, ref_rot=ref_rot, offs_o=offs_o, offs_q=offs_q,
                        hips=hips, head=head, chain=chain, chain_frac=frac, chest=chest, limbs=limbs, driven=driven,
-                       keyed=keyed, slot=slot, slot_pre=slot[_drivers(rig, pre, hips_sub)],
+                       keyed=keyed, slot=slot, slot_pre=slot_pre, spine_rel=ref_pos[spine_pts[1:]] - ref_pos[spine_pts[:-1]],
                        slot_fin=slot[_drivers(rig, driven, hips_sub)], pre_levels=pre_levels, pre_row=pre_row,
                        limb_arrays=limb_arrays, forward0=fwd0, out_rot=rig.object_rot, out_scale=s * rig.object_scale,
                        out_loc=s * rig.object_matrix[:3, 3], rest_local_rot=rig.rest_local_rot,
@@ -269,7 +270,7 @@ def solve(setup: SolverSetup, dev_p: np.ndarray, dev_q: np.ndarray) -> Pose:
     world space, in :data:`DEVICE_ROLES` order (head, left_hand, right_hand, waist, left_foot,
     right_foot). Pure numpy; no state is kept between calls."""
     F = dev_p.shape[0]
-    ref_pos, ref_rot = setup.ref_pos, setup.ref_rot
+    ref_rot = setup.ref_rot
     pj, qj = joint_targets(setup, dev_p, dev_q)
     S = setup.slot
     K = setup.keyed.size
@@ -284,8 +285,7 @@ def solve(setup: SolverSetup, dev_p: np.ndarray, dev_q: np.ndarray) -> Pose:
     if chain.size:
         D[:, cs] = d_hips[:, None, :]
         head_t = pj[:, 0]
-        pts = np.concatenate(([h], chain, [setup.head]))
-        rel = ref_pos[pts[1:]] - ref_pos[pts[:-1]]  # (n+1, 3)
+        rel = setup.spine_rel
         for _ in range(SPINE_ITERATIONS):
             # joints along the chain for the current deltas
             Dc = np.concatenate((d_hips[:, None, :], D[:, cs]), axis=1)  # rotation carrying each segment
@@ -299,8 +299,8 @@ def solve(setup: SolverSetup, dev_p: np.ndarray, dev_q: np.ndarray) -> Pose:
     # place the limb roots: FK only along the paths from the hips to the shoulders and hip joints
     pos = np.empty((F, len(setup.pre_row), 3))
     pos[:, 0] = p_hips
-    for rows, prows, sel, par in setup.pre_levels:
-        pos[:, rows] = pos[:, prows] + rq.qrot(D[:, setup.slot_pre[par]], ref_pos[sel] - ref_pos[par])
+    for rows, prows, par, off in setup.pre_levels:
+        pos[:, rows] = pos[:, prows] + rq.qrot(D[:, setup.slot_pre[par]], off)
     # the four limbs at once: analytic two-bone IK with pole directions
     L = setup.limb_arrays
     d_chest = D[:, setup.slot_pre[setup.chest]]
