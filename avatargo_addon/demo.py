@@ -25,7 +25,7 @@ def run_demo(out_dir: str, rig: str | None = None, render: bool = True) -> int:
     from .core.errors import AvatarGoError
     from .core.logio import read_log, write_log
     from .core.solve import residuals
-    from .core.synth import synthesize, truth_offsets
+    from .core.synth import synthesize, truth_joints
 
     rig = rig or RIG
     try:
@@ -57,17 +57,10 @@ def run_demo(out_dir: str, rig: str | None = None, render: bool = True) -> int:
 
     # accuracy against the performer's own joints: the performer's skeleton as the avatar
     truth_err = {}
-    from .core import rotations as rq
-    from .core.conventions import vr_to_blender_pos
-    from .core.sampling import sample_track
-
     for mode in ("exact", "fixed"):
         res = retarget.run(CLIP, log_path, None, retarget.Options(offsets=mode, quiet=True))
-        errs = {}
-        for dev, (role, joint, off, _) in truth_offsets(log).items():
-            p, q, _ = sample_track(log.devices[dev], res.times)
-            true = p + rq.qrot(q, vr_to_blender_pos(off))
-            errs[role] = np.linalg.norm(res.pose.pos[:, res.rig.names.index(joint)] - true, axis=-1) * 100
+        errs = {role: np.linalg.norm(res.pose.pos[:, res.rig.names.index(joint)] - true, axis=-1) * 100
+                for role, (joint, true) in truth_joints(log, res.times).items()}
         truth_err[mode] = (res.times, errs)
 
     plot = os.path.join(out_dir, "residuals_exact_vs_fixed.png")

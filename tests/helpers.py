@@ -5,20 +5,14 @@ import re
 
 import numpy as np
 
-from avatargo_addon.core import rotations as rq
+from avatargo_addon.core import synth
 from avatargo_addon.core.bvh import BvhClip, fk_world, guess_unit, local_rotations
-from avatargo_addon.core.conventions import vr_to_blender_pos
-from avatargo_addon.core.sampling import sample_track
-from avatargo_addon.core.synth import T_BLEND1, truth_offsets
+from avatargo_addon.core.synth import T_BLEND1
 
 
 def truth_joints(log, times: np.ndarray) -> dict[str, np.ndarray]:
     """joint name -> true world positions (F, 3) at ``times`` (device pose + true mounting)."""
-    out = {}
-    for dev, (_, joint, off, _) in truth_offsets(log).items():
-        p, q, _ = sample_track(log.devices[dev], times)
-        out[joint] = p + rq.qrot(q, vr_to_blender_pos(off))
-    return out
+    return {joint: pos for joint, pos in synth.truth_joints(log, times).values()}
 
 
 def flexion_deg(hip: np.ndarray, knee: np.ndarray, ankle: np.ndarray) -> np.ndarray:

@@ -155,11 +155,10 @@ def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bo
     if "\r" in text:
         text = text.replace("\r\n", "\n").replace("\r", "\n")
     # metadata and header are at the top: split only those lines, keep the body as one string
-    head_end, k = 0, 0
+    head_end = 0
     while True:
         nl = text.find("\n", head_end)
         line = text[head_end:] if nl < 0 else text[head_end:nl]
-        k += 1
         head_end = len(text) if nl < 0 else nl + 1
         if not (line.startswith("#") or not line.strip()) or nl < 0:
             break

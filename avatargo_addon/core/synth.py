@@ -14,11 +14,12 @@ from __future__ import annotations
 import numpy as np
 
 from . import rotations as rq
-from .bvh import BvhClip, fk_world, guess_unit, local_rotations
+from .bvh import BvhClip, fk_world, guess_unit, local_rotations, rest_positions
 from .calibration import DEVICE_ROLES, CLASS_OF, JOINT_OF, identify_roles
-from .conventions import blender_to_vr_pos, blender_to_vr_quat
+from .conventions import C, blender_to_vr_pos, blender_to_vr_quat, vr_to_blender_pos
 from .logio import DeviceTrack, TrackerLog
-from .skeleton import UP, Rig, compute_tpose
+from .sampling import sample_track
+from .skeleton import UP, Rig, compute_tpose, fk
 
 RATE = 90.0
 T_PRESS1, T_WALK0, T_WALK1, T_PRESS2, T_BLEND0, T_BLEND1 = 1.5, 2.5, 4.0, 5.5, 6.5, 8.0
@@ -26,9 +27,6 @@ T_PRESS1, T_WALK0, T_WALK1, T_PRESS2, T_BLEND0, T_BLEND1 = 1.5, 2.5, 4.0, 5.5, 6
 
 def rig_from_bvh(clip: BvhClip, unit: float, name: str = "bvh") -> Rig:
     """A :class:`Rig` for a BVH skeleton (bones along world axes at rest), Blender space, metres."""
-    from .bvh import rest_positions
-    from .conventions import C
-
     p, ends = rest_positions(clip)
     J = len(clip.names)
     heads = (p @ C.T) * unit
@@ -242,8 +240,6 @@ def synthesize(clip: BvhClip, seed: int = 0, noise_mm: float = 0.0, rate: float 
 def _fk_from_world_rot(rig: Rig, wrot: np.ndarray, root_pos: np.ndarray, rest_rot: np.ndarray) -> np.ndarray:
     """Joint positions for world joint orientations of a rig whose rest orientations are ``rest_rot``."""
     D = rq.qmul(wrot, rq.qconj(rest_rot))
-    from .skeleton import fk
-
     return fk(rig, rig.rest_pos, D, root_pos=root_pos[..., None, :])
 
 
@@ -264,4 +260,14 @@ def truth_offsets(log: TrackerLog) -> dict[str, tuple[str, str, np.ndarray, np.n
                 parts[cur].append(tok)
         out[k[len("truth."):]] = (parts["role"][0], parts["joint"][0], np.array(parts["offset"], float),
                                   np.array(parts["rotation"], float))
+    return out
+
+
+def truth_joints(log: TrackerLog, times: np.ndarray) -> dict[str, tuple[str, np.ndarray]]:
+    """role -> (joint name, true world positions (F, 3) at ``times``): each device's pose carried
+    through its true mounting from the metadata. For measuring only."""
+    out = {}
+    for dev, (role, joint, off, _) in truth_offsets(log).items():
+        p, q, _ = sample_track(log.devices[dev], times)
+        out[role] = (joint, p + rq.qrot(q, vr_to_blender_pos(off)))
     return out
