@@ -30,12 +30,10 @@ def _t(fn, repeat: int = 1):
 def run_bench(rig: str | None = None, seconds: float = 60.0) -> int:
     import bpy
 
-    from .blender import bake, retarget, rigio
+    from .blender import bake, retarget
     from .core.bvh import read_bvh
-    from .core.calibration import calibrate
     from .core.logio import read_log, write_log
-    from .core.skeleton import compute_tpose
-    from .core.solve import prepare, solve, to_basis
+    from .core.solve import solve, to_basis
     from .core.synth import T_BLEND1, synthesize
 
     rig = rig or RIG
@@ -56,15 +54,11 @@ def run_bench(rig: str | None = None, seconds: float = 60.0) -> int:
         t_e2e, res = _t(lambda: retarget.run(rig, log_path, out, retarget.Options(quiet=True)), 2)
         F30 = res.report["frames"]
 
-        # the vectorised solve on every 90 Hz sample time
+        # the vectorised solve on every 90 Hz sample time, with the run's own rig and calibration
+        setup, r, arm = res.setup, res.rig, res.armature
         log = read_log(log_path)
-        rigio.reset_scene()
-        arm = rigio.import_rig(rig)
-        r = rigio.rig_from_object(arm)
-        r.map()
-        tp = compute_tpose(r)
-        cal = calibrate(log, r, tp)
-        setup = prepare(r, tp, cal)
+        cal = setup.calib
+        log_seconds = log.t1 - log.t0
         times90 = np.arange(log.t0, log.t1, 1.0 / 90.0)
         P, Q, _ = retarget.sample_devices(log, cal, times90)
         t_solve, pose = _t(lambda: solve(setup, P, Q), 3)
@@ -81,9 +75,7 @@ def run_bench(rig: str | None = None, seconds: float = 60.0) -> int:
         rows.append(("one frame at a time (live), body", f"{np.median(one):.0f} us median", f"p99 {np.percentile(one, 99):.0f} us"))
 
         # bake only (bulk F-curves), at 30 fps
-        times30 = res.times
-        P30, Q30, _ = retarget.sample_devices(log, cal, times30)
-        rot30, loc30 = to_basis(setup, solve(setup, P30, Q30))
+        rot30, loc30 = to_basis(setup, solve(setup, res.dev_p, res.dev_q))
         hips = r.idx("hips")
 
         def bulk():
@@ -112,13 +104,13 @@ def run_bench(rig: str | None = None, seconds: float = 60.0) -> int:
         rows.append(("bake, naive keyframe_insert", f"{F30 / t_naive_bake:,.0f} frames/s", f"bulk is {t_naive_bake / t_bake:.0f}x faster"))
         common = t_e2e - res.timings["bake_s"]
         t_naive_e2e = common + t_naive_bake
-        rows.append(("retarget end to end (CLI path)", f"{t_e2e:.2f} s", f"{seconds:.0f} s log -> {F30} frames .blend"))
+        rows.append(("retarget end to end (CLI path)", f"{t_e2e:.2f} s", f"{log.t1 - log.t0:.0f} s log -> {F30} frames .blend"))
         rows.append(("  of which: import rig", f"{res.timings['import_rig_s']:.2f} s", ""))
         rows.append(("  of which: read log", f"{res.timings['read_log_s']:.2f} s", ""))
         rows.append(("  of which: solve + bake", f"{res.timings['solve_s'] + res.timings['bake_s']:.3f} s", ""))
         rows.append(("same log, naive bake, end to end", f"{t_naive_e2e:.2f} s", f"ratio {t_naive_e2e / t_e2e:.1f}x"))
         rows.append(("solve + bake vs naive solve + bake", "", f"ratio {(res.timings['solve_s'] + t_naive_bake) / (res.timings['solve_s'] + t_bake):.0f}x"))
-    print(f"AvatarGo benchmark: bpy {bpy.app.version_string}, rig {os.path.basename(rig)}, {seconds:.0f} s log at 90 Hz (six devices)")
+    print(f"AvatarGo benchmark: bpy {bpy.app.version_string}, rig {os.path.basename(rig)}, {log_seconds:.0f} s log at 90 Hz (six devices)")
     w = max(len(a) for a, _, _ in rows)
     for a, b, c in rows:
         print(f"  {a:<{w}}  {b:>18}  {c}")
