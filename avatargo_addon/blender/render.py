@@ -74,7 +74,7 @@ def _device_markers() -> None:
         box.location = (0, 0, 0)
 
 
-def _label(cam: bpy.types.Object, text: str) -> None:
+def _label(cam: bpy.types.Object, text: str) -> bpy.types.Object:
     """A caption in the camera's top-left corner (a text object parented to the camera)."""
     curve = bpy.data.curves.new("label", "FONT")
     curve.body = text
@@ -84,6 +84,7 @@ def _label(cam: bpy.types.Object, text: str) -> None:
     ob.parent = cam
     ob.location = (-0.33, 0.36, -1.0)
     ob.data.materials.append(_material("label", (0.02, 0.02, 0.03, 1.0)))
+    return ob
 
 
 def render_frames(blend: str, frames: list[int], forward: np.ndarray, size=(360, 480), samples: int = 8,
@@ -96,8 +97,8 @@ def render_frames(blend: str, frames: list[int], forward: np.ndarray, size=(360,
     cam, target = _setup_scene(size, samples)
     _device_markers()
     arm = next(o for o in bpy.data.objects if o.type == "ARMATURE")
-    names = [b.name for b in arm.data.bones]
-    hips = json_role(arm, "hips", names)
+    hips = json.loads(arm["avatargo_mapping"])["hips"]  # written by the retarget
+    caption = _label(cam, label) if label else None
     right = np.cross(forward, [0, 0, 1.0])
     scene = bpy.context.scene
     tiles = []
@@ -108,11 +109,8 @@ def render_frames(blend: str, frames: list[int], forward: np.ndarray, size=(360,
             target.location = (h[0], h[1], 0.85)
             c = np.array([h[0], h[1], 1.05]) + 2.7 * forward + 1.1 * right
             cam.location = tuple(c)
-            if k == 0 and label:
-                _label(cam, label)
-            elif k == 1 and label:
-                for ob in [o for o in bpy.data.objects if o.name.startswith("label")]:
-                    bpy.data.objects.remove(ob)
+            if caption is not None:
+                caption.hide_render = k > 0  # the caption goes on the first frame only
             path = os.path.join(tmp, f"f{k}.png")
             scene.render.filepath = path
             with rigio.quiet():
@@ -122,12 +120,6 @@ def render_frames(blend: str, frames: list[int], forward: np.ndarray, size=(360,
             bpy.data.images.remove(img)
             tiles.append(px)
     return np.concatenate(tiles, axis=1)
-
-
-def json_role(arm, role: str, names: list[str]) -> str:
-    """The bone the retarget mapped to ``role`` (stored on the armature as JSON)."""
-    mapping = json.loads(arm.get("avatargo_mapping", "{}"))
-    return mapping.get(role, names[0])
 
 
 def save_png(pixels: np.ndarray, path: str) -> None:
