@@ -33,6 +33,11 @@ def _product_tensor() -> tuple[np.ndarray, np.ndarray]:
 
 
 _QMUL16, _QROT16 = _product_tensor()
+#: cross product as (a (x) b) @ _CROSS9 (the Levi-Civita symbol, laid out (9, 3))
+_CROSS9 = np.zeros((3, 3, 3))
+for _i, _j, _k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+    _CROSS9[_i, _j, _k], _CROSS9[_j, _i, _k] = 1.0, -1.0
+_CROSS9 = _CROSS9.reshape(9, 3)
 
 
 def qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -73,6 +78,9 @@ def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Cross product over the last axis (..., 3); broadcasts, and is much faster than ``np.cross``."""
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
+    if a.size <= 4 * _SMALL and b.size <= 4 * _SMALL:
+        outer = a[..., :, None] * b[..., None, :]
+        return outer.reshape(outer.shape[:-2] + (9,)) @ _CROSS9
     a0, a1, a2 = a[..., 0], a[..., 1], a[..., 2]
     b0, b1, b2 = b[..., 0], b[..., 1], b[..., 2]
     return np.stack((a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0), axis=-1)
