@@ -183,7 +183,10 @@ def build_hands(rig, ref_pos: np.ndarray, ref_rot: np.ndarray, scale: float = 1.
             continue
         hb = rig.idx(f"{side}_hand")
         qh = ref_rot[hb]
-        to_h = lambda p: rq.qrot(rq.qconj(qh), p - ref_pos[hb])  # noqa: E731
+
+        def to_h(p: np.ndarray, qh: np.ndarray = qh, hb: int = hb) -> np.ndarray:
+            return rq.qrot(rq.qconj(qh), p - ref_pos[hb])
+
         chains = {}
         for f, name in enumerate(FINGERS):
             ch = list(fingers[side].get(name, []))
@@ -242,8 +245,8 @@ def build_hands(rig, ref_pos: np.ndarray, ref_rot: np.ndarray, scale: float = 1.
             rows.append(row)
     if not per_hand:
         return None
-    st = lambda key: np.array([r[key] for r in rows])  # noqa: E731
-    ph = lambda i: np.array([p[i] for p in per_hand])  # noqa: E731
+    st = lambda key: np.array([r[key] for r in rows])
+    ph = lambda i: np.array([p[i] for p in per_hand])
     return Hands(sides=tuple(p[0] for p in per_hand), hand_bones=np.array([p[1] for p in per_hand], dtype=np.int64),
                  finger_hand=st("hand").astype(np.int64), kind=st("kind").astype(np.int64),
                  bones=st("bones").astype(np.int64), present=st("present").astype(bool), pivot=st("pivot"),
@@ -298,7 +301,7 @@ def angles(hands: Hands, t: np.ndarray) -> np.ndarray:
     return hands.theta_lo + t * hands.theta_range
 
 
-def _feature_tables(hands: "Hands") -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _feature_tables(hands: Hands) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Constants of :func:`_kinematics`.
 
     The first joint turns the finger by R1 = A + cos(t1) B + sin(t1) K about its base axis (A the
@@ -403,7 +406,7 @@ class GripTarget:
         self.ab = self.b - self.a
         self.inv_len2 = 1.0 / (self.ab * self.ab).sum(-1)
 
-    def take(self, idx) -> "GripTarget":
+    def take(self, idx) -> GripTarget:
         return GripTarget(self.a[idx], self.b[idx], self.radius, self.origin[idx], self.up[idx], self.right[idx],
                           self.lift[idx])
 
