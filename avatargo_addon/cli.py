@@ -28,6 +28,15 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--capture-at", type=float, metavar="SEC", help="time of the walk-in capture instead of the second press")
     r.add_argument("--calibration", metavar="CAL.json", help="reuse a saved calibration (a report holds one)")
     r.add_argument("--report", metavar="REPORT.json", help="write residuals, roles, scale and timings as JSON")
+    r.add_argument("--no-fingers", action="store_true", help="do not close the hands on the controllers")
+    r.add_argument("--controller", metavar="MODEL",
+                   help="controller model for the grip: vive_wand, index or quest_touch (default: the log's "
+                        "'controller' metadata, else vive_wand)")
+    r.add_argument("--finger-curl", type=float, default=110.0, metavar="DEG",
+                   help="closing angle of each finger joint (default 110)")
+    r.add_argument("--grip-fit", choices=("palm", "measured"), default="palm",
+                   help="palm: move each hand so the handle lies in its palm, keeping the measured orientation "
+                        "(default, exact offsets); measured: keep the walk-in's hand offset as it is")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
 
     s = sub.add_parser("synth", help="turn a mocap clip (BVH) into a realistic tracker log")
@@ -60,13 +69,20 @@ def main(argv: list[str] | None = None) -> int:
 
             opts = retarget.Options(offsets=args.offsets, fps=args.fps, bone_map=args.bone_map, scale=args.scale,
                                     tpose_at=args.tpose_at, capture_at=args.capture_at, calibration=args.calibration,
-                                    report=args.report, quiet=args.quiet)
+                                    report=args.report, quiet=args.quiet, fingers=not args.no_fingers,
+                                    controller=args.controller, finger_curl=args.finger_curl, grip_fit=args.grip_fit)
             res = retarget.run(args.rig, args.log, args.out, opts)
             rep = res.report
             rc = rep["residual_cm"]
             print(f"{args.out}: {rep['frames']} frames at {rep['fps']:g} fps, scale {rep['scale']:.3f}, {rep['offsets']} offsets; "
                   f"residual cm (mean) root {rc['root']['mean']:.2f}, ankles {rc['left_ankle']['mean']:.2f}/{rc['right_ankle']['mean']:.2f}, "
                   f"wrists {rc['left_wrist']['mean']:.2f}/{rc['right_wrist']['mean']:.2f}")
+            fr = rep["fingers"]
+            if fr["solved"]:
+                print("fingers: " + "; ".join(f"{side} mean |SDF| {h['mean_abs_sdf_mm']:.2f} mm, max penetration "
+                                               f"{h['max_penetration_mm']:.2f} mm" for side, h in fr["hands"].items()))
+            else:
+                print(f"fingers: not solved ({fr['reason']})")
             return 0
         if args.cmd == "synth":
             from .core.bvh import read_bvh

@@ -131,3 +131,91 @@ def save_png(pixels: np.ndarray, path: str) -> None:
     img.file_format = "PNG"
     img.save()
     bpy.data.images.remove(img)
+
+
+def _capsule(ctrl, mat) -> bpy.types.Object:
+    """A mesh of the controller's capsule (eq. 5's shape) in the device frame."""
+    import bmesh
+
+    bm = bmesh.new()
+    a, b, r = np.asarray(ctrl.a), np.asarray(ctrl.b), ctrl.radius
+    axis = (b - a) / np.linalg.norm(b - a)
+    ref = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+    u = np.cross(axis, ref)
+    u /= np.linalg.norm(u)
+    v = np.cross(axis, u)
+    rings, seg = 24, 32
+    verts = []
+    # a capsule as a stack of rings: the bottom hemisphere, the cylinder, the top hemisphere
+    for i in range(rings + 1):
+        phi = np.pi * i / rings  # 0 .. pi along the whole capsule
+        z, rad = -np.cos(phi) * r, np.sin(phi) * r
+        centre = a if i <= rings // 2 else b
+        if i == rings // 2:
+            for c in (a, b):
+                verts.append([bm.verts.new(tuple(c + rad * (np.cos(t) * u + np.sin(t) * v)))
+                              for t in np.linspace(0, 2 * np.pi, seg, endpoint=False)])
+            continue
+        ring_c = centre + z * axis
+        verts.append([bm.verts.new(tuple(ring_c + rad * (np.cos(t) * u + np.sin(t) * v)))
+                      for t in np.linspace(0, 2 * np.pi, seg, endpoint=False)])
+    for r0, r1 in zip(verts[:-1], verts[1:]):
+        for k in range(seg):
+            bm.faces.new((r0[k], r0[(k + 1) % seg], r1[(k + 1) % seg], r1[k]))
+    me = bpy.data.meshes.new("controller capsule")
+    bm.to_mesh(me)
+    bm.free()
+    for poly in me.polygons:
+        poly.use_smooth = True
+    ob = bpy.data.objects.new("controller capsule", me)
+    bpy.context.scene.collection.objects.link(ob)
+    me.materials.append(mat)
+    return ob
+
+
+#: camera offset from the controller: along its right axis, world up, the back of the hand (metres)
+VIEW = (-0.36, 0.05, 0.2)
+
+
+def render_hand(blend: str, frame: int, side: str, size=(480, 360), samples: int = 16, label: str | None = None) -> np.ndarray:
+    """A close-up of one hand around its controller at ``frame`` of a retargeted .blend: the
+    controller's capsule drawn where the grip solve holds it (attached to the hand)."""
+    from mathutils import Matrix, Quaternion, Vector
+
+    from ..core.fingers import controller_for
+
+    with rigio.quiet():
+        bpy.ops.wm.open_mainfile(filepath=blend, load_ui=False)
+    rigio.fbx_light_shim()
+    cam, target = _setup_scene(size, samples)
+    cam.data.lens = 60
+    arm = next(o for o in bpy.data.objects if o.type == "ARMATURE")
+    grip = json.loads(arm["avatargo_grip"])
+    hand = grip["hands"][side]
+    ctrl = controller_for(grip["controller"])
+    scene = bpy.context.scene
+    scene.frame_set(frame)
+    mw = arm.matrix_world @ arm.pose.bones[hand["bone"]].matrix
+    loc, rot, _ = mw.decompose()
+    dev = Matrix.LocRotScale(loc + rot @ Vector(hand["position"]), rot @ Quaternion(hand["rotation"]), None)
+    cap = _capsule(ctrl, _material("controller", (0.08, 0.08, 0.09, 1.0)))
+    cap.matrix_world = dev
+    centre = dev @ Vector(tuple(0.5 * (np.asarray(ctrl.a) + np.asarray(ctrl.b))))
+    target.location = centre
+    # look from the back of the hand and a little from the side of the thumb
+    back = rot @ Vector((0.0, 0.0, 1.0))
+    up = Vector((0.0, 0.0, 1.0))
+    side_v = (dev.to_3x3() @ Vector((1.0, 0.0, 0.0))).normalized()
+    cam.location = centre + VIEW[0] * side_v + VIEW[1] * up + VIEW[2] * back.normalized()
+    if label:
+        lab = _label(cam, label)
+        lab.data.size = 0.035
+    with tempfile.TemporaryDirectory() as tmp:
+        path = os.path.join(tmp, "hand.png")
+        scene.render.filepath = path
+        with rigio.quiet():
+            bpy.ops.render.render(write_still=True)
+        img = bpy.data.images.load(path)
+        px = np.array(img.pixels[:], dtype=np.float32).reshape(size[1], size[0], 4)
+        bpy.data.images.remove(img)
+    return px

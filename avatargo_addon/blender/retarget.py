@@ -17,9 +17,10 @@ import numpy as np
 from ..core.calibration import DEVICE_ROLES, Calibration, calibrate
 from ..core.errors import AvatarGoError, MappingError, OutputError
 from ..core.logio import TrackerLog, read_log
-from ..core.sampling import sample_track
+from ..core import fingers as fg
+from ..core.sampling import sample_track, sample_trigger
 from ..core.skeleton import Rig, compute_tpose
-from ..core.solve import SolverSetup, prepare, residuals, solve, to_basis
+from ..core.solve import FingerOptions, SolverSetup, prepare, residuals, solve, to_basis
 from . import bake, rigio
 
 OUT_EXTENSIONS = (".blend", ".fbx", ".bvh")
@@ -37,6 +38,10 @@ class Options:
     calibration: str | None = None
     report: str | None = None
     quiet: bool = False
+    fingers: bool = True
+    controller: str | None = None  # None: the log's ``controller`` metadata, else the Vive wand
+    finger_curl: float = 110.0
+    grip_fit: str = "palm"
     own_scene: bool = True  # the CLI owns its scene (fps, frame range); the add-on never changes the user's
 
 
@@ -115,6 +120,39 @@ def sample_devices(log: TrackerLog, calib: Calibration, times: np.ndarray) -> tu
     return np.stack(P, 1), np.stack(Q, 1), held
 
 
+def sample_triggers(log: TrackerLog, calib: Calibration, times: np.ndarray) -> np.ndarray | None:
+    """(F, 6) trigger values per device role (NaN where there is none); None when no controller has any."""
+    out = np.full((times.shape[0], len(DEVICE_ROLES)), np.nan)
+    for k, r in enumerate(DEVICE_ROLES):
+        if r.endswith("_hand"):
+            out[:, k] = sample_trigger(log.devices[calib.roles[r]], times)
+    return None if np.isnan(out).all() else out
+
+
+def _controller(name: str, where: str) -> fg.ControllerModel:
+    try:
+        return fg.controller_for(name)
+    except KeyError:
+        raise AvatarGoError(f"{where}: unknown controller model '{name}' (known: {', '.join(fg.CONTROLLERS)})") from None
+
+
+def finger_report(setup: SolverSetup, pose, trig: np.ndarray | None, opts: Options) -> dict:
+    if not opts.fingers:
+        return {"solved": False, "reason": "--no-fingers"}
+    grip = setup.grip
+    if grip is None:
+        return {"solved": False, "reason": "the rig has no usable finger bones"}
+    g = grip.target(trig, pose.fingers.shape[0])
+    per_hand = fg.metrics(grip.hands, g, pose.fingers)
+    for h, side in enumerate(grip.hands.sides):
+        per_hand[side]["iterations_mean"] = round(float(pose.finger_iterations.mean()), 3)
+        per_hand[side]["iterations_max"] = int(pose.finger_iterations.max())
+        per_hand[side]["palm_fit_cm"] = round(float(grip.fit_shift[h]) * 100, 2)
+    return {"solved": True, "controller": grip.ctrl.name, "curl_deg": grip.opts.curl_deg, "fit": grip.opts.fit,
+            "trigger": trig is not None, "joints": int(grip.hands.joint_bones.size), "hands": per_hand,
+            "notes": list(grip.hands.notes)}
+
+
 def frame_times(log: TrackerLog, fps: float) -> np.ndarray:
     n = int(np.floor((log.t1 - log.t0) * fps + 1e-9)) + 1
     return log.t0 + np.arange(n) / fps
@@ -140,6 +178,10 @@ def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options
         raise AvatarGoError(f"--fps {opts.fps:g}: must be between 0 and 1000")
     if opts.scale is not None and not (0.05 < opts.scale < 20):
         raise AvatarGoError(f"--scale {opts.scale:g}: must be between 0.05 and 20")
+    if not (10.0 <= opts.finger_curl <= 150.0):
+        raise AvatarGoError(f"--finger-curl {opts.finger_curl:g}: must be between 10 and 150 degrees")
+    if opts.controller is not None:
+        _controller(opts.controller, "--controller")
     t = time.perf_counter()
     log = read_log(log_path, require_full_set=True)
     timings["read_log_s"] = time.perf_counter() - t
@@ -176,14 +218,28 @@ def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options
     timings["calibrate_s"] = time.perf_counter() - t
     _progress(opts, f"calibrated ({calib.mode} offsets): scale {calib.scale:.4f}, T-pose at {calib.t_tpose:.2f} s, capture at {calib.t_capture:.2f} s")
 
-    setup = prepare(rig, tpose, calib)
+    finger_opts = None
+    if opts.fingers:
+        ctrl_name = opts.controller or log.meta.get(fg.META_KEY) or fg.DEFAULT_CONTROLLER
+        ctrl = _controller(ctrl_name, f"{log_path}: metadata '{fg.META_KEY}'" if not opts.controller else "--controller")
+        finger_opts = FingerOptions(controller=ctrl.name, curl_deg=opts.finger_curl, fit=opts.grip_fit)
+    t = time.perf_counter()
+    setup = prepare(rig, tpose, calib, finger_opts)
+    timings["prepare_s"] = time.perf_counter() - t
+    if opts.fingers:
+        if setup.grip is None:
+            _progress(opts, "fingers: the rig has no usable finger bones; hands are not closed")
+        else:
+            _progress(opts, f"fingers: {len(setup.grip.hands.joint_bones)} joints on {' and '.join(setup.grip.hands.sides)} "
+                            f"hand, {setup.grip.ctrl.label}")
     times = frame_times(log, opts.fps)
     P, Q, held = sample_devices(log, calib, times)
+    trig = sample_triggers(log, calib, times) if setup.grip is not None else None
     t = time.perf_counter()
     F = times.shape[0]
     poses = []
     for s in range(0, F, CHUNK):
-        poses.append(solve(setup, P[s : s + CHUNK], Q[s : s + CHUNK]))
+        poses.append(solve(setup, P[s : s + CHUNK], Q[s : s + CHUNK], None if trig is None else trig[s : s + CHUNK]))
         if F > CHUNK:
             _progress(opts, f"solved {min(F, s + CHUNK)}/{F} frames")
     pose = poses[0] if len(poses) == 1 else _concat(poses)
@@ -199,10 +255,16 @@ def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options
         scene.frame_start, scene.frame_end = 1, F
     arm.matrix_world = _scale_matrix(calib.scale) @ arm.matrix_world
     hips = rig.idx("hips")
-    bake.bake_armature(arm, list(setup.keyed), rot, hips, loc, name=f"AvatarGo {os.path.basename(log_path)}")
+    bake.bake_armature(arm, list(setup.out_bones), rot, hips, loc, name=f"AvatarGo {os.path.basename(log_path)}")
     arm["avatargo_calibration"] = calib.dumps()
     arm["avatargo_log"] = os.path.basename(log_path)
     arm["avatargo_mapping"] = json.dumps(hmap.as_names())
+    if setup.grip is not None:
+        g = setup.grip
+        arm["avatargo_grip"] = json.dumps({
+            "controller": g.ctrl.name, "frame": "hand bone (world metres, bone axes)",
+            "hands": {side: {"bone": rig.names[int(g.hands.hand_bones[h])], "position": g.ctrl_pos[h].round(6).tolist(),
+                             "rotation": g.ctrl_rot[h].round(8).tolist()} for h, side in enumerate(g.hands.sides)}})
     timings["bake_s"] = time.perf_counter() - t
     timings["bake_frames_per_s"] = F / max(timings["bake_s"], 1e-9)
 
@@ -219,6 +281,7 @@ def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options
         "out_of_reach_frames": {n: int(pose.out_of_reach[:, k].sum()) for k, n in enumerate(limb_names)},
         "invalid_samples": invalid, "held_frames": held,
         "calibration": calib.to_json(), "warnings": list(calib.warnings),
+        "fingers": finger_report(setup, pose, trig, opts),
     }
     if ext is not None:
         t = time.perf_counter()
@@ -238,8 +301,9 @@ def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options
 def _concat(poses):
     from ..core.solve import Pose
 
-    return Pose(poses[0].setup, *(np.concatenate([getattr(p, f) for p in poses]) for f in
-                                  ("driven", "hips_pos", "targets", "target_rot", "out_of_reach")))
+    cat = lambda f: None if getattr(poses[0], f) is None else np.concatenate([getattr(p, f) for p in poses])  # noqa: E731
+    return Pose(poses[0].setup, *(cat(f) for f in ("driven", "hips_pos", "targets", "target_rot", "out_of_reach")),
+                fingers=cat("fingers"), finger_iterations=cat("finger_iterations"))
 
 
 def _scale_matrix(s: float):

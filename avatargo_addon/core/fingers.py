@@ -41,12 +41,12 @@ CURL_DEG = 110.0
 #: the thumb's own limits (degrees from its rest pose) for its three joints: palmar abduction at the
 #: base (towards the front of the palm), then flexion towards the little finger; its open pose is the
 #: low end (the thumb a little extended), its closed pose the high end
-THUMB_DEG = ((-35.0, 40.0), (-15.0, 55.0), (-10.0, 75.0))
+THUMB_DEG = ((-40.0, 40.0), (-35.0, 55.0), (-20.0, 75.0))
 PENALTY = 2.0  # eq. 6's factor on negative distances
 THICKNESS = 0.005  # finger radius added to the capsule (metres): the joints are on the bone axis
 TIP_FRACTION = 0.75  # the fingertip pad: this fraction of the distal bone's length along it
 SEPARATOR_WEIGHT = 1.0
-THUMB_PLANE_WEIGHT = 0.5
+THUMB_PLANE_WEIGHT = 0.15
 TOLERANCE = 2e-4  # metres: a tick stops once every residual is below this ...
 MIN_STEP = 2e-3  # ... or once no interpolation factor moves more than this (the best reachable grip)
 
@@ -98,7 +98,7 @@ CONTROLLERS: dict[str, ControllerModel] = {
 }
 DEFAULT_CONTROLLER = "vive_wand"
 #: the log metadata key naming the controller model
-META_KEY = "controller"
+META_KEY = "controller_model"
 
 
 def controller_for(name: str | None) -> ControllerModel:

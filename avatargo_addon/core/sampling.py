@@ -73,3 +73,15 @@ def mean_pose(track: DeviceTrack, t: float, window: float = 0.2) -> tuple[np.nda
         return p, q
     p, q, _ = sample_track(track, np.array([t]))
     return p[0], q[0]
+
+
+def sample_trigger(track: DeviceTrack, times: np.ndarray) -> np.ndarray:
+    """The trigger value at ``times`` (F,), linearly interpolated between valid samples that carry
+    one (held before the first and after the last); NaN everywhere when the track has none."""
+    times = np.asarray(times, dtype=np.float64)
+    if track.trigger is None:
+        return np.full(times.shape, np.nan)
+    ok = track.valid & ~np.isnan(track.trigger)
+    if not ok.any():
+        return np.full(times.shape, np.nan)
+    return np.interp(times, track.t[ok], np.clip(track.trigger[ok], 0.0, 1.0))

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from . import fingers as fg
 from . import rotations as rq
 from .calibration import DEVICE_ROLES, JOINT_OF, Calibration, mannequin
 from .humanoid import normalise
@@ -72,6 +73,68 @@ class SolverSetup:
     out_loc: np.ndarray
     rest_local_rot: np.ndarray
     rest_local_pos: np.ndarray
+    grip: "GripSetup | None" = None
+
+    @property
+    def out_bones(self) -> np.ndarray:
+        """Bones :func:`to_basis` returns rotations for: the keyed body bones, then the fingers."""
+        return self.keyed if self.grip is None else np.concatenate((self.keyed, self.grip.hands.joint_bones))
+
+
+@dataclass
+class FingerOptions:
+    """How the grip is solved: ``controller`` a :data:`fingers.CONTROLLERS` key, ``curl_deg`` the
+    closing angle of the four fingers' joints, ``fit`` "palm" (the hand's offset is refitted so the
+    handle lies in the palm, keeping the measured orientation; exact offsets only) or "measured"."""
+
+    controller: str = fg.DEFAULT_CONTROLLER
+    curl_deg: float = fg.CURL_DEG
+    fit: str = "palm"
+    mode: str = "gauss-newton"
+    iterations: int = 4
+
+
+@dataclass
+class GripSetup:
+    hands: fg.Hands
+    ctrl: fg.ControllerModel
+    devices: np.ndarray  # (H,) row in DEVICE_ROLES of each hand's controller
+    ctrl_pos: np.ndarray  # (H, 3) the controller in each hand's frame (constant: the virtual
+    ctrl_rot: np.ndarray  # (H, 4)  controller stays attached to the hand, as in the paper)
+    t_rest: np.ndarray  # (N, 3) the grip solved without trigger input: every solve's warm start
+    fit_shift: np.ndarray  # (H,) metres the palm fit moved the hand's offset
+    opts: FingerOptions
+
+    def target(self, trigger: np.ndarray | None, frames: int) -> fg.GripTarget:
+        p = np.broadcast_to(self.ctrl_pos, (frames,) + self.ctrl_pos.shape)
+        q = np.broadcast_to(self.ctrl_rot, (frames,) + self.ctrl_rot.shape)
+        return fg.grip_target(self.hands, self.ctrl, p, q, None if trigger is None else trigger[:, self.devices])
+
+
+def _prepare_grip(rig: Rig, ref_pos: np.ndarray, ref_rot: np.ndarray, calib: Calibration, offs_o: np.ndarray,
+                  offs_q: np.ndarray, opts: FingerOptions) -> GripSetup | None:
+    hands = fg.build_hands(rig, ref_pos, ref_rot, scale=calib.placement.scale, curl_deg=opts.curl_deg)
+    if hands is None:
+        return None
+    ctrl = fg.controller_for(opts.controller)
+    devices = np.array([DEVICE_ROLES.index(f"{s}_hand") for s in hands.sides])
+    # the controller in the hand frame: joint = device * offset -> device = joint * offset^-1
+    q_c = rq.qconj(offs_q[devices])
+    p_c = -rq.qrot(q_c, offs_o[devices])
+    shift = np.zeros(len(devices))
+    if opts.fit == "palm" and calib.mode == "exact":
+        # keep the measured orientation; move the hand so the handle passes where the palm holds it
+        gp, gq = fg.grip_in_hands(hands, ctrl)
+        handle_pt = ctrl.a + ctrl.trigger_along * ctrl.axis
+        want = gp + rq.qrot(gq, handle_pt)
+        new_p = want - rq.qrot(q_c, handle_pt)
+        shift = np.linalg.norm(new_p - p_c, axis=-1)
+        p_c = new_p
+        offs_o[devices] = -rq.qrot(offs_q[devices], p_c)
+    g = fg.grip_target(hands, ctrl, p_c[None], q_c[None])
+    t_rest = fg.solve_grip(hands, g).t[0]
+    return GripSetup(hands=hands, ctrl=ctrl, devices=devices, ctrl_pos=p_c, ctrl_rot=q_c, t_rest=t_rest,
+                     fit_shift=shift, opts=opts)
 
 
 def _drivers(rig: Rig, driven: np.ndarray, hips_sub: set[int]) -> np.ndarray:
@@ -89,8 +152,9 @@ def _drivers(rig: Rig, driven: np.ndarray, hips_sub: set[int]) -> np.ndarray:
     return out
 
 
-def prepare(rig: Rig, tpose: TPose, calib: Calibration) -> SolverSetup:
-    """Precompute the solve for ``rig`` in its T-pose ``tpose`` under ``calib``."""
+def prepare(rig: Rig, tpose: TPose, calib: Calibration, fingers: FingerOptions | None = None) -> SolverSetup:
+    """Precompute the solve for ``rig`` in its T-pose ``tpose`` under ``calib``; with ``fingers``
+    (and finger bones in the rig) the solve also closes the hands on the controllers."""
     ref_pos, ref_rot = mannequin(tpose, calib.placement)
     fwd0 = rq.qrot(calib.placement.rotation(), tpose.forward)
     hips, head = rig.idx("hips"), rig.idx("head")
@@ -125,6 +189,7 @@ def prepare(rig: Rig, tpose: TPose, calib: Calibration) -> SolverSetup:
                               DEVICE_ROLES.index(dev), xl / np.linalg.norm(xl), fu, fl, pole0))
     offs_o = np.array([calib.offsets[r][0] for r in DEVICE_ROLES])
     offs_q = np.array([calib.offsets[r][1] for r in DEVICE_ROLES])
+    grip = _prepare_grip(rig, ref_pos, ref_rot, calib, offs_o, offs_q, fingers) if fingers is not None else None
     keyed = np.nonzero(driven)[0]
     pre = driven.copy()  # what is driven before the limbs are solved
     for lb in limbs:
@@ -183,7 +248,7 @@ def prepare(rig: Rig, tpose: TPose, calib: Calibration) -> SolverSetup:
                        slot_fin=slot[_drivers(rig, driven, hips_sub)], pre_levels=pre_levels, pre_row=pre_row,
                        limb_arrays=limb_arrays, forward0=fwd0, out_rot=rig.object_rot, out_scale=s * rig.object_scale,
                        out_loc=s * rig.object_matrix[:3, 3], rest_local_rot=rig.rest_local_rot,
-                       rest_local_pos=rig.rest_local[:, :3, 3])
+                       rest_local_pos=rig.rest_local[:, :3, 3], grip=grip)
 
 
 @dataclass
@@ -198,6 +263,8 @@ class Pose:
     target_rot: np.ndarray  # (F, 6, 4)
     out_of_reach: np.ndarray  # (F, 4) bool, limbs in setup.limbs order
     _pos: np.ndarray | None = None
+    fingers: np.ndarray | None = None  # (F, N, 3) grip interpolation factors (setup.grip.hands order)
+    finger_iterations: np.ndarray | None = None  # (F,) descent steps per frame
 
     @property
     def deltas(self) -> np.ndarray:
@@ -217,8 +284,9 @@ class Pose:
         return rq.qmul(self.deltas, self.setup.ref_rot)
 
     def __getitem__(self, frames) -> "Pose":
+        sub = lambda x: None if x is None else x[frames]  # noqa: E731
         return Pose(self.setup, self.driven[frames], self.hips_pos[frames], self.targets[frames], self.target_rot[frames],
-                    self.out_of_reach[frames], None if self._pos is None else self._pos[frames])
+                    self.out_of_reach[frames], sub(self._pos), sub(self.fingers), sub(self.finger_iterations))
 
 
 def joint_targets(setup: SolverSetup, dev_p: np.ndarray, dev_q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -265,10 +333,13 @@ def _two_bone(a, l1, l2, t, pole, alt_pole):
     return mid, end, perp, out
 
 
-def solve(setup: SolverSetup, dev_p: np.ndarray, dev_q: np.ndarray) -> Pose:
+def solve(setup: SolverSetup, dev_p: np.ndarray, dev_q: np.ndarray, trigger: np.ndarray | None = None,
+          fingers_from: np.ndarray | None = None) -> Pose:
     """Solve F frames at once. ``dev_p`` (F, 6, 3) and ``dev_q`` (F, 6, 4): device poses in Blender
     world space, in :data:`DEVICE_ROLES` order (head, left_hand, right_hand, waist, left_foot,
-    right_foot). Pure numpy; no state is kept between calls."""
+    right_foot). ``trigger`` (F, 6) trigger values (NaN: none) for the finger grip; ``fingers_from``
+    (N, 3) the previous frame's grip for a warm start (the live case; default: the held grip).
+    Pure numpy; no state is kept between calls."""
     F = dev_p.shape[0]
     ref_rot = setup.ref_rot
     pj, qj = joint_targets(setup, dev_p, dev_q)
@@ -342,12 +413,28 @@ def solve(setup: SolverSetup, dev_p: np.ndarray, dev_q: np.ndarray) -> Pose:
     tw = np.concatenate((rel[..., :1], np.sum(rel[..., 1:] * ax, axis=-1, keepdims=True) * ax), axis=-1)
     D[:, L["sm"]] = rq.qmul(d_low, rq.qpow(rq.qnormalize(tw), L["twist"][..., 0]))
     D[:, L["se"]] = d_end
-    return Pose(setup=setup, driven=D, hips_pos=p_hips, targets=pj, target_rot=qj, out_of_reach=out)
+    pose = Pose(setup=setup, driven=D, hips_pos=p_hips, targets=pj, target_rot=qj, out_of_reach=out)
+    if setup.grip is not None:
+        pose.fingers, pose.finger_iterations = solve_fingers(setup.grip, F, trigger, fingers_from)
+    return pose
+
+
+def solve_fingers(grip: GripSetup, frames: int, trigger: np.ndarray | None = None,
+                  t0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The finger grip for ``frames`` frames: (F, N, 3) factors and (F,) steps. The controller is
+    fixed in the hand (attached, as in the paper), so frames differ only by their trigger values;
+    each starts from ``t0`` (the previous frame, live) or the held grip."""
+    g = grip.target(trigger, frames)
+    start = np.broadcast_to(grip.t_rest if t0 is None else t0, (frames,) + grip.t_rest.shape)
+    if grip.opts.mode == "paper":
+        t = fg.step_paper(grip.hands, g, start)
+        return t, np.ones(frames, dtype=np.int64)
+    return fg.step_gauss_newton(grip.hands, g, start, iters=grip.opts.iterations)
 
 
 def to_basis(setup: SolverSetup, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
-    """Blender ``matrix_basis`` of the keyed bones: rotations (F, K, 4) in ``setup.keyed`` order and
-    the hips' location (F, 3). The armature object keeps its imported rotation and location, scaled by
+    """Blender ``matrix_basis`` of the keyed bones: rotations (F, K, 4) in ``setup.out_bones`` order
+    (the body's keyed bones, then the finger joints when the grip is solved) and the hips' location (F, 3). The armature object keeps its imported rotation and location, scaled by
     the calibration scale; the other bones keep an identity basis (they follow their parents)."""
     rig = setup.rig
     keyed = setup.keyed
@@ -382,6 +469,8 @@ def to_basis(setup: SolverSetup, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
         Xr_h = rq.qmul(mp, rl[h])
         Xt_h = a_p + rq.qrot(mp, hl[h] - hl[p])
     loc = rq.qrot(rq.qconj(Xr_h), a_h - Xt_h)
+    if setup.grip is not None and pose.fingers is not None:
+        rot = np.concatenate((rot, fg.basis_quats(setup.grip.hands, pose.fingers)), axis=1)
     return rot, loc
 
 

@@ -17,6 +17,7 @@ from . import rotations as rq
 from .bvh import BvhClip, fk_world, guess_unit, local_rotations, rest_positions
 from .calibration import DEVICE_ROLES, CLASS_OF, JOINT_OF, identify_roles
 from .conventions import C, blender_to_vr_pos, blender_to_vr_quat, vr_to_blender_pos
+from .fingers import CONTROLLERS, DEFAULT_CONTROLLER, META_KEY, grip_frame
 from .logio import DeviceTrack, TrackerLog
 from .sampling import sample_track
 from .skeleton import UP, Rig, compute_tpose, fk
@@ -64,14 +65,14 @@ def _mounts(rng: np.random.Generator, fwd: np.ndarray, right: np.ndarray, eye_of
     m: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     # HMD: the head pose is the point between the eyes; worn with a little pitch and roll
     m["head"] = (eye_off.copy(), jitter(frame(fwd, UP), 6.0))
+    ctrl = CONTROLLERS[DEFAULT_CONTROLLER]
     for side, sgn in (("left", -1.0), ("right", 1.0)):
         hand_dir = sgn * right
-        # controller in the palm (palms face down in a T-pose), pointing forward and a little down
-        pos = 0.085 * hand_dir + U(0.04, 0.07) * fwd - U(0.02, 0.04) * UP + rng.normal(0, 0.005, 3)
-        look = rq.qrot(rq.qfrom_axis_angle(hand_dir * -sgn, np.radians(U(25, 45))), fwd)
-        look = look / np.linalg.norm(look)
-        up = UP - np.dot(UP, look) * look
-        m[f"{side}_hand"] = (pos, jitter(frame(look, up / np.linalg.norm(up)), 8.0))
+        # the controller held in a natural power grip (see fingers.grip_frame) by a hand of typical
+        # size, palm down in the T-pose: knuckles 9.5 cm from the wrist, the thumb side forward
+        knuckles = U(0.09, 0.10) * hand_dir
+        pos, q = grip_frame(fwd, hand_dir, -UP, knuckles, knuckles + 0.028 * fwd, ctrl)
+        m[f"{side}_hand"] = (pos + rng.normal(0, 0.004, 3), jitter(q, 6.0))
         # foot tracker on the instep, looking along the foot
         pos = U(0.06, 0.12) * fwd + U(-0.015, 0.03) * UP + sgn * rng.normal(0, 0.008) * right
         m[f"{side}_foot"] = (pos, jitter(frame(fwd, UP), 8.0))
@@ -206,6 +207,14 @@ def synthesize(clip: BvhClip, seed: int = 0, noise_mm: float = 0.0, rate: float 
             if r == "right_hand":
                 for tpress in (T_PRESS1, T_PRESS2):
                     trig[(times >= tpress) & (times < tpress + 0.25)] = 1.0
+            # during the motion the performer pulls the trigger now and then (the index follows)
+            t_pull = T_BLEND1 + rng.uniform(1.0, 3.0)
+            while t_pull < total - 1.0:
+                length, depth = rng.uniform(0.4, 0.9), rng.uniform(0.6, 1.0)
+                k = np.clip((times - t_pull) / length, 0.0, 1.0)
+                trig = np.maximum(trig, depth * (0.5 - 0.5 * np.cos(2.0 * np.pi * k)) * ((k > 0) & (k < 1)))
+                t_pull += length + rng.uniform(2.0, 5.0)
+            trig = np.round(trig, 4)
         # float32-like precision, as SteamVR reports poses: micrometres, 1e-8 on quaternion components
         tracks[ids[r]] = DeviceTrack(
             id=ids[r], cls=cls, role=r if cls == "controller" else "", t=np.round(times, 6),
@@ -222,7 +231,7 @@ def synthesize(clip: BvhClip, seed: int = 0, noise_mm: float = 0.0, rate: float 
         "noise_mm": f"{noise_mm:g}",
         "unit": f"{unit_name} ({unit_v:g} m per file unit)",
         "presses": f"{T_PRESS1:g} {T_PRESS2:g}",
-        "controller_model": "vive_wand",
+        META_KEY: DEFAULT_CONTROLLER,
     }
     for r in DEVICE_ROLES:
         mp, mq = mounts[r]
