@@ -34,9 +34,9 @@ def _parser() -> argparse.ArgumentParser:
                         "'controller' metadata, else vive_wand)")
     r.add_argument("--finger-curl", type=float, default=110.0, metavar="DEG",
                    help="closing angle of each finger joint (default 110)")
-    r.add_argument("--grip-fit", choices=("palm", "measured"), default="palm",
-                   help="palm: move each hand so the handle lies in its palm, keeping the measured orientation "
-                        "(default, exact offsets); measured: keep the walk-in's hand offset as it is")
+    r.add_argument("--grip-fit", choices=("measured", "palm"), default="measured",
+                   help="measured: the hands keep the walk-in's exact offsets (default); palm: each hand moves so "
+                        "the real controller lies in its palm, as in the paper (short arms then stop short)")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
 
     s = sub.add_parser("synth", help="turn a mocap clip (BVH) into a realistic tracker log")

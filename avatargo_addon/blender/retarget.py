@@ -41,7 +41,7 @@ class Options:
     fingers: bool = True
     controller: str | None = None  # None: the log's ``controller`` metadata, else the Vive wand
     finger_curl: float = 110.0
-    grip_fit: str = "palm"
+    grip_fit: str = "measured"
     own_scene: bool = True  # the CLI owns its scene (fps, frame range); the add-on never changes the user's
 
 
@@ -147,7 +147,7 @@ def finger_report(setup: SolverSetup, pose, trig: np.ndarray | None, opts: Optio
     for h, side in enumerate(grip.hands.sides):
         per_hand[side]["iterations_mean"] = round(float(pose.finger_iterations.mean()), 3)
         per_hand[side]["iterations_max"] = int(pose.finger_iterations.max())
-        per_hand[side]["palm_fit_cm"] = round(float(grip.fit_shift[h]) * 100, 2)
+        per_hand[side]["controller_to_palm_cm"] = round(float(grip.fit_shift[h]) * 100, 2)
     return {"solved": True, "controller": grip.ctrl.name, "curl_deg": grip.opts.curl_deg, "fit": grip.opts.fit,
             "trigger": trig is not None, "joints": int(grip.hands.joint_bones.size), "hands": per_hand,
             "notes": list(grip.hands.notes)}

@@ -42,13 +42,14 @@ CURL_DEG = 110.0
 #: base (towards the front of the palm), then flexion towards the little finger; its open pose is the
 #: low end (the thumb a little extended), its closed pose the high end
 THUMB_DEG = ((-40.0, 40.0), (-35.0, 55.0), (-20.0, 75.0))
-PENALTY = 2.0  # eq. 6's factor on negative distances
+PENALTY = 4.0  # eq. 6: negative distances count this many times (the original used 2; 4 keeps joints within 1 mm of the surface)
 THICKNESS = 0.005  # finger radius added to the capsule (metres): the joints are on the bone axis
 TIP_FRACTION = 0.75  # the fingertip pad: this fraction of the distal bone's length along it
 SEPARATOR_WEIGHT = 1.0
+SMOOTH = 3e-4  # metres: the width over which the penalty and the separator's hinge are smoothed
 THUMB_PLANE_WEIGHT = 0.15
 TOLERANCE = 2e-4  # metres: a tick stops once every residual is below this ...
-MIN_STEP = 2e-3  # ... or once no interpolation factor moves more than this (the best reachable grip)
+MIN_GAIN = 1e-9  # ... or once a step promises less than this (m^2) off the cost: the best reachable grip
 
 
 # --------------------------------------------------------------------------------------------------
@@ -149,8 +150,13 @@ class Hands:
         self.live = self.theta_range > 0
         self._feat_arg, self._feat_off, self._coef = _feature_tables(self)
         thumb = (self.kind == 0)[:, None]
-        self._w_sep = np.where(thumb, 0.0, SEPARATOR_WEIGHT) * self.live
+        w_sep = np.where(thumb, 0.0, SEPARATOR_WEIGHT) * self.live
         self._w_side = np.where(thumb, THUMB_PLANE_WEIGHT * np.array([0.0, 1.0, 1.0]), 0.0) * self.live
+        # the smoothed rows of _residuals: distances (3), then heights above the separator (3)
+        live = self.live.astype(np.float64)
+        self._k6 = np.concatenate((np.full(live.shape, 1.0 / SMOOTH), np.full(live.shape, -1.0 / SMOOTH)), axis=-1)
+        self._a6 = np.concatenate((live, np.zeros(live.shape)), axis=-1)
+        self._b6 = np.concatenate(((PENALTY - 1.0) * live, w_sep), axis=-1)
 
     @property
     def joint_bones(self) -> np.ndarray:
@@ -389,34 +395,66 @@ def finger_points(hands: Hands, t: np.ndarray) -> np.ndarray:
 
 @dataclass
 class GripTarget:
-    """The controller per frame and finger, in the finger's hand frame: the capsule ends, radius
-    (with the finger thickness), the device frame's origin, up and right axes (F, N, 3), and how far
-    off the handle each moved point should stay (F, N, 3): zero but for the index finger while the
-    trigger is not fully pressed."""
+    """The controller per frame and finger: its origin (F, N, 3) and axes (F, N, 3, 3: columns
+    right, forward, up) in the finger's hand frame, the capsule in the controller's own frame, and
+    how far off the handle each moved point should stay (F, N, 3): zero but for the index finger
+    while the trigger is not fully pressed."""
 
-    a: np.ndarray
-    b: np.ndarray
-    radius: float
     origin: np.ndarray
-    up: np.ndarray
-    right: np.ndarray
+    axes: np.ndarray
+    ctrl: ControllerModel
     lift: np.ndarray
 
     def __post_init__(self) -> None:
-        self.ab = self.b - self.a
-        self.inv_len2 = 1.0 / (self.ab * self.ab).sum(-1)
+        c = self.ctrl
+        self.radius = c.radius + THICKNESS
+        self.a_c = np.asarray(c.a, dtype=np.float64)
+        self.ab_c = np.asarray(c.b, dtype=np.float64) - self.a_c
+        # the capsule's own frame: origin at a, y along a -> b, x the device's right (the capsule lies
+        # in the device's mid-plane x = 0), in which the SDF needs no projection
+        y = self.ab_c / np.linalg.norm(self.ab_c)
+        x = np.array([1.0, 0.0, 0.0])
+        cap = np.stack((x, y, np.cross(x, y)), axis=-1)  # columns, device frame
+        self.length = float(np.linalg.norm(self.ab_c))
+        self.up_cap = cap.T @ np.array([0.0, 0.0, 1.0])  # the device's up in the capsule frame
+        self.up0 = float(self.a_c[2])
+        self.origin_cap = self.origin + self.axes @ self.a_c
+        self.axes_cap = self.axes @ cap
+        self.rl = self.radius + self.lift
 
-    def take(self, idx) -> GripTarget:
-        return GripTarget(self.a[idx], self.b[idx], self.radius, self.origin[idx], self.up[idx], self.right[idx],
-                          self.lift[idx])
+    def take(self, idx) -> "GripTarget":
+        return GripTarget(self.origin[idx], self.axes[idx], self.ctrl, self.lift[idx])
 
     @property
     def frames(self) -> int:
-        return self.a.shape[0]
+        return self.origin.shape[0]
+
+    @property
+    def a(self) -> np.ndarray:
+        return self.origin + self.axes @ self.a_c
+
+    @property
+    def b(self) -> np.ndarray:
+        return self.origin + self.axes @ (self.a_c + self.ab_c)
+
+    def with_lift(self, lift: np.ndarray) -> "GripTarget":
+        """The same controller with other trigger lifts (no recomputation of the frames)."""
+        out = object.__new__(GripTarget)
+        out.__dict__.update(self.__dict__)
+        out.lift = lift
+        out.rl = self.radius + lift
+        return out
 
 
 #: how much of the trigger's lift each index point takes (middle joint, distal joint, fingertip)
 TRIGGER_SHARE = np.array([0.0, 0.5, 1.0])
+
+
+def trigger_lift(hands: Hands, ctrl: ControllerModel, trigger: np.ndarray) -> np.ndarray:
+    """(F, H) trigger values (NaN: none) -> (F, N, 3) how far each moved point stays off the handle."""
+    v = np.asarray(trigger, dtype=np.float64)[:, hands.finger_hand]
+    v = np.where(np.isnan(v), 1.0, np.clip(v, 0.0, 1.0))
+    return ((1.0 - v) * ctrl.trigger_travel)[..., None] * (TRIGGER_SHARE * (hands.kind == 1)[:, None])
 
 
 def grip_target(hands: Hands, ctrl: ControllerModel, pos: np.ndarray, quat: np.ndarray,
@@ -425,16 +463,9 @@ def grip_target(hands: Hands, ctrl: ControllerModel, pos: np.ndarray, quat: np.n
     in [0, 1] (NaN or None: no trigger data, the index holds the handle like the others)."""
     pos = np.asarray(pos, dtype=np.float64)[:, hands.finger_hand]
     quat = np.asarray(quat, dtype=np.float64)[:, hands.finger_hand]
-    pts = np.broadcast_to(np.stack((ctrl.a, ctrl.b, np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0]))),
-                          pos.shape[:-1] + (4, 3))
-    w = rq.qrot(quat[..., None, :], pts)
-    lift = np.zeros(pos.shape)
-    if trigger is not None:
-        v = np.asarray(trigger, dtype=np.float64)[:, hands.finger_hand]
-        v = np.where(np.isnan(v), 1.0, np.clip(v, 0.0, 1.0))
-        lift = ((1.0 - v) * ctrl.trigger_travel)[..., None] * TRIGGER_SHARE * (hands.kind == 1)[:, None]
-    return GripTarget(a=pos + w[..., 0, :], b=pos + w[..., 1, :], radius=ctrl.radius + THICKNESS,
-                      origin=pos, up=w[..., 2, :], right=w[..., 3, :], lift=lift)
+    axes = rq.qtomat(quat)
+    lift = np.zeros(pos.shape) if trigger is None else trigger_lift(hands, ctrl, trigger)
+    return GripTarget(origin=pos, axes=axes, ctrl=ctrl, lift=lift)
 
 
 def capsule_sdf(p: np.ndarray, a: np.ndarray, b: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
@@ -447,34 +478,42 @@ def capsule_sdf(p: np.ndarray, a: np.ndarray, b: np.ndarray, r: float) -> tuple[
     return dist - r, w / np.maximum(dist, 1e-12)[..., None]
 
 
-def _residuals(hands: Hands, g: GripTarget, pts: np.ndarray, want_grad: bool):
+def _residuals(hands: Hands, g: GripTarget, pts: np.ndarray, dp: np.ndarray | None):
     """Residual rows per finger (F, N, 6): the penalised SDF of the three points (less the trigger's
-    lift), then the three points' plane terms; with
-    ``want_grad`` also d r / d p (F, N, 6, 3) (row k and row 3 + k depend on point k)."""
-    v1 = pts - g.a[:, :, None, :]
-    h = ((v1 * g.ab[:, :, None, :]).sum(-1) * g.inv_len2[:, :, None]).clip(0.0, 1.0)
-    w = v1 - g.ab[:, :, None, :] * h[..., None]
+    lift), then the three points' plane terms, evaluated in the capsule's own frame where the
+    capsule and the planes are constants. With ``dp`` (the points' derivatives, hand frame) also the
+    Jacobian's transpose (F, N, 3, 6).
+
+    Both the penalty and the separator's hinge are smoothed over :data:`SMOOTH`:
+    r = b (A + B s(k b)), s the logistic function, b the distance (or the height above the
+    separator), so the descent settles instead of bouncing on a kink. For the distance
+    (k = 1/SMOOTH, A = 1, B = PENALTY - 1) r is d outside and PENALTY d inside; for the separator
+    (k = -1/SMOOTH, A = 0, B = weight) it is 0 below and the height above."""
+    pc = (pts - g.origin_cap[:, :, None, :]) @ g.axes_cap  # (F, N, 3, 3) points in the capsule frame
+    y = pc[..., 1]
+    w = pc.copy()
+    w[..., 1] = y - y.clip(0.0, g.length)
     dist = np.sqrt((w * w).sum(-1))
-    d = dist - g.radius - g.lift
-    fac = (1.0 + (PENALTY - 1.0) * (d < 0.0)) * hands.live
-    r_surf = d * fac
-    n = w * (fac / np.maximum(dist, 1e-12))[..., None] if want_grad else None
-    rel = pts - g.origin[:, :, None, :]
-    up = g.up[:, :, None, :]
-    right = g.right[:, :, None, :]
-    height = (rel * up).sum(-1)  # above the separator plane: the four fingers only
-    w_sep = hands._w_sep * (height > 0.0)
-    r = np.concatenate((r_surf, w_sep * height + hands._w_side * (rel * right).sum(-1)), axis=-1)
-    if not want_grad:
+    base = np.concatenate((dist - g.rl, pc @ g.up_cap + g.up0), axis=-1)  # (F, N, 6)
+    s = 1.0 / (1.0 + np.exp((base * hands._k6).clip(-50.0, 50.0)))
+    r = base * (hands._a6 + hands._b6 * s)
+    side = pc[..., 0]
+    r[..., 3:] += hands._w_side * side
+    if dp is None:
         return r, None
-    n_plane = w_sep[..., None] * up + hands._w_side[..., None] * right
-    return r, np.concatenate((n, n_plane), axis=-2)
+    slope = hands._a6 + hands._b6 * s * (1.0 - base * hands._k6 * (1.0 - s))
+    dr = np.empty(r.shape + (3,))
+    dr[..., :3, :] = w * (slope[..., :3] / np.maximum(dist, 1e-12))[..., None]
+    dr[..., 3:, :] = slope[..., 3:, None] * g.up_cap
+    dr[..., 3:, 0] += hands._w_side
+    dpc = dp @ g.axes_cap[:, :, None]  # (F, N, 3 joints, 3 points, 3) in the capsule frame
+    return r, (dpc[:, :, :, _ROWS] * dr[:, :, None]).sum(-1)
 
 
 def paper_cost(hands: Hands, g: GripTarget, t: np.ndarray) -> np.ndarray:
     """Eq. 6 per finger, plus the plane terms: the sum of the absolute residuals (F, N)."""
     pts, _ = _kinematics(hands, t, False)
-    r, _ = _residuals(hands, g, pts, False)
+    r, _ = _residuals(hands, g, pts, None)
     return np.sum(np.abs(r), axis=-1)
 
 
@@ -490,10 +529,10 @@ class GripResult:
 
 
 def step_gauss_newton(hands: Hands, g: GripTarget, t: np.ndarray, iters: int = 4, tol: float = TOLERANCE,
-                      damping: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+                      damping: float = 4e-4) -> tuple[np.ndarray, np.ndarray]:
     """Up to ``iters`` damped Gauss-Newton steps on every finger of every frame at once (``t`` and
     ``g`` with a leading frame axis F). A frame stops once all its residuals are below ``tol`` or
-    its largest step is below :data:`MIN_STEP`. Returns the new ``t`` and the steps per frame."""
+    its step promises less than :data:`MIN_GAIN` off the cost. Returns the new ``t`` and the steps per frame."""
     t = np.array(t, dtype=np.float64)
     F = t.shape[0]
     taken = np.zeros(F, dtype=np.int64)
@@ -503,12 +542,22 @@ def step_gauss_newton(hands: Hands, g: GripTarget, t: np.ndarray, iters: int = 4
         ga = g if active is None else g.take(active)
         ta = t if active is None else t[active]
         pts, dp = _kinematics(hands, ta, True)
-        r, dr = _residuals(hands, ga, pts, True)
-        JT = (dp[:, :, :, _ROWS] * dr[:, :, None]).sum(-1)  # (F, N, 3, 6)
-        step = np.linalg.solve(JT @ JT.swapaxes(-1, -2) + lam, JT @ r[..., None])[..., 0]
+        r, JT = _residuals(hands, ga, pts, dp)  # JT (F, N, 3, 6)
+        g_vec = JT @ r[..., None]
+        step = np.linalg.solve(JT @ JT.swapaxes(-1, -2) + lam, g_vec)[..., 0]
+        # joints held at a limit that the step pushes past are fixed and the rest solved again
+        # (a projected step that ignored them would stall the others)
+        blocked = ((ta <= 0.0) & (step > 0.0)) | ((ta >= 1.0) & (step < 0.0))
+        if blocked.any():
+            free = ~blocked
+            JTf = JT * free[..., None]
+            H = JTf @ JTf.swapaxes(-1, -2) + lam + blocked[..., None] * np.eye(NJ)
+            step = np.linalg.solve(H, g_vec * free[..., None])[..., 0]
         big = np.abs(r).reshape(r.shape[0], -1).max(-1) >= tol
         tn = (ta - step * big[:, None, None]).clip(0.0, 1.0)
-        moving = np.abs(tn - ta).reshape(r.shape[0], -1).max(-1) >= MIN_STEP
+        # go on while the step still promises to lower the cost (sum of squares) noticeably
+        gain = (g_vec[..., 0] * step).reshape(r.shape[0], -1).sum(-1)
+        moving = big & (gain >= MIN_GAIN)
         if active is None:
             t = tn
             taken += big
@@ -593,7 +642,7 @@ def basis_quats(hands: Hands, t: np.ndarray) -> np.ndarray:
 def point_sdf(hands: Hands, g: GripTarget, t: np.ndarray) -> np.ndarray:
     """(F, N, 3) the capsule SDF (finger thickness included) of the moved points, metres."""
     pts, _ = _kinematics(hands, t, False)
-    return capsule_sdf(pts, g.a[..., None, :], g.b[..., None, :], g.radius)[0]
+    return capsule_sdf(pts, g.a[:, :, None, :], g.b[:, :, None, :], g.radius)[0]
 
 
 def metrics(hands: Hands, g: GripTarget, t: np.ndarray) -> dict[str, dict[str, float]]:

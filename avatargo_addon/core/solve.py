@@ -84,12 +84,15 @@ class SolverSetup:
 @dataclass
 class FingerOptions:
     """How the grip is solved: ``controller`` a :data:`fingers.CONTROLLERS` key, ``curl_deg`` the
-    closing angle of the four fingers' joints, ``fit`` "palm" (the hand's offset is refitted so the
-    handle lies in the palm, keeping the measured orientation; exact offsets only) or "measured"."""
+    closing angle of the four fingers' joints. The fingers always hold a controller seated in the
+    palm with the measured orientation. ``fit`` says where the hand goes: "measured" (the walk-in's
+    exact offset: natural arms, the real controller may be beside the palm when the avatar's
+    proportions differ) or "palm" (the paper's rule: the hand moves so the real controller lies in
+    its palm; arms that are too short then stop short; exact offsets and full hands only)."""
 
     controller: str = fg.DEFAULT_CONTROLLER
     curl_deg: float = fg.CURL_DEG
-    fit: str = "palm"
+    fit: str = "measured"
     mode: str = "gauss-newton"
     iterations: int = 4
 
@@ -99,16 +102,36 @@ class GripSetup:
     hands: fg.Hands
     ctrl: fg.ControllerModel
     devices: np.ndarray  # (H,) row in DEVICE_ROLES of each hand's controller
-    ctrl_pos: np.ndarray  # (H, 3) the controller in each hand's frame (constant: the virtual
-    ctrl_rot: np.ndarray  # (H, 4)  controller stays attached to the hand, as in the paper)
+    ctrl_pos: np.ndarray  # (H, 3) the controller the fingers hold, in each hand's frame (constant:
+    ctrl_rot: np.ndarray  # (H, 4)  the virtual controller stays attached to the hand, as in the paper)
     t_rest: np.ndarray  # (N, 3) the grip solved without trigger input: every solve's warm start
-    fit_shift: np.ndarray  # (H,) metres the palm fit moved the hand's offset
+    fit_shift: np.ndarray  # (H,) metres between the measured controller and the palm seat
     opts: FingerOptions
 
+    _grid: tuple[np.ndarray, np.ndarray] | None = None
+    _base: fg.GripTarget | None = None
+
+    def trigger_grid(self) -> tuple[np.ndarray, np.ndarray]:
+        """The grip solved to convergence at :data:`TRIGGER_LEVELS` trigger values (both hands)."""
+        if self._grid is None:
+            levels = np.linspace(0.0, 1.0, TRIGGER_LEVELS)
+            g = self.target(np.repeat(levels[:, None], len(DEVICE_ROLES), axis=1), levels.size)
+            t, _ = fg.step_gauss_newton(self.hands, g, np.broadcast_to(self.t_rest, (levels.size,) + self.t_rest.shape),
+                                        iters=40)
+            self._grid = (levels, t)
+        return self._grid
+
     def target(self, trigger: np.ndarray | None, frames: int) -> fg.GripTarget:
-        p = np.broadcast_to(self.ctrl_pos, (frames,) + self.ctrl_pos.shape)
-        q = np.broadcast_to(self.ctrl_rot, (frames,) + self.ctrl_rot.shape)
-        return fg.grip_target(self.hands, self.ctrl, p, q, None if trigger is None else trigger[:, self.devices])
+        """The controller for ``frames`` frames (constant in the hand) with ``trigger`` (F, 6) lifts."""
+        if self._base is None:
+            self._base = fg.grip_target(self.hands, self.ctrl, self.ctrl_pos[None], self.ctrl_rot[None])
+        b = self._base
+        lift = (np.zeros((frames,) + b.lift.shape[1:]) if trigger is None
+                else fg.trigger_lift(self.hands, self.ctrl, trigger[:, self.devices]))
+        if frames == 1:
+            return b.with_lift(lift)
+        return fg.GripTarget(np.broadcast_to(b.origin, (frames,) + b.origin.shape[1:]),
+                             np.broadcast_to(b.axes, (frames,) + b.axes.shape[1:]), self.ctrl, lift)
 
 
 def _prepare_grip(rig: Rig, ref_pos: np.ndarray, ref_rot: np.ndarray, calib: Calibration, offs_o: np.ndarray,
@@ -120,17 +143,22 @@ def _prepare_grip(rig: Rig, ref_pos: np.ndarray, ref_rot: np.ndarray, calib: Cal
     devices = np.array([DEVICE_ROLES.index(f"{s}_hand") for s in hands.sides])
     # the controller in the hand frame: joint = device * offset -> device = joint * offset^-1
     q_c = rq.qconj(offs_q[devices])
-    p_c = -rq.qrot(q_c, offs_o[devices])
-    shift = np.zeros(len(devices))
-    if opts.fit == "palm" and calib.mode == "exact":
-        # keep the measured orientation; move the hand so the handle passes where the palm holds it
-        gp, gq = fg.grip_in_hands(hands, ctrl)
-        handle_pt = ctrl.a + ctrl.trigger_along * ctrl.axis
-        want = gp + rq.qrot(gq, handle_pt)
-        new_p = want - rq.qrot(q_c, handle_pt)
-        shift = np.linalg.norm(new_p - p_c, axis=-1)
-        p_c = new_p
-        offs_o[devices] = -rq.qrot(offs_q[devices], p_c)
+    p_meas = -rq.qrot(q_c, offs_o[devices])
+    # the fingers hold a (virtual) controller seated in the palm with the measured orientation: where
+    # the handle passes through the palm of this hand (see fingers.grip_frame)
+    gp, gq = fg.grip_in_hands(hands, ctrl)
+    handle_pt = ctrl.a + ctrl.trigger_along * ctrl.axis
+    p_c = gp + rq.qrot(gq, handle_pt) - rq.qrot(q_c, handle_pt)
+    shift = np.linalg.norm(p_c - p_meas, axis=-1)
+    full_palm = np.array([hands.present[(hands.finger_hand == h) & (hands.kind > 0)].all() for h in range(len(devices))])
+    if opts.fit == "palm":
+        if calib.mode != "exact":
+            hands.notes.append("palm fit applies to exact offsets only; the fixed offsets are kept")
+        elif not full_palm.all():
+            hands.notes.append("palm fit skipped: the hands do not have all four fingers (the palm is unknown)")
+        else:
+            # the hand moves so the real controller lies in its palm (the paper's hand rule)
+            offs_o[devices] = -rq.qrot(offs_q[devices], p_c)
     g = fg.grip_target(hands, ctrl, p_c[None], q_c[None])
     t_rest = fg.solve_grip(hands, g).t[0]
     return GripSetup(hands=hands, ctrl=ctrl, devices=devices, ctrl_pos=p_c, ctrl_rot=q_c, t_rest=t_rest,
@@ -419,16 +447,30 @@ def solve(setup: SolverSetup, dev_p: np.ndarray, dev_q: np.ndarray, trigger: np.
     return pose
 
 
+TRIGGER_LEVELS = 17  # batch warm start: the grip solved at this many trigger values
+
+
 def solve_fingers(grip: GripSetup, frames: int, trigger: np.ndarray | None = None,
                   t0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """The finger grip for ``frames`` frames: (F, N, 3) factors and (F,) steps. The controller is
-    fixed in the hand (attached, as in the paper), so frames differ only by their trigger values;
-    each starts from ``t0`` (the previous frame, live) or the held grip."""
+    fixed in the hand (attached, as in the paper), so frames differ only by their trigger values.
+    Live (``t0``, the previous frame's grip): a warm tick from there. Batch: each frame starts from
+    the grip solved at the neighbouring trigger values (solved once), then descends on its own."""
     g = grip.target(trigger, frames)
-    start = np.broadcast_to(grip.t_rest if t0 is None else t0, (frames,) + grip.t_rest.shape)
+    if t0 is not None:
+        start = np.broadcast_to(t0, (frames,) + grip.t_rest.shape)
+    elif trigger is None:
+        start = np.broadcast_to(grip.t_rest, (frames,) + grip.t_rest.shape)
+    else:
+        levels, t_grid = grip.trigger_grid()
+        v = trigger[:, grip.devices][:, grip.hands.finger_hand]  # (F, N) each finger's own trigger
+        v = np.where(np.isnan(v), 1.0, np.clip(v, 0.0, 1.0)) * (levels.size - 1)
+        i0 = np.minimum(v.astype(np.int64), levels.size - 2)
+        a = (v - i0)[..., None]
+        n = np.arange(grip.hands.n)
+        start = t_grid[i0, n] * (1.0 - a) + t_grid[i0 + 1, n] * a
     if grip.opts.mode == "paper":
-        t = fg.step_paper(grip.hands, g, start)
-        return t, np.ones(frames, dtype=np.int64)
+        return fg.step_paper(grip.hands, g, start), np.ones(frames, dtype=np.int64)
     return fg.step_gauss_newton(grip.hands, g, start, iters=grip.opts.iterations)
 
 
