@@ -48,8 +48,8 @@ TIP_FRACTION = 0.75  # the fingertip pad: this fraction of the distal bone's len
 SEPARATOR_WEIGHT = 1.0
 SMOOTH = 3e-4  # metres: the width over which the penalty and the separator's hinge are smoothed
 THUMB_PLANE_WEIGHT = 0.15
-TOLERANCE = 2e-4  # metres: a tick stops once every residual is below this ...
-MIN_GAIN = 1e-9  # ... or once a step promises less than this (m^2) off the cost: the best reachable grip
+MIN_GAIN = 1e-9  # m^2: a frame stops once a step promises less than this off its cost
+DAMPING = 4e-4  # Levenberg damping (m^2 per unit t^2): keeps the steps short where a point cannot reach
 
 
 # --------------------------------------------------------------------------------------------------
@@ -368,6 +368,7 @@ def _feature_tables(hands: Hands) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 _ROWS = np.array([0, 1, 2, 0, 1, 2])  # residual row -> the point it depends on
+_EYE3 = np.eye(3)
 
 
 def _kinematics(hands: Hands, t: np.ndarray, want_grad: bool):
@@ -528,11 +529,11 @@ class GripResult:
     cost: np.ndarray  # (F, H) paper cost per hand
 
 
-def step_gauss_newton(hands: Hands, g: GripTarget, t: np.ndarray, iters: int = 4, tol: float = TOLERANCE,
-                      damping: float = 4e-4) -> tuple[np.ndarray, np.ndarray]:
+def step_gauss_newton(hands: Hands, g: GripTarget, t: np.ndarray, iters: int = 4,
+                      damping: float = DAMPING) -> tuple[np.ndarray, np.ndarray]:
     """Up to ``iters`` damped Gauss-Newton steps on every finger of every frame at once (``t`` and
-    ``g`` with a leading frame axis F). A frame stops once all its residuals are below ``tol`` or
-    its step promises less than :data:`MIN_GAIN` off the cost. Returns the new ``t`` and the steps per frame."""
+    ``g`` with a leading frame axis F). A frame stops once its step promises less than
+    :data:`MIN_GAIN` off the cost (the sum of squared residuals). Returns the new ``t`` and the steps per frame."""
     t = np.array(t, dtype=np.float64)
     F = t.shape[0]
     taken = np.zeros(F, dtype=np.int64)
@@ -544,27 +545,21 @@ def step_gauss_newton(hands: Hands, g: GripTarget, t: np.ndarray, iters: int = 4
         pts, dp = _kinematics(hands, ta, True)
         r, JT = _residuals(hands, ga, pts, dp)  # JT (F, N, 3, 6)
         g_vec = JT @ r[..., None]
-        step = np.linalg.solve(JT @ JT.swapaxes(-1, -2) + lam, g_vec)[..., 0]
-        # joints held at a limit that the step pushes past are fixed and the rest solved again
-        # (a projected step that ignored them would stall the others)
-        blocked = ((ta <= 0.0) & (step > 0.0)) | ((ta >= 1.0) & (step < 0.0))
-        if blocked.any():
-            free = ~blocked
-            JTf = JT * free[..., None]
-            H = JTf @ JTf.swapaxes(-1, -2) + lam + blocked[..., None] * np.eye(NJ)
-            step = np.linalg.solve(H, g_vec * free[..., None])[..., 0]
-        big = np.abs(r).reshape(r.shape[0], -1).max(-1) >= tol
-        tn = (ta - step * big[:, None, None]).clip(0.0, 1.0)
-        # go on while the step still promises to lower the cost (sum of squares) noticeably
-        gain = (g_vec[..., 0] * step).reshape(r.shape[0], -1).sum(-1)
-        moving = big & (gain >= MIN_GAIN)
+        # joints at a limit that the descent pushes past stay there; the others solve without them
+        free = ~(((ta <= 0.0) & (g_vec[..., 0] > 0.0)) | ((ta >= 1.0) & (g_vec[..., 0] < 0.0)))
+        JTf = JT * free[..., None]
+        gf = g_vec * free[..., None]
+        step = np.linalg.solve(JTf @ JTf.swapaxes(-1, -2) + lam + (~free)[..., None] * _EYE3, gf)[..., 0]
+        tn = (ta - step).clip(0.0, 1.0)
+        # go on while a step still promises to lower the cost (sum of squares) noticeably
+        moving = (gf[..., 0] * step).reshape(F if active is None else active.size, -1).sum(-1) >= MIN_GAIN
         if active is None:
             t = tn
-            taken += big
+            taken += 1
             cont = np.nonzero(moving)[0]
         else:
             t[active] = tn
-            taken[active] += big
+            taken[active] += 1
             cont = active[moving]
         if cont.size == 0:
             break
