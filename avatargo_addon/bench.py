@@ -3,7 +3,8 @@
 For one rig and a one-minute, 90 Hz, six-device log: the vectorised solve (us/frame), the bake
 (frames/s), the whole retarget end to end, and the same log baked the naive way (every pose bone set
 through Python and ``keyframe_insert`` per bone per frame), with the ratio. Also the reader on a
-10-minute log (324k rows).
+10-minute log (324k rows), and the finger grip: batch, one warm tick (live), and the paper's
+one-step-per-frame numerical descent as the baseline.
 """
 from __future__ import annotations
 
@@ -15,6 +16,73 @@ import time
 import numpy as np
 
 from .demo import CLIP, RIG
+
+
+def _finger_rows(setup, log, cal, times90, P, Q) -> list[tuple[str, str, str]]:
+    from .blender import retarget
+    from .core import fingers as fg
+    from .core.solve import solve, solve_fingers, to_basis
+
+    grip = setup.grip
+    if grip is None:
+        return [("fingers", "skipped", "the rig has no usable finger bones")]
+    rows = []
+    F = len(times90)
+    trig = retarget.sample_triggers(log, cal, times90)
+    t_batch, (_, its) = _t(lambda: solve_fingers(grip, F, trig), 3)
+    rows.append(("fingers, batch (both hands)", f"{2 * F / t_batch:,.0f} hand-frames/s",
+                 f"{F} frames, {its.mean():.2f} steps/frame, trigger from the log"))
+    # the live case: one tick per frame, warm-started from the previous frame's grip
+    cur = grip.t_rest
+    ticks, moved = [], []
+    for k in range(min(F, 3000)):
+        t0 = time.perf_counter()
+        nt, _ = solve_fingers(grip, 1, trig[k : k + 1], cur)
+        ticks.append(time.perf_counter() - t0)
+        moved.append(k > 0 and abs(trig[k, 1:3] - trig[k - 1, 1:3]).max() > 1e-6)
+        cur = nt[0]
+    ticks = np.array(ticks) * 1e6
+    moved = np.array(moved)
+    rows.append(("fingers, one warm tick (live, both hands)", f"{np.median(ticks):.0f} us median",
+                 f"p99 {np.percentile(ticks, 99):.0f} us; {np.median(ticks[moved]):.0f} us median while a trigger "
+                 f"moves ({moved.mean() * 100:.0f} % of ticks)"))
+    # body + fingers, one frame at a time, with matrix_basis: what the live add-on calls per tick
+    one, cur = [], grip.t_rest
+    for k in range(min(F, 600)):
+        t0 = time.perf_counter()
+        pose = solve(setup, P[k : k + 1], Q[k : k + 1], trig[k : k + 1], cur)
+        to_basis(setup, pose)
+        one.append(time.perf_counter() - t0)
+        cur = pose.fingers[0]
+    one = np.array(one) * 1e6
+    rows.append(("one frame at a time (live), body + fingers", f"{np.median(one):.0f} us median", f"p99 {np.percentile(one, 99):.0f} us"))
+    # the paper's descent (eq. 7, one forward-difference step per joint per frame) against ours,
+    # from open hands to the same cost
+    g = grip.target(None, 1)
+    t_open = np.zeros((1,) + grip.t_rest.shape)
+    cost = lambda t: float(fg.paper_cost(grip.hands, g, t).sum())  # noqa: E731
+    costs, t, spent = [], t_open, []
+    for _ in range(600):
+        t0 = time.perf_counter()
+        t = fg.step_paper(grip.hands, g, t)
+        spent.append(time.perf_counter() - t0)
+        costs.append(cost(t))
+    target = 1.02 * costs[-1]
+    n_paper = next(i for i, c in enumerate(costs) if c <= target) + 1
+    time_paper = sum(spent[:n_paper])
+    t, n_ours, time_ours = t_open, 0, 0.0
+    while cost(t) > target and n_ours < 100:
+        t0 = time.perf_counter()
+        t, _ = fg.step_gauss_newton(grip.hands, g, t, iters=grip.opts.iterations)
+        time_ours += time.perf_counter() - t0
+        n_ours += 1
+    c_ours = float(fg.paper_cost(grip.hands, g, fg.step_gauss_newton(grip.hands, g, t, iters=20)[0]).sum())
+    rows.append(("fingers: the paper's descent, open -> cost", f"{n_paper} ticks, {time_paper * 1e3:.1f} ms",
+                 f"cost {target:.4f} (its plateau {costs[-1]:.4f} after 600 ticks = {600 / 90:.1f} s at 90 Hz)"))
+    rows.append(("fingers: ours, open -> same cost", f"{n_ours} ticks, {time_ours * 1e3:.1f} ms",
+                 f"{time_paper / max(time_ours, 1e-9):.0f}x less time, {n_paper / max(n_ours, 1)}x fewer ticks; "
+                 f"converged cost {c_ours:.4f}"))
+    return rows
 
 
 def _t(fn, repeat: int = 1):
@@ -33,6 +101,8 @@ def run_bench(rig: str | None = None, seconds: float = 60.0) -> int:
     from .blender import bake, retarget
     from .core.bvh import read_bvh
     from .core.logio import read_log, write_log
+    from dataclasses import replace
+
     from .core.solve import solve, to_basis
     from .core.synth import T_BLEND1, synthesize
 
@@ -55,7 +125,9 @@ def run_bench(rig: str | None = None, seconds: float = 60.0) -> int:
         F30 = res.report["frames"]
 
         # the vectorised solve on every 90 Hz sample time, with the run's own rig and calibration
-        setup, r, arm = res.setup, res.rig, res.armature
+        # (the body alone here; the fingers have their own rows below)
+        full, r, arm = res.setup, res.rig, res.armature
+        setup = replace(full, grip=None)
         log = read_log(log_path)
         cal = setup.calib
         log_seconds = log.t1 - log.t0
@@ -73,20 +145,22 @@ def run_bench(rig: str | None = None, seconds: float = 60.0) -> int:
             one.append(time.perf_counter() - t0)
         one = np.array(one) * 1e6
         rows.append(("one frame at a time (live), body", f"{np.median(one):.0f} us median", f"p99 {np.percentile(one, 99):.0f} us"))
+        rows.extend(_finger_rows(full, log, cal, times90, P, Q))
 
-        # bake only (bulk F-curves), at 30 fps
-        rot30, loc30 = to_basis(setup, solve(setup, res.dev_p, res.dev_q))
+        # bake only (bulk F-curves), at 30 fps: the run's own rotations (body and fingers)
+        rot30, loc30 = to_basis(full, res.pose)
         hips = r.idx("hips")
+        bones = list(full.out_bones)
 
         def bulk():
-            return bake.bake_armature(arm, list(setup.keyed), rot30, hips, loc30, "bench bulk")
+            return bake.bake_armature(arm, bones, rot30, hips, loc30, "bench bulk")
 
         t_bake, _ = _t(bulk, 3)
-        rows.append(("bake, bulk F-curve writes", f"{F30 / t_bake:,.0f} frames/s", f"{F30} frames, {len(setup.keyed)} bones"))
+        rows.append(("bake, bulk F-curve writes", f"{F30 / t_bake:,.0f} frames/s", f"{F30} frames, {len(bones)} bones"))
 
         # the naive way: pose bones set through Python, keyframe_insert per bone per frame
         names = [b.name for b in arm.data.bones]
-        keyed = [arm.pose.bones[names[b]] for b in setup.keyed]
+        keyed = [arm.pose.bones[names[b]] for b in bones]
         hip_pb = arm.pose.bones[names[hips]]
 
         def naive():
