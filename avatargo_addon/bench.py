@@ -21,7 +21,7 @@ from .demo import CLIP, RIG
 def _finger_rows(setup, log, cal, times90, P, Q) -> list[tuple[str, str, str]]:
     from .blender import retarget
     from .core import fingers as fg
-    from .core.solve import solve, solve_fingers, to_basis
+    from .core.solve import GripState, _live_fingers, solve, solve_fingers, to_basis
 
     grip = setup.grip
     if grip is None:
@@ -32,28 +32,26 @@ def _finger_rows(setup, log, cal, times90, P, Q) -> list[tuple[str, str, str]]:
     t_batch, (_, its) = _t(lambda: solve_fingers(grip, F, trig), 3)
     rows.append(("fingers, batch (both hands)", f"{2 * F / t_batch:,.0f} hand-frames/s",
                  f"{F} frames, {its.mean():.2f} steps/frame, trigger from the log"))
-    # the live case: one tick per frame, warm-started from the previous frame's grip
-    cur = grip.t_rest
+    # the live case: one tick per frame through the live state (warm start from the previous tick;
+    # a tick whose trigger has not moved since a converged one is skipped)
+    state = GripState(t=grip.t_rest.copy())
     ticks, moved = [], []
     for k in range(min(F, 3000)):
         t0 = time.perf_counter()
-        nt, _ = solve_fingers(grip, 1, trig[k : k + 1], cur)
+        _live_fingers(grip, trig[k : k + 1], state)
         ticks.append(time.perf_counter() - t0)
         moved.append(k > 0 and abs(trig[k, 1:3] - trig[k - 1, 1:3]).max() > 1e-6)
-        cur = nt[0]
     ticks = np.array(ticks) * 1e6
     moved = np.array(moved)
-    rows.append(("fingers, one warm tick (live, both hands)", f"{np.median(ticks):.0f} us median",
-                 f"p99 {np.percentile(ticks, 99):.0f} us; {np.median(ticks[moved]):.0f} us median while a trigger "
-                 f"moves ({moved.mean() * 100:.0f} % of ticks)"))
+    rows.append(("fingers, one warm tick (live, both hands)", f"{np.median(ticks[moved]):.0f} us median",
+                 f"while a trigger moves ({moved.mean() * 100:.0f} % of ticks; p99 {np.percentile(ticks[moved], 99):.0f} us); "
+                 f"all ticks: median {np.median(ticks):.0f} us, {state.skipped} of {state.ticks} skipped as settled"))
     # body + fingers, one frame at a time, with matrix_basis: what the live add-on calls per tick
-    one, cur = [], grip.t_rest
+    one, state = [], GripState(t=grip.t_rest.copy())
     for k in range(min(F, 600)):
         t0 = time.perf_counter()
-        pose = solve(setup, P[k : k + 1], Q[k : k + 1], trig[k : k + 1], cur)
-        to_basis(setup, pose)
+        to_basis(setup, solve(setup, P[k : k + 1], Q[k : k + 1], trig[k : k + 1], state))
         one.append(time.perf_counter() - t0)
-        cur = pose.fingers[0]
     one = np.array(one) * 1e6
     rows.append(("one frame at a time (live), body + fingers", f"{np.median(one):.0f} us median", f"p99 {np.percentile(one, 99):.0f} us"))
     # the paper's descent (eq. 7, one forward-difference step per joint per frame) against ours,

@@ -46,6 +46,8 @@ PENALTY = 4.0  # eq. 6: negative distances count this many times (the original u
 THICKNESS = 0.005  # finger radius added to the capsule (metres): the joints are on the bone axis
 TIP_FRACTION = 0.75  # the fingertip pad: this fraction of the distal bone's length along it
 SEPARATOR_WEIGHT = 1.0
+#: how much of a released trigger's lift each index point takes (middle joint, distal joint, fingertip)
+TRIGGER_SHARE = np.array([0.0, 0.5, 1.0])
 SMOOTH = 3e-4  # metres: the width over which the penalty and the separator's hinge are smoothed
 THUMB_PLANE_WEIGHT = 0.15
 MIN_GAIN = 1e-9  # m^2: a frame stops once a step promises less than this off its cost
@@ -149,6 +151,8 @@ class Hands:
     def __post_init__(self) -> None:
         self.live = self.theta_range > 0
         self._feat_arg, self._feat_off, self._coef = _feature_tables(self)
+        #: the share of a released trigger's travel each moved point keeps off the handle
+        self.lift_share = TRIGGER_SHARE * (self.kind == 1)[:, None]
         thumb = (self.kind == 0)[:, None]
         w_sep = np.where(thumb, 0.0, SEPARATOR_WEIGHT) * self.live
         self._w_side = np.where(thumb, THUMB_PLANE_WEIGHT * np.array([0.0, 1.0, 1.0]), 0.0) * self.live
@@ -371,16 +375,18 @@ _ROWS = np.array([0, 1, 2, 0, 1, 2])  # residual row -> the point it depends on
 _EYE3 = np.eye(3)
 
 
-def _kinematics(hands: Hands, t: np.ndarray, want_grad: bool):
+def _kinematics(hands: Hands, t: np.ndarray, want_grad: bool, tables: tuple[np.ndarray, np.ndarray] | None = None):
     """``t`` (F, N, 3) -> the moved points (F, N, 3, 3) (joint 2, joint 3, fingertip) and, with
     ``want_grad``, their derivatives by ``t`` as (F, N, 3 joints, 3 points, 3). See
-    :func:`_feature_tables`: one matrix product per finger, a dozen numpy calls in all."""
+    :func:`_feature_tables`: one matrix product per finger, a dozen numpy calls in all. With
+    ``tables`` (:meth:`GripTarget.cap_tables`) the results come out in the capsule's frame."""
     F, N = t.shape[0], t.shape[1]
     cosv = np.cos((t[:, :, None, :] @ hands._feat_arg)[:, :, 0] + hands._feat_off)  # (F, N, 32)
     U = cosv[..., :12].reshape(F, N, 4, 3, 1)
     V = cosv[..., 12:].reshape(F, N, 4, 1, 5)
-    out = (U * V).reshape(F, N, 4, 15) @ hands._coef  # (F, N, 4, 9)
-    pts = hands.pivot[:, None, :] + out[:, :, 0].reshape(F, N, 3, 3)
+    coef, pivot = (hands._coef, hands.pivot) if tables is None else tables
+    out = (U * V).reshape(F, N, 4, 15) @ coef  # (F, N, 4, 9)
+    pts = pivot[:, None, :] + out[:, :, 0].reshape(F, N, 3, 3)
     if not want_grad:
         return pts, None
     return pts, (out[:, :, 1:] * hands.theta_range[:, :, None]).reshape(F, N, 3, 3, 3)
@@ -405,8 +411,10 @@ class GripTarget:
     axes: np.ndarray
     ctrl: ControllerModel
     lift: np.ndarray
+    const: bool = False  # the same controller pose in every frame (the live and batch solves)
 
     def __post_init__(self) -> None:
+        self._tables = None
         c = self.ctrl
         self.radius = c.radius + THICKNESS
         self.a_c = np.asarray(c.a, dtype=np.float64)
@@ -424,7 +432,22 @@ class GripTarget:
         self.rl = self.radius + self.lift
 
     def take(self, idx) -> "GripTarget":
+        if self.const:
+            return self.with_lift(self.lift[idx], self.origin[idx], self.axes[idx])
         return GripTarget(self.origin[idx], self.axes[idx], self.ctrl, self.lift[idx])
+
+    def cap_tables(self, hands: Hands) -> tuple[np.ndarray, np.ndarray] | None:
+        """For a constant controller: the kinematics' tables moved into the capsule's frame, so
+        that points and derivatives come out there with no per-step transform."""
+        if not self.const:
+            return None
+        if self._tables is None:
+            A = self.axes_cap[0]  # (N, 3, 3)
+            N = hands.n
+            coef = (hands._coef.reshape(N, 15, 3, 3) @ A[:, None]).reshape(N, 15, 9)
+            pivot = ((hands.pivot - self.origin_cap[0])[:, None, :] @ A)[:, 0]
+            self._tables = (coef, pivot)
+        return self._tables
 
     @property
     def frames(self) -> int:
@@ -438,24 +461,27 @@ class GripTarget:
     def b(self) -> np.ndarray:
         return self.origin + self.axes @ (self.a_c + self.ab_c)
 
-    def with_lift(self, lift: np.ndarray) -> "GripTarget":
-        """The same controller with other trigger lifts (no recomputation of the frames)."""
+    def with_lift(self, lift: np.ndarray, origin=None, axes=None) -> "GripTarget":
+        """The same controller with other trigger lifts (no recomputation of the frames); for a
+        constant controller ``origin`` and ``axes`` may give it another number of frames."""
         out = object.__new__(GripTarget)
         out.__dict__.update(self.__dict__)
         out.lift = lift
         out.rl = self.radius + lift
+        if origin is not None:
+            F = lift.shape[0]
+            out.origin, out.axes = origin, axes
+            out.origin_cap = np.broadcast_to(self.origin_cap[:1], (F,) + self.origin_cap.shape[1:])
+            out.axes_cap = np.broadcast_to(self.axes_cap[:1], (F,) + self.axes_cap.shape[1:])
         return out
-
-
-#: how much of the trigger's lift each index point takes (middle joint, distal joint, fingertip)
-TRIGGER_SHARE = np.array([0.0, 0.5, 1.0])
 
 
 def trigger_lift(hands: Hands, ctrl: ControllerModel, trigger: np.ndarray) -> np.ndarray:
     """(F, H) trigger values (NaN: none) -> (F, N, 3) how far each moved point stays off the handle."""
     v = np.asarray(trigger, dtype=np.float64)[:, hands.finger_hand]
-    v = np.where(np.isnan(v), 1.0, np.clip(v, 0.0, 1.0))
-    return ((1.0 - v) * ctrl.trigger_travel)[..., None] * (TRIGGER_SHARE * (hands.kind == 1)[:, None])
+    if np.isnan(v).any():
+        v = np.where(np.isnan(v), 1.0, v)
+    return (1.0 - v.clip(0.0, 1.0))[..., None] * hands.lift_share * ctrl.trigger_travel
 
 
 def grip_target(hands: Hands, ctrl: ControllerModel, pos: np.ndarray, quat: np.ndarray,
@@ -479,7 +505,7 @@ def capsule_sdf(p: np.ndarray, a: np.ndarray, b: np.ndarray, r: float) -> tuple[
     return dist - r, w / np.maximum(dist, 1e-12)[..., None]
 
 
-def _residuals(hands: Hands, g: GripTarget, pts: np.ndarray, dp: np.ndarray | None):
+def _residuals(hands: Hands, g: GripTarget, pts: np.ndarray, dp: np.ndarray | None, in_cap: bool = False):
     """Residual rows per finger (F, N, 6): the penalised SDF of the three points (less the trigger's
     lift), then the three points' plane terms, evaluated in the capsule's own frame where the
     capsule and the planes are constants. With ``dp`` (the points' derivatives, hand frame) also the
@@ -490,25 +516,28 @@ def _residuals(hands: Hands, g: GripTarget, pts: np.ndarray, dp: np.ndarray | No
     separator), so the descent settles instead of bouncing on a kink. For the distance
     (k = 1/SMOOTH, A = 1, B = PENALTY - 1) r is d outside and PENALTY d inside; for the separator
     (k = -1/SMOOTH, A = 0, B = weight) it is 0 below and the height above."""
-    pc = (pts - g.origin_cap[:, :, None, :]) @ g.axes_cap  # (F, N, 3, 3) points in the capsule frame
+    # (F, N, 3, 3) points in the capsule frame (already there with in_cap)
+    pc = pts if in_cap else (pts - g.origin_cap[:, :, None, :]) @ g.axes_cap
     y = pc[..., 1]
     w = pc.copy()
     w[..., 1] = y - y.clip(0.0, g.length)
     dist = np.sqrt((w * w).sum(-1))
     base = np.concatenate((dist - g.rl, pc @ g.up_cap + g.up0), axis=-1)  # (F, N, 6)
-    s = 1.0 / (1.0 + np.exp((base * hands._k6).clip(-50.0, 50.0)))
-    r = base * (hands._a6 + hands._b6 * s)
+    x = base * hands._k6
+    s = 1.0 / (1.0 + np.exp(x.clip(-50.0, 50.0)))
+    bs = hands._b6 * s
+    r = base * (hands._a6 + bs)
     side = pc[..., 0]
     r[..., 3:] += hands._w_side * side
     if dp is None:
         return r, None
-    slope = hands._a6 + hands._b6 * s * (1.0 - base * hands._k6 * (1.0 - s))
-    dr = np.empty(r.shape + (3,))
-    dr[..., :3, :] = w * (slope[..., :3] / np.maximum(dist, 1e-12))[..., None]
-    dr[..., 3:, :] = slope[..., 3:, None] * g.up_cap
-    dr[..., 3:, 0] += hands._w_side
-    dpc = dp @ g.axes_cap[:, :, None]  # (F, N, 3 joints, 3 points, 3) in the capsule frame
-    return r, (dpc[:, :, :, _ROWS] * dr[:, :, None]).sum(-1)
+    slope = hands._a6 + bs * (1.0 - x * (1.0 - s))
+    # the Jacobian's transpose directly: d r / d t = slope * (d base / d p) . (d p / d t)
+    dpc = dp if in_cap else dp @ g.axes_cap[:, :, None]  # (F, N, 3 joints, 3 points, 3), capsule frame
+    JT = np.empty(r.shape[:-1] + (3, 6))
+    JT[..., :3] = (dpc * w[:, :, None]).sum(-1) * (slope[..., :3] / np.maximum(dist, 1e-12))[:, :, None]
+    JT[..., 3:] = (dpc @ g.up_cap) * slope[:, :, None, 3:] + dpc[..., 0] * hands._w_side[:, None]
+    return r, JT
 
 
 def paper_cost(hands: Hands, g: GripTarget, t: np.ndarray) -> np.ndarray:
@@ -530,20 +559,23 @@ class GripResult:
 
 
 def step_gauss_newton(hands: Hands, g: GripTarget, t: np.ndarray, iters: int = 4,
-                      damping: float = DAMPING) -> tuple[np.ndarray, np.ndarray]:
+                      damping: float = DAMPING, settled: bool = False):
     """Up to ``iters`` damped Gauss-Newton steps on every finger of every frame at once (``t`` and
     ``g`` with a leading frame axis F). A frame stops once its step promises less than
-    :data:`MIN_GAIN` off the cost (the sum of squared residuals). Returns the new ``t`` and the steps per frame."""
+    :data:`MIN_GAIN` off the cost (the sum of squared residuals). With ``settled`` also returns
+    which frames stopped that way (converged) rather than by running out of steps. Returns the new ``t`` and the steps per frame."""
     t = np.array(t, dtype=np.float64)
     F = t.shape[0]
     taken = np.zeros(F, dtype=np.int64)
+    done = np.zeros(F, dtype=bool)
     active = None  # all frames
-    lam = damping * np.eye(NJ)
+    lam = damping * _EYE3
     for _ in range(iters):
         ga = g if active is None else g.take(active)
         ta = t if active is None else t[active]
-        pts, dp = _kinematics(hands, ta, True)
-        r, JT = _residuals(hands, ga, pts, dp)  # JT (F, N, 3, 6)
+        tables = ga.cap_tables(hands)
+        pts, dp = _kinematics(hands, ta, True, tables)
+        r, JT = _residuals(hands, ga, pts, dp, tables is not None)  # JT (F, N, 3, 6)
         g_vec = JT @ r[..., None]
         # joints at a limit that the descent pushes past stay there; the others solve without them
         free = ~(((ta <= 0.0) & (g_vec[..., 0] > 0.0)) | ((ta >= 1.0) & (g_vec[..., 0] < 0.0)))
@@ -556,15 +588,17 @@ def step_gauss_newton(hands: Hands, g: GripTarget, t: np.ndarray, iters: int = 4
         if active is None:
             t = tn
             taken += 1
+            done = ~moving
             cont = np.nonzero(moving)[0]
         else:
             t[active] = tn
             taken[active] += 1
+            done[active] = ~moving
             cont = active[moving]
         if cont.size == 0:
             break
         active = None if cont.size == F else cont
-    return t, taken
+    return (t, taken, done) if settled else (t, taken)
 
 
 PAPER_STEP = 0.02  # forward-difference step in t

@@ -124,14 +124,16 @@ class GripSetup:
     def target(self, trigger: np.ndarray | None, frames: int) -> fg.GripTarget:
         """The controller for ``frames`` frames (constant in the hand) with ``trigger`` (F, 6) lifts."""
         if self._base is None:
-            self._base = fg.grip_target(self.hands, self.ctrl, self.ctrl_pos[None], self.ctrl_rot[None])
+            b = fg.grip_target(self.hands, self.ctrl, self.ctrl_pos[None], self.ctrl_rot[None])
+            self._base = fg.GripTarget(b.origin, b.axes, self.ctrl, b.lift, const=True)
+            self._base.cap_tables(self.hands)  # computed once, shared by every target made from it
         b = self._base
         lift = (np.zeros((frames,) + b.lift.shape[1:]) if trigger is None
                 else fg.trigger_lift(self.hands, self.ctrl, trigger[:, self.devices]))
         if frames == 1:
             return b.with_lift(lift)
-        return fg.GripTarget(np.broadcast_to(b.origin, (frames,) + b.origin.shape[1:]),
-                             np.broadcast_to(b.axes, (frames,) + b.axes.shape[1:]), self.ctrl, lift)
+        return b.with_lift(lift, np.broadcast_to(b.origin, (frames,) + b.origin.shape[1:]),
+                           np.broadcast_to(b.axes, (frames,) + b.axes.shape[1:]))
 
 
 def _prepare_grip(rig: Rig, ref_pos: np.ndarray, ref_rot: np.ndarray, calib: Calibration, offs_o: np.ndarray,
@@ -361,13 +363,30 @@ def _two_bone(a, l1, l2, t, pole, alt_pole):
     return mid, end, perp, out
 
 
+@dataclass
+class GripState:
+    """The finger grip carried from one live tick to the next (see :func:`solve`)."""
+
+    t: np.ndarray  # (N, 3) the last grip
+    trigger: np.ndarray | None = None  # the hands' trigger values it was solved for
+    settled: bool = False  # the last tick stopped early: the grip is converged for those values
+    ticks: int = 0
+    skipped: int = 0
+
+
+LIVE_ITERATIONS = 1  # Gauss-Newton steps per live tick (on all joints at once; a moving trigger is followed
+#                      within a tick or two, and a settled grip is not solved again)
+
+
 def solve(setup: SolverSetup, dev_p: np.ndarray, dev_q: np.ndarray, trigger: np.ndarray | None = None,
-          fingers_from: np.ndarray | None = None) -> Pose:
+          fingers_from: "np.ndarray | GripState | None" = None) -> Pose:
     """Solve F frames at once. ``dev_p`` (F, 6, 3) and ``dev_q`` (F, 6, 4): device poses in Blender
     world space, in :data:`DEVICE_ROLES` order (head, left_hand, right_hand, waist, left_foot,
-    right_foot). ``trigger`` (F, 6) trigger values (NaN: none) for the finger grip; ``fingers_from``
-    (N, 3) the previous frame's grip for a warm start (the live case; default: the held grip).
-    Pure numpy; no state is kept between calls."""
+    right_foot). ``trigger`` (F, 6) trigger values (NaN: none) for the finger grip. ``fingers_from``
+    is the live case (F = 1): a :class:`GripState`, updated in place, warm-starts the grip from the
+    previous tick and skips it when the trigger has not moved since a converged tick (the grip
+    depends on nothing else: the controller is fixed in the hand); an (N, 3) array is a plain warm
+    start. Pure numpy; nothing else is kept between calls."""
     F = dev_p.shape[0]
     ref_rot = setup.ref_rot
     pj, qj = joint_targets(setup, dev_p, dev_q)
@@ -443,19 +462,38 @@ def solve(setup: SolverSetup, dev_p: np.ndarray, dev_q: np.ndarray, trigger: np.
     D[:, L["se"]] = d_end
     pose = Pose(setup=setup, driven=D, hips_pos=p_hips, targets=pj, target_rot=qj, out_of_reach=out)
     if setup.grip is not None:
-        pose.fingers, pose.finger_iterations = solve_fingers(setup.grip, F, trigger, fingers_from)
+        if isinstance(fingers_from, GripState):
+            pose.fingers, pose.finger_iterations = _live_fingers(setup.grip, trigger, fingers_from)
+        else:
+            pose.fingers, pose.finger_iterations = solve_fingers(setup.grip, F, trigger, fingers_from)
     return pose
+
+
+def _live_fingers(grip: GripSetup, trigger: np.ndarray | None, state: GripState) -> tuple[np.ndarray, np.ndarray]:
+    v = None if trigger is None else trigger[0, grip.devices]
+    if v is not None and np.isnan(v).any():
+        v = np.where(np.isnan(v), 1.0, v)
+    state.ticks += 1
+    same = (v is None and state.trigger is None) or (v is not None and state.trigger is not None
+                                                     and abs(v - state.trigger).max() < 1e-6)
+    if state.settled and same:
+        state.skipped += 1
+        return state.t[None], np.zeros(1, dtype=np.int64)
+    t, k, settled = solve_fingers(grip, 1, trigger, state.t, iters=LIVE_ITERATIONS, settled=True)
+    state.t, state.trigger, state.settled = t[0], v, bool(settled[0])
+    return t, k
 
 
 TRIGGER_LEVELS = 17  # batch warm start: the grip solved at this many trigger values
 
 
 def solve_fingers(grip: GripSetup, frames: int, trigger: np.ndarray | None = None,
-                  t0: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                  t0: np.ndarray | None = None, iters: int | None = None, settled: bool = False):
     """The finger grip for ``frames`` frames: (F, N, 3) factors and (F,) steps. The controller is
     fixed in the hand (attached, as in the paper), so frames differ only by their trigger values.
     Live (``t0``, the previous frame's grip): a warm tick from there. Batch: each frame starts from
-    the grip solved at the neighbouring trigger values (solved once), then descends on its own."""
+    the grip solved at the neighbouring trigger values (solved once), then descends on its own.
+    With ``settled`` a third array says which frames converged (their last step promised little)."""
     g = grip.target(trigger, frames)
     if t0 is not None:
         start = np.broadcast_to(t0, (frames,) + grip.t_rest.shape)
@@ -470,8 +508,10 @@ def solve_fingers(grip: GripSetup, frames: int, trigger: np.ndarray | None = Non
         n = np.arange(grip.hands.n)
         start = t_grid[i0, n] * (1.0 - a) + t_grid[i0 + 1, n] * a
     if grip.opts.mode == "paper":
-        return fg.step_paper(grip.hands, g, start), np.ones(frames, dtype=np.int64)
-    return fg.step_gauss_newton(grip.hands, g, start, iters=grip.opts.iterations)
+        out = (fg.step_paper(grip.hands, g, start), np.ones(frames, dtype=np.int64))
+        return out + (np.zeros(frames, dtype=bool),) if settled else out
+    out = fg.step_gauss_newton(grip.hands, g, start, iters=iters or grip.opts.iterations, settled=settled)
+    return out
 
 
 def to_basis(setup: SolverSetup, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
