@@ -81,13 +81,34 @@ def run_demo(out_dir: str, rig: str | None = None, render: bool = True) -> int:
         pic = os.path.join(out_dir, "frames_exact_vs_fixed.png")
         save_png(np.concatenate(rows, axis=0), pic)
         outputs["picture (top: exact, bottom: fixed)"] = pic
+        if ex.setup.grip is not None and "right" in ex.setup.grip.hands.sides:
+            from .blender.render import render_hand
+
+            _say("rendering the right hand around its controller")
+            trig = retarget.sample_triggers(log, ex.setup.calib, ex.times)
+            right = trig[:, 2] if trig is not None else np.zeros(F)
+            motion = np.arange(start - 1, F)
+            reach = ~ex.pose.out_of_reach[motion, [lb.side == "right" and lb.kind == "arm" for lb in ex.setup.limbs].index(True)]
+            cand = motion[reach] if reach.any() else motion
+            f_pressed = int(cand[np.argmax(right[cand])])
+            f_released = int(cand[np.argmin(np.abs(right[cand]) + 1e-3 * np.abs(cand - f_pressed))])
+            tiles = [render_hand(outputs["exact .blend"], f + 1, "right", label=f"trigger {right[f]:.2f}")
+                     for f in (f_released, f_pressed)]
+            hand_pic = os.path.join(out_dir, "hand_grip.png")
+            save_png(np.concatenate(tiles, axis=1), hand_pic)
+            outputs["hand close-up (trigger released, pressed)"] = hand_pic
     print("AvatarGo demo: CMU 01_01 -> synthesised HMD + 2 controllers + 3 trackers -> " + os.path.basename(rig))
     for mode in ("exact", "fixed"):
         e = truth_err[mode][1]
         print(f"  {mode:5s} offsets: error vs the performer's joints (cm, mean): root {e['waist'].mean():.2f}, "
               f"ankles {e['left_foot'].mean():.2f}/{e['right_foot'].mean():.2f}, wrists {e['left_hand'].mean():.2f}/{e['right_hand'].mean():.2f}")
+    fr = results["exact"].report["fingers"]
+    if fr["solved"]:
+        print("  fingers (" + fr["controller"] + "): " + "; ".join(
+            f"{side} mean |SDF| {h['mean_abs_sdf_mm']:.2f} mm, max penetration {h['max_penetration_mm']:.2f} mm"
+            for side, h in fr["hands"].items()))
     for k, v in outputs.items():
-        print(f"  {k:38s} {v}")
+        print(f"  {k:42s} {v}")
     return 0
 
 

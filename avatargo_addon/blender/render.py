@@ -173,8 +173,7 @@ def _capsule(ctrl, mat) -> bpy.types.Object:
     return ob
 
 
-#: camera offset from the controller: along its right axis, world up, the back of the hand (metres)
-VIEW = (-0.36, 0.05, 0.2)
+VIEW_DISTANCE = 0.42  # metres from the controller to the close-up camera
 
 
 def render_hand(blend: str, frame: int, side: str, size=(480, 360), samples: int = 16, label: str | None = None) -> np.ndarray:
@@ -200,16 +199,36 @@ def render_hand(blend: str, frame: int, side: str, size=(480, 360), samples: int
     dev = Matrix.LocRotScale(loc + rot @ Vector(hand["position"]), rot @ Quaternion(hand["rotation"]), None)
     cap = _capsule(ctrl, _material("controller", (0.08, 0.08, 0.09, 1.0)))
     cap.matrix_world = dev
-    centre = dev @ Vector(tuple(0.5 * (np.asarray(ctrl.a) + np.asarray(ctrl.b))))
+    # aim at the hand on the handle: a little below the trigger, where the middle finger holds it
+    centre = dev @ Vector(tuple(np.asarray(ctrl.a) + (ctrl.trigger_along + 0.03) * ctrl.axis))
     target.location = centre
-    # look from the back of the hand and a little from the side of the thumb
-    back = rot @ Vector((0.0, 0.0, 1.0))
-    up = Vector((0.0, 0.0, 1.0))
-    side_v = (dev.to_3x3() @ Vector((1.0, 0.0, 0.0))).normalized()
-    cam.location = centre + VIEW[0] * side_v + VIEW[1] * up + VIEW[2] * back.normalized()
+    # the camera: from the fingers' side of the handle, on whichever line of sight the body
+    # leaves most open (the distance of the sight line to every other bone)
+    mwn = np.array(arm.matrix_world)
+    own = {hand["bone"]} | {c.name for c in arm.pose.bones[hand["bone"]].children_recursive}
+    others = np.array([(mwn @ np.append(np.array(pb.head), 1.0))[:3] for pb in arm.pose.bones if pb.name not in own])
+    c = np.array(centre)
+    R = np.array(dev.to_3x3())
+    fingers_side = -R[:, 0] if side == "right" else R[:, 0]
+    best, best_score = None, -1.0
+    for u in np.linspace(-1.0, 1.0, 5):
+        for v in np.linspace(-1.0, 1.0, 5):
+            d = fingers_side + u * R[:, 2] + v * R[:, 1] * 0.5 + 0.3 * np.array([0.0, 0.0, 1.0])
+            d /= np.linalg.norm(d)
+            cam_p = c + VIEW_DISTANCE * d
+            # distance from each other bone head to the sight segment
+            seg = cam_p - c
+            a = np.clip(((others - c) @ seg) / (seg @ seg), 0.0, 1.0)
+            score = float(np.min(np.linalg.norm(others - (c + a[:, None] * seg), axis=1)))
+            score -= 0.02 * abs(u) + 0.02 * abs(v)  # prefer the straight view when it is as clear
+            if score > best_score:
+                best, best_score = cam_p, score
+    cam.location = Vector(tuple(best))
     if label:
         lab = _label(cam, label)
-        lab.data.size = 0.035
+        # close to the camera so that nothing in the scene stands in front of it
+        lab.data.size = 0.0044
+        lab.location = (-0.046, 0.036, -0.2)
     with tempfile.TemporaryDirectory() as tmp:
         path = os.path.join(tmp, "hand.png")
         scene.render.filepath = path
