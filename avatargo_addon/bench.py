@@ -21,7 +21,9 @@ from .demo import CLIP, RIG
 def _finger_rows(setup, log, cal, times90, P, Q) -> list[tuple[str, str, str]]:
     from .blender import retarget
     from .core import fingers as fg
-    from .core.solve import GripState, _live_fingers, solve, solve_fingers, to_basis
+    from dataclasses import replace
+
+    from .core.solve import _live_fingers, solve, solve_fingers, to_basis
 
     grip = setup.grip
     if grip is None:
@@ -32,22 +34,25 @@ def _finger_rows(setup, log, cal, times90, P, Q) -> list[tuple[str, str, str]]:
     t_batch, (_, its) = _t(lambda: solve_fingers(grip, F, trig), 3)
     rows.append(("fingers, batch (both hands)", f"{2 * F / t_batch:,.0f} hand-frames/s",
                  f"{F} frames, {its.mean():.2f} steps/frame, trigger from the log"))
-    # the live case: one tick per frame through the live state (warm start from the previous tick;
-    # a tick whose trigger has not moved since a converged one is skipped)
-    state = GripState(t=grip.t_rest.copy())
-    ticks, moved = [], []
-    for k in range(min(F, 3000)):
-        t0 = time.perf_counter()
-        _live_fingers(grip, trig[k : k + 1], state)
-        ticks.append(time.perf_counter() - t0)
-        moved.append(k > 0 and abs(trig[k, 1:3] - trig[k - 1, 1:3]).max() > 1e-6)
-    ticks = np.array(ticks) * 1e6
-    moved = np.array(moved)
-    rows.append(("fingers, one warm tick (live, both hands)", f"{np.median(ticks[moved]):.0f} us median",
-                 f"while a trigger moves ({moved.mean() * 100:.0f} % of ticks; p99 {np.percentile(ticks[moved], 99):.0f} us); "
-                 f"all ticks: median {np.median(ticks):.0f} us, {state.skipped} of {state.ticks} skipped as settled"))
+    # the live case, one tick per frame through the live state: the default table tick, and the
+    # descent tick (one Gauss-Newton step from the previous tick's grip); a tick whose trigger has
+    # not moved since a settled one is skipped by both
+    for label, live in (("table", "table"), ("descent", "descent")):
+        g_live = replace(grip, opts=replace(grip.opts, live=live))
+        state = g_live.initial_state()
+        ticks, moved = [], []
+        for k in range(min(F, 3000)):
+            t0 = time.perf_counter()
+            _live_fingers(g_live, trig[k : k + 1], state)
+            ticks.append(time.perf_counter() - t0)
+            moved.append(k > 0 and abs(trig[k, 1:3] - trig[k - 1, 1:3]).max() > 1e-6)
+        ticks = np.array(ticks) * 1e6
+        moved = np.array(moved)
+        rows.append((f"fingers, one warm tick (live, {label})", f"{np.median(ticks[moved]):.0f} us median",
+                     f"while a trigger moves ({moved.mean() * 100:.0f} % of ticks; p99 {np.percentile(ticks[moved], 99):.0f} us); "
+                     f"all ticks: median {np.median(ticks):.0f} us, {state.skipped} of {state.ticks} skipped as settled"))
     # body + fingers, one frame at a time, with matrix_basis: what the live add-on calls per tick
-    one, state = [], GripState(t=grip.t_rest.copy())
+    one, state = [], grip.initial_state()
     for k in range(min(F, 600)):
         t0 = time.perf_counter()
         to_basis(setup, solve(setup, P[k : k + 1], Q[k : k + 1], trig[k : k + 1], state))

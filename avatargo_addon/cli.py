@@ -37,6 +37,9 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--grip-fit", choices=("measured", "palm"), default="measured",
                    help="measured: the hands keep the walk-in's exact offsets (default); palm: each hand moves so "
                         "the real controller lies in its palm, as in the paper (short arms then stop short)")
+    r.add_argument("--finger-descent", choices=("gauss-newton", "paper"), default="gauss-newton",
+                   help="gauss-newton: analytic, several steps per frame (default); paper: the original's "
+                        "numerical gradient, one step per joint per frame (the reference)")
     r.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
 
     s = sub.add_parser("synth", help="turn a mocap clip (BVH) into a realistic tracker log")
@@ -70,7 +73,8 @@ def main(argv: list[str] | None = None) -> int:
             opts = retarget.Options(offsets=args.offsets, fps=args.fps, bone_map=args.bone_map, scale=args.scale,
                                     tpose_at=args.tpose_at, capture_at=args.capture_at, calibration=args.calibration,
                                     report=args.report, quiet=args.quiet, fingers=not args.no_fingers,
-                                    controller=args.controller, finger_curl=args.finger_curl, grip_fit=args.grip_fit)
+                                    controller=args.controller, finger_curl=args.finger_curl, grip_fit=args.grip_fit,
+                                    finger_descent=args.finger_descent)
             res = retarget.run(args.rig, args.log, args.out, opts)
             rep = res.report
             rc = rep["residual_cm"]

@@ -331,3 +331,43 @@ def test_rigs_without_usable_fingers_are_reported_not_failed(tmp_path, cmu_log_p
     r = run_cli("retarget", RIGS["cmu"], cmu_log_path, "-o", str(tmp_path / "cmu.blend"), "--report", str(rep))
     fr = json.load(open(rep))["fingers"]
     assert r.returncode == 0 and fr["solved"] and any("no middle, ring, little" in n for n in fr["notes"])
+
+
+def test_live_ticks_follow_the_trigger_like_the_batch_solve(tmp_path, cmu_log_path):
+    """The live path (one tick per frame through a GripState: the table by default, or one descent
+    step per tick) against the batch solve of the same frames, on a log whose triggers move."""
+    from dataclasses import replace
+
+    from avatargo_addon.blender import retarget
+    from avatargo_addon.core.logio import read_log
+    from avatargo_addon.core.solve import _live_fingers, solve_fingers
+
+    res = retarget.run(RIGS["mixamo"], cmu_log_path, None, retarget.Options(quiet=True, fps=90))
+    grip = res.setup.grip
+    trig = retarget.sample_triggers(read_log(cmu_log_path), res.setup.calib, res.times)
+    assert trig is not None and np.ptp(trig[:, 2]) > 0.5  # the synthesised performer pulls the trigger
+    batch, _ = solve_fingers(grip, len(res.times), trig)
+    p_batch = fg.finger_points(grip.hands, batch)
+    for live in ("table", "descent"):
+        g_live = replace(grip, opts=replace(grip.opts, live=live))
+        state = g_live.initial_state()
+        out = np.array([_live_fingers(g_live, trig[k : k + 1], state)[0][0] for k in range(len(res.times))])
+        err = np.linalg.norm(fg.finger_points(grip.hands, out) - p_batch, axis=-1) * 1000
+        # the table is the converged grip to a twentieth of a millimetre; one descent step per tick
+        # lags a moving trigger by a little (and starts from the held grip)
+        if live == "table":
+            assert err.max() < 0.1, err.max()
+        else:
+            assert err.mean() < 0.5 and np.percentile(err, 99) < 5.0, (err.mean(), np.percentile(err, 99))
+        assert state.skipped > 0.5 * state.ticks  # most ticks: the trigger is still, nothing to do
+
+
+def test_the_papers_descent_is_available_as_the_reference(tmp_path, cmu_log_path):
+    rep = tmp_path / "r.json"
+    r = run_cli("retarget", RIGS["mixamo"], cmu_log_path, "-o", str(tmp_path / "p.blend"), "--report", str(rep),
+                "--finger-descent", "paper")
+    assert r.returncode == 0, r.stderr
+    fr = json.load(open(rep))["fingers"]
+    assert fr["descent"] == "paper" and fr["solved"]
+    # it converges over frames from open hands, to a worse grip than the default's
+    assert all(h["mean_abs_sdf_mm"] > 2.0 for h in fr["hands"].values()), fr

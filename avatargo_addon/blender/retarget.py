@@ -42,6 +42,7 @@ class Options:
     controller: str | None = None  # None: the log's ``controller`` metadata, else the Vive wand
     finger_curl: float = 110.0
     grip_fit: str = "measured"
+    finger_descent: str = "gauss-newton"
     own_scene: bool = True  # the CLI owns its scene (fps, frame range); the add-on never changes the user's
 
 
@@ -149,6 +150,7 @@ def finger_report(setup: SolverSetup, pose, trig: np.ndarray | None, opts: Optio
         per_hand[side]["iterations_max"] = int(pose.finger_iterations.max())
         per_hand[side]["controller_to_palm_cm"] = round(float(grip.fit_shift[h]) * 100, 2)
     return {"solved": True, "controller": grip.ctrl.name, "curl_deg": grip.opts.curl_deg, "fit": grip.opts.fit,
+            "descent": grip.opts.mode,
             "trigger": trig is not None, "joints": int(grip.hands.joint_bones.size), "hands": per_hand,
             "notes": list(grip.hands.notes)}
 
@@ -222,7 +224,8 @@ def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options
     if opts.fingers:
         ctrl_name = opts.controller or log.meta.get(fg.META_KEY) or fg.DEFAULT_CONTROLLER
         ctrl = _controller(ctrl_name, f"{log_path}: metadata '{fg.META_KEY}'" if not opts.controller else "--controller")
-        finger_opts = FingerOptions(controller=ctrl.name, curl_deg=opts.finger_curl, fit=opts.grip_fit)
+        finger_opts = FingerOptions(controller=ctrl.name, curl_deg=opts.finger_curl, fit=opts.grip_fit,
+                                    mode=opts.finger_descent)
     t = time.perf_counter()
     setup = prepare(rig, tpose, calib, finger_opts)
     timings["prepare_s"] = time.perf_counter() - t

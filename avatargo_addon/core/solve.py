@@ -95,6 +95,10 @@ class FingerOptions:
     fit: str = "measured"
     mode: str = "gauss-newton"
     iterations: int = 4
+    #: the live tick: "table" (the grip solved at TRIGGER_LEVELS trigger values, interpolated: the
+    #: grip depends on nothing else once the controller is fixed in the hand) or "descent" (one
+    #: Gauss-Newton step from the previous tick's grip)
+    live: str = "table"
 
 
 @dataclass
@@ -111,6 +115,9 @@ class GripSetup:
     _grid: tuple[np.ndarray, np.ndarray] | None = None
     _base: fg.GripTarget | None = None
 
+    def __post_init__(self) -> None:
+        self._finger_index = np.arange(self.hands.n)
+
     def trigger_grid(self) -> tuple[np.ndarray, np.ndarray]:
         """The grip solved to convergence at :data:`TRIGGER_LEVELS` trigger values (both hands)."""
         if self._grid is None:
@@ -120,6 +127,26 @@ class GripSetup:
                                         iters=40)
             self._grid = (levels, t)
         return self._grid
+
+    def initial_state(self) -> "GripState":
+        """The live state before the first tick: the held grip (open hands for the paper's descent,
+        which settles over frames as in the original)."""
+        return GripState(t=np.zeros_like(self.t_rest) if self.opts.mode == "paper" else self.t_rest.copy())
+
+    def from_table(self, trigger: np.ndarray | None) -> np.ndarray:
+        """(F, N, 3): the grip at each frame's trigger values, interpolated between the levels of
+        :meth:`trigger_grid` (within 0.05 mm of a converged solve on the sample rigs)."""
+        levels, grid = self.trigger_grid()
+        if trigger is None:
+            return self.t_rest[None]
+        v = trigger[:, self.devices][:, self.hands.finger_hand]
+        if np.isnan(v).any():
+            v = np.where(np.isnan(v), 1.0, v)
+        v = v.clip(0.0, 1.0) * (levels.size - 1)
+        i0 = np.minimum(v.astype(np.int64), levels.size - 2)
+        a = (v - i0)[..., None]
+        n = self._finger_index
+        return grid[i0, n] * (1.0 - a) + grid[i0 + 1, n] * a
 
     def target(self, trigger: np.ndarray | None, frames: int) -> fg.GripTarget:
         """The controller for ``frames`` frames (constant in the hand) with ``trigger`` (F, 6) lifts."""
@@ -479,6 +506,10 @@ def _live_fingers(grip: GripSetup, trigger: np.ndarray | None, state: GripState)
     if state.settled and same:
         state.skipped += 1
         return state.t[None], np.zeros(1, dtype=np.int64)
+    if grip.opts.live == "table" and grip.opts.mode != "paper":
+        t = grip.from_table(trigger)
+        state.t, state.trigger, state.settled = t[0], v, True
+        return t, np.zeros(1, dtype=np.int64)
     t, k, settled = solve_fingers(grip, 1, trigger, state.t, iters=LIVE_ITERATIONS, settled=True)
     state.t, state.trigger, state.settled = t[0], v, bool(settled[0])
     return t, k
@@ -492,7 +523,8 @@ def solve_fingers(grip: GripSetup, frames: int, trigger: np.ndarray | None = Non
     """The finger grip for ``frames`` frames: (F, N, 3) factors and (F,) steps. The controller is
     fixed in the hand (attached, as in the paper), so frames differ only by their trigger values.
     Live (``t0``, the previous frame's grip): a warm tick from there. Batch: each frame starts from
-    the grip solved at the neighbouring trigger values (solved once), then descends on its own.
+    the grip solved at the neighbouring trigger values (solved once), then descends on its own; in
+    the paper's mode the frames are solved in order instead, one step each.
     With ``settled`` a third array says which frames converged (their last step promised little)."""
     g = grip.target(trigger, frames)
     if t0 is not None:
@@ -500,15 +532,16 @@ def solve_fingers(grip: GripSetup, frames: int, trigger: np.ndarray | None = Non
     elif trigger is None:
         start = np.broadcast_to(grip.t_rest, (frames,) + grip.t_rest.shape)
     else:
-        levels, t_grid = grip.trigger_grid()
-        v = trigger[:, grip.devices][:, grip.hands.finger_hand]  # (F, N) each finger's own trigger
-        v = np.where(np.isnan(v), 1.0, np.clip(v, 0.0, 1.0)) * (levels.size - 1)
-        i0 = np.minimum(v.astype(np.int64), levels.size - 2)
-        a = (v - i0)[..., None]
-        n = np.arange(grip.hands.n)
-        start = t_grid[i0, n] * (1.0 - a) + t_grid[i0 + 1, n] * a
+        start = grip.from_table(trigger)
     if grip.opts.mode == "paper":
-        out = (fg.step_paper(grip.hands, g, start), np.ones(frames, dtype=np.int64))
+        # the paper's reference: one forward-difference step per joint per frame, each frame
+        # starting from the previous one (from open hands in batch), so the grip settles over frames
+        cur = np.zeros((1,) + grip.t_rest.shape) if t0 is None else np.asarray(t0, dtype=np.float64)[None]
+        t = np.empty((frames,) + grip.t_rest.shape)
+        for f in range(frames):
+            cur = fg.step_paper(grip.hands, g.take(slice(f, f + 1)), cur)
+            t[f] = cur[0]
+        out = (t, np.ones(frames, dtype=np.int64))
         return out + (np.zeros(frames, dtype=bool),) if settled else out
     out = fg.step_gauss_newton(grip.hands, g, start, iters=iters or grip.opts.iterations, settled=settled)
     return out
