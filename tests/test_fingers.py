@@ -61,7 +61,7 @@ def _perturbed_grips(hands, rng, n):
     p0, q0 = fg.grip_in_hands(hands, WAND)
     P, Q = [], []
     centre = WAND.a + WAND.trigger_along * WAND.axis
-    for k in range(n):
+    for _ in range(n):
         roll = rq.qfrom_axis_angle(WAND.axis, np.radians(rng.uniform(-20, 20)))
         tilt = rq.qfrom_axis_angle(rng.normal(size=3), np.radians(rng.uniform(-8, 8)))
         dq = rq.qmul(tilt, roll)  # in the device frame, about the handle point level with the index
@@ -124,12 +124,11 @@ def test_a_different_bone_roll_gives_the_same_grip_in_blender():
     results = []
     for roll in (0.0, 90.0):
         rig, arm = _load("mixamo", roll)
-        tp = compute_tpose(rig)
         hands = fg.build_hands(rig, rig.rest_pos, rig.rest_rot)  # rest pose: Blender can check it directly
         p, q = fg.grip_in_hands(hands, WAND)
         t = fg.solve_grip(hands, fg.grip_target(hands, WAND, p[None], q[None])).t[0]
         quats = fg.basis_quats(hands, t)
-        for b, qb in zip(hands.joint_bones, quats):
+        for b, qb in zip(hands.joint_bones, quats, strict=True):
             pb = arm.pose.bones[rig.names[b]]
             pb.rotation_mode = "QUATERNION"
             pb.rotation_quaternion = qb
@@ -152,7 +151,6 @@ def test_a_different_bone_roll_gives_the_same_grip_in_blender():
         err = max(np.linalg.norm(heads[k] - ours[k]) for k in ours)
         assert err < 1e-4, err  # Blender's evaluation of the baked rotations is our geometry
         results.append((t, np.array([heads[k] for k in sorted(heads)])))
-        del tp
     (t0, h0), (t1, h1) = results
     assert np.abs(t0 - t1).max() < 1e-6
     assert np.linalg.norm(h0 - h1, axis=-1).max() < 1e-4

@@ -111,15 +111,19 @@ def render_frames(blend: str, frames: list[int], forward: np.ndarray, size=(360,
             cam.location = tuple(c)
             if caption is not None:
                 caption.hide_render = k > 0  # the caption goes on the first frame only
-            path = os.path.join(tmp, f"f{k}.png")
-            scene.render.filepath = path
-            with rigio.quiet():
-                bpy.ops.render.render(write_still=True)
-            img = bpy.data.images.load(path)
-            px = np.array(img.pixels[:], dtype=np.float32).reshape(size[1], size[0], 4)
-            bpy.data.images.remove(img)
-            tiles.append(px)
+            tiles.append(_render_pixels(os.path.join(tmp, f"f{k}.png"), size))
     return np.concatenate(tiles, axis=1)
+
+
+def _render_pixels(path: str, size: tuple[int, int]) -> np.ndarray:
+    """Render the scene's camera to ``path`` and return the image as float RGBA (H, W, 4)."""
+    bpy.context.scene.render.filepath = path
+    with rigio.quiet():
+        bpy.ops.render.render(write_still=True)
+    img = bpy.data.images.load(path)
+    px = np.array(img.pixels[:], dtype=np.float32).reshape(size[1], size[0], 4)
+    bpy.data.images.remove(img)
+    return px
 
 
 def save_png(pixels: np.ndarray, path: str) -> None:
@@ -159,7 +163,7 @@ def _capsule(ctrl, mat) -> bpy.types.Object:
         ring_c = centre + z * axis
         verts.append([bm.verts.new(tuple(ring_c + rad * (np.cos(t) * u + np.sin(t) * v)))
                       for t in np.linspace(0, 2 * np.pi, seg, endpoint=False)])
-    for r0, r1 in zip(verts[:-1], verts[1:]):
+    for r0, r1 in zip(verts[:-1], verts[1:], strict=True):
         for k in range(seg):
             bm.faces.new((r0[k], r0[(k + 1) % seg], r1[(k + 1) % seg], r1[k]))
     me = bpy.data.meshes.new("controller capsule")
@@ -230,11 +234,4 @@ def render_hand(blend: str, frame: int, side: str, size=(480, 360), samples: int
         lab.data.size = 0.0044
         lab.location = (-0.046, 0.036, -0.2)
     with tempfile.TemporaryDirectory() as tmp:
-        path = os.path.join(tmp, "hand.png")
-        scene.render.filepath = path
-        with rigio.quiet():
-            bpy.ops.render.render(write_still=True)
-        img = bpy.data.images.load(path)
-        px = np.array(img.pixels[:], dtype=np.float32).reshape(size[1], size[0], 4)
-        bpy.data.images.remove(img)
-    return px
+        return _render_pixels(os.path.join(tmp, "hand.png"), size)
