@@ -54,6 +54,9 @@ SCRIPT = textwrap.dedent('''
     act = arm.animation_data.action
     assert act is not None and abs(act.frame_range[1] - act.frame_range[0]) > 100
     assert bpy.context.scene.render.fps == 24  # the user's scene is left as it was
+    bpy.context.scene.frame_set(int(act.frame_range[1]) - 20)  # the fingers hold the controller
+    assert arm.pose.bones["mixamorig:RightHandMiddle2"].rotation_quaternion.angle > 0.3
+    assert bpy.ops.avatargo.retarget_log(filepath=log, fingers=False, controller="INDEX", grip_fit="palm") == {"FINISHED"}
     try:  # an operator that reports an error raises in Python; in the UI the user sees the report
         bpy.ops.avatargo.retarget_log(filepath=log + ".missing")
         raise AssertionError("no error reported")

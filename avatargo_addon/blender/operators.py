@@ -5,10 +5,11 @@ import json
 import os
 
 import bpy
-from bpy.props import EnumProperty, FloatProperty, StringProperty
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, StringProperty
 from bpy_extras.io_utils import ImportHelper
 
 from ..core.errors import AvatarGoError
+from ..core.fingers import CONTROLLERS
 from . import retarget, rigio
 
 
@@ -67,6 +68,16 @@ class AVATARGO_OT_retarget_log(bpy.types.Operator, ImportHelper):
     offsets: EnumProperty(name="Offsets", items=(("exact", "Exact", "Measured at the walk-in (the paper's method)"),
                                                  ("fixed", "Fixed", "Constant offsets (the paper's baseline)")), default="exact")
     fps: FloatProperty(name="FPS", description="Frames per second of the baked action (0: the scene's)", default=0.0, min=0.0, max=1000.0)
+    fingers: BoolProperty(name="Fingers", description="Close the hands on the controllers (rigs with finger bones)", default=True)
+    controller: EnumProperty(
+        name="Controller",
+        items=[("LOG", "From the log", "The log's controller_model metadata (else the HTC Vive wand)")]
+        + [(k.upper(), c.label, f"Hold a {c.label}") for k, c in CONTROLLERS.items()],
+        default="LOG")
+    grip_fit: EnumProperty(name="Hands", items=(
+        ("measured", "Measured", "The hands keep the walk-in's exact offsets"),
+        ("palm", "Controller in the palm", "Each hand moves so the real controller lies in its palm (the paper's rule)")),
+        default="measured")
 
     @classmethod
     def poll(cls, context):
@@ -79,13 +90,18 @@ class AVATARGO_OT_retarget_log(bpy.types.Operator, ImportHelper):
             return {"CANCELLED"}
         scene = context.scene
         fps = self.fps or scene.render.fps / scene.render.fps_base
-        opts = retarget.Options(offsets=self.offsets, fps=fps, quiet=True, own_scene=False)
+        opts = retarget.Options(offsets=self.offsets, fps=fps, quiet=True, own_scene=False, fingers=self.fingers,
+                                controller=None if self.controller == "LOG" else self.controller.lower(),
+                                grip_fit=self.grip_fit)
         try:
             res = retarget.run(None, bpy.path.abspath(self.filepath), None, opts, armature=arm)
         except AvatarGoError as exc:
             self.report({"ERROR"}, str(exc))
             return {"CANCELLED"}
         rc = res.report["residual_cm"]
+        fr = res.report["fingers"]
+        grip = (f"; fingers on the controllers within {max(h['mean_abs_sdf_mm'] for h in fr['hands'].values()):.1f} mm"
+                if fr["solved"] else f"; fingers not solved ({fr['reason']})")
         self.report({"INFO"}, f"Baked {res.report['frames']} frames onto {arm.name} (scale {res.report['scale']:.3f}); "
-                              f"mean residual wrists {rc['left_wrist']['mean']:.1f}/{rc['right_wrist']['mean']:.1f} cm")
+                              f"mean residual wrists {rc['left_wrist']['mean']:.1f}/{rc['right_wrist']['mean']:.1f} cm{grip}")
         return {"FINISHED"}
