@@ -1,14 +1,16 @@
 """Finger grip (paper 3.4, "Fingers IK"): every finger closes onto the controller's capsule (no bpy).
 
-Each finger has up to three joints; joint ``j`` of finger ``f`` turns by ``t[f, j] * theta_max[f, j]``
-about its flexion axis, which is the slerp from the open pose (the rig's rest fingers) to the closed
-one (eq. 7's interpolation factors). The axes come from the hand's geometry (palm normal, finger
+Each finger has up to three joints; joint ``j`` of finger ``f`` turns about its axis by
+``theta_lo + t[f, j] * theta_range`` from the rest pose, which is the slerp from the open pose to the
+closed one (eq. 7's interpolation factors ``t`` in [0, 1]; open is the rig's rest fingers, the thumb a
+little extended). The axes come from the hand's geometry (palm normal, finger
 direction, side), never from the bones' local axes, so any bone roll works. Everything is expressed
 in the *hand frame*: the hand bone's reference orientation, its head at the origin.
 
 The cost of a finger is eq. 6: the capsule SDF (eq. 5, radius plus a finger thickness) at the
 points the finger's joints move (the middle and distal joints and the fingertip); a negative
-distance is multiplied by the penalty factor before taking its absolute value. Two planes keep the
+distance is multiplied by the penalty factor before taking its absolute value (the kink smoothed
+over a fraction of a millimetre). Two planes keep the
 hand on the controller the way it is held: the four fingers stay below the separator plane (on the
 handle, off the trackpad) and the thumb stays in the controller's mid-plane, on top. When the log
 carries a trigger value, the index finger rests on the trigger: released, the trigger holds the
@@ -19,9 +21,10 @@ Two descents minimise it, both vectorised over frames, hands and fingers:
 * ``"paper"``: eq. 7 with a forward-difference gradient, one step per joint per tick, proximal to
   distal, a finger skipped once its cost is below 0.001 (the original's constants). Kept as the
   reference and as the benchmark's baseline.
-* ``"gauss-newton"`` (the default): the same residuals with their analytic Jacobian
-  (``d p / d theta = axis x (p - pivot)``), damped Gauss-Newton steps on each finger's 3 x 3 system,
-  several per tick, with an early exit once every residual is below the tolerance.
+* ``"gauss-newton"`` (the default): the same residuals with their analytic Jacobian (every point is
+  a sum of constant vectors weighted by cos and sin of the joint angles), damped Gauss-Newton steps
+  on each finger's 3 x 3 system with the joints at a limit held out, several per call, stopping once
+  a step promises almost nothing.
 """
 from __future__ import annotations
 
