@@ -91,11 +91,14 @@ def run_demo(out_dir: str, rig: str | None = None, render: bool = True) -> int:
             reach = ~ex.pose.out_of_reach[motion, [lb.side == "right" and lb.kind == "arm" for lb in ex.setup.limbs].index(True)]
             cand = motion[reach] if reach.any() else motion
             f_pressed = int(cand[np.argmax(right[cand])])
-            f_released = int(cand[np.argmin(np.abs(right[cand]) + 1e-3 * np.abs(cand - f_pressed))])
-            tiles = [render_hand(outputs["exact .blend"], f + 1, "right", label=f"trigger {right[f]:.2f}")
-                     for f in (f_released, f_pressed)]
+            # released: the last frame before that pull with the trigger at rest (the hand is in
+            # about the same place, so the same view shows both)
+            before = motion[(motion < f_pressed) & (right[motion] < 0.02)]
+            f_released = int(before[-1]) if before.size else int(cand[np.argmin(right[cand])])
+            pic_hand = render_hand(outputs["exact .blend"], [f_released + 1, f_pressed + 1], "right",
+                                   labels=[f"trigger {right[f]:.2f}" for f in (f_released, f_pressed)], view_from=1)
             hand_pic = os.path.join(out_dir, "hand_grip.png")
-            save_png(np.concatenate(tiles, axis=1), hand_pic)
+            save_png(pic_hand, hand_pic)
             outputs["hand close-up (trigger released, pressed)"] = hand_pic
     print("AvatarGo demo: CMU 01_01 -> synthesised HMD + 2 controllers + 3 trackers -> " + os.path.basename(rig))
     for mode in ("exact", "fixed"):

@@ -180,9 +180,11 @@ def _capsule(ctrl, mat) -> bpy.types.Object:
 VIEW_DISTANCE = 0.42  # metres from the controller to the close-up camera
 
 
-def render_hand(blend: str, frame: int, side: str, size=(480, 360), samples: int = 16, label: str | None = None) -> np.ndarray:
-    """A close-up of one hand around its controller at ``frame`` of a retargeted .blend: the
-    controller's capsule drawn where the grip solve holds it (attached to the hand)."""
+def render_hand(blend: str, frames: list[int], side: str, labels: list[str] | None = None, view_from: int = 0,
+                size=(480, 360), samples: int = 16) -> np.ndarray:
+    """Close-ups of one hand around its controller at ``frames`` of a retargeted .blend, side by
+    side: the controller's capsule drawn where the grip holds it (attached to the hand), the camera
+    at the same place relative to the controller in every tile (chosen at ``frames[view_from]``)."""
     from mathutils import Matrix, Quaternion, Vector
 
     from ..core.fingers import controller_for
@@ -197,41 +199,61 @@ def render_hand(blend: str, frame: int, side: str, size=(480, 360), samples: int
     hand = grip["hands"][side]
     ctrl = controller_for(grip["controller"])
     scene = bpy.context.scene
-    scene.frame_set(frame)
-    mw = arm.matrix_world @ arm.pose.bones[hand["bone"]].matrix
-    loc, rot, _ = mw.decompose()
-    dev = Matrix.LocRotScale(loc + rot @ Vector(hand["position"]), rot @ Quaternion(hand["rotation"]), None)
     cap = _capsule(ctrl, _material("controller", (0.08, 0.08, 0.09, 1.0)))
-    cap.matrix_world = dev
     # aim at the hand on the handle: a little below the trigger, where the middle finger holds it
-    centre = dev @ Vector(tuple(np.asarray(ctrl.a) + (ctrl.trigger_along + 0.03) * ctrl.axis))
-    target.location = centre
-    # the camera: from the fingers' side of the handle, on whichever line of sight the body
-    # leaves most open (the distance of the sight line to every other bone)
+    aim = Vector(tuple(np.asarray(ctrl.a) + (ctrl.trigger_along + 0.03) * ctrl.axis))
+    caption = _label(cam, "") if labels else None
+    if caption is not None:  # close to the camera so that nothing in the scene stands in front of it
+        caption.data.size = 0.0044
+        caption.location = (-0.046, 0.036, -0.2)
+    def place(frame: int):
+        scene.frame_set(frame)
+        mw = arm.matrix_world @ arm.pose.bones[hand["bone"]].matrix
+        loc, rot, _ = mw.decompose()
+        dev = Matrix.LocRotScale(loc + rot @ Vector(hand["position"]), rot @ Quaternion(hand["rotation"]), None)
+        cap.matrix_world = dev
+        target.location = dev @ aim
+        return dev
+
+    dev = place(frames[view_from])
+    cam_dev = dev.inverted() @ Vector(tuple(_clear_view(arm, hand["bone"], dev, dev @ aim, side)))  # camera, controller frame
+    tiles = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for k, frame in enumerate(frames):
+            cam.location = place(frame) @ cam_dev
+            if caption is not None:
+                caption.data.body = labels[k]
+            tiles.append(_render_pixels(os.path.join(tmp, f"hand{k}.png"), size))
+    return np.concatenate(tiles, axis=1)
+
+
+def _clear_view(arm, hand_bone: str, dev, centre, side: str) -> np.ndarray:
+    """A camera position looking at ``centre`` from the fingers' side of the handle, on a line of
+    sight the body leaves open (a ray from the camera must first meet the scene near the hand) and as
+    far from the other bones as can be."""
+    from mathutils import Vector
+
+    scene = bpy.context.scene
     mwn = np.array(arm.matrix_world)
-    own = {hand["bone"]} | {c.name for c in arm.pose.bones[hand["bone"]].children_recursive}
+    own = {hand_bone} | {c.name for c in arm.pose.bones[hand_bone].children_recursive}
     others = np.array([(mwn @ np.append(np.array(pb.head), 1.0))[:3] for pb in arm.pose.bones if pb.name not in own])
     c = np.array(centre)
     R = np.array(dev.to_3x3())
     fingers_side = -R[:, 0] if side == "right" else R[:, 0]
-    best, best_score = None, -1.0
+    depsgraph = bpy.context.evaluated_depsgraph_get()
+    best, best_score = None, -np.inf
     for u in np.linspace(-1.0, 1.0, 5):
         for v in np.linspace(-1.0, 1.0, 5):
             d = fingers_side + u * R[:, 2] + v * R[:, 1] * 0.5 + 0.3 * np.array([0.0, 0.0, 1.0])
             d /= np.linalg.norm(d)
             cam_p = c + VIEW_DISTANCE * d
-            # distance from each other bone head to the sight segment
             seg = cam_p - c
             a = np.clip(((others - c) @ seg) / (seg @ seg), 0.0, 1.0)
             score = float(np.min(np.linalg.norm(others - (c + a[:, None] * seg), axis=1)))
             score -= 0.02 * abs(u) + 0.02 * abs(v)  # prefer the straight view when it is as clear
+            hit, loc, *_ = scene.ray_cast(depsgraph, Vector(tuple(cam_p)), Vector(tuple(-d)), distance=VIEW_DISTANCE)
+            if hit and (loc - centre).length > 0.09:
+                score -= 10.0  # something stands between the camera and the hand
             if score > best_score:
                 best, best_score = cam_p, score
-    cam.location = Vector(tuple(best))
-    if label:
-        lab = _label(cam, label)
-        # close to the camera so that nothing in the scene stands in front of it
-        lab.data.size = 0.0044
-        lab.location = (-0.046, 0.036, -0.2)
-    with tempfile.TemporaryDirectory() as tmp:
-        return _render_pixels(os.path.join(tmp, "hand.png"), size)
+    return best
