@@ -50,6 +50,7 @@ SCRIPT = textwrap.dedent('''
     assert bpy.ops.avatargo.import_avatar(filepath=rig) == {"FINISHED"}
     arm = bpy.context.active_object
     assert arm.type == "ARMATURE" and "avatargo_mapping" in arm
+    assert arm["avatargo_fingers"] == "left 15, right 15", arm["avatargo_fingers"]
     assert bpy.ops.avatargo.retarget_log(filepath=log) == {"FINISHED"}
     act = arm.animation_data.action
     assert act is not None and abs(act.frame_range[1] - act.frame_range[0]) > 100

@@ -13,6 +13,13 @@ from ..core.fingers import CONTROLLERS
 from . import retarget, rigio
 
 
+def finger_summary(hmap) -> str:
+    """'left 15, right 15' (finger bones the grip will use per hand), or 'none'."""
+    parts = [f"{side} {sum(min(len(ch), 3) for ch in hmap.fingers[side].values())}"
+             for side in ("left", "right") if hmap.fingers.get(side)]
+    return ", ".join(parts) if parts else "none"
+
+
 def _armature(context, name: str):
     if name:
         ob = bpy.data.objects.get(name)
@@ -51,7 +58,9 @@ class AVATARGO_OT_import_avatar(bpy.types.Operator, ImportHelper):
             self.report({"WARNING"}, str(exc))
             return {"FINISHED"}
         arm["avatargo_mapping"] = json.dumps(hmap.as_names())
-        self.report({"INFO"}, f"Imported {arm.name}: {len(rig.names)} bones, mapped as {hmap.convention}")
+        arm["avatargo_fingers"] = finger_summary(hmap)
+        self.report({"INFO"}, f"Imported {arm.name}: {len(rig.names)} bones, mapped as {hmap.convention}; "
+                              f"fingers: {arm['avatargo_fingers']}")
         return {"FINISHED"}
 
 

@@ -19,6 +19,8 @@ class AVATARGO_PT_main(bpy.types.Panel):
         ob = context.active_object
         if ob is not None and ob.type == "ARMATURE":
             col.label(text=f"{ob.name}: {len(ob.data.bones)} bones")
+            if "avatargo_fingers" in ob:
+                col.label(text=f"Finger bones: {ob['avatargo_fingers']}", icon="VIEW_PAN")
         else:
             col.label(text="Select or import an armature", icon="INFO")
         layout.separator()
