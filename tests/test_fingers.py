@@ -243,6 +243,8 @@ def test_the_baked_fingers_hold_the_controller_in_blender(retargeted):
     action = arm.animation_data.action
     assert action is not None
     scene = bpy.context.scene
+    held = {o["avatargo_held"]: o for o in bpy.data.objects if o.get("avatargo_held")}
+    assert sorted(held) == ["left", "right"]  # the held controllers are in the file, on the hands
     d_all = []
     for frame in range(1, rep["frames"] + 1, 25):
         scene.frame_set(frame)
@@ -252,6 +254,8 @@ def test_the_baked_fingers_hold_the_controller_in_blender(retargeted):
             rot = m[:3, :3] / np.linalg.norm(m[:3, 0])
             dev_p = m[:3, 3] + rot @ np.array(h["position"])
             dev_r = rot @ rq.qtomat(np.array(h["rotation"]))
+            hm = np.array(held[side].matrix_world)
+            assert np.linalg.norm(hm[:3, 3] - dev_p) < 1e-5 and np.abs(hm[:3, :3] - dev_r).max() < 1e-5
             a, b = dev_p + dev_r @ ctrl.a, dev_p + dev_r @ ctrl.b
             prefix = "mixamorig:" + side.capitalize() + "Hand"
             for finger in ("Index", "Middle", "Ring", "Pinky"):

@@ -9,20 +9,7 @@ import bpy
 import numpy as np
 
 from . import rigio
-
-
-def _material(name: str, rgba) -> bpy.types.Material:
-    m = bpy.data.materials.new(name)
-    m.diffuse_color = rgba
-    if hasattr(m, "use_nodes") and not m.use_nodes:
-        m.use_nodes = True
-    nt = m.node_tree
-    if nt is not None:
-        bsdf = next((n for n in nt.nodes if n.type == "BSDF_PRINCIPLED"), None)
-        if bsdf is not None:
-            bsdf.inputs["Base Color"].default_value = rgba
-            bsdf.inputs["Roughness"].default_value = 0.6
-    return m
+from .meshes import capsule, material
 
 
 def _setup_scene(size: tuple[int, int], samples: int) -> tuple[bpy.types.Object, bpy.types.Object]:
@@ -38,7 +25,7 @@ def _setup_scene(size: tuple[int, int], samples: int) -> tuple[bpy.types.Object,
     world = bpy.data.worlds.new("AvatarGo demo") if scene.world is None else scene.world
     scene.world = world
     world.color = (0.55, 0.6, 0.68)
-    if hasattr(world, "use_nodes") and not world.use_nodes:
+    if world.node_tree is None:  # Blender 4.5; in 5.0 worlds are node trees already
         world.use_nodes = True
     bg = next((n for n in world.node_tree.nodes if n.type == "BACKGROUND"), None) if world.node_tree else None
     if bg is not None:
@@ -46,7 +33,7 @@ def _setup_scene(size: tuple[int, int], samples: int) -> tuple[bpy.types.Object,
         bg.inputs["Strength"].default_value = 0.7
     bpy.ops.mesh.primitive_plane_add(size=40.0, location=(0, 0, 0))
     floor = bpy.context.active_object
-    floor.data.materials.append(_material("floor", (0.30, 0.32, 0.30, 1.0)))
+    floor.data.materials.append(material("floor", (0.30, 0.32, 0.30, 1.0)))
     sun = bpy.data.objects.new("sun", bpy.data.lights.new("sun", "SUN"))
     sun.data.energy = 3.5
     sun.rotation_euler = (0.7, 0.15, 0.6)
@@ -65,7 +52,7 @@ def _setup_scene(size: tuple[int, int], samples: int) -> tuple[bpy.types.Object,
 
 def _device_markers() -> None:
     """Small boxes on the device empties so the devices show in the render, as in the paper's view."""
-    mat = _material("device", (0.1, 0.1, 0.12, 1.0))
+    mat = material("device", (0.1, 0.1, 0.12, 1.0))
     for e in [o for o in bpy.data.objects if o.get("avatargo_role")]:
         bpy.ops.mesh.primitive_cube_add(size=0.06)
         box = bpy.context.active_object
@@ -83,7 +70,7 @@ def _label(cam: bpy.types.Object, text: str) -> bpy.types.Object:
     bpy.context.scene.collection.objects.link(ob)
     ob.parent = cam
     ob.location = (-0.33, 0.36, -1.0)
-    ob.data.materials.append(_material("label", (0.02, 0.02, 0.03, 1.0)))
+    ob.data.materials.append(material("label", (0.02, 0.02, 0.03, 1.0)))
     return ob
 
 
@@ -137,46 +124,6 @@ def save_png(pixels: np.ndarray, path: str) -> None:
     bpy.data.images.remove(img)
 
 
-def _capsule(ctrl, mat) -> bpy.types.Object:
-    """A mesh of the controller's capsule (eq. 5's shape) in the device frame."""
-    import bmesh
-
-    bm = bmesh.new()
-    a, b, r = np.asarray(ctrl.a), np.asarray(ctrl.b), ctrl.radius
-    axis = (b - a) / np.linalg.norm(b - a)
-    ref = np.array([1.0, 0.0, 0.0]) if abs(axis[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    u = np.cross(axis, ref)
-    u /= np.linalg.norm(u)
-    v = np.cross(axis, u)
-    rings, seg = 24, 32
-    verts = []
-    # a capsule as a stack of rings: the bottom hemisphere, the cylinder, the top hemisphere
-    for i in range(rings + 1):
-        phi = np.pi * i / rings  # 0 .. pi along the whole capsule
-        z, rad = -np.cos(phi) * r, np.sin(phi) * r
-        centre = a if i <= rings // 2 else b
-        if i == rings // 2:
-            for c in (a, b):
-                verts.append([bm.verts.new(tuple(c + rad * (np.cos(t) * u + np.sin(t) * v)))
-                              for t in np.linspace(0, 2 * np.pi, seg, endpoint=False)])
-            continue
-        ring_c = centre + z * axis
-        verts.append([bm.verts.new(tuple(ring_c + rad * (np.cos(t) * u + np.sin(t) * v)))
-                      for t in np.linspace(0, 2 * np.pi, seg, endpoint=False)])
-    for r0, r1 in zip(verts[:-1], verts[1:], strict=True):
-        for k in range(seg):
-            bm.faces.new((r0[k], r0[(k + 1) % seg], r1[(k + 1) % seg], r1[k]))
-    me = bpy.data.meshes.new("controller capsule")
-    bm.to_mesh(me)
-    bm.free()
-    for poly in me.polygons:
-        poly.use_smooth = True
-    ob = bpy.data.objects.new("controller capsule", me)
-    bpy.context.scene.collection.objects.link(ob)
-    me.materials.append(mat)
-    return ob
-
-
 VIEW_DISTANCE = 0.42  # metres from the controller to the close-up camera
 
 
@@ -199,7 +146,10 @@ def render_hand(blend: str, frames: list[int], side: str, labels: list[str] | No
     hand = grip["hands"][side]
     ctrl = controller_for(grip["controller"])
     scene = bpy.context.scene
-    cap = _capsule(ctrl, _material("controller", (0.08, 0.08, 0.09, 1.0)))
+    for ob in bpy.data.objects:  # the file's own held controllers: this picture draws its own
+        if ob.get("avatargo_held"):
+            ob.hide_render = True
+    cap = capsule(ctrl, "controller capsule", material("controller", (0.08, 0.08, 0.09, 1.0)))
     # aim at the hand on the handle: a little below the trigger, where the middle finger holds it
     aim = Vector(tuple(np.asarray(ctrl.a) + (ctrl.trigger_along + 0.03) * ctrl.axis))
     caption = _label(cam, "") if labels else None

@@ -290,6 +290,8 @@ def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options
         t = time.perf_counter()
         if ext == ".blend":
             add_device_empties(log, calib, times, P, Q)
+            if setup.grip is not None:
+                add_held_controllers(arm, rig, setup)
         write_output(out_path, ext, arm, F)
         timings["write_s"] = time.perf_counter() - t
         _progress(opts, f"wrote {out_path}")
@@ -330,6 +332,38 @@ def add_device_empties(log: TrackerLog, calib: Calibration, times: np.ndarray, P
         coll.objects.link(e)
         bake.bake_object(e, P[:, k], Q[:, k], name=f"AvatarGo device {r}")
         out.append(e)
+    return out
+
+
+def add_held_controllers(arm, rig: Rig, setup: SolverSetup) -> list:
+    """The controllers the fingers hold, as capsule meshes parented to the hand bones (the paper's
+    virtual controller, attached to the hand), so the avatar is seen holding them in any frame."""
+    from mathutils import Matrix, Quaternion, Vector
+
+    from .meshes import capsule, material
+
+    grip = setup.grip
+    mat = material("AvatarGo held controller", (0.08, 0.08, 0.09, 1.0))
+    scene = bpy.context.scene
+    frame = scene.frame_current
+    scene.frame_set(scene.frame_start)
+    out = []
+    for h, side in enumerate(grip.hands.sides):
+        bone = rig.names[int(grip.hands.hand_bones[h])]
+        pb = arm.pose.bones[bone]
+        loc, rot, _ = (arm.matrix_world @ pb.matrix).decompose()
+        want = Matrix.LocRotScale(loc + rot @ Vector(grip.ctrl_pos[h].tolist()), rot @ Quaternion(grip.ctrl_rot[h].tolist()), None)
+        ob = capsule(grip.ctrl, f"AG {side} controller (held)", mat)
+        ob["avatargo_held"] = side
+        ob.parent = arm
+        ob.parent_type = "BONE"
+        ob.parent_bone = bone
+        # a bone parent's space sits at the bone's tail
+        parent = arm.matrix_world @ pb.matrix @ Matrix.Translation((0.0, pb.bone.length, 0.0))
+        ob.matrix_parent_inverse = Matrix.Identity(4)
+        ob.matrix_basis = parent.inverted() @ want
+        out.append(ob)
+    scene.frame_set(frame)
     return out
 
 
