@@ -565,8 +565,9 @@ def step_gauss_newton(hands: Hands, g: GripTarget, t: np.ndarray, iters: int = 4
                       damping: float = DAMPING, settled: bool = False):
     """Up to ``iters`` damped Gauss-Newton steps on every finger of every frame at once (``t`` and
     ``g`` with a leading frame axis F). A frame stops once its step promises less than
-    :data:`MIN_GAIN` off the cost (the sum of squared residuals). With ``settled`` also returns
-    which frames stopped that way (converged) rather than by running out of steps. Returns the new ``t`` and the steps per frame."""
+    :data:`MIN_GAIN` off the cost (the sum of squared residuals). Returns the new ``t`` and the
+    steps per frame; with ``settled`` also which frames stopped that way (converged) rather than by
+    running out of steps."""
     t = np.array(t, dtype=np.float64)
     F = t.shape[0]
     taken = np.zeros(F, dtype=np.int64)
@@ -681,14 +682,15 @@ def metrics(hands: Hands, g: GripTarget, t: np.ndarray) -> dict[str, dict[str, f
     """Per hand: mean |SDF| of the finger joints the grip moves (mm; the index points a released
     trigger holds off the handle are measured against that lift instead), the largest penetration
     (mm), the frame-to-frame jitter of the finger angles (deg, mean absolute change per frame)."""
-    d = point_sdf(hands, g, t) - g.lift
+    sdf = point_sdf(hands, g, t)
+    d = sdf - g.lift
     out = {}
     for h, side in enumerate(hands.sides):
         m = (hands.finger_hand == h)[:, None] & hands.live
         dh = d[:, m]
         ang = np.degrees(t[:, m] * hands.theta_range[m])
         jit = float(np.mean(np.abs(np.diff(ang, axis=0)))) if ang.shape[0] > 1 else 0.0
-        pen = -np.min(point_sdf(hands, g, t)[:, m])
+        pen = -np.min(sdf[:, m])
         out[side] = {"mean_abs_sdf_mm": round(float(np.mean(np.abs(dh))) * 1000, 3),
                      "max_penetration_mm": round(float(max(0.0, pen)) * 1000, 3),
                      "jitter_deg": round(jit, 4)}
