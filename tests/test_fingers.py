@@ -150,6 +150,12 @@ def test_a_different_bone_roll_gives_the_same_grip_in_blender():
                         ours[(f, j)] = rig.rest_pos[hb] + rq.qrot(rig.rest_rot[hb], pts[f, j - 1])
         err = max(np.linalg.norm(heads[k] - ours[k]) for k in ours)
         assert err < 1e-4, err  # Blender's evaluation of the baked rotations is our geometry
+        # and on Blender's evaluation, every distal joint of the four fingers moved palm-wards
+        for f in np.nonzero(hands.kind > 0)[0]:
+            b = hands.bones[f, 2]
+            h = hands.finger_hand[f]
+            n_world = rq.qrot(rig.rest_rot[hands.hand_bones[h]], hands.palm_normal[h])
+            assert (heads[(f, 2)] - rig.rest_pos[b]) @ n_world > 0.005, (roll, rig.names[b])
         results.append((t, np.array([heads[k] for k in sorted(heads)])))
     (t0, h0), (t1, h1) = results
     assert np.abs(t0 - t1).max() < 1e-6
