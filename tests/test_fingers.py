@@ -274,18 +274,10 @@ def test_the_baked_fingers_hold_the_controller_in_blender(retargeted):
     # index joints rest on a released trigger part of the time, so allow their lift on average
     assert np.mean(np.abs(d_all)) < 3.0 and d_all.min() > -1.0, (np.mean(np.abs(d_all)), d_all.min())
     # finger rotations are keyed
-    paths = {fc.data_path for fc in _fcurves(action)}
+    from avatargo_addon.blender.bake import channelbag_for
+
+    paths = {fc.data_path for fc in channelbag_for(action, arm.animation_data.action_slot).fcurves}
     assert 'pose.bones["mixamorig:RightHandIndex2"].rotation_quaternion' in paths
-
-
-def _fcurves(action):
-    if hasattr(action, "layers") and action.layers:
-        for layer in action.layers:
-            for strip in layer.strips:
-                for bag in strip.channelbags:
-                    yield from bag.fcurves
-    else:
-        yield from action.fcurves
 
 
 def test_no_fingers_flag_and_bad_controller_names(tmp_path, cmu_log_path):

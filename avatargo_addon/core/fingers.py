@@ -458,7 +458,7 @@ class GripTarget:
 
     @property
     def a(self) -> np.ndarray:
-        return self.origin + self.axes @ self.a_c
+        return self.origin_cap
 
     @property
     def b(self) -> np.ndarray:
@@ -479,23 +479,29 @@ class GripTarget:
         return out
 
 
-def trigger_lift(hands: Hands, ctrl: ControllerModel, trigger: np.ndarray) -> np.ndarray:
-    """(F, H) trigger values (NaN: none) -> (F, N, 3) how far each moved point stays off the handle."""
+def finger_triggers(hands: Hands, trigger: np.ndarray) -> np.ndarray:
+    """(F, H) trigger values per hand -> (F, N) each finger's hand's value in [0, 1]; NaN (no trigger
+    data) counts as pressed, i.e. the index holds the handle like the others."""
     v = np.asarray(trigger, dtype=np.float64)[:, hands.finger_hand]
     if np.isnan(v).any():
         v = np.where(np.isnan(v), 1.0, v)
-    return (1.0 - v.clip(0.0, 1.0))[..., None] * hands.lift_share * ctrl.trigger_travel
+    return v.clip(0.0, 1.0)
+
+
+def trigger_lift(hands: Hands, ctrl: ControllerModel, trigger: np.ndarray) -> np.ndarray:
+    """(F, H) trigger values (NaN: none) -> (F, N, 3) how far each moved point stays off the handle."""
+    return (1.0 - finger_triggers(hands, trigger))[..., None] * hands.lift_share * ctrl.trigger_travel
 
 
 def grip_target(hands: Hands, ctrl: ControllerModel, pos: np.ndarray, quat: np.ndarray,
-                trigger: np.ndarray | None = None) -> GripTarget:
+                trigger: np.ndarray | None = None, const: bool = False) -> GripTarget:
     """The controller at ``pos`` (F, H, 3), ``quat`` (F, H, 4) in the hand frames; ``trigger`` (F, H)
     in [0, 1] (NaN or None: no trigger data, the index holds the handle like the others)."""
     pos = np.asarray(pos, dtype=np.float64)[:, hands.finger_hand]
     quat = np.asarray(quat, dtype=np.float64)[:, hands.finger_hand]
     axes = rq.qtomat(quat)
     lift = np.zeros(pos.shape) if trigger is None else trigger_lift(hands, ctrl, trigger)
-    return GripTarget(origin=pos, axes=axes, ctrl=ctrl, lift=lift)
+    return GripTarget(origin=pos, axes=axes, ctrl=ctrl, lift=lift, const=const)
 
 
 def capsule_sdf(p: np.ndarray, a: np.ndarray, b: np.ndarray, r: float) -> tuple[np.ndarray, np.ndarray]:
@@ -626,36 +632,21 @@ def step_paper(hands: Hands, g: GripTarget, t: np.ndarray) -> np.ndarray:
     return t
 
 
-def solve_grip(hands: Hands, g: GripTarget, t0: np.ndarray | None = None, mode: str = "gauss-newton",
-               iters: int = 4, sequential: bool = False) -> GripResult:
-    """Solve F frames. ``t0`` (N, 3) warm start (default: open fingers). In batch the first frame is
-    solved to convergence and its grip starts every frame (a warm start from the held grip);
-    ``sequential`` instead carries each frame's solution to the next, one tick per frame, as the
-    live add-on does (``mode="paper"`` is always sequential: one step per joint per frame)."""
+def solve_grip(hands: Hands, g: GripTarget, t0: np.ndarray | None = None, iters: int = 4) -> GripResult:
+    """Solve F frames with Gauss-Newton. ``t0`` (N, 3) warm start; without one the first frame is
+    solved to convergence from open fingers and its grip starts every frame (a warm start from the
+    held grip). The frame-by-frame paths (live, the paper's descent) are in :mod:`.solve`."""
     F = g.frames
     t = np.zeros((F, hands.n, NJ))
+    its = np.zeros(F, dtype=np.int64)
     if t0 is not None:
         t[:] = t0
-    its = np.zeros(F, dtype=np.int64)
-    if mode == "paper" or sequential:
-        cur = t[:1]
-        for f in range(F):
-            gf = g.take(slice(f, f + 1))
-            if mode == "paper":
-                cur = step_paper(hands, gf, cur)
-                its[f] = 1
-            else:
-                cur, k = step_gauss_newton(hands, gf, cur, iters)
-                its[f] = k[0]
-            t[f] = cur[0]
     else:
-        if t0 is None:
-            first, k0 = step_gauss_newton(hands, g.take(slice(0, 1)), t[:1], iters=50)
-            t[:] = first[0]
-            its[0] += k0[0]
-        t, k = step_gauss_newton(hands, g, t, iters)
-        its += k
-    return GripResult(t=t, iterations=its, cost=hand_cost(hands, g, t))
+        first, k0 = step_gauss_newton(hands, g.take(slice(0, 1)), t[:1], iters=50)
+        t[:] = first[0]
+        its[0] += k0[0]
+    t, k = step_gauss_newton(hands, g, t, iters)
+    return GripResult(t=t, iterations=its + k, cost=hand_cost(hands, g, t))
 
 
 def hand_cost(hands: Hands, g: GripTarget, t: np.ndarray) -> np.ndarray:

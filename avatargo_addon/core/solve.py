@@ -139,10 +139,7 @@ class GripSetup:
         levels, grid = self.trigger_grid()
         if trigger is None:
             return self.t_rest[None]
-        v = trigger[:, self.devices][:, self.hands.finger_hand]
-        if np.isnan(v).any():
-            v = np.where(np.isnan(v), 1.0, v)
-        v = v.clip(0.0, 1.0) * (levels.size - 1)
+        v = fg.finger_triggers(self.hands, trigger[:, self.devices]) * (levels.size - 1)
         i0 = np.minimum(v.astype(np.int64), levels.size - 2)
         a = (v - i0)[..., None]
         n = self._finger_index
@@ -151,8 +148,7 @@ class GripSetup:
     def target(self, trigger: np.ndarray | None, frames: int) -> fg.GripTarget:
         """The controller for ``frames`` frames (constant in the hand) with ``trigger`` (F, 6) lifts."""
         if self._base is None:
-            b = fg.grip_target(self.hands, self.ctrl, self.ctrl_pos[None], self.ctrl_rot[None])
-            self._base = fg.GripTarget(b.origin, b.axes, self.ctrl, b.lift, const=True)
+            self._base = fg.grip_target(self.hands, self.ctrl, self.ctrl_pos[None], self.ctrl_rot[None], const=True)
             self._base.cap_tables(self.hands)  # computed once, shared by every target made from it
         b = self._base
         lift = (np.zeros((frames,) + b.lift.shape[1:]) if trigger is None
@@ -527,12 +523,6 @@ def solve_fingers(grip: GripSetup, frames: int, trigger: np.ndarray | None = Non
     the paper's mode the frames are solved in order instead, one step each.
     With ``settled`` a third array says which frames converged (their last step promised little)."""
     g = grip.target(trigger, frames)
-    if t0 is not None:
-        start = np.broadcast_to(t0, (frames,) + grip.t_rest.shape)
-    elif trigger is None:
-        start = np.broadcast_to(grip.t_rest, (frames,) + grip.t_rest.shape)
-    else:
-        start = grip.from_table(trigger)
     if grip.opts.mode == "paper":
         # the paper's reference: one forward-difference step per joint per frame, each frame
         # starting from the previous one (from open hands in batch), so the grip settles over frames
@@ -543,6 +533,12 @@ def solve_fingers(grip: GripSetup, frames: int, trigger: np.ndarray | None = Non
             t[f] = cur[0]
         out = (t, np.ones(frames, dtype=np.int64))
         return out + (np.zeros(frames, dtype=bool),) if settled else out
+    if t0 is not None:
+        start = np.broadcast_to(t0, (frames,) + grip.t_rest.shape)
+    elif trigger is None:
+        start = np.broadcast_to(grip.t_rest, (frames,) + grip.t_rest.shape)
+    else:
+        start = grip.from_table(trigger)
     out = fg.step_gauss_newton(grip.hands, g, start, iters=iters or grip.opts.iterations, settled=settled)
     return out
 
