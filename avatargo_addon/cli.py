@@ -1,4 +1,4 @@
-"""The ``avatargo`` command line: retarget, synth, demo, bench.
+"""The ``avatargo`` command line: retarget, live, synth, demo, build-extension, bench.
 
 Errors the user can fix print one line (``avatargo: error: ...``) and exit 2; nothing is written.
 """
@@ -58,6 +58,19 @@ def _parser() -> argparse.ArgumentParser:
     e = sub.add_parser("build-extension", help="validate the manifest and build the Blender extension zip")
     e.add_argument("-o", "--out-dir", default="dist", help="folder for the zip (default ./dist)")
 
+    lv = sub.add_parser("live", help="drive a rig live from SteamVR or a replayed log, headless (the add-on's tick)")
+    lv.add_argument("rig", help="humanoid rig: .fbx, .glb/.gltf, .bvh or .blend")
+    lv.add_argument("--replay", metavar="LOG", help="play this tracker log as the device source (default: SteamVR)")
+    lv.add_argument("--ticks", type=int, help="stop after this many ticks (default: the end of the replay)")
+    lv.add_argument("--record", metavar="OUT.csv", help="record the session as a tracker log (and bake the take)")
+    lv.add_argument("--fast", action="store_true", help="as fast as possible: the replay moves one tick per tick")
+    lv.add_argument("--rate", type=float, default=90.0, help="ticks per second (default 90)")
+    lv.add_argument("--speed", type=float, default=1.0, help="replay speed (default 1)")
+    lv.add_argument("--loop", action="store_true", help="loop the replay")
+    lv.add_argument("--offsets", choices=("exact", "fixed"), default="exact", help="exact (default) or fixed offsets")
+    lv.add_argument("--no-fingers", action="store_true", help="do not close the hands on the controllers")
+    lv.add_argument("--controller", metavar="MODEL", help="controller model: vive_wand, index or quest_touch")
+
     b = sub.add_parser("bench", help="benchmark: solve, bake and end-to-end against the naive keyframe_insert path")
     b.add_argument("--rig", help="rig to use (default: the Mixamo-named sample rig)")
     b.add_argument("--seconds", type=float, default=60.0, help="log length in seconds (default 60)")
@@ -113,6 +126,18 @@ def main(argv: list[str] | None = None) -> int:
             from .extension import build
 
             print(build(args.out_dir))
+            return 0
+        if args.cmd == "live":
+            from .blender.live import run_headless
+            from .core.live import SessionOptions
+
+            if args.controller is not None:
+                from .blender.retarget import _controller
+
+                _controller(args.controller, "--controller")
+            opts = SessionOptions(offsets=args.offsets, fingers=not args.no_fingers, controller=args.controller)
+            run_headless(args.rig, args.replay, ticks=args.ticks, record=args.record, fast=args.fast, rate=args.rate,
+                         speed=args.speed, loop=args.loop, opts=opts)
             return 0
         if args.cmd == "bench":
             from .bench import run_bench

@@ -55,14 +55,14 @@ def write_curves(bag, frames: np.ndarray, channels: list[tuple[str, int, str, np
 
 
 def bake_armature(obj: bpy.types.Object, bones: list[int], rot: np.ndarray, root: int, root_loc: np.ndarray,
-                  name: str) -> bpy.types.Action:
+                  name: str, start: int = 1) -> bpy.types.Action:
     """Key quaternion channels for ``bones`` (rot (F, K, 4), in ``bones`` order) and the location of
     ``root`` (F, 3).
 
-    Quaternions are made sign-continuous first; curves are grouped per bone; frame 1 is the first.
+    Quaternions are made sign-continuous first; curves are grouped per bone; ``start`` is the first frame.
     """
     F = rot.shape[0]
-    frames = np.arange(1, F + 1, dtype=np.float64)
+    frames = np.arange(start, start + F, dtype=np.float64)
     names = [b.name for b in obj.data.bones]
     for b in bones:
         pb = obj.pose.bones[names[b]]

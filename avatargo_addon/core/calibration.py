@@ -137,7 +137,12 @@ def _identify_geometric(points: dict[str, tuple[str, np.ndarray, np.ndarray]], h
     return Identification(roles=roles, forward=fwd, normal=n, hmd_height=h, warnings=warnings)
 
 
-def find_presses(log: TrackerLog, threshold: float = 0.5) -> list[float]:
+#: a press: the trigger rising through this value; presses closer than the debounce count once
+PRESS_THRESHOLD = 0.5
+PRESS_DEBOUNCE_S = 1.0
+
+
+def find_presses(log: TrackerLog, threshold: float = PRESS_THRESHOLD) -> list[float]:
     """Times of the rising edges of ``trigger >= threshold`` over all controllers, in order."""
     times: list[float] = []
     for d in log.by_class("controller"):
@@ -150,7 +155,7 @@ def find_presses(log: TrackerLog, threshold: float = 0.5) -> list[float]:
     # one physical press seen on two controllers within 0.3 s counts once; inputs blocked 1 s after
     out: list[float] = []
     for t in times:
-        if not out or t - out[-1] > 1.0:
+        if not out or t - out[-1] > PRESS_DEBOUNCE_S:
             out.append(t)
     return out
 
@@ -345,26 +350,44 @@ def calibrate(log: TrackerLog, rig: Rig, tpose: TPose, mode: str = "exact", scal
             raise CalibrationError(f"{log.path}: the {name} time {t:g} s is outside the log ({log.t0:g} .. {log.t1:g} s)")
     if t_capture < t_tpose:
         raise CalibrationError(f"{log.path}: capture ({t_capture:g} s) comes before the T-pose ({t_tpose:g} s)")
-    pts = {}
-    for d in log.devices.values():
-        p, q = mean_pose(d, t_tpose)
-        pts[d.id] = (d.cls, p, q)
-    ident = identify_roles(pts, {d.id: d.role for d in log.devices.values() if d.role})
+    pts = {d.id: (d.cls,) + mean_pose(d, t_tpose) for d in log.devices.values()}
+    ident, placement = tpose_step(pts, tpose, {d.id: d.role for d in log.devices.values() if d.role}, scale)
+    capture = {dev: mean_pose(log.devices[dev], t_capture) for dev in ident.roles.values()}
+    return capture_step(rig, tpose, ident, placement, pts, capture, mode, float(t_tpose), float(t_capture))
+
+
+def tpose_step(pts: dict[str, tuple[str, np.ndarray, np.ndarray]], tpose: TPose, hints: dict[str, str] | None = None,
+               scale: float | None = None) -> tuple[Identification, Placement]:
+    """The T-pose press: device roles from the geometry, the avatar scaled to the user's eye height
+    and placed where the user stands. ``pts``: device id -> (class, position, quaternion), Blender
+    space, each averaged over the moment before the press (:func:`sampling.mean_pose`)."""
+    ident = identify_roles(pts, hints)
+    placement = place_avatar(tpose, ident, scale=scale, hmd_pos=pts[ident.roles["head"]][1])
+    return ident, placement
+
+
+def capture_step(rig: Rig, tpose: TPose, ident: Identification, placement: Placement,
+                 pts: dict[str, tuple[str, np.ndarray, np.ndarray]], capture: dict[str, tuple[np.ndarray, np.ndarray]],
+                 mode: str, t_tpose: float, t_capture: float) -> Calibration:
+    """The capture press, once the user stands inside the avatar: the offset between every device
+    and its joint (eq. 1-3). ``capture``: device id -> (position, quaternion) at the capture
+    (exact offsets); ``pts`` the T-pose poses (fixed offsets)."""
+    if mode not in ("exact", "fixed"):
+        raise CalibrationError(f"unknown offsets mode '{mode}' (exact or fixed)")
     roles = ident.roles
-    placement = place_avatar(tpose, ident, scale=scale, hmd_pos=pts[roles["head"]][1])
     man_pos, man_rot = mannequin(tpose, placement)
     offsets: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     device_poses: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     right = right_of(ident.forward)
     for role in DEVICE_ROLES:
-        track = log.devices[roles[role]]
+        dev = roles[role]
         j = rig.idx(JOINT_OF[role])
         pJ, qJ = man_pos[j], man_rot[j]
         if mode == "exact":
-            pT, qT = mean_pose(track, t_capture)
+            pT, qT = capture[dev]
             o = rq.qrot(rq.qconj(qT), pJ - pT)
         else:
-            pT, qT = pts[track.id][1], pts[track.id][2]
+            pT, qT = pts[dev][1], pts[dev][2]
             if role in FIXED_DEVICE_OFFSETS:
                 o = FIXED_DEVICE_OFFSETS[role].copy()
             else:

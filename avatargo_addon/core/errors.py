@@ -27,3 +27,7 @@ class RigError(AvatarGoError):
 
 class OutputError(AvatarGoError):
     """An output path that cannot be written."""
+
+
+class SourceError(AvatarGoError):
+    """A device source (SteamVR, a replay) that cannot deliver samples: the message says what to do."""

@@ -313,7 +313,7 @@ def map_humanoid(info: BoneInfo, overrides: dict[str, str] | None = None, rig_na
             best, best_conv = struct, "structure"
     if overrides:
         for role, bone in overrides.items():
-            if role not in name_index and bone not in name_index:
+            if bone not in name_index:
                 raise MappingError(f"{rig_name}: --bone-map names bone '{bone}' for role '{role}', but the rig has no such bone")
             best[role] = name_index[bone]
         best_conv = (best_conv + "+map") if best_conv else "map"

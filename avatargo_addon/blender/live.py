@@ -1,0 +1,347 @@
+"""Blender glue of the live session: one :class:`Driver` per armature.
+
+:meth:`Driver.tick` is the whole per-tick work: the core session's tick, then one bulk
+``foreach_set`` of every pose bone's ``matrix_basis`` and one ``update_tag`` (no depsgraph update).
+The modal operator calls it from its window timer; ``avatargo live``, the tests and the benchmark
+call it headless. Nothing here runs the solve: that is :mod:`avatargo_addon.core.live`.
+"""
+from __future__ import annotations
+
+import json
+import os
+import time
+
+import bpy
+import numpy as np
+
+from ..core.calibration import Calibration, DEVICE_ROLES
+from ..core.conventions import vr_to_blender_pos, vr_to_blender_quat
+from ..core.errors import AvatarGoError, CalibrationError
+from ..core.live import RING, Session, SessionOptions
+from ..core.logio import read_log
+from ..core.skeleton import compute_tpose
+from ..core.solve import solve, to_basis
+from . import bake, rigio
+from .retarget import frame_times, sample_devices, sample_triggers
+
+DEVICES_COLLECTION = "AvatarGo Live Devices"
+
+
+def mapping_overrides(arm) -> dict[str, str] | None:
+    """The bone mapping the user kept on the armature (the panel's editable table), if any."""
+    items = getattr(arm, "avatargo_roles", None)
+    if items is not None and len(items):
+        return {it.role: it.bone for it in items if it.bone}
+    if "avatargo_mapping" in arm:
+        try:
+            return dict(json.loads(arm["avatargo_mapping"]))
+        except (TypeError, ValueError):
+            return None
+    return None
+
+
+def _basis_now(arm) -> np.ndarray:
+    pb = arm.pose.bones
+    buf = np.empty(len(pb) * 16, dtype=np.float32)
+    pb.foreach_get("matrix_basis", buf)
+    return buf.reshape(len(pb), 4, 4)
+
+
+class Driver:
+    """The live session on one armature, and everything it changed, so that stop can put it back."""
+
+    def __init__(self, arm, source, opts: SessionOptions | None = None, empties: bool = True, period: float | None = None):
+        if arm is None or arm.type != "ARMATURE":
+            raise AvatarGoError("select the avatar's armature first")
+        names = [b.name for b in arm.data.bones]
+        if [p.name for p in arm.pose.bones] != names:
+            raise AvatarGoError(f"{arm.name}: pose bones and bones differ in order; re-import the rig")
+        rig = rigio.rig_from_object(arm)
+        rig.map(mapping_overrides(arm))
+        self.arm = arm
+        self.arm_name = arm.name
+        self.period = period
+        self.session = Session(rig, compute_tpose(rig), source, opts, _basis_now(arm))
+        self.start_matrix = arm.matrix_world.copy()
+        ad = arm.animation_data
+        # the armature's own animation would overwrite the live pose: set it aside while driving
+        self.current = ad.action if ad is not None else None  # the action the armature gets back on stop
+        self.use_nla = ad.use_nla if ad is not None else True
+        if ad is not None:
+            ad.action = None
+            ad.use_nla = False
+        self._scaled_for = None
+        self.empties: dict[str, object] = {}
+        self.show_empties = empties
+        self.takes: list[str] = []
+        self.alive = True
+
+    # --- the tick ---------------------------------------------------------------------------------
+    def tick(self) -> bool:
+        """Drain, solve, write: returns True when the pose was written."""
+        t0 = time.perf_counter()
+        s = self.session
+        changed = s.tick()
+        if s.placement is not None and self._scaled_for is not s.placement:
+            self._apply_scale(s.placement.scale)
+        if changed:
+            self.arm.pose.bones.foreach_set("matrix_basis", s.basis.ravel())
+            self.arm.update_tag()
+        if self.show_empties:
+            self._update_empties()
+        s.stats.add((time.perf_counter() - t0) * 1e6, t0, self.period)
+        return changed
+
+    def _apply_scale(self, scale: float) -> None:
+        from mathutils import Matrix
+
+        self.arm.matrix_world = Matrix.Diagonal((scale, scale, scale, 1.0)) @ self.start_matrix
+        self._scaled_for = self.session.placement
+
+    # --- device empties ----------------------------------------------------------------------------
+    def _update_empties(self) -> None:
+        s = self.session
+        devs = s.source.devices
+        if len(self.empties) < len(devs):
+            coll = bpy.data.collections.get(DEVICES_COLLECTION)
+            if coll is None:
+                coll = bpy.data.collections.new(DEVICES_COLLECTION)
+                bpy.context.scene.collection.children.link(coll)
+            for d in devs:
+                if d.serial in self.empties:
+                    continue
+                name = f"AG {d.cls} {d.serial}"
+                e = bpy.data.objects.get(name)
+                if e is None or e.type != "EMPTY":
+                    e = bpy.data.objects.new(name, None)
+                    coll.objects.link(e)
+                e.empty_display_type = "ARROWS"
+                e.empty_display_size = 0.12 if d.cls == "hmd" else 0.08
+                e.show_name = True
+                e.rotation_mode = "QUATERNION"
+                e["avatargo_device"] = d.serial
+                self.empties[d.serial] = e
+        roles = {ser: r for r, ser in (s.ident.roles.items() if s.ident else ())}
+        for r, d in enumerate(devs):
+            e = self.empties.get(d.serial)
+            if e is None or r >= s._count.shape[0] or not s._count[r]:
+                continue
+            try:
+                k = (s._count[r] - 1) % RING
+                valid = bool(s._v[r, k])
+                if valid:
+                    e.location = vr_to_blender_pos(s._p[r, k]).tolist()
+                    e.rotation_quaternion = vr_to_blender_quat(s._q[r, k]).tolist()
+                e.empty_display_type = "ARROWS" if valid else "SPHERE"  # lost tracking: held, shown as a ball
+                label = roles.get(d.serial, d.hint or d.cls)
+                if e.get("avatargo_role") != label:
+                    e["avatargo_role"] = label
+                    e.name = f"AG {label} {d.serial}"
+            except ReferenceError:  # the user deleted it: make a new one on the next tick
+                self.empties.pop(d.serial, None)
+
+    def remove_empties(self) -> None:
+        for e in list(self.empties.values()):
+            try:
+                bpy.data.objects.remove(e, do_unlink=True)
+            except ReferenceError:
+                pass
+        self.empties.clear()
+        coll = bpy.data.collections.get(DEVICES_COLLECTION)
+        if coll is not None and not coll.objects:
+            bpy.data.collections.remove(coll)
+
+    # --- recording -------------------------------------------------------------------------------
+    def start_recording(self, path: str) -> None:
+        self.session.start_recording(path)
+
+    def stop_recording(self, bake_take: bool = True) -> str | None:
+        """Close the take's log and bake it onto the armature as an action (the earlier active
+        action goes to a muted NLA track; the scene's fps is never changed). Returns the action's
+        name, or None when nothing was recorded."""
+        rec = self.session.stop_recording()
+        if rec is None or not bake_take or rec.rows == 0 or self.session.calib is None:
+            return None
+        return self.bake_take(rec.path, rec.t_first, rec.t_last)
+
+    def bake_take(self, path: str, t_from: float | None = None, t_to: float | None = None) -> str:
+        """The batch solve of a recorded log with this session's calibration, at the scene's fps."""
+        s = self.session
+        log = read_log(path, require_full_set=True)
+        scene = bpy.context.scene
+        fps = scene.render.fps / scene.render.fps_base
+        times = frame_times(log, fps)
+        start = s.calib.t_capture if t_from is None else max(t_from, s.calib.t_capture)
+        times = times[(times >= start) & (times <= (t_to if t_to is not None else log.t1))]
+        if times.size < 2:
+            raise AvatarGoError("the take is shorter than two frames; nothing was baked")
+        P, Q, _ = sample_devices(log, s.calib, times)
+        st = s.setup if (s.opts.fingers and s.setup.grip is not None) else s._setup_body
+        trig = sample_triggers(log, s.calib, times) if st.grip is not None else None
+        rot, loc = to_basis(st, solve(st, P, Q, trig))
+        arm = self.arm
+        ad = arm.animation_data_create() if arm.animation_data is None else arm.animation_data
+        if self.current is not None:
+            _to_nla(arm, self.current)  # the earlier take (or the armature's own action) is kept
+        name = f"AvatarGo take {len(self.takes) + 1} ({os.path.basename(path)})"
+        action = bake.bake_armature(arm, list(st.out_bones), rot, st.hips, loc, name=name, start=scene.frame_start)
+        action["avatargo_log"] = path
+        action.use_fake_user = True
+        self.takes.append(action.name)
+        self.current = action  # while driving it stays aside; on stop it becomes the armature's action
+        ad.action = None
+        return action.name
+
+    # --- calibration files -------------------------------------------------------------------------
+    def save_calibration(self, path: str) -> None:
+        from .retarget import write_json_atomic
+
+        if self.session.calib is None:
+            raise CalibrationError("nothing to save: capture the offsets first")
+        data = self.session.calib.to_json()
+        data["devices"] = {r: s for r, s in self.session.calib.roles.items()}  # keyed by serial
+        write_json_atomic(path, data)
+
+    def load_calibration(self, path: str, scale: float | None = None) -> Calibration:
+        from .retarget import load_calibration
+
+        calib = load_calibration(path)
+        if scale is not None and abs(scale - calib.scale) > 1e-9:
+            calib = calib.rescaled(scale)
+        self.session.use_calibration(calib)
+        self._apply_scale(calib.scale)
+        self.session.placement = calib.placement
+        self._scaled_for = calib.placement
+        return calib
+
+    def rescale(self, scale: float) -> None:
+        """A new avatar scale after the capture: the calibration is rescaled, not redone."""
+        s = self.session
+        if s.calib is None:
+            s.opts.scale = scale
+            return
+        calib = s.calib.rescaled(scale)
+        s.use_calibration(calib)
+        s.placement = calib.placement
+        self._apply_scale(scale)
+
+    # --- stop -------------------------------------------------------------------------------------
+    def stop(self, restore: bool = True) -> None:
+        """End the session: close the recording (baked) and the source, put the pose back."""
+        if not self.alive:
+            return
+        self.alive = False
+        try:
+            if self.session.recorder is not None:
+                self.stop_recording(bake_take=True)
+        finally:
+            self.session.close()
+            try:
+                arm = self.arm
+                if restore:
+                    arm.pose.bones.foreach_set("matrix_basis", self.session.initial.ravel())
+                    if not self.takes:
+                        arm.matrix_world = self.start_matrix
+                if arm.animation_data is not None:
+                    arm.animation_data.action = self.current
+                    arm.animation_data.use_nla = self.use_nla
+                arm.update_tag()
+            except ReferenceError:  # the armature is gone (file loaded, object deleted)
+                pass
+            self.remove_empties()
+
+
+def _to_nla(arm, action) -> None:
+    """Keep ``action`` as a muted NLA track of ``arm`` (an earlier take)."""
+    ad = arm.animation_data
+    for tr in ad.nla_tracks:
+        if any(st.action == action for st in tr.strips):
+            return
+    tr = ad.nla_tracks.new()
+    tr.name = action.name
+    strip = tr.strips.new(action.name, int(action.frame_range[0]), action)
+    slot = getattr(strip, "action_slot", None)
+    if slot is None and hasattr(strip, "action_slot") and len(action.slots):
+        strip.action_slot = action.slots[0]
+    tr.mute = True
+
+
+def open_source(replay: str | None, speed: float = 1.0, loop: bool = False, clock=None):
+    """A replay of ``replay`` (a tracker log), else SteamVR. Raises one-line errors."""
+    from ..core.sources import ReplaySource, SteamVRSource
+
+    if replay:
+        return ReplaySource(read_log(replay, require_full_set=True), speed=speed, loop=loop, clock=clock)
+    return SteamVRSource(clock=clock)
+
+
+def run_headless(rig_path: str, replay: str | None, ticks: int | None = None, record: str | None = None,
+                 fast: bool = False, rate: float = 90.0, speed: float = 1.0, loop: bool = False,
+                 opts: SessionOptions | None = None, out=print) -> dict:
+    """``avatargo live``: the modal operator's tick, headless, on a replay (or SteamVR) in real time
+    or, with ``fast``, as fast as possible (the replay's clock moves one tick period per tick)."""
+    from ..core.sources import VirtualClock
+
+    if not (1.0 <= rate <= 1000.0):
+        raise AvatarGoError(f"--rate {rate:g}: must be between 1 and 1000 Hz")
+    if ticks is not None and ticks < 1:
+        raise AvatarGoError(f"--ticks {ticks}: must be 1 or more")
+    if record:
+        from ..core.live import Recorder  # noqa: F401  (the path is checked before anything runs)
+
+        rp = os.path.abspath(record)
+        if not rp.lower().endswith(".csv"):
+            raise AvatarGoError(f"{record}: a recording is a .csv tracker log")
+        if os.path.exists(rp):
+            raise AvatarGoError(f"{record}: exists already; choose another name (takes are never overwritten)")
+        if not os.path.isdir(os.path.dirname(rp)):
+            raise AvatarGoError(f"{record}: the folder does not exist")
+    period = 1.0 / rate
+    clock = VirtualClock() if fast else None
+    source = open_source(replay, speed=speed, loop=loop, clock=clock)
+    if fast and replay:
+        clock.t = 0.0
+        source._start = 0.0
+    rigio.reset_scene()
+    arm = rigio.import_rig(rig_path)
+    driver = Driver(arm, source, opts, empties=False, period=period)
+    s = driver.session
+    if record:
+        driver.start_recording(record)
+    n = 0
+    next_t = time.perf_counter()
+    phase = s.phase
+    try:
+        while ticks is None or n < ticks:
+            if fast:
+                clock.advance(period * speed)
+            else:
+                next_t += period
+                delay = next_t - time.perf_counter()
+                if delay > 0:
+                    time.sleep(delay)
+            driver.tick()
+            n += 1
+            if s.phase != phase:
+                phase = s.phase
+                out(f"t={s.now():.2f} s: {s.message}")
+            if source.finished and not s._pending:
+                break
+    except KeyboardInterrupt:
+        out("interrupted")
+    take = None
+    if record:
+        take = driver.stop_recording(bake_take=s.calib is not None)
+    driver.stop(restore=False)
+    st = s.stats.summary()
+    out(f"{st['ticks']} ticks ({st['solved']} solved) at {st['rate_hz']:.1f} Hz; tick median {st['tick_us_median']:.0f} us, "
+        f"p99 {st['tick_us_p99']:.0f} us; {st['samples']} samples, {st['invalid']} invalid, {st['dropped']} dropped, "
+        f"{st['late']} late ticks")
+    if s.calib is not None:
+        out(f"calibrated: scale {s.calib.scale:.4f}, T-pose at {s.calib.t_tpose:.2f} s, capture at {s.calib.t_capture:.2f} s, "
+            f"roles {', '.join(f'{r}={d}' for r, d in s.calib.roles.items())}")
+    else:
+        out(f"not calibrated: {s.message}")
+    if record:
+        out(f"recorded {record}" + (f" (baked as '{take}')" if take else ""))
+    return {"stats": st, "calibration": s.calib, "driver": driver, "take": take}
