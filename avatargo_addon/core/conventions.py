@@ -21,7 +21,11 @@ DEVICE_UP = np.array([0.0, 0.0, 1.0])
 def vr_to_blender_pos(p: np.ndarray) -> np.ndarray:
     """SteamVR positions (..., 3) -> Blender positions (..., 3)."""
     p = np.asarray(p, dtype=np.float64)
-    return np.stack((p[..., 0], -p[..., 2], p[..., 1]), axis=-1)
+    return p[..., _P_IDX] * _P_SIGN
+
+
+_P_IDX, _P_SIGN = [0, 2, 1], np.array([1.0, -1.0, 1.0])
+_Q_IDX, _Q_SIGN = [0, 1, 3, 2], np.array([1.0, 1.0, -1.0, 1.0])
 
 
 def blender_to_vr_pos(p: np.ndarray) -> np.ndarray:
@@ -33,7 +37,7 @@ def blender_to_vr_pos(p: np.ndarray) -> np.ndarray:
 def vr_to_blender_quat(q: np.ndarray) -> np.ndarray:
     """SteamVR orientation quaternions (w, x, y, z) -> Blender, i.e. ``C R C^T``."""
     q = np.asarray(q, dtype=np.float64)
-    return np.stack((q[..., 0], q[..., 1], -q[..., 3], q[..., 2]), axis=-1)
+    return q[..., _Q_IDX] * _Q_SIGN
 
 
 def blender_to_vr_quat(q: np.ndarray) -> np.ndarray:

@@ -40,6 +40,7 @@ from .sources import Samples, Source
 
 RING = 512  # samples kept per device (5.7 s at 90 Hz): the calibration means and the interpolation
 HISTORY_S = 120.0  # raw samples kept before a recording starts (so a take includes its walk-in)
+WINDOW = 32  # newest samples per device the tick looks at (interpolation, held poses, the trigger)
 WAIT_S = 0.25  # a step waits this long (source time) for every device to reach its moment
 PHASES = ("devices", "walk_in", "ready")
 
@@ -177,6 +178,8 @@ class Session:
         self._t_solved = -math.inf
         self._man: tuple[np.ndarray, np.ndarray] | None = None
         self._history: list[Samples] = []
+        self._ctrl = np.zeros(0, dtype=bool)
+        self._back = np.arange(WINDOW)[None, :]
         self._hand_roles = [k for k, r in enumerate(DEVICE_ROLES) if r.endswith("_hand")]
         self._alloc(len(source.devices))
         self.dirty = True  # the buffer changed since the last write
@@ -199,7 +202,8 @@ class Session:
         dev = s.dev
         last = self._t[dev, (self._count[dev] - 1) % RING]
         keep = s.t > last
-        if s.n > 1:  # within a batch, each device's samples must also move forward
+        repeats = s.n > 1 and len(set(dev.tolist())) < s.n
+        if repeats:  # within a batch, each device's samples must also move forward
             same = dev[:, None] == dev[None, :]
             earlier = np.tril(same, -1)
             prev_t = np.where(earlier, s.t[None, :], -np.inf).max(axis=1)
@@ -213,8 +217,10 @@ class Session:
             return
         self.stats.samples += n
         self.stats.invalid += int((~s.valid).sum())
-        occ = np.tril(dev[:, None] == dev[None, :], -1).sum(axis=1) if n > 1 else np.zeros(1, dtype=np.int64)
-        slot = (self._count[dev] + occ) % RING
+        slot = self._count[dev]
+        if repeats:  # the k-th sample of a device in this batch goes k places further
+            slot = slot + np.tril(dev[:, None] == dev[None, :], -1).sum(axis=1)
+        slot = slot % RING
         self._t[dev, slot] = s.t
         self._p[dev, slot] = s.p
         self._q[dev, slot] = s.q
@@ -231,8 +237,11 @@ class Session:
                 self._history.pop(0)
 
     def _presses(self, s: Samples) -> None:
-        ctrl = np.array([d.cls == "controller" for d in self.source.devices])[s.dev]
-        down = ctrl & (np.nan_to_num(s.trigger, nan=0.0) >= PRESS_THRESHOLD)
+        if self._ctrl.shape[0] != len(self.source.devices):
+            self._ctrl = np.array([d.cls == "controller" for d in self.source.devices])
+        ctrl = self._ctrl[s.dev]
+        with np.errstate(invalid="ignore"):
+            down = ctrl & (s.trigger >= PRESS_THRESHOLD)  # NaN (no trigger) is not pressed
         if not down.any() and not self._prev.any():
             return
         for k in np.nonzero(ctrl)[0]:
@@ -384,7 +393,7 @@ class Session:
         (1, 6, 3), (1, 6, 4), (1, 6) triggers (NaN: none) and (6,) held."""
         rows = self._role_rows
         cnt = self._count[rows]
-        back = np.arange(RING // 2)[None, :]
+        back = self._back
         idx = (cnt[:, None] - 1 - back) % RING  # newest first
         tt = self._t[rows[:, None], idx]
         vv = self._v[rows[:, None], idx]

@@ -6,6 +6,8 @@ is 4 for quaternions, 3 for vectors and ``(3, 3)`` for matrices. Nothing here im
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 _EPS = 1e-12
@@ -40,6 +42,25 @@ for _i, _j, _k in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
 _CROSS9 = _CROSS9.reshape(9, 3)
 
 
+def norm(x: np.ndarray, keepdims: bool = False) -> np.ndarray:
+    """Euclidean norm over the last axis (a few times cheaper than ``np.linalg.norm`` on small arrays)."""
+    return np.sqrt(np.einsum("...i,...i->...", x, x))[..., None] if keepdims else np.sqrt(np.einsum("...i,...i->...", x, x))
+
+
+def dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Dot product over the last axis, keeping it (..., 1)."""
+    return np.einsum("...i,...i->...", a, b)[..., None]
+
+
+#: at most this many elements (one frame's spine or four limbs, the live case), the helpers below
+#: work on Python floats: a numpy call costs about a microsecond whatever its size
+_TINY = 8
+
+
+def _tiny(*arrays: np.ndarray) -> bool:
+    return all(a.size <= 4 * _TINY for a in arrays) and len({a.shape[:-1] for a in arrays}) == 1
+
+
 def qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Hamilton product ``a * b`` (apply ``b`` first, then ``a``). Shapes broadcast, (..., 4)."""
     a = np.asarray(a, dtype=np.float64)
@@ -69,8 +90,10 @@ def qconj(q: np.ndarray) -> np.ndarray:
 def qnormalize(q: np.ndarray) -> np.ndarray:
     """Unit quaternions, (..., 4). Zero quaternions become identity."""
     q = np.asarray(q, dtype=np.float64)
-    n = np.linalg.norm(q, axis=-1, keepdims=True)
-    out = np.where(n > _EPS, q / np.maximum(n, _EPS), np.array([1.0, 0.0, 0.0, 0.0]))
+    n = norm(q, keepdims=True)
+    out = q / np.maximum(n, _EPS)
+    if (n <= _EPS).any():
+        out = np.where(n > _EPS, out, np.array([1.0, 0.0, 0.0, 0.0]))
     return out
 
 
@@ -131,13 +154,13 @@ def qfrommat(m: np.ndarray, orthonormal: bool = False) -> np.ndarray:
         m = m / np.where(np.abs(scale) > _EPS, scale, 1.0)
     # Shepperd's method: four candidate (unnormalised) quaternions and the diagonal terms that pick
     # the best conditioned one are all linear in the nine entries (plus 1): one matrix product.
-    flat = np.concatenate((m.reshape(m.shape[:-2] + (9,)), np.ones(m.shape[:-2] + (1,))), axis=-1)
-    both = flat @ _SHEPPERD
-    cand = both[..., :16].reshape(m.shape[:-2] + (4, 4))
-    pick = np.argmax(both[..., 16:], axis=-1)
-    q = np.take_along_axis(cand, pick[..., None, None], axis=-2)[..., 0, :]
+    both = m.reshape(m.shape[:-2] + (9,)) @ _SHEPPERD[:9] + _SHEPPERD[9]
+    lead = m.shape[:-2]
+    cand = both[..., :16].reshape(-1, 4, 4)
+    pick = np.argmax(both[..., 16:], axis=-1).reshape(-1)
+    q = cand[np.arange(cand.shape[0]), pick].reshape(lead + (4,))
     q = qnormalize(q)
-    return np.where(q[..., :1] < 0, -q, q)
+    return q * np.where(q[..., :1] < 0, -1.0, 1.0)
 
 
 def _shepperd() -> np.ndarray:
@@ -166,10 +189,21 @@ _SHEPPERD = _shepperd()
 def qfrom_axis_angle(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
     """Quaternions from axes (..., 3, need not be unit) and angles in radians (...)."""
     axis = np.asarray(axis, dtype=np.float64)
-    n = np.linalg.norm(axis, axis=-1, keepdims=True)
-    axis = axis / np.maximum(n, _EPS)
+    axis = axis / np.maximum(norm(axis, keepdims=True), _EPS)
     half = 0.5 * np.asarray(angle, dtype=np.float64)[..., None]
     return np.concatenate((np.cos(half), np.sin(half) * axis), axis=-1)
+
+
+def _qbetween_py(u: list, v: list) -> list:
+    ux, uy, uz = u
+    vx, vy, vz = v
+    nn = math.sqrt((ux * ux + uy * uy + uz * uz) * (vx * vx + vy * vy + vz * vz))
+    w = nn + ux * vx + uy * vy + uz * vz
+    if w <= 1e-9 * max(nn, _EPS):
+        return None
+    x, y, z = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    return [w / n, x / n, y / n, z / n]
 
 
 def qbetween(u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -179,50 +213,84 @@ def qbetween(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """
     u = np.asarray(u, dtype=np.float64)
     v = np.asarray(v, dtype=np.float64)
-    u = u / np.maximum(np.linalg.norm(u, axis=-1, keepdims=True), _EPS)
-    v = v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), _EPS)
-    d = np.sum(u * v, axis=-1, keepdims=True)
-    c = cross(u, v)
-    q = np.concatenate((1.0 + d, c), axis=-1)
-    # antiparallel: any axis perpendicular to u
-    anti = (1.0 + d[..., 0]) < 1e-9
-    if np.any(anti):
+    if _tiny(u, v):
+        out = [_qbetween_py(a, b) for a, b in zip(u.reshape(-1, 3).tolist(), v.reshape(-1, 3).tolist())]
+        if all(o is not None for o in out):
+            return np.array(out).reshape(u.shape[:-1] + (4,))
+    # (|u||v| + u.v, u x v) is the half-way quaternion scaled by 2|u||v|cos(half angle)
+    nn = norm(u, keepdims=True) * norm(v, keepdims=True)
+    w = nn + dot(u, v)
+    q = np.concatenate((w, cross(u, v)), axis=-1)
+    anti = w[..., 0] <= 1e-9 * np.maximum(nn[..., 0], _EPS)
+    if anti.any():  # antiparallel: any axis perpendicular to u
         alt = np.cross(u, np.array([1.0, 0.0, 0.0]))
-        small = np.linalg.norm(alt, axis=-1) < 1e-6
+        small = norm(alt) < 1e-6 * np.maximum(norm(u), _EPS)
         alt = np.where(small[..., None], np.cross(u, np.array([0.0, 1.0, 0.0])), alt)
-        q = np.where(anti[..., None], np.concatenate((np.zeros_like(d), alt), axis=-1), q)
+        q = np.where(anti[..., None], np.concatenate((np.zeros_like(w), alt), axis=-1), q)
     return qnormalize(q)
 
 
 def qangle(q: np.ndarray) -> np.ndarray:
     """Rotation angle in radians, in [0, pi], (..., 4) -> (...)."""
     q = np.asarray(q, dtype=np.float64)
-    return 2.0 * np.arctan2(np.linalg.norm(q[..., 1:], axis=-1), np.abs(q[..., 0]))
+    return 2.0 * np.arctan2(norm(q[..., 1:]), np.abs(q[..., 0]))
 
 
 def qpow(q: np.ndarray, t: np.ndarray) -> np.ndarray:
     """``q`` raised to the (real) power ``t``: the same axis, ``t`` times the angle."""
     q = np.asarray(q, dtype=np.float64)
-    q = np.where(q[..., :1] < 0, -q, q)
-    ang = qangle(q)
-    axis = q[..., 1:]
-    return qfrom_axis_angle(axis, ang * np.asarray(t, dtype=np.float64))
+    t = np.asarray(t, dtype=np.float64)
+    if q.size == 4:  # one rotation to many powers (the spine's shares of one swing)
+        shape = np.broadcast_shapes(q.shape[:-1], t.shape)
+        w, x, y, z = q.reshape(4).tolist()
+        if w < 0:
+            w, x, y, z = -w, -x, -y, -z
+        s = math.sqrt(x * x + y * y + z * z)
+        half = np.broadcast_to(t * math.atan2(s, w), shape)
+        out = np.empty(shape + (4,))
+        out[..., 0] = np.cos(half)
+        out[..., 1:] = (np.sin(half) / max(s, _EPS))[..., None] * np.array([x, y, z])
+        return out
+    if q.size <= 4 * _TINY and t.size <= _TINY:
+        shape = np.broadcast_shapes(q.shape[:-1], t.shape)
+        out = []
+        for (w, x, y, z), k in zip(np.broadcast_to(q, shape + (4,)).reshape(-1, 4).tolist(), np.broadcast_to(t, shape).reshape(-1).tolist()):
+            if w < 0:
+                w, x, y, z = -w, -x, -y, -z
+            s = math.sqrt(x * x + y * y + z * z)
+            half = math.atan2(s, w) * k
+            c, f = math.cos(half), math.sin(half) / max(s, _EPS)
+            out.append((c, f * x, f * y, f * z))
+        return np.array(out).reshape(shape + (4,))
+    q = q * np.where(q[..., :1] < 0, -1.0, 1.0)
+    v = q[..., 1:]
+    s = norm(v, keepdims=True)
+    half = np.arctan2(s, q[..., :1]) * t[..., None]
+    return np.concatenate((np.cos(half), np.sin(half) * (v / np.maximum(s, _EPS))), axis=-1)
 
 
 def qslerp(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Spherical interpolation from ``a`` to ``b`` (..., 4) at ``t`` (...) along the short arc."""
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
+    if _tiny(a, b) and np.size(t) <= _TINY:
+        shape = a.shape
+        tt = np.broadcast_to(np.asarray(t, dtype=np.float64), shape[:-1]).reshape(-1).tolist()
+        return np.array([_slerp_py(x, y, k) for x, y, k in zip(a.reshape(-1, 4).tolist(), b.reshape(-1, 4).tolist(), tt)]
+                        ).reshape(shape)
     t = np.asarray(t, dtype=np.float64)[..., None]
-    d = np.sum(a * b, axis=-1, keepdims=True)
-    b = np.where(d < 0, -b, b)
-    d = np.abs(d)
-    theta = np.arccos(np.clip(d, -1.0, 1.0))
+    d = dot(a, b)
+    b = b * np.where(d < 0, -1.0, 1.0)
+    theta = np.arccos(np.minimum(np.abs(d), 1.0))
     s = np.sin(theta)
     near = s < 1e-6
-    safe_s = np.where(near, 1.0, s)
-    wa = np.where(near, 1.0 - t, np.sin((1.0 - t) * theta) / safe_s)
-    wb = np.where(near, t, np.sin(t * theta) / safe_s)
+    if near.any():
+        safe_s = np.where(near, 1.0, s)
+        wa = np.where(near, 1.0 - t, np.sin((1.0 - t) * theta) / safe_s)
+        wb = np.where(near, t, np.sin(t * theta) / safe_s)
+    else:
+        wa = np.sin((1.0 - t) * theta) / s
+        wb = np.sin(t * theta) / s
     return qnormalize(wa * a + wb * b)
 
 
@@ -257,8 +325,55 @@ def basis_to_quat(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """
     x = np.asarray(x, dtype=np.float64)
     y = np.asarray(y, dtype=np.float64)
-    x = x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), _EPS)
-    y = y - np.sum(y * x, axis=-1, keepdims=True) * x
-    y = y / np.maximum(np.linalg.norm(y, axis=-1, keepdims=True), _EPS)
+    if _tiny(x, y):
+        return np.array([_frame_quat_py(a, b) for a, b in zip(x.reshape(-1, 3).tolist(), y.reshape(-1, 3).tolist())]
+                        ).reshape(x.shape[:-1] + (4,))
+    x = x / np.maximum(norm(x, keepdims=True), _EPS)
+    y = y - dot(y, x) * x
+    y = y / np.maximum(norm(y, keepdims=True), _EPS)
     z = cross(x, y)
     return qfrommat(np.stack((x, y, z), axis=-1), orthonormal=True)
+
+
+def _frame_quat_py(x: list, y: list) -> tuple:
+    """:func:`basis_to_quat` for one frame, on Python floats (the same Shepperd choice)."""
+    x0, x1, x2 = x
+    n = max(math.sqrt(x0 * x0 + x1 * x1 + x2 * x2), _EPS)
+    x0, x1, x2 = x0 / n, x1 / n, x2 / n
+    y0, y1, y2 = y
+    d = y0 * x0 + y1 * x1 + y2 * x2
+    y0, y1, y2 = y0 - d * x0, y1 - d * x1, y2 - d * x2
+    n = max(math.sqrt(y0 * y0 + y1 * y1 + y2 * y2), _EPS)
+    y0, y1, y2 = y0 / n, y1 / n, y2 / n
+    z0, z1, z2 = x1 * y2 - x2 * y1, x2 * y0 - x0 * y2, x0 * y1 - x1 * y0
+    # columns x, y, z: m[i][j] = (x, y, z)[j][i]
+    m00, m01, m02, m10, m11, m12, m20, m21, m22 = x0, y0, z0, x1, y1, z1, x2, y2, z2
+    tr = m00 + m11 + m22
+    best = max(tr, m00, m11, m22)
+    if best == tr:
+        q = (1.0 + tr, m21 - m12, m02 - m20, m10 - m01)
+    elif best == m00:
+        q = (m21 - m12, 1.0 + m00 - m11 - m22, m01 + m10, m02 + m20)
+    elif best == m11:
+        q = (m02 - m20, m01 + m10, 1.0 - m00 + m11 - m22, m12 + m21)
+    else:
+        q = (m10 - m01, m02 + m20, m12 + m21, 1.0 - m00 - m11 + m22)
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    if q[0] < 0:
+        n = -n
+    return (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
+
+
+def _slerp_py(a: list, b: list, t: float) -> tuple:
+    d = a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3]
+    if d < 0:
+        b, d = [-c for c in b], -d
+    theta = math.acos(min(d, 1.0))
+    s = math.sin(theta)
+    if s < 1e-6:
+        wa, wb = 1.0 - t, t
+    else:
+        wa, wb = math.sin((1.0 - t) * theta) / s, math.sin(t * theta) / s
+    q = [wa * x + wb * y for x, y in zip(a, b)]
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    return tuple(c / n for c in q) if n > _EPS else (1.0, 0.0, 0.0, 0.0)

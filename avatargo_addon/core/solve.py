@@ -369,16 +369,18 @@ def _two_bone(a, l1, l2, t, pole, alt_pole):
     l1 = np.asarray(l1, dtype=np.float64)
     l2 = np.asarray(l2, dtype=np.float64)
     d = t - a
-    dist = np.linalg.norm(d, axis=-1)
+    dist = rq.norm(d)
     dhat = d / np.maximum(dist, 1e-9)[..., None]
     reach = l1 + l2
     out = dist > reach + REACH_SLACK
     dc = np.clip(dist, abs(l1 - l2) + 1e-4, reach * (1.0 - 1e-6))
-    perp = pole - np.sum(pole * dhat, axis=-1, keepdims=True) * dhat
-    pn = np.linalg.norm(perp, axis=-1, keepdims=True)
-    alt = alt_pole - np.sum(alt_pole * dhat, axis=-1, keepdims=True) * dhat
-    perp = np.where(pn > 1e-3, perp, alt)
-    perp = perp / np.maximum(np.linalg.norm(perp, axis=-1, keepdims=True), 1e-9)
+    perp = pole - rq.dot(pole, dhat) * dhat
+    pn = rq.norm(perp, keepdims=True)
+    if (pn <= 1e-3).any():
+        alt = alt_pole - rq.dot(alt_pole, dhat) * dhat
+        perp = np.where(pn > 1e-3, perp, alt)
+        pn = rq.norm(perp, keepdims=True)
+    perp = perp / np.maximum(pn, 1e-9)
     cos_a = np.clip((l1 * l1 + dc * dc - l2 * l2) / (2.0 * l1 * dc), -1.0, 1.0)
     sin_a = np.sqrt(1.0 - cos_a * cos_a)
     mid = a + l1[..., None] * (cos_a[..., None] * dhat + sin_a[..., None] * perp)
@@ -456,8 +458,8 @@ def solve(setup: SolverSetup, dev_p: np.ndarray, dev_q: np.ndarray, trigger: np.
         v = a[:, k] - ps
         w = t[:, k] - ps
         R = (L["l1"] + L["l2"])[k] * (1.0 - 1e-6)
-        nv, nw = np.linalg.norm(v, axis=-1), np.linalg.norm(w, axis=-1)
-        theta = np.arccos(np.clip(np.sum(v * w, axis=-1) / np.maximum(nv * nw, 1e-12), -1.0, 1.0))
+        nv, nw = rq.norm(v), rq.norm(w)
+        theta = np.arccos(np.clip(rq.dot(v, w)[..., 0] / np.maximum(nv * nw, 1e-12), -1.0, 1.0))
         c = (nw * nw + nv * nv - R * R) / np.maximum(2.0 * nv * nw, 1e-12)
         need = theta - np.arccos(np.clip(c, -1.0, 1.0))
         phi = np.clip(need, 0.0, np.radians(SHRUG_MAX_DEG))
@@ -474,13 +476,13 @@ def solve(setup: SolverSetup, dev_p: np.ndarray, dev_q: np.ndarray, trigger: np.
     D[:, L["sa"]] = rq.qmul(fu, L["f0u_c"])
     nz = rq.qrot(fu, np.array([0.0, 0.0, 1.0]))
     xl = end - mid
-    xl_n = xl / np.maximum(np.linalg.norm(xl, axis=-1, keepdims=True), 1e-9)
+    xl_n = xl / np.maximum(rq.norm(xl, keepdims=True), 1e-9)
     d_low = rq.qmul(rq.basis_to_quat(xl, rq.cross(nz, xl_n)), L["f0l_c"])
     # the forearm takes part of the hand's twist about its own axis, as the radius does (the wrist
     # and the hand's orientation stay exactly where they are); legs take none
     rel = rq.qmul(rq.qconj(d_low), d_end)
     ax = L["xl0"]
-    tw = np.concatenate((rel[..., :1], np.sum(rel[..., 1:] * ax, axis=-1, keepdims=True) * ax), axis=-1)
+    tw = np.concatenate((rel[..., :1], rq.dot(rel[..., 1:], ax) * ax), axis=-1)
     D[:, L["sm"]] = rq.qmul(d_low, rq.qpow(rq.qnormalize(tw), L["twist"][..., 0]))
     D[:, L["se"]] = d_end
     pose = Pose(setup=setup, driven=D, hips_pos=p_hips, targets=pj, target_rot=qj, out_of_reach=out)
