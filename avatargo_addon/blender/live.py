@@ -299,12 +299,11 @@ def run_headless(rig_path: str, replay: str | None, ticks: int | None = None, re
     period = 1.0 / rate
     clock = VirtualClock() if fast else None
     source = open_source(replay, speed=speed, loop=loop, clock=clock)
-    if fast and replay:
-        clock.t = 0.0
-        source._start = 0.0
     rigio.reset_scene()
     arm = rigio.import_rig(rig_path)
     driver = Driver(arm, source, opts, empties=False, period=period)
+    if hasattr(source, "rewind"):
+        source.rewind()  # the replay starts now, not before the rig was imported
     s = driver.session
     if record:
         driver.start_recording(record)

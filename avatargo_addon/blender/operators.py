@@ -59,6 +59,9 @@ class AVATARGO_OT_import_avatar(bpy.types.Operator, ImportHelper):
             return {"FINISHED"}
         arm["avatargo_mapping"] = json.dumps(hmap.as_names())
         arm["avatargo_fingers"] = finger_summary(hmap)
+        from .live_ops import fill_roles
+
+        fill_roles(arm, hmap.as_names())
         self.report({"INFO"}, f"Imported {arm.name}: {len(rig.names)} bones, mapped as {hmap.convention}; "
                               f"fingers: {arm['avatargo_fingers']}")
         return {"FINISHED"}

@@ -1,25 +1,40 @@
-"""The extension's classes, registered in one ordered list and unregistered in reverse."""
+"""The extension's classes, registered in one ordered list and unregistered in reverse, and the
+handler that ends a live session when another file is loaded."""
 from __future__ import annotations
 
 import bpy
+from bpy.app.handlers import persistent
 
-from . import operators, ui
+from . import live_ops, operators, props, ui
 
-CLASSES = (
-    operators.AVATARGO_OT_import_avatar,
-    operators.AVATARGO_OT_retarget_log,
-    ui.AVATARGO_PT_main,
-)
+CLASSES = (operators.AVATARGO_OT_import_avatar, operators.AVATARGO_OT_retarget_log) + live_ops.CLASSES + ui.PANELS
+
+
+@persistent
+def _on_load_pre(*_args) -> None:
+    """A file is being loaded: the session's armature is about to go; stop without touching it."""
+    if props.STATE.driver is not None:
+        props.STATE.stop_requested = True
+        live_ops.stop_session(restore=False)
 
 
 def register() -> None:
+    props.register()
     for cls in CLASSES:
         bpy.utils.register_class(cls)
+    if _on_load_pre not in bpy.app.handlers.load_pre:
+        bpy.app.handlers.load_pre.append(_on_load_pre)
 
 
 def unregister() -> None:
+    props.STATE.stop_requested = True
+    live_ops.stop_session(restore=True)  # the modal operator sees the request and ends on its next event
+    for h in list(bpy.app.handlers.load_pre):
+        if getattr(h, "__name__", "") == "_on_load_pre" and getattr(h, "__module__", "") == __name__:
+            bpy.app.handlers.load_pre.remove(h)
     for cls in reversed(CLASSES):
         try:
             bpy.utils.unregister_class(cls)
         except RuntimeError:  # already unregistered: keep unregistering the rest
             pass
+    props.unregister()

@@ -1,7 +1,32 @@
-"""The AvatarGo tab in the 3D viewport sidebar."""
+"""The AvatarGo tab in the 3D viewport sidebar: the paper's flow, one sub-panel per step.
+
+Avatar -> Devices -> Walk-In-Avatar -> Drive -> Record, then Calibration files and batch
+retargeting of recorded logs. Every step says what state it is in and what to do next.
+"""
 from __future__ import annotations
 
 import bpy
+
+from .props import STATE
+
+STEP_ICON = {True: "CHECKMARK", False: "RADIOBUT_OFF"}
+
+
+def _arm(context):
+    ob = context.active_object
+    return ob if ob is not None and ob.type == "ARMATURE" else None
+
+
+def _session():
+    d = STATE.driver
+    return None if d is None else d.session
+
+
+class _Sub:
+    bl_space_type = "VIEW_3D"
+    bl_region_type = "UI"
+    bl_category = "AvatarGo"
+    bl_parent_id = "AVATARGO_PT_main"
 
 
 class AVATARGO_PT_main(bpy.types.Panel):
@@ -13,17 +38,217 @@ class AVATARGO_PT_main(bpy.types.Panel):
 
     def draw(self, context):
         layout = self.layout
-        col = layout.column(align=True)
-        col.label(text="Avatar", icon="ARMATURE_DATA")
-        col.operator("avatargo.import_avatar", icon="IMPORT")
-        ob = context.active_object
-        if ob is not None and ob.type == "ARMATURE":
-            col.label(text=f"{ob.name}: {len(ob.data.bones)} bones")
-            if "avatargo_fingers" in ob:
-                col.label(text=f"Finger bones: {ob['avatargo_fingers']}", icon="VIEW_PAN")
+        s = _session()
+        if STATE.message:
+            layout.label(text=STATE.message, icon="ERROR")
+        if s is None:
+            arm = _arm(context)
+            nxt = "Import or select an avatar" if arm is None else "Choose a source and press Connect"
+            layout.label(text=f"Next: {nxt}", icon="INFO")
         else:
-            col.label(text="Select or import an armature", icon="INFO")
-        layout.separator()
+            layout.label(text=s.message, icon="INFO")
+
+
+class AVATARGO_PT_avatar(_Sub, bpy.types.Panel):
+    bl_label = "1. Avatar"
+    bl_idname = "AVATARGO_PT_avatar"
+
+    def draw(self, context):
+        layout = self.layout
+        arm = _arm(context)
         col = layout.column(align=True)
-        col.label(text="Recorded tracker log", icon="FILE")
-        col.operator("avatargo.retarget_log", icon="ACTION")
+        col.operator("avatargo.import_avatar", icon="IMPORT")
+        if arm is None:
+            col.label(text="Select or import an armature", icon="INFO")
+            return
+        col.label(text=f"{arm.name}: {len(arm.data.bones)} bones", icon="ARMATURE_DATA")
+        if "avatargo_fingers" in arm:
+            col.label(text=f"Finger bones: {arm['avatargo_fingers']}", icon="VIEW_PAN")
+        row = layout.row(align=True)
+        row.operator("avatargo.map_bones", icon="BONE_DATA")
+        row.operator("avatargo.preset_load", text="", icon="FILEBROWSER")
+        row.operator("avatargo.preset_save", text="", icon="FILE_TICK")
+        roles = arm.avatargo_roles
+        if len(roles):
+            missing = [it.role for it in roles if it.required and not it.bone]
+            box = layout.box()
+            if missing:
+                box.label(text=f"Missing: {', '.join(missing)}", icon="ERROR")
+            else:
+                box.label(text="Every required role is mapped", icon="CHECKMARK")
+            grid = box.column(align=True)
+            for it in roles:
+                row = grid.row(align=True)
+                row.alert = it.required and not it.bone
+                row.prop_search(it, "bone", arm.data, "bones", text=it.role)
+        else:
+            layout.label(text="Press Map Bones to see and edit the mapping", icon="INFO")
+        s = _session()
+        settings = context.scene.avatargo
+        col = layout.column(align=True)
+        if s is not None:
+            col.label(text=f"Avatar eye height: {s.tpose.eye_height:.3f} m")
+            if s.placement is not None:
+                col.label(text=f"Scale: {s.placement.scale:.3f}")
+        row = col.row(align=True)
+        row.prop(settings, "scale")
+        row.operator("avatargo.rescale", text="", icon="FILE_REFRESH")
+
+
+class AVATARGO_PT_devices(_Sub, bpy.types.Panel):
+    bl_label = "2. Devices"
+    bl_idname = "AVATARGO_PT_devices"
+
+    def draw(self, context):
+        layout = self.layout
+        settings = context.scene.avatargo
+        s = _session()
+        col = layout.column(align=True)
+        col.enabled = s is None
+        col.prop(settings, "source", expand=True)
+        if settings.source == "REPLAY":
+            col.prop(settings, "replay_path")
+            row = col.row(align=True)
+            row.prop(settings, "replay_speed")
+            row.prop(settings, "replay_loop")
+        col.prop(settings, "rate")
+        row = layout.row(align=True)
+        if s is None:
+            row.operator("avatargo.session", icon="PLAY")
+            if STATE.last_stats:
+                st = STATE.last_stats
+                layout.label(text=f"Last session: {st['ticks']} ticks, median {st['tick_us_median']:.0f} us")
+            return
+        row.operator("avatargo.session_stop", icon="PAUSE")
+        layout.prop(settings, "show_devices")
+        need = s.needs()
+        if need:
+            layout.label(text=f"Waiting for devices ({need})", icon="ERROR")
+        if s.source.status:
+            layout.label(text=s.source.status, icon="ERROR")
+        box = layout.box()
+        rows = s.device_rows()
+        if not rows:
+            box.label(text="No devices yet: switch them on", icon="INFO")
+        for r in rows:
+            icon = {"tracking": "CHECKMARK", "lost (holding)": "ERROR", "disconnected": "CANCEL"}.get(r["state"], "TIME")
+            line = box.row()
+            line.label(text=f"{r['class']}: {r['role']}", icon=icon)
+            line.label(text=f"{r['serial']} ({r['state']})")
+
+
+class AVATARGO_PT_walkin(_Sub, bpy.types.Panel):
+    bl_label = "3. Walk-In-Avatar"
+    bl_idname = "AVATARGO_PT_walkin"
+
+    def draw(self, context):
+        layout = self.layout
+        settings = context.scene.avatargo
+        s = _session()
+        if s is None:
+            layout.label(text="Connect first (2. Devices)", icon="INFO")
+            return
+        done_t = s.phase in ("walk_in", "ready")
+        done_c = s.phase == "ready"
+        col = layout.column(align=True)
+        col.label(text="T-pose: roles and scale", icon=STEP_ICON[done_t])
+        row = col.row(align=True)
+        row.operator("avatargo.tpose", text="T-pose now").countdown = False
+        row.operator("avatargo.tpose", text=f"In {settings.countdown} s").countdown = True
+        col.prop(settings, "countdown")
+        left = s.countdown()
+        if left is not None:
+            col.label(text=f"Next step in {left:.1f} s: hold still", icon="TIME")
+        if s.ident is not None:
+            roles = ", ".join(f"{r}" for r in s.ident.roles)
+            col.label(text=f"Roles found: {roles}")
+        for w in s.warnings:
+            col.label(text=w, icon="ERROR")
+        col = layout.column(align=True)
+        col.label(text="Walk in, then capture the offsets", icon=STEP_ICON[done_c])
+        if s.phase == "walk_in" and s.distances:
+            box = col.box()
+            for role, dist in s.distances.items():
+                box.label(text=f"{role}: {dist * 100:.0f} cm from its joint",
+                          icon="CHECKMARK" if dist < 0.15 else "FORWARD")
+        col.prop(settings, "offsets", expand=True)
+        col.operator("avatargo.capture", icon="REC")
+
+
+class AVATARGO_PT_drive(_Sub, bpy.types.Panel):
+    bl_label = "4. Drive"
+    bl_idname = "AVATARGO_PT_drive"
+
+    def draw(self, context):
+        layout = self.layout
+        settings = context.scene.avatargo
+        s = _session()
+        row = layout.row(align=True)
+        row.prop(settings, "fingers")
+        row.prop(settings, "overlay")
+        layout.prop(settings, "controller")
+        if s is None or s.phase != "ready":
+            layout.label(text="Capture the offsets first (3. Walk-In-Avatar)", icon="INFO")
+            return
+        layout.operator("avatargo.drive", text="Pause" if s.driving else "Drive", icon="PAUSE" if s.driving else "PLAY")
+        st = s.stats.summary()
+        box = layout.box()
+        box.label(text=f"Tick {st['tick_us_median']:.0f} us median, {st['tick_us_p99']:.0f} us p99")
+        box.label(text=f"Rate {st['rate_hz']:.0f} Hz, {st['solved']} poses, {st['late']} late ticks")
+        box.label(text=f"Samples {st['samples']}: {st['invalid']} invalid, {st['dropped']} dropped")
+        held = getattr(s, "held", None)
+        if held is not None and held.any():
+            from ..core.calibration import DEVICE_ROLES
+
+            box.label(text="Holding (tracking lost): " + ", ".join(r for r, h in zip(DEVICE_ROLES, held) if h), icon="ERROR")
+
+
+class AVATARGO_PT_record(_Sub, bpy.types.Panel):
+    bl_label = "5. Record"
+    bl_idname = "AVATARGO_PT_record"
+
+    def draw(self, context):
+        layout = self.layout
+        settings = context.scene.avatargo
+        s = _session()
+        layout.prop(settings, "record_dir")
+        if s is None:
+            layout.label(text="Connect to record a take", icon="INFO")
+            return
+        rec = s.recorder
+        if rec is None:
+            layout.operator("avatargo.record", text="Record", icon="REC")
+        else:
+            layout.operator("avatargo.record", text="Stop Recording", icon="SNAP_FACE")
+            layout.label(text=f"{rec.rows} samples to {bpy.path.basename(rec.path)}", icon="FILE")
+        d = STATE.driver
+        if d is not None and d.takes:
+            layout.label(text=f"Takes: {', '.join(d.takes)}", icon="ACTION")
+
+
+class AVATARGO_PT_calibration(_Sub, bpy.types.Panel):
+    bl_label = "Calibration"
+    bl_idname = "AVATARGO_PT_calibration"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        layout = self.layout
+        s = _session()
+        row = layout.row(align=True)
+        row.operator("avatargo.calibration_save", icon="FILE_TICK")
+        row.operator("avatargo.calibration_load", icon="FILEBROWSER")
+        if s is not None and s.calib is not None:
+            layout.label(text=f"{s.calib.mode} offsets, scale {s.calib.scale:.3f}")
+
+
+class AVATARGO_PT_batch(_Sub, bpy.types.Panel):
+    bl_label = "Recorded Tracker Log"
+    bl_idname = "AVATARGO_PT_batch"
+    bl_options = {"DEFAULT_CLOSED"}
+
+    def draw(self, context):
+        self.layout.operator("avatargo.retarget_log", icon="ACTION")
+
+
+PANELS = (AVATARGO_PT_main, AVATARGO_PT_avatar, AVATARGO_PT_devices, AVATARGO_PT_walkin, AVATARGO_PT_drive,
+          AVATARGO_PT_record, AVATARGO_PT_calibration, AVATARGO_PT_batch)

@@ -326,6 +326,12 @@ def calibrate(log: TrackerLog, rig: Rig, tpose: TPose, mode: str = "exact", scal
     if mode not in ("exact", "fixed"):
         raise CalibrationError(f"unknown offsets mode '{mode}' (exact or fixed)")
     log.require_full_set()
+    if t_tpose is None and t_capture is None and "tpose_at" in log.meta and "capture_at" in log.meta:
+        # a live recording names the moments its session calibrated at (buttons or triggers)
+        try:
+            t_tpose, t_capture = float(log.meta["tpose_at"]), float(log.meta["capture_at"])
+        except ValueError:
+            raise CalibrationError(f"{log.path}: metadata tpose_at/capture_at are not numbers") from None
     presses = find_presses(log)
     if t_tpose is None or t_capture is None:
         if t_tpose is None and t_capture is None and len(presses) >= 2:

@@ -32,7 +32,7 @@ from .calibration import (CLASS_OF, DEVICE_ROLES, JOINT_OF, PRESS_DEBOUNCE_S, PR
                           Identification, Placement, capture_step, mannequin, tpose_step)
 from .conventions import vr_to_blender_pos, vr_to_blender_quat
 from .errors import AvatarGoError, CalibrationError, OutputError
-from .logio import ALL_COLUMNS, DeviceTrack, format_header
+from .logio import ALL_COLUMNS, LIVE_SOURCE, DeviceTrack, format_header
 from .sampling import mean_pose
 from .skeleton import Rig, TPose
 from .solve import FingerOptions, GripState, Pose, SolverSetup, prepare, solve, to_basis
@@ -489,7 +489,7 @@ class Session:
         the T-pose, so the take includes its walk-in and replays and retargets on its own)."""
         if self.recorder is not None:
             raise OutputError("already recording")
-        meta = {"source": f"avatargo live ({self.source.kind})", "recorded": time.strftime("%Y-%m-%d %H:%M:%S"),
+        meta = {"source": f"{LIVE_SOURCE} ({self.source.kind})", "recorded": time.strftime("%Y-%m-%d %H:%M:%S"),
                 "rig": self.rig.name}
         meta.update(self.source.meta)
         if self.opts.controller:

@@ -32,6 +32,8 @@ REQUIRED_COLUMNS = ("t", "device", "class", "px", "py", "pz", "qw", "qx", "qy", 
 OPTIONAL_COLUMNS = ("role", "valid", "trigger", "grip")
 ALL_COLUMNS = ("t", "device", "class", "role", "px", "py", "pz", "qw", "qx", "qy", "qz", "valid", "trigger", "grip")
 NEEDED = {"hmd": 1, "controller": 2, "tracker": 3}
+#: the ``source`` metadata of logs recorded by the live add-on (they are written line by line)
+LIVE_SOURCE = "avatargo live"
 
 
 @dataclass
@@ -199,6 +201,11 @@ def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bo
     if dup:
         raise _fail(path, header_line, f"duplicated column(s): {', '.join(dup)}")
 
+    if not text.endswith("\n") and meta.get("source", "").startswith(LIVE_SOURCE):
+        # a live recording ends every row with a newline: a last line without one was cut off
+        # when the recording was killed; it is dropped, the rows before it are whole
+        body_text = body_text[: body_text.rfind("\n") + 1]
+        meta["cut_last_line"] = "dropped (the recording was interrupted)"
     body_text = body_text.rstrip("\n")
     line_no: np.ndarray | None = None  # file line of each row, when blank lines were skipped
     if "\n\n" in body_text or (body_text and not body_text.strip()):

@@ -126,6 +126,16 @@ class ReplaySource(Source):
     def now(self) -> float:
         return self.t0 + (self.clock() - self._start) * self.speed
 
+    def rewind(self) -> None:
+        """Start again from the log's first sample, now."""
+        self._start, self._next, self._loops = self.clock(), 0, 0
+
+    def use_clock(self, clock) -> None:
+        """Play on ``clock`` from where the replay is now (a :class:`VirtualClock` for ``--fast``)."""
+        at = self.now()
+        self.clock = clock
+        self._start = clock() - (at - self.t0) / self.speed
+
     @property
     def finished(self) -> bool:
         return not self.loop and self._next >= self._t.shape[0]

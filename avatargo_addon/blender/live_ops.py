@@ -1,0 +1,460 @@
+"""Operators of the live panel: bone mapping and presets, the session (modal), the Walk-In-Avatar
+steps, driving, recording and calibration files. Each is thin: it calls :mod:`.live` and reports."""
+from __future__ import annotations
+
+import json
+import os
+import time
+import traceback
+
+import bpy
+from bpy.props import BoolProperty, StringProperty
+from bpy_extras.io_utils import ExportHelper, ImportHelper
+
+from ..core.errors import AvatarGoError
+from ..core.humanoid import OPTIONAL_SIDED, REQUIRED, SIDES
+from ..core.live import SessionOptions
+from . import rigio
+from .props import STATE
+
+ROOT_PACKAGE = __package__.rsplit(".", 1)[0]  # bl_ext.<repo>.avatargo once installed
+
+
+def user_dir(sub: str) -> str:
+    """The add-on's own user folder (``extension_path_user``), for presets, calibrations and takes."""
+    try:
+        return bpy.utils.extension_path_user(ROOT_PACKAGE, path=sub, create=True)
+    except (ValueError, RuntimeError, KeyError):  # running from a source checkout, not as an extension
+        path = os.path.join(bpy.utils.user_resource("CONFIG", path="avatargo"), sub)
+        os.makedirs(path, exist_ok=True)
+        return path
+
+
+def _arm(context):
+    ob = context.active_object
+    return ob if ob is not None and ob.type == "ARMATURE" else None
+
+
+# --- bone mapping and presets -----------------------------------------------------------------------
+
+def fill_roles(arm, mapping: dict[str, str]) -> list[str]:
+    """Put ``mapping`` into the armature's editable role table; returns the missing required roles."""
+    items = arm.avatargo_roles
+    items.clear()
+    roles = list(REQUIRED) + ["neck", "chest"] + [f"{s}_{r}" for s in SIDES for r in OPTIONAL_SIDED]
+    for r in roles:
+        it = items.add()
+        it.role = r
+        it.bone = mapping.get(r, "")
+        it.required = r in REQUIRED
+    return [r for r in REQUIRED if not mapping.get(r)]
+
+
+class AVATARGO_OT_map_bones(bpy.types.Operator):
+    """Map the armature's bones to the humanoid roles automatically (any naming convention)"""
+
+    bl_idname = "avatargo.map_bones"
+    bl_label = "Map Bones"
+    bl_options = {"REGISTER", "UNDO"}
+
+    @classmethod
+    def poll(cls, context):
+        return _arm(context) is not None
+
+    def execute(self, context):
+        arm = _arm(context)
+        rig = rigio.rig_from_object(arm)
+        try:
+            hmap = rig.map()
+            mapping = hmap.as_names()
+        except AvatarGoError as exc:
+            fill_roles(arm, {})
+            self.report({"WARNING"}, f"{exc}; pick the missing bones in the table")
+            return {"FINISHED"}
+        fill_roles(arm, mapping)
+        arm["avatargo_mapping"] = json.dumps(mapping)
+        self.report({"INFO"}, f"{arm.name}: mapped as {hmap.convention}")
+        return {"FINISHED"}
+
+
+class AVATARGO_OT_preset_save(bpy.types.Operator, ExportHelper):
+    """Save the bone mapping as a preset (JSON) to use on rigs with the same names"""
+
+    bl_idname = "avatargo.preset_save"
+    bl_label = "Save Mapping Preset"
+    filename_ext = ".json"
+    filter_glob: StringProperty(default="*.json", options={"HIDDEN"})
+
+    @classmethod
+    def poll(cls, context):
+        a = _arm(context)
+        return a is not None and len(a.avatargo_roles) > 0
+
+    def invoke(self, context, event):
+        self.filepath = os.path.join(user_dir("presets"), f"{bpy.path.clean_name(_arm(context).name)}.json")
+        return super().invoke(context, event)
+
+    def execute(self, context):
+        from .retarget import write_json_atomic
+
+        arm = _arm(context)
+        data = {"format": "avatargo-bone-map", "version": 1, "rig": arm.name,
+                "bones": {it.role: it.bone for it in arm.avatargo_roles if it.bone}}
+        try:
+            write_json_atomic(bpy.path.abspath(self.filepath), data)
+        except (AvatarGoError, OSError) as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"Saved {len(data['bones'])} roles to {self.filepath}")
+        return {"FINISHED"}
+
+
+class AVATARGO_OT_preset_load(bpy.types.Operator, ImportHelper):
+    """Load a bone-mapping preset (JSON {role: bone}, as saved here or given to --bone-map)"""
+
+    bl_idname = "avatargo.preset_load"
+    bl_label = "Load Mapping Preset"
+    bl_options = {"REGISTER", "UNDO"}
+    filename_ext = ".json"
+    filter_glob: StringProperty(default="*.json", options={"HIDDEN"})
+
+    @classmethod
+    def poll(cls, context):
+        return _arm(context) is not None
+
+    def invoke(self, context, event):
+        self.filepath = user_dir("presets") + os.sep
+        return super().invoke(context, event)
+
+    def execute(self, context):
+        from .retarget import load_bone_map
+
+        arm = _arm(context)
+        try:
+            bones = load_bone_map(bpy.path.abspath(self.filepath))
+        except AvatarGoError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        have = {b.name for b in arm.data.bones}
+        unknown = sorted(b for b in bones.values() if b not in have)
+        mapping = {r: b for r, b in bones.items() if b in have}
+        missing = fill_roles(arm, mapping)
+        arm["avatargo_mapping"] = json.dumps(mapping)
+        msg = f"Loaded {len(mapping)} roles"
+        if unknown:
+            msg += f"; {len(unknown)} bones are not in {arm.name} ({', '.join(unknown[:3])}{'...' if len(unknown) > 3 else ''})"
+        if missing:
+            msg += f"; missing: {', '.join(missing)}"
+        self.report({"WARNING"} if unknown or missing else {"INFO"}, msg)
+        return {"FINISHED"}
+
+
+# --- the session ----------------------------------------------------------------------------------
+
+def session_options(settings) -> SessionOptions:
+    return SessionOptions(offsets=settings.offsets, fingers=settings.fingers,
+                          controller=None if settings.controller == "AUTO" else settings.controller,
+                          scale=settings.scale or None)
+
+
+def open_source(settings):
+    from .live import open_source as _open
+
+    if settings.source == "REPLAY":
+        path = bpy.path.abspath(settings.replay_path)
+        if not settings.replay_path:
+            raise AvatarGoError("choose a tracker log to replay")
+        return _open(path, speed=settings.replay_speed, loop=settings.replay_loop)
+    return _open(None)
+
+
+def _redraw(context) -> None:
+    screen = getattr(context, "screen", None)
+    for area in (screen.areas if screen else ()):
+        if area.type == "VIEW_3D":
+            area.tag_redraw()
+
+
+def stop_session(restore: bool = True) -> None:
+    """End the running session from anywhere (the Stop button, file load, unregister)."""
+    d = STATE.driver
+    STATE.driver = None
+    if d is not None:
+        STATE.last_stats = d.session.stats.summary()
+        try:
+            d.stop(restore=restore)
+        except Exception as exc:  # never let a stop fail loudly in Blender
+            STATE.message = f"the session stopped with an error: {exc}"
+
+
+class AVATARGO_OT_session(bpy.types.Operator):
+    """Connect to the devices and run the live session (ESC: stop and restore the pose)"""
+
+    bl_idname = "avatargo.session"
+    bl_label = "Connect"
+    bl_options = {"REGISTER", "UNDO"}
+
+    _timer = None
+
+    @classmethod
+    def poll(cls, context):
+        return _arm(context) is not None and STATE.driver is None
+
+    def invoke(self, context, event):
+        return self.execute(context)
+
+    def execute(self, context):
+        from .live import Driver
+
+        settings = context.scene.avatargo
+        STATE.message = ""
+        try:
+            source = open_source(settings)
+        except AvatarGoError as exc:
+            STATE.message = str(exc)
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        try:
+            STATE.driver = Driver(_arm(context), source, session_options(settings), empties=settings.show_devices,
+                                  period=1.0 / settings.rate)
+        except AvatarGoError as exc:
+            source.close()
+            STATE.message = str(exc)
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        STATE.stop_requested = False
+        wm = context.window_manager
+        if bpy.app.background or context.window is None:  # headless (tests): the caller ticks the driver
+            return {"FINISHED"}
+        self._timer = wm.event_timer_add(1.0 / settings.rate, window=context.window)
+        self._n = 0
+        wm.modal_handler_add(self)
+        return {"RUNNING_MODAL"}
+
+    def _finish(self, context, restore: bool):
+        if self._timer is not None:
+            context.window_manager.event_timer_remove(self._timer)
+            self._timer = None
+        d = STATE.driver
+        took = bool(d is not None and d.takes)
+        stop_session(restore=restore)
+        _redraw(context)
+        return {"FINISHED"} if took or not restore else {"CANCELLED"}
+
+    def modal(self, context, event):
+        d = STATE.driver
+        if d is None or STATE.stop_requested:  # stopped by the button, a file load or unregister
+            return self._finish(context, restore=True)
+        if event.type == "ESC" and event.value == "PRESS":
+            return self._finish(context, restore=True)
+        if event.type == "TIMER" and event.timer == self._timer:
+            try:
+                d.tick()
+            except ReferenceError:  # the armature was deleted
+                STATE.message = "the avatar's armature was deleted; the session stopped"
+                return self._finish(context, restore=False)
+            except Exception as exc:  # a bug must not take Blender down: stop, restore, say so
+                STATE.message = f"the session stopped: {type(exc).__name__}: {exc}"
+                traceback.print_exc()
+                self.report({"ERROR"}, STATE.message)
+                return self._finish(context, restore=True)
+            if d.session.source.finished:
+                STATE.message = "the replay has ended"
+                return self._finish(context, restore=False)
+            self._n += 1
+            if self._n % 9 == 0:  # the panel's live figures, ten times a second
+                _redraw(context)
+        return {"PASS_THROUGH"}
+
+
+class AVATARGO_OT_session_stop(bpy.types.Operator):
+    """Stop the live session and restore the pose (a recording is baked first)"""
+
+    bl_idname = "avatargo.session_stop"
+    bl_label = "Stop"
+
+    @classmethod
+    def poll(cls, context):
+        return STATE.driver is not None
+
+    def execute(self, context):
+        STATE.stop_requested = True
+        if bpy.app.background or context.window is None:  # no modal loop headless: stop here
+            stop_session(restore=True)
+        return {"FINISHED"}
+
+
+class AVATARGO_OT_tpose(bpy.types.Operator):
+    """Take the T-pose now (or after the countdown): device roles, then the avatar is scaled to your eyes"""
+
+    bl_idname = "avatargo.tpose"
+    bl_label = "T-pose"
+    countdown: BoolProperty(name="Countdown", default=False)
+
+    @classmethod
+    def poll(cls, context):
+        return STATE.driver is not None
+
+    def execute(self, context):
+        s = STATE.driver.session
+        delay = float(context.scene.avatargo.countdown) if self.countdown else 0.0
+        s.request("tpose", delay)
+        self.report({"INFO"}, f"T-pose in {delay:.0f} s: arms out, look ahead" if delay else "T-pose: hold still")
+        return {"FINISHED"}
+
+
+class AVATARGO_OT_capture(bpy.types.Operator):
+    """Capture the offsets between every device and its joint, standing inside the avatar"""
+
+    bl_idname = "avatargo.capture"
+    bl_label = "Capture Offsets"
+
+    @classmethod
+    def poll(cls, context):
+        return STATE.driver is not None and STATE.driver.session.phase in ("walk_in", "ready")
+
+    def execute(self, context):
+        s = STATE.driver.session
+        if s.phase == "ready":  # capture again: back to the walk-in with the same T-pose
+            s.phase = "walk_in"
+        s.request("capture")
+        return {"FINISHED"}
+
+
+class AVATARGO_OT_drive(bpy.types.Operator):
+    """Start or pause driving the avatar"""
+
+    bl_idname = "avatargo.drive"
+    bl_label = "Drive"
+
+    @classmethod
+    def poll(cls, context):
+        return STATE.driver is not None and STATE.driver.session.phase == "ready"
+
+    def execute(self, context):
+        s = STATE.driver.session
+        s.driving = not s.driving
+        s._t_solved = float("-inf")
+        return {"FINISHED"}
+
+
+class AVATARGO_OT_record(bpy.types.Operator):
+    """Record the session as a tracker log; on stop the take is baked to an action"""
+
+    bl_idname = "avatargo.record"
+    bl_label = "Record"
+
+    @classmethod
+    def poll(cls, context):
+        return STATE.driver is not None
+
+    def execute(self, context):
+        d = STATE.driver
+        settings = context.scene.avatargo
+        try:
+            if d.session.recorder is None:
+                folder = bpy.path.abspath(settings.record_dir) if settings.record_dir else user_dir("takes")
+                path = os.path.join(folder, f"avatargo-take-{time.strftime('%Y%m%d-%H%M%S')}.csv")
+                d.start_recording(path)
+                self.report({"INFO"}, f"Recording {path}")
+            else:
+                path = d.session.recorder.path
+                name = d.stop_recording(bake_take=True)
+                self.report({"INFO"}, f"Recorded {path}" + (f"; baked as '{name}'" if name else " (not calibrated: not baked)"))
+        except AvatarGoError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        return {"FINISHED"}
+
+
+class AVATARGO_OT_calibration_save(bpy.types.Operator, ExportHelper):
+    """Save the calibration (roles by device serial, offsets, scale) as JSON"""
+
+    bl_idname = "avatargo.calibration_save"
+    bl_label = "Save Calibration"
+    filename_ext = ".json"
+    filter_glob: StringProperty(default="*.json", options={"HIDDEN"})
+
+    @classmethod
+    def poll(cls, context):
+        return STATE.driver is not None and STATE.driver.session.calib is not None
+
+    def invoke(self, context, event):
+        self.filepath = os.path.join(user_dir("calibrations"), f"{bpy.path.clean_name(STATE.driver.arm_name)}.json")
+        return super().invoke(context, event)
+
+    def execute(self, context):
+        try:
+            STATE.driver.save_calibration(bpy.path.abspath(self.filepath))
+        except (AvatarGoError, OSError) as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"Saved {self.filepath}")
+        return {"FINISHED"}
+
+
+class AVATARGO_OT_calibration_load(bpy.types.Operator, ImportHelper):
+    """Load a saved calibration for these devices (rescaled to the panel's scale when it is set)"""
+
+    bl_idname = "avatargo.calibration_load"
+    bl_label = "Load Calibration"
+    filename_ext = ".json"
+    filter_glob: StringProperty(default="*.json", options={"HIDDEN"})
+
+    @classmethod
+    def poll(cls, context):
+        return STATE.driver is not None
+
+    def execute(self, context):
+        scale = context.scene.avatargo.scale or None
+        try:
+            calib = STATE.driver.load_calibration(bpy.path.abspath(self.filepath), scale)
+        except AvatarGoError as exc:
+            self.report({"ERROR"}, str(exc))
+            return {"CANCELLED"}
+        self.report({"INFO"}, f"Loaded the calibration (scale {calib.scale:.3f})")
+        return {"FINISHED"}
+
+
+class AVATARGO_OT_rescale(bpy.types.Operator):
+    """Apply the panel's scale to the avatar (the captured offsets are rescaled, not measured again)"""
+
+    bl_idname = "avatargo.rescale"
+    bl_label = "Apply Scale"
+
+    @classmethod
+    def poll(cls, context):
+        return STATE.driver is not None and context.scene.avatargo.scale > 0
+
+    def execute(self, context):
+        STATE.driver.rescale(context.scene.avatargo.scale)
+        return {"FINISHED"}
+
+
+# --- overlay --------------------------------------------------------------------------------------
+
+_OVERLAY_SAVED: dict = {}
+
+
+def apply_overlay(context, on: bool) -> None:
+    """The paper's overlaid avatar: the viewport in X-ray at 40 % so the avatar is seen over the
+    device empties, the armature in front. Off puts the viewport back as it was."""
+    screen = getattr(context, "screen", None)
+    for area in (screen.areas if screen else ()):
+        if area.type != "VIEW_3D":
+            continue
+        sh = area.spaces.active.shading
+        key = area.as_pointer()
+        if on:
+            _OVERLAY_SAVED.setdefault(key, (sh.show_xray, sh.xray_alpha))
+            sh.show_xray, sh.xray_alpha = True, 0.4
+        elif key in _OVERLAY_SAVED:
+            sh.show_xray, sh.xray_alpha = _OVERLAY_SAVED.pop(key)
+    arm = _arm(context)
+    if arm is not None:
+        arm.show_in_front = on
+
+
+CLASSES = (AVATARGO_OT_map_bones, AVATARGO_OT_preset_save, AVATARGO_OT_preset_load, AVATARGO_OT_session,
+           AVATARGO_OT_session_stop, AVATARGO_OT_tpose, AVATARGO_OT_capture, AVATARGO_OT_drive, AVATARGO_OT_record,
+           AVATARGO_OT_calibration_save, AVATARGO_OT_calibration_load, AVATARGO_OT_rescale)

@@ -1,0 +1,99 @@
+"""The add-on's settings (saved with the .blend) and the live session's run-time state (not saved)."""
+from __future__ import annotations
+
+import bpy
+from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty,
+                       StringProperty)
+
+from ..core.fingers import CONTROLLERS
+
+
+class State:
+    """Run-time state of the one live session (a session drives one armature)."""
+
+    driver = None  # blender.live.Driver while a session runs
+    stop_requested = False
+    message = ""  # the last plain message for the panel (e.g. SteamVR is not running)
+    last_stats: dict | None = None  # the statistics of the last session, shown after it ended
+
+
+STATE = State()
+
+
+def _update_fingers(self, context):
+    d = STATE.driver
+    if d is not None:
+        d.session.set_fingers(self.fingers)
+
+
+def _update_overlay(self, context):
+    from . import live_ops
+
+    live_ops.apply_overlay(context, self.overlay)
+
+
+def _update_empties(self, context):
+    d = STATE.driver
+    if d is not None:
+        d.show_empties = self.show_devices
+        if not self.show_devices:
+            d.remove_empties()
+
+
+def _update_offsets(self, context):
+    d = STATE.driver
+    if d is not None:
+        d.session.opts.offsets = self.offsets
+
+
+class AvatarGoRole(bpy.types.PropertyGroup):
+    role: StringProperty(name="Role")
+    bone: StringProperty(name="Bone", description="The armature's bone for this role (empty: missing)")
+    required: BoolProperty(default=False)
+
+
+class AvatarGoSettings(bpy.types.PropertyGroup):
+    source: EnumProperty(name="Source", items=(
+        ("STEAMVR", "SteamVR", "Live devices from a running SteamVR"),
+        ("REPLAY", "Replay", "Play a recorded tracker log as if it were live")), default="STEAMVR")
+    replay_path: StringProperty(name="Log", subtype="FILE_PATH", description="Tracker log (.csv) to replay")
+    replay_loop: BoolProperty(name="Loop", default=False, description="Start the replay again at its end")
+    replay_speed: FloatProperty(name="Speed", default=1.0, min=0.1, max=4.0, description="Replay speed (1: real time)")
+    rate: FloatProperty(name="Rate", default=90.0, min=10.0, max=240.0, subtype="NONE", description="Ticks per second")
+    countdown: IntProperty(name="Countdown", default=3, min=0, max=10, description="Seconds before a T-pose taken with the button")
+    offsets: EnumProperty(name="Offsets", items=(
+        ("exact", "Exact", "Measured at the walk-in (the paper's method)"),
+        ("fixed", "Fixed", "Constant offsets (the paper's baseline)")), default="exact", update=_update_offsets)
+    fingers: BoolProperty(name="Fingers", default=True, update=_update_fingers,
+                          description="Close the hands on the controllers (rigs with finger bones)")
+    controller: EnumProperty(name="Controller", items=[("AUTO", "Automatic", "The source's controller model, else the HTC Vive wand")]
+                             + [(k, c.label, f"Hold a {c.label}") for k, c in CONTROLLERS.items()], default="AUTO")
+    scale: FloatProperty(name="Scale", default=0.0, min=0.0, max=20.0,
+                         description="Avatar scale (0: from the user's eye height at the T-pose)")
+    overlay: BoolProperty(name="Overlay", default=False, update=_update_overlay,
+                          description="Show the avatar semi-transparent over the device empties")
+    show_devices: BoolProperty(name="Device empties", default=True, update=_update_empties,
+                               description="Show every device as a labelled empty")
+    record_dir: StringProperty(name="Folder", subtype="DIR_PATH", default="",
+                               description="Where takes are recorded (empty: the add-on's user folder)")
+
+
+CLASSES = (AvatarGoRole, AvatarGoSettings)
+
+
+def register() -> None:
+    for c in CLASSES:
+        bpy.utils.register_class(c)
+    bpy.types.Scene.avatargo = PointerProperty(type=AvatarGoSettings)
+    bpy.types.Object.avatargo_roles = CollectionProperty(type=AvatarGoRole)
+
+
+def unregister() -> None:
+    for attr, owner in (("avatargo", bpy.types.Scene), ("avatargo_roles", bpy.types.Object)):
+        if hasattr(owner, attr):
+            delattr(owner, attr)
+    for c in reversed(CLASSES):
+        try:
+            bpy.utils.unregister_class(c)
+        except RuntimeError:
+            pass
