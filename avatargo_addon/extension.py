@@ -3,11 +3,15 @@
     avatargo build-extension [-o dist]
 
 The manifest lives at the top of the repository and the code in ``avatargo_addon/``; both are staged
-into one folder (Blender's build needs ``blender_manifest.toml`` beside ``__init__.py``).
+into one folder (Blender's build needs ``blender_manifest.toml`` beside ``__init__.py``), with the
+``openvr`` wheel the manifest lists under ``wheels/``: downloaded once from PyPI (pinned version,
+checked against its SHA-256) into ``.cache/wheels`` and bundled, so the installed extension never
+runs pip.
 """
 from __future__ import annotations
 
 import glob
+import hashlib
 import importlib.util
 import os
 import shutil
@@ -32,11 +36,48 @@ def blender_ext_tool() -> str:
     raise AvatarGoError("Blender's extension tool (blender_ext.py) was not found in the bpy wheel")
 
 
+#: the wheels the manifest lists: (file name, SHA-256). openvr is pure Python (it carries
+#: libopenvr_api for Windows, Linux and macOS), BSD-3-Clause, as is Valve's OpenVR SDK.
+WHEELS = (("openvr-2.12.1401-py3-none-any.whl", "ef761cef3162843a8025a7812d5e244fd94ab3a992ca8f5ef0d1b0188ad56cb3"),)
+WHEEL_CACHE = os.path.join(REPO, ".cache", "wheels")
+
+
+def _sha256(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def fetch_wheels(cache: str = WHEEL_CACHE) -> list[str]:
+    """The bundled wheels, downloaded from PyPI into ``cache`` when they are not there yet."""
+    os.makedirs(cache, exist_ok=True)
+    out = []
+    for name, sha in WHEELS:
+        path = os.path.join(cache, name)
+        if not os.path.isfile(path) or _sha256(path) != sha:
+            pkg, ver = name.split("-")[:2]
+            r = subprocess.run([sys.executable, "-m", "pip", "download", "--quiet", "--disable-pip-version-check", "--no-deps",
+                                "--only-binary=:all:", "-d", cache, f"{pkg}=={ver}"], capture_output=True, text=True)
+            if r.returncode != 0 or not os.path.isfile(path):
+                last = (r.stdout + r.stderr).strip().splitlines()
+                raise AvatarGoError(f"cannot download {name} from PyPI ({last[-1] if last else 'no output'})")
+            if _sha256(path) != sha:
+                os.unlink(path)
+                raise AvatarGoError(f"{name}: the download does not match its pinned SHA-256")
+        out.append(path)
+    return out
+
+
 def stage(dst: str, manifest: str | None = None) -> str:
-    """Copy the manifest and the add-on's code into ``dst/avatargo`` and return that folder."""
+    """Copy the manifest, the add-on's code and its wheels into ``dst/avatargo``; return that folder."""
     root = os.path.join(dst, "avatargo")
     shutil.copytree(HERE, root, ignore=shutil.ignore_patterns("__pycache__", "*.pyc"))
     shutil.copy(manifest or os.path.join(REPO, "blender_manifest.toml"), os.path.join(root, "blender_manifest.toml"))
+    os.makedirs(os.path.join(root, "wheels"), exist_ok=True)
+    for w in fetch_wheels():
+        shutil.copy(w, os.path.join(root, "wheels", os.path.basename(w)))
     return root
 
 

@@ -47,6 +47,14 @@ SCRIPT = textwrap.dedent('''
         bpy.ops.preferences.addon_enable(module=mod)
         assert hasattr(bpy.types, "AVATARGO_PT_main")
     bpy.ops.wm.read_homefile(use_empty=True)
+    # openvr comes from the bundled wheel, installed beside the extension (no pip at run time)
+    import glob, os
+    ext = os.path.join(os.environ["BLENDER_USER_RESOURCES"], "extensions")
+    found = [d for d, _, files in os.walk(ext) if d.endswith(os.path.join("site-packages", "openvr")) and "__init__.py" in files]
+    assert found, [d for d, _, _ in os.walk(ext)]
+    assert glob.glob(os.path.join(ext, "user_default", "avatargo", "wheels", "openvr-*.whl"))
+    for name in ("AVATARGO_PT_avatar", "AVATARGO_PT_devices", "AVATARGO_PT_walkin", "AVATARGO_PT_drive", "AVATARGO_PT_record"):
+        assert getattr(bpy.types, name).bl_parent_id == "AVATARGO_PT_main", name
     assert bpy.ops.avatargo.import_avatar(filepath=rig) == {"FINISHED"}
     arm = bpy.context.active_object
     assert arm.type == "ARMATURE" and "avatargo_mapping" in arm
@@ -63,6 +71,27 @@ SCRIPT = textwrap.dedent('''
         raise AssertionError("no error reported")
     except RuntimeError as exc:
         assert "cannot read" in str(exc), exc
+    # the live session from the installed package: SteamVR is not here, so a plain message
+    import importlib
+    props = importlib.import_module(mod + ".blender.props")
+    ops = importlib.import_module(mod + ".blender.live_ops")
+    bpy.context.scene.avatargo.source = "STEAMVR"
+    try:
+        bpy.ops.avatargo.session()
+        raise AssertionError("connected to a SteamVR that is not here")
+    except RuntimeError as exc:
+        assert "SteamVR is not installed" in str(exc), exc
+    assert "SteamVR is not installed" in props.STATE.message and props.STATE.driver is None
+    # a replay session; user data (presets) go to the extension's own user folder
+    bpy.context.scene.avatargo.source = "REPLAY"
+    bpy.context.scene.avatargo.replay_path = log
+    assert bpy.ops.avatargo.session() == {"FINISHED"} and props.STATE.driver is not None
+    presets = ops.user_dir("presets")
+    assert presets.startswith(os.environ["BLENDER_USER_RESOURCES"]) and "avatargo" in presets, presets
+    assert bpy.ops.avatargo.session_stop() == {"FINISHED"} and props.STATE.driver is None
+    for _ in range(2):
+        bpy.ops.preferences.addon_disable(module=mod)
+        bpy.ops.preferences.addon_enable(module=mod)
     print("EXTENSION-OK")
 ''')
 
