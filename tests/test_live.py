@@ -1,0 +1,369 @@
+"""The live add-on: registration, every panel state, the Walk-In-Avatar flow through a replay
+against batch retargeting, SteamVR without a runtime, recordings (whole and killed mid-way)."""
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from conftest import RIGS, ROOT, run_cli
+
+bpy = pytest.importorskip("bpy")
+
+import avatargo_addon  # noqa: E402
+from avatargo_addon.core.calibration import DEVICE_ROLES, calibrate  # noqa: E402
+from avatargo_addon.core.logio import read_log  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def addon():
+    avatargo_addon.register()
+    yield
+    avatargo_addon.unregister()
+
+
+def _heads(arm) -> np.ndarray:
+    """World positions of every bone head, as Blender evaluates them."""
+    bpy.context.view_layer.update()
+    mw = np.array(arm.matrix_world)
+    pb = arm.pose.bones
+    h = np.array([list(p.head) for p in pb])
+    return h @ mw[:3, :3].T + mw[:3, 3]
+
+
+def _set_pose_per_bone(arm, bones, rot, hips, loc) -> None:
+    """Batch's pose written the ordinary way (one property per bone, as baked F-curves do)."""
+    for pb in arm.pose.bones:
+        pb.matrix_basis.identity()
+    names = [b.name for b in arm.data.bones]
+    for k, b in enumerate(bones):
+        pb = arm.pose.bones[names[b]]
+        pb.rotation_mode = "QUATERNION"
+        pb.rotation_quaternion = rot[k].tolist()
+    arm.pose.bones[names[hips]].location = loc.tolist()
+
+
+def test_register_unregister_twice():
+    for _ in range(2):
+        avatargo_addon.register()
+        assert hasattr(bpy.types, "AVATARGO_PT_walkin") and hasattr(bpy.types.Scene, "avatargo")
+        assert hasattr(bpy.ops.avatargo, "session")
+        avatargo_addon.unregister()
+        assert not hasattr(bpy.types, "AVATARGO_PT_walkin") and not hasattr(bpy.types.Scene, "avatargo")
+
+
+@pytest.fixture(scope="module")
+def replay_run(addon, cmu_log_path):
+    """The panel's flow on a replay: Import Avatar, Connect (Replay), the log's trigger presses do
+    the T-pose and the capture, then the avatar is driven; Blender's evaluation of the live pose is
+    kept at every third solved tick."""
+    from avatargo_addon.blender.props import STATE
+    from avatargo_addon.core.sources import VirtualClock
+
+    bpy.ops.wm.read_homefile(use_empty=True)
+    assert bpy.ops.avatargo.import_avatar(filepath=RIGS["mixamo"]) == {"FINISHED"}
+    arm = bpy.context.active_object
+    sc = bpy.context.scene.avatargo
+    sc.source, sc.replay_path = "REPLAY", cmu_log_path
+    assert bpy.ops.avatargo.session() == {"FINISHED"}
+    d = STATE.driver
+    clock = VirtualClock()
+    d.session.source.use_clock(clock)
+    s = d.session
+    phases, times, heads, held = [], [], [], []
+    while not s.source.finished:
+        clock.advance(1.0 / 90.0)
+        wrote = d.tick()
+        if not phases or phases[-1] != s.phase:
+            phases.append(s.phase)
+        if wrote and s.phase == "ready" and s.stats.solved % 3 == 0:
+            times.append(s.solve_time())
+            heads.append(_heads(arm))
+            held.append(s.held.copy())
+    out = {"driver": d, "arm": arm, "phases": phases, "times": np.array(times), "heads": np.array(heads),
+           "calib": s.calib, "rig": s.rig, "tpose": s.tpose, "stats": s.stats.summary()}
+    yield out
+    if STATE.driver is not None:
+        bpy.ops.avatargo.session_stop()
+
+
+def test_replay_walk_in_gives_batch_calibration(replay_run, cmu_log_path):
+    r = replay_run
+    assert r["phases"] == ["devices", "walk_in", "ready"]
+    log = read_log(cmu_log_path)
+    batch = calibrate(log, r["rig"], r["tpose"])
+    live = r["calib"]
+    assert live is not None and live.roles == batch.roles
+    assert abs(live.scale - batch.scale) < 1e-9
+    assert abs(live.t_tpose - batch.t_tpose) < 1e-9 and abs(live.t_capture - batch.t_capture) < 1e-9
+    for role in DEVICE_ROLES:
+        assert np.abs(live.offsets[role][0] - batch.offsets[role][0]).max() < 1e-6, role  # metres: under a micron
+        assert np.abs(live.offsets[role][1] - batch.offsets[role][1]).max() < 1e-6, role
+
+
+def test_replay_pose_matches_batch_per_frame(replay_run, cmu_log_path):
+    """Every bone head, fingers included, where batch retargeting puts it at the same time (< 1 mm)."""
+    from avatargo_addon.blender.retarget import sample_devices, sample_triggers
+    from avatargo_addon.core.solve import FingerOptions, prepare, solve, to_basis
+
+    r = replay_run
+    log = read_log(cmu_log_path)
+    times = r["times"]
+    assert times.size > 100 and r["stats"]["invalid"] == 0
+    batch_cal = calibrate(log, r["rig"], r["tpose"])
+    setup = prepare(r["rig"], r["tpose"], batch_cal, FingerOptions())
+    P, Q, _ = sample_devices(log, batch_cal, times)
+    rot, loc = to_basis(setup, solve(setup, P, Q, sample_triggers(log, batch_cal, times)))
+    arm = r["arm"]
+    bones = list(setup.out_bones)
+    err = []
+    for k in range(0, times.size, 4):
+        _set_pose_per_bone(arm, bones, rot[k], setup.hips, loc[k])
+        err.append(np.linalg.norm(_heads(arm) - r["heads"][k], axis=-1))
+    err = np.array(err) * 1000.0
+    assert err.max() < 1.0, f"largest difference {err.max():.3f} mm"
+    # and the avatar moved: this is not a still pose compared with itself
+    assert np.linalg.norm(r["heads"][-1] - r["heads"][0], axis=-1).max() > 0.2
+
+
+def test_button_steps_give_batch_calibration_at_their_times(addon, cmu_log_path):
+    """T-pose and Capture from the panel's buttons at chosen moments == batch --tpose-at/--capture-at."""
+    from avatargo_addon.blender.props import STATE
+    from avatargo_addon.core.sources import VirtualClock
+
+    bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.ops.avatargo.import_avatar(filepath=RIGS["unreal"])
+    sc = bpy.context.scene.avatargo
+    sc.source, sc.replay_path, sc.offsets = "REPLAY", cmu_log_path, "exact"
+    assert bpy.ops.avatargo.session() == {"FINISHED"}
+    d = STATE.driver
+    clock = VirtualClock()
+    d.session.source.use_clock(clock)
+    s = d.session
+    s.presses.clear()
+    s._on_press = lambda t: None  # the log's own presses are not used here: only the buttons
+    marks = {}
+    while s.now() < 9.0:
+        clock.advance(1.0 / 90.0)
+        d.tick()
+        if "tpose" not in marks and s.now() >= 2.0:
+            assert bpy.ops.avatargo.tpose(countdown=False) == {"FINISHED"}
+            marks["tpose"] = s.now()
+        if "capture" not in marks and s.phase == "walk_in" and s.now() >= 6.0:
+            assert bpy.ops.avatargo.capture() == {"FINISHED"}
+            marks["capture"] = s.now()
+    assert s.phase == "ready", s.message
+    batch = calibrate(read_log(cmu_log_path), s.rig, s.tpose, t_tpose=marks["tpose"], t_capture=marks["capture"])
+    for role in DEVICE_ROLES:
+        assert np.abs(s.calib.offsets[role][0] - batch.offsets[role][0]).max() < 1e-6, role
+    assert abs(s.calib.scale - batch.scale) < 1e-9
+    assert bpy.ops.avatargo.session_stop() == {"FINISHED"}
+
+
+class _Stub:
+    """A recording stand-in for ``UILayout``: every call is kept; ``prop`` checks the property exists."""
+
+    def __init__(self, log):
+        self._log = log
+
+    def __getattr__(self, name):
+        def call(*args, **kw):
+            self._log.append((name, args, kw))
+            if name in ("prop", "prop_search"):
+                data, prop = args[0], args[1]
+                assert prop in data.bl_rna.properties, f"{type(data).__name__} has no property {prop}"
+            if name == "operator":
+                idname = args[0]
+                mod, op = idname.split(".")
+                assert hasattr(getattr(bpy.ops, mod), op), idname
+            return _Stub(self._log)
+        return call
+
+    def __setattr__(self, name, value):
+        if name == "_log":
+            object.__setattr__(self, name, value)
+
+
+def _draw_all(context) -> list[str]:
+    from avatargo_addon.blender import ui
+
+    texts = []
+    for panel in ui.PANELS:
+        log = []
+        fake = type("P", (), {"layout": _Stub(log)})()
+        panel.draw(fake, context)
+        texts += [kw.get("text", "") for name, _, kw in log if name == "label"]
+    return texts
+
+
+def test_every_panel_state_draws(addon, cmu_log_path, tmp_path):
+    from avatargo_addon.blender.props import STATE
+    from avatargo_addon.core.sources import VirtualClock
+
+    bpy.ops.wm.read_homefile(use_empty=True)
+    ctx = bpy.context
+    texts = _draw_all(ctx)  # nothing selected
+    assert any("Import or select an avatar" in t for t in texts)
+    bpy.ops.avatargo.import_avatar(filepath=RIGS["mixamo"])
+    arm = ctx.active_object
+    assert any("Every required role is mapped" in t for t in _draw_all(ctx))
+    arm.avatargo_roles[0].bone = ""  # hips missing: flagged
+    assert any(t.startswith("Missing: hips") for t in _draw_all(ctx))
+    bpy.ops.avatargo.map_bones()
+    sc = ctx.scene.avatargo
+    sc.source = "REPLAY"
+    _draw_all(ctx)
+    sc.replay_path = cmu_log_path
+    bpy.ops.avatargo.session()
+    d = STATE.driver
+    s = d.session
+    clock = VirtualClock()
+    s.source.use_clock(clock)
+    seen = set()
+    recorded = False
+    while not s.source.finished:
+        clock.advance(1.0 / 90.0)
+        d.tick()
+        if s.phase not in seen or (s.phase == "ready" and not recorded):
+            seen.add(s.phase)
+            texts = _draw_all(ctx)
+            if s.phase == "walk_in":
+                assert any("from its joint" in t for t in texts) or not s.distances
+            if s.phase == "ready" and not recorded:
+                assert any(t.startswith("Tick ") for t in texts)
+                sc.record_dir = str(tmp_path)
+                assert bpy.ops.avatargo.record() == {"FINISHED"}
+                assert any(" samples to " in t for t in _draw_all(ctx))
+                recorded = True
+    assert seen == {"devices", "walk_in", "ready"}
+    # lost tracking: the device shows it and the last pose is held
+    s._v[0, (s._count[0] - 1) % 512] = False
+    s.source.status = "SteamVR stopped answering"
+    texts = _draw_all(ctx)
+    assert any("lost (holding)" in t for t in texts) and any("SteamVR stopped answering" in t for t in texts)
+    assert bpy.ops.avatargo.record() == {"FINISHED"}  # stop recording: the take is baked
+    assert d.takes and arm.animation_data is not None
+    assert any(t.startswith("Takes: ") for t in _draw_all(ctx))
+    bpy.ops.avatargo.session_stop()
+    STATE.message = "SteamVR is not running: start SteamVR, then press Connect"
+    assert any("SteamVR is not running" in t for t in _draw_all(ctx))
+    STATE.message = ""
+
+
+def _drive(ticks, record_at=None):
+    from avatargo_addon.blender.props import STATE
+    from avatargo_addon.core.sources import VirtualClock
+
+    assert bpy.ops.avatargo.session() == {"FINISHED"}
+    d = STATE.driver
+    clock = VirtualClock()
+    d.session.source.use_clock(clock)
+    for k in range(ticks):
+        clock.advance(1.0 / 90.0)
+        d.tick()
+        if k == record_at:
+            assert bpy.ops.avatargo.record() == {"FINISHED"}
+    return d
+
+
+def test_stop_restores_the_pose_and_keeps_the_take_as_the_action(addon, cmu_log_path, tmp_path):
+    from avatargo_addon.blender.props import STATE
+
+    bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.ops.avatargo.import_avatar(filepath=RIGS["default"])
+    arm = bpy.context.active_object
+    before = _heads(arm)
+    m_before = np.array(arm.matrix_world)
+    sc = bpy.context.scene.avatargo
+    sc.source, sc.replay_path, sc.record_dir = "REPLAY", cmu_log_path, str(tmp_path)
+    fps = bpy.context.scene.render.fps
+    old = bpy.data.actions.new("users own")  # the user's earlier animation
+    arm.animation_data_create().action = old
+    # a session without a take: the pose, the object and the action are put back as they were
+    d = _drive(900)
+    assert d.session.phase == "ready" and np.abs(_heads(arm) - before).max() > 0.05  # it was driven
+    assert bpy.ops.avatargo.session_stop() == {"FINISHED"} and STATE.driver is None
+    assert np.abs(_heads(arm) - before).max() < 1e-5
+    assert np.allclose(np.array(arm.matrix_world), m_before) and arm.animation_data.action == old
+    # a session with a take: the take becomes the action, the earlier one a (muted) NLA track
+    d = _drive(900, record_at=20)
+    assert bpy.ops.avatargo.record() == {"FINISHED"}  # stop recording: baked
+    bpy.ops.avatargo.session_stop()
+    take = arm.animation_data.action
+    assert take is not None and take.name.startswith("AvatarGo take 1")
+    assert [t.strips[0].action.name for t in arm.animation_data.nla_tracks] == ["users own"]
+    assert all(t.mute for t in arm.animation_data.nla_tracks)
+    assert bpy.context.scene.render.fps == fps  # never changed
+    assert take.frame_range[1] - take.frame_range[0] > fps * 3  # seconds of motion, at the scene's fps
+    assert not np.allclose(np.array(arm.matrix_world), m_before)  # scaled to the user: the take needs it
+    bpy.context.scene.frame_set(int(take.frame_range[0]) + 60)
+    assert np.abs(_heads(arm) - before).max() > 0.05  # and it plays
+
+
+def test_steamvr_without_a_runtime_gives_a_plain_message(addon, tmp_path):
+    from avatargo_addon.core.errors import SourceError
+    from avatargo_addon.core.sources import SteamVRSource
+
+    with pytest.raises(SourceError, match="SteamVR is not installed"):
+        SteamVRSource()  # the real openvr package, no SteamVR here
+    r = run_cli("live", RIGS["mixamo"], "--ticks", "5")
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.strip().startswith("avatargo: error: SteamVR is not installed") and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_cli_live_fast_prints_statistics_and_records_a_log_that_retargets(cmu_log_path, tmp_path):
+    rec = tmp_path / "take.csv"
+    r = run_cli("live", RIGS["mixamo"], "--replay", cmu_log_path, "--fast", "--record", str(rec))
+    assert r.returncode == 0, r.stderr
+    assert "ticks (" in r.stdout and "tick median" in r.stdout and "calibrated: scale" in r.stdout
+    assert "baked as 'AvatarGo take 1" in r.stdout
+    log = read_log(str(rec), require_full_set=True)
+    src = read_log(cmu_log_path)
+    assert log.rows == src.rows  # every sample, in order
+    for dev in src.devices:
+        assert np.array_equal(log.devices[dev].p, src.devices[dev].p) and np.array_equal(log.devices[dev].t, src.devices[dev].t)
+    out = tmp_path / "take.blend"
+    r2 = run_cli("retarget", RIGS["mixamo"], str(rec), "-o", str(out))
+    assert r2.returncode == 0, r2.stderr
+    assert out.is_file()
+    # the same calibration: the recording names its moments
+    assert "scale" in r2.stdout
+    r3 = run_cli("live", RIGS["mixamo"], "--replay", cmu_log_path, "--fast", "--record", str(rec))
+    assert r3.returncode == 2 and "exists already" in r3.stderr  # an earlier take is never overwritten
+
+
+def test_a_killed_recording_leaves_a_readable_log_that_retargets(cmu_log_path, tmp_path):
+    rec = tmp_path / "killed.csv"
+    p = subprocess.Popen([sys.executable, "-m", "avatargo_addon", "live", RIGS["mixamo"], "--replay", cmu_log_path,
+                          "--record", str(rec)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 120
+        # kill it hard once it has been driving for a while (the capture is at about 5.5 s of the log)
+        while time.time() < deadline:
+            if rec.exists() and rec.stat().st_size > 600_000:
+                break
+            time.sleep(0.2)
+        assert p.poll() is None, p.communicate()
+        os.kill(p.pid, signal.SIGKILL)
+        p.wait(timeout=30)
+    finally:
+        if p.poll() is None:
+            p.kill()
+    # a cut-off last line, as a power cut mid-write would leave
+    with open(rec, "a") as fh:
+        fh.write("7.4,LHR-0,tracker,,0.1,0.2")
+    log = read_log(str(rec), require_full_set=True)
+    assert log.meta.get("cut_last_line") and log.t1 - log.t0 > 6.0
+    out = tmp_path / "killed.blend"
+    r = run_cli("retarget", RIGS["mixamo"], str(rec), "-o", str(out), "--report", str(tmp_path / "rep.json"))
+    assert r.returncode == 0, r.stderr
+    import json
+
+    rep = json.loads((tmp_path / "rep.json").read_text())
+    assert rep["frames"] > 150 and rep["residual_cm"]["left_wrist"]["mean"] < 3.0
