@@ -367,3 +367,84 @@ def test_a_killed_recording_leaves_a_readable_log_that_retargets(cmu_log_path, t
 
     rep = json.loads((tmp_path / "rep.json").read_text())
     assert rep["frames"] > 150 and rep["residual_cm"]["left_wrist"]["mean"] < 3.0
+
+
+def test_steamvr_source_on_fake_hardware_keys_devices_by_serial(addon, cmu_log_path):
+    """SteamVRSource's real code path on a stand-in IVRSystem fed from the log: the walk-in gives
+    batch's calibration, the pose follows batch per frame, a tracker that power-cycles and comes
+    back under another index keeps its role, and lost tracking holds the last pose."""
+    from fake_openvr import LogBackedVRSystem
+
+    from avatargo_addon.blender import rigio
+    from avatargo_addon.blender.retarget import sample_devices, sample_triggers
+    from avatargo_addon.core.live import Session
+    from avatargo_addon.core.skeleton import compute_tpose
+    from avatargo_addon.core.solve import FingerOptions, prepare, solve
+    from avatargo_addon.core.sources import SteamVRSource, VirtualClock
+
+    log = read_log(cmu_log_path)
+    t0 = log.t0
+    clock = VirtualClock(t0)
+    hw = LogBackedVRSystem(log, clock)
+    src = SteamVRSource(system=hw, clock=clock)
+    src._start = 0.0  # source time = log time, so batch can be asked about the same moments
+    bpy.ops.wm.read_homefile(use_empty=True)
+    arm = rigio.import_rig(RIGS["mixamo"])
+    rig = rigio.rig_from_object(arm)
+    rig.map()
+    tpose = compute_tpose(rig)
+    s = Session(rig, tpose, src)
+    batch = calibrate(log, rig, tpose)
+    foot, hand = batch.roles["left_foot"], batch.roles["right_hand"]
+    times, poses, held, targets = [], [], [], []
+    cycled = False
+    while clock.t < log.t1 - 0.05:
+        clock.advance(1.0 / 90.0)
+        if s.phase == "ready" and not cycled and clock.t > s.calib.t_capture + 1.0:
+            hw.power_cycle(foot, new_index=11)  # a tracker that reconnects under a new index
+            cycled = True
+        solved = s.stats.solved
+        if cycled and 8.0 <= clock.t < 8.3:
+            _tick_with_lost(s, hw, hand)
+        else:
+            s.tick()
+        if s.stats.solved > solved:
+            times.append(s._t_solved)
+            poses.append(s.last_pose.pos[0])
+            targets.append(s.last_pose.targets[0])
+            held.append(s.held.copy())
+    assert cycled and len(src.devices) == 6  # the power-cycled tracker is the same device, not a seventh
+    assert s.calib.roles == batch.roles
+    assert s.calib.roles["left_foot"] == foot and src.devices[[d.serial for d in src.devices].index(foot)].index == 11
+    for role in DEVICE_ROLES:
+        assert np.abs(s.calib.offsets[role][0] - batch.offsets[role][0]).max() < 2e-3, role  # polled, not logged, samples
+    times = np.array(times)
+    held = np.array(held)
+    setup = prepare(rig, tpose, s.calib, FingerOptions())
+    P, Q, _ = sample_devices(log, s.calib, times)
+    pose = solve(setup, P, Q, sample_triggers(log, s.calib, times))
+    err = np.linalg.norm(pose.pos - np.array(poses), axis=-1)[:, setup.keyed] * 1000.0
+    tracked = ~held.any(axis=1)
+    assert tracked.sum() > 200 and err[tracked].max() < 1.0, err[tracked].max()
+    k = DEVICE_ROLES.index("right_hand")
+    lost = held[:, k]
+    assert 20 <= lost.sum() <= 30  # 0.3 s at 90 Hz
+    during = np.array(targets)[lost][:, k]
+    assert np.abs(during - during[0]).max() < 1e-9  # the last pose is held while tracking is lost
+    assert np.abs(np.array(targets)[~lost][:, k] - during[0]).max() > 0.01  # and it moves otherwise
+
+
+def _tick_with_lost(s, hw, serial):
+    """One tick while ``serial`` reports an invalid pose (out of range)."""
+    real = hw.getDeviceToAbsoluteTrackingPose
+
+    def lost(universe, predicted, buf):
+        real(universe, predicted, buf)
+        buf[hw.index[serial]].bPoseIsValid = False
+        return buf
+
+    hw.getDeviceToAbsoluteTrackingPose = lost
+    try:
+        s.tick()
+    finally:
+        hw.getDeviceToAbsoluteTrackingPose = real

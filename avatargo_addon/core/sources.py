@@ -262,8 +262,10 @@ class SteamVRSource(Source):
         cls = _CLASS.get(int(self.vr.getTrackedDeviceClass(i)))
         if cls is None:
             return None
-        serial = self.vr.getStringTrackedDeviceProperty(i, ov.Prop_SerialNumber_String)
-        model = self.vr.getStringTrackedDeviceProperty(i, ov.Prop_RenderModelName_String)
+        serial = self._string(i, ov.Prop_SerialNumber_String)
+        if not serial:
+            return None  # not ready yet: asked again on the next poll
+        model = self._string(i, ov.Prop_RenderModelName_String)
         if cls == "controller" and "tracker" in model.lower():
             cls = "tracker"  # trackers sometimes report the controller class
         hint = _HAND.get(int(self.vr.getControllerRoleForTrackedDeviceIndex(i)), "") if cls == "controller" else ""
@@ -278,6 +280,12 @@ class SteamVRSource(Source):
             d.hint = hint or d.hint
         self._by_index[i] = row
         return row
+
+    def _string(self, i: int, prop) -> str:
+        try:
+            return self.vr.getStringTrackedDeviceProperty(i, prop)
+        except self.openvr.error_code.TrackedPropertyError:
+            return ""
 
     def _events(self) -> None:
         ov = self.openvr
