@@ -4,7 +4,8 @@ For one rig and a one-minute, 90 Hz, six-device log: the vectorised solve (us/fr
 (frames/s), the whole retarget end to end, and the same log baked the naive way (every pose bone set
 through Python and ``keyframe_insert`` per bone per frame), with the ratio. Also the reader on a
 10-minute log (324k rows), and the finger grip: batch, one warm tick (live), and the paper's
-one-step-per-frame numerical descent as the baseline.
+one-step-per-frame numerical descent as the baseline. The live section runs the add-on's tick
+(``Driver.tick``: drain a replay, body and fingers, one bulk ``foreach_set``) on every sample rig.
 """
 from __future__ import annotations
 
@@ -85,6 +86,48 @@ def _finger_rows(setup, log, cal, times90, P, Q) -> list[tuple[str, str, str]]:
     rows.append(("fingers: ours, open -> same cost", f"{n_ours} ticks, {time_ours * 1e3:.1f} ms",
                  f"{time_paper / max(time_ours, 1e-9):.0f}x less time, {n_paper / max(n_ours, 1)}x fewer ticks; "
                  f"converged cost {c_ours:.4f}"))
+    return rows
+
+
+def _live_rows(log, rigs: list[str], ticks: int = 3000) -> list[tuple[str, str, str]]:
+    """The live tick as the modal operator runs it (``Driver.tick``: drain the source, solve body
+    and fingers for the newest moment, one bulk foreach_set), on a replay of the bench log."""
+    import bpy  # noqa: F401
+
+    from .blender import live, rigio
+    from .core.sources import ReplaySource, VirtualClock
+
+    rows = []
+    for path in rigs:
+        rigio.reset_scene()
+        arm = rigio.import_rig(path)
+        clock = VirtualClock()
+        d = live.Driver(arm, ReplaySource(log, clock=clock), empties=False, period=1.0 / 90.0)
+        s = d.session
+        while s.phase != "ready" and not s.source.finished:
+            clock.advance(1.0 / 90.0)
+            d.tick()
+        if s.phase != "ready":
+            rows.append((f"live tick, {os.path.basename(path)}", "not calibrated", s.message))
+            continue
+        s.stats.tick_us.clear()
+        for _ in range(50):  # warm up (the grip table, caches)
+            clock.advance(1.0 / 90.0)
+            d.tick()
+        ts = []
+        for _ in range(ticks):
+            if s.source.finished:
+                break
+            clock.advance(1.0 / 90.0)
+            t0 = time.perf_counter()
+            d.tick()
+            ts.append(time.perf_counter() - t0)
+        ts = np.array(ts) * 1e6
+        fingers = "body + fingers" if s.setup.grip is not None else "body (no finger bones)"
+        rows.append((f"live tick, {os.path.basename(path)}", f"{np.median(ts):.0f} us median",
+                     f"p99 {np.percentile(ts, 99):.0f} us, max {ts.max():.0f} us over {ts.size} ticks; {fingers} + one "
+                     f"foreach_set of {len(arm.pose.bones)} bones; {100 * np.median(ts) / 11111:.1f} % of a 90 Hz frame"))
+        d.stop(restore=False)
     return rows
 
 
@@ -186,6 +229,13 @@ def run_bench(rig: str | None = None, seconds: float = 60.0) -> int:
         rows.append(("  of which: read log", f"{res.timings['read_log_s']:.2f} s", ""))
         rows.append(("  of which: solve + bake", f"{res.timings['solve_s'] + res.timings['bake_s']:.3f} s", ""))
         rows.append(("same log, naive bake, end to end", f"{t_naive_e2e:.2f} s", f"ratio {t_naive_e2e / t_e2e:.1f}x"))
+        rows.extend(_live_rows(log, [os.path.join(os.path.dirname(rig), f"mh_{n}.fbx") for n in ("mixamo", "unreal", "default", "cmu")]
+                               if os.path.basename(rig).startswith("mh_") else [rig]))
+        import timeit
+
+        a = np.ones(4)
+        per_call = min(timeit.repeat(lambda: a + a, number=20000, repeat=5)) / 20000 * 1e6
+        rows.append(("numpy per-call cost on this machine", f"{per_call:.2f} us", "a + a on 4 floats (the live tick is ~300 such calls)"))
         rows.append(("solve + bake vs naive solve + bake", "", f"ratio {(res.timings['solve_s'] + t_naive_bake) / (res.timings['solve_s'] + t_bake):.0f}x"))
     print(f"AvatarGo benchmark: bpy {bpy.app.version_string}, rig {os.path.basename(rig)}, {log_seconds:.0f} s log at 90 Hz (six devices)")
     w = max(len(a) for a, _, _ in rows)

@@ -81,6 +81,20 @@ def qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     )
 
 
+def qleft(a: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) matrices with ``qmul(a, x) == qleft(a) @ x`` (``a`` fixed on the left)."""
+    w, x, y, z = np.moveaxis(np.asarray(a, dtype=np.float64), -1, 0)
+    return np.stack((np.stack((w, -x, -y, -z), -1), np.stack((x, w, -z, y), -1),
+                     np.stack((y, z, w, -x), -1), np.stack((z, -y, x, w), -1)), -2)
+
+
+def qright(b: np.ndarray) -> np.ndarray:
+    """(..., 4, 4) matrices with ``qmul(x, b) == qright(b) @ x`` (``b`` fixed on the right)."""
+    w, x, y, z = np.moveaxis(np.asarray(b, dtype=np.float64), -1, 0)
+    return np.stack((np.stack((w, -x, -y, -z), -1), np.stack((x, w, z, -y), -1),
+                     np.stack((y, -z, w, x), -1), np.stack((z, y, -x, w), -1)), -2)
+
+
 def qconj(q: np.ndarray) -> np.ndarray:
     """Conjugate (the inverse of a unit quaternion), (..., 4)."""
     q = np.asarray(q, dtype=np.float64)
@@ -241,16 +255,16 @@ def qpow(q: np.ndarray, t: np.ndarray) -> np.ndarray:
     q = np.asarray(q, dtype=np.float64)
     t = np.asarray(t, dtype=np.float64)
     if q.size == 4:  # one rotation to many powers (the spine's shares of one swing)
-        shape = np.broadcast_shapes(q.shape[:-1], t.shape)
         w, x, y, z = q.reshape(4).tolist()
         if w < 0:
             w, x, y, z = -w, -x, -y, -z
         s = math.sqrt(x * x + y * y + z * z)
-        half = np.broadcast_to(t * math.atan2(s, w), shape)
-        out = np.empty(shape + (4,))
-        out[..., 0] = np.cos(half)
-        out[..., 1:] = (np.sin(half) / max(s, _EPS))[..., None] * np.array([x, y, z])
-        return out
+        half = t * math.atan2(s, w)
+        k = 1.0 / max(s, _EPS)
+        sh = np.sin(half)[..., None]
+        out = np.concatenate((np.cos(half)[..., None], sh * (k * x), sh * (k * y), sh * (k * z)), axis=-1)
+        lead = q.shape[:-1]
+        return out if out.shape[:-1] == np.broadcast_shapes(lead, t.shape) else np.broadcast_to(out, np.broadcast_shapes(lead, t.shape) + (4,)).copy()
     if q.size <= 4 * _TINY and t.size <= _TINY:
         shape = np.broadcast_shapes(q.shape[:-1], t.shape)
         out = []

@@ -74,6 +74,9 @@ class SolverSetup:
     rest_local_rot: np.ndarray
     rest_local_pos: np.ndarray
     grip: "GripSetup | None" = None
+    #: to_basis's constants: each keyed bone's driving parent slot and the (K, 4, 4) map taking
+    #: ``conj(D_parent) D_bone`` to its matrix_basis rotation (see :func:`_basis_maps`)
+    basis_maps: tuple[np.ndarray, np.ndarray] | None = None
 
     @property
     def out_bones(self) -> np.ndarray:
@@ -295,13 +298,36 @@ def prepare(rig: Rig, tpose: TPose, calib: Calibration, fingers: FingerOptions |
     }
     spine_pts = np.concatenate(([hips], chain, [head]))
     s = calib.placement.scale
+    maps = _basis_maps(rig, keyed, slot[_drivers(rig, driven, hips_sub)], ref_rot)
     return SolverSetup(rig=rig, calib=calib, ref_pos=ref_pos, ref_rot=ref_rot, offs_o=offs_o, offs_q=offs_q,
                        hips=hips, head=head, chain=chain, chain_frac=frac, chest=chest, limbs=limbs, driven=driven,
                        keyed=keyed, slot=slot, slot_pre=slot_pre, spine_rel=ref_pos[spine_pts[1:]] - ref_pos[spine_pts[:-1]],
                        slot_fin=slot[_drivers(rig, driven, hips_sub)], pre_levels=pre_levels, pre_row=pre_row,
                        limb_arrays=limb_arrays, forward0=fwd0, out_rot=rig.object_rot, out_scale=s * rig.object_scale,
                        out_loc=s * rig.object_matrix[:3, 3], rest_local_rot=rig.rest_local_rot,
-                       rest_local_pos=rig.rest_local[:, :3, 3], grip=grip)
+                       rest_local_pos=rig.rest_local[:, :3, 3], grip=grip, basis_maps=maps)
+
+
+def _basis_maps(rig: Rig, keyed: np.ndarray, slot_fin: np.ndarray, ref_rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """A keyed bone's matrix_basis rotation is ``conj(X) A``: ``A = o* D_k r_k`` its armature-space
+    orientation (``o`` the object's rotation, ``r_k`` its reference orientation) and ``X`` where its
+    parent's pose puts its rest frame, ``o* D_p r_p l_p* l_k`` (``l`` the rest orientations in the
+    armature; a root's is ``l_k``). The constants fold into one 4x4 map ``M_k`` per bone:
+    ``basis_k = M_k (conj(D_p) D_k)``, with ``D_p`` the identity for a root. One matmul per frame."""
+    K = keyed.size
+    ro_c = rq.qconj(rig.object_rot)
+    rl = rig.rest_local_rot
+    par = rig.parents[keyed]
+    par_slot = np.full(K, K, dtype=np.int64)  # K: the identity slot of the solve's delta array
+    c = np.empty((K, 4))
+    for k, (b, p) in enumerate(zip(keyed, par)):
+        if p >= 0:
+            par_slot[k] = slot_fin[p]
+            c[k] = rq.qmul(ref_rot[p], rq.qmul(rq.qconj(rl[p]), rl[b]))
+        else:
+            c[k] = rq.qmul(rig.object_rot, rl[b])  # X = l_k: conj(X) o* = conj(o l_k)
+    M = rq.qleft(rq.qconj(c)) @ rq.qright(ref_rot[keyed])
+    return par_slot, M
 
 
 @dataclass
@@ -463,7 +489,7 @@ def solve(setup: SolverSetup, dev_p: np.ndarray, dev_q: np.ndarray, trigger: np.
         c = (nw * nw + nv * nv - R * R) / np.maximum(2.0 * nv * nw, 1e-12)
         need = theta - np.arccos(np.clip(c, -1.0, 1.0))
         phi = np.clip(need, 0.0, np.radians(SHRUG_MAX_DEG))
-        q_sh = rq.qpow(rq.qbetween(v, w), np.where(theta > 1e-9, phi / np.maximum(theta, 1e-9), 0.0))
+        q_sh = rq.qfrom_axis_angle(rq.cross(v, w), phi)  # towards the target, by phi (none when phi is 0)
         D[:, sh["slots"]] = rq.qmul(q_sh, D[:, sh["parent_slots"]])
         a = a.copy()
         a[:, k] = ps + rq.qrot(q_sh, v)
@@ -482,8 +508,11 @@ def solve(setup: SolverSetup, dev_p: np.ndarray, dev_q: np.ndarray, trigger: np.
     # and the hand's orientation stay exactly where they are); legs take none
     rel = rq.qmul(rq.qconj(d_low), d_end)
     ax = L["xl0"]
-    tw = np.concatenate((rel[..., :1], rq.dot(rel[..., 1:], ax) * ax), axis=-1)
-    D[:, L["sm"]] = rq.qmul(d_low, rq.qpow(rq.qnormalize(tw), L["twist"][..., 0]))
+    # the twist part of rel is (w, (v.ax) ax): the forearm turns by its share of that angle about ax
+    tw_w, tw_s = rel[..., 0], rq.dot(rel[..., 1:], ax)[..., 0]
+    sg = np.where(tw_w < 0, -1.0, 1.0)
+    half = (np.arctan2(tw_s * sg, tw_w * sg) * L["twist"][..., 0])[..., None]
+    D[:, L["sm"]] = rq.qmul(d_low, np.concatenate((np.cos(half), np.sin(half) * ax), axis=-1))
     D[:, L["se"]] = d_end
     pose = Pose(setup=setup, driven=D, hips_pos=p_hips, targets=pj, target_rot=qj, out_of_reach=out)
     if setup.grip is not None:
@@ -552,19 +581,13 @@ def to_basis(setup: SolverSetup, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
     rig = setup.rig
     keyed = setup.keyed
     ro_c = rq.qconj(setup.out_rot)
-    par = rig.parents[keyed]
     rl = setup.rest_local_rot
     D = pose.driven
     fin = setup.slot_fin
-    A = rq.qmul(ro_c, rq.qmul(D[:, : keyed.size], setup.ref_rot[keyed]))  # armature-space orientations
-    has_p = par >= 0
-    Xr = np.broadcast_to(rl[keyed], A.shape).copy()
-    pk = par[has_p]
-    Ap = rq.qmul(ro_c, rq.qmul(D[:, fin[pk]], setup.ref_rot[pk]))
-    m = rq.qmul(Ap, rq.qconj(rl[pk]))
-    Xr[:, has_p] = rq.qmul(m, rl[keyed[has_p]])
-    rot = rq.qmul(rq.qconj(Xr), A)
-    rot = np.where(rot[..., :1] < 0, -rot, rot)
+    par_slot, M = setup.basis_maps
+    rel = rq.qmul(rq.qconj(D[:, par_slot]), D[:, : keyed.size])
+    rot = (M @ rel[..., None])[..., 0]
+    rot = rot * np.where(rot[..., :1] < 0, -1.0, 1.0)
     # the hips' location: its head relative to where its parent's pose puts its rest head
     h = setup.hips
     hl = setup.rest_local_pos
