@@ -448,3 +448,22 @@ def _tick_with_lost(s, hw, serial):
         s.tick()
     finally:
         hw.getDeviceToAbsoluteTrackingPose = real
+
+
+def test_loading_a_file_or_disabling_the_addon_ends_the_session(addon, cmu_log_path):
+    from avatargo_addon.blender.props import STATE
+
+    for end in ("load", "unregister"):
+        bpy.ops.wm.read_homefile(use_empty=True)
+        bpy.ops.avatargo.import_avatar(filepath=RIGS["mixamo"])
+        sc = bpy.context.scene.avatargo
+        sc.source, sc.replay_path = "REPLAY", cmu_log_path
+        assert bpy.ops.avatargo.session() == {"FINISHED"} and STATE.driver is not None
+        src = STATE.driver.session.source
+        if end == "load":
+            bpy.ops.wm.read_homefile(use_empty=True)  # load_pre: the session stops without touching the old file
+        else:
+            avatargo_addon.unregister()
+            avatargo_addon.register()
+        assert STATE.driver is None and src.finished is False
+        assert STATE.stop_requested

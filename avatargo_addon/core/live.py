@@ -180,6 +180,8 @@ class Session:
         self._history: list[Samples] = []
         self._ctrl = np.zeros(0, dtype=bool)
         self._back = np.arange(WINDOW)[None, :]
+        self._back4 = np.arange(4)[None, :]
+        self._r6 = np.arange(len(DEVICE_ROLES))
         self._hand_roles = [k for k, r in enumerate(DEVICE_ROLES) if r.endswith("_hand")]
         self._alloc(len(source.devices))
         self.dirty = True  # the buffer changed since the last write
@@ -240,8 +242,7 @@ class Session:
         if self._ctrl.shape[0] != len(self.source.devices):
             self._ctrl = np.array([d.cls == "controller" for d in self.source.devices])
         ctrl = self._ctrl[s.dev]
-        with np.errstate(invalid="ignore"):
-            down = ctrl & (s.trigger >= PRESS_THRESHOLD)  # NaN (no trigger) is not pressed
+        down = ctrl & (s.trigger >= PRESS_THRESHOLD)  # NaN (no trigger) is not pressed
         if not down.any() and not self._prev.any():
             return
         for k in np.nonzero(ctrl)[0]:
@@ -390,40 +391,57 @@ class Session:
     # --- the tick ---------------------------------------------------------------------------------
     def sample_at(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The six role devices at source time ``t`` (Blender space), as batch samples a log:
-        (1, 6, 3), (1, 6, 4), (1, 6) triggers (NaN: none) and (6,) held."""
+        (1, 6, 3), (1, 6, 4), (1, 6) triggers (NaN: none) and (6,) held. The newest few samples
+        settle almost every tick; lost tracking and sparse triggers look further back."""
+        out = self._sample(t, self._back4, fast=True)
+        return out if out is not None else self._sample(t, self._back, fast=False)
+
+    def _sample(self, t: float, back: np.ndarray, fast: bool):
         rows = self._role_rows
-        cnt = self._count[rows]
-        back = self._back
-        idx = (cnt[:, None] - 1 - back) % RING  # newest first
+        idx = (self._count[rows][:, None] - 1 - back) % RING  # newest first
         tt = self._t[rows[:, None], idx]
         vv = self._v[rows[:, None], idx]
-        at = np.argmax(tt <= t, axis=1)  # the latest sample at or before t
+        le = tt <= t
+        at = np.argmax(le, axis=1)  # the latest sample at or before t
+        r6 = self._r6
+        vi = vv[r6, at]
+        if fast and not (le[r6, at].all() and vi.all()):
+            return None  # lost tracking (or a device far ahead): look further back
         nxt = np.maximum(at - 1, 0)
-        r6 = np.arange(rows.size)
         ti, tj = tt[r6, at], tt[r6, nxt]
-        vi, vj = vv[r6, at], vv[r6, nxt]
-        interp = vi & vj & (nxt < at)
+        interp = vi & vv[r6, nxt] & (nxt < at)
         a = np.where(interp, np.clip((t - ti) / np.where(tj > ti, tj - ti, 1.0), 0.0, 1.0), 0.0)
-        # lost tracking: the last valid sample at or before t is held
-        ok = vv & (back >= at[:, None])
-        lv = np.where(ok.any(axis=1), np.argmax(ok, axis=1), at)
         held = ~vi
-        i_use = np.where(held, lv, at)
-        ri, rj = idx[r6, i_use], idx[r6, nxt]
+        i_use = at
+        if held.any():  # the last valid sample at or before t is held
+            ok = vv & (back >= at[:, None])
+            i_use = np.where(held, np.where(ok.any(axis=1), np.argmax(ok, axis=1), at), at)
+        ri = idx[r6, i_use]
         p = vr_to_blender_pos(self._p[rows, ri])
         q = vr_to_blender_quat(self._q[rows, ri])
         if interp.any():
+            rj = idx[r6, nxt]
             pj = vr_to_blender_pos(self._p[rows, rj])
             qj = vr_to_blender_quat(self._q[rows, rj])
             p = p + a[:, None] * (pj - p)
             q = np.where(interp[:, None], rq.qslerp(q, qj, a), q)
         trig = np.full(rows.size, np.nan)
-        tr = self._trig[rows[:, None], idx]
-        fin = vv & np.isfinite(tr)
-        for k in self._hand_roles:
-            f = fin[k]
-            if f.any():  # as batch: np.interp over the valid samples that carry a trigger
-                trig[k] = np.interp(t, tt[k, f][::-1], np.clip(tr[k, f][::-1], 0.0, 1.0))
+        h = self._hand_roles
+        tr = self._trig[rows[h][:, None], idx[h]]
+        fin = vv[h] & np.isfinite(tr)
+        hk = np.arange(len(h))
+        at_h, nx_h = at[h], nxt[h]
+        if fin[hk, at_h].all() and (fin[hk, nx_h] | (at_h == 0)).all():
+            # both bracketing samples carry a trigger: batch's np.interp is this lerp
+            v0, v1 = np.clip(tr[hk, at_h], 0.0, 1.0), np.clip(tr[hk, nx_h], 0.0, 1.0)
+            trig[h] = np.where(interp[h], v0 + a[h] * (v1 - v0), v0)
+        elif fast:
+            return None
+        else:
+            for j, k in enumerate(h):
+                f = fin[j]
+                if f.any():  # as batch: np.interp over the valid samples that carry a trigger
+                    trig[k] = np.interp(t, tt[k, f][::-1], np.clip(tr[j, f][::-1], 0.0, 1.0))
         return p[None], q[None], trig[None], held
 
     def solve_time(self) -> float:
@@ -465,7 +483,7 @@ class Session:
     def _write(self, bones: np.ndarray, rot: np.ndarray, hips: int, loc: np.ndarray) -> None:
         m = rq.qtomat(rot)  # (K, 3, 3)
         b = self.basis
-        b[bones, :3, :3] = m.transpose(0, 2, 1)
+        b[bones, :3, :3] = m.transpose(0, 2, 1)  # stored transposed: Blender's matrices are column-major
         b[bones, 3, :3] = 0.0
         b[hips, 3, :3] = loc
         self.dirty = True

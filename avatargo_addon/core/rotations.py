@@ -143,6 +143,9 @@ def qrot(q: np.ndarray, v: np.ndarray) -> np.ndarray:
 def qtomat(q: np.ndarray) -> np.ndarray:
     """Rotation matrices (..., 3, 3) from unit quaternions (..., 4)."""
     q = np.asarray(q, dtype=np.float64)
+    if q.size <= 4 * _SMALL:  # one outer product times the constant (16, 9) map
+        outer = q[..., :, None] * q[..., None, :]
+        return (outer.reshape(q.shape[:-1] + (16,)) @ _QROT16).reshape(q.shape[:-1] + (3, 3))
     w, x, y, z = np.moveaxis(q, -1, 0)
     m = np.empty(q.shape[:-1] + (3, 3))
     m[..., 0, 0] = 1 - 2 * (y * y + z * z)

@@ -64,6 +64,9 @@ class SolverSetup:
     spine_rel: np.ndarray  # (n + 1, 3) reference segments hips -> spine chain -> head
     slot_fin: np.ndarray  # (B,) the same once the limbs are solved
     pre_levels: list[tuple[np.ndarray, ...]]  # FK levels towards the limb roots: (rows, parent rows, parents, offsets)
+    #: the same as one product: each row's head is the hips plus the sum of its path's rotated
+    #: reference segments, (slot of each segment's rotation (E,), segments (E, 3), rows x E path matrix)
+    pre_paths: tuple[np.ndarray, np.ndarray, np.ndarray]
     pre_row: dict[int, int]  # bone -> row in the limb-root FK array (the hips are row 0)
     limb_arrays: dict  # the four limbs stacked along one axis, for one vectorised IK pass
     forward0: np.ndarray
@@ -77,6 +80,9 @@ class SolverSetup:
     #: to_basis's constants: each keyed bone's driving parent slot and the (K, 4, 4) map taking
     #: ``conj(D_parent) D_bone`` to its matrix_basis rotation (see :func:`_basis_maps`)
     basis_maps: tuple[np.ndarray, np.ndarray] | None = None
+    #: the hips' location: 4x4 maps of its parent's delta to that parent's and its own rest frames,
+    #: and the parent's fixed head in armature space (unused when the hips are a root)
+    hips_maps: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
     @property
     def out_bones(self) -> np.ndarray:
@@ -273,6 +279,19 @@ def prepare(rig: Rig, tpose: TPose, calib: Calibration, fingers: FingerOptions |
     slot = np.full(B + 1, keyed.size, dtype=np.int64)
     slot[keyed] = np.arange(keyed.size)
     slot_pre = slot[_drivers(rig, pre, hips_sub)]
+    # segment e leads into row e + 1; a row's path is its own segment and its ancestors'
+    edges = [(int(r), int(pr), int(pa), o) for rows, prows, par, off in pre_levels
+             for r, pr, pa, o in zip(rows, prows, par, off)]
+    edges.sort()
+    path = np.zeros((len(pre_row), len(edges)))
+    into = {r: e for e, (r, _, _, _) in enumerate(edges)}
+    for r, _, _, _ in edges:
+        row = r
+        while row != 0:
+            path[r, into[row]] = 1.0
+            row = edges[into[row]][1]
+    pre_paths = (slot_pre[np.array([pa for _, _, pa, _ in edges], dtype=np.int64)],
+                 np.array([o for _, _, _, o in edges]).reshape(-1, 3), path)
     is_leg = np.array([lb.kind == "leg" for lb in limbs])
     limb_arrays = {
         "rows": np.array([pre_row[lb.a] for lb in limbs]),
@@ -299,13 +318,22 @@ def prepare(rig: Rig, tpose: TPose, calib: Calibration, fingers: FingerOptions |
     spine_pts = np.concatenate(([hips], chain, [head]))
     s = calib.placement.scale
     maps = _basis_maps(rig, keyed, slot[_drivers(rig, driven, hips_sub)], ref_rot)
+    hp = int(rig.parents[hips])
+    hips_maps = None
+    if hp >= 0:
+        ro_c = rq.qconj(rig.object_rot)
+        c1 = rq.qmul(ref_rot[hp], rq.qconj(rig.rest_local_rot[hp]))
+        s_out = s * rig.object_scale
+        hips_maps = (rq.qleft(ro_c) @ rq.qright(c1), rq.qleft(ro_c) @ rq.qright(rq.qmul(c1, rig.rest_local_rot[hips])),
+                     rq.qrot(ro_c, ref_pos[hp] - s * rig.object_matrix[:3, 3]) / s_out)
     return SolverSetup(rig=rig, calib=calib, ref_pos=ref_pos, ref_rot=ref_rot, offs_o=offs_o, offs_q=offs_q,
                        hips=hips, head=head, chain=chain, chain_frac=frac, chest=chest, limbs=limbs, driven=driven,
                        keyed=keyed, slot=slot, slot_pre=slot_pre, spine_rel=ref_pos[spine_pts[1:]] - ref_pos[spine_pts[:-1]],
-                       slot_fin=slot[_drivers(rig, driven, hips_sub)], pre_levels=pre_levels, pre_row=pre_row,
+                       slot_fin=slot[_drivers(rig, driven, hips_sub)], pre_levels=pre_levels, pre_paths=pre_paths, pre_row=pre_row,
                        limb_arrays=limb_arrays, forward0=fwd0, out_rot=rig.object_rot, out_scale=s * rig.object_scale,
                        out_loc=s * rig.object_matrix[:3, 3], rest_local_rot=rig.rest_local_rot,
-                       rest_local_pos=rig.rest_local[:, :3, 3], grip=grip, basis_maps=maps)
+                       rest_local_pos=rig.rest_local[:, :3, 3], grip=grip, basis_maps=maps,
+                       hips_maps=hips_maps)
 
 
 def _basis_maps(rig: Rig, keyed: np.ndarray, slot_fin: np.ndarray, ref_rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -455,21 +483,18 @@ def solve(setup: SolverSetup, dev_p: np.ndarray, dev_q: np.ndarray, trigger: np.
         D[:, cs] = d_hips[:, None, :]
         head_t = pj[:, 0]
         rel = setup.spine_rel
+        # the chain's first joint hangs off the hips (fixed here); the swing turns the rest
+        base = p_hips + rq.qrot(d_hips, rel[0])
+        to_head = head_t - base
         for _ in range(SPINE_ITERATIONS):
-            # joints along the chain for the current deltas
-            Dc = np.concatenate((d_hips[:, None, :], D[:, cs]), axis=1)  # rotation carrying each segment
-            seg = rq.qrot(Dc, rel)
-            cum = p_hips[:, None, :] + np.cumsum(seg, axis=1)  # heads of chain[0..] and head
-            base = cum[:, 0]
-            swing = rq.qbetween(cum[:, -1] - base, head_t - base)
+            reach = rq.qrot(D[:, cs], rel[1:]).sum(axis=1)  # chain[0] -> head for the current deltas
+            swing = rq.qbetween(reach, to_head)
             steps = rq.qpow(swing[:, None, :], setup.chain_frac[None, :])
             D[:, cs] = rq.qmul(steps, D[:, cs])
     D[:, S[setup.head]] = rq.qmul(qj[:, 0], rq.qconj(ref_rot[setup.head]))
     # place the limb roots: FK only along the paths from the hips to the shoulders and hip joints
-    pos = np.empty((F, len(setup.pre_row), 3))
-    pos[:, 0] = p_hips
-    for rows, prows, par, off in setup.pre_levels:
-        pos[:, rows] = pos[:, prows] + rq.qrot(D[:, setup.slot_pre[par]], off)
+    seg_slots, segs, path = setup.pre_paths
+    pos = p_hips[:, None, :] + path @ rq.qrot(D[:, seg_slots], segs)
     # the four limbs at once: analytic two-bone IK with pole directions
     L = setup.limb_arrays
     d_chest = D[:, setup.slot_pre[setup.chest]]
@@ -592,19 +617,17 @@ def to_basis(setup: SolverSetup, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
     h = setup.hips
     hl = setup.rest_local_pos
     a_h = rq.qrot(ro_c, pose.hips_pos - setup.out_loc) / setup.out_scale
-    A_h = rq.qmul(ro_c, rq.qmul(D[:, fin[h]], setup.ref_rot[h]))
     p = int(rig.parents[h])
     if p < 0:
-        Xr_h = np.broadcast_to(rl[h], A_h.shape)
-        Xt_h = hl[h]
+        loc = rq.qrot(rq.qconj(rl[h]), a_h - hl[h])
     else:
-        # ancestors of the hips stay at their reference pose
-        A_p = rq.qmul(ro_c, rq.qmul(D[:, fin[p]], setup.ref_rot[p]))
-        a_p = rq.qrot(ro_c, setup.ref_pos[p] - setup.out_loc) / setup.out_scale
-        mp = rq.qmul(A_p, rq.qconj(rl[p]))
-        Xr_h = rq.qmul(mp, rl[h])
-        Xt_h = a_p + rq.qrot(mp, hl[h] - hl[p])
-    loc = rq.qrot(rq.qconj(Xr_h), a_h - Xt_h)
+        # ancestors of the hips stay at their reference pose: mp = o* D_p r_p l_p* places the
+        # parent's rest frame, the hips' rest frame is mp l_h
+        m_p, m_h, a_p = setup.hips_maps
+        Dp = D[:, fin[p]]
+        mp = (m_p @ Dp[..., None])[..., 0]
+        Xr_h = (m_h @ Dp[..., None])[..., 0]
+        loc = rq.qrot(rq.qconj(Xr_h), a_h - (a_p + rq.qrot(mp, hl[h] - hl[p])))
     if setup.grip is not None and pose.fingers is not None:
         rot = np.concatenate((rot, fg.basis_quats(setup.grip.hands, pose.fingers)), axis=1)
     return rot, loc
