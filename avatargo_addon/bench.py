@@ -89,45 +89,59 @@ def _finger_rows(setup, log, cal, times90, P, Q) -> list[tuple[str, str, str]]:
     return rows
 
 
-def _live_rows(log, rigs: list[str], ticks: int = 3000) -> list[tuple[str, str, str]]:
+def _live_rows(log, rigs: list[str], rounds: int = 6, ticks: int = 500) -> list[tuple[str, str, str]]:
     """The live tick as the modal operator runs it (``Driver.tick``: drain the source, solve body
-    and fingers for the newest moment, one bulk foreach_set), on a replay of the bench log."""
-    import bpy  # noqa: F401
+    and fingers for the newest moment, one bulk foreach_set), on a replay of the bench log. The rigs
+    take turns, ``rounds`` x ``ticks`` each, so a slow spell of the machine falls on all of them; the
+    cost of one small numpy call is measured in every round alongside."""
+    import timeit
+
+    import bpy
 
     from .blender import live, rigio
     from .core.sources import ReplaySource, VirtualClock
 
-    rows = []
+    rigio.reset_scene()
+    drivers = []
     for path in rigs:
-        rigio.reset_scene()
         arm = rigio.import_rig(path)
         clock = VirtualClock()
         d = live.Driver(arm, ReplaySource(log, clock=clock), empties=False, period=1.0 / 90.0)
-        s = d.session
-        while s.phase != "ready" and not s.source.finished:
+        while d.session.phase != "ready" and not d.session.source.finished:
             clock.advance(1.0 / 90.0)
             d.tick()
-        if s.phase != "ready":
-            rows.append((f"live tick, {os.path.basename(path)}", "not calibrated", s.message))
+        for _ in range(50):  # warm up
+            clock.advance(1.0 / 90.0)
+            d.tick()
+        drivers.append((path, arm, clock, d, []))
+    one = np.ones(4)
+    ref = []
+    for _ in range(rounds):
+        ref.append(min(timeit.repeat(lambda: one + one, number=5000, repeat=3)) / 5000 * 1e6)
+        for path, arm, clock, d, ts in drivers:
+            if d.session.phase != "ready":
+                continue
+            for _ in range(ticks):
+                if d.session.source.finished:
+                    break
+                clock.advance(1.0 / 90.0)
+                t0 = time.perf_counter()
+                d.tick()
+                ts.append(time.perf_counter() - t0)
+    rows = []
+    for path, arm, clock, d, ts in drivers:
+        name = f"live tick, {os.path.basename(path)}"
+        if d.session.phase != "ready":
+            rows.append((name, "not calibrated", d.session.message))
             continue
-        s.stats.tick_us.clear()
-        for _ in range(50):  # warm up (the grip table, caches)
-            clock.advance(1.0 / 90.0)
-            d.tick()
-        ts = []
-        for _ in range(ticks):
-            if s.source.finished:
-                break
-            clock.advance(1.0 / 90.0)
-            t0 = time.perf_counter()
-            d.tick()
-            ts.append(time.perf_counter() - t0)
         ts = np.array(ts) * 1e6
-        fingers = "body + fingers" if s.setup.grip is not None else "body (no finger bones)"
-        rows.append((f"live tick, {os.path.basename(path)}", f"{np.median(ts):.0f} us median",
-                     f"p99 {np.percentile(ts, 99):.0f} us, max {ts.max():.0f} us over {ts.size} ticks; {fingers} + one "
+        what = "body + fingers" if d.session.setup.grip is not None else "body (no finger bones)"
+        rows.append((name, f"{np.median(ts):.0f} us median",
+                     f"p99 {np.percentile(ts, 99):.0f} us, max {ts.max():.0f} us over {ts.size} ticks; {what} + one "
                      f"foreach_set of {len(arm.pose.bones)} bones; {100 * np.median(ts) / 11111:.1f} % of a 90 Hz frame"))
         d.stop(restore=False)
+    rows.append(("  numpy call cost during those rounds", f"{np.median(ref):.2f} us", "a + a on 4 floats, per round: "
+                 + ", ".join(f"{r:.2f}" for r in ref) + " (the machine's speed varies about 2x; the tick is ~2000 of these)"))
     return rows
 
 
@@ -231,11 +245,6 @@ def run_bench(rig: str | None = None, seconds: float = 60.0) -> int:
         rows.append(("same log, naive bake, end to end", f"{t_naive_e2e:.2f} s", f"ratio {t_naive_e2e / t_e2e:.1f}x"))
         rows.extend(_live_rows(log, [os.path.join(os.path.dirname(rig), f"mh_{n}.fbx") for n in ("mixamo", "unreal", "default", "cmu")]
                                if os.path.basename(rig).startswith("mh_") else [rig]))
-        import timeit
-
-        a = np.ones(4)
-        per_call = min(timeit.repeat(lambda: a + a, number=20000, repeat=5)) / 20000 * 1e6
-        rows.append(("numpy per-call cost on this machine", f"{per_call:.2f} us", "a + a on 4 floats (the live tick is ~300 such calls)"))
         rows.append(("solve + bake vs naive solve + bake", "", f"ratio {(res.timings['solve_s'] + t_naive_bake) / (res.timings['solve_s'] + t_bake):.0f}x"))
     print(f"AvatarGo benchmark: bpy {bpy.app.version_string}, rig {os.path.basename(rig)}, {log_seconds:.0f} s log at 90 Hz (six devices)")
     w = max(len(a) for a, _, _ in rows)

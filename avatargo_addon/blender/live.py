@@ -15,7 +15,6 @@ import bpy
 import numpy as np
 
 from ..core.calibration import Calibration, DEVICE_ROLES
-from ..core.conventions import vr_to_blender_pos, vr_to_blender_quat
 from ..core.errors import AvatarGoError, CalibrationError
 from ..core.live import RING, Session, SessionOptions
 from ..core.logio import read_log
@@ -130,8 +129,8 @@ class Driver:
                 k = (s._count[r] - 1) % RING
                 valid = bool(s._v[r, k])
                 if valid:
-                    e.location = vr_to_blender_pos(s._p[r, k]).tolist()
-                    e.rotation_quaternion = vr_to_blender_quat(s._q[r, k]).tolist()
+                    e.location = s._p[r, k].tolist()  # the session's rings hold Blender space
+                    e.rotation_quaternion = s._q[r, k].tolist()
                 e.empty_display_type = "ARROWS" if valid else "SPHERE"  # lost tracking: held, shown as a ball
                 label = roles.get(d.serial, d.hint or d.cls)
                 if e.get("avatargo_role") != label:

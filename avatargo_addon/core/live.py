@@ -30,7 +30,7 @@ from . import fingers as fg
 from . import rotations as rq
 from .calibration import (CLASS_OF, DEVICE_ROLES, JOINT_OF, PRESS_DEBOUNCE_S, PRESS_THRESHOLD, Calibration,
                           Identification, Placement, capture_step, mannequin, tpose_step)
-from .conventions import vr_to_blender_pos, vr_to_blender_quat
+from .conventions import blender_to_vr_pos, blender_to_vr_quat, vr_to_blender_pos, vr_to_blender_quat
 from .errors import AvatarGoError, CalibrationError, OutputError
 from .logio import ALL_COLUMNS, LIVE_SOURCE, DeviceTrack, format_header
 from .sampling import mean_pose
@@ -224,8 +224,8 @@ class Session:
             slot = slot + np.tril(dev[:, None] == dev[None, :], -1).sum(axis=1)
         slot = slot % RING
         self._t[dev, slot] = s.t
-        self._p[dev, slot] = s.p
-        self._q[dev, slot] = s.q
+        self._p[dev, slot] = vr_to_blender_pos(s.p)  # the rings hold Blender space
+        self._q[dev, slot] = vr_to_blender_quat(s.q)
         self._v[dev, slot] = s.valid
         self._trig[dev, slot] = s.trigger
         self._count += np.bincount(dev, minlength=self._count.shape[0])
@@ -266,7 +266,8 @@ class Session:
         n = int(min(self._count[row], RING))
         idx = (np.arange(self._count[row] - n, self._count[row])) % RING
         info = self.source.devices[row]
-        return DeviceTrack(info.serial, info.cls, info.hint, self._t[row, idx], self._p[row, idx], self._q[row, idx],
+        return DeviceTrack(info.serial, info.cls, info.hint, self._t[row, idx], blender_to_vr_pos(self._p[row, idx]),
+                           blender_to_vr_quat(self._q[row, idx]),
                            self._v[row, idx], self._trig[row, idx])
 
     def newest(self, row: int) -> float:
@@ -375,6 +376,8 @@ class Session:
         self.calib, self.setup = calib, setup
         self._setup_body = replace(setup, grip=None)
         self._role_rows = np.array([[d.serial for d in self.source.devices].index(calib.roles[r]) for r in DEVICE_ROLES])
+        self._hand_rows = self._role_rows[self._hand_roles][:, None]
+        self._hk = np.arange(len(self._hand_roles))
         self.phase = "ready"
         self.driving = self.opts.drive
         self._t_solved = -math.inf
@@ -417,19 +420,19 @@ class Session:
             ok = vv & (back >= at[:, None])
             i_use = np.where(held, np.where(ok.any(axis=1), np.argmax(ok, axis=1), at), at)
         ri = idx[r6, i_use]
-        p = vr_to_blender_pos(self._p[rows, ri])
-        q = vr_to_blender_quat(self._q[rows, ri])
+        p = self._p[rows, ri]
+        q = self._q[rows, ri]
         if interp.any():
             rj = idx[r6, nxt]
-            pj = vr_to_blender_pos(self._p[rows, rj])
-            qj = vr_to_blender_quat(self._q[rows, rj])
+            pj = self._p[rows, rj]
+            qj = self._q[rows, rj]
             p = p + a[:, None] * (pj - p)
             q = np.where(interp[:, None], rq.qslerp(q, qj, a), q)
         trig = np.full(rows.size, np.nan)
         h = self._hand_roles
-        tr = self._trig[rows[h][:, None], idx[h]]
+        tr = self._trig[self._hand_rows, idx[h]]
         fin = vv[h] & np.isfinite(tr)
-        hk = np.arange(len(h))
+        hk = self._hk
         at_h, nx_h = at[h], nxt[h]
         if fin[hk, at_h].all() and (fin[hk, nx_h] | (at_h == 0)).all():
             # both bracketing samples carry a trigger: batch's np.interp is this lerp
@@ -497,7 +500,7 @@ class Session:
             if not self._count[r]:
                 continue
             k = (self._count[r] - 1) % RING
-            p = vr_to_blender_pos(self._p[r, k])
+            p = self._p[r, k]
             out[role] = float(np.linalg.norm(p - man_pos[self.rig.idx(JOINT_OF[role])]))
         self.distances = out
 

@@ -84,6 +84,9 @@ class SolverSetup:
     #: and the parent's fixed head in armature space (unused when the hips are a root)
     hips_maps: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
 
+    def __post_init__(self) -> None:
+        self.ref_rot_c = rq.qconj(self.ref_rot)
+
     @property
     def out_bones(self) -> np.ndarray:
         """Bones :func:`to_basis` returns rotations for: the keyed body bones, then the fingers."""
@@ -307,6 +310,8 @@ def prepare(rig: Rig, tpose: TPose, calib: Calibration, fingers: FingerOptions |
         "twist": np.where(is_leg, 0.0, FOREARM_TWIST)[:, None],
         "ref_rot_end_c": rq.qconj(ref_rot[[lb.e for lb in limbs]]),
     }
+    limb_arrays["ref_is_chest"] = (limb_arrays["ref"] == 1)[:, None]
+    limb_arrays["pole_alt"] = np.stack((limb_arrays["pole0"], limb_arrays["alt"]), axis=1)  # (4, 2, 3)
     arms = [(k, shoulder_of[lb.side]) for k, lb in enumerate(limbs) if lb.kind == "arm" and lb.side in shoulder_of]
     bones = np.array([b for _, b in arms], dtype=np.int64)
     limb_arrays["shrug"] = {
@@ -474,7 +479,7 @@ def solve(setup: SolverSetup, dev_p: np.ndarray, dev_q: np.ndarray, trigger: np.
     D = np.empty((F, K + 1, 4))  # deltas of the driven bones only; the last slot is the identity
     D[:, K] = IDENTITY
     h = setup.hips
-    d_hips = rq.qmul(qj[:, 3], rq.qconj(ref_rot[h]))
+    d_hips = rq.qmul(qj[:, 3], setup.ref_rot_c[h])
     D[:, S[h]] = d_hips
     chain = setup.chain
     cs = S[chain]
@@ -491,7 +496,7 @@ def solve(setup: SolverSetup, dev_p: np.ndarray, dev_q: np.ndarray, trigger: np.
             swing = rq.qbetween(reach, to_head)
             steps = rq.qpow(swing[:, None, :], setup.chain_frac[None, :])
             D[:, cs] = rq.qmul(steps, D[:, cs])
-    D[:, S[setup.head]] = rq.qmul(qj[:, 0], rq.qconj(ref_rot[setup.head]))
+    D[:, S[setup.head]] = rq.qmul(qj[:, 0], setup.ref_rot_c[setup.head])
     # place the limb roots: FK only along the paths from the hips to the shoulders and hip joints
     seg_slots, segs, path = setup.pre_paths
     pos = p_hips[:, None, :] + path @ rq.qrot(D[:, seg_slots], segs)
@@ -519,9 +524,12 @@ def solve(setup: SolverSetup, dev_p: np.ndarray, dev_q: np.ndarray, trigger: np.
         a = a.copy()
         a[:, k] = ps + rq.qrot(q_sh, v)
     d_end = rq.qmul(qj[:, L["dev"]], L["ref_rot_end_c"])
-    d_ref = np.stack((d_hips, d_chest), axis=1)[:, L["ref"]]
-    pole = L["w_end"] * rq.qrot(d_end, L["pole0"]) + L["w_ref"] * rq.qrot(d_ref, L["pole0"])
-    alt = rq.qrot(d_ref, L["alt"])
+    d_ref = np.where(L["ref_is_chest"], d_chest[:, None, :], d_hips[:, None, :])  # (F, 4, 4)
+    # one rotation each: the end's pole, and the reference's pole and fallback pole
+    e_pole = rq.qrot(d_end, L["pole0"])
+    r_both = rq.qrot(d_ref[:, :, None, :], L["pole_alt"])  # (F, 4, 2, 3)
+    pole = L["w_end"] * e_pole + L["w_ref"] * r_both[:, :, 0]
+    alt = r_both[:, :, 1]
     mid, end, perp, out = _two_bone(a, L["l1"], L["l2"], t, pole, alt)
     fu = rq.basis_to_quat(mid - a, perp)
     D[:, L["sa"]] = rq.qmul(fu, L["f0u_c"])
