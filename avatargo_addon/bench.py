@@ -96,8 +96,6 @@ def _live_rows(log, rigs: list[str], rounds: int = 6, ticks: int = 500) -> list[
     cost of one small numpy call is measured in every round alongside."""
     import timeit
 
-    import bpy
-
     from .blender import live, rigio
     from .core.sources import ReplaySource, VirtualClock
 
@@ -118,7 +116,7 @@ def _live_rows(log, rigs: list[str], rounds: int = 6, ticks: int = 500) -> list[
     ref = []
     for _ in range(rounds):
         ref.append(min(timeit.repeat(lambda: one + one, number=5000, repeat=3)) / 5000 * 1e6)
-        for path, arm, clock, d, ts in drivers:
+        for _, _, clock, d, ts in drivers:
             if d.session.phase != "ready":
                 continue
             for _ in range(ticks):
@@ -129,7 +127,7 @@ def _live_rows(log, rigs: list[str], rounds: int = 6, ticks: int = 500) -> list[
                 d.tick()
                 ts.append(time.perf_counter() - t0)
     rows = []
-    for path, arm, clock, d, ts in drivers:
+    for path, arm, _, d, ts in drivers:
         name = f"live tick, {os.path.basename(path)}"
         if d.session.phase != "ready":
             rows.append((name, "not calibrated", d.session.message))

@@ -467,3 +467,71 @@ def test_loading_a_file_or_disabling_the_addon_ends_the_session(addon, cmu_log_p
             avatargo_addon.register()
         assert STATE.driver is None and src.finished is False
         assert STATE.stop_requested
+
+
+def test_mapping_presets_save_and_load(addon, tmp_path):
+    bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.ops.avatargo.import_avatar(filepath=RIGS["unreal"])
+    arm = bpy.context.active_object
+    want = {it.role: it.bone for it in arm.avatargo_roles}
+    assert want["hips"] == "pelvis" and want["left_hand"] == "hand_l"
+    preset = tmp_path / "unreal_names.json"
+    assert bpy.ops.avatargo.preset_save(filepath=str(preset)) == {"FINISHED"}
+    for it in arm.avatargo_roles:
+        it.bone = ""
+    assert bpy.ops.avatargo.preset_load(filepath=str(preset)) == {"FINISHED"}
+    assert {it.role: it.bone for it in arm.avatargo_roles} == want
+    # the same file is a --bone-map for the CLI
+    from avatargo_addon.blender.retarget import load_bone_map
+
+    assert load_bone_map(str(preset))["right_foot"] == "foot_r"
+    # a preset for another rig: the bones it names that this rig lacks are reported, not applied
+    bpy.ops.avatargo.import_avatar(filepath=RIGS["mixamo"])
+    other = bpy.context.active_object
+    bpy.ops.avatargo.preset_load(filepath=str(preset))
+    missing = [it.role for it in other.avatargo_roles if it.required and not it.bone]
+    assert "hips" in missing  # flagged in the panel, to be picked by hand
+    bad = tmp_path / "bad.json"
+    bad.write_text("{not json")
+    with pytest.raises(RuntimeError, match="bad.json"):
+        bpy.ops.avatargo.preset_load(filepath=str(bad))
+
+
+def test_calibration_saved_and_loaded_by_serial_and_rescaled(addon, cmu_log_path, tmp_path):
+    import json
+
+    from avatargo_addon.blender.props import STATE
+
+    bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.ops.avatargo.import_avatar(filepath=RIGS["mixamo"])
+    sc = bpy.context.scene.avatargo
+    sc.source, sc.replay_path = "REPLAY", cmu_log_path
+    d = _drive(700)
+    assert d.session.phase == "ready"
+    cal = tmp_path / "cal.json"
+    assert bpy.ops.avatargo.calibration_save(filepath=str(cal)) == {"FINISHED"}
+    data = json.loads(cal.read_text())
+    assert data["devices"] == d.session.calib.roles and all(v.startswith("LHR-") for v in data["devices"].values())
+    first = d.session.calib
+    bpy.ops.avatargo.session_stop()
+    # a new session: load it instead of walking in again
+    d = _drive(5)
+    assert d.session.phase == "devices"
+    assert bpy.ops.avatargo.calibration_load(filepath=str(cal)) == {"FINISHED"}
+    assert d.session.phase == "ready"
+    for r in DEVICE_ROLES:
+        assert np.abs(d.session.calib.offsets[r][0] - first.offsets[r][0]).max() < 1e-9
+    # the avatar's scale changed: the offsets move with the joints, scaled about the floor point
+    sc.scale = first.scale * 1.1
+    assert bpy.ops.avatargo.rescale() == {"FINISHED"}
+    assert abs(d.session.calib.scale - first.scale * 1.1) < 1e-6  # the panel keeps floats in single precision
+    assert abs(np.array(STATE.driver.arm.matrix_world)[0, 0] / np.array(d.start_matrix)[0, 0] - first.scale * 1.1) < 1e-6
+    sc.scale = 0.0
+    bpy.ops.avatargo.session_stop()
+    # devices that are not here: refused with the serials named
+    data["roles"]["head"] = data["devices"]["head"] = "LHR-NOTHERE"
+    cal.write_text(json.dumps(data))
+    d = _drive(5)
+    with pytest.raises(RuntimeError, match="LHR-NOTHERE"):
+        bpy.ops.avatargo.calibration_load(filepath=str(cal))
+    bpy.ops.avatargo.session_stop()

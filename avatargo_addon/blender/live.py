@@ -14,7 +14,7 @@ import time
 import bpy
 import numpy as np
 
-from ..core.calibration import Calibration, DEVICE_ROLES
+from ..core.calibration import Calibration
 from ..core.errors import AvatarGoError, CalibrationError
 from ..core.live import RING, Session, SessionOptions
 from ..core.logio import read_log

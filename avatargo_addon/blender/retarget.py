@@ -88,7 +88,10 @@ def _read_json(path: str, what: str, error: type[AvatarGoError]):
 
 
 def load_bone_map(path: str) -> dict[str, str]:
+    """``{role: bone}``, or a preset saved by the panel (``{"format": "avatargo-bone-map", "bones": {...}}``)."""
     data = _read_json(path, "bone map", MappingError)
+    if isinstance(data, dict) and data.get("format") == "avatargo-bone-map":
+        data = data.get("bones")
     if not isinstance(data, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in data.items()):
         raise MappingError(f"{path}: the bone map must be a JSON object of role -> bone name strings")
     from ..core.humanoid import OPTIONAL_SIDED, REQUIRED, SIDES

@@ -348,7 +348,7 @@ class Session:
             raise CalibrationError("capture before the T-pose: press T-pose first")
         rows = {d.serial: r for r, d in enumerate(self.source.devices)}
         capture = {}
-        for role, serial in self.ident.roles.items():
+        for serial in self.ident.roles.values():
             capture[serial] = mean_pose(self.track(rows[serial]), t)
         calib = capture_step(self.rig, self.tpose, self.ident, self.placement, self.tpose_pts, capture,
                              self.opts.offsets, self.t_tpose, t)
@@ -394,10 +394,41 @@ class Session:
     # --- the tick ---------------------------------------------------------------------------------
     def sample_at(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The six role devices at source time ``t`` (Blender space), as batch samples a log:
-        (1, 6, 3), (1, 6, 4), (1, 6) triggers (NaN: none) and (6,) held. The newest few samples
-        settle almost every tick; lost tracking and sparse triggers look further back."""
-        out = self._sample(t, self._back4, fast=True)
+        (1, 6, 3), (1, 6, 4), (1, 6) triggers (NaN: none) and (6,) held. The last two samples of
+        each device settle almost every tick; lost tracking and sparse triggers look further back."""
+        out = self._sample_last_two(t)
         return out if out is not None else self._sample(t, self._back, fast=False)
+
+    def _sample_last_two(self, t: float):
+        """The common case: every device's newest sample is at ``t`` (exact) or just after it, the
+        one before at or before ``t``, and the samples used are valid and carry their triggers."""
+        rows = self._role_rows
+        c = self._count[rows]
+        i0 = (c - 1) % RING
+        i1 = (c - 2) % RING
+        t0, t1 = self._t[rows, i0], self._t[rows, i1]
+        v0, v1 = self._v[rows, i0], self._v[rows, i1]
+        exact = t0 <= t
+        interp = ~exact & v0
+        if not ((exact & v0) | (~exact & (t1 <= t) & v1)).all():
+            return None  # lost tracking at t, or a device more than one sample ahead
+        a = np.where(interp, (t - t1) / np.where(interp, t0 - t1, 1.0), 0.0)
+        use = np.where(exact, i0, i1)  # the sample at or before t
+        p = self._p[rows, use]
+        q = self._q[rows, use]
+        if interp.any():
+            p = p + a[:, None] * (self._p[rows, i0] - p)
+            q = np.where(interp[:, None], rq.qslerp(q, self._q[rows, i0], a), q)
+        trig = np.full(rows.size, np.nan)
+        h = self._hand_roles
+        hr = self._hand_rows[:, 0]
+        tr_use, tr_new = self._trig[hr, use[h]], self._trig[hr, i0[h]]
+        ih = interp[h]
+        if not (np.isfinite(tr_use).all() and (np.isfinite(tr_new) | ~ih).all()):
+            return None  # a trigger missing around t: batch interpolates over the ones that exist
+        v_use = np.clip(tr_use, 0.0, 1.0)
+        trig[h] = np.where(ih, v_use + a[h] * (np.clip(tr_new, 0.0, 1.0) - v_use), v_use)
+        return p[None], q[None], trig[None], np.zeros(rows.size, dtype=bool)
 
     def _sample(self, t: float, back: np.ndarray, fast: bool):
         rows = self._role_rows

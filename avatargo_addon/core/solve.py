@@ -348,7 +348,6 @@ def _basis_maps(rig: Rig, keyed: np.ndarray, slot_fin: np.ndarray, ref_rot: np.n
     armature; a root's is ``l_k``). The constants fold into one 4x4 map ``M_k`` per bone:
     ``basis_k = M_k (conj(D_p) D_k)``, with ``D_p`` the identity for a root. One matmul per frame."""
     K = keyed.size
-    ro_c = rq.qconj(rig.object_rot)
     rl = rig.rest_local_rot
     par = rig.parents[keyed]
     par_slot = np.full(K, K, dtype=np.int64)  # K: the identity slot of the solve's delta array
@@ -472,7 +471,6 @@ def solve(setup: SolverSetup, dev_p: np.ndarray, dev_q: np.ndarray, trigger: np.
     depends on nothing else: the controller is fixed in the hand); an (N, 3) array is a plain warm
     start. Pure numpy; nothing else is kept between calls."""
     F = dev_p.shape[0]
-    ref_rot = setup.ref_rot
     pj, qj = joint_targets(setup, dev_p, dev_q)
     S = setup.slot
     K = setup.keyed.size

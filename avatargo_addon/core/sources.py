@@ -305,7 +305,7 @@ class SteamVRSource(Source):
             if t <= self._last_t:
                 t = self._last_t + 1e-6
             self.vr.getDeviceToAbsoluteTrackingPose(ov.TrackingUniverseStanding, 0.0, self._buf)
-            rows, P, Qm, V, TR, GR = [], [], [], [], [], []
+            rows, P, V, TR, GR = [], [], [], [], []
             for i in range(self._n):
                 pose = self._buf[i]
                 if not pose.bDeviceIsConnected:
