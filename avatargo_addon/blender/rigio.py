@@ -2,15 +2,14 @@
 from __future__ import annotations
 
 import contextlib
-import io
 import os
-import sys
 
 import bpy
 import numpy as np
 
 from ..core.bvh import guess_unit, read_bvh
 from ..core.errors import RigError
+from ..core.silence import silenced
 from ..core.skeleton import Rig
 
 RIG_EXTENSIONS = (".fbx", ".glb", ".gltf", ".bvh", ".blend")
@@ -37,26 +36,8 @@ def reset_scene() -> None:
 def quiet():
     """Silence what Blender's importers, exporters and renderer print on stdout, from Python and
     from C alike, so the command's own output stays readable. Errors still reach stderr."""
-    sys.stdout.flush()
-    try:
-        fd = sys.stdout.fileno()
-    except (AttributeError, OSError, io.UnsupportedOperation):
-        fd = None
-    if fd is None:
-        with contextlib.redirect_stdout(io.StringIO()):
-            yield
-        return
-    saved = os.dup(fd)
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    try:
-        os.dup2(devnull, fd)
-        with contextlib.redirect_stdout(io.StringIO()):
-            yield
-    finally:
-        sys.stdout.flush()
-        os.dup2(saved, fd)
-        os.close(saved)
-        os.close(devnull)
+    with silenced("stdout"):
+        yield
 
 
 def import_rig(path: str) -> bpy.types.Object:

@@ -8,9 +8,6 @@ code path.
 """
 from __future__ import annotations
 
-import contextlib
-import os
-import sys
 import time
 from dataclasses import dataclass
 
@@ -19,6 +16,7 @@ import numpy as np
 from . import rotations as rq
 from .errors import SourceError
 from .logio import TrackerLog
+from .silence import silenced
 
 DEVICE_CLASSES = ("hmd", "controller", "tracker")
 
@@ -175,27 +173,6 @@ _RUNNING_OK = 200  # ETrackingResult.TrackingResult_Running_OK
 _BUTTON_GRIP = 2  # EVRButtonId.k_EButton_Grip
 
 
-@contextlib.contextmanager
-def _quiet_stderr():
-    """libopenvr_api prints its own diagnostics on the C stderr while it starts; the user gets
-    our plain sentence instead."""
-    try:
-        sys.stderr.flush()
-        fd = sys.stderr.fileno()
-    except (AttributeError, OSError, ValueError):
-        yield
-        return
-    saved = os.dup(fd)
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    try:
-        os.dup2(devnull, fd)
-        yield
-    finally:
-        os.dup2(saved, fd)
-        os.close(saved)
-        os.close(devnull)
-
-
 def openvr_message(exc: BaseException) -> str:
     """A plain sentence for an OpenVR initialisation failure."""
     name = type(exc).__name__
@@ -233,7 +210,7 @@ class SteamVRSource(Source):
         self._owns = system is None
         if system is None:
             try:
-                with _quiet_stderr():
+                with silenced("stderr"):  # libopenvr_api prints its own diagnostics; ours is plainer
                     system = openvr.init(openvr.VRApplication_Background)
             except openvr.error_code.InitError as exc:
                 raise SourceError(openvr_message(exc)) from None
