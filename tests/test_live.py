@@ -326,6 +326,7 @@ def test_cli_live_fast_prints_statistics_and_records_a_log_that_retargets(cmu_lo
     log = read_log(str(rec), require_full_set=True)
     src = read_log(cmu_log_path)
     assert log.rows == src.rows  # every sample, in order
+    assert (tmp_path / "take.calibration.json").is_file()  # the session's calibration beside the take
     for dev in src.devices:
         assert np.array_equal(log.devices[dev].p, src.devices[dev].p) and np.array_equal(log.devices[dev].t, src.devices[dev].t)
     out = tmp_path / "take.blend"
@@ -535,3 +536,29 @@ def test_calibration_saved_and_loaded_by_serial_and_rescaled(addon, cmu_log_path
     with pytest.raises(RuntimeError, match="LHR-NOTHERE"):
         bpy.ops.avatargo.calibration_load(filepath=str(cal))
     bpy.ops.avatargo.session_stop()
+
+
+def test_samples_kept_for_a_recording_stay_bounded(cmu_log_path):
+    """An hour of devices before anyone presses Record costs at most HISTORY_MAX_S of samples."""
+    from avatargo_addon.blender import rigio
+    from avatargo_addon.core import live
+    from avatargo_addon.core.skeleton import compute_tpose
+    from avatargo_addon.core.sources import ReplaySource, Samples, VirtualClock
+
+    bpy.ops.wm.read_homefile(use_empty=True)
+    arm = rigio.import_rig(RIGS["cmu"])
+    rig = rigio.rig_from_object(arm)
+    rig.map()
+    src = ReplaySource(read_log(cmu_log_path), clock=VirtualClock())
+    s = live.Session(rig, compute_tpose(rig), src)
+    D = len(src.devices)
+    one = lambda t: Samples(np.full(D, t), np.arange(D), np.zeros((D, 3)), np.tile([1.0, 0, 0, 0], (D, 1)),  # noqa: E731
+                            np.ones(D, dtype=bool), np.full(D, np.nan), np.full(D, np.nan))
+    for k in range(36000):  # an hour at 10 Hz
+        s._ingest(one(k / 10.0))
+        if k == 100:
+            s.t_tpose = 9.0  # a walk-in long ago
+    span = s._history[-1].t[-1] - s._history[0].t[0]
+    assert live.HISTORY_MAX_S <= span < live.HISTORY_MAX_S + 60.0
+    assert len(s._history) < 2 * live.HISTORY_MERGE
+    assert sum(x.n for x in s._history) <= (live.HISTORY_MAX_S + 60.0) * 10 * D

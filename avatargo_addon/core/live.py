@@ -40,6 +40,8 @@ from .sources import Samples, Source
 
 RING = 512  # samples kept per device (5.7 s at 90 Hz): the calibration means and the interpolation
 HISTORY_S = 120.0  # raw samples kept before a recording starts (so a take includes its walk-in)
+HISTORY_MAX_S = 900.0  # ... at most (a walk-in longer ago than this is not in the take: its calibration file is)
+HISTORY_MERGE = 256
 WINDOW = 32  # newest samples per device the tick looks at (interpolation, held poses, the trigger)
 WAIT_S = 0.25  # a step waits this long (source time) for every device to reach its moment
 PHASES = ("devices", "walk_in", "ready")
@@ -106,6 +108,7 @@ class Recorder:
         self._fh.flush()
         self._synced = time.monotonic()
         self.rows = 0
+        self.calibration_path: str | None = None
         self.t_first: float | None = None
         self.t_last: float | None = None
 
@@ -132,6 +135,18 @@ class Recorder:
         if now - self._synced > 1.0:
             os.fsync(self._fh.fileno())
             self._synced = now
+
+    def write_calibration(self, calib: Calibration) -> str:
+        """The session's calibration beside the take (``TAKE.calibration.json``)."""
+        import json
+
+        path = os.path.splitext(self.path)[0] + ".calibration.json"
+        tmp = path + ".part"
+        with open(tmp, "w", encoding="utf-8") as fh:
+            json.dump(calib.to_json(), fh, indent=1)
+        os.replace(tmp, path)
+        self.calibration_path = path
+        return path
 
     def close(self) -> None:
         if not self._fh.closed:
@@ -178,6 +193,7 @@ class Session:
         self._t_solved = -math.inf
         self._man: tuple[np.ndarray, np.ndarray] | None = None
         self._history: list[Samples] = []
+        self._unmerged = 0
         self._ctrl = np.zeros(0, dtype=bool)
         self._back = np.arange(WINDOW)[None, :]
         self._back4 = np.arange(4)[None, :]
@@ -233,10 +249,26 @@ class Session:
         if self.recorder is not None:
             self.recorder.write(s, self.source.devices)
         else:
-            self._history.append(s)
-            keep_from = (self.t_tpose - 1.0) if self.t_tpose is not None else float(s.t[-1]) - HISTORY_S
-            while self._history and self._history[0].t[-1] < min(keep_from, float(s.t[-1]) - HISTORY_S):
-                self._history.pop(0)
+            self._keep(s)
+
+    def _keep(self, s: Samples) -> None:
+        """Keep samples for a recording to start with: the last HISTORY_S seconds, or from a
+        second before the T-pose when that is longer, never more than HISTORY_MAX_S. Every
+        HISTORY_MERGE batches are merged into one, so the memory is the samples themselves."""
+        h = self._history
+        h.append(s)
+        self._unmerged += 1
+        if self._unmerged >= HISTORY_MERGE:
+            tail = h[-self._unmerged:]
+            h[-self._unmerged:] = [Samples(*(np.concatenate([getattr(x, f) for x in tail])
+                                             for f in ("t", "dev", "p", "q", "valid", "trigger", "grip")))]
+            self._unmerged = 0
+        now = float(s.t[-1])
+        keep_from = now - HISTORY_S
+        if self.t_tpose is not None:
+            keep_from = max(min(keep_from, self.t_tpose - 1.0), now - HISTORY_MAX_S)
+        while len(h) > 1 and h[0].t[-1] < keep_from:
+            h.pop(0)
 
     def _presses(self, s: Samples) -> None:
         if self._ctrl.shape[0] != len(self.source.devices):
@@ -546,13 +578,16 @@ class Session:
         meta.update(self.source.meta)
         if self.opts.controller:
             meta[fg.META_KEY] = self.opts.controller
-        if self.calib is not None:
-            meta["tpose_at"] = repr(self.calib.t_tpose)
+        kept_from = float(self._history[0].t[0]) if self._history else math.inf
+        if self.calib is not None and kept_from <= self.calib.t_tpose - 0.2:
+            meta["tpose_at"] = repr(self.calib.t_tpose)  # the walk-in is in the take
             meta["capture_at"] = repr(self.calib.t_capture)
         rec = Recorder(path, meta)
+        if self.calib is not None:  # beside every take: replays with --calibration whatever it holds
+            rec.write_calibration(self.calib)
         for s in self._history:
             rec.write(s, self.source.devices)
-        self._history = []
+        self._history, self._unmerged = [], 0
         self.recorder = rec
         return rec
 
@@ -560,6 +595,8 @@ class Session:
         rec, self.recorder = self.recorder, None
         if rec is not None:
             rec.close()
+            if self.calib is not None:
+                rec.write_calibration(self.calib)  # the calibration the take was driven with
         return rec
 
     def close(self) -> None:
