@@ -405,6 +405,11 @@ def test_steamvr_source_on_fake_hardware_keys_devices_by_serial(addon, cmu_log_p
             hw.power_cycle(foot, new_index=11)  # a tracker that reconnects under a new index
             cycled = True
         solved = s.stats.solved
+        left = batch.roles["left_hand"]
+        if cycled and 9.5 <= clock.t < 10.5:
+            hw.offline.add(left)  # switched off for a second: the rest of the body goes on
+        else:
+            hw.offline.discard(left)
         if cycled and 8.0 <= clock.t < 8.3:
             _tick_with_lost(s, hw, hand)
         else:
@@ -433,6 +438,14 @@ def test_steamvr_source_on_fake_hardware_keys_devices_by_serial(addon, cmu_log_p
     during = np.array(targets)[lost][:, k]
     assert np.abs(during - during[0]).max() < 1e-9  # the last pose is held while tracking is lost
     assert np.abs(np.array(targets)[~lost][:, k] - during[0]).max() > 0.01  # and it moves otherwise
+    # a controller switched off: held (no samples at all), while the avatar keeps following the others
+    kl = DEVICE_ROLES.index("left_hand")
+    off = held[:, kl] & (times >= 9.5) & (times < 10.5)
+    assert off.sum() > 60, off.sum()
+    tg = np.array(targets)
+    assert np.abs(tg[off][:, kl] - tg[off][0, kl]).max() < 1e-9
+    assert np.abs(tg[off][:, k] - tg[off][0, k]).max() > 0.01  # the right hand still moves
+    assert not held[times > 10.8, kl].any()  # and the left one is back
 
 
 def _tick_with_lost(s, hw, serial):

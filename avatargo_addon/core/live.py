@@ -43,7 +43,8 @@ HISTORY_S = 120.0  # raw samples kept before a recording starts (so a take inclu
 HISTORY_MAX_S = 900.0  # ... at most (a walk-in longer ago than this is not in the take: its calibration file is)
 HISTORY_MERGE = 256
 WINDOW = 32  # newest samples per device the tick looks at (interpolation, held poses, the trigger)
-WAIT_S = 0.25  # a step waits this long (source time) for every device to reach its moment
+WAIT_S = 0.25
+STALE_S = 0.25  # a role device silent this long is held while the others drive the avatar  # a step waits this long (source time) for every device to reach its moment
 PHASES = ("devices", "walk_in", "ready")
 
 
@@ -198,6 +199,7 @@ class Session:
         self._back = np.arange(WINDOW)[None, :]
         self._back4 = np.arange(4)[None, :]
         self._r6 = np.arange(len(DEVICE_ROLES))
+        self._stale = np.zeros(len(DEVICE_ROLES), dtype=bool)
         self._hand_roles = [k for k, r in enumerate(DEVICE_ROLES) if r.endswith("_hand")]
         self._alloc(len(source.devices))
         self.dirty = True  # the buffer changed since the last write
@@ -511,9 +513,16 @@ class Session:
         return p[None], q[None], trig[None], held
 
     def solve_time(self) -> float:
-        """The newest moment all six role devices have reached."""
+        """The newest moment all six role devices have reached; a device that has sent nothing
+        for STALE_S (switched off, out of battery) is left out: it holds its last pose."""
         rows = self._role_rows
-        return float(self._t[rows, (self._count[rows] - 1) % RING].min())
+        newest = self._t[rows, (self._count[rows] - 1) % RING]
+        devs = self.source.devices
+        gone = np.array([not devs[r].connected for r in rows.tolist()])  # SteamVR says so at once
+        self._stale = (newest < newest.max() - STALE_S) | gone
+        if self._stale.all():
+            self._stale[:] = False
+        return float(newest[~self._stale].min())
 
     def tick(self) -> bool:
         """One tick: drain the source, run due steps, solve the newest moment. True when the
@@ -541,7 +550,7 @@ class Session:
         pose = solve(st, P, Q, trig if fingers else None, self.grip_state if fingers else None)
         rot, loc = to_basis(st, pose)
         self._write(st.out_bones, rot[0], st.hips, loc[0])
-        self.held = held
+        self.held = held | self._stale
         self.last_pose = pose
         self.stats.solved += 1
         return pose
@@ -619,6 +628,8 @@ class Session:
                 state = "waiting"
             elif not self._v[r, k]:
                 state = "lost (holding)"
+            elif self._t[r, k] < self._t[self._count > 0, (self._count[self._count > 0] - 1) % RING].max() - STALE_S:
+                state = "silent (holding)"
             else:
                 state = "tracking"
             out.append({"serial": d.serial, "class": d.cls, "role": roles.get(d.serial, d.hint or "?"), "state": state,
