@@ -241,6 +241,13 @@ def test_every_panel_state_draws(addon, cmu_log_path, tmp_path):
                 assert any(" samples to " in t for t in _draw_all(ctx))
                 recorded = True
     assert seen == {"devices", "walk_in", "ready"}
+    # the device empties, labelled with their roles once the T-pose has named them
+    labels = sorted(o["avatargo_role"] for o in bpy.data.collections["AvatarGo Live Devices"].objects)
+    assert labels == sorted(DEVICE_ROLES) and all(o.show_name for o in bpy.data.collections["AvatarGo Live Devices"].objects)
+    sc.overlay = True
+    assert arm.show_in_front
+    sc.overlay = False
+    assert not arm.show_in_front
     # lost tracking: the device shows it and the last pose is held
     s._v[0, (s._count[0] - 1) % 512] = False
     s.source.status = "SteamVR stopped answering"
@@ -575,3 +582,46 @@ def test_samples_kept_for_a_recording_stay_bounded(cmu_log_path):
     assert live.HISTORY_MAX_S <= span < live.HISTORY_MAX_S + 60.0
     assert len(s._history) < 2 * live.HISTORY_MERGE
     assert sum(x.n for x in s._history) <= (live.HISTORY_MAX_S + 60.0) * 10 * D
+
+
+class _Event:
+    def __init__(self, type, value="NOTHING"):
+        self.type, self.value = type, value
+
+
+def test_the_modal_operator_ticks_on_timer_events_passes_others_through_and_esc_restores(addon, cmu_log_path):
+    """The operator's own modal() on the events Blender sends it (no window here to send them)."""
+    import types
+
+    from avatargo_addon.blender.live_ops import AVATARGO_OT_session
+    from avatargo_addon.blender.props import STATE
+    from avatargo_addon.core.sources import VirtualClock
+
+    bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.ops.avatargo.import_avatar(filepath=RIGS["mixamo"])
+    arm = bpy.context.active_object
+    before = _heads(arm)
+    sc = bpy.context.scene.avatargo
+    sc.source, sc.replay_path = "REPLAY", cmu_log_path
+    assert bpy.ops.avatargo.session() == {"FINISHED"}
+    clock = VirtualClock()
+    STATE.driver.session.source.use_clock(clock)
+    op = types.SimpleNamespace(_timer=None, _n=0, report=lambda *a: None)
+    op._finish = types.MethodType(AVATARGO_OT_session._finish, op)
+    modal = lambda ev: AVATARGO_OT_session.modal(op, bpy.context, ev)  # noqa: E731
+    for _ in range(700):
+        clock.advance(1.0 / 90.0)
+        assert modal(_Event("TIMER")) == {"PASS_THROUGH"}
+        assert modal(_Event("MOUSEMOVE")) == {"PASS_THROUGH"}  # the user keeps working
+    s = STATE.driver.session
+    assert s.phase == "ready" and s.stats.ticks == 700
+    assert np.abs(_heads(arm) - before).max() > 0.05
+    assert modal(_Event("ESC", "PRESS")) == {"CANCELLED"}  # nothing to keep: no undo step
+    assert STATE.driver is None
+    assert np.abs(_heads(arm) - before).max() < 1e-5  # the pose is back
+    # a tick that fails stops the session with a message instead of raising into Blender
+    assert bpy.ops.avatargo.session() == {"FINISHED"}
+    STATE.driver.session.tick = lambda: 1 / 0
+    assert modal(_Event("TIMER")) in ({"CANCELLED"}, {"FINISHED"})
+    assert STATE.driver is None and "ZeroDivisionError" in STATE.message
+    STATE.message = ""

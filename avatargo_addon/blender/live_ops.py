@@ -247,7 +247,7 @@ class AVATARGO_OT_session(bpy.types.Operator):
             return self._finish(context, restore=True)
         if event.type == "ESC" and event.value == "PRESS":
             return self._finish(context, restore=True)
-        if event.type == "TIMER" and event.timer == self._timer:
+        if event.type == "TIMER":  # ours, or another operator's: a tick with nothing new costs little
             try:
                 d.tick()
             except ReferenceError:  # the armature was deleted
