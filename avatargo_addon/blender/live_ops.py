@@ -37,6 +37,13 @@ def _arm(context):
 
 # --- bone mapping and presets -----------------------------------------------------------------------
 
+class _JsonFile:
+    """The file browser of the JSON operators (presets, calibrations)."""
+
+    filename_ext = ".json"
+    filter_glob: StringProperty(default="*.json", options={"HIDDEN"})
+
+
 def fill_roles(arm, mapping: dict[str, str]) -> list[str]:
     """Put ``mapping`` into the armature's editable role table; returns the missing required roles."""
     items = arm.avatargo_roles
@@ -77,13 +84,11 @@ class AVATARGO_OT_map_bones(bpy.types.Operator):
         return {"FINISHED"}
 
 
-class AVATARGO_OT_preset_save(bpy.types.Operator, ExportHelper):
+class AVATARGO_OT_preset_save(_JsonFile, bpy.types.Operator, ExportHelper):
     """Save the bone mapping as a preset (JSON) to use on rigs with the same names"""
 
     bl_idname = "avatargo.preset_save"
     bl_label = "Save Mapping Preset"
-    filename_ext = ".json"
-    filter_glob: StringProperty(default="*.json", options={"HIDDEN"})
 
     @classmethod
     def poll(cls, context):
@@ -109,14 +114,12 @@ class AVATARGO_OT_preset_save(bpy.types.Operator, ExportHelper):
         return {"FINISHED"}
 
 
-class AVATARGO_OT_preset_load(bpy.types.Operator, ImportHelper):
+class AVATARGO_OT_preset_load(_JsonFile, bpy.types.Operator, ImportHelper):
     """Load a bone-mapping preset (JSON {role: bone}, as saved here or given to --bone-map)"""
 
     bl_idname = "avatargo.preset_load"
     bl_label = "Load Mapping Preset"
     bl_options = {"REGISTER", "UNDO"}
-    filename_ext = ".json"
-    filter_glob: StringProperty(default="*.json", options={"HIDDEN"})
 
     @classmethod
     def poll(cls, context):
@@ -367,13 +370,11 @@ class AVATARGO_OT_record(bpy.types.Operator):
         return {"FINISHED"}
 
 
-class AVATARGO_OT_calibration_save(bpy.types.Operator, ExportHelper):
+class AVATARGO_OT_calibration_save(_JsonFile, bpy.types.Operator, ExportHelper):
     """Save the calibration (roles by device serial, offsets, scale) as JSON"""
 
     bl_idname = "avatargo.calibration_save"
     bl_label = "Save Calibration"
-    filename_ext = ".json"
-    filter_glob: StringProperty(default="*.json", options={"HIDDEN"})
 
     @classmethod
     def poll(cls, context):
@@ -393,13 +394,11 @@ class AVATARGO_OT_calibration_save(bpy.types.Operator, ExportHelper):
         return {"FINISHED"}
 
 
-class AVATARGO_OT_calibration_load(bpy.types.Operator, ImportHelper):
+class AVATARGO_OT_calibration_load(_JsonFile, bpy.types.Operator, ImportHelper):
     """Load a saved calibration for these devices (rescaled to the panel's scale when it is set)"""
 
     bl_idname = "avatargo.calibration_load"
     bl_label = "Load Calibration"
-    filename_ext = ".json"
-    filter_glob: StringProperty(default="*.json", options={"HIDDEN"})
 
     @classmethod
     def poll(cls, context):
