@@ -16,7 +16,7 @@ import numpy as np
 
 from ..core.calibration import Calibration
 from ..core.errors import AvatarGoError, CalibrationError
-from ..core.live import RING, Session, SessionOptions
+from ..core.live import Session, SessionOptions
 from ..core.logio import read_log
 from ..core.skeleton import compute_tpose
 from ..core.solve import solve, to_basis
@@ -123,14 +123,14 @@ class Driver:
         roles = {ser: r for r, ser in (s.ident.roles.items() if s.ident else ())}
         for r, d in enumerate(devs):
             e = self.empties.get(d.serial)
-            if e is None or r >= s._count.shape[0] or not s._count[r]:
+            last = s.latest(r)
+            if e is None or last is None:
                 continue
             try:
-                k = (s._count[r] - 1) % RING
-                valid = bool(s._v[r, k])
+                p, q, valid = last
                 if valid:
-                    e.location = s._p[r, k].tolist()  # the session's rings hold Blender space
-                    e.rotation_quaternion = s._q[r, k].tolist()
+                    e.location = p.tolist()
+                    e.rotation_quaternion = q.tolist()
                 e.empty_display_type = "ARROWS" if valid else "SPHERE"  # lost tracking: held, shown as a ball
                 label = roles.get(d.serial, d.hint or d.cls)
                 if e.get("avatargo_role") != label:
@@ -285,9 +285,7 @@ def run_headless(rig_path: str, replay: str | None, ticks: int | None = None, re
         raise AvatarGoError(f"--rate {rate:g}: must be between 1 and 1000 Hz")
     if ticks is not None and ticks < 1:
         raise AvatarGoError(f"--ticks {ticks}: must be 1 or more")
-    if record:
-        from ..core.live import Recorder  # noqa: F401  (the path is checked before anything runs)
-
+    if record:  # checked before anything runs
         rp = os.path.abspath(record)
         if not rp.lower().endswith(".csv"):
             raise AvatarGoError(f"{record}: a recording is a .csv tracker log")

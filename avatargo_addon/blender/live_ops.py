@@ -317,10 +317,7 @@ class AVATARGO_OT_capture(bpy.types.Operator):
         return STATE.driver is not None and STATE.driver.session.phase in ("walk_in", "ready")
 
     def execute(self, context):
-        s = STATE.driver.session
-        if s.phase == "ready":  # capture again: back to the walk-in with the same T-pose
-            s.phase = "walk_in"
-        s.request("capture")
+        STATE.driver.session.request("capture")  # after a capture: again, with the same T-pose
         return {"FINISHED"}
 
 
@@ -336,8 +333,7 @@ class AVATARGO_OT_drive(bpy.types.Operator):
 
     def execute(self, context):
         s = STATE.driver.session
-        s.driving = not s.driving
-        s._t_solved = float("-inf")
+        s.set_driving(not s.driving)
         return {"FINISHED"}
 
 

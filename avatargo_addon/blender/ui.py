@@ -196,8 +196,8 @@ class AVATARGO_PT_drive(_Sub, bpy.types.Panel):
         box.label(text=f"Tick {st['tick_us_median']:.0f} us median, {st['tick_us_p99']:.0f} us p99")
         box.label(text=f"Rate {st['rate_hz']:.0f} Hz, {st['solved']} poses, {st['late']} late ticks")
         box.label(text=f"Samples {st['samples']}: {st['invalid']} invalid, {st['dropped']} dropped")
-        held = getattr(s, "held", None)
-        if held is not None and held.any():
+        held = s.held
+        if held.any():
             from ..core.calibration import DEVICE_ROLES
 
             box.label(text="Holding (tracking lost): " + ", ".join(r for r, h in zip(DEVICE_ROLES, held) if h), icon="ERROR")

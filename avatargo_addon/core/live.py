@@ -28,7 +28,7 @@ import numpy as np
 
 from . import fingers as fg
 from . import rotations as rq
-from .calibration import (CLASS_OF, DEVICE_ROLES, JOINT_OF, PRESS_DEBOUNCE_S, PRESS_THRESHOLD, Calibration,
+from .calibration import (DEVICE_ROLES, JOINT_OF, PRESS_DEBOUNCE_S, PRESS_THRESHOLD, Calibration,
                           Identification, Placement, capture_step, mannequin, tpose_step)
 from .conventions import blender_to_vr_pos, blender_to_vr_quat, vr_to_blender_pos, vr_to_blender_quat
 from .errors import AvatarGoError, CalibrationError, OutputError
@@ -200,6 +200,8 @@ class Session:
         self._back4 = np.arange(4)[None, :]
         self._r6 = np.arange(len(DEVICE_ROLES))
         self._stale = np.zeros(len(DEVICE_ROLES), dtype=bool)
+        self.held = np.zeros(len(DEVICE_ROLES), dtype=bool)  # role devices holding their last pose
+        self.last_pose: Pose | None = None
         self._hand_roles = [k for k, r in enumerate(DEVICE_ROLES) if r.endswith("_hand")]
         self._alloc(len(source.devices))
         self.dirty = True  # the buffer changed since the last write
@@ -304,6 +306,17 @@ class Session:
                            blender_to_vr_quat(self._q[row, idx]),
                            self._v[row, idx], self._trig[row, idx])
 
+    def latest(self, row: int) -> tuple[np.ndarray, np.ndarray, bool] | None:
+        """Device ``row``'s newest sample (Blender space position, quaternion, valid), or None."""
+        if row >= self._count.shape[0] or not self._count[row]:
+            return None
+        k = (self._count[row] - 1) % RING
+        return self._p[row, k], self._q[row, k], bool(self._v[row, k])
+
+    def set_driving(self, on: bool) -> None:
+        self.driving = bool(on) and self.phase == "ready"
+        self._t_solved = -math.inf  # the next tick writes a pose even if no sample is new
+
     def newest(self, row: int) -> float:
         return float(self._t[row, (self._count[row] - 1) % RING]) if self._count[row] else -math.inf
 
@@ -336,7 +349,7 @@ class Session:
             try:
                 if step == "tpose":
                     self.do_tpose(t)
-                elif self.phase == "walk_in":
+                elif self.ident is not None:  # a capture (again, after one, keeps the same T-pose)
                     self.do_capture(t)
             except AvatarGoError as exc:
                 self.message = str(exc)
@@ -643,5 +656,3 @@ class Session:
         short = [f"{need[c] - have[c]} {c}{'s' if need[c] - have[c] > 1 else ''}" for c in need if have[c] < need[c]]
         return ("missing: " + ", ".join(short)) if short else ""
 
-
-assert set(CLASS_OF) == set(DEVICE_ROLES)
