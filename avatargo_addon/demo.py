@@ -100,6 +100,17 @@ def run_demo(out_dir: str, rig: str | None = None, render: bool = True) -> int:
             hand_pic = os.path.join(out_dir, "hand_grip.png")
             save_png(pic_hand, hand_pic)
             outputs["hand close-up (trigger released, pressed)"] = hand_pic
+    # the add-on's live tick on a replay of the same log (as fast as possible), recording a take
+    from .blender.live import run_headless
+
+    _say("driving the avatar live from a replay of the log (the add-on's tick, headless)")
+    take = os.path.join(out_dir, "live_take.csv")
+    for old in (take, os.path.splitext(take)[0] + ".calibration.json"):
+        if os.path.exists(old):
+            os.unlink(old)
+    lines = []
+    lv = run_headless(rig, log_path, record=take, fast=True, out=lines.append)
+    outputs["live take (replayed, recorded)"] = take
     print("AvatarGo demo: CMU 01_01 -> synthesised HMD + 2 controllers + 3 trackers -> " + os.path.basename(rig))
     for mode in ("exact", "fixed"):
         e = truth_err[mode][1]
@@ -110,6 +121,10 @@ def run_demo(out_dir: str, rig: str | None = None, render: bool = True) -> int:
         print("  fingers (" + fr["controller"] + "): " + "; ".join(
             f"{side} mean |SDF| {h['mean_abs_sdf_mm']:.2f} mm, max penetration {h['max_penetration_mm']:.2f} mm"
             for side, h in fr["hands"].items()))
+    st = lv["stats"]
+    same = lv["calibration"] is not None and abs(lv["calibration"].scale - results["exact"].setup.calib.scale) < 1e-9
+    print(f"  live (the add-on's tick on the replayed log): {st['solved']} poses, tick median {st['tick_us_median']:.0f} us, "
+          f"p99 {st['tick_us_p99']:.0f} us; calibration {'the same as batch' if same else 'DIFFERENT from batch'}")
     for k, v in outputs.items():
         print(f"  {k:42s} {v}")
     return 0

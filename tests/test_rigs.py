@@ -78,8 +78,9 @@ def test_demo_runs_without_rendering(tmp_path):
     r = run_cli("demo", "-o", str(tmp_path), "--no-render")
     assert r.returncode == 0, r.stderr
     assert "exact offsets: error vs the performer's joints" in r.stdout
+    assert "live (the add-on's tick on the replayed log)" in r.stdout and "calibration the same as batch" in r.stdout
     for f in ("avatar_exact.blend", "avatar_fixed.blend", "avatar_exact.fbx", "report_exact.json", "report_fixed.json",
-              "residuals_exact_vs_fixed.png"):
+              "residuals_exact_vs_fixed.png", "live_take.csv", "live_take.calibration.json"):
         assert (tmp_path / f).stat().st_size > 1000, f
 
 
