@@ -8,6 +8,7 @@ code path.
 """
 from __future__ import annotations
 
+import ctypes
 import time
 from dataclasses import dataclass
 
@@ -191,6 +192,16 @@ def matrix34_to_pose(m) -> tuple[np.ndarray, np.ndarray]:
     return a[:, 3].copy(), rq.qfrommat(a[:, :3])
 
 
+def _pose_dtype(openvr) -> np.dtype:
+    """``TrackedDevicePose_t`` as a numpy record, laid out from the ctypes structure itself."""
+    T = openvr.TrackedDevicePose_t
+    return np.dtype({"names": ["m", "result", "valid", "connected"],
+                     "formats": [("<f4", (3, 4)), "<i4", "u1", "u1"],
+                     "offsets": [T.mDeviceToAbsoluteTracking.offset, T.eTrackingResult.offset, T.bPoseIsValid.offset,
+                                 T.bDeviceIsConnected.offset],
+                     "itemsize": ctypes.sizeof(T)})
+
+
 class SteamVRSource(Source):
     """Poses from a running SteamVR, as a background application (never a scene application: it
     would take over the compositor). Polled without blocking, once per tick. Devices are keyed by
@@ -220,6 +231,7 @@ class SteamVRSource(Source):
         n = openvr.k_unMaxTrackedDeviceCount
         self._buf = (openvr.TrackedDevicePose_t * n)()
         self._n = n
+        self._raw = np.frombuffer(self._buf, dtype=_pose_dtype(openvr), count=n)
         self._by_index: dict[int, int] = {}  # SteamVR index -> row in self.devices
         self._by_serial: dict[str, int] = {}
         self._event = openvr.VREvent_t()
@@ -282,22 +294,21 @@ class SteamVRSource(Source):
             if t <= self._last_t:
                 t = self._last_t + 1e-6
             self.vr.getDeviceToAbsoluteTrackingPose(ov.TrackingUniverseStanding, 0.0, self._buf)
-            rows, P, V, TR, GR = [], [], [], [], []
-            for i in range(self._n):
-                pose = self._buf[i]
-                if not pose.bDeviceIsConnected:
-                    row = self._by_index.pop(i, None)
-                    if row is not None:
-                        self.devices[row].connected = False
-                    continue
+            raw = self._raw  # the pose array seen through numpy: no per-device ctypes access
+            connected = raw["connected"] != 0
+            for i in [i for i in self._by_index if not connected[i]]:
+                self.devices[self._by_index.pop(i)].connected = False
+            idx, rows = [], []
+            for i in np.flatnonzero(connected).tolist():
                 row = self._device_at(i)
-                if row is None:
-                    continue
-                self.devices[row].connected = True
-                m = pose.mDeviceToAbsoluteTracking
-                rows.append(row)
-                P.append([[m[r][c] for c in range(4)] for r in range(3)])
-                V.append(bool(pose.bPoseIsValid) and int(pose.eTrackingResult) == _RUNNING_OK)
+                if row is not None:
+                    self.devices[row].connected = True
+                    idx.append(i)
+                    rows.append(row)
+            M = raw["m"][idx].astype(np.float64)
+            V = (raw["valid"][idx] != 0) & (raw["result"][idx] == _RUNNING_OK)
+            TR, GR = [], []
+            for i, row in zip(idx, rows):
                 trig = grip = np.nan
                 if self.devices[row].cls == "controller":
                     ok, state = self.vr.getControllerState(i)
@@ -313,10 +324,8 @@ class SteamVRSource(Source):
         self._last_t = t
         if not rows:
             return None
-        M = np.array(P, dtype=np.float64)
-        valid = np.array(V, dtype=bool)
-        q = rq.qfrommat(M[:, :, :3])  # an all-zero matrix (no pose yet) gives the identity
-        return Samples(np.full(len(rows), t), np.array(rows), M[:, :, 3], q, valid, np.array(TR), np.array(GR))
+        q = rq.qfrommat(M[:, :, :3], orthonormal=True)  # an all-zero matrix (no pose yet) gives the identity
+        return Samples(np.full(len(rows), t), np.array(rows), M[:, :, 3], q, V, np.array(TR), np.array(GR))
 
     def close(self) -> None:
         if self._owns and self.vr is not None:
