@@ -134,9 +134,11 @@ def _live_rows(log, rigs: list[str], rounds: int = 6, ticks: int = 500) -> list[
             continue
         ts = np.array(ts) * 1e6
         what = "body + fingers" if d.session.setup.grip is not None else "body (no finger bones)"
+        per_round = [np.median(ts[k : k + ticks]) for k in range(0, ts.size, ticks)]
         rows.append((name, f"{np.median(ts):.0f} us median",
                      f"p99 {np.percentile(ts, 99):.0f} us, max {ts.max():.0f} us over {ts.size} ticks; {what} + one "
-                     f"foreach_set of {len(arm.pose.bones)} bones; {100 * np.median(ts) / 11111:.1f} % of a 90 Hz frame"))
+                     f"foreach_set of {len(arm.pose.bones)} bones; {100 * np.median(ts) / 11111:.1f} % of a 90 Hz frame; "
+                     "per round: " + ", ".join(f"{m:.0f}" for m in per_round)))
         d.stop(restore=False)
     rows.append(("  numpy call cost during those rounds", f"{np.median(ref):.2f} us", "a + a on 4 floats, per round: "
                  + ", ".join(f"{r:.2f}" for r in ref) + " (the machine's speed varies about 2x; the tick is ~2000 of these)"))
