@@ -233,7 +233,7 @@ def test_every_panel_state_draws(addon, cmu_log_path, tmp_path):
             seen.add(s.phase)
             texts = _draw_all(ctx)
             if s.phase == "walk_in":
-                assert any("from its joint" in t for t in texts) or not s.distances
+                assert any("from its place in the avatar" in t for t in texts) or not s.distances
             if s.phase == "ready" and not recorded:
                 assert any(t.startswith("Tick ") for t in texts)
                 sc.record_dir = str(tmp_path)

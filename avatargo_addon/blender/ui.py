@@ -169,8 +169,8 @@ class AVATARGO_PT_walkin(_Sub, bpy.types.Panel):
         if s.phase == "walk_in" and s.distances:
             box = col.box()
             for role, dist in s.distances.items():
-                box.label(text=f"{role}: {dist * 100:.0f} cm from its joint",
-                          icon="CHECKMARK" if dist < 0.15 else "FORWARD")
+                box.label(text=f"{role}: {dist * 100:.0f} cm from its place in the avatar",
+                          icon="CHECKMARK" if dist < 0.05 else "FORWARD")
         col.prop(settings, "offsets", expand=True)
         col.operator("avatargo.capture", icon="REC")
 

@@ -28,8 +28,8 @@ import numpy as np
 
 from . import fingers as fg
 from . import rotations as rq
-from .calibration import (DEVICE_ROLES, JOINT_OF, PRESS_DEBOUNCE_S, PRESS_THRESHOLD, Calibration,
-                          Identification, Placement, capture_step, mannequin, tpose_step)
+from .calibration import (DEVICE_ROLES, PRESS_DEBOUNCE_S, PRESS_THRESHOLD, Calibration,
+                          Identification, Placement, capture_step, tpose_step)
 from .conventions import blender_to_vr_pos, blender_to_vr_quat, vr_to_blender_pos, vr_to_blender_quat
 from .errors import AvatarGoError, CalibrationError, OutputError
 from .logio import ALL_COLUMNS, LIVE_SOURCE, DeviceTrack, format_header
@@ -187,12 +187,11 @@ class Session:
         self._setup_body: SolverSetup | None = None
         self.grip_state: GripState | None = None
         self.driving = False
-        self.distances: dict[str, float] = {}  # walk-in: each device to its joint on the avatar (m)
+        self.distances: dict[str, float] = {}  # walk-in: each device to where it was at the T-pose (m)
         self.presses: list[float] = []
         self._pending: list[tuple[str, float]] = []  # (step, source time) waiting for every device
         self._last_press = -math.inf
         self._t_solved = -math.inf
-        self._man: tuple[np.ndarray, np.ndarray] | None = None
         self._history: list[Samples] = []
         self._unmerged = 0
         self._ctrl = np.zeros(0, dtype=bool)
@@ -370,7 +369,6 @@ class Session:
         self.calib = self.setup = self._setup_body = self.grip_state = None
         self.driving = False
         self.phase = "walk_in"
-        self._man = mannequin(self.tpose, placement)
         self.warnings = list(ident.warnings)
         self._show_mannequin()
         self.message = f"Scale {placement.scale:.3f}: walk into the avatar, match its pose, then press a trigger (or Capture)"
@@ -577,16 +575,16 @@ class Session:
         self.dirty = True
 
     def _walk_in_distances(self) -> None:
-        man_pos = self._man[0]
+        """How far each device is from where it was at the T-pose press. The avatar was scaled
+        and placed from that moment (its eyes at the HMD, facing the user's forward), so standing
+        inside it means bringing every device back there: the readout goes to zero."""
         rows = {d.serial: r for r, d in enumerate(self.source.devices)}
         out = {}
         for role, serial in self.ident.roles.items():
             r = rows[serial]
-            if not self._count[r]:
-                continue
-            k = (self._count[r] - 1) % RING
-            p = self._p[r, k]
-            out[role] = float(np.linalg.norm(p - man_pos[self.rig.idx(JOINT_OF[role])]))
+            if self._count[r] and serial in self.tpose_pts:
+                k = (self._count[r] - 1) % RING
+                out[role] = float(np.linalg.norm(self._p[r, k] - self.tpose_pts[serial][1]))
         self.distances = out
 
     # --- recording --------------------------------------------------------------------------------
