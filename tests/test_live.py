@@ -131,6 +131,27 @@ def test_replay_pose_matches_batch_per_frame(replay_run, cmu_log_path):
     assert np.linalg.norm(r["heads"][-1] - r["heads"][0], axis=-1).max() > 0.2
 
 
+def test_switching_offsets_after_the_capture_gives_batch_fixed_offsets(addon, cmu_log_path):
+    from avatargo_addon.blender.props import STATE
+
+    bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.ops.avatargo.import_avatar(filepath=RIGS["mixamo"])
+    sc = bpy.context.scene.avatargo
+    sc.source, sc.replay_path, sc.offsets = "REPLAY", cmu_log_path, "exact"
+    d = _drive(700)
+    s = d.session
+    assert s.phase == "ready" and s.calib.mode == "exact"
+    sc.offsets = "fixed"  # the panel's switch, after the capture
+    assert s.calib.mode == "fixed" and s.driving
+    batch = calibrate(read_log(cmu_log_path), s.rig, s.tpose, mode="fixed")
+    for role in DEVICE_ROLES:
+        assert np.abs(s.calib.offsets[role][0] - batch.offsets[role][0]).max() < 1e-6, role
+    sc.offsets = "exact"
+    assert s.calib.mode == "exact"
+    assert STATE.driver is d
+    bpy.ops.avatargo.session_stop()
+
+
 def test_button_steps_give_batch_calibration_at_their_times(addon, cmu_log_path):
     """T-pose and Capture from the panel's buttons at chosen moments == batch --tpose-at/--capture-at."""
     from avatargo_addon.blender.props import STATE

@@ -43,7 +43,7 @@ def _update_empties(self, context):
 def _update_offsets(self, context):
     d = STATE.driver
     if d is not None:
-        d.session.opts.offsets = self.offsets
+        d.session.set_offsets(self.offsets)
 
 
 class AvatarGoRole(bpy.types.PropertyGroup):

@@ -194,6 +194,7 @@ class Session:
         self._t_solved = -math.inf
         self._history: list[Samples] = []
         self._unmerged = 0
+        self._capture: tuple[dict, float] | None = None  # the capture's device poses and time
         self._ctrl = np.zeros(0, dtype=bool)
         self._back = np.arange(WINDOW)[None, :]
         self._back4 = np.arange(4)[None, :]
@@ -367,6 +368,7 @@ class Session:
         ident, placement = tpose_step(pts, self.tpose, hints, self.opts.scale)
         self.ident, self.placement, self.tpose_pts, self.t_tpose = ident, placement, pts, t
         self.calib = self.setup = self._setup_body = self.grip_state = None
+        self._capture = None
         self.driving = False
         self.phase = "walk_in"
         self.warnings = list(ident.warnings)
@@ -397,6 +399,7 @@ class Session:
             capture[serial] = mean_pose(self.track(rows[serial]), t)
         calib = capture_step(self.rig, self.tpose, self.ident, self.placement, self.tpose_pts, capture,
                              self.opts.offsets, self.t_tpose, t)
+        self._capture = (capture, t)
         self.use_calibration(calib)
         self.message = "Captured: the avatar follows you" if self.driving else "Captured: press Drive"
 
@@ -426,6 +429,15 @@ class Session:
         self.phase = "ready"
         self.driving = self.opts.drive
         self._t_solved = -math.inf
+
+    def set_offsets(self, mode: str) -> None:
+        """Exact or fixed offsets; after a capture the solve switches at once (both come from the
+        same T-pose and capture moments)."""
+        self.opts.offsets = mode
+        if self.phase == "ready" and self.ident is not None and self._capture is not None:
+            capture, t = self._capture
+            self.use_calibration(capture_step(self.rig, self.tpose, self.ident, self.placement, self.tpose_pts, capture,
+                                              mode, self.t_tpose, t))
 
     def set_fingers(self, on: bool) -> None:
         self.opts.fingers = bool(on)
