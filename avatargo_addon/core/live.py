@@ -570,9 +570,17 @@ class Session:
         P, Q, trig, held = self.sample_at(t)
         fingers = self.opts.fingers and self.setup.grip is not None
         st = self.setup if fingers else self._setup_body
-        pose = solve(st, P, Q, trig if fingers else None, self.grip_state if fingers else None)
-        rot, loc = to_basis(st, pose)
-        self._write(st.out_bones, rot[0], st.hips, loc[0])
+        state = self.grip_state if fingers else None
+        skipped = state.skipped if state is not None else 0
+        pose = solve(st, P, Q, trig if fingers else None, state)
+        if state is not None and state.skipped > skipped:
+            # the grip has not changed since the last tick: its rows of the buffer stand as they are
+            body = self._setup_body
+            rot, loc = to_basis(body, pose)
+            self._write(body.out_bones, rot[0], body.hips, loc[0])
+        else:
+            rot, loc = to_basis(st, pose)
+            self._write(st.out_bones, rot[0], st.hips, loc[0])
         self.held = held | self._stale
         self.last_pose = pose
         self.stats.solved += 1
