@@ -16,7 +16,7 @@ import numpy as np
 
 from ..core.calibration import Calibration
 from ..core.errors import AvatarGoError, CalibrationError
-from ..core.live import Session, SessionOptions
+from ..core.live import Session, SessionOptions, check_recording_path
 from ..core.logio import read_log
 from ..core.skeleton import compute_tpose
 from ..core.solve import solve, to_basis
@@ -209,8 +209,6 @@ class Driver:
             calib = calib.rescaled(scale)
         self.session.use_calibration(calib)
         self._apply_scale(calib.scale)
-        self.session.placement = calib.placement
-        self._scaled_for = calib.placement
         return calib
 
     def rescale(self, scale: float) -> None:
@@ -219,9 +217,7 @@ class Driver:
         if s.calib is None:
             s.opts.scale = scale
             return
-        calib = s.calib.rescaled(scale)
-        s.use_calibration(calib)
-        s.placement = calib.placement
+        s.use_calibration(s.calib.rescaled(scale))
         self._apply_scale(scale)
 
     # --- stop -------------------------------------------------------------------------------------
@@ -285,14 +281,8 @@ def run_headless(rig_path: str, replay: str | None, ticks: int | None = None, re
         raise AvatarGoError(f"--rate {rate:g}: must be between 1 and 1000 Hz")
     if ticks is not None and ticks < 1:
         raise AvatarGoError(f"--ticks {ticks}: must be 1 or more")
-    if record:  # checked before anything runs
-        rp = os.path.abspath(record)
-        if not rp.lower().endswith(".csv"):
-            raise AvatarGoError(f"{record}: a recording is a .csv tracker log")
-        if os.path.exists(rp):
-            raise AvatarGoError(f"{record}: exists already; choose another name (takes are never overwritten)")
-        if not os.path.isdir(os.path.dirname(rp)):
-            raise AvatarGoError(f"{record}: the folder does not exist")
+    if record:
+        check_recording_path(record)  # before anything runs
     period = 1.0 / rate
     clock = VirtualClock() if fast else None
     source = open_source(replay, speed=speed, loop=loop, clock=clock)

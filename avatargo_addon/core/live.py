@@ -86,6 +86,19 @@ class Stats:
                 "tick_us_p99": float(np.percentile(a, 99)), "rate_hz": float(rate)}
 
 
+def check_recording_path(path: str) -> str:
+    """The absolute path of a new take, or a one-line error: a .csv in an existing folder, and
+    never a file that is already there (earlier takes are never overwritten)."""
+    path = os.path.abspath(path)
+    if not path.lower().endswith(".csv"):
+        raise OutputError(f"{path}: a recording is a .csv tracker log")
+    if not os.path.isdir(os.path.dirname(path)):
+        raise OutputError(f"{path}: the folder does not exist")
+    if os.path.exists(path):
+        raise OutputError(f"{path}: exists already; choose another name (earlier takes are never overwritten)")
+    return path
+
+
 class Recorder:
     """Writes a version-1 tracker log while the session runs: metadata and header first, then every
     sample as it arrives, flushed every tick and synced to disk every second. A recording cut short
@@ -93,14 +106,10 @@ class Recorder:
     cut-off last line)."""
 
     def __init__(self, path: str, meta: dict[str, str]) -> None:
-        path = os.path.abspath(path)
-        if not path.lower().endswith(".csv"):
-            raise OutputError(f"{path}: a recording is a .csv tracker log")
-        if not os.path.isdir(os.path.dirname(path)):
-            raise OutputError(f"{path}: the folder does not exist")
+        path = check_recording_path(path)
         self.path = path
         try:
-            self._fh = open(path, "x", encoding="utf-8", newline="")  # never overwrite an earlier take
+            self._fh = open(path, "x", encoding="utf-8", newline="")  # exclusive: a take made meanwhile is kept
         except FileExistsError:
             raise OutputError(f"{path}: exists already; choose another name (earlier takes are never overwritten)") from None
         except OSError as exc:
@@ -139,12 +148,10 @@ class Recorder:
 
     def write_calibration(self, calib: Calibration) -> str:
         """The session's calibration beside the take (``TAKE.calibration.json``)."""
-        import json
-
         path = os.path.splitext(self.path)[0] + ".calibration.json"
         tmp = path + ".part"
         with open(tmp, "w", encoding="utf-8") as fh:
-            json.dump(calib.to_json(), fh, indent=1)
+            fh.write(calib.dumps())
         os.replace(tmp, path)
         self.calibration_path = path
         return path
@@ -197,7 +204,6 @@ class Session:
         self._capture: tuple[dict, float] | None = None  # the capture's device poses and time
         self._ctrl = np.zeros(0, dtype=bool)
         self._back = np.arange(WINDOW)[None, :]
-        self._back4 = np.arange(4)[None, :]
         self._r6 = np.arange(len(DEVICE_ROLES))
         self._stale = np.zeros(len(DEVICE_ROLES), dtype=bool)
         self.held = np.zeros(len(DEVICE_ROLES), dtype=bool)  # role devices holding their last pose
@@ -422,6 +428,7 @@ class Session:
             setup.grip.trigger_grid()  # solved now, not on the first tick
             self.grip_state = setup.grip.initial_state()
         self.calib, self.setup = calib, setup
+        self.placement = calib.placement  # a loaded or rescaled calibration moves the avatar
         self._setup_body = replace(setup, grip=None)
         self._role_rows = np.array([[d.serial for d in self.source.devices].index(calib.roles[r]) for r in DEVICE_ROLES])
         self._hand_rows = self._role_rows[self._hand_roles][:, None]
@@ -454,7 +461,7 @@ class Session:
         (1, 6, 3), (1, 6, 4), (1, 6) triggers (NaN: none) and (6,) held. The last two samples of
         each device settle almost every tick; lost tracking and sparse triggers look further back."""
         out = self._sample_last_two(t)
-        return out if out is not None else self._sample(t, self._back, fast=False)
+        return out if out is not None else self._sample(t)
 
     def _sample_last_two(self, t: float):
         """The common case: every device's newest sample is at ``t`` (exact) or just after it, the
@@ -487,7 +494,9 @@ class Session:
         trig[h] = np.where(ih, v_use + a[h] * (np.clip(tr_new, 0.0, 1.0) - v_use), v_use)
         return p[None], q[None], trig[None], np.zeros(rows.size, dtype=bool)
 
-    def _sample(self, t: float, back: np.ndarray, fast: bool):
+    def _sample(self, t: float):
+        """The general case: the newest WINDOW samples of each device."""
+        back = self._back
         rows = self._role_rows
         idx = (self._count[rows][:, None] - 1 - back) % RING  # newest first
         tt = self._t[rows[:, None], idx]
@@ -496,8 +505,6 @@ class Session:
         at = np.argmax(le, axis=1)  # the latest sample at or before t
         r6 = self._r6
         vi = vv[r6, at]
-        if fast and not (le[r6, at].all() and vi.all()):
-            return None  # lost tracking (or a device far ahead): look further back
         nxt = np.maximum(at - 1, 0)
         ti, tj = tt[r6, at], tt[r6, nxt]
         interp = vi & vv[r6, nxt] & (nxt < at)
@@ -526,8 +533,6 @@ class Session:
             # both bracketing samples carry a trigger: batch's np.interp is this lerp
             v0, v1 = np.clip(tr[hk, at_h], 0.0, 1.0), np.clip(tr[hk, nx_h], 0.0, 1.0)
             trig[h] = np.where(interp[h], v0 + a[h] * (v1 - v0), v0)
-        elif fast:
-            return None
         else:
             for j, k in enumerate(h):
                 f = fin[j]
