@@ -270,15 +270,19 @@ class AVATARGO_OT_session(bpy.types.Operator):
         return {"PASS_THROUGH"}
 
 
-class AVATARGO_OT_session_stop(bpy.types.Operator):
-    """Stop the live session and restore the pose (a recording is baked first)"""
-
-    bl_idname = "avatargo.session_stop"
-    bl_label = "Stop"
+class _InSession:
+    """Operators that act on the running session: available only while one runs."""
 
     @classmethod
     def poll(cls, context):
         return STATE.driver is not None
+
+
+class AVATARGO_OT_session_stop(_InSession, bpy.types.Operator):
+    """Stop the live session and restore the pose (a recording is baked first)"""
+
+    bl_idname = "avatargo.session_stop"
+    bl_label = "Stop"
 
     def execute(self, context):
         STATE.stop_requested = True
@@ -287,16 +291,12 @@ class AVATARGO_OT_session_stop(bpy.types.Operator):
         return {"FINISHED"}
 
 
-class AVATARGO_OT_tpose(bpy.types.Operator):
+class AVATARGO_OT_tpose(_InSession, bpy.types.Operator):
     """Take the T-pose now (or after the countdown): device roles, then the avatar is scaled to your eyes"""
 
     bl_idname = "avatargo.tpose"
     bl_label = "T-pose"
     countdown: BoolProperty(name="Countdown", default=False)
-
-    @classmethod
-    def poll(cls, context):
-        return STATE.driver is not None
 
     def execute(self, context):
         s = STATE.driver.session
@@ -337,15 +337,11 @@ class AVATARGO_OT_drive(bpy.types.Operator):
         return {"FINISHED"}
 
 
-class AVATARGO_OT_record(bpy.types.Operator):
+class AVATARGO_OT_record(_InSession, bpy.types.Operator):
     """Record the session as a tracker log; on stop the take is baked to an action"""
 
     bl_idname = "avatargo.record"
     bl_label = "Record"
-
-    @classmethod
-    def poll(cls, context):
-        return STATE.driver is not None
 
     def execute(self, context):
         d = STATE.driver
@@ -390,15 +386,11 @@ class AVATARGO_OT_calibration_save(_JsonFile, bpy.types.Operator, ExportHelper):
         return {"FINISHED"}
 
 
-class AVATARGO_OT_calibration_load(_JsonFile, bpy.types.Operator, ImportHelper):
+class AVATARGO_OT_calibration_load(_InSession, _JsonFile, bpy.types.Operator, ImportHelper):
     """Load a saved calibration for these devices (rescaled to the panel's scale when it is set)"""
 
     bl_idname = "avatargo.calibration_load"
     bl_label = "Load Calibration"
-
-    @classmethod
-    def poll(cls, context):
-        return STATE.driver is not None
 
     def execute(self, context):
         scale = context.scene.avatargo.scale or None

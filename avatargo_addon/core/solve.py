@@ -63,9 +63,8 @@ class SolverSetup:
     slot_pre: np.ndarray  # (B,) slot each bone takes its delta from before the limbs are solved
     spine_rel: np.ndarray  # (n + 1, 3) reference segments hips -> spine chain -> head
     slot_fin: np.ndarray  # (B,) the same once the limbs are solved
-    pre_levels: list[tuple[np.ndarray, ...]]  # FK levels towards the limb roots: (rows, parent rows, parents, offsets)
-    #: the same as one product: each row's head is the hips plus the sum of its path's rotated
-    #: reference segments, (slot of each segment's rotation (E,), segments (E, 3), rows x E path matrix)
+    #: FK towards the limb roots as one product: each row's head is the hips plus the sum of its
+    #: path's rotated reference segments, (slot of each segment's rotation (E,), segments (E, 3), rows x E path matrix)
     pre_paths: tuple[np.ndarray, np.ndarray, np.ndarray]
     pre_row: dict[int, int]  # bone -> row in the limb-root FK array (the hips are row 0)
     limb_arrays: dict  # the four limbs stacked along one axis, for one vectorised IK pass
@@ -334,7 +333,7 @@ def prepare(rig: Rig, tpose: TPose, calib: Calibration, fingers: FingerOptions |
     return SolverSetup(rig=rig, calib=calib, ref_pos=ref_pos, ref_rot=ref_rot, offs_o=offs_o, offs_q=offs_q,
                        hips=hips, head=head, chain=chain, chain_frac=frac, chest=chest, limbs=limbs, driven=driven,
                        keyed=keyed, slot=slot, slot_pre=slot_pre, spine_rel=ref_pos[spine_pts[1:]] - ref_pos[spine_pts[:-1]],
-                       slot_fin=slot[_drivers(rig, driven, hips_sub)], pre_levels=pre_levels, pre_paths=pre_paths, pre_row=pre_row,
+                       slot_fin=slot[_drivers(rig, driven, hips_sub)], pre_paths=pre_paths, pre_row=pre_row,
                        limb_arrays=limb_arrays, forward0=fwd0, out_rot=rig.object_rot, out_scale=s * rig.object_scale,
                        out_loc=s * rig.object_matrix[:3, 3], rest_local_rot=rig.rest_local_rot,
                        rest_local_pos=rig.rest_local[:, :3, 3], grip=grip, basis_maps=maps,
