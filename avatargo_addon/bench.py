@@ -13,26 +13,33 @@ import os
 import sys
 import tempfile
 import time
+import timeit
+from dataclasses import replace
 
+import bpy
 import numpy as np
 
+from .blender import bake, live, retarget, rigio
+from .core import fingers as fg
+from .core.batch import Options, sample_devices, sample_triggers
+from .core.bvh import read_bvh
+from .core.grip import live_fingers, solve_fingers
+from .core.logio import read_log, write_log
+from .core.solve import solve, to_basis
+from .core.sources import ReplaySource, VirtualClock
+from .core.synth import T_BLEND1, synthesize
 from .demo import CLIP, RIG
 
 
 def _finger_rows(setup, log, cal, times90, P, Q) -> list[tuple[str, str, str]]:
-    from .blender import retarget
-    from .core import fingers as fg
-    from dataclasses import replace
-
-    from .core.solve import _live_fingers, solve, solve_fingers, to_basis
 
     grip = setup.grip
     if grip is None:
         return [("fingers", "skipped", "the rig has no usable finger bones")]
     rows = []
     F = len(times90)
-    trig = retarget.sample_triggers(log, cal, times90)
-    t_batch, (_, its) = _t(lambda: solve_fingers(grip, F, trig), 3)
+    trig = sample_triggers(log, cal, times90)
+    t_batch, (_, its, _) = _t(lambda: solve_fingers(grip, F, trig), 3)
     rows.append(("fingers, batch (both hands)", f"{2 * F / t_batch:,.0f} hand-frames/s",
                  f"{F} frames, {its.mean():.2f} steps/frame, trigger from the log"))
     # the live case, one tick per frame through the live state: the default table tick, and the
@@ -44,7 +51,7 @@ def _finger_rows(setup, log, cal, times90, P, Q) -> list[tuple[str, str, str]]:
         ticks, moved = [], []
         for k in range(min(F, 3000)):
             t0 = time.perf_counter()
-            _live_fingers(g_live, trig[k : k + 1], state)
+            live_fingers(g_live, trig[k : k + 1], state)
             ticks.append(time.perf_counter() - t0)
             moved.append(k > 0 and abs(trig[k, 1:3] - trig[k - 1, 1:3]).max() > 1e-6)
         ticks = np.array(ticks) * 1e6
@@ -77,7 +84,7 @@ def _finger_rows(setup, log, cal, times90, P, Q) -> list[tuple[str, str, str]]:
     t, n_ours, time_ours = t_open, 0, 0.0
     while cost(t) > target and n_ours < 100:
         t0 = time.perf_counter()
-        t, _ = fg.step_gauss_newton(grip.hands, g, t, iters=grip.opts.iterations)
+        t, _, _ = fg.step_gauss_newton(grip.hands, g, t, iters=grip.opts.iterations)
         time_ours += time.perf_counter() - t0
         n_ours += 1
     c_ours = float(fg.paper_cost(grip.hands, g, fg.step_gauss_newton(grip.hands, g, t, iters=20)[0]).sum())
@@ -94,11 +101,6 @@ def _live_rows(log, rigs: list[str], rounds: int = 6, ticks: int = 500) -> list[
     and fingers for the newest moment, one bulk foreach_set), on a replay of the bench log. The rigs
     take turns, ``rounds`` x ``ticks`` each, so a slow spell of the machine falls on all of them; the
     cost of one small numpy call is measured in every round alongside."""
-    import timeit
-
-    from .blender import live, rigio
-    from .core.sources import ReplaySource, VirtualClock
-
     rigio.reset_scene()
     drivers = []
     for path in rigs:
@@ -156,16 +158,6 @@ def _t(fn, repeat: int = 1):
 
 
 def run_bench(rig: str | None = None, seconds: float = 60.0) -> int:
-    import bpy
-
-    from .blender import bake, retarget
-    from .core.bvh import read_bvh
-    from .core.logio import read_log, write_log
-    from dataclasses import replace
-
-    from .core.solve import solve, to_basis
-    from .core.synth import T_BLEND1, synthesize
-
     rig = rig or RIG
     clip = read_bvh(CLIP)
     rows = []
@@ -181,7 +173,7 @@ def run_bench(rig: str | None = None, seconds: float = 60.0) -> int:
 
         # end to end, as the CLI does it
         out = os.path.join(tmp, "out.blend")
-        t_e2e, res = _t(lambda: retarget.run(rig, log_path, out, retarget.Options(quiet=True)), 2)
+        t_e2e, res = _t(lambda: retarget.run(rig, log_path, out, Options(quiet=True)), 2)
         F30 = res.report["frames"]
 
         # the vectorised solve on every 90 Hz sample time, with the run's own rig and calibration
@@ -192,7 +184,7 @@ def run_bench(rig: str | None = None, seconds: float = 60.0) -> int:
         cal = setup.calib
         log_seconds = log.t1 - log.t0
         times90 = np.arange(log.t0, log.t1, 1.0 / 90.0)
-        P, Q, _ = retarget.sample_devices(log, cal, times90)
+        P, Q, _ = sample_devices(log, cal, times90)
         t_solve, pose = _t(lambda: solve(setup, P, Q), 3)
         t_basis, (rot, loc) = _t(lambda: to_basis(setup, pose), 3)
         F90 = len(times90)

@@ -1,6 +1,8 @@
 """The ``avatargo`` command line: retarget, live, synth, demo, build-extension, bench.
 
 Errors the user can fix print one line (``avatargo: error: ...``) and exit 2; nothing is written.
+Modules that import bpy are imported by the commands that need them: importing Blender takes a
+second, and ``synth`` and ``build-extension`` run without it.
 """
 from __future__ import annotations
 
@@ -8,7 +10,13 @@ import argparse
 import os
 import sys
 
+from .core.batch import Options
+from .core.bvh import read_bvh
 from .core.errors import AvatarGoError
+from .core.fingers import CONTROLLERS, CURL_DEG, controller_for
+from .core.live import SessionOptions
+from .core.logio import write_log
+from .core.synth import synthesize
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -30,10 +38,10 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--report", metavar="REPORT.json", help="write residuals, roles, scale and timings as JSON")
     r.add_argument("--no-fingers", action="store_true", help="do not close the hands on the controllers")
     r.add_argument("--controller", metavar="MODEL",
-                   help="controller model for the grip: vive_wand, index or quest_touch (default: the log's "
-                        "'controller' metadata, else vive_wand)")
-    r.add_argument("--finger-curl", type=float, default=110.0, metavar="DEG",
-                   help="closing angle of each finger joint (default 110)")
+                   help=f"controller model for the grip: {', '.join(CONTROLLERS)} (default: the log's "
+                        "'controller_model' metadata, else vive_wand)")
+    r.add_argument("--finger-curl", type=float, default=CURL_DEG, metavar="DEG",
+                   help=f"closing angle of each finger joint (default {CURL_DEG:g})")
     r.add_argument("--grip-fit", choices=("measured", "palm"), default="measured",
                    help="measured: the hands keep the walk-in's exact offsets (default); palm: each hand moves so "
                         "the real controller lies in its palm, as in the paper (short arms then stop short)")
@@ -69,7 +77,7 @@ def _parser() -> argparse.ArgumentParser:
     lv.add_argument("--loop", action="store_true", help="loop the replay")
     lv.add_argument("--offsets", choices=("exact", "fixed"), default="exact", help="exact (default) or fixed offsets")
     lv.add_argument("--no-fingers", action="store_true", help="do not close the hands on the controllers")
-    lv.add_argument("--controller", metavar="MODEL", help="controller model: vive_wand, index or quest_touch")
+    lv.add_argument("--controller", metavar="MODEL", help=f"controller model: {', '.join(CONTROLLERS)}")
 
     b = sub.add_parser("bench", help="benchmark: solve, bake and end-to-end against the naive keyframe_insert path")
     b.add_argument("--rig", help="rig to use (default: the Mixamo-named sample rig)")
@@ -83,7 +91,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.cmd == "retarget":
             from .blender import retarget
 
-            opts = retarget.Options(offsets=args.offsets, fps=args.fps, bone_map=args.bone_map, scale=args.scale,
+            opts = Options(offsets=args.offsets, fps=args.fps, bone_map=args.bone_map, scale=args.scale,
                                     tpose_at=args.tpose_at, capture_at=args.capture_at, calibration=args.calibration,
                                     report=args.report, quiet=args.quiet, fingers=not args.no_fingers,
                                     controller=args.controller, finger_curl=args.finger_curl, grip_fit=args.grip_fit,
@@ -102,10 +110,6 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"fingers: not solved ({fr['reason']})")
             return 0
         if args.cmd == "synth":
-            from .core.bvh import read_bvh
-            from .core.logio import write_log
-            from .core.synth import synthesize
-
             if args.noise_mm < 0:
                 raise AvatarGoError(f"--noise-mm {args.noise_mm:g}: must be 0 or more")
             if not (1.0 <= args.rate <= 2000.0):
@@ -129,12 +133,9 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         if args.cmd == "live":
             from .blender.live import run_headless
-            from .core.live import SessionOptions
 
             if args.controller is not None:
-                from .blender.retarget import _controller
-
-                _controller(args.controller, "--controller")
+                controller_for(args.controller, "--controller")
             opts = SessionOptions(offsets=args.offsets, fingers=not args.no_fingers, controller=args.controller)
             run_headless(args.rig, args.replay, ticks=args.ticks, record=args.record, fast=args.fast, rate=args.rate,
                          speed=args.speed, loop=args.loop, opts=opts)

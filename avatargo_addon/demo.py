@@ -9,6 +9,17 @@ import sys
 
 import numpy as np
 
+from .blender import retarget
+from .blender.live import run_headless
+from .blender.render import render_frames, render_hand, save_png
+from .core.batch import Options, sample_triggers
+from .core.bvh import read_bvh
+from .core.errors import AvatarGoError
+from .core.logio import read_log, write_log
+from .core.recorder import calibration_path
+from .core.solve import residuals
+from .core.synth import T_BLEND1, synthesize, truth_joints
+
 HERE = os.path.dirname(os.path.abspath(__file__))
 SAMPLES = os.path.join(os.path.dirname(HERE), "sample_rigs")
 CLIP = os.path.join(SAMPLES, "mocap", "cmu_01_01.bvh")
@@ -20,13 +31,6 @@ def _say(msg: str) -> None:
 
 
 def run_demo(out_dir: str, rig: str | None = None, render: bool = True) -> int:
-    from .blender import retarget
-    from .core.bvh import read_bvh
-    from .core.errors import AvatarGoError
-    from .core.logio import read_log, write_log
-    from .core.solve import residuals
-    from .core.synth import synthesize, truth_joints
-
     rig = rig or RIG
     try:
         import matplotlib  # noqa: F401
@@ -47,7 +51,7 @@ def run_demo(out_dir: str, rig: str | None = None, render: bool = True) -> int:
         blend = os.path.join(out_dir, f"avatar_{mode}.blend")
         rep = os.path.join(out_dir, f"report_{mode}.json")
         _say(f"retargeting onto {os.path.basename(rig)} with {mode} offsets")
-        results[mode] = res = retarget.run(rig, log_path, blend, retarget.Options(offsets=mode, report=rep, quiet=True))
+        results[mode] = res = retarget.run(rig, log_path, blend, Options(offsets=mode, report=rep, quiet=True))
         outputs[f"{mode} .blend"] = blend
         outputs[f"{mode} report"] = rep
         if mode == "exact":  # the same baked scene, exported for other tools
@@ -58,7 +62,7 @@ def run_demo(out_dir: str, rig: str | None = None, render: bool = True) -> int:
     # accuracy against the performer's own joints: the performer's skeleton as the avatar
     truth_err = {}
     for mode in ("exact", "fixed"):
-        res = retarget.run(CLIP, log_path, None, retarget.Options(offsets=mode, quiet=True))
+        res = retarget.run(CLIP, log_path, None, Options(offsets=mode, quiet=True))
         errs = {role: np.linalg.norm(res.pose.pos[:, res.rig.names.index(joint)] - true, axis=-1) * 100
                 for role, (joint, true) in truth_joints(log, res.times).items()}
         truth_err[mode] = (res.times, errs)
@@ -67,13 +71,9 @@ def run_demo(out_dir: str, rig: str | None = None, render: bool = True) -> int:
     _plot(plot, results, truth_err, residuals)
     outputs["plot"] = plot
     if render:
-        from .blender.render import render_frames, save_png
-
         _say("rendering frames with Cycles (CPU)")
         ex = results["exact"]
         F = len(ex.times)
-        from .core.synth import T_BLEND1
-
         start = int(np.searchsorted(ex.times, T_BLEND1)) + 1  # the motion, after the calibration
         frames = [int(f) for f in np.linspace(start, F, 5)[:-1].round()]
         fwd = ex.setup.calib.forward
@@ -82,10 +82,8 @@ def run_demo(out_dir: str, rig: str | None = None, render: bool = True) -> int:
         save_png(np.concatenate(rows, axis=0), pic)
         outputs["picture (top: exact, bottom: fixed)"] = pic
         if ex.setup.grip is not None and "right" in ex.setup.grip.hands.sides:
-            from .blender.render import render_hand
-
             _say("rendering the right hand around its controller")
-            trig = retarget.sample_triggers(log, ex.setup.calib, ex.times)
+            trig = sample_triggers(log, ex.setup.calib, ex.times)
             right = trig[:, 2] if trig is not None else np.zeros(F)
             motion = np.arange(start - 1, F)
             reach = ~ex.pose.out_of_reach[motion, [lb.side == "right" and lb.kind == "arm" for lb in ex.setup.limbs].index(True)]
@@ -101,11 +99,9 @@ def run_demo(out_dir: str, rig: str | None = None, render: bool = True) -> int:
             save_png(pic_hand, hand_pic)
             outputs["hand close-up (trigger released, pressed)"] = hand_pic
     # the add-on's live tick on a replay of the same log (as fast as possible), recording a take
-    from .blender.live import run_headless
-
     _say("driving the avatar live from a replay of the log (the add-on's tick, headless)")
     take = os.path.join(out_dir, "live_take.csv")
-    for old in (take, os.path.splitext(take)[0] + ".calibration.json"):
+    for old in (take, calibration_path(take)):
         if os.path.exists(old):
             os.unlink(old)
     lines = []

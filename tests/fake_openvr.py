@@ -78,7 +78,7 @@ class LogBackedVRSystem:
         for d in self.tracks:
             if d.id in self.offline:
                 continue
-            p, q, held = sample_track(d, np.array([t]))  # the pose now, as SteamVR predicts it
+            p, q, held = sample_track(d.in_blender(), np.array([t]))  # the pose now, as SteamVR predicts it
             m = np.zeros((3, 4))
             m[:, :3] = rq.qtomat(blender_to_vr_quat(q[0]))
             m[:, 3] = blender_to_vr_pos(p[0])
@@ -96,6 +96,6 @@ class LogBackedVRSystem:
         state = openvr.VRControllerState_t()
         if d is None:
             return False, state
-        v = sample_trigger(d, np.array([self.clock()]))[0]
+        v = sample_trigger(d.in_blender(), np.array([self.clock()]))[0]
         state.rAxis[1].x = 0.0 if np.isnan(v) else float(v)
         return True, state

@@ -4,7 +4,9 @@ import pytest
 
 from avatargo_addon.core import rotations as rq
 from avatargo_addon.core.bvh import guess_unit
-from avatargo_addon.core.calibration import DEVICE_ROLES, JOINT_OF, calibrate, identify_roles
+from avatargo_addon.core.batch import calibrate
+from avatargo_addon.core.calibration import identify_roles
+from avatargo_addon.core.devices import DEVICE_ROLES, JOINT_OF
 from avatargo_addon.core.errors import CalibrationError
 from avatargo_addon.core.logio import read_log
 from avatargo_addon.core.sampling import sample_track
@@ -66,7 +68,7 @@ def test_controllers_on_one_side_are_refused():
 
 def device_poses(log, cal, times):
     """(F, 6, 3) positions and (F, 6, 4) orientations of the six devices, DEVICE_ROLES order."""
-    P, Q = zip(*(sample_track(log.devices[cal.roles[r]], times)[:2] for r in DEVICE_ROLES))
+    P, Q = zip(*(sample_track(log.devices[cal.roles[r]].in_blender(), times)[:2] for r in DEVICE_ROLES))
     return np.stack(P, 1), np.stack(Q, 1)
 
 

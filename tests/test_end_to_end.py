@@ -21,10 +21,11 @@ END_EFFECTORS = {"Hips": None, "LeftFoot": "left_leg", "RightFoot": "right_leg",
 @pytest.fixture(scope="module")
 def exact_run(tmp_path_factory, cmu_log_path):
     from avatargo_addon.blender import retarget
+    from avatargo_addon.core.batch import Options
 
     d = tmp_path_factory.mktemp("e2e")
     out = str(d / "exact.blend")
-    res = retarget.run(CMU_CLIP, cmu_log_path, out, retarget.Options(report=str(d / "exact.json"), quiet=True))
+    res = retarget.run(CMU_CLIP, cmu_log_path, out, Options(report=str(d / "exact.json"), quiet=True))
     return res, out, str(d / "exact.json")
 
 
@@ -92,6 +93,7 @@ def test_the_baked_action_is_quaternion_grouped_and_sign_continuous(exact_run):
 @pytest.fixture(scope="module")
 def figure2(tmp_path_factory, cmu_log_path, cmu_clip):
     from avatargo_addon.blender import retarget
+    from avatargo_addon.core.batch import Options
 
     d = tmp_path_factory.mktemp("fig2")
     long_rig = str(d / "long_legs.bvh")
@@ -99,7 +101,7 @@ def figure2(tmp_path_factory, cmu_log_path, cmu_clip):
     out = {}
     for rig_name, rig in (("same", CMU_CLIP), ("long", long_rig)):
         for mode in ("exact", "fixed"):
-            out[rig_name, mode] = retarget.run(rig, cmu_log_path, None, retarget.Options(offsets=mode, quiet=True))
+            out[rig_name, mode] = retarget.run(rig, cmu_log_path, None, Options(offsets=mode, quiet=True))
     return out
 
 

@@ -190,7 +190,7 @@ def test_gauss_newton_reaches_a_lower_cost_than_the_papers_descent_in_fewer_tick
     for _ in range(60):  # 60 ticks of the paper's one step per joint per frame
         t_paper = fg.step_paper(hands, g, t_paper)
     c_paper = fg.paper_cost(hands, g, t_paper).sum()
-    t_gn, steps = fg.step_gauss_newton(hands, g, t_open, iters=10)
+    t_gn, steps, _ = fg.step_gauss_newton(hands, g, t_open, iters=10)
     c_gn = fg.paper_cost(hands, g, t_gn).sum()
     assert c_paper < 0.7 * c_open  # the reference does descend ...
     assert c_gn < c_paper and steps[0] <= 10  # ... but ten steps of ours end lower than sixty of it
@@ -340,18 +340,19 @@ def test_live_ticks_follow_the_trigger_like_the_batch_solve(tmp_path, cmu_log_pa
 
     from avatargo_addon.blender import retarget
     from avatargo_addon.core.logio import read_log
-    from avatargo_addon.core.solve import _live_fingers, solve_fingers
+    from avatargo_addon.core.batch import Options, sample_triggers
+    from avatargo_addon.core.grip import live_fingers, solve_fingers
 
-    res = retarget.run(RIGS["mixamo"], cmu_log_path, None, retarget.Options(quiet=True, fps=90))
+    res = retarget.run(RIGS["mixamo"], cmu_log_path, None, Options(quiet=True, fps=90))
     grip = res.setup.grip
-    trig = retarget.sample_triggers(read_log(cmu_log_path), res.setup.calib, res.times)
+    trig = sample_triggers(read_log(cmu_log_path), res.setup.calib, res.times)
     assert trig is not None and np.ptp(trig[:, 2]) > 0.5  # the synthesised performer pulls the trigger
-    batch, _ = solve_fingers(grip, len(res.times), trig)
+    batch, _, _ = solve_fingers(grip, len(res.times), trig)
     p_batch = fg.finger_points(grip.hands, batch)
     for live in ("table", "descent"):
         g_live = replace(grip, opts=replace(grip.opts, live=live))
         state = g_live.initial_state()
-        out = np.array([_live_fingers(g_live, trig[k : k + 1], state)[0][0] for k in range(len(res.times))])
+        out = np.array([live_fingers(g_live, trig[k : k + 1], state)[0][0] for k in range(len(res.times))])
         err = np.linalg.norm(fg.finger_points(grip.hands, out) - p_batch, axis=-1) * 1000
         # the table is the converged grip to a twentieth of a millimetre; one descent step per tick
         # lags a moving trigger by a little (and starts from the held grip)

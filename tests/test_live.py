@@ -16,7 +16,8 @@ from conftest import RIGS, ROOT, run_cli
 bpy = pytest.importorskip("bpy")
 
 import avatargo_addon  # noqa: E402
-from avatargo_addon.core.calibration import DEVICE_ROLES, calibrate  # noqa: E402
+from avatargo_addon.core.batch import calibrate  # noqa: E402
+from avatargo_addon.core.devices import DEVICE_ROLES  # noqa: E402
 from avatargo_addon.core.logio import read_log  # noqa: E402
 
 
@@ -62,7 +63,7 @@ def replay_run(addon, cmu_log_path):
     """The panel's flow on a replay: Import Avatar, Connect (Replay), the log's trigger presses do
     the T-pose and the capture, then the avatar is driven; Blender's evaluation of the live pose is
     kept at every third solved tick."""
-    from avatargo_addon.blender.props import STATE
+    from avatargo_addon.blender.runtime import STATE
     from avatargo_addon.core.sources import VirtualClock
 
     bpy.ops.wm.read_homefile(use_empty=True)
@@ -108,8 +109,9 @@ def test_replay_walk_in_gives_batch_calibration(replay_run, cmu_log_path):
 
 def test_replay_pose_matches_batch_per_frame(replay_run, cmu_log_path):
     """Every bone head, fingers included, where batch retargeting puts it at the same time (< 1 mm)."""
-    from avatargo_addon.blender.retarget import sample_devices, sample_triggers
-    from avatargo_addon.core.solve import FingerOptions, prepare, solve, to_basis
+    from avatargo_addon.core.batch import sample_devices, sample_triggers
+    from avatargo_addon.core.grip import FingerOptions
+    from avatargo_addon.core.solve import prepare, solve, to_basis
 
     r = replay_run
     log = read_log(cmu_log_path)
@@ -132,7 +134,7 @@ def test_replay_pose_matches_batch_per_frame(replay_run, cmu_log_path):
 
 
 def test_switching_offsets_after_the_capture_gives_batch_fixed_offsets(addon, cmu_log_path):
-    from avatargo_addon.blender.props import STATE
+    from avatargo_addon.blender.runtime import STATE
 
     bpy.ops.wm.read_homefile(use_empty=True)
     bpy.ops.avatargo.import_avatar(filepath=RIGS["mixamo"])
@@ -154,7 +156,7 @@ def test_switching_offsets_after_the_capture_gives_batch_fixed_offsets(addon, cm
 
 def test_button_steps_give_batch_calibration_at_their_times(addon, cmu_log_path):
     """T-pose and Capture from the panel's buttons at chosen moments == batch --tpose-at/--capture-at."""
-    from avatargo_addon.blender.props import STATE
+    from avatargo_addon.blender.runtime import STATE
     from avatargo_addon.core.sources import VirtualClock
 
     bpy.ops.wm.read_homefile(use_empty=True)
@@ -167,7 +169,7 @@ def test_button_steps_give_batch_calibration_at_their_times(addon, cmu_log_path)
     d.session.source.use_clock(clock)
     s = d.session
     s.presses.clear()
-    s._on_press = lambda t: None  # the log's own presses are not used here: only the buttons
+    s.on_press = lambda t: None  # the log's own presses are not used here: only the buttons
     marks = {}
     while s.now() < 9.0:
         clock.advance(1.0 / 90.0)
@@ -223,7 +225,7 @@ def _draw_all(context) -> list[str]:
 
 
 def test_every_panel_state_draws(addon, cmu_log_path, tmp_path):
-    from avatargo_addon.blender.props import STATE
+    from avatargo_addon.blender.runtime import STATE
     from avatargo_addon.core.sources import VirtualClock
 
     bpy.ops.wm.read_homefile(use_empty=True)
@@ -270,7 +272,7 @@ def test_every_panel_state_draws(addon, cmu_log_path, tmp_path):
     sc.overlay = False
     assert not arm.show_in_front
     # lost tracking: the device shows it and the last pose is held
-    s._v[0, (s._count[0] - 1) % 512] = False
+    s.rings.v[0, (s.rings.count[0] - 1) % 512] = False
     s.source.status = "SteamVR stopped answering"
     texts = _draw_all(ctx)
     assert any("lost (holding)" in t for t in texts) and any("SteamVR stopped answering" in t for t in texts)
@@ -284,7 +286,7 @@ def test_every_panel_state_draws(addon, cmu_log_path, tmp_path):
 
 
 def _drive(ticks, record_at=None):
-    from avatargo_addon.blender.props import STATE
+    from avatargo_addon.blender.runtime import STATE
     from avatargo_addon.core.sources import VirtualClock
 
     assert bpy.ops.avatargo.session() == {"FINISHED"}
@@ -300,7 +302,7 @@ def _drive(ticks, record_at=None):
 
 
 def test_stop_restores_the_pose_and_keeps_the_take_as_the_action(addon, cmu_log_path, tmp_path):
-    from avatargo_addon.blender.props import STATE
+    from avatargo_addon.blender.runtime import STATE
 
     bpy.ops.wm.read_homefile(use_empty=True)
     bpy.ops.avatargo.import_avatar(filepath=RIGS["default"])
@@ -405,10 +407,11 @@ def test_steamvr_source_on_fake_hardware_keys_devices_by_serial(addon, cmu_log_p
     from fake_openvr import LogBackedVRSystem
 
     from avatargo_addon.blender import rigio
-    from avatargo_addon.blender.retarget import sample_devices, sample_triggers
+    from avatargo_addon.core.batch import sample_devices, sample_triggers
     from avatargo_addon.core.live import Session
     from avatargo_addon.core.skeleton import compute_tpose
-    from avatargo_addon.core.solve import FingerOptions, prepare, solve
+    from avatargo_addon.core.grip import FingerOptions
+    from avatargo_addon.core.solve import prepare, solve
     from avatargo_addon.core.sources import SteamVRSource, VirtualClock
 
     log = read_log(cmu_log_path)
@@ -443,7 +446,7 @@ def test_steamvr_source_on_fake_hardware_keys_devices_by_serial(addon, cmu_log_p
         else:
             s.tick()
         if s.stats.solved > solved:
-            times.append(s._t_solved)
+            times.append(s.t_solved)
             poses.append(s.last_pose.pos[0])
             targets.append(s.last_pose.targets[0])
             held.append(s.held.copy())
@@ -493,7 +496,7 @@ def _tick_with_lost(s, hw, serial):
 
 
 def test_loading_a_file_or_disabling_the_addon_ends_the_session(addon, cmu_log_path):
-    from avatargo_addon.blender.props import STATE
+    from avatargo_addon.blender.runtime import STATE
 
     for end in ("load", "unregister"):
         bpy.ops.wm.read_homefile(use_empty=True)
@@ -524,7 +527,7 @@ def test_mapping_presets_save_and_load(addon, tmp_path):
     assert bpy.ops.avatargo.preset_load(filepath=str(preset)) == {"FINISHED"}
     assert {it.role: it.bone for it in arm.avatargo_roles} == want
     # the same file is a --bone-map for the CLI
-    from avatargo_addon.blender.retarget import load_bone_map
+    from avatargo_addon.core.files import load_bone_map
 
     assert load_bone_map(str(preset))["right_foot"] == "foot_r"
     # a preset for another rig: the bones it names that this rig lacks are reported, not applied
@@ -542,7 +545,7 @@ def test_mapping_presets_save_and_load(addon, tmp_path):
 def test_calibration_saved_and_loaded_by_serial_and_rescaled(addon, cmu_log_path, tmp_path):
     import json
 
-    from avatargo_addon.blender.props import STATE
+    from avatargo_addon.blender.runtime import STATE
 
     bpy.ops.wm.read_homefile(use_empty=True)
     bpy.ops.avatargo.import_avatar(filepath=RIGS["mixamo"])
@@ -553,7 +556,8 @@ def test_calibration_saved_and_loaded_by_serial_and_rescaled(addon, cmu_log_path
     cal = tmp_path / "cal.json"
     assert bpy.ops.avatargo.calibration_save(filepath=str(cal)) == {"FINISHED"}
     data = json.loads(cal.read_text())
-    assert data["devices"] == d.session.calib.roles and all(v.startswith("LHR-") for v in data["devices"].values())
+    # one shape for every calibration file: the roles are keyed by device serial
+    assert data["roles"] == d.session.calib.roles and all(v.startswith("LHR-") for v in data["roles"].values())
     first = d.session.calib
     bpy.ops.avatargo.session_stop()
     # a new session: load it instead of walking in again
@@ -571,7 +575,7 @@ def test_calibration_saved_and_loaded_by_serial_and_rescaled(addon, cmu_log_path
     sc.scale = 0.0
     bpy.ops.avatargo.session_stop()
     # devices that are not here: refused with the serials named
-    data["roles"]["head"] = data["devices"]["head"] = "LHR-NOTHERE"
+    data["roles"]["head"] = "LHR-NOTHERE"
     cal.write_text(json.dumps(data))
     d = _drive(5)
     with pytest.raises(RuntimeError, match="LHR-NOTHERE"):
@@ -579,10 +583,40 @@ def test_calibration_saved_and_loaded_by_serial_and_rescaled(addon, cmu_log_path
     bpy.ops.avatargo.session_stop()
 
 
+def test_every_calibration_file_has_one_shape_and_loads_back(addon, cmu_log_path, tmp_path):
+    """The panel's Save Calibration and the file beside a take are written by one writer: the same
+    JSON, and each loads back to the session's calibration."""
+    import json
+
+    from avatargo_addon.core.files import load_calibration
+
+    bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.ops.avatargo.import_avatar(filepath=RIGS["mixamo"])
+    sc = bpy.context.scene.avatargo
+    sc.source, sc.replay_path = "REPLAY", cmu_log_path
+    d = _drive(700)
+    assert d.session.phase == "ready"
+    take = tmp_path / "take.csv"
+    d.start_recording(str(take))
+    d.stop_recording(bake_take=False)
+    panel = tmp_path / "panel.json"
+    assert bpy.ops.avatargo.calibration_save(filepath=str(panel)) == {"FINISHED"}
+    beside = tmp_path / "take.calibration.json"
+    assert json.loads(panel.read_text()) == json.loads(beside.read_text())
+    want = d.session.calib
+    for path in (panel, beside):
+        got = load_calibration(str(path))
+        assert got.roles == want.roles and got.mode == want.mode and abs(got.scale - want.scale) < 1e-12
+        for r in DEVICE_ROLES:
+            assert np.abs(got.offsets[r][0] - want.offsets[r][0]).max() < 1e-12
+            assert np.abs(got.offsets[r][1] - want.offsets[r][1]).max() < 1e-12
+    bpy.ops.avatargo.session_stop()
+
+
 def test_samples_kept_for_a_recording_stay_bounded(cmu_log_path):
     """An hour of devices before anyone presses Record costs at most HISTORY_MAX_S of samples."""
     from avatargo_addon.blender import rigio
-    from avatargo_addon.core import live
+    from avatargo_addon.core import live, recorder
     from avatargo_addon.core.skeleton import compute_tpose
     from avatargo_addon.core.sources import ReplaySource, Samples, VirtualClock
 
@@ -596,13 +630,13 @@ def test_samples_kept_for_a_recording_stay_bounded(cmu_log_path):
     one = lambda t: Samples(np.full(D, t), np.arange(D), np.zeros((D, 3)), np.tile([1.0, 0, 0, 0], (D, 1)),  # noqa: E731
                             np.ones(D, dtype=bool), np.full(D, np.nan), np.full(D, np.nan))
     for k in range(36000):  # an hour at 10 Hz
-        s._ingest(one(k / 10.0))
+        s.ingest(one(k / 10.0))
         if k == 100:
             s.t_tpose = 9.0  # a walk-in long ago
-    span = s._history[-1].t[-1] - s._history[0].t[0]
-    assert live.HISTORY_MAX_S <= span < live.HISTORY_MAX_S + 60.0
-    assert len(s._history) < 2 * live.HISTORY_MERGE
-    assert sum(x.n for x in s._history) <= (live.HISTORY_MAX_S + 60.0) * 10 * D
+    span = s.history.batches[-1].t[-1] - s.history.batches[0].t[0]
+    assert recorder.HISTORY_MAX_S <= span < recorder.HISTORY_MAX_S + 60.0
+    assert len(s.history.batches) < 2 * recorder.HISTORY_MERGE
+    assert sum(x.n for x in s.history.batches) <= (recorder.HISTORY_MAX_S + 60.0) * 10 * D
 
 
 class _Event:
@@ -615,7 +649,7 @@ def test_the_modal_operator_ticks_on_timer_events_passes_others_through_and_esc_
     import types
 
     from avatargo_addon.blender.live_ops import AVATARGO_OT_session
-    from avatargo_addon.blender.props import STATE
+    from avatargo_addon.blender.runtime import STATE
     from avatargo_addon.core.sources import VirtualClock
 
     bpy.ops.wm.read_homefile(use_empty=True)

@@ -53,7 +53,7 @@ def test_invalid_samples_hold_the_last_valid_pose(tmp_path):
         "0.3,A,tracker,,3,1,0,1,0,0,0,1,,",
     ]) + "\n"
     log = read_log(write(tmp_path, text))
-    p, _, held = sample_track(log.devices["A"], np.array([0.05, 0.1, 0.25, 0.3]))
+    p, _, held = sample_track(log.devices["A"].in_blender(), np.array([0.05, 0.1, 0.25, 0.3]))
     # SteamVR x stays x in Blender
     assert np.allclose(p[:, 0], [0.5, 1.0, 1.0, 3.0])
     assert held.tolist() == [False, False, True, False]

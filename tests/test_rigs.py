@@ -90,6 +90,7 @@ def test_an_armature_object_with_rotation_and_centimetre_scale_gives_the_same_mo
     from mathutils import Matrix
 
     from avatargo_addon.blender import retarget
+    from avatargo_addon.core.batch import Options
     from avatargo_addon.blender.retarget import joint_world_positions
 
     arm, _ = load(RIGS["mixamo"])
@@ -106,7 +107,7 @@ def test_an_armature_object_with_rotation_and_centimetre_scale_gives_the_same_mo
     runs = {}
     for name, rig in (("plain", RIGS["mixamo"]), ("cm", odd)):
         out = str(tmp_path / f"{name}.blend")
-        runs[name] = retarget.run(rig, cmu_log_path, out, retarget.Options(quiet=True))
+        runs[name] = retarget.run(rig, cmu_log_path, out, Options(quiet=True))
         bpy.ops.wm.open_mainfile(filepath=out)
         a = next(o for o in bpy.data.objects if o.type == "ARMATURE")
         bones = [a.data.bones[i].name for i in (runs[name].rig.idx(r) for r in ("hips", "left_hand", "right_foot", "head"))]

@@ -13,15 +13,19 @@ import time
 
 import bpy
 import numpy as np
+from mathutils import Matrix
 
+from ..core.batch import frame_times, sample_devices, sample_triggers
 from ..core.calibration import Calibration
 from ..core.errors import AvatarGoError, CalibrationError
-from ..core.live import Session, SessionOptions, check_recording_path
+from ..core.files import load_calibration, save_calibration
+from ..core.live import Session, SessionOptions, check_tick_rate
 from ..core.logio import read_log
+from ..core.recorder import check_recording_path
 from ..core.skeleton import compute_tpose
 from ..core.solve import solve, to_basis
+from ..core.sources import ReplaySource, Source, SteamVRSource, VirtualClock
 from . import bake, rigio
-from .retarget import frame_times, sample_devices, sample_triggers
 
 DEVICES_COLLECTION = "AvatarGo Live Devices"
 
@@ -92,8 +96,6 @@ class Driver:
         return changed
 
     def _apply_scale(self, scale: float) -> None:
-        from mathutils import Matrix
-
         self.arm.matrix_world = Matrix.Diagonal((scale, scale, scale, 1.0)) @ self.start_matrix
         self._scaled_for = self.session.placement
 
@@ -175,7 +177,7 @@ class Driver:
         if times.size < 2:
             raise AvatarGoError("the take is shorter than two frames; nothing was baked")
         P, Q, _ = sample_devices(log, s.calib, times)
-        st = s.setup if (s.opts.fingers and s.setup.grip is not None) else s._setup_body
+        st = s.setup if (s.opts.fingers and s.setup.grip is not None) else s.body_setup
         trig = sample_triggers(log, s.calib, times) if st.grip is not None else None
         rot, loc = to_basis(st, solve(st, P, Q, trig))
         arm = self.arm
@@ -193,17 +195,12 @@ class Driver:
 
     # --- calibration files -------------------------------------------------------------------------
     def save_calibration(self, path: str) -> None:
-        from .retarget import write_json_atomic
-
+        """The session's calibration (roles keyed by device serial) as a calibration file."""
         if self.session.calib is None:
             raise CalibrationError("nothing to save: capture the offsets first")
-        data = self.session.calib.to_json()
-        data["devices"] = {r: s for r, s in self.session.calib.roles.items()}  # keyed by serial
-        write_json_atomic(path, data)
+        save_calibration(path, self.session.calib)
 
     def load_calibration(self, path: str, scale: float | None = None) -> Calibration:
-        from .retarget import load_calibration
-
         calib = load_calibration(path)
         if scale is not None and abs(scale - calib.scale) > 1e-9:
             calib = calib.rescaled(scale)
@@ -261,10 +258,8 @@ def _to_nla(arm, action) -> None:
     tr.mute = True
 
 
-def open_source(replay: str | None, speed: float = 1.0, loop: bool = False, clock=None):
+def open_source(replay: str | None, speed: float = 1.0, loop: bool = False, clock=None) -> Source:
     """A replay of ``replay`` (a tracker log), else SteamVR. Raises one-line errors."""
-    from ..core.sources import ReplaySource, SteamVRSource
-
     if replay:
         return ReplaySource(read_log(replay, require_full_set=True), speed=speed, loop=loop, clock=clock)
     return SteamVRSource(clock=clock)
@@ -275,10 +270,7 @@ def run_headless(rig_path: str, replay: str | None, ticks: int | None = None, re
                  opts: SessionOptions | None = None, out=print) -> dict:
     """``avatargo live``: the modal operator's tick, headless, on a replay (or SteamVR) in real time
     or, with ``fast``, as fast as possible (the replay's clock moves one tick period per tick)."""
-    from ..core.sources import VirtualClock
-
-    if not (1.0 <= rate <= 1000.0):
-        raise AvatarGoError(f"--rate {rate:g}: must be between 1 and 1000 Hz")
+    check_tick_rate(rate)
     if ticks is not None and ticks < 1:
         raise AvatarGoError(f"--ticks {ticks}: must be 1 or more")
     if record:
@@ -289,7 +281,7 @@ def run_headless(rig_path: str, replay: str | None, ticks: int | None = None, re
     rigio.reset_scene()
     arm = rigio.import_rig(rig_path)
     driver = Driver(arm, source, opts, empties=False, period=period)
-    if hasattr(source, "rewind"):
+    if isinstance(source, ReplaySource):
         source.rewind()  # the replay starts now, not before the rig was imported
     s = driver.session
     if record:
@@ -311,7 +303,7 @@ def run_headless(rig_path: str, replay: str | None, ticks: int | None = None, re
             if s.phase != phase:
                 phase = s.phase
                 out(f"t={s.now():.2f} s: {s.message}")
-            if source.finished and not s._pending:
+            if source.finished and not s.pending:
                 break
     except KeyboardInterrupt:
         out("interrupted")

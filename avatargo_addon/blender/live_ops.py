@@ -12,27 +12,12 @@ from bpy.props import BoolProperty, StringProperty
 from bpy_extras.io_utils import ExportHelper, ImportHelper
 
 from ..core.errors import AvatarGoError
-from ..core.humanoid import OPTIONAL_SIDED, REQUIRED, SIDES
+from ..core.files import load_bone_map, save_bone_map
 from ..core.live import SessionOptions
 from . import rigio
-from .props import STATE
-
-ROOT_PACKAGE = __package__.rsplit(".", 1)[0]  # bl_ext.<repo>.avatargo once installed
-
-
-def user_dir(sub: str) -> str:
-    """The add-on's own user folder (``extension_path_user``), for presets, calibrations and takes."""
-    try:
-        return bpy.utils.extension_path_user(ROOT_PACKAGE, path=sub, create=True)
-    except (ValueError, RuntimeError, KeyError):  # running from a source checkout, not as an extension
-        path = os.path.join(bpy.utils.user_resource("CONFIG", path="avatargo"), sub)
-        os.makedirs(path, exist_ok=True)
-        return path
-
-
-def _arm(context):
-    ob = context.active_object
-    return ob if ob is not None and ob.type == "ARMATURE" else None
+from .live import Driver, open_source
+from .operators import fill_roles, reports_errors
+from .runtime import STATE, active_armature, redraw, redraw_every, stop_session, user_dir
 
 
 # --- bone mapping and presets -----------------------------------------------------------------------
@@ -44,19 +29,6 @@ class _JsonFile:
     filter_glob: StringProperty(default="*.json", options={"HIDDEN"})
 
 
-def fill_roles(arm, mapping: dict[str, str]) -> list[str]:
-    """Put ``mapping`` into the armature's editable role table; returns the missing required roles."""
-    items = arm.avatargo_roles
-    items.clear()
-    roles = list(REQUIRED) + ["neck", "chest"] + [f"{s}_{r}" for s in SIDES for r in OPTIONAL_SIDED]
-    for r in roles:
-        it = items.add()
-        it.role = r
-        it.bone = mapping.get(r, "")
-        it.required = r in REQUIRED
-    return [r for r in REQUIRED if not mapping.get(r)]
-
-
 class AVATARGO_OT_map_bones(bpy.types.Operator):
     """Map the armature's bones to the humanoid roles automatically (any naming convention)"""
 
@@ -66,15 +38,16 @@ class AVATARGO_OT_map_bones(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return _arm(context) is not None
+        return active_armature(context) is not None
 
+    @reports_errors
     def execute(self, context):
-        arm = _arm(context)
+        arm = active_armature(context)
         rig = rigio.rig_from_object(arm)
         try:
             hmap = rig.map()
             mapping = hmap.as_names()
-        except AvatarGoError as exc:
+        except AvatarGoError as exc:  # imported, but not mapped: the table shows what is missing
             fill_roles(arm, {})
             self.report({"WARNING"}, f"{exc}; pick the missing bones in the table")
             return {"FINISHED"}
@@ -92,25 +65,19 @@ class AVATARGO_OT_preset_save(_JsonFile, bpy.types.Operator, ExportHelper):
 
     @classmethod
     def poll(cls, context):
-        a = _arm(context)
+        a = active_armature(context)
         return a is not None and len(a.avatargo_roles) > 0
 
     def invoke(self, context, event):
-        self.filepath = os.path.join(user_dir("presets"), f"{bpy.path.clean_name(_arm(context).name)}.json")
+        self.filepath = os.path.join(user_dir("presets"), f"{bpy.path.clean_name(active_armature(context).name)}.json")
         return super().invoke(context, event)
 
+    @reports_errors
     def execute(self, context):
-        from .retarget import write_json_atomic
-
-        arm = _arm(context)
-        data = {"format": "avatargo-bone-map", "version": 1, "rig": arm.name,
-                "bones": {it.role: it.bone for it in arm.avatargo_roles if it.bone}}
-        try:
-            write_json_atomic(bpy.path.abspath(self.filepath), data)
-        except (AvatarGoError, OSError) as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
-        self.report({"INFO"}, f"Saved {len(data['bones'])} roles to {self.filepath}")
+        arm = active_armature(context)
+        bones = {it.role: it.bone for it in arm.avatargo_roles if it.bone}
+        save_bone_map(bpy.path.abspath(self.filepath), arm.name, bones)
+        self.report({"INFO"}, f"Saved {len(bones)} roles to {self.filepath}")
         return {"FINISHED"}
 
 
@@ -123,21 +90,16 @@ class AVATARGO_OT_preset_load(_JsonFile, bpy.types.Operator, ImportHelper):
 
     @classmethod
     def poll(cls, context):
-        return _arm(context) is not None
+        return active_armature(context) is not None
 
     def invoke(self, context, event):
         self.filepath = user_dir("presets") + os.sep
         return super().invoke(context, event)
 
+    @reports_errors
     def execute(self, context):
-        from .retarget import load_bone_map
-
-        arm = _arm(context)
-        try:
-            bones = load_bone_map(bpy.path.abspath(self.filepath))
-        except AvatarGoError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+        arm = active_armature(context)
+        bones = load_bone_map(bpy.path.abspath(self.filepath))
         have = {b.name for b in arm.data.bones}
         unknown = sorted(b for b in bones.values() if b not in have)
         mapping = {r: b for r, b in bones.items() if b in have}
@@ -160,34 +122,13 @@ def session_options(settings) -> SessionOptions:
                           scale=settings.scale or None)
 
 
-def open_source(settings):
-    from .live import open_source as _open
-
+def source_from(settings):
+    """The panel's device source: a replay of its log, else SteamVR."""
     if settings.source == "REPLAY":
-        path = bpy.path.abspath(settings.replay_path)
         if not settings.replay_path:
             raise AvatarGoError("choose a tracker log to replay")
-        return _open(path, speed=settings.replay_speed, loop=settings.replay_loop)
-    return _open(None)
-
-
-def _redraw(context) -> None:
-    screen = getattr(context, "screen", None)
-    for area in (screen.areas if screen else ()):
-        if area.type == "VIEW_3D":
-            area.tag_redraw()
-
-
-def stop_session(restore: bool = True) -> None:
-    """End the running session from anywhere (the Stop button, file load, unregister)."""
-    d = STATE.driver
-    STATE.driver = None
-    if d is not None:
-        STATE.last_stats = d.session.stats.summary()
-        try:
-            d.stop(restore=restore)
-        except Exception as exc:  # never let a stop fail loudly in Blender
-            STATE.message = f"the session stopped with an error: {exc}"
+        return open_source(bpy.path.abspath(settings.replay_path), speed=settings.replay_speed, loop=settings.replay_loop)
+    return open_source(None)
 
 
 class AVATARGO_OT_session(bpy.types.Operator):
@@ -201,30 +142,26 @@ class AVATARGO_OT_session(bpy.types.Operator):
 
     @classmethod
     def poll(cls, context):
-        return _arm(context) is not None and STATE.driver is None
+        return active_armature(context) is not None and STATE.driver is None
 
     def invoke(self, context, event):
         return self.execute(context)
 
+    @reports_errors
     def execute(self, context):
-        from .live import Driver
-
         settings = context.scene.avatargo
         STATE.message = ""
         try:
-            source = open_source(settings)
+            source = source_from(settings)
+            try:
+                STATE.driver = Driver(active_armature(context), source, session_options(settings),
+                                      empties=settings.show_devices, period=1.0 / settings.rate)
+            except BaseException:
+                source.close()
+                raise
         except AvatarGoError as exc:
-            STATE.message = str(exc)
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
-        try:
-            STATE.driver = Driver(_arm(context), source, session_options(settings), empties=settings.show_devices,
-                                  period=1.0 / settings.rate)
-        except AvatarGoError as exc:
-            source.close()
-            STATE.message = str(exc)
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+            STATE.message = str(exc)  # the panel keeps saying why (SteamVR is not running, ...)
+            raise
         STATE.stop_requested = False
         wm = context.window_manager
         if bpy.app.background or context.window is None:  # headless (tests): the caller ticks the driver
@@ -241,7 +178,7 @@ class AVATARGO_OT_session(bpy.types.Operator):
         d = STATE.driver
         took = bool(d is not None and d.takes)
         stop_session(restore=restore)
-        _redraw(context)
+        redraw(context)
         return {"FINISHED"} if took or not restore else {"CANCELLED"}
 
     def modal(self, context, event):
@@ -265,8 +202,8 @@ class AVATARGO_OT_session(bpy.types.Operator):
                 STATE.message = "the replay has ended"
                 return self._finish(context, restore=False)
             self._n += 1
-            if self._n % 9 == 0:  # the panel's live figures, ten times a second
-                _redraw(context)
+            if self._n % redraw_every(d.period) == 0:  # the panel's live figures, about ten times a second
+                redraw(context)
         return {"PASS_THROUGH"}
 
 
@@ -284,6 +221,7 @@ class AVATARGO_OT_session_stop(_InSession, bpy.types.Operator):
     bl_idname = "avatargo.session_stop"
     bl_label = "Stop"
 
+    @reports_errors
     def execute(self, context):
         STATE.stop_requested = True
         if bpy.app.background or context.window is None:  # no modal loop headless: stop here
@@ -298,6 +236,7 @@ class AVATARGO_OT_tpose(_InSession, bpy.types.Operator):
     bl_label = "T-pose"
     countdown: BoolProperty(name="Countdown", default=False)
 
+    @reports_errors
     def execute(self, context):
         s = STATE.driver.session
         delay = float(context.scene.avatargo.countdown) if self.countdown else 0.0
@@ -316,6 +255,7 @@ class AVATARGO_OT_capture(bpy.types.Operator):
     def poll(cls, context):
         return STATE.driver is not None and STATE.driver.session.phase in ("walk_in", "ready")
 
+    @reports_errors
     def execute(self, context):
         STATE.driver.session.request("capture")  # after a capture: again, with the same T-pose
         return {"FINISHED"}
@@ -331,6 +271,7 @@ class AVATARGO_OT_drive(bpy.types.Operator):
     def poll(cls, context):
         return STATE.driver is not None and STATE.driver.session.phase == "ready"
 
+    @reports_errors
     def execute(self, context):
         s = STATE.driver.session
         s.set_driving(not s.driving)
@@ -343,22 +284,19 @@ class AVATARGO_OT_record(_InSession, bpy.types.Operator):
     bl_idname = "avatargo.record"
     bl_label = "Record"
 
+    @reports_errors
     def execute(self, context):
         d = STATE.driver
         settings = context.scene.avatargo
-        try:
-            if d.session.recorder is None:
-                folder = bpy.path.abspath(settings.record_dir) if settings.record_dir else user_dir("takes")
-                path = os.path.join(folder, f"avatargo-take-{time.strftime('%Y%m%d-%H%M%S')}.csv")
-                d.start_recording(path)
-                self.report({"INFO"}, f"Recording {path}")
-            else:
-                path = d.session.recorder.path
-                name = d.stop_recording(bake_take=True)
-                self.report({"INFO"}, f"Recorded {path}" + (f"; baked as '{name}'" if name else " (not calibrated: not baked)"))
-        except AvatarGoError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+        if d.session.recorder is None:
+            folder = bpy.path.abspath(settings.record_dir) if settings.record_dir else user_dir("takes")
+            path = os.path.join(folder, f"avatargo-take-{time.strftime('%Y%m%d-%H%M%S')}.csv")
+            d.start_recording(path)
+            self.report({"INFO"}, f"Recording {path}")
+        else:
+            path = d.session.recorder.path
+            name = d.stop_recording(bake_take=True)
+            self.report({"INFO"}, f"Recorded {path}" + (f"; baked as '{name}'" if name else " (not calibrated: not baked)"))
         return {"FINISHED"}
 
 
@@ -376,12 +314,9 @@ class AVATARGO_OT_calibration_save(_JsonFile, bpy.types.Operator, ExportHelper):
         self.filepath = os.path.join(user_dir("calibrations"), f"{bpy.path.clean_name(STATE.driver.arm_name)}.json")
         return super().invoke(context, event)
 
+    @reports_errors
     def execute(self, context):
-        try:
-            STATE.driver.save_calibration(bpy.path.abspath(self.filepath))
-        except (AvatarGoError, OSError) as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+        STATE.driver.save_calibration(bpy.path.abspath(self.filepath))
         self.report({"INFO"}, f"Saved {self.filepath}")
         return {"FINISHED"}
 
@@ -392,13 +327,10 @@ class AVATARGO_OT_calibration_load(_InSession, _JsonFile, bpy.types.Operator, Im
     bl_idname = "avatargo.calibration_load"
     bl_label = "Load Calibration"
 
+    @reports_errors
     def execute(self, context):
         scale = context.scene.avatargo.scale or None
-        try:
-            calib = STATE.driver.load_calibration(bpy.path.abspath(self.filepath), scale)
-        except AvatarGoError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+        calib = STATE.driver.load_calibration(bpy.path.abspath(self.filepath), scale)
         self.report({"INFO"}, f"Loaded the calibration (scale {calib.scale:.3f})")
         return {"FINISHED"}
 
@@ -413,33 +345,10 @@ class AVATARGO_OT_rescale(bpy.types.Operator):
     def poll(cls, context):
         return STATE.driver is not None and context.scene.avatargo.scale > 0
 
+    @reports_errors
     def execute(self, context):
         STATE.driver.rescale(context.scene.avatargo.scale)
         return {"FINISHED"}
-
-
-# --- overlay --------------------------------------------------------------------------------------
-
-_OVERLAY_SAVED: dict = {}
-
-
-def apply_overlay(context, on: bool) -> None:
-    """The paper's overlaid avatar: the viewport in X-ray at 40 % so the avatar is seen over the
-    device empties, the armature in front. Off puts the viewport back as it was."""
-    screen = getattr(context, "screen", None)
-    for area in (screen.areas if screen else ()):
-        if area.type != "VIEW_3D":
-            continue
-        sh = area.spaces.active.shading
-        key = area.as_pointer()
-        if on:
-            _OVERLAY_SAVED.setdefault(key, (sh.show_xray, sh.xray_alpha))
-            sh.show_xray, sh.xray_alpha = True, 0.4
-        elif key in _OVERLAY_SAVED:
-            sh.show_xray, sh.xray_alpha = _OVERLAY_SAVED.pop(key)
-    arm = _arm(context)
-    if arm is not None:
-        arm.show_in_front = on
 
 
 CLASSES = (AVATARGO_OT_map_bones, AVATARGO_OT_preset_save, AVATARGO_OT_preset_load, AVATARGO_OT_session,

@@ -1,6 +1,11 @@
-"""Thin operators: validate, call the same code as the CLI, report. CANCELLED only when nothing changed."""
+"""Thin operators: validate, call the same code as the CLI, report. CANCELLED only when nothing changed.
+
+Every operator's ``execute`` is wrapped in :func:`reports_errors`: an error the user can fix becomes
+one report and CANCELLED, never a traceback.
+"""
 from __future__ import annotations
 
+import functools
 import json
 import os
 
@@ -8,9 +13,40 @@ import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, StringProperty
 from bpy_extras.io_utils import ImportHelper
 
+from ..core.batch import Options
 from ..core.errors import AvatarGoError
 from ..core.fingers import CONTROLLERS
+from ..core.humanoid import ALL_ROLES, REQUIRED
 from . import retarget, rigio
+from .runtime import active_armature
+
+
+def reports_errors(execute):
+    """Wrap an operator's ``execute``: an :class:`AvatarGoError` or an ``OSError`` is reported (and
+    kept for the panel) and the operator returns CANCELLED."""
+
+    @functools.wraps(execute)
+    def wrapper(self, context):
+        try:
+            return execute(self, context)
+        except (AvatarGoError, OSError) as exc:
+            msg = str(exc) if isinstance(exc, AvatarGoError) else f"{exc.filename or ''}: {exc.strerror or exc}"
+            self.report({"ERROR"}, msg)
+            return {"CANCELLED"}
+
+    return wrapper
+
+
+def fill_roles(arm, mapping: dict[str, str]) -> list[str]:
+    """Put ``mapping`` into the armature's editable role table; returns the missing required roles."""
+    items = arm.avatargo_roles
+    items.clear()
+    for r in ALL_ROLES:
+        it = items.add()
+        it.role = r
+        it.bone = mapping.get(r, "")
+        it.required = r in REQUIRED
+    return [r for r in REQUIRED if not mapping.get(r)]
 
 
 def finger_summary(hmap) -> str:
@@ -18,14 +54,6 @@ def finger_summary(hmap) -> str:
     parts = [f"{side} {sum(min(len(ch), 3) for ch in hmap.fingers[side].values())}"
              for side in ("left", "right") if hmap.fingers.get(side)]
     return ", ".join(parts) if parts else "none"
-
-
-def _armature(context, name: str):
-    if name:
-        ob = bpy.data.objects.get(name)
-        return ob if ob is not None and ob.type == "ARMATURE" else None
-    ob = context.active_object
-    return ob if ob is not None and ob.type == "ARMATURE" else None
 
 
 class AVATARGO_OT_import_avatar(bpy.types.Operator, ImportHelper):
@@ -37,16 +65,13 @@ class AVATARGO_OT_import_avatar(bpy.types.Operator, ImportHelper):
 
     filter_glob: StringProperty(default="*.fbx;*.glb;*.gltf;*.bvh", options={"HIDDEN"})
 
+    @reports_errors
     def execute(self, context):
         path = bpy.path.abspath(self.filepath)
         if path.lower().endswith(".blend"):  # opening it would replace the user's file
             self.report({"ERROR"}, f"{os.path.basename(path)}: use File > Append for rigs in .blend files")
             return {"CANCELLED"}
-        try:
-            arm = rigio.import_rig(path)
-        except AvatarGoError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+        arm = rigio.import_rig(path)
         for o in context.view_layer.objects:
             o.select_set(False)
         arm.select_set(True)
@@ -59,8 +84,6 @@ class AVATARGO_OT_import_avatar(bpy.types.Operator, ImportHelper):
             return {"FINISHED"}
         arm["avatargo_mapping"] = json.dumps(hmap.as_names())
         arm["avatargo_fingers"] = finger_summary(hmap)
-        from .live_ops import fill_roles
-
         fill_roles(arm, hmap.as_names())
         self.report({"INFO"}, f"Imported {arm.name}: {len(rig.names)} bones, mapped as {hmap.convention}; "
                               f"fingers: {arm['avatargo_fingers']}")
@@ -93,23 +116,20 @@ class AVATARGO_OT_retarget_log(bpy.types.Operator, ImportHelper):
 
     @classmethod
     def poll(cls, context):
-        return context.active_object is not None and context.active_object.type == "ARMATURE"
+        return active_armature(context) is not None
 
+    @reports_errors
     def execute(self, context):
-        arm = _armature(context, self.armature)
+        arm = active_armature(context, self.armature)
         if arm is None:
             self.report({"ERROR"}, "Select the avatar's armature first")
             return {"CANCELLED"}
         scene = context.scene
         fps = self.fps or scene.render.fps / scene.render.fps_base
-        opts = retarget.Options(offsets=self.offsets, fps=fps, quiet=True, own_scene=False, fingers=self.fingers,
+        opts = Options(offsets=self.offsets, fps=fps, quiet=True, own_scene=False, fingers=self.fingers,
                                 controller=None if self.controller == "LOG" else self.controller.lower(),
                                 grip_fit=self.grip_fit)
-        try:
-            res = retarget.run(None, bpy.path.abspath(self.filepath), None, opts, armature=arm)
-        except AvatarGoError as exc:
-            self.report({"ERROR"}, str(exc))
-            return {"CANCELLED"}
+        res = retarget.run(None, bpy.path.abspath(self.filepath), None, opts, armature=arm)
         rc = res.report["residual_cm"]
         fr = res.report["fingers"]
         grip = (f"; fingers on the controllers within {max(h['mean_abs_sdf_mm'] for h in fr['hands'].values()):.1f} mm"

@@ -1,4 +1,5 @@
-"""The add-on's settings (saved with the .blend) and the live session's run-time state (not saved)."""
+"""The add-on's settings, saved with the .blend: one namespace per ID type (``Scene.avatargo``,
+``Object.avatargo_roles``). The run-time state is :mod:`.runtime`'s."""
 from __future__ import annotations
 
 import bpy
@@ -6,18 +7,8 @@ from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProp
                        StringProperty)
 
 from ..core.fingers import CONTROLLERS
-
-
-class State:
-    """Run-time state of the one live session (a session drives one armature)."""
-
-    driver = None  # blender.live.Driver while a session runs
-    stop_requested = False
-    message = ""  # the last plain message for the panel (e.g. SteamVR is not running)
-    last_stats: dict | None = None  # the statistics of the last session, shown after it ended
-
-
-STATE = State()
+from ..core.live import TICK_RATE_RANGE
+from .runtime import STATE, apply_overlay
 
 
 def _update_fingers(self, context):
@@ -27,9 +18,7 @@ def _update_fingers(self, context):
 
 
 def _update_overlay(self, context):
-    from . import live_ops
-
-    live_ops.apply_overlay(context, self.overlay)
+    apply_overlay(context, self.overlay)
 
 
 def _update_empties(self, context):
@@ -59,7 +48,8 @@ class AvatarGoSettings(bpy.types.PropertyGroup):
     replay_path: StringProperty(name="Log", subtype="FILE_PATH", description="Tracker log (.csv) to replay")
     replay_loop: BoolProperty(name="Loop", default=False, description="Start the replay again at its end")
     replay_speed: FloatProperty(name="Speed", default=1.0, min=0.1, max=4.0, description="Replay speed (1: real time)")
-    rate: FloatProperty(name="Rate", default=90.0, min=10.0, max=240.0, subtype="NONE", description="Ticks per second")
+    rate: FloatProperty(name="Rate", default=90.0, min=TICK_RATE_RANGE[0], max=TICK_RATE_RANGE[1], soft_max=240.0,
+                        subtype="NONE", description="Ticks per second")
     countdown: IntProperty(name="Countdown", default=3, min=0, max=10, description="Seconds before a T-pose taken with the button")
     offsets: EnumProperty(name="Offsets", items=(
         ("exact", "Exact", "Measured at the walk-in (the paper's method)"),

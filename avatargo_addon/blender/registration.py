@@ -6,6 +6,7 @@ import bpy
 from bpy.app.handlers import persistent
 
 from . import live_ops, operators, props, ui
+from .runtime import STATE, stop_session
 
 CLASSES = (operators.AVATARGO_OT_import_avatar, operators.AVATARGO_OT_retarget_log) + live_ops.CLASSES + ui.PANELS
 
@@ -13,9 +14,9 @@ CLASSES = (operators.AVATARGO_OT_import_avatar, operators.AVATARGO_OT_retarget_l
 @persistent
 def _on_load_pre(*_args) -> None:
     """A file is being loaded: the session's armature is about to go; stop without touching it."""
-    if props.STATE.driver is not None:
-        props.STATE.stop_requested = True
-        live_ops.stop_session(restore=False)
+    if STATE.driver is not None:
+        STATE.stop_requested = True
+        stop_session(restore=False)
 
 
 def register() -> None:
@@ -27,8 +28,8 @@ def register() -> None:
 
 
 def unregister() -> None:
-    props.STATE.stop_requested = True
-    live_ops.stop_session(restore=True)  # the modal operator sees the request and ends on its next event
+    STATE.stop_requested = True
+    stop_session(restore=True)  # the modal operator sees the request and ends on its next event
     for h in list(bpy.app.handlers.load_pre):
         if getattr(h, "__name__", "") == "_on_load_pre" and getattr(h, "__module__", "") == __name__:
             bpy.app.handlers.load_pre.remove(h)

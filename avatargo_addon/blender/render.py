@@ -7,7 +7,9 @@ import tempfile
 
 import bpy
 import numpy as np
+from mathutils import Matrix, Quaternion, Vector
 
+from ..core.fingers import controller_for
 from . import rigio
 from .meshes import capsule, material
 
@@ -132,9 +134,6 @@ def render_hand(blend: str, frames: list[int], side: str, labels: list[str] | No
     """Close-ups of one hand around its controller at ``frames`` of a retargeted .blend, side by
     side: the controller's capsule drawn where the grip holds it (attached to the hand), the camera
     at the same place relative to the controller in every tile (chosen at ``frames[view_from]``)."""
-    from mathutils import Matrix, Quaternion, Vector
-
-    from ..core.fingers import controller_for
 
     with rigio.quiet():
         bpy.ops.wm.open_mainfile(filepath=blend, load_ui=False)
@@ -181,7 +180,6 @@ def _clear_view(arm, hand_bone: str, dev, centre, side: str) -> np.ndarray:
     """A camera position looking at ``centre`` from the fingers' side of the handle, on a line of
     sight the body leaves open (a ray from the camera must first meet the scene near the hand) and as
     far from the other bones as can be."""
-    from mathutils import Vector
 
     scene = bpy.context.scene
     mwn = np.array(arm.matrix_world)

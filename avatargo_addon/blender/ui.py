@@ -7,19 +7,10 @@ from __future__ import annotations
 
 import bpy
 
-from .props import STATE
+from ..core.devices import DEVICE_ROLES
+from .runtime import STATE, active_armature, session
 
 STEP_ICON = {True: "CHECKMARK", False: "RADIOBUT_OFF"}
-
-
-def _arm(context):
-    ob = context.active_object
-    return ob if ob is not None and ob.type == "ARMATURE" else None
-
-
-def _session():
-    d = STATE.driver
-    return None if d is None else d.session
 
 
 class _Sub:
@@ -38,11 +29,11 @@ class AVATARGO_PT_main(bpy.types.Panel):
 
     def draw(self, context):
         layout = self.layout
-        s = _session()
+        s = session()
         if STATE.message:
             layout.label(text=STATE.message, icon="ERROR")
         if s is None:
-            arm = _arm(context)
+            arm = active_armature(context)
             nxt = "Import or select an avatar" if arm is None else "Choose a source and press Connect"
             layout.label(text=f"Next: {nxt}", icon="INFO")
         else:
@@ -55,7 +46,7 @@ class AVATARGO_PT_avatar(_Sub, bpy.types.Panel):
 
     def draw(self, context):
         layout = self.layout
-        arm = _arm(context)
+        arm = active_armature(context)
         col = layout.column(align=True)
         col.operator("avatargo.import_avatar", icon="IMPORT")
         if arm is None:
@@ -83,7 +74,7 @@ class AVATARGO_PT_avatar(_Sub, bpy.types.Panel):
                 row.prop_search(it, "bone", arm.data, "bones", text=it.role)
         else:
             layout.label(text="Press Map Bones to see and edit the mapping", icon="INFO")
-        s = _session()
+        s = session()
         settings = context.scene.avatargo
         col = layout.column(align=True)
         if s is not None:
@@ -102,7 +93,7 @@ class AVATARGO_PT_devices(_Sub, bpy.types.Panel):
     def draw(self, context):
         layout = self.layout
         settings = context.scene.avatargo
-        s = _session()
+        s = session()
         col = layout.column(align=True)
         col.enabled = s is None
         col.prop(settings, "source", expand=True)
@@ -144,7 +135,7 @@ class AVATARGO_PT_walkin(_Sub, bpy.types.Panel):
     def draw(self, context):
         layout = self.layout
         settings = context.scene.avatargo
-        s = _session()
+        s = session()
         if s is None:
             layout.label(text="Connect first (2. Devices)", icon="INFO")
             return
@@ -182,7 +173,7 @@ class AVATARGO_PT_drive(_Sub, bpy.types.Panel):
     def draw(self, context):
         layout = self.layout
         settings = context.scene.avatargo
-        s = _session()
+        s = session()
         row = layout.row(align=True)
         row.prop(settings, "fingers")
         row.prop(settings, "overlay")
@@ -198,8 +189,6 @@ class AVATARGO_PT_drive(_Sub, bpy.types.Panel):
         box.label(text=f"Samples {st['samples']}: {st['invalid']} invalid, {st['dropped']} dropped")
         held = s.held
         if held.any():
-            from ..core.calibration import DEVICE_ROLES
-
             box.label(text="Holding (tracking lost): " + ", ".join(r for r, h in zip(DEVICE_ROLES, held) if h), icon="ERROR")
 
 
@@ -210,7 +199,7 @@ class AVATARGO_PT_record(_Sub, bpy.types.Panel):
     def draw(self, context):
         layout = self.layout
         settings = context.scene.avatargo
-        s = _session()
+        s = session()
         layout.prop(settings, "record_dir")
         if s is None:
             layout.label(text="Connect to record a take", icon="INFO")
@@ -233,7 +222,7 @@ class AVATARGO_PT_calibration(_Sub, bpy.types.Panel):
 
     def draw(self, context):
         layout = self.layout
-        s = _session()
+        s = session()
         row = layout.row(align=True)
         row.operator("avatargo.calibration_save", icon="FILE_TICK")
         row.operator("avatargo.calibration_load", icon="FILEBROWSER")

@@ -1,8 +1,10 @@
 """Walk-In-Avatar calibration (paper 3.2-3.3): roles, scale, mannequin placement, offsets (no bpy).
 
-Two moments in the log matter: the T-pose press (roles, forward, eye height -> scale, and where the
+Two moments matter: the T-pose press (roles, forward, eye height -> scale, and where the
 scaled avatar is shown) and the capture press, after the user has walked into the avatar (the exact
 offsets between every device and its joint: eq. 1-3). All quantities are in Blender world space.
+This module works on device poses; :mod:`.batch` finds the moments in a recorded log and
+:mod:`.live` in a running session, and both call :func:`tpose_step` and :func:`capture_step`.
 """
 from __future__ import annotations
 
@@ -13,17 +15,9 @@ import numpy as np
 
 from . import rotations as rq
 from .conventions import DEVICE_FORWARD
+from .devices import CLASS_OF, DEVICE_ROLES, JOINT_OF, NEEDED, counts_text
 from .errors import CalibrationError
-from .logio import TrackerLog
-from .sampling import mean_pose, sample_track
 from .skeleton import UP, Rig, TPose, right_of
-
-DEVICE_ROLES = ("head", "left_hand", "right_hand", "waist", "left_foot", "right_foot")
-#: the joint (humanoid role) each device drives
-JOINT_OF = {"head": "head", "left_hand": "left_hand", "right_hand": "right_hand", "waist": "hips",
-            "left_foot": "left_foot", "right_foot": "right_foot"}
-CLASS_OF = {"head": "hmd", "left_hand": "controller", "right_hand": "controller", "waist": "tracker",
-            "left_foot": "tracker", "right_foot": "tracker"}
 
 #: ``--offsets fixed``: the paper's baseline, no per-user measurement. Joint = device + offset, the
 #: offset fixed in the device's own frame (Blender device axes: +Y forward, +Z up) for the HMD and
@@ -79,8 +73,9 @@ def _identify_geometric(points: dict[str, tuple[str, np.ndarray, np.ndarray]], h
     hmds = [d for d, (c, _, _) in points.items() if c == "hmd"]
     ctrls = [d for d, (c, _, _) in points.items() if c == "controller"]
     trks = [d for d, (c, _, _) in points.items() if c == "tracker"]
-    if len(hmds) != 1 or len(ctrls) < 2 or len(trks) < 3:
-        raise CalibrationError(f"T-pose needs 1 hmd, 2 controllers and 3 trackers; found {len(hmds)}, {len(ctrls)}, {len(trks)}")
+    have = {"hmd": len(hmds), "controller": len(ctrls), "tracker": len(trks)}
+    if have["hmd"] != 1 or any(have[c] < n for c, n in NEEDED.items()):
+        raise CalibrationError(f"T-pose needs {counts_text(NEEDED)}; found {counts_text(have)}")
     hmd = hmds[0]
     P = np.array([points[d][1] for d in points])
     c = P.mean(axis=0)
@@ -135,65 +130,6 @@ def _identify_geometric(points: dict[str, tuple[str, np.ndarray, np.ndarray]], h
         if got != hint:
             warnings.append(f"device {d}: the log says '{hint}', the T-pose geometry says '{got or 'unused'}'; using the geometry")
     return Identification(roles=roles, forward=fwd, normal=n, hmd_height=h, warnings=warnings)
-
-
-#: a press: the trigger rising through this value; presses closer than the debounce count once
-PRESS_THRESHOLD = 0.5
-PRESS_DEBOUNCE_S = 1.0
-
-
-def find_presses(log: TrackerLog, threshold: float = PRESS_THRESHOLD) -> list[float]:
-    """Times of the rising edges of ``trigger >= threshold`` over all controllers, in order."""
-    times: list[float] = []
-    for d in log.by_class("controller"):
-        if d.trigger is None:
-            continue
-        tr = np.nan_to_num(d.trigger, nan=0.0) >= threshold
-        prev = np.concatenate(([False], tr[:-1]))
-        times.extend(float(x) for x in d.t[tr & ~prev])
-    times.sort()
-    # one physical press seen on two controllers within 0.3 s counts once; inputs blocked 1 s after
-    out: list[float] = []
-    for t in times:
-        if not out or t - out[-1] > PRESS_DEBOUNCE_S:
-            out.append(t)
-    return out
-
-
-def find_still_tpose(log: TrackerLog, min_duration: float = 1.0) -> tuple[float, float] | None:
-    """A window where every device is still and the arms are out (a T-pose), or None."""
-    rate = 30.0
-    times = np.arange(log.t0, log.t1, 1.0 / rate)
-    if times.size < int(min_duration * rate) + 2:
-        return None
-    pos = {}
-    for d in log.devices.values():
-        p, _, _ = sample_track(d, times)
-        pos[d.id] = p
-    speed = np.zeros(times.size)
-    for p in pos.values():
-        v = np.linalg.norm(np.gradient(p, 1.0 / rate, axis=0), axis=1)
-        speed = np.maximum(speed, v)
-    hmd = log.by_class("hmd")
-    ctrls = log.by_class("controller")
-    if not hmd or len(ctrls) < 2:
-        return None
-    h = pos[hmd[0].id][:, 2]
-    a, b = pos[ctrls[0].id], pos[ctrls[1].id]
-    span = np.linalg.norm((a - b)[:, :2], axis=1)
-    armsout = (span > 0.75 * h) & (np.abs(a[:, 2] - 0.8 * h) < 0.2 * h) & (np.abs(b[:, 2] - 0.8 * h) < 0.2 * h)
-    ok = (speed < 0.05) & armsout & (h > 0.8)
-    need = int(min_duration * rate)
-    run = 0
-    for k, flag in enumerate(ok):
-        run = run + 1 if flag else 0
-        if run >= need:
-            start = k - run + 1
-            end = k
-            while end + 1 < ok.size and ok[end + 1]:
-                end += 1
-            return float(times[start]), float(times[end])
-    return None
 
 
 @dataclass
@@ -318,48 +254,6 @@ class Calibration:
 
     def dumps(self) -> str:
         return json.dumps(self.to_json(), indent=1)
-
-
-def calibrate(log: TrackerLog, rig: Rig, tpose: TPose, mode: str = "exact", scale: float | None = None,
-              t_tpose: float | None = None, t_capture: float | None = None) -> Calibration:
-    """Run the whole walk-in on a recorded log: presses -> roles, scale, placement -> offsets."""
-    if mode not in ("exact", "fixed"):
-        raise CalibrationError(f"unknown offsets mode '{mode}' (exact or fixed)")
-    log.require_full_set()
-    if t_tpose is None and t_capture is None and "tpose_at" in log.meta and "capture_at" in log.meta:
-        # a live recording names the moments its session calibrated at (buttons or triggers)
-        try:
-            t_tpose, t_capture = float(log.meta["tpose_at"]), float(log.meta["capture_at"])
-        except ValueError:
-            raise CalibrationError(f"{log.path}: metadata tpose_at/capture_at are not numbers") from None
-    presses = find_presses(log)
-    if t_tpose is None or t_capture is None:
-        if t_tpose is None and t_capture is None and len(presses) >= 2:
-            t_tpose, t_capture = presses[0], presses[1]
-        elif t_tpose is not None and t_capture is None:
-            later = [p for p in presses if p > t_tpose + 0.5]
-            t_capture = later[0] if later else t_tpose
-        elif t_capture is not None and t_tpose is None:
-            earlier = [p for p in presses if p < t_capture - 0.5]
-            t_tpose = earlier[0] if earlier else t_capture
-        else:
-            win = find_still_tpose(log)
-            if win is None:
-                n = len(presses)
-                raise CalibrationError(
-                    f"{log.path}: found {n} trigger press{'es' if n != 1 else ''} (needs 2: T-pose, then capture) and no still "
-                    "T-pose; pass --tpose-at SEC (and --capture-at SEC) with the times of the T-pose")
-            a, b = win
-            t_tpose, t_capture = a + (b - a) / 3.0, a + 2.0 * (b - a) / 3.0
-    for name, t in (("T-pose", t_tpose), ("capture", t_capture)):
-        if not (log.t0 - 1e-9 <= t <= log.t1 + 1e-9):
-            raise CalibrationError(f"{log.path}: the {name} time {t:g} s is outside the log ({log.t0:g} .. {log.t1:g} s)")
-    if t_capture < t_tpose:
-        raise CalibrationError(f"{log.path}: capture ({t_capture:g} s) comes before the T-pose ({t_tpose:g} s)")
-    pts = {d.id: (d.cls,) + mean_pose(d, t_tpose) for d in log.devices.values()}
-    ident, placement = tpose_step(pts, tpose, {d.id: d.role for d in log.devices.values() if d.role}, scale)
-    capture = {dev: mean_pose(log.devices[dev], t_capture) for dev in ident.roles.values()}
-    return capture_step(rig, tpose, ident, placement, pts, capture, mode, float(t_tpose), float(t_capture))
 
 
 def tpose_step(pts: dict[str, tuple[str, np.ndarray, np.ndarray]], tpose: TPose, hints: dict[str, str] | None = None,

@@ -31,3 +31,10 @@ class OutputError(AvatarGoError):
 
 class SourceError(AvatarGoError):
     """A device source (SteamVR, a replay) that cannot deliver samples: the message says what to do."""
+
+
+class ControllerError(AvatarGoError, KeyError):
+    """An unknown controller model (also a ``KeyError``: a failed look-up of a model by name)."""
+
+    def __str__(self) -> str:  # KeyError would quote the message
+        return str(self.args[0]) if self.args else ""

@@ -34,9 +34,9 @@ import numpy as np
 
 from . import rotations as rq
 from .conventions import vr_to_blender_pos
-from .humanoid import FINGERS
+from .errors import ControllerError
+from .humanoid import FINGERS, SIDES
 
-SIDES = ("left", "right")
 NJ = 3  # joints per finger
 
 #: default closing angle of every non-thumb joint (degrees); ``--finger-curl`` changes it
@@ -103,17 +103,18 @@ CONTROLLERS: dict[str, ControllerModel] = {
         "estimated from the controller's size; approximate"),
 }
 DEFAULT_CONTROLLER = "vive_wand"
-#: the log metadata key naming the controller model
-META_KEY = "controller_model"
 
 
-def controller_for(name: str | None) -> ControllerModel:
+def controller_for(name: str | None, where: str = "") -> ControllerModel:
+    """The controller model called ``name`` (aliases and case allowed; None: the default). An
+    unknown name raises :class:`ControllerError`, its message starting with ``where`` when given."""
     key = (name or DEFAULT_CONTROLLER).strip().lower().replace("-", "_").replace(" ", "_")
     aliases = {"vive": "vive_wand", "htc_vive": "vive_wand", "wand": "vive_wand", "knuckles": "index",
                "valve_index": "index", "quest": "quest_touch", "touch": "quest_touch", "oculus_touch": "quest_touch"}
     key = aliases.get(key, key)
     if key not in CONTROLLERS:
-        raise KeyError(f"unknown controller model {name!r} (known: {', '.join(CONTROLLERS)})")
+        raise ControllerError(f"{where + ': ' if where else ''}unknown controller model '{name}' "
+                              f"(known: {', '.join(CONTROLLERS)})")
     return CONTROLLERS[key]
 
 
@@ -479,13 +480,17 @@ class GripTarget:
         return out
 
 
+def pressed_if_missing(trigger: np.ndarray) -> np.ndarray:
+    """Trigger values with NaN (no trigger data) counted as pressed: the index finger then holds
+    the handle like the others."""
+    v = np.asarray(trigger, dtype=np.float64)
+    return np.where(np.isnan(v), 1.0, v) if np.isnan(v).any() else v
+
+
 def finger_triggers(hands: Hands, trigger: np.ndarray) -> np.ndarray:
-    """(F, H) trigger values per hand -> (F, N) each finger's hand's value in [0, 1]; NaN (no trigger
-    data) counts as pressed, i.e. the index holds the handle like the others."""
-    v = np.asarray(trigger, dtype=np.float64)[:, hands.finger_hand]
-    if np.isnan(v).any():
-        v = np.where(np.isnan(v), 1.0, v)
-    return v.clip(0.0, 1.0)
+    """(F, H) trigger values per hand -> (F, N) each finger's hand's value in [0, 1] (NaN: pressed,
+    see :func:`pressed_if_missing`)."""
+    return pressed_if_missing(np.asarray(trigger, dtype=np.float64)[:, hands.finger_hand]).clip(0.0, 1.0)
 
 
 def trigger_lift(hands: Hands, ctrl: ControllerModel, trigger: np.ndarray) -> np.ndarray:
@@ -568,12 +573,12 @@ class GripResult:
 
 
 def step_gauss_newton(hands: Hands, g: GripTarget, t: np.ndarray, iters: int = 4,
-                      damping: float = DAMPING, settled: bool = False):
+                      damping: float = DAMPING) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Up to ``iters`` damped Gauss-Newton steps on every finger of every frame at once (``t`` and
     ``g`` with a leading frame axis F). A frame stops once its step promises less than
-    :data:`MIN_GAIN` off the cost (the sum of squared residuals). Returns the new ``t`` and the
-    steps per frame; with ``settled`` also which frames stopped that way (converged) rather than by
-    running out of steps."""
+    :data:`MIN_GAIN` off the cost (the sum of squared residuals). Returns the new ``t`` (F, N, 3),
+    the steps per frame (F,) and which frames stopped that way (converged) rather than by running
+    out of steps (F,)."""
     t = np.array(t, dtype=np.float64)
     F = t.shape[0]
     taken = np.zeros(F, dtype=np.int64)
@@ -608,7 +613,7 @@ def step_gauss_newton(hands: Hands, g: GripTarget, t: np.ndarray, iters: int = 4
         if cont.size == 0:
             break
         active = None if cont.size == F else cont
-    return (t, taken, done) if settled else (t, taken)
+    return t, taken, done
 
 
 PAPER_STEP = 0.02  # forward-difference step in t
@@ -635,17 +640,17 @@ def step_paper(hands: Hands, g: GripTarget, t: np.ndarray) -> np.ndarray:
 def solve_grip(hands: Hands, g: GripTarget, t0: np.ndarray | None = None, iters: int = 4) -> GripResult:
     """Solve F frames with Gauss-Newton. ``t0`` (N, 3) warm start; without one the first frame is
     solved to convergence from open fingers and its grip starts every frame (a warm start from the
-    held grip). The frame-by-frame paths (live, the paper's descent) are in :mod:`.solve`."""
+    held grip). The frame-by-frame paths (live, the paper's descent) are in :mod:`.grip`."""
     F = g.frames
     t = np.zeros((F, hands.n, NJ))
     its = np.zeros(F, dtype=np.int64)
     if t0 is not None:
         t[:] = t0
     else:
-        first, k0 = step_gauss_newton(hands, g.take(slice(0, 1)), t[:1], iters=50)
+        first, k0, _ = step_gauss_newton(hands, g.take(slice(0, 1)), t[:1], iters=50)
         t[:] = first[0]
         its[0] += k0[0]
-    t, k = step_gauss_newton(hands, g, t, iters)
+    t, k, _ = step_gauss_newton(hands, g, t, iters)
     return GripResult(t=t, iterations=its + k, cost=hand_cost(hands, g, t))
 
 

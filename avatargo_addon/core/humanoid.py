@@ -21,6 +21,8 @@ LIMB_ROLES = ("upper_leg", "lower_leg", "foot", "upper_arm", "lower_arm", "hand"
 OPTIONAL_SIDED = ("shoulder", "toes", "eye")
 FINGERS = ("thumb", "index", "middle", "ring", "little")
 REQUIRED = ("hips", "spine", "head") + tuple(f"{s}_{r}" for s in SIDES for r in LIMB_ROLES)
+#: every role a mapping may name (the panel's table, ``--bone-map``), in the table's order
+ALL_ROLES = REQUIRED + ("neck", "chest") + tuple(f"{s}_{r}" for s in SIDES for r in OPTIONAL_SIDED)
 
 # Per convention: role -> accepted normalised base names (sided roles). Order matters only for ties.
 CONVENTIONS: dict[str, dict[str, tuple[str, ...]]] = {

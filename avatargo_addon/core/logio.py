@@ -18,22 +18,23 @@ from __future__ import annotations
 import csv
 import io
 import os
-import tempfile
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from .conventions import vr_to_blender_pos, vr_to_blender_quat
+from .devices import CLASSES, DEVICE_ROLES, NEEDED, counts_text
 from .errors import LogFormatError
+from .files import write_text_atomic
+from .sampling import PoseTrack
 
 VERSION = "1"
-CLASSES = ("hmd", "controller", "tracker")
-ROLES = ("head", "left_hand", "right_hand", "waist", "left_foot", "right_foot")
 REQUIRED_COLUMNS = ("t", "device", "class", "px", "py", "pz", "qw", "qx", "qy", "qz")
-OPTIONAL_COLUMNS = ("role", "valid", "trigger", "grip")
 ALL_COLUMNS = ("t", "device", "class", "role", "px", "py", "pz", "qw", "qx", "qy", "qz", "valid", "trigger", "grip")
-NEEDED = {"hmd": 1, "controller": 2, "tracker": 3}
 #: the ``source`` metadata of logs recorded by the live add-on (they are written line by line)
 LIVE_SOURCE = "avatargo live"
+#: the metadata key naming the controller model the user held (:data:`.fingers.CONTROLLERS`)
+CONTROLLER_KEY = "controller_model"
 
 
 @dataclass
@@ -50,10 +51,18 @@ class DeviceTrack:
     trigger: np.ndarray | None = None
     grip: np.ndarray | None = None
     lines: np.ndarray | None = None  # source line numbers (1-based), for messages
+    _blender: PoseTrack | None = field(default=None, repr=False, compare=False)
 
     @property
     def n(self) -> int:
         return int(self.t.shape[0])
+
+    def in_blender(self) -> PoseTrack:
+        """The samples in Blender world space (converted once), for :mod:`.sampling`."""
+        if self._blender is None:
+            self._blender = PoseTrack(self.id, self.t, vr_to_blender_pos(self.p), vr_to_blender_quat(self.q), self.valid,
+                                      self.trigger)
+        return self._blender
 
 
 @dataclass
@@ -83,10 +92,7 @@ class TrackerLog:
         """Raise unless the log has at least 1 HMD, 2 controllers and 3 trackers."""
         have = {c: len(self.by_class(c)) for c in CLASSES}
         if any(have[c] < NEEDED[c] for c in CLASSES):
-            raise LogFormatError(
-                f"{self.path}: too few devices: needs 1 hmd, 2 controllers, 3 trackers; found "
-                f"{have['hmd']} hmd, {have['controller']} controllers, {have['tracker']} trackers"
-            )
+            raise LogFormatError(f"{self.path}: too few devices: needs {counts_text(NEEDED)}; found {counts_text(have)}")
 
 
 def _fail(path: str, line: int | None, msg: str) -> LogFormatError:
@@ -252,7 +258,7 @@ def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bo
             for u in sorted(uniq - set(allowed)):
                 j = vals.index(u)
                 what = {"class": f"unknown class '{u}' (expected hmd, controller or tracker)",
-                        "role": f"unknown role '{u}' (expected one of {', '.join(ROLES)} or empty)",
+                        "role": f"unknown role '{u}' (expected one of {', '.join(DEVICE_ROLES)} or empty)",
                         "valid": f"column 'valid': expected 1 or 0, got '{u}'"}[name]
                 raise _fail(path, int(line_no[j]), what)
         return vals
@@ -290,7 +296,7 @@ def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bo
     index = {u: k for k, u in enumerate(dev_u)}
     dev_c = np.fromiter(map(index.__getitem__, devs), dtype=np.int64, count=n)
     classes = per_device("class", devs, text("class", CLASSES))
-    roles_of = per_device("role", devs, text("role", ROLES + ("",))) if "role" in col else {}
+    roles_of = per_device("role", devs, text("role", DEVICE_ROLES + ("",))) if "role" in col else {}
 
     q = np.stack((num["qw"], num["qx"], num["qy"], num["qz"]), axis=-1)
     qn = np.linalg.norm(q, axis=-1)
@@ -348,18 +354,7 @@ def write_log(path: str | os.PathLike, log: TrackerLog) -> None:
     Rows are ordered by time, then by device order. Values are written with Python's shortest
     round-trip representation, so :func:`read_log` returns exactly the same arrays.
     """
-    path = os.fspath(path)
-    text = format_log(log)
-    directory = os.path.dirname(os.path.abspath(path))
-    fd, tmp = tempfile.mkstemp(prefix=".avatargo-", suffix=".csv.part", dir=directory)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    write_text_atomic(os.fspath(path), format_log(log))
 
 
 def format_header(meta: dict[str, str], has_analog: bool = True) -> str:

@@ -11,6 +11,9 @@ import math
 import numpy as np
 
 _EPS = 1e-12
+#: the identity rotation (w, x, y, z); read-only, copy it to write into it
+IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
+IDENTITY.flags.writeable = False
 #: Small arrays (one frame, the live case) take a path with few numpy calls: products as one
 #: outer product times a constant matrix. Large arrays (batch) take the component-wise path.
 _SMALL = 256
@@ -107,7 +110,7 @@ def qnormalize(q: np.ndarray) -> np.ndarray:
     n = norm(q, keepdims=True)
     out = q / np.maximum(n, _EPS)
     if (n <= _EPS).any():
-        out = np.where(n > _EPS, out, np.array([1.0, 0.0, 0.0, 0.0]))
+        out = np.where(n > _EPS, out, IDENTITY)
     return out
 
 

@@ -1,17 +1,37 @@
 """Device poses at arbitrary times (no bpy): lerp/slerp between valid samples, hold on gaps.
 
-All poses returned here are in Blender world space (see :mod:`.conventions`).
+Everything here works in Blender world space (see :mod:`.conventions`) on a :class:`PoseTrack`: a
+log's :class:`~.logio.DeviceTrack` converts once (:meth:`~.logio.DeviceTrack.in_blender`), and the
+live rings (:mod:`.rings`) keep their samples in Blender space already, so batch and live sample
+the same way from the same numbers.
 """
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
 from . import rotations as rq
-from .conventions import vr_to_blender_pos, vr_to_blender_quat
-from .logio import DeviceTrack
+
+#: a press is one instant; its pose is the mean over the still moment before it (seconds)
+MEAN_WINDOW_S = 0.2
 
 
-def sample_track(track: DeviceTrack, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+@dataclass
+class PoseTrack:
+    """One device's samples in time order, Blender world space: times ``t`` (n,) in seconds,
+    positions ``p`` (n, 3) in metres, orientations ``q`` (n, 4) (w, x, y, z), ``valid`` (n,) bool
+    and ``trigger`` (n,) in 0..1 (NaN: none; None: the device has no trigger column)."""
+
+    id: str
+    t: np.ndarray
+    p: np.ndarray
+    q: np.ndarray
+    valid: np.ndarray
+    trigger: np.ndarray | None = None
+
+
+def sample_track(track: PoseTrack, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Pose of ``track`` at ``times`` (F,): positions (F, 3), quaternions (F, 4), held (F,) bool.
 
     Between two valid samples the pose is interpolated (lerp, slerp). Where the latest sample at or
@@ -23,9 +43,7 @@ def sample_track(track: DeviceTrack, times: np.ndarray) -> tuple[np.ndarray, np.
     ok = np.nonzero(track.valid)[0]
     if ok.size == 0:
         raise ValueError(f"device '{track.id}' has no valid sample")
-    p_all = vr_to_blender_pos(track.p)
-    q_all = vr_to_blender_quat(track.q)
-    t = track.t
+    p_all, q_all, t = track.p, track.q, track.t
     i = np.searchsorted(t, times, side="right") - 1  # last sample at or before each time
     # index of the last valid sample at or before each sample index
     last_valid = np.full(t.shape[0], -1, dtype=np.int64)
@@ -60,7 +78,7 @@ def sample_track(track: DeviceTrack, times: np.ndarray) -> tuple[np.ndarray, np.
     return p, q, held
 
 
-def mean_pose(track: DeviceTrack, t: float, window: float = 0.2) -> tuple[np.ndarray, np.ndarray]:
+def mean_pose(track: PoseTrack, t: float, window: float = MEAN_WINDOW_S) -> tuple[np.ndarray, np.ndarray]:
     """Average pose over the valid samples in ``[t - window, t]`` (at least the pose at ``t``).
 
     A press is a single instant, but trackers jitter by millimetres: averaging the still moment
@@ -68,14 +86,12 @@ def mean_pose(track: DeviceTrack, t: float, window: float = 0.2) -> tuple[np.nda
     """
     sel = track.valid & (track.t >= t - window) & (track.t <= t)
     if sel.sum() >= 2:
-        p = vr_to_blender_pos(track.p[sel]).mean(axis=0)
-        q = rq.qaverage(vr_to_blender_quat(track.q[sel]))
-        return p, q
+        return track.p[sel].mean(axis=0), rq.qaverage(track.q[sel])
     p, q, _ = sample_track(track, np.array([t]))
     return p[0], q[0]
 
 
-def sample_trigger(track: DeviceTrack, times: np.ndarray) -> np.ndarray:
+def sample_trigger(track: PoseTrack, times: np.ndarray) -> np.ndarray:
     """The trigger value at ``times`` (F,), linearly interpolated between valid samples that carry
     one (held before the first and after the last); NaN everywhere when the track has none."""
     times = np.asarray(times, dtype=np.float64)

@@ -156,7 +156,7 @@ def compute_tpose(rig: Rig) -> TPose:
     B = len(rig.names)
     fwd = forward_of(rig)
     right = right_of(fwd)
-    D = np.tile(np.array([1.0, 0.0, 0.0, 0.0]), (B, 1))
+    D = np.tile(rq.IDENTITY, (B, 1))
     driven = np.zeros(B, dtype=bool)
     for b in rig.roots:
         driven[b] = True
@@ -175,7 +175,7 @@ def compute_tpose(rig: Rig) -> TPose:
                 apply(j, rq.qbetween(pos[k] - pos[j], want))
             if not is_arm:
                 # feet keep their rest orientation (flat on the floor); toes follow the feet
-                D[rig.subtree(ie)] = np.array([1.0, 0.0, 0.0, 0.0])
+                D[rig.subtree(ie)] = rq.IDENTITY
     pos = fk(rig, rig.rest_pos, D)
     rot = rq.qmul(D, rig.rest_rot)
     floor = rig.floor

@@ -3,8 +3,12 @@
 ``solve(setup, dev_p, dev_q)`` takes device poses for F frames (F may be 1) and returns every bone's
 world delta, head position and the ``matrix_basis`` rotations Blender needs. Root and feet follow
 their trackers through the calibrated offsets (eq. 2-3); the spine bends so the head joint reaches
-its HMD target (eq. 4, spread over the spine chain and refined twice); the head turns with the HMD;
-arms and legs use analytic two-bone IK with elbow and knee pole directions.
+its HMD target (eq. 4, spread over the spine chain and refined :data:`SPINE_ITERATIONS` times); the
+head turns with the HMD; arms and legs use analytic two-bone IK with elbow and knee pole directions.
+The fingers, when the rig has them, are :mod:`.grip`'s.
+
+Frames: every position and orientation here is in Blender world space; a bone's pose is its world
+*delta* from the placed mannequin (see :mod:`.skeleton`).
 """
 from __future__ import annotations
 
@@ -14,19 +18,31 @@ import numpy as np
 
 from . import fingers as fg
 from . import rotations as rq
-from .calibration import DEVICE_ROLES, JOINT_OF, Calibration, mannequin
-from .humanoid import normalise
+from .calibration import Calibration, mannequin
+from .devices import DEVICE_ROLES, JOINT_OF
+from .grip import FingerOptions, GripSetup, GripState, live_fingers, prepare_grip, solve_fingers
+from .humanoid import SIDES, normalise
 from .skeleton import UP, Rig, TPose
 
-IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
 FOREARM_TWIST = 0.5  # share of the hand's twist about the forearm that the forearm takes (skinning)
 REACH_SLACK = 1e-3  # metres beyond full extension before a frame counts as out of reach
-SPINE_ITERATIONS = 3
+SPINE_ITERATIONS = 3  # swings of the spine chain towards the head target per frame
+NECK_WEIGHT = 0.6  # a neck bone's share of the spine's swing, against 1 for the other spine bones
 SHRUG_MAX_DEG = 20.0  # how far a clavicle may turn to bring a hand target within reach
+#: the elbows' bend direction in the mannequin's body frame: (forward, up) components, normalised
+ELBOW_POLE = (-0.5, -0.85)
+#: the pole of each limb is a blend of the end's (foot, hand) pole and the reference's (hips, chest)
+KNEE_POLE_WEIGHTS = (0.75, 0.25)  # knees: 0.75 along the foot, 0.25 along the hips
+ELBOW_POLE_WEIGHTS = (0.5, 0.5)  # elbows: half the hand's, half the chest's
 
 
 @dataclass
 class Limb:
+    """One two-bone limb: bone indices ``a`` (upper: shoulder or hip joint), ``m`` (middle: elbow,
+    knee) and ``e`` (end: wrist, ankle); segment lengths ``l1`` (a to m) and ``l2`` (m to e) in
+    metres at the avatar's scale; the row in :data:`DEVICE_ROLES` of the device that drives ``e``.
+    Directions and orientations are in the placed mannequin's world frame."""
+
     side: str
     kind: str  # "arm" | "leg"
     a: int
@@ -34,11 +50,11 @@ class Limb:
     e: int
     l1: float
     l2: float
-    device: int  # index into DEVICE_ROLES
-    xl0: np.ndarray  # unit lower segment direction in the reference pose
-    f0u: np.ndarray
-    f0l: np.ndarray
-    pole0: np.ndarray
+    device: int
+    xl0: np.ndarray  # (3,) unit lower segment direction (m to e)
+    f0u: np.ndarray  # (4,) the upper segment's IK frame (x along it, y the bend) in the mannequin
+    f0l: np.ndarray  # (4,) the lower segment's IK frame
+    pole0: np.ndarray  # (3,) unit bend direction in the mannequin
 
 
 @dataclass
@@ -47,15 +63,15 @@ class SolverSetup:
 
     rig: Rig
     calib: Calibration
-    ref_pos: np.ndarray  # (B, 3) the placed mannequin
-    ref_rot: np.ndarray  # (B, 4)
-    offs_o: np.ndarray  # (6, 3)
-    offs_q: np.ndarray  # (6, 4)
+    ref_pos: np.ndarray  # (B, 3) the placed mannequin's bone heads, world
+    ref_rot: np.ndarray  # (B, 4) its bone orientations, world
+    offs_o: np.ndarray  # (6, 3) each device's joint in its device frame (DEVICE_ROLES order)
+    offs_q: np.ndarray  # (6, 4) the joint's orientation relative to its device
     hips: int
     head: int
-    chain: np.ndarray
-    chain_frac: np.ndarray
-    chest: int
+    chain: np.ndarray  # (n,) the spine chain, hips (excluded) to head (excluded), bottom up
+    chain_frac: np.ndarray  # (n,) the share of the spine's swing each chain bone has reached (cumulative)
+    chest: int  # the bone the arms hang from (their common ancestor on the spine)
     limbs: list[Limb]
     driven: np.ndarray  # (B,) bool: bones whose delta the solve sets
     keyed: np.ndarray  # indices of bones to key (rotation)
@@ -67,15 +83,17 @@ class SolverSetup:
     #: path's rotated reference segments, (slot of each segment's rotation (E,), segments (E, 3), rows x E path matrix)
     pre_paths: tuple[np.ndarray, np.ndarray, np.ndarray]
     pre_row: dict[int, int]  # bone -> row in the limb-root FK array (the hips are row 0)
-    limb_arrays: dict  # the four limbs stacked along one axis, for one vectorised IK pass
-    forward0: np.ndarray
+    #: the four limbs (setup.limbs order) stacked along a leading axis of 4, for one vectorised IK
+    #: pass (see :func:`_limb_arrays`)
+    limb_arrays: dict
+    forward0: np.ndarray  # (3,) the mannequin's forward, world
     # matrix_basis conversion
-    out_rot: np.ndarray  # armature object rotation (4,)
-    out_scale: float
-    out_loc: np.ndarray
-    rest_local_rot: np.ndarray
-    rest_local_pos: np.ndarray
-    grip: "GripSetup | None" = None
+    out_rot: np.ndarray  # (4,) the armature object's rotation
+    out_scale: float  # the armature object's scale once scaled by the calibration
+    out_loc: np.ndarray  # (3,) its location, likewise
+    rest_local_rot: np.ndarray  # (B, 4) Bone.matrix_local rotations (armature space)
+    rest_local_pos: np.ndarray  # (B, 3) Bone.matrix_local heads (armature space)
+    grip: GripSetup | None = None
     #: to_basis's constants: each keyed bone's driving parent slot and the (K, 4, 4) map taking
     #: ``conj(D_parent) D_bone`` to its matrix_basis rotation (see :func:`_basis_maps`)
     basis_maps: tuple[np.ndarray, np.ndarray] | None = None
@@ -90,115 +108,6 @@ class SolverSetup:
     def out_bones(self) -> np.ndarray:
         """Bones :func:`to_basis` returns rotations for: the keyed body bones, then the fingers."""
         return self.keyed if self.grip is None else np.concatenate((self.keyed, self.grip.hands.joint_bones))
-
-
-@dataclass
-class FingerOptions:
-    """How the grip is solved: ``controller`` a :data:`fingers.CONTROLLERS` key, ``curl_deg`` the
-    closing angle of the four fingers' joints. The fingers always hold a controller seated in the
-    palm with the measured orientation. ``fit`` says where the hand goes: "measured" (the walk-in's
-    exact offset: natural arms, the real controller may be beside the palm when the avatar's
-    proportions differ) or "palm" (the paper's rule: the hand moves so the real controller lies in
-    its palm; arms that are too short then stop short; exact offsets and full hands only)."""
-
-    controller: str = fg.DEFAULT_CONTROLLER
-    curl_deg: float = fg.CURL_DEG
-    fit: str = "measured"
-    mode: str = "gauss-newton"
-    iterations: int = 4
-    #: the live tick: "table" (the grip solved at TRIGGER_LEVELS trigger values, interpolated: the
-    #: grip depends on nothing else once the controller is fixed in the hand) or "descent" (one
-    #: Gauss-Newton step from the previous tick's grip)
-    live: str = "table"
-
-
-@dataclass
-class GripSetup:
-    hands: fg.Hands
-    ctrl: fg.ControllerModel
-    devices: np.ndarray  # (H,) row in DEVICE_ROLES of each hand's controller
-    ctrl_pos: np.ndarray  # (H, 3) the controller the fingers hold, in each hand's frame (constant:
-    ctrl_rot: np.ndarray  # (H, 4)  the virtual controller stays attached to the hand, as in the paper)
-    t_rest: np.ndarray  # (N, 3) the grip solved without trigger input: every solve's warm start
-    fit_shift: np.ndarray  # (H,) metres between the measured controller and the palm seat
-    opts: FingerOptions
-
-    _grid: tuple[np.ndarray, np.ndarray] | None = None
-    _base: fg.GripTarget | None = None
-
-    def __post_init__(self) -> None:
-        self._finger_index = np.arange(self.hands.n)
-
-    def trigger_grid(self) -> tuple[np.ndarray, np.ndarray]:
-        """The grip solved to convergence at :data:`TRIGGER_LEVELS` trigger values (both hands)."""
-        if self._grid is None:
-            levels = np.linspace(0.0, 1.0, TRIGGER_LEVELS)
-            g = self.target(np.repeat(levels[:, None], len(DEVICE_ROLES), axis=1), levels.size)
-            t, _ = fg.step_gauss_newton(self.hands, g, np.broadcast_to(self.t_rest, (levels.size,) + self.t_rest.shape),
-                                        iters=40)
-            self._grid = (levels, t)
-        return self._grid
-
-    def initial_state(self) -> "GripState":
-        """The live state before the first tick: the held grip (open hands for the paper's descent,
-        which settles over frames as in the original)."""
-        return GripState(t=np.zeros_like(self.t_rest) if self.opts.mode == "paper" else self.t_rest.copy())
-
-    def from_table(self, trigger: np.ndarray | None) -> np.ndarray:
-        """(F, N, 3): the grip at each frame's trigger values, interpolated between the levels of
-        :meth:`trigger_grid` (within 0.05 mm of a converged solve on the sample rigs)."""
-        levels, grid = self.trigger_grid()
-        if trigger is None:
-            return self.t_rest[None]
-        v = fg.finger_triggers(self.hands, trigger[:, self.devices]) * (levels.size - 1)
-        i0 = np.minimum(v.astype(np.int64), levels.size - 2)
-        a = (v - i0)[..., None]
-        n = self._finger_index
-        return grid[i0, n] * (1.0 - a) + grid[i0 + 1, n] * a
-
-    def target(self, trigger: np.ndarray | None, frames: int) -> fg.GripTarget:
-        """The controller for ``frames`` frames (constant in the hand) with ``trigger`` (F, 6) lifts."""
-        if self._base is None:
-            self._base = fg.grip_target(self.hands, self.ctrl, self.ctrl_pos[None], self.ctrl_rot[None], const=True)
-            self._base.cap_tables(self.hands)  # computed once, shared by every target made from it
-        b = self._base
-        lift = (np.zeros((frames,) + b.lift.shape[1:]) if trigger is None
-                else fg.trigger_lift(self.hands, self.ctrl, trigger[:, self.devices]))
-        if frames == 1:
-            return b.with_lift(lift)
-        return b.with_lift(lift, np.broadcast_to(b.origin, (frames,) + b.origin.shape[1:]),
-                           np.broadcast_to(b.axes, (frames,) + b.axes.shape[1:]))
-
-
-def _prepare_grip(rig: Rig, ref_pos: np.ndarray, ref_rot: np.ndarray, calib: Calibration, offs_o: np.ndarray,
-                  offs_q: np.ndarray, opts: FingerOptions) -> GripSetup | None:
-    hands = fg.build_hands(rig, ref_pos, ref_rot, scale=calib.placement.scale, curl_deg=opts.curl_deg)
-    if hands is None:
-        return None
-    ctrl = fg.controller_for(opts.controller)
-    devices = np.array([DEVICE_ROLES.index(f"{s}_hand") for s in hands.sides])
-    # the controller in the hand frame: joint = device * offset -> device = joint * offset^-1
-    q_c = rq.qconj(offs_q[devices])
-    p_meas = -rq.qrot(q_c, offs_o[devices])
-    # the fingers hold a (virtual) controller seated in the palm with the measured orientation: where
-    # the handle passes through the palm of this hand (see fingers.grip_frame)
-    gp, gq = fg.grip_in_hands(hands, ctrl)
-    handle_pt = ctrl.a + ctrl.trigger_along * ctrl.axis
-    p_c = gp + rq.qrot(gq, handle_pt) - rq.qrot(q_c, handle_pt)
-    shift = np.linalg.norm(p_c - p_meas, axis=-1)
-    full_palm = np.array([hands.present[(hands.finger_hand == h) & (hands.kind > 0)].all() for h in range(len(devices))])
-    if opts.fit == "palm":
-        if calib.mode != "exact":
-            hands.notes.append("palm fit applies to exact offsets only; the fixed offsets are kept")
-        elif not full_palm.all():
-            hands.notes.append("palm fit skipped: the hands do not have all four fingers (the palm is unknown)")
-        else:
-            # the hand moves so the real controller lies in its palm (the paper's hand rule)
-            offs_o[devices] = -rq.qrot(offs_q[devices], p_c)
-    g = fg.grip_target(hands, ctrl, p_c[None], q_c[None])
-    t_rest = fg.solve_grip(hands, g).t[0]
-    return GripSetup(hands=hands, ctrl=ctrl, devices=devices, ctrl_pos=p_c, ctrl_rot=q_c, t_rest=t_rest,
-                     fit_shift=shift, opts=opts)
 
 
 def _drivers(rig: Rig, driven: np.ndarray, hips_sub: set[int]) -> np.ndarray:
@@ -223,37 +132,24 @@ def prepare(rig: Rig, tpose: TPose, calib: Calibration, fingers: FingerOptions |
     fwd0 = rq.qrot(calib.placement.rotation(), tpose.forward)
     hips, head = rig.idx("hips"), rig.idx("head")
     chain = np.array(rig.hmap.spine_chain, dtype=np.int64)
-    w = np.array([0.6 if normalise(rig.names[b])[1].startswith("neck") else 1.0 for b in chain])
+    w = np.array([NECK_WEIGHT if normalise(rig.names[b])[1].startswith("neck") else 1.0 for b in chain])
     frac = np.cumsum(w) / w.sum() if w.size else w
     chest = rig.idx("chest") if rig.has("chest") else (int(chain[-1]) if chain.size else hips)
     driven = np.zeros(len(rig.names), dtype=bool)
     driven[[hips, head]] = True
     driven[chain] = True
     # clavicles the solve may turn for reach: each side's shoulder bone, when it is not on the spine
-    shoulder_of = {side: rig.idx(f"{side}_shoulder") for side in ("left", "right")
+    shoulder_of = {side: rig.idx(f"{side}_shoulder") for side in SIDES
                    if rig.has(f"{side}_shoulder") and rig.idx(f"{side}_shoulder") not in (hips, head)}
     driven[list(shoulder_of.values())] = True
-    limbs = []
-    for side in ("left", "right"):
-        for kind, (ra, rm, re_), dev in (("arm", ("upper_arm", "lower_arm", "hand"), f"{side}_hand"),
-                                          ("leg", ("upper_leg", "lower_leg", "foot"), f"{side}_foot")):
-            a, m, e = rig.idx(f"{side}_{ra}"), rig.idx(f"{side}_{rm}"), rig.idx(f"{side}_{re_}")
-            driven[[a, m, e]] = True
-            if kind == "leg":
-                pole0 = fwd0.copy()
-            else:
-                pole0 = -0.5 * fwd0 - 0.85 * UP
-                pole0 /= np.linalg.norm(pole0)
-            xu = ref_pos[m] - ref_pos[a]
-            xl = ref_pos[e] - ref_pos[m]
-            fu = rq.basis_to_quat(xu, pole0)
-            nz = rq.qrot(fu, np.array([0.0, 0.0, 1.0]))
-            fl = rq.basis_to_quat(xl, rq.cross(nz, xl / np.linalg.norm(xl)))
-            limbs.append(Limb(side, kind, a, m, e, float(np.linalg.norm(xu)), float(np.linalg.norm(xl)),
-                              DEVICE_ROLES.index(dev), xl / np.linalg.norm(xl), fu, fl, pole0))
+    limbs = _limbs(rig, ref_pos, fwd0)
+    for lb in limbs:
+        driven[[lb.a, lb.m, lb.e]] = True
     offs_o = np.array([calib.offsets[r][0] for r in DEVICE_ROLES])
     offs_q = np.array([calib.offsets[r][1] for r in DEVICE_ROLES])
-    grip = _prepare_grip(rig, ref_pos, ref_rot, calib, offs_o, offs_q, fingers) if fingers is not None else None
+    grip = None
+    if fingers is not None:
+        grip, offs_o = prepare_grip(rig, ref_pos, ref_rot, calib, offs_o, offs_q, fingers)
     keyed = np.nonzero(driven)[0]
     pre = driven.copy()  # what is driven before the limbs are solved
     for lb in limbs:
@@ -294,31 +190,7 @@ def prepare(rig: Rig, tpose: TPose, calib: Calibration, fingers: FingerOptions |
             row = edges[into[row]][1]
     pre_paths = (slot_pre[np.array([pa for _, _, pa, _ in edges], dtype=np.int64)],
                  np.array([o for _, _, _, o in edges]).reshape(-1, 3), path)
-    is_leg = np.array([lb.kind == "leg" for lb in limbs])
-    limb_arrays = {
-        "rows": np.array([pre_row[lb.a] for lb in limbs]),
-        "dev": np.array([lb.device for lb in limbs]),
-        "sa": slot[[lb.a for lb in limbs]], "sm": slot[[lb.m for lb in limbs]], "se": slot[[lb.e for lb in limbs]],
-        "l1": np.array([lb.l1 for lb in limbs]), "l2": np.array([lb.l2 for lb in limbs]),
-        "f0u_c": rq.qconj(np.array([lb.f0u for lb in limbs])), "f0l_c": rq.qconj(np.array([lb.f0l for lb in limbs])),
-        "pole0": np.array([lb.pole0 for lb in limbs]), "xl0": np.array([lb.xl0 for lb in limbs]),
-        # knees: 0.75 along the foot, 0.25 along the hips; elbows: half chest, half hand
-        "w_end": np.where(is_leg, 0.75, 0.5)[:, None], "w_ref": np.where(is_leg, 0.25, 0.5)[:, None],
-        "ref": np.where(is_leg, 0, 1),  # 0: the hips' delta, 1: the chest's
-        "alt": np.where(is_leg[:, None], fwd0, -UP),
-        "twist": np.where(is_leg, 0.0, FOREARM_TWIST)[:, None],
-        "ref_rot_end_c": rq.qconj(ref_rot[[lb.e for lb in limbs]]),
-    }
-    limb_arrays["ref_is_chest"] = (limb_arrays["ref"] == 1)[:, None]
-    limb_arrays["pole_alt"] = np.stack((limb_arrays["pole0"], limb_arrays["alt"]), axis=1)  # (4, 2, 3)
-    arms = [(k, shoulder_of[lb.side]) for k, lb in enumerate(limbs) if lb.kind == "arm" and lb.side in shoulder_of]
-    bones = np.array([b for _, b in arms], dtype=np.int64)
-    limb_arrays["shrug"] = {
-        "limbs": np.array([k for k, _ in arms], dtype=np.int64),
-        "rows": np.array([pre_row[b] for b in bones], dtype=np.int64),
-        "slots": slot[bones],
-        "parent_slots": slot_pre[rig.parents[bones]],
-    }
+    limb_arrays = _limb_arrays(rig, limbs, ref_rot, fwd0, pre_row, slot, slot_pre, shoulder_of)
     spine_pts = np.concatenate(([hips], chain, [head]))
     s = calib.placement.scale
     maps = _basis_maps(rig, keyed, slot[_drivers(rig, driven, hips_sub)], ref_rot)
@@ -338,6 +210,72 @@ def prepare(rig: Rig, tpose: TPose, calib: Calibration, fingers: FingerOptions |
                        out_loc=s * rig.object_matrix[:3, 3], rest_local_rot=rig.rest_local_rot,
                        rest_local_pos=rig.rest_local[:, :3, 3], grip=grip, basis_maps=maps,
                        hips_maps=hips_maps)
+
+
+def _limbs(rig: Rig, ref_pos: np.ndarray, fwd0: np.ndarray) -> list[Limb]:
+    """The four limbs (left arm, left leg, right arm, right leg) in the placed mannequin, whose
+    forward is ``fwd0``: knees bend forward, elbows down and back (:data:`ELBOW_POLE`)."""
+    limbs = []
+    for side in SIDES:
+        for kind, (ra, rm, re_), dev in (("arm", ("upper_arm", "lower_arm", "hand"), f"{side}_hand"),
+                                          ("leg", ("upper_leg", "lower_leg", "foot"), f"{side}_foot")):
+            a, m, e = rig.idx(f"{side}_{ra}"), rig.idx(f"{side}_{rm}"), rig.idx(f"{side}_{re_}")
+            if kind == "leg":
+                pole0 = fwd0.copy()
+            else:
+                pole0 = ELBOW_POLE[0] * fwd0 + ELBOW_POLE[1] * UP
+                pole0 /= np.linalg.norm(pole0)
+            xu = ref_pos[m] - ref_pos[a]
+            xl = ref_pos[e] - ref_pos[m]
+            fu = rq.basis_to_quat(xu, pole0)
+            nz = rq.qrot(fu, np.array([0.0, 0.0, 1.0]))
+            fl = rq.basis_to_quat(xl, rq.cross(nz, xl / np.linalg.norm(xl)))
+            limbs.append(Limb(side, kind, a, m, e, float(np.linalg.norm(xu)), float(np.linalg.norm(xl)),
+                              DEVICE_ROLES.index(dev), xl / np.linalg.norm(xl), fu, fl, pole0))
+    return limbs
+
+
+def _limb_arrays(rig: Rig, limbs: list[Limb], ref_rot: np.ndarray, fwd0: np.ndarray, pre_row: dict[int, int],
+                 slot: np.ndarray, slot_pre: np.ndarray, shoulder_of: dict[str, int]) -> dict:
+    """The limbs' constants stacked along a leading axis of 4 (``limbs`` order), so that the four
+    two-bone IKs of a frame are one vectorised pass. Keys, each (4, ...) unless said:
+
+    ``rows`` each limb root's row in the limb-root FK (``pre_row``); ``dev`` its device's row in
+    DEVICE_ROLES; ``sa``, ``sm``, ``se`` the delta slots of its upper, middle and end bones;
+    ``l1``, ``l2`` segment lengths (m); ``f0u_c``, ``f0l_c`` the conjugated IK frames of the upper
+    and lower segments in the mannequin; ``pole0`` the mannequin's bend directions and ``xl0`` its
+    unit lower segments (4, 3); ``w_end``, ``w_ref`` (4, 1) the pole's blend of the end's and the
+    reference's (hips for legs, chest for arms: ``ref_is_chest`` (4, 1)); ``pole_alt`` (4, 2, 3) the
+    reference pole and the fallback used when the pole lies along the limb; ``twist`` (4, 1) the
+    forearm's share of the hand's twist; ``ref_rot_end_c`` (4, 4) the end bones' conjugated
+    mannequin orientations; ``shrug`` the arms whose clavicle may turn for reach (their limb index,
+    FK row, delta slot and parent's delta slot)."""
+    is_leg = np.array([lb.kind == "leg" for lb in limbs])
+    w_end = np.where(is_leg, KNEE_POLE_WEIGHTS[0], ELBOW_POLE_WEIGHTS[0])[:, None]
+    w_ref = np.where(is_leg, KNEE_POLE_WEIGHTS[1], ELBOW_POLE_WEIGHTS[1])[:, None]
+    pole0 = np.array([lb.pole0 for lb in limbs])
+    alt = np.where(is_leg[:, None], fwd0, -UP)
+    arms = [(k, shoulder_of[lb.side]) for k, lb in enumerate(limbs) if lb.kind == "arm" and lb.side in shoulder_of]
+    bones = np.array([b for _, b in arms], dtype=np.int64)
+    return {
+        "rows": np.array([pre_row[lb.a] for lb in limbs]),
+        "dev": np.array([lb.device for lb in limbs]),
+        "sa": slot[[lb.a for lb in limbs]], "sm": slot[[lb.m for lb in limbs]], "se": slot[[lb.e for lb in limbs]],
+        "l1": np.array([lb.l1 for lb in limbs]), "l2": np.array([lb.l2 for lb in limbs]),
+        "f0u_c": rq.qconj(np.array([lb.f0u for lb in limbs])), "f0l_c": rq.qconj(np.array([lb.f0l for lb in limbs])),
+        "pole0": pole0, "xl0": np.array([lb.xl0 for lb in limbs]),
+        "w_end": w_end, "w_ref": w_ref,
+        "ref_is_chest": ~is_leg[:, None],
+        "pole_alt": np.stack((pole0, alt), axis=1),
+        "twist": np.where(is_leg, 0.0, FOREARM_TWIST)[:, None],
+        "ref_rot_end_c": rq.qconj(ref_rot[[lb.e for lb in limbs]]),
+        "shrug": {
+            "limbs": np.array([k for k, _ in arms], dtype=np.int64),
+            "rows": np.array([pre_row[b] for b in bones], dtype=np.int64),
+            "slots": slot[bones],
+            "parent_slots": slot_pre[rig.parents[bones]],
+        },
+    }
 
 
 def _basis_maps(rig: Rig, keyed: np.ndarray, slot_fin: np.ndarray, ref_rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -393,6 +331,27 @@ class Pose:
         """(F, B, 4) bone orientations, world."""
         return rq.qmul(self.deltas, self.setup.ref_rot)
 
+    @classmethod
+    def reference(cls, setup: SolverSetup) -> Pose:
+        """One frame of the placed mannequin itself (every delta the identity): the T-pose the
+        user walks into."""
+        K = setup.keyed.size
+        D = np.broadcast_to(rq.IDENTITY, (1, K + 1, 4)).copy()
+        return cls(setup, D, setup.ref_pos[setup.hips][None], np.zeros((1, 6, 3)), np.zeros((1, 6, 4)),
+                   np.zeros((1, 4), dtype=bool))
+
+    @classmethod
+    def concat(cls, poses: list[Pose]) -> Pose:
+        """The poses of consecutive chunks of frames as one (the same setup)."""
+        if len(poses) == 1:
+            return poses[0]
+
+        def cat(f: str) -> np.ndarray | None:
+            return None if getattr(poses[0], f) is None else np.concatenate([getattr(p, f) for p in poses])
+
+        return cls(poses[0].setup, *(cat(f) for f in ("driven", "hips_pos", "targets", "target_rot", "out_of_reach")),
+                   fingers=cat("fingers"), finger_iterations=cat("finger_iterations"))
+
     def __getitem__(self, frames) -> "Pose":
         sub = lambda x: None if x is None else x[frames]  # noqa: E731
         return Pose(self.setup, self.driven[frames], self.hips_pos[frames], self.targets[frames], self.target_rot[frames],
@@ -445,36 +404,19 @@ def _two_bone(a, l1, l2, t, pole, alt_pole):
     return mid, end, perp, out
 
 
-@dataclass
-class GripState:
-    """The finger grip carried from one live tick to the next (see :func:`solve`)."""
-
-    t: np.ndarray  # (N, 3) the last grip
-    trigger: np.ndarray | None = None  # the hands' trigger values it was solved for
-    settled: bool = False  # the last tick stopped early: the grip is converged for those values
-    ticks: int = 0
-    skipped: int = 0
-
-
-LIVE_ITERATIONS = 1  # Gauss-Newton steps per live tick (on all joints at once; a moving trigger is followed
-#                      within a tick or two, and a settled grip is not solved again)
-
-
 def solve(setup: SolverSetup, dev_p: np.ndarray, dev_q: np.ndarray, trigger: np.ndarray | None = None,
-          fingers_from: "np.ndarray | GripState | None" = None) -> Pose:
+          grip_state: GripState | None = None) -> Pose:
     """Solve F frames at once. ``dev_p`` (F, 6, 3) and ``dev_q`` (F, 6, 4): device poses in Blender
     world space, in :data:`DEVICE_ROLES` order (head, left_hand, right_hand, waist, left_foot,
-    right_foot). ``trigger`` (F, 6) trigger values (NaN: none) for the finger grip. ``fingers_from``
-    is the live case (F = 1): a :class:`GripState`, updated in place, warm-starts the grip from the
-    previous tick and skips it when the trigger has not moved since a converged tick (the grip
-    depends on nothing else: the controller is fixed in the hand); an (N, 3) array is a plain warm
-    start. Pure numpy; nothing else is kept between calls."""
+    right_foot). ``trigger`` (F, 6) trigger values (NaN: none) for the finger grip. ``grip_state``
+    is the live case (F = 1): the grip carried between ticks, updated in place (see
+    :func:`.grip.live_fingers`). Pure numpy; nothing else is kept between calls."""
     F = dev_p.shape[0]
     pj, qj = joint_targets(setup, dev_p, dev_q)
     S = setup.slot
     K = setup.keyed.size
     D = np.empty((F, K + 1, 4))  # deltas of the driven bones only; the last slot is the identity
-    D[:, K] = IDENTITY
+    D[:, K] = rq.IDENTITY
     h = setup.hips
     d_hips = rq.qmul(qj[:, 3], setup.ref_rot_c[h])
     D[:, S[h]] = d_hips
@@ -546,62 +488,11 @@ def solve(setup: SolverSetup, dev_p: np.ndarray, dev_q: np.ndarray, trigger: np.
     D[:, L["se"]] = d_end
     pose = Pose(setup=setup, driven=D, hips_pos=p_hips, targets=pj, target_rot=qj, out_of_reach=out)
     if setup.grip is not None:
-        if isinstance(fingers_from, GripState):
-            pose.fingers, pose.finger_iterations = _live_fingers(setup.grip, trigger, fingers_from)
+        if grip_state is not None:
+            pose.fingers, pose.finger_iterations = live_fingers(setup.grip, trigger, grip_state)
         else:
-            pose.fingers, pose.finger_iterations = solve_fingers(setup.grip, F, trigger, fingers_from)
+            pose.fingers, pose.finger_iterations, _ = solve_fingers(setup.grip, F, trigger)
     return pose
-
-
-def _live_fingers(grip: GripSetup, trigger: np.ndarray | None, state: GripState) -> tuple[np.ndarray, np.ndarray]:
-    v = None if trigger is None else trigger[0, grip.devices]
-    if v is not None and np.isnan(v).any():
-        v = np.where(np.isnan(v), 1.0, v)
-    state.ticks += 1
-    same = (v is None and state.trigger is None) or (v is not None and state.trigger is not None
-                                                     and abs(v - state.trigger).max() < 1e-6)
-    if state.settled and same:
-        state.skipped += 1
-        return state.t[None], np.zeros(1, dtype=np.int64)
-    if grip.opts.live == "table" and grip.opts.mode != "paper":
-        t = grip.from_table(trigger)
-        state.t, state.trigger, state.settled = t[0], v, True
-        return t, np.zeros(1, dtype=np.int64)
-    t, k, settled = solve_fingers(grip, 1, trigger, state.t, iters=LIVE_ITERATIONS, settled=True)
-    state.t, state.trigger, state.settled = t[0], v, bool(settled[0])
-    return t, k
-
-
-TRIGGER_LEVELS = 17  # batch warm start: the grip solved at this many trigger values
-
-
-def solve_fingers(grip: GripSetup, frames: int, trigger: np.ndarray | None = None,
-                  t0: np.ndarray | None = None, iters: int | None = None, settled: bool = False):
-    """The finger grip for ``frames`` frames: (F, N, 3) factors and (F,) steps. The controller is
-    fixed in the hand (attached, as in the paper), so frames differ only by their trigger values.
-    Live (``t0``, the previous frame's grip): a warm tick from there. Batch: each frame starts from
-    the grip solved at the neighbouring trigger values (solved once), then descends on its own; in
-    the paper's mode the frames are solved in order instead, one step each.
-    With ``settled`` a third array says which frames converged (their last step promised little)."""
-    g = grip.target(trigger, frames)
-    if grip.opts.mode == "paper":
-        # the paper's reference: one forward-difference step per joint per frame, each frame
-        # starting from the previous one (from open hands in batch), so the grip settles over frames
-        cur = np.zeros((1,) + grip.t_rest.shape) if t0 is None else np.asarray(t0, dtype=np.float64)[None]
-        t = np.empty((frames,) + grip.t_rest.shape)
-        for f in range(frames):
-            cur = fg.step_paper(grip.hands, g.take(slice(f, f + 1)), cur)
-            t[f] = cur[0]
-        out = (t, np.ones(frames, dtype=np.int64))
-        return out + (np.zeros(frames, dtype=bool),) if settled else out
-    if t0 is not None:
-        start = np.broadcast_to(t0, (frames,) + grip.t_rest.shape)
-    elif trigger is None:
-        start = np.broadcast_to(grip.t_rest, (frames,) + grip.t_rest.shape)
-    else:
-        start = grip.from_table(trigger)
-    out = fg.step_gauss_newton(grip.hands, g, start, iters=iters or grip.opts.iterations, settled=settled)
-    return out
 
 
 def to_basis(setup: SolverSetup, pose: Pose) -> tuple[np.ndarray, np.ndarray]:

@@ -16,10 +16,10 @@ import numpy as np
 
 from . import rotations as rq
 from .errors import SourceError
-from .logio import TrackerLog
+from .logio import CONTROLLER_KEY, TrackerLog
 from .silence import silenced
 
-DEVICE_CLASSES = ("hmd", "controller", "tracker")
+_FIELDS = ("t", "dev", "p", "q", "valid", "trigger", "grip")
 
 
 @dataclass
@@ -47,6 +47,15 @@ class Samples:
     @property
     def n(self) -> int:
         return int(self.t.shape[0])
+
+    def select(self, keep: np.ndarray) -> Samples:
+        """The samples where ``keep`` (n,) is True."""
+        return Samples(*(getattr(self, f)[keep] for f in _FIELDS))
+
+    @classmethod
+    def concat(cls, parts: list[Samples]) -> Samples:
+        """Consecutive batches as one."""
+        return parts[0] if len(parts) == 1 else cls(*(np.concatenate([getattr(x, f) for x in parts]) for f in _FIELDS))
 
 
 class Source:
@@ -103,7 +112,7 @@ class ReplaySource(Source):
         self.loop = bool(loop)
         self.clock = clock or time.perf_counter
         self.devices = [DeviceInfo(d.id, d.cls, d.role, model="replay") for d in log.devices.values()]
-        self.meta = {k: v for k, v in log.meta.items() if k == "controller_model"}
+        self.meta = {k: v for k, v in log.meta.items() if k == CONTROLLER_KEY}
         tracks = list(log.devices.values())
         n = [d.n for d in tracks]
         t = np.concatenate([d.t for d in tracks])
@@ -158,12 +167,7 @@ class ReplaySource(Source):
                 self._next = 0
                 continue
             break
-        if not parts:
-            return None
-        if len(parts) == 1:
-            return parts[0]
-        cat = lambda f: np.concatenate([getattr(x, f) for x in parts])  # noqa: E731
-        return Samples(*(cat(f) for f in ("t", "dev", "p", "q", "valid", "trigger", "grip")))
+        return Samples.concat(parts) if parts else None
 
 
 # --- SteamVR --------------------------------------------------------------------------------
@@ -184,12 +188,6 @@ def openvr_message(exc: BaseException) -> str:
     if "HmdNotFound" in name or "NotReady" in name or "HmdDriverIdIsNone" in name:
         return "SteamVR found no headset: connect it and wake it up (put it on or move it), then press Connect"
     return f"SteamVR could not be reached ({name}); is SteamVR running?"
-
-
-def matrix34_to_pose(m) -> tuple[np.ndarray, np.ndarray]:
-    """``HmdMatrix34_t`` (or a (3, 4) array) -> position (3,) and quaternion (4,), SteamVR space."""
-    a = np.array([[m[i][j] for j in range(4)] for i in range(3)], dtype=np.float64) if not isinstance(m, np.ndarray) else m
-    return a[:, 3].copy(), rq.qfrommat(a[:, :3])
 
 
 def _pose_dtype(openvr) -> np.dtype:

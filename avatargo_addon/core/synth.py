@@ -15,10 +15,11 @@ import numpy as np
 
 from . import rotations as rq
 from .bvh import BvhClip, fk_world, guess_unit, local_rotations, rest_positions
-from .calibration import DEVICE_ROLES, CLASS_OF, JOINT_OF, identify_roles
+from .calibration import identify_roles
+from .devices import CLASS_OF, DEVICE_ROLES, JOINT_OF
 from .conventions import C, blender_to_vr_pos, blender_to_vr_quat, vr_to_blender_pos
-from .fingers import CONTROLLERS, DEFAULT_CONTROLLER, META_KEY, grip_frame
-from .logio import DeviceTrack, TrackerLog
+from .fingers import CONTROLLERS, DEFAULT_CONTROLLER, grip_frame
+from .logio import CONTROLLER_KEY, DeviceTrack, TrackerLog
 from .sampling import sample_track
 from .skeleton import UP, Rig, compute_tpose, fk
 
@@ -231,7 +232,7 @@ def synthesize(clip: BvhClip, seed: int = 0, noise_mm: float = 0.0, rate: float 
         "noise_mm": f"{noise_mm:g}",
         "unit": f"{unit_name} ({unit_v:g} m per file unit)",
         "presses": f"{T_PRESS1:g} {T_PRESS2:g}",
-        META_KEY: DEFAULT_CONTROLLER,
+        CONTROLLER_KEY: DEFAULT_CONTROLLER,
     }
     for r in DEVICE_ROLES:
         mp, mq = mounts[r]
@@ -277,6 +278,6 @@ def truth_joints(log: TrackerLog, times: np.ndarray) -> dict[str, tuple[str, np.
     through its true mounting from the metadata. For measuring only."""
     out = {}
     for dev, (role, joint, off, _) in truth_offsets(log).items():
-        p, q, _ = sample_track(log.devices[dev], times)
+        p, q, _ = sample_track(log.devices[dev].in_blender(), times)
         out[role] = (joint, p + rq.qrot(q, vr_to_blender_pos(off)))
     return out

@@ -1,0 +1,333 @@
+"""Batch retargeting without Blender: a recorded log and a rig in, the solved animation and its
+report out. :func:`avatargo_addon.blender.retarget.run` adds what needs Blender (importing the rig,
+baking, writing the output files); everything it computes comes from here.
+
+The walk-in's two moments come from the log: its ``tpose_at``/``capture_at`` metadata (a live
+recording), else its trigger presses (:mod:`.presses`), else ``--tpose-at``/``--capture-at``, else a
+still T-pose found in the motion.
+"""
+from __future__ import annotations
+
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import fingers as fg
+from .calibration import Calibration, capture_step, tpose_step
+from .devices import DEVICE_ROLES
+from .errors import AvatarGoError, CalibrationError
+from .files import check_output, load_bone_map, load_calibration
+from .grip import FingerOptions
+from .humanoid import HumanoidMap
+from .logio import CONTROLLER_KEY, TrackerLog, read_log
+from .presses import find_presses
+from .sampling import mean_pose, sample_track, sample_trigger
+from .skeleton import Rig, TPose, compute_tpose
+from .solve import Pose, SolverSetup, prepare, residuals, solve, to_basis
+
+#: what ``avatargo retarget`` writes, by extension
+OUT_EXTENSIONS = (".blend", ".fbx", ".bvh")
+CHUNK = 4096  # frames per solve call, for progress on long logs
+#: the name each device's residual has in the report
+EFFECTOR_OF = {"waist": "root", "left_foot": "left_ankle", "right_foot": "right_ankle", "left_hand": "left_wrist",
+               "right_hand": "right_wrist", "head": "head"}
+
+
+@dataclass
+class Options:
+    """``avatargo retarget``'s options (the panel's *Retarget Log* sets some of them)."""
+
+    offsets: str = "exact"
+    fps: float = 30.0
+    bone_map: str | None = None
+    scale: float | None = None
+    tpose_at: float | None = None
+    capture_at: float | None = None
+    calibration: str | None = None
+    report: str | None = None
+    quiet: bool = False
+    fingers: bool = True
+    controller: str | None = None  # None: the log's ``controller_model`` metadata, else the Vive wand
+    finger_curl: float = fg.CURL_DEG
+    grip_fit: str = "measured"
+    finger_descent: str = "gauss-newton"
+    own_scene: bool = True  # the CLI owns its scene (fps, frame range); the add-on never changes the user's
+
+    def validate(self) -> None:
+        """One-line errors for values no run can use."""
+        if self.fps <= 0 or self.fps > 1000:
+            raise AvatarGoError(f"--fps {self.fps:g}: must be between 0 and 1000")
+        if self.scale is not None and not (0.05 < self.scale < 20):
+            raise AvatarGoError(f"--scale {self.scale:g}: must be between 0.05 and 20")
+        if not (10.0 <= self.finger_curl <= 150.0):
+            raise AvatarGoError(f"--finger-curl {self.finger_curl:g}: must be between 10 and 150 degrees")
+        if self.controller is not None:
+            fg.controller_for(self.controller, "--controller")
+
+    def say(self, msg: str) -> None:
+        """Progress on stderr, unless quiet."""
+        if not self.quiet:
+            print(f"avatargo: {msg}", file=sys.stderr, flush=True)
+
+
+@dataclass
+class Inputs:
+    """Everything read before the rig: the log, the bone map and a calibration to reuse."""
+
+    log: TrackerLog
+    overrides: dict[str, str] | None
+    calibration: Calibration | None
+    out_ext: str | None
+
+
+def load_inputs(log_path: str, out_path: str | None, opts: Options, timings: dict[str, float]) -> Inputs:
+    """Check the options and the output paths, read the log, the bone map and the calibration."""
+    ext = check_output(out_path, OUT_EXTENSIONS) if out_path else None
+    if opts.report:
+        check_output(opts.report, (".json",))
+    opts.validate()
+    t = time.perf_counter()
+    log = read_log(log_path, require_full_set=True)
+    timings["read_log_s"] = time.perf_counter() - t
+    opts.say(f"read {log.rows} samples from {len(log.devices)} devices ({log.t1 - log.t0:.1f} s)")
+    overrides = load_bone_map(opts.bone_map) if opts.bone_map else None
+    calib = load_calibration(opts.calibration) if opts.calibration else None
+    return Inputs(log, overrides, calib, ext)
+
+
+@dataclass
+class Solved:
+    """A solved log: the rig and its mapping, the calibration and the setup, the frame times, the
+    device poses per frame (Blender space, DEVICE_ROLES order), the pose and its ``matrix_basis``."""
+
+    rig: Rig
+    hmap: HumanoidMap
+    tpose: TPose
+    calib: Calibration
+    setup: SolverSetup
+    times: np.ndarray  # (F,)
+    dev_p: np.ndarray  # (F, 6, 3)
+    dev_q: np.ndarray  # (F, 6, 4)
+    held: dict[str, int]  # frames each role's device was held (lost tracking)
+    invalid: dict[str, int]  # samples of each role's device with lost tracking
+    trigger: np.ndarray | None  # (F, 6) or None
+    pose: Pose
+    rot: np.ndarray  # (F, K, 4) in setup.out_bones order
+    loc: np.ndarray  # (F, 3) the hips' location
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+def solve_log(inputs: Inputs, rig: Rig, opts: Options, timings: dict[str, float]) -> Solved:
+    """Map the rig, calibrate from the log (or reuse the calibration), prepare and solve every frame."""
+    log = inputs.log
+    t = time.perf_counter()
+    hmap = rig.map(inputs.overrides)
+    tpose = compute_tpose(rig)
+    timings["map_rig_s"] = time.perf_counter() - t
+    opts.say(f"rig {rig.name}: {len(rig.names)} bones, mapped as {hmap.convention}, eye height {tpose.eye_height:.3f} m")
+
+    t = time.perf_counter()
+    calib = inputs.calibration
+    if calib is not None:
+        if opts.scale is not None and abs(opts.scale - calib.scale) > 1e-9:
+            calib = calib.rescaled(opts.scale)
+        if calib.rig_name and calib.rig_name != rig.name:
+            msg = (f"the calibration was measured on {calib.rig_name}, not {rig.name}: its offsets point at that rig's "
+                   "joints; calibrate again for this avatar")
+            calib.warnings.append(msg)
+            opts.say(f"warning: {msg}")
+    else:
+        calib = calibrate(log, rig, tpose, mode=opts.offsets, scale=opts.scale, t_tpose=opts.tpose_at,
+                          t_capture=opts.capture_at)
+    timings["calibrate_s"] = time.perf_counter() - t
+    opts.say(f"calibrated ({calib.mode} offsets): scale {calib.scale:.4f}, T-pose at {calib.t_tpose:.2f} s, "
+             f"capture at {calib.t_capture:.2f} s")
+
+    t = time.perf_counter()
+    setup = prepare(rig, tpose, calib, finger_options(log, opts))
+    timings["prepare_s"] = time.perf_counter() - t
+    if opts.fingers:
+        if setup.grip is None:
+            opts.say("fingers: the rig has no usable finger bones; hands are not closed")
+        else:
+            opts.say(f"fingers: {len(setup.grip.hands.joint_bones)} joints on {' and '.join(setup.grip.hands.sides)} "
+                     f"hand, {setup.grip.ctrl.label}")
+    times = frame_times(log, opts.fps)
+    P, Q, held = sample_devices(log, calib, times)
+    trig = sample_triggers(log, calib, times) if setup.grip is not None else None
+    t = time.perf_counter()
+    F = times.shape[0]
+    poses = []
+    for s in range(0, F, CHUNK):
+        poses.append(solve(setup, P[s : s + CHUNK], Q[s : s + CHUNK], None if trig is None else trig[s : s + CHUNK]))
+        if F > CHUNK:
+            opts.say(f"solved {min(F, s + CHUNK)}/{F} frames")
+    pose = Pose.concat(poses)
+    rot, loc = to_basis(setup, pose)
+    timings["solve_s"] = time.perf_counter() - t
+    timings["solve_us_per_frame"] = timings["solve_s"] / F * 1e6
+    invalid = {r: int((~log.devices[calib.roles[r]].valid).sum()) for r in DEVICE_ROLES}
+    return Solved(rig, hmap, tpose, calib, setup, times, P, Q, held, invalid, trig, pose, rot, loc, timings)
+
+
+def finger_options(log: TrackerLog, opts: Options) -> FingerOptions | None:
+    """The grip's options for this log (None with ``--no-fingers``): the controller model from
+    ``--controller``, else the log's ``controller_model`` metadata, else the Vive wand."""
+    if not opts.fingers:
+        return None
+    if opts.controller:
+        ctrl = fg.controller_for(opts.controller, "--controller")
+    else:
+        ctrl = fg.controller_for(log.meta.get(CONTROLLER_KEY) or fg.DEFAULT_CONTROLLER, f"{log.path}: metadata '{CONTROLLER_KEY}'")
+    return FingerOptions(controller=ctrl.name, curl_deg=opts.finger_curl, fit=opts.grip_fit, mode=opts.finger_descent)
+
+
+def frame_times(log: TrackerLog, fps: float) -> np.ndarray:
+    """The times of the baked frames: the log's first sample, then every 1/fps to its last."""
+    n = int(np.floor((log.t1 - log.t0) * fps + 1e-9)) + 1
+    return log.t0 + np.arange(n) / fps
+
+
+def sample_devices(log: TrackerLog, calib: Calibration, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
+    """Device poses at ``times`` in DEVICE_ROLES order: (F, 6, 3), (F, 6, 4), held frames per role."""
+    P, Q, held = [], [], {}
+    for r in DEVICE_ROLES:
+        dev = calib.roles[r]
+        if dev not in log.devices:
+            raise AvatarGoError(f"{log.path}: the calibration's {r} device '{dev}' is not in this log")
+        p, q, h = sample_track(log.devices[dev].in_blender(), times)
+        P.append(p)
+        Q.append(q)
+        held[r] = int(h.sum())
+    return np.stack(P, 1), np.stack(Q, 1), held
+
+
+def sample_triggers(log: TrackerLog, calib: Calibration, times: np.ndarray) -> np.ndarray | None:
+    """(F, 6) trigger values per device role (NaN where there is none); None when no controller has any."""
+    out = np.full((times.shape[0], len(DEVICE_ROLES)), np.nan)
+    for k, r in enumerate(DEVICE_ROLES):
+        if r.endswith("_hand"):
+            out[:, k] = sample_trigger(log.devices[calib.roles[r]].in_blender(), times)
+    return None if np.isnan(out).all() else out
+
+
+def finger_report(setup: SolverSetup, pose: Pose, trig: np.ndarray | None, opts: Options) -> dict:
+    """The report's ``fingers``: per hand the grip's distances, penetration, jitter and steps."""
+    if not opts.fingers:
+        return {"solved": False, "reason": "--no-fingers"}
+    grip = setup.grip
+    if grip is None or pose.fingers is None or pose.finger_iterations is None:
+        return {"solved": False, "reason": "the rig has no usable finger bones"}
+    g = grip.target(trig, pose.fingers.shape[0])
+    per_hand = fg.metrics(grip.hands, g, pose.fingers)
+    for h, side in enumerate(grip.hands.sides):
+        per_hand[side]["iterations_mean"] = round(float(pose.finger_iterations.mean()), 3)
+        per_hand[side]["iterations_max"] = int(pose.finger_iterations.max())
+        per_hand[side]["controller_to_palm_cm"] = round(float(grip.fit_shift[h]) * 100, 2)
+    return {"solved": True, "controller": grip.ctrl.name, "curl_deg": grip.opts.curl_deg, "fit": grip.opts.fit,
+            "descent": grip.opts.mode,
+            "trigger": trig is not None, "joints": int(grip.hands.joint_bones.size), "hands": per_hand,
+            "notes": list(grip.hands.notes)}
+
+
+def _stats_cm(x: np.ndarray) -> dict:
+    x = np.asarray(x) * 100.0
+    return {"mean": round(float(x.mean()), 3), "p95": round(float(np.percentile(x, 95)), 3), "max": round(float(x.max()), 3)}
+
+
+def make_report(solved: Solved, log_path: str, opts: Options) -> dict:
+    """The report of a solved log (the timings are added by the caller once everything is written)."""
+    calib, setup, pose = solved.calib, solved.setup, solved.pose
+    res = residuals(setup, pose)
+    limb_names = [f"{lb.side}_{lb.kind}" for lb in setup.limbs]
+    return {
+        "rig": solved.rig.name, "log": os.path.basename(log_path), "frames": int(solved.times.shape[0]), "fps": opts.fps,
+        "first_sample_s": float(solved.times[0]), "roles": dict(calib.roles), "scale": calib.scale, "offsets": calib.mode,
+        "mapping": {"convention": solved.hmap.convention, "bones": solved.hmap.as_names()},
+        "residual_cm": {EFFECTOR_OF[r]: _stats_cm(res[r]) for r in DEVICE_ROLES},
+        "out_of_reach_frames": {n: int(pose.out_of_reach[:, k].sum()) for k, n in enumerate(limb_names)},
+        "invalid_samples": dict(solved.invalid), "held_frames": dict(solved.held),
+        "calibration": calib.to_json(), "warnings": list(calib.warnings),
+        "fingers": finger_report(setup, pose, solved.trigger, opts),
+    }
+
+
+def find_still_tpose(log: TrackerLog, min_duration: float = 1.0) -> tuple[float, float] | None:
+    """A window where every device is still and the arms are out (a T-pose), or None."""
+    rate = 30.0
+    times = np.arange(log.t0, log.t1, 1.0 / rate)
+    if times.size < int(min_duration * rate) + 2:
+        return None
+    pos = {}
+    for d in log.devices.values():
+        p, _, _ = sample_track(d.in_blender(), times)
+        pos[d.id] = p
+    speed = np.zeros(times.size)
+    for p in pos.values():
+        v = np.linalg.norm(np.gradient(p, 1.0 / rate, axis=0), axis=1)
+        speed = np.maximum(speed, v)
+    hmd = log.by_class("hmd")
+    ctrls = log.by_class("controller")
+    if not hmd or len(ctrls) < 2:
+        return None
+    h = pos[hmd[0].id][:, 2]
+    a, b = pos[ctrls[0].id], pos[ctrls[1].id]
+    span = np.linalg.norm((a - b)[:, :2], axis=1)
+    armsout = (span > 0.75 * h) & (np.abs(a[:, 2] - 0.8 * h) < 0.2 * h) & (np.abs(b[:, 2] - 0.8 * h) < 0.2 * h)
+    ok = (speed < 0.05) & armsout & (h > 0.8)
+    need = int(min_duration * rate)
+    run = 0
+    for k, flag in enumerate(ok):
+        run = run + 1 if flag else 0
+        if run >= need:
+            start = k - run + 1
+            end = k
+            while end + 1 < ok.size and ok[end + 1]:
+                end += 1
+            return float(times[start]), float(times[end])
+    return None
+
+
+def calibrate(log: TrackerLog, rig: Rig, tpose: TPose, mode: str = "exact", scale: float | None = None,
+              t_tpose: float | None = None, t_capture: float | None = None) -> Calibration:
+    """Run the whole walk-in on a recorded log: presses -> roles, scale, placement -> offsets."""
+    if mode not in ("exact", "fixed"):
+        raise CalibrationError(f"unknown offsets mode '{mode}' (exact or fixed)")
+    log.require_full_set()
+    if t_tpose is None and t_capture is None and "tpose_at" in log.meta and "capture_at" in log.meta:
+        # a live recording names the moments its session calibrated at (buttons or triggers)
+        try:
+            t_tpose, t_capture = float(log.meta["tpose_at"]), float(log.meta["capture_at"])
+        except ValueError:
+            raise CalibrationError(f"{log.path}: metadata tpose_at/capture_at are not numbers") from None
+    presses = find_presses(log)
+    if t_tpose is None or t_capture is None:
+        if t_tpose is None and t_capture is None and len(presses) >= 2:
+            t_tpose, t_capture = presses[0], presses[1]
+        elif t_tpose is not None and t_capture is None:
+            later = [p for p in presses if p > t_tpose + 0.5]
+            t_capture = later[0] if later else t_tpose
+        elif t_capture is not None and t_tpose is None:
+            earlier = [p for p in presses if p < t_capture - 0.5]
+            t_tpose = earlier[0] if earlier else t_capture
+        else:
+            win = find_still_tpose(log)
+            if win is None:
+                n = len(presses)
+                raise CalibrationError(
+                    f"{log.path}: found {n} trigger press{'es' if n != 1 else ''} (needs 2: T-pose, then capture) and no still "
+                    "T-pose; pass --tpose-at SEC (and --capture-at SEC) with the times of the T-pose")
+            a, b = win
+            t_tpose, t_capture = a + (b - a) / 3.0, a + 2.0 * (b - a) / 3.0
+    for name, t in (("T-pose", t_tpose), ("capture", t_capture)):
+        if not (log.t0 - 1e-9 <= t <= log.t1 + 1e-9):
+            raise CalibrationError(f"{log.path}: the {name} time {t:g} s is outside the log ({log.t0:g} .. {log.t1:g} s)")
+    if t_capture < t_tpose:
+        raise CalibrationError(f"{log.path}: capture ({t_capture:g} s) comes before the T-pose ({t_tpose:g} s)")
+    pts = {d.id: (d.cls,) + mean_pose(d.in_blender(), t_tpose) for d in log.devices.values()}
+    ident, placement = tpose_step(pts, tpose, {d.id: d.role for d in log.devices.values() if d.role}, scale)
+    capture = {dev: mean_pose(log.devices[dev].in_blender(), t_capture) for dev in ident.roles.values()}
+    return capture_step(rig, tpose, ident, placement, pts, capture, mode, float(t_tpose), float(t_capture))

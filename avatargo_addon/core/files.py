@@ -1,0 +1,107 @@
+"""The project's files other than tracker logs (no bpy): JSON in and out, written atomically;
+bone maps (``--bone-map`` and the panel's presets); calibrations (the panel's files, the one beside
+every recorded take, the one inside a report), all in one shape through one writer.
+
+Every writer goes through a temporary file beside the target and a rename, so a failure never leaves
+a partial file and never touches an existing one.
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from typing import Any
+
+from .calibration import Calibration
+from .errors import AvatarGoError, CalibrationError, MappingError, OutputError
+from .humanoid import ALL_ROLES
+
+BONE_MAP_FORMAT = "avatargo-bone-map"
+
+
+def tmp_beside(path: str, suffix: str) -> str:
+    """A fresh temporary path in ``path``'s folder (hidden, ``suffix``), not yet created."""
+    d = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(prefix=".avatargo-", suffix=suffix, dir=d)
+    os.close(fd)
+    os.unlink(tmp)
+    return tmp
+
+
+def write_text_atomic(path: str, text: str) -> None:
+    """Write ``text`` (UTF-8, newlines as given) to ``path`` through a temporary file and a rename."""
+    tmp = tmp_beside(path, os.path.splitext(path)[1] + ".part")
+    try:
+        with open(tmp, "x", encoding="utf-8", newline="") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def write_json_atomic(path: str, data: Any) -> None:
+    """``data`` as indented JSON, atomically (see :func:`write_text_atomic`)."""
+    write_text_atomic(path, json.dumps(data, indent=1) + "\n")
+
+
+def read_json(path: str, what: str, error: type[AvatarGoError] = AvatarGoError) -> Any:
+    """The JSON in ``path``; a file that cannot be read or parsed raises ``error`` in one line
+    naming the file (and the line, for a syntax error)."""
+    try:
+        with open(path, encoding="utf-8") as fh:
+            return json.load(fh)
+    except OSError as exc:
+        raise error(f"{path}: cannot read the {what}: {exc.strerror or exc}") from None
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        line = getattr(exc, "lineno", None)
+        raise error(f"{path}{f':{line}' if line else ''}: not valid JSON: {getattr(exc, 'msg', exc)}") from None
+
+
+def check_output(path: str, allowed: tuple[str, ...]) -> str:
+    """The extension of an output path, or a one-line error: a known extension, in a folder that
+    exists and can be written."""
+    ext = os.path.splitext(path)[1].lower()
+    if ext not in allowed:
+        raise OutputError(f"{path}: unsupported output format '{ext or '(none)'}' (use {', '.join(allowed)})")
+    d = os.path.dirname(os.path.abspath(path))
+    if not os.path.isdir(d):
+        raise OutputError(f"{path}: the folder {d} does not exist")
+    if not os.access(d, os.W_OK):
+        raise OutputError(f"{path}: the folder {d} is not writable")
+    return ext
+
+
+# --- bone maps --------------------------------------------------------------------------------------
+
+def load_bone_map(path: str) -> dict[str, str]:
+    """``{role: bone}``, or a preset saved by the panel (``{"format": "avatargo-bone-map", "bones": {...}}``)."""
+    data = read_json(path, "bone map", MappingError)
+    if isinstance(data, dict) and data.get("format") == BONE_MAP_FORMAT:
+        data = data.get("bones")
+    if not isinstance(data, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in data.items()):
+        raise MappingError(f"{path}: the bone map must be a JSON object of role -> bone name strings")
+    bad = [k for k in data if k not in ALL_ROLES]
+    if bad:
+        raise MappingError(f"{path}: unknown role(s) {', '.join(bad)} (known: {', '.join(sorted(ALL_ROLES))})")
+    return data
+
+
+def save_bone_map(path: str, rig_name: str, bones: dict[str, str]) -> None:
+    """A mapping preset (the panel's *Save Mapping Preset*), readable by :func:`load_bone_map`."""
+    write_json_atomic(path, {"format": BONE_MAP_FORMAT, "version": 1, "rig": rig_name, "bones": dict(bones)})
+
+
+# --- calibrations -----------------------------------------------------------------------------------
+
+def load_calibration(path: str) -> Calibration:
+    """A calibration file, or the calibration inside a report (``avatargo retarget --report``)."""
+    data = read_json(path, "calibration", CalibrationError)
+    if isinstance(data, dict) and isinstance(data.get("calibration"), dict):
+        data = data["calibration"]  # a report holds one
+    return Calibration.from_json(data, source=path)
+
+
+def save_calibration(path: str, calib: Calibration) -> None:
+    """The one writer of calibration files: the panel's *Save Calibration* and the file beside a take."""
+    write_json_atomic(path, calib.to_json())
