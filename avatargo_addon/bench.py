@@ -56,9 +56,15 @@ def _finger_rows(setup, log, cal, times90, P, Q) -> list[tuple[str, str, str]]:
             moved.append(k > 0 and abs(trig[k, 1:3] - trig[k - 1, 1:3]).max() > 1e-6)
         ticks = np.array(ticks) * 1e6
         moved = np.array(moved)
-        rows.append((f"fingers, one warm tick (live, {label})", f"{np.median(ticks[moved]):.0f} us median",
-                     f"while a trigger moves ({moved.mean() * 100:.0f} % of ticks; p99 {np.percentile(ticks[moved], 99):.0f} us); "
-                     f"all ticks: median {np.median(ticks):.0f} us, {state.skipped} of {state.ticks} skipped as settled"))
+        rows.append(
+            (
+                f"fingers, one warm tick (live, {label})",
+                f"{np.median(ticks[moved]):.0f} us median",
+                f"while a trigger moves ({moved.mean() * 100:.0f} % of ticks; "
+                f"p99 {np.percentile(ticks[moved], 99):.0f} us); "
+                f"all ticks: median {np.median(ticks):.0f} us, {state.skipped} of {state.ticks} skipped as settled",
+            )
+        )
     # body + fingers, one frame at a time, with matrix_basis: what the live add-on calls per tick
     one, state = [], grip.initial_state()
     for k in range(min(F, 600)):
@@ -66,7 +72,13 @@ def _finger_rows(setup, log, cal, times90, P, Q) -> list[tuple[str, str, str]]:
         to_basis(setup, solve(setup, P[k : k + 1], Q[k : k + 1], trig[k : k + 1], state))
         one.append(time.perf_counter() - t0)
     one = np.array(one) * 1e6
-    rows.append(("one frame at a time (live), body + fingers", f"{np.median(one):.0f} us median", f"p99 {np.percentile(one, 99):.0f} us"))
+    rows.append(
+        (
+            "one frame at a time (live), body + fingers",
+            f"{np.median(one):.0f} us median",
+            f"p99 {np.percentile(one, 99):.0f} us",
+        )
+    )
     # the paper's descent (eq. 7, one forward-difference step per joint per frame) against ours,
     # from open hands to the same cost
     g = grip.target(None, 1)
@@ -88,11 +100,21 @@ def _finger_rows(setup, log, cal, times90, P, Q) -> list[tuple[str, str, str]]:
         time_ours += time.perf_counter() - t0
         n_ours += 1
     c_ours = float(fg.paper_cost(grip.hands, g, fg.step_gauss_newton(grip.hands, g, t, iters=20)[0]).sum())
-    rows.append(("fingers: the paper's descent, open -> cost", f"{n_paper} ticks, {time_paper * 1e3:.1f} ms",
-                 f"cost {target:.4f} (its plateau {costs[-1]:.4f} after 600 ticks = {600 / 90:.1f} s at 90 Hz)"))
-    rows.append(("fingers: ours, open -> same cost", f"{n_ours} ticks, {time_ours * 1e3:.1f} ms",
-                 f"{time_paper / max(time_ours, 1e-9):.0f}x less time, {n_paper / max(n_ours, 1)}x fewer ticks; "
-                 f"converged cost {c_ours:.4f}"))
+    rows.append(
+        (
+            "fingers: the paper's descent, open -> cost",
+            f"{n_paper} ticks, {time_paper * 1e3:.1f} ms",
+            f"cost {target:.4f} (its plateau {costs[-1]:.4f} after 600 ticks = {600 / 90:.1f} s at 90 Hz)",
+        )
+    )
+    rows.append(
+        (
+            "fingers: ours, open -> same cost",
+            f"{n_ours} ticks, {time_ours * 1e3:.1f} ms",
+            f"{time_paper / max(time_ours, 1e-9):.0f}x less time, {n_paper / max(n_ours, 1)}x fewer ticks; "
+            f"converged cost {c_ours:.4f}",
+        )
+    )
     return rows
 
 
@@ -137,13 +159,25 @@ def _live_rows(log, rigs: list[str], rounds: int = 6, ticks: int = 500) -> list[
         ts = np.array(ts) * 1e6
         what = "body + fingers" if d.session.setup.grip is not None else "body (no finger bones)"
         per_round = [np.median(ts[k : k + ticks]) for k in range(0, ts.size, ticks)]
-        rows.append((name, f"{np.median(ts):.0f} us median",
-                     f"p99 {np.percentile(ts, 99):.0f} us, max {ts.max():.0f} us over {ts.size} ticks; {what} + one "
-                     f"foreach_set of {len(arm.pose.bones)} bones; {100 * np.median(ts) / 11111:.1f} % of a 90 Hz frame; "
-                     "per round: " + ", ".join(f"{m:.0f}" for m in per_round)))
+        rows.append(
+            (
+                name,
+                f"{np.median(ts):.0f} us median",
+                f"p99 {np.percentile(ts, 99):.0f} us, max {ts.max():.0f} us over {ts.size} ticks; {what} + one "
+                f"foreach_set of {len(arm.pose.bones)} bones; {100 * np.median(ts) / 11111:.1f} % of a 90 Hz frame; "
+                "per round: " + ", ".join(f"{m:.0f}" for m in per_round),
+            )
+        )
         d.stop(restore=False)
-    rows.append(("  numpy call cost during those rounds", f"{np.median(ref):.2f} us", "a + a on 4 floats, per round: "
-                 + ", ".join(f"{r:.2f}" for r in ref) + " (the machine's speed varies about 2x; the tick is ~2000 of these)"))
+    rows.append(
+        (
+            "  numpy call cost during those rounds",
+            f"{np.median(ref):.2f} us",
+            "a + a on 4 floats, per round: "
+            + ", ".join(f"{r:.2f}" for r in ref)
+            + " (the machine's speed varies about 2x; the tick is ~2000 of these)",
+        )
+    )
     return rows
 
 
@@ -168,7 +202,13 @@ def run_bench(rig: str | None = None, seconds: float = 60.0) -> int:
         big = os.path.join(tmp, "ten_minutes.csv")
         write_log(big, synthesize(clip, seed=2, min_seconds=600.0 - T_BLEND1))
         t_big, big_log = _t(lambda: read_log(big), 3)
-        rows.append(("read a 10-minute 90 Hz log", f"{t_big:.2f} s", f"{big_log.rows} rows, {os.path.getsize(big) / 1e6:.0f} MB"))
+        rows.append(
+            (
+                "read a 10-minute 90 Hz log",
+                f"{t_big:.2f} s",
+                f"{big_log.rows} rows, {os.path.getsize(big) / 1e6:.0f} MB",
+            )
+        )
         del big_log
 
         # end to end, as the CLI does it
@@ -188,7 +228,13 @@ def run_bench(rig: str | None = None, seconds: float = 60.0) -> int:
         t_solve, pose = _t(lambda: solve(setup, P, Q), 3)
         t_basis, (rot, loc) = _t(lambda: to_basis(setup, pose), 3)
         F90 = len(times90)
-        rows.append(("vectorised solve (body)", f"{t_solve / F90 * 1e6:.1f} us/frame", f"{F90} frames at 90 Hz, {len(r.names)} bones"))
+        rows.append(
+            (
+                "vectorised solve (body)",
+                f"{t_solve / F90 * 1e6:.1f} us/frame",
+                f"{F90} frames at 90 Hz, {len(r.names)} bones",
+            )
+        )
         rows.append(("  + matrix_basis of the keyed bones", f"{(t_solve + t_basis) / F90 * 1e6:.1f} us/frame", ""))
         one = []
         for k in range(0, min(F90, 600)):
@@ -196,7 +242,13 @@ def run_bench(rig: str | None = None, seconds: float = 60.0) -> int:
             to_basis(setup, solve(setup, P[k : k + 1], Q[k : k + 1]))
             one.append(time.perf_counter() - t0)
         one = np.array(one) * 1e6
-        rows.append(("one frame at a time (live), body", f"{np.median(one):.0f} us median", f"p99 {np.percentile(one, 99):.0f} us"))
+        rows.append(
+            (
+                "one frame at a time (live), body",
+                f"{np.median(one):.0f} us median",
+                f"p99 {np.percentile(one, 99):.0f} us",
+            )
+        )
         rows.extend(_finger_rows(full, log, cal, times90, P, Q))
 
         # bake only (bulk F-curves), at 30 fps: the run's own rotations (body and fingers)
@@ -227,18 +279,41 @@ def run_bench(rig: str | None = None, seconds: float = 60.0) -> int:
                 hip_pb.keyframe_insert("location", frame=f + 1)
 
         t_naive_bake, _ = _t(naive)
-        rows.append(("bake, naive keyframe_insert", f"{F30 / t_naive_bake:,.0f} frames/s", f"bulk is {t_naive_bake / t_bake:.0f}x faster"))
+        rows.append(
+            (
+                "bake, naive keyframe_insert",
+                f"{F30 / t_naive_bake:,.0f} frames/s",
+                f"bulk is {t_naive_bake / t_bake:.0f}x faster",
+            )
+        )
         common = t_e2e - res.timings["bake_s"]
         t_naive_e2e = common + t_naive_bake
-        rows.append(("retarget end to end (CLI path)", f"{t_e2e:.2f} s", f"{log.t1 - log.t0:.0f} s log -> {F30} frames .blend"))
+        rows.append(
+            ("retarget end to end (CLI path)", f"{t_e2e:.2f} s", f"{log.t1 - log.t0:.0f} s log -> {F30} frames .blend")
+        )
         rows.append(("  of which: import rig", f"{res.timings['import_rig_s']:.2f} s", ""))
         rows.append(("  of which: read log", f"{res.timings['read_log_s']:.2f} s", ""))
         rows.append(("  of which: solve + bake", f"{res.timings['solve_s'] + res.timings['bake_s']:.3f} s", ""))
         rows.append(("same log, naive bake, end to end", f"{t_naive_e2e:.2f} s", f"ratio {t_naive_e2e / t_e2e:.1f}x"))
-        rows.extend(_live_rows(log, [os.path.join(os.path.dirname(rig), f"mh_{n}.fbx") for n in ("mixamo", "unreal", "default", "cmu")]
-                               if os.path.basename(rig).startswith("mh_") else [rig]))
-        rows.append(("solve + bake vs naive solve + bake", "", f"ratio {(res.timings['solve_s'] + t_naive_bake) / (res.timings['solve_s'] + t_bake):.0f}x"))
-    print(f"AvatarGo benchmark: bpy {bpy.app.version_string}, rig {os.path.basename(rig)}, {log_seconds:.0f} s log at 90 Hz (six devices)")
+        rows.extend(
+            _live_rows(
+                log,
+                [os.path.join(os.path.dirname(rig), f"mh_{n}.fbx") for n in ("mixamo", "unreal", "default", "cmu")]
+                if os.path.basename(rig).startswith("mh_")
+                else [rig],
+            )
+        )
+        rows.append(
+            (
+                "solve + bake vs naive solve + bake",
+                "",
+                f"ratio {(res.timings['solve_s'] + t_naive_bake) / (res.timings['solve_s'] + t_bake):.0f}x",
+            )
+        )
+    print(
+        f"AvatarGo benchmark: bpy {bpy.app.version_string}, rig {os.path.basename(rig)}, "
+        f"{log_seconds:.0f} s log at 90 Hz (six devices)"
+    )
     w = max(len(a) for a, _, _ in rows)
     for a, b, c in rows:
         print(f"  {a:<{w}}  {b:>18}  {c}")

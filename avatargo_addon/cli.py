@@ -32,22 +32,42 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--fps", type=float, default=30.0, help="frames per second of the baked action (default 30)")
     r.add_argument("--bone-map", metavar="MAP.json", help="JSON {role: bone} overriding the automatic mapping")
     r.add_argument("--scale", type=float, help="avatar scale instead of eye height / avatar eye height")
-    r.add_argument("--tpose-at", type=float, metavar="SEC", help="time of the T-pose instead of the first trigger press")
-    r.add_argument("--capture-at", type=float, metavar="SEC", help="time of the walk-in capture instead of the second press")
+    r.add_argument(
+        "--tpose-at", type=float, metavar="SEC", help="time of the T-pose instead of the first trigger press"
+    )
+    r.add_argument(
+        "--capture-at", type=float, metavar="SEC", help="time of the walk-in capture instead of the second press"
+    )
     r.add_argument("--calibration", metavar="CAL.json", help="reuse a saved calibration (a report holds one)")
     r.add_argument("--report", metavar="REPORT.json", help="write residuals, roles, scale and timings as JSON")
     r.add_argument("--no-fingers", action="store_true", help="do not close the hands on the controllers")
-    r.add_argument("--controller", metavar="MODEL",
-                   help=f"controller model for the grip: {', '.join(CONTROLLERS)} (default: the log's "
-                        "'controller_model' metadata, else vive_wand)")
-    r.add_argument("--finger-curl", type=float, default=CURL_DEG, metavar="DEG",
-                   help=f"closing angle of each finger joint (default {CURL_DEG:g})")
-    r.add_argument("--grip-fit", choices=("measured", "palm"), default="measured",
-                   help="measured: the hands keep the walk-in's exact offsets (default); palm: each hand moves so "
-                        "the real controller lies in its palm, as in the paper (short arms then stop short)")
-    r.add_argument("--finger-descent", choices=("gauss-newton", "paper"), default="gauss-newton",
-                   help="gauss-newton: analytic, several steps per frame (default); paper: the original's "
-                        "numerical gradient, one step per joint per frame (the reference)")
+    r.add_argument(
+        "--controller",
+        metavar="MODEL",
+        help=f"controller model for the grip: {', '.join(CONTROLLERS)} (default: the log's "
+        "'controller_model' metadata, else vive_wand)",
+    )
+    r.add_argument(
+        "--finger-curl",
+        type=float,
+        default=CURL_DEG,
+        metavar="DEG",
+        help=f"closing angle of each finger joint (default {CURL_DEG:g})",
+    )
+    r.add_argument(
+        "--grip-fit",
+        choices=("measured", "palm"),
+        default="measured",
+        help="measured: the hands keep the walk-in's exact offsets (default); palm: each hand moves so "
+        "the real controller lies in its palm, as in the paper (short arms then stop short)",
+    )
+    r.add_argument(
+        "--finger-descent",
+        choices=("gauss-newton", "paper"),
+        default="gauss-newton",
+        help="gauss-newton: analytic, several steps per frame (default); paper: the original's "
+        "numerical gradient, one step per joint per frame (the reference)",
+    )
     r.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
 
     s = sub.add_parser("synth", help="turn a mocap clip (BVH) into a realistic tracker log")
@@ -91,21 +111,41 @@ def main(argv: list[str] | None = None) -> int:
         if args.cmd == "retarget":
             from .blender import retarget
 
-            opts = Options(offsets=args.offsets, fps=args.fps, bone_map=args.bone_map, scale=args.scale,
-                                    tpose_at=args.tpose_at, capture_at=args.capture_at, calibration=args.calibration,
-                                    report=args.report, quiet=args.quiet, fingers=not args.no_fingers,
-                                    controller=args.controller, finger_curl=args.finger_curl, grip_fit=args.grip_fit,
-                                    finger_descent=args.finger_descent)
+            opts = Options(
+                offsets=args.offsets,
+                fps=args.fps,
+                bone_map=args.bone_map,
+                scale=args.scale,
+                tpose_at=args.tpose_at,
+                capture_at=args.capture_at,
+                calibration=args.calibration,
+                report=args.report,
+                quiet=args.quiet,
+                fingers=not args.no_fingers,
+                controller=args.controller,
+                finger_curl=args.finger_curl,
+                grip_fit=args.grip_fit,
+                finger_descent=args.finger_descent,
+            )
             res = retarget.run(args.rig, args.log, args.out, opts)
             rep = res.report
             rc = rep["residual_cm"]
-            print(f"{args.out}: {rep['frames']} frames at {rep['fps']:g} fps, scale {rep['scale']:.3f}, {rep['offsets']} offsets; "
-                  f"residual cm (mean) root {rc['root']['mean']:.2f}, ankles {rc['left_ankle']['mean']:.2f}/{rc['right_ankle']['mean']:.2f}, "
-                  f"wrists {rc['left_wrist']['mean']:.2f}/{rc['right_wrist']['mean']:.2f}")
+            print(
+                f"{args.out}: {rep['frames']} frames at {rep['fps']:g} fps, scale {rep['scale']:.3f}, "
+                f"{rep['offsets']} offsets; residual cm (mean) root {rc['root']['mean']:.2f}, "
+                f"ankles {rc['left_ankle']['mean']:.2f}/{rc['right_ankle']['mean']:.2f}, "
+                f"wrists {rc['left_wrist']['mean']:.2f}/{rc['right_wrist']['mean']:.2f}"
+            )
             fr = rep["fingers"]
             if fr["solved"]:
-                print("fingers: " + "; ".join(f"{side} mean |SDF| {h['mean_abs_sdf_mm']:.2f} mm, max penetration "
-                                               f"{h['max_penetration_mm']:.2f} mm" for side, h in fr["hands"].items()))
+                print(
+                    "fingers: "
+                    + "; ".join(
+                        f"{side} mean |SDF| {h['mean_abs_sdf_mm']:.2f} mm, max penetration "
+                        f"{h['max_penetration_mm']:.2f} mm"
+                        for side, h in fr["hands"].items()
+                    )
+                )
             else:
                 print(f"fingers: not solved ({fr['reason']})")
             return 0
@@ -119,8 +159,10 @@ def main(argv: list[str] | None = None) -> int:
             clip = read_bvh(args.mocap)
             log = synthesize(clip, seed=args.seed, noise_mm=args.noise_mm, rate=args.rate, max_seconds=args.seconds)
             write_log(args.out, log)
-            print(f"{args.out}: {log.rows} samples, {len(log.devices)} devices, {log.t1 - log.t0:.1f} s "
-                  f"(presses at {log.meta['presses']} s)")
+            print(
+                f"{args.out}: {log.rows} samples, {len(log.devices)} devices, {log.t1 - log.t0:.1f} s "
+                f"(presses at {log.meta['presses']} s)"
+            )
             return 0
         if args.cmd == "demo":
             from .demo import run_demo
@@ -137,8 +179,17 @@ def main(argv: list[str] | None = None) -> int:
             if args.controller is not None:
                 controller_for(args.controller, "--controller")
             opts = SessionOptions(offsets=args.offsets, fingers=not args.no_fingers, controller=args.controller)
-            run_headless(args.rig, args.replay, ticks=args.ticks, record=args.record, fast=args.fast, rate=args.rate,
-                         speed=args.speed, loop=args.loop, opts=opts)
+            run_headless(
+                args.rig,
+                args.replay,
+                ticks=args.ticks,
+                record=args.record,
+                fast=args.fast,
+                rate=args.rate,
+                speed=args.speed,
+                loop=args.loop,
+                opts=opts,
+            )
             return 0
         if args.cmd == "bench":
             from .bench import run_bench
@@ -153,8 +204,11 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:  # a bug, not bad input: still one line, the traceback on request
         if os.environ.get("AVATARGO_DEBUG"):
             raise
-        print(f"avatargo: internal error: {type(exc).__name__}: {exc} (set AVATARGO_DEBUG=1 for the traceback; "
-              "please report it)", file=sys.stderr)
+        print(
+            f"avatargo: internal error: {type(exc).__name__}: {exc} (set AVATARGO_DEBUG=1 for the traceback; "
+            "please report it)",
+            file=sys.stderr,
+        )
         return 1
     return 1
 

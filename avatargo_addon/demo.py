@@ -86,15 +86,22 @@ def run_demo(out_dir: str, rig: str | None = None, render: bool = True) -> int:
             trig = sample_triggers(log, ex.setup.calib, ex.times)
             right = trig[:, 2] if trig is not None else np.zeros(F)
             motion = np.arange(start - 1, F)
-            reach = ~ex.pose.out_of_reach[motion, [lb.side == "right" and lb.kind == "arm" for lb in ex.setup.limbs].index(True)]
+            reach = ~ex.pose.out_of_reach[
+                motion, [lb.side == "right" and lb.kind == "arm" for lb in ex.setup.limbs].index(True)
+            ]
             cand = motion[reach] if reach.any() else motion
             f_pressed = int(cand[np.argmax(right[cand])])
             # released: the last frame before that pull with the trigger at rest (the hand is in
             # about the same place, so the same view shows both)
             before = motion[(motion < f_pressed) & (right[motion] < 0.02)]
             f_released = int(before[-1]) if before.size else int(cand[np.argmin(right[cand])])
-            pic_hand = render_hand(outputs["exact .blend"], [f_released + 1, f_pressed + 1], "right",
-                                   labels=[f"trigger {right[f]:.2f}" for f in (f_released, f_pressed)], view_from=1)
+            pic_hand = render_hand(
+                outputs["exact .blend"],
+                [f_released + 1, f_pressed + 1],
+                "right",
+                labels=[f"trigger {right[f]:.2f}" for f in (f_released, f_pressed)],
+                view_from=1,
+            )
             hand_pic = os.path.join(out_dir, "hand_grip.png")
             save_png(pic_hand, hand_pic)
             outputs["hand close-up (trigger released, pressed)"] = hand_pic
@@ -110,17 +117,29 @@ def run_demo(out_dir: str, rig: str | None = None, render: bool = True) -> int:
     print("AvatarGo demo: CMU 01_01 -> synthesised HMD + 2 controllers + 3 trackers -> " + os.path.basename(rig))
     for mode in ("exact", "fixed"):
         e = truth_err[mode][1]
-        print(f"  {mode:5s} offsets: error vs the performer's joints (cm, mean): root {e['waist'].mean():.2f}, "
-              f"ankles {e['left_foot'].mean():.2f}/{e['right_foot'].mean():.2f}, wrists {e['left_hand'].mean():.2f}/{e['right_hand'].mean():.2f}")
+        print(
+            f"  {mode:5s} offsets: error vs the performer's joints (cm, mean): root {e['waist'].mean():.2f}, "
+            f"ankles {e['left_foot'].mean():.2f}/{e['right_foot'].mean():.2f}, "
+            f"wrists {e['left_hand'].mean():.2f}/{e['right_hand'].mean():.2f}"
+        )
     fr = results["exact"].report["fingers"]
     if fr["solved"]:
-        print("  fingers (" + fr["controller"] + "): " + "; ".join(
-            f"{side} mean |SDF| {h['mean_abs_sdf_mm']:.2f} mm, max penetration {h['max_penetration_mm']:.2f} mm"
-            for side, h in fr["hands"].items()))
+        print(
+            "  fingers ("
+            + fr["controller"]
+            + "): "
+            + "; ".join(
+                f"{side} mean |SDF| {h['mean_abs_sdf_mm']:.2f} mm, max penetration {h['max_penetration_mm']:.2f} mm"
+                for side, h in fr["hands"].items()
+            )
+        )
     st = lv["stats"]
     same = lv["calibration"] is not None and abs(lv["calibration"].scale - results["exact"].setup.calib.scale) < 1e-9
-    print(f"  live (the add-on's tick on the replayed log): {st['solved']} poses, tick median {st['tick_us_median']:.0f} us, "
-          f"p99 {st['tick_us_p99']:.0f} us; calibration {'the same as batch' if same else 'DIFFERENT from batch'}")
+    print(
+        f"  live (the add-on's tick on the replayed log): {st['solved']} poses, "
+        f"tick median {st['tick_us_median']:.0f} us, "
+        f"p99 {st['tick_us_p99']:.0f} us; calibration {'the same as batch' if same else 'DIFFERENT from batch'}"
+    )
     for k, v in outputs.items():
         print(f"  {k:42s} {v}")
     return 0
@@ -134,7 +153,13 @@ def _plot(path, results, truth_err, residuals) -> None:
 
     fig, axes = plt.subplots(2, 1, figsize=(10, 7), sharex=True)
     colours = {"waist": "C0", "left_foot": "C1", "right_foot": "C2", "left_hand": "C3", "right_hand": "C4"}
-    label = {"waist": "root", "left_foot": "left ankle", "right_foot": "right ankle", "left_hand": "left wrist", "right_hand": "right wrist"}
+    label = {
+        "waist": "root",
+        "left_foot": "left ankle",
+        "right_foot": "right ankle",
+        "left_hand": "left wrist",
+        "right_hand": "right wrist",
+    }
     for mode, ls in (("exact", "-"), ("fixed", ":")):
         t, errs = truth_err[mode]
         for role, c in colours.items():

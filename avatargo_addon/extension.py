@@ -58,8 +58,23 @@ def fetch_wheels(cache: str = WHEEL_CACHE) -> list[str]:
         path = os.path.join(cache, name)
         if not os.path.isfile(path) or _sha256(path) != sha:
             pkg, ver = name.split("-")[:2]
-            r = subprocess.run([sys.executable, "-m", "pip", "download", "--quiet", "--disable-pip-version-check", "--no-deps",
-                                "--only-binary=:all:", "-d", cache, f"{pkg}=={ver}"], capture_output=True, text=True)
+            r = subprocess.run(
+                [
+                    sys.executable,
+                    "-m",
+                    "pip",
+                    "download",
+                    "--quiet",
+                    "--disable-pip-version-check",
+                    "--no-deps",
+                    "--only-binary=:all:",
+                    "-d",
+                    cache,
+                    f"{pkg}=={ver}",
+                ],
+                capture_output=True,
+                text=True,
+            )
             if r.returncode != 0 or not os.path.isfile(path):
                 last = (r.stdout + r.stderr).strip().splitlines()
                 raise AvatarGoError(f"cannot download {name} from PyPI ({last[-1] if last else 'no output'})")
@@ -93,8 +108,19 @@ def build(out_dir: str, manifest: str | None = None) -> str:
         v = validate(src)
         if v.returncode != 0:
             raise AvatarGoError(f"the manifest does not validate: {(v.stdout + v.stderr).strip().splitlines()[-1]}")
-        r = subprocess.run([sys.executable, blender_ext_tool(), "build", "--source-dir", src, "--output-dir", os.path.abspath(out_dir)],
-                           capture_output=True, text=True)
+        r = subprocess.run(
+            [
+                sys.executable,
+                blender_ext_tool(),
+                "build",
+                "--source-dir",
+                src,
+                "--output-dir",
+                os.path.abspath(out_dir),
+            ],
+            capture_output=True,
+            text=True,
+        )
         if r.returncode != 0:
             raise AvatarGoError(f"Blender's extension build failed: {(r.stdout + r.stderr).strip().splitlines()[-1]}")
     zips = sorted(glob.glob(os.path.join(out_dir, "avatargo-*.zip")), key=os.path.getmtime)

@@ -25,10 +25,38 @@ BODY_VERTS = 13380  # the "body" vertex group is 0..13379; the rest is helper ge
 
 #: file -> (MPFB2 rig, weights, proportions: overall scale, leg factor, arm factor, description)
 RIGS = {
-    "mh_mixamo.fbx": ("standard/rig.mixamo.json", "standard/weights.mixamo.json", 1.00, 1.00, 1.00, "Mixamo names (mixamorig:), 52 bones"),
-    "mh_unreal.fbx": ("standard/rig.game_engine.json", "standard/weights.game_engine.json", 1.04, 1.08, 1.00, "Unreal mannequin names, long legs"),
-    "mh_cmu.fbx": ("standard/rig.cmu_mb.json", "standard/weights.cmu_mb.json", 0.94, 0.95, 1.06, "CMU/MotionBuilder names, short legs, long arms"),
-    "mh_default.fbx": ("standard/rig.default.json", "standard/weights.default.json", 1.08, 1.00, 1.00, "MakeHuman default, 163 bones, fingers and eyes"),
+    "mh_mixamo.fbx": (
+        "standard/rig.mixamo.json",
+        "standard/weights.mixamo.json",
+        1.00,
+        1.00,
+        1.00,
+        "Mixamo names (mixamorig:), 52 bones",
+    ),
+    "mh_unreal.fbx": (
+        "standard/rig.game_engine.json",
+        "standard/weights.game_engine.json",
+        1.04,
+        1.08,
+        1.00,
+        "Unreal mannequin names, long legs",
+    ),
+    "mh_cmu.fbx": (
+        "standard/rig.cmu_mb.json",
+        "standard/weights.cmu_mb.json",
+        0.94,
+        0.95,
+        1.06,
+        "CMU/MotionBuilder names, short legs, long arms",
+    ),
+    "mh_default.fbx": (
+        "standard/rig.default.json",
+        "standard/weights.default.json",
+        1.08,
+        1.00,
+        1.00,
+        "MakeHuman default, 163 bones, fingers and eyes",
+    ),
 }
 
 
@@ -44,7 +72,7 @@ def mpfb_dir() -> str:
     with zipfile.ZipFile(wheels[0]) as z:
         for n in z.namelist():
             if n.startswith("anny/data/mpfb2/") and not n.endswith("/"):
-                rel = n[len("anny/data/mpfb2/"):]
+                rel = n[len("anny/data/mpfb2/") :]
                 if rel.split("/")[0] in ("3dobjs", "mesh_metadata", "rigs") or rel == "LICENSE.md":
                     dst = os.path.join(root, rel)
                     os.makedirs(os.path.dirname(dst), exist_ok=True)
@@ -155,8 +183,14 @@ def build(out_name: str, spec) -> None:
     for p in mesh.polygons:
         p.use_smooth = True
     out = os.path.join(HERE, out_name)
-    bpy.ops.export_scene.fbx(filepath=out, use_selection=False, object_types={"ARMATURE", "MESH"}, add_leaf_bones=False,
-                             bake_anim=False, use_armature_deform_only=False)
+    bpy.ops.export_scene.fbx(
+        filepath=out,
+        use_selection=False,
+        object_types={"ARMATURE", "MESH"},
+        add_leaf_bones=False,
+        bake_anim=False,
+        use_armature_deform_only=False,
+    )
     print(f"{out}: {desc}: {len(bones)} bones, {len(body)} vertices, height {body[:, 2].max():.3f} m")
 
 

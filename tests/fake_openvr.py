@@ -54,7 +54,11 @@ class LogBackedVRSystem:
         if prop == openvr.Prop_SerialNumber_String:
             return d.id
         if prop == openvr.Prop_RenderModelName_String:
-            return {"hmd": "generic_hmd", "controller": "vr_controller_vive_1_5", "tracker": "{htc}vr_tracker_vive_3_0"}[d.cls]
+            return {
+                "hmd": "generic_hmd",
+                "controller": "vr_controller_vive_1_5",
+                "tracker": "{htc}vr_tracker_vive_3_0",
+            }[d.cls]
         return ""
 
     def getControllerRoleForTrackedDeviceIndex(self, i):
@@ -88,7 +92,9 @@ class LogBackedVRSystem:
                     pose.mDeviceToAbsoluteTracking[r][c] = float(m[r, c])
             pose.bDeviceIsConnected = True
             pose.bPoseIsValid = not bool(held[0])
-            pose.eTrackingResult = openvr.TrackingResult_Running_OK if not held[0] else openvr.TrackingResult_Running_OutOfRange
+            pose.eTrackingResult = (
+                openvr.TrackingResult_Running_OK if not held[0] else openvr.TrackingResult_Running_OutOfRange
+            )
         return buf
 
     def getControllerState(self, i):

@@ -28,7 +28,9 @@ def performer_knee_flexion(clip: BvhClip, times: np.ndarray, log_t0: float) -> n
     lq, rt = local_rotations(clip, idx)
     wp, _ = fk_world(clip, lq, rt, guess_unit(clip)[1])
     n = {k: clip.names.index(k) for k in ("LeftUpLeg", "LeftLeg", "LeftFoot", "RightUpLeg", "RightLeg", "RightFoot")}
-    return np.stack([flexion_deg(wp[:, n[f"{s}UpLeg"]], wp[:, n[f"{s}Leg"]], wp[:, n[f"{s}Foot"]]) for s in ("Left", "Right")], 1)
+    return np.stack(
+        [flexion_deg(wp[:, n[f"{s}UpLeg"]], wp[:, n[f"{s}Leg"]], wp[:, n[f"{s}Foot"]]) for s in ("Left", "Right")], 1
+    )
 
 
 def long_legged_bvh(src: str, dst: str, factor: float) -> None:

@@ -88,34 +88,57 @@ def test_no_presses_and_no_still_tpose_asks_for_times(tmp_path, cmu_log_path):
     r = run_cli("retarget", RIGS["mixamo"], str(log), "-o", str(tmp_path / "out.blend"))
     assert_clean_failure(r, tmp_path, "pass --tpose-at SEC")
     # with the times given, the same log retargets (the T-pose moment here is just the clip's start)
-    r = run_cli("retarget", RIGS["mixamo"], cmu_log_path, "-o", str(tmp_path / "out.blend"), "--tpose-at", "1.5", "--capture-at", "5.5")
+    r = run_cli(
+        "retarget",
+        RIGS["mixamo"],
+        cmu_log_path,
+        "-o",
+        str(tmp_path / "out.blend"),
+        "--tpose-at",
+        "1.5",
+        "--capture-at",
+        "5.5",
+    )
     assert r.returncode == 0, r.stderr
 
 
-@pytest.mark.parametrize("args,expect", [
-    (["--bone-map", "{missing}"], "cannot read the bone map"),
-    (["--bone-map", "{badjson}"], "not valid JSON"),
-    (["--bone-map", "{badrole}"], "unknown role(s) elbow_thing"),
-    (["--calibration", "{badjson}"], "not valid JSON"),
-    (["--calibration", "{badrole}"], "not a valid avatargo calibration"),
-    (["--fps", "0"], "--fps 0: must be between 0 and 1000"),
-    (["--tpose-at", "999"], "outside the log"),
-])
+@pytest.mark.parametrize(
+    "args,expect",
+    [
+        (["--bone-map", "{missing}"], "cannot read the bone map"),
+        (["--bone-map", "{badjson}"], "not valid JSON"),
+        (["--bone-map", "{badrole}"], "unknown role(s) elbow_thing"),
+        (["--calibration", "{badjson}"], "not valid JSON"),
+        (["--calibration", "{badrole}"], "not a valid avatargo calibration"),
+        (["--fps", "0"], "--fps 0: must be between 0 and 1000"),
+        (["--tpose-at", "999"], "outside the log"),
+    ],
+)
 def test_bad_options_exit_2(tmp_path, cmu_log_path, args, expect):
     (tmp_path / "bad.json").write_text("{ nope")
     (tmp_path / "role.json").write_text(json.dumps({"elbow_thing": "Bone"}))
-    args = [a.format(missing=str(tmp_path / "nope.json"), badjson=str(tmp_path / "bad.json"), badrole=str(tmp_path / "role.json")) for a in args]
+    args = [
+        a.format(
+            missing=str(tmp_path / "nope.json"), badjson=str(tmp_path / "bad.json"), badrole=str(tmp_path / "role.json")
+        )
+        for a in args
+    ]
     r = run_cli("retarget", RIGS["mixamo"], cmu_log_path, "-o", str(tmp_path / "out.blend"), *args)
     assert_clean_failure(r, tmp_path, expect)
 
 
-@pytest.mark.parametrize("rig,out,expect", [
-    ("missing.fbx", "out.blend", "no such file"),
-    (CMU_CLIP, "out.txt", "unsupported output format '.txt'"),
-    (CMU_CLIP, "nodir/out.blend", "does not exist"),
-])
+@pytest.mark.parametrize(
+    "rig,out,expect",
+    [
+        ("missing.fbx", "out.blend", "no such file"),
+        (CMU_CLIP, "out.txt", "unsupported output format '.txt'"),
+        (CMU_CLIP, "nodir/out.blend", "does not exist"),
+    ],
+)
 def test_bad_paths_exit_2(tmp_path, cmu_log_path, rig, out, expect):
-    r = run_cli("retarget", str(tmp_path / rig) if rig == "missing.fbx" else rig, cmu_log_path, "-o", str(tmp_path / out))
+    r = run_cli(
+        "retarget", str(tmp_path / rig) if rig == "missing.fbx" else rig, cmu_log_path, "-o", str(tmp_path / out)
+    )
     assert_clean_failure(r, tmp_path, expect)
 
 
@@ -123,7 +146,18 @@ def test_bone_map_json_overrides(tmp_path, cmu_log_path):
     m = tmp_path / "map.json"
     m.write_text(json.dumps({"left_hand": "mixamorig:LeftHand", "right_hand": "mixamorig:RightHand"}))
     rep = tmp_path / "r.json"
-    r = run_cli("retarget", RIGS["mixamo"], cmu_log_path, "-o", str(tmp_path / "out.blend"), "--bone-map", str(m), "--report", str(rep), "-q")
+    r = run_cli(
+        "retarget",
+        RIGS["mixamo"],
+        cmu_log_path,
+        "-o",
+        str(tmp_path / "out.blend"),
+        "--bone-map",
+        str(m),
+        "--report",
+        str(rep),
+        "-q",
+    )
     assert r.returncode == 0, r.stderr
     assert json.load(open(rep))["mapping"]["convention"] == "mixamo+map"
 

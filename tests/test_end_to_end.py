@@ -15,7 +15,13 @@ from avatargo_addon.core.synth import T_BLEND1, T_WALK0
 from conftest import CMU_CLIP, run_cli
 from helpers import flexion_deg, long_legged_bvh, performer_knee_flexion, truth_joints
 
-END_EFFECTORS = {"Hips": None, "LeftFoot": "left_leg", "RightFoot": "right_leg", "LeftHand": "left_arm", "RightHand": "right_arm"}
+END_EFFECTORS = {
+    "Hips": None,
+    "LeftFoot": "left_leg",
+    "RightFoot": "right_leg",
+    "LeftHand": "left_arm",
+    "RightHand": "right_arm",
+}
 
 
 @pytest.fixture(scope="module")
@@ -45,12 +51,18 @@ def test_exact_offsets_match_the_truth_within_5mm_in_the_saved_blend(exact_run, 
     limbs = [f"{lb.side}_{lb.kind}" for lb in res.setup.limbs]
     for k, (joint, limb) in enumerate(END_EFFECTORS.items()):
         err = np.linalg.norm(got[:, k] - truth[joint], axis=-1)
-        ok = np.ones(len(frames), bool) if limb is None else ~res.pose.out_of_reach[np.array(frames) - 1, limbs.index(limb)]
+        ok = (
+            np.ones(len(frames), bool)
+            if limb is None
+            else ~res.pose.out_of_reach[np.array(frames) - 1, limbs.index(limb)]
+        )
         assert ok.mean() > 0.9, (joint, ok.mean())
         assert err[ok].max() < 0.005, (joint, float(err[ok].max()))
     # the empties for the six devices are in the file and animated
     empties = [o for o in bpy.data.objects if o.get("avatargo_role")]
-    assert sorted(o["avatargo_role"] for o in empties) == sorted(["head", "left_hand", "right_hand", "waist", "left_foot", "right_foot"])
+    assert sorted(o["avatargo_role"] for o in empties) == sorted(
+        ["head", "left_hand", "right_hand", "waist", "left_foot", "right_foot"]
+    )
     assert all(o.animation_data and o.animation_data.action for o in empties)
     assert json.loads(arm["avatargo_calibration"])["mode"] == "exact"
 
@@ -111,8 +123,10 @@ def test_fixed_offsets_are_centimetres_off_where_exact_ones_are_not(figure2, cmu
     for mode in ("exact", "fixed"):
         res = figure2["same", mode]
         truth = truth_joints(log, res.times)
-        errs[mode] = {j: float(np.mean(np.linalg.norm(res.pose.pos[:, res.rig.names.index(j)] - truth[j], axis=-1)))
-                      for j in END_EFFECTORS}
+        errs[mode] = {
+            j: float(np.mean(np.linalg.norm(res.pose.pos[:, res.rig.names.index(j)] - truth[j], axis=-1)))
+            for j in END_EFFECTORS
+        }
     assert errs["exact"]["Hips"] < 0.001 and errs["fixed"]["Hips"] > 0.05  # root at the back tracker: ~10 cm behind
     for j in ("LeftFoot", "RightFoot", "LeftHand", "RightHand"):
         assert errs["fixed"][j] > 0.005 and errs["fixed"][j] > 10 * errs["exact"][j], (j, errs)
@@ -124,8 +138,15 @@ def test_fixed_offsets_bend_the_knees_of_a_long_legged_avatar_figure_2(figure2, 
     for mode in ("exact", "fixed"):
         res = figure2["long", mode]
         rig, pos = res.rig, res.pose.pos
-        flex[mode] = np.stack([flexion_deg(pos[:, rig.idx(f"{s}_upper_leg")], pos[:, rig.idx(f"{s}_lower_leg")], pos[:, rig.idx(f"{s}_foot")])
-                               for s in ("left", "right")], 1)
+        flex[mode] = np.stack(
+            [
+                flexion_deg(
+                    pos[:, rig.idx(f"{s}_upper_leg")], pos[:, rig.idx(f"{s}_lower_leg")], pos[:, rig.idx(f"{s}_foot")]
+                )
+                for s in ("left", "right")
+            ],
+            1,
+        )
     times = figure2["long", "exact"].times
     perf = performer_knee_flexion(cmu_clip, times, log.t0)
     perf[times < T_BLEND1] = 0.0  # standing in the T-pose before the clip: straight legs
@@ -150,7 +171,18 @@ def test_cli_retargets_to_fbx_and_bvh_and_reuses_a_calibration(tmp_path, cmu_log
     arm = next(o for o in bpy.data.objects if o.type == "ARMATURE")
     start, end = arm.animation_data.action.frame_range
     assert end - start >= json.load(open(rep))["frames"] - 2
-    r = run_cli("retarget", CMU_CLIP, cmu_log_path, "-o", str(tmp_path / "o.bvh"), "--calibration", str(rep), "--fps", "24", "-q")
+    r = run_cli(
+        "retarget",
+        CMU_CLIP,
+        cmu_log_path,
+        "-o",
+        str(tmp_path / "o.bvh"),
+        "--calibration",
+        str(rep),
+        "--fps",
+        "24",
+        "-q",
+    )
     assert r.returncode == 0, r.stderr
     text = (tmp_path / "o.bvh").read_text()
     assert "HIERARCHY" in text and "Frame Time: 0.041667" in text

@@ -22,18 +22,27 @@ def test_manifest_validates_and_a_broken_one_does_not(tmp_path):
     ok = validate(stage(str(tmp_path / "good")))
     assert ok.returncode == 0, ok.stdout + ok.stderr
     bad = tmp_path / "bad_manifest.toml"
-    bad.write_text(open(os.path.join(ROOT, "blender_manifest.toml")).read().replace('tagline = "', 'tagline = "A tagline far too long for Blender, which allows at most sixty-four. '))
+    bad.write_text(
+        open(os.path.join(ROOT, "blender_manifest.toml"))
+        .read()
+        .replace('tagline = "', 'tagline = "A tagline far too long for Blender, which allows at most sixty-four. ')
+    )
     r = validate(stage(str(tmp_path / "bad"), str(bad)))
     assert r.returncode != 0
 
 
 def test_cli_builds_the_zip(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "avatargo_addon", "build-extension", "-o", str(tmp_path)], capture_output=True, text=True, cwd=ROOT)
+    r = subprocess.run(
+        [sys.executable, "-m", "avatargo_addon", "build-extension", "-o", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+    )
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip().endswith(".zip") and os.path.isfile(r.stdout.strip())
 
 
-SCRIPT = textwrap.dedent('''
+SCRIPT = textwrap.dedent("""
     import sys, bpy, addon_utils
     zip_path, rig, log = sys.argv[-3:]
     bpy.ops.extensions.package_install_files(filepath=zip_path, repo="user_default", enable_on_install=True)
@@ -50,10 +59,12 @@ SCRIPT = textwrap.dedent('''
     # openvr comes from the bundled wheel, installed beside the extension (no pip at run time)
     import glob, os
     ext = os.path.join(os.environ["BLENDER_USER_RESOURCES"], "extensions")
-    found = [d for d, _, files in os.walk(ext) if d.endswith(os.path.join("site-packages", "openvr")) and "__init__.py" in files]
+    found = [d for d, _, files in os.walk(ext)
+             if d.endswith(os.path.join("site-packages", "openvr")) and "__init__.py" in files]
     assert found, [d for d, _, _ in os.walk(ext)]
     assert glob.glob(os.path.join(ext, "user_default", "avatargo", "wheels", "openvr-*.whl"))
-    for name in ("AVATARGO_PT_avatar", "AVATARGO_PT_devices", "AVATARGO_PT_walkin", "AVATARGO_PT_drive", "AVATARGO_PT_record"):
+    for name in ("AVATARGO_PT_avatar", "AVATARGO_PT_devices", "AVATARGO_PT_walkin", "AVATARGO_PT_drive",
+                 "AVATARGO_PT_record"):
         assert getattr(bpy.types, name).bl_parent_id == "AVATARGO_PT_main", name
     assert bpy.ops.avatargo.import_avatar(filepath=rig) == {"FINISHED"}
     arm = bpy.context.active_object
@@ -65,7 +76,8 @@ SCRIPT = textwrap.dedent('''
     assert bpy.context.scene.render.fps == 24  # the user's scene is left as it was
     bpy.context.scene.frame_set(int(act.frame_range[1]) - 20)  # the fingers hold the controller
     assert arm.pose.bones["mixamorig:RightHandMiddle2"].rotation_quaternion.angle > 0.3
-    assert bpy.ops.avatargo.retarget_log(filepath=log, fingers=False, controller="INDEX", grip_fit="palm") == {"FINISHED"}
+    res = bpy.ops.avatargo.retarget_log(filepath=log, fingers=False, controller="INDEX", grip_fit="palm")
+    assert res == {"FINISHED"}
     try:  # an operator that reports an error raises in Python; in the UI the user sees the report
         bpy.ops.avatargo.retarget_log(filepath=log + ".missing")
         raise AssertionError("no error reported")
@@ -93,7 +105,7 @@ SCRIPT = textwrap.dedent('''
         bpy.ops.preferences.addon_disable(module=mod)
         bpy.ops.preferences.addon_enable(module=mod)
     print("EXTENSION-OK")
-''')
+""")
 
 
 def test_zip_installs_enables_and_runs_the_same_code_as_the_cli(tmp_path, zip_path, cmu_log_path):
@@ -101,6 +113,12 @@ def test_zip_installs_enables_and_runs_the_same_code_as_the_cli(tmp_path, zip_pa
     script = tmp_path / "check.py"
     script.write_text(SCRIPT)
     # run from a folder where the repository's own package is not importable: the installed copy is used
-    r = subprocess.run([sys.executable, str(script), zip_path, RIGS["mixamo"], cmu_log_path], capture_output=True, text=True,
-                       cwd=str(tmp_path), env=env, timeout=600)
+    r = subprocess.run(
+        [sys.executable, str(script), zip_path, RIGS["mixamo"], cmu_log_path],
+        capture_output=True,
+        text=True,
+        cwd=str(tmp_path),
+        env=env,
+        timeout=600,
+    )
     assert "EXTENSION-OK" in r.stdout, r.stdout[-3000:] + r.stderr[-3000:]

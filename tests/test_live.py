@@ -266,7 +266,8 @@ def test_every_panel_state_draws(addon, cmu_log_path, tmp_path):
     assert seen == {"devices", "walk_in", "ready"}
     # the device empties, labelled with their roles once the T-pose has named them
     labels = sorted(o["avatargo_role"] for o in bpy.data.collections["AvatarGo Live Devices"].objects)
-    assert labels == sorted(DEVICE_ROLES) and all(o.show_name for o in bpy.data.collections["AvatarGo Live Devices"].objects)
+    empties = bpy.data.collections["AvatarGo Live Devices"].objects
+    assert labels == sorted(DEVICE_ROLES) and all(o.show_name for o in empties)
     sc.overlay = True
     assert arm.show_in_front
     sc.overlay = False
@@ -358,7 +359,9 @@ def test_cli_live_fast_prints_statistics_and_records_a_log_that_retargets(cmu_lo
     assert log.rows == src.rows  # every sample, in order
     assert (tmp_path / "take.calibration.json").is_file()  # the session's calibration beside the take
     for dev in src.devices:
-        assert np.array_equal(log.devices[dev].p, src.devices[dev].p) and np.array_equal(log.devices[dev].t, src.devices[dev].t)
+        assert np.array_equal(log.devices[dev].p, src.devices[dev].p) and np.array_equal(
+            log.devices[dev].t, src.devices[dev].t
+        )
     out = tmp_path / "take.blend"
     r2 = run_cli("retarget", RIGS["mixamo"], str(rec), "-o", str(out))
     assert r2.returncode == 0, r2.stderr
@@ -371,8 +374,23 @@ def test_cli_live_fast_prints_statistics_and_records_a_log_that_retargets(cmu_lo
 
 def test_a_killed_recording_leaves_a_readable_log_that_retargets(cmu_log_path, tmp_path):
     rec = tmp_path / "killed.csv"
-    p = subprocess.Popen([sys.executable, "-m", "avatargo_addon", "live", RIGS["mixamo"], "--replay", cmu_log_path,
-                          "--record", str(rec)], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "avatargo_addon",
+            "live",
+            RIGS["mixamo"],
+            "--replay",
+            cmu_log_path,
+            "--record",
+            str(rec),
+        ],
+        cwd=ROOT,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         deadline = time.time() + 120
         # kill it hard once it has been driving for a while (the capture is at about 5.5 s of the log)
@@ -454,7 +472,9 @@ def test_steamvr_source_on_fake_hardware_keys_devices_by_serial(addon, cmu_log_p
     assert s.calib.roles == batch.roles
     assert s.calib.roles["left_foot"] == foot and src.devices[[d.serial for d in src.devices].index(foot)].index == 11
     for role in DEVICE_ROLES:
-        assert np.abs(s.calib.offsets[role][0] - batch.offsets[role][0]).max() < 2e-3, role  # polled, not logged, samples
+        assert np.abs(s.calib.offsets[role][0] - batch.offsets[role][0]).max() < 2e-3, (
+            role
+        )  # polled, not logged, samples
     times = np.array(times)
     held = np.array(held)
     setup = prepare(rig, tpose, s.calib, FingerOptions())
@@ -571,7 +591,9 @@ def test_calibration_saved_and_loaded_by_serial_and_rescaled(addon, cmu_log_path
     sc.scale = first.scale * 1.1
     assert bpy.ops.avatargo.rescale() == {"FINISHED"}
     assert abs(d.session.calib.scale - first.scale * 1.1) < 1e-6  # the panel keeps floats in single precision
-    assert abs(np.array(STATE.driver.arm.matrix_world)[0, 0] / np.array(d.start_matrix)[0, 0] - first.scale * 1.1) < 1e-6
+    assert (
+        abs(np.array(STATE.driver.arm.matrix_world)[0, 0] / np.array(d.start_matrix)[0, 0] - first.scale * 1.1) < 1e-6
+    )
     sc.scale = 0.0
     bpy.ops.avatargo.session_stop()
     # devices that are not here: refused with the serials named
@@ -627,8 +649,15 @@ def test_samples_kept_for_a_recording_stay_bounded(cmu_log_path):
     src = ReplaySource(read_log(cmu_log_path), clock=VirtualClock())
     s = live.Session(rig, compute_tpose(rig), src)
     D = len(src.devices)
-    one = lambda t: Samples(np.full(D, t), np.arange(D), np.zeros((D, 3)), np.tile([1.0, 0, 0, 0], (D, 1)),  # noqa: E731
-                            np.ones(D, dtype=bool), np.full(D, np.nan), np.full(D, np.nan))
+    one = lambda t: Samples(
+        np.full(D, t),
+        np.arange(D),
+        np.zeros((D, 3)),
+        np.tile([1.0, 0, 0, 0], (D, 1)),  # noqa: E731
+        np.ones(D, dtype=bool),
+        np.full(D, np.nan),
+        np.full(D, np.nan),
+    )
     for k in range(36000):  # an hour at 10 Hz
         s.ingest(one(k / 10.0))
         if k == 100:

@@ -63,20 +63,35 @@ BAD = {
     "empty": ("", "empty file"),
     "no_version": ("t,device\n", "first line must be '# avatargo-log: 1'"),
     "version_2": ("# avatargo-log: 2\nt\n", "unsupported log version '2'"),
-    "missing_column": ("# avatargo-log: 1\nt,device,class,px,py,pz,qw,qx,qy\n0,A,hmd,0,0,0,1,0,0\n", ":2: missing column(s): qz"),
-    "unknown_column": ("# avatargo-log: 1\nt,device,class,px,py,pz,qw,qx,qy,qz,speed\n", ":2: unknown column(s): speed"),
+    "missing_column": (
+        "# avatargo-log: 1\nt,device,class,px,py,pz,qw,qx,qy\n0,A,hmd,0,0,0,1,0,0\n",
+        ":2: missing column(s): qz",
+    ),
+    "unknown_column": (
+        "# avatargo-log: 1\nt,device,class,px,py,pz,qw,qx,qy,qz,speed\n",
+        ":2: unknown column(s): speed",
+    ),
     "bad_number": (HEADER + "0,A,hmd,,0,abc,0,1,0,0,0,1,,\n", ":3: column 'py': cannot parse 'abc' as a number"),
-    "nan": (HEADER + "0,A,hmd,,0,0,0,1,0,0,0,1,,\n0.1,A,hmd,,nan,0,0,1,0,0,0,1,,\n", ":4: column 'px': non-finite value 'nan'"),
+    "nan": (
+        HEADER + "0,A,hmd,,0,0,0,1,0,0,0,1,,\n0.1,A,hmd,,nan,0,0,1,0,0,0,1,,\n",
+        ":4: column 'px': non-finite value 'nan'",
+    ),
     "inf": (HEADER + "0,A,hmd,,0,0,inf,1,0,0,0,1,,\n", ":3: column 'pz': non-finite value 'inf'"),
     "zero_quat": (HEADER + "0,A,hmd,,0,0,0,0,0,0,0,1,,\n", ":3: zero quaternion"),
-    "time_backwards": (HEADER + "1,A,hmd,,0,0,0,1,0,0,0,1,,\n0.5,A,hmd,,0,0,0,1,0,0,0,1,,\n", ":4: time goes backwards for device 'A'"),
+    "time_backwards": (
+        HEADER + "1,A,hmd,,0,0,0,1,0,0,0,1,,\n0.5,A,hmd,,0,0,0,1,0,0,0,1,,\n",
+        ":4: time goes backwards for device 'A'",
+    ),
     "unknown_class": (HEADER + "0,A,phone,,0,0,0,1,0,0,0,1,,\n", ":3: unknown class 'phone'"),
     "unknown_role": (HEADER + "0,A,hmd,nose,0,0,0,1,0,0,0,1,,\n", ":3: unknown role 'nose'"),
     "short_row": (HEADER + "0,A,hmd,,0,0,0,1,0\n", ":3: expected 14 fields, got 9"),
     "trigger_range": (HEADER + "0,A,controller,,0,0,0,1,0,0,0,1,1.5,\n", ":3: column 'trigger': 1.5 is outside 0..1"),
     "header_only": (HEADER, "no samples after the header"),
     # one row too long and the next too short: the totals agree, the lines do not
-    "hidden_misalignment": (HEADER + "0,A,hmd,,0,0,0,1,0,0,0,1,,,\n0.1,A,hmd,0,0,0,1,0,0,0,1,,\n", ":3: expected 14 fields, got 15"),
+    "hidden_misalignment": (
+        HEADER + "0,A,hmd,,0,0,0,1,0,0,0,1,,,\n0.1,A,hmd,0,0,0,1,0,0,0,1,,\n",
+        ":3: expected 14 fields, got 15",
+    ),
 }
 
 
@@ -94,5 +109,8 @@ def test_bad_input_is_named_with_file_and_line(tmp_path, case):
 
 def test_too_few_devices(tmp_path):
     text = HEADER + "0,H,hmd,,0,1.6,0,1,0,0,0,1,,\n0,C1,controller,,0,1,0,1,0,0,0,1,0,0\n"
-    with pytest.raises(LogFormatError, match="too few devices: needs 1 hmd, 2 controllers, 3 trackers; found 1 hmd, 1 controllers, 0 trackers"):
+    with pytest.raises(
+        LogFormatError,
+        match="too few devices: needs 1 hmd, 2 controllers, 3 trackers; found 1 hmd, 1 controllers, 0 trackers",
+    ):
         read_log(write(tmp_path, text), require_full_set=True)

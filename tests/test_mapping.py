@@ -7,87 +7,270 @@ from avatargo_addon.core.humanoid import REQUIRED, BoneInfo, map_humanoid
 
 # A generic humanoid (Blender: Z up, facing -Y, its left at +X): key -> (parent key, head, tail)
 L = {
-    "upper_leg": ("hips", (0.1, 0, 0.95), (0.1, 0, 0.5)), "lower_leg": ("upper_leg", (0.1, 0, 0.5), (0.1, 0, 0.08)),
-    "foot": ("lower_leg", (0.1, 0, 0.08), (0.1, -0.12, 0.02)), "toes": ("foot", (0.1, -0.12, 0.02), (0.1, -0.2, 0.02)),
-    "shoulder": ("chest", (0.05, 0, 1.45), (0.18, 0, 1.45)), "upper_arm": ("shoulder", (0.18, 0, 1.45), (0.45, 0, 1.45)),
-    "lower_arm": ("upper_arm", (0.45, 0, 1.45), (0.7, 0, 1.45)), "hand": ("lower_arm", (0.7, 0, 1.45), (0.78, 0, 1.45)),
-    "index1": ("hand", (0.78, -0.02, 1.45), (0.82, -0.02, 1.45)), "index2": ("index1", (0.82, -0.02, 1.45), (0.85, -0.02, 1.45)),
+    "upper_leg": ("hips", (0.1, 0, 0.95), (0.1, 0, 0.5)),
+    "lower_leg": ("upper_leg", (0.1, 0, 0.5), (0.1, 0, 0.08)),
+    "foot": ("lower_leg", (0.1, 0, 0.08), (0.1, -0.12, 0.02)),
+    "toes": ("foot", (0.1, -0.12, 0.02), (0.1, -0.2, 0.02)),
+    "shoulder": ("chest", (0.05, 0, 1.45), (0.18, 0, 1.45)),
+    "upper_arm": ("shoulder", (0.18, 0, 1.45), (0.45, 0, 1.45)),
+    "lower_arm": ("upper_arm", (0.45, 0, 1.45), (0.7, 0, 1.45)),
+    "hand": ("lower_arm", (0.7, 0, 1.45), (0.78, 0, 1.45)),
+    "index1": ("hand", (0.78, -0.02, 1.45), (0.82, -0.02, 1.45)),
+    "index2": ("index1", (0.82, -0.02, 1.45), (0.85, -0.02, 1.45)),
     "index3": ("index2", (0.85, -0.02, 1.45), (0.87, -0.02, 1.45)),
-    "thumb1": ("hand", (0.74, -0.04, 1.44), (0.77, -0.06, 1.44)), "thumb2": ("thumb1", (0.77, -0.06, 1.44), (0.79, -0.07, 1.44)),
+    "thumb1": ("hand", (0.74, -0.04, 1.44), (0.77, -0.06, 1.44)),
+    "thumb2": ("thumb1", (0.77, -0.06, 1.44), (0.79, -0.07, 1.44)),
     "thumb3": ("thumb2", (0.79, -0.07, 1.44), (0.81, -0.08, 1.44)),
 }
-CENTRE = {"hips": (None, (0, 0, 1.0), (0, 0, 1.1)), "spine": ("hips", (0, 0, 1.1), (0, 0, 1.3)),
-          "chest": ("spine", (0, 0, 1.3), (0, 0, 1.5)), "neck": ("chest", (0, 0, 1.5), (0, 0, 1.6)),
-          "head": ("neck", (0, 0, 1.6), (0, 0, 1.8))}
+CENTRE = {
+    "hips": (None, (0, 0, 1.0), (0, 0, 1.1)),
+    "spine": ("hips", (0, 0, 1.1), (0, 0, 1.3)),
+    "chest": ("spine", (0, 0, 1.3), (0, 0, 1.5)),
+    "neck": ("chest", (0, 0, 1.5), (0, 0, 1.6)),
+    "head": ("neck", (0, 0, 1.6), (0, 0, 1.8)),
+}
 
 CONV = {
-    "mixamo": ({"hips": "mixamorig:Hips", "spine": "mixamorig:Spine", "chest": "mixamorig:Spine1", "neck": "mixamorig:Neck", "head": "mixamorig:Head"},
-               {"upper_leg": "mixamorig:{S}UpLeg", "lower_leg": "mixamorig:{S}Leg", "foot": "mixamorig:{S}Foot", "toes": "mixamorig:{S}ToeBase",
-                "shoulder": "mixamorig:{S}Shoulder", "upper_arm": "mixamorig:{S}Arm", "lower_arm": "mixamorig:{S}ForeArm", "hand": "mixamorig:{S}Hand",
-                "index1": "mixamorig:{S}HandIndex1", "index2": "mixamorig:{S}HandIndex2", "index3": "mixamorig:{S}HandIndex3",
-                "thumb1": "mixamorig:{S}HandThumb1", "thumb2": "mixamorig:{S}HandThumb2", "thumb3": "mixamorig:{S}HandThumb3"},
-               {"left": "Left", "right": "Right"}),
-    "unity": ({"hips": "Hips", "spine": "Spine", "chest": "Chest", "neck": "Neck", "head": "Head"},
-              {"upper_leg": "{S}UpperLeg", "lower_leg": "{S}LowerLeg", "foot": "{S}Foot", "toes": "{S}Toes", "shoulder": "{S}Shoulder",
-               "upper_arm": "{S}UpperArm", "lower_arm": "{S}LowerArm", "hand": "{S}Hand", "index1": "{S}IndexProximal",
-               "index2": "{S}IndexIntermediate", "index3": "{S}IndexDistal", "thumb1": "{S}ThumbProximal", "thumb2": "{S}ThumbIntermediate",
-               "thumb3": "{S}ThumbDistal"},
-              {"left": "Left", "right": "Right"}),
-    "unreal": ({"hips": "pelvis", "spine": "spine_01", "chest": "spine_02", "neck": "neck_01", "head": "head"},
-               {"upper_leg": "thigh_{S}", "lower_leg": "calf_{S}", "foot": "foot_{S}", "toes": "ball_{S}", "shoulder": "clavicle_{S}",
-                "upper_arm": "upperarm_{S}", "lower_arm": "lowerarm_{S}", "hand": "hand_{S}", "index1": "index_01_{S}", "index2": "index_02_{S}",
-                "index3": "index_03_{S}", "thumb1": "thumb_01_{S}", "thumb2": "thumb_02_{S}", "thumb3": "thumb_03_{S}"},
-               {"left": "l", "right": "r"}),
-    "rigify_def": ({"hips": "DEF-spine", "spine": "DEF-spine.001", "chest": "DEF-spine.003", "neck": "DEF-spine.004", "head": "DEF-spine.006"},
-                   {"upper_leg": "DEF-thigh.{S}", "lower_leg": "DEF-shin.{S}", "foot": "DEF-foot.{S}", "toes": "DEF-toe.{S}",
-                    "shoulder": "DEF-shoulder.{S}", "upper_arm": "DEF-upper_arm.{S}", "lower_arm": "DEF-forearm.{S}", "hand": "DEF-hand.{S}",
-                    "index1": "DEF-f_index.01.{S}", "index2": "DEF-f_index.02.{S}", "index3": "DEF-f_index.03.{S}",
-                    "thumb1": "DEF-thumb.01.{S}", "thumb2": "DEF-thumb.02.{S}", "thumb3": "DEF-thumb.03.{S}"},
-                   {"left": "L", "right": "R"}),
-    "rigify_metarig": ({"hips": "spine", "spine": "spine.001", "chest": "spine.003", "neck": "spine.004", "head": "spine.006"},
-                       {"upper_leg": "thigh.{S}", "lower_leg": "shin.{S}", "foot": "foot.{S}", "toes": "toe.{S}", "shoulder": "shoulder.{S}",
-                        "upper_arm": "upper_arm.{S}", "lower_arm": "forearm.{S}", "hand": "hand.{S}", "index1": "f_index.01.{S}",
-                        "index2": "f_index.02.{S}", "index3": "f_index.03.{S}", "thumb1": "thumb.01.{S}", "thumb2": "thumb.02.{S}",
-                        "thumb3": "thumb.03.{S}"},
-                       {"left": "L", "right": "R"}),
-    "makehuman": ({"hips": "root", "spine": "spine05", "chest": "spine03", "neck": "neck01", "head": "head"},
-                  {"upper_leg": "upperleg01.{S}", "lower_leg": "lowerleg01.{S}", "foot": "foot.{S}", "toes": "toe1-1.{S}", "shoulder": "clavicle.{S}",
-                   "upper_arm": "upperarm01.{S}", "lower_arm": "lowerarm01.{S}", "hand": "wrist.{S}", "index1": "finger2-1.{S}",
-                   "index2": "finger2-2.{S}", "index3": "finger2-3.{S}", "thumb1": "finger1-1.{S}", "thumb2": "finger1-2.{S}", "thumb3": "finger1-3.{S}"},
-                  {"left": "L", "right": "R"}),
-    "cmu": ({"hips": "Hips", "spine": "LowerBack", "chest": "Spine1", "neck": "Neck", "head": "Head"},
-            {"upper_leg": "{S}UpLeg", "lower_leg": "{S}Leg", "foot": "{S}Foot", "toes": "{S}ToeBase", "shoulder": "{S}Shoulder",
-             "upper_arm": "{S}Arm", "lower_arm": "{S}ForeArm", "hand": "{S}Hand", "index1": "{S}FingerBase", "index2": "{S}HandFinger1",
-             "index3": "{S}HandFinger1_end", "thumb1": "{s}Thumb", "thumb2": "{s}Thumb_2", "thumb3": "{s}Thumb_3"},
-            {"left": "Left", "right": "Right", "l": "L", "r": "R"}),
-    "biovision": ({"hips": "Hips", "spine": "Ab", "chest": "Chest", "neck": "Neck", "head": "Head"},
-                  {"upper_leg": "{S}Hip", "lower_leg": "{S}Knee", "foot": "{S}Ankle", "toes": "{S}Toe", "shoulder": "{S}Collar",
-                   "upper_arm": "{S}Shoulder", "lower_arm": "{S}Elbow", "hand": "{S}Wrist", "index1": "{S}Index1", "index2": "{S}Index2",
-                   "index3": "{S}Index3", "thumb1": "{S}Thumb1", "thumb2": "{S}Thumb2", "thumb3": "{S}Thumb3"},
-                  {"left": "Left", "right": "Right"}),
-    "vrm": ({"hips": "J_Bip_C_Hips", "spine": "J_Bip_C_Spine", "chest": "J_Bip_C_Chest", "neck": "J_Bip_C_Neck", "head": "J_Bip_C_Head"},
-            {"upper_leg": "J_Bip_{S}_UpperLeg", "lower_leg": "J_Bip_{S}_LowerLeg", "foot": "J_Bip_{S}_Foot", "toes": "J_Bip_{S}_ToeBase",
-             "shoulder": "J_Bip_{S}_Shoulder", "upper_arm": "J_Bip_{S}_UpperArm", "lower_arm": "J_Bip_{S}_LowerArm", "hand": "J_Bip_{S}_Hand",
-             "index1": "J_Bip_{S}_Index1", "index2": "J_Bip_{S}_Index2", "index3": "J_Bip_{S}_Index3", "thumb1": "J_Bip_{S}_Thumb1",
-             "thumb2": "J_Bip_{S}_Thumb2", "thumb3": "J_Bip_{S}_Thumb3"},
-            {"left": "L", "right": "R"}),
+    "mixamo": (
+        {
+            "hips": "mixamorig:Hips",
+            "spine": "mixamorig:Spine",
+            "chest": "mixamorig:Spine1",
+            "neck": "mixamorig:Neck",
+            "head": "mixamorig:Head",
+        },
+        {
+            "upper_leg": "mixamorig:{S}UpLeg",
+            "lower_leg": "mixamorig:{S}Leg",
+            "foot": "mixamorig:{S}Foot",
+            "toes": "mixamorig:{S}ToeBase",
+            "shoulder": "mixamorig:{S}Shoulder",
+            "upper_arm": "mixamorig:{S}Arm",
+            "lower_arm": "mixamorig:{S}ForeArm",
+            "hand": "mixamorig:{S}Hand",
+            "index1": "mixamorig:{S}HandIndex1",
+            "index2": "mixamorig:{S}HandIndex2",
+            "index3": "mixamorig:{S}HandIndex3",
+            "thumb1": "mixamorig:{S}HandThumb1",
+            "thumb2": "mixamorig:{S}HandThumb2",
+            "thumb3": "mixamorig:{S}HandThumb3",
+        },
+        {"left": "Left", "right": "Right"},
+    ),
+    "unity": (
+        {"hips": "Hips", "spine": "Spine", "chest": "Chest", "neck": "Neck", "head": "Head"},
+        {
+            "upper_leg": "{S}UpperLeg",
+            "lower_leg": "{S}LowerLeg",
+            "foot": "{S}Foot",
+            "toes": "{S}Toes",
+            "shoulder": "{S}Shoulder",
+            "upper_arm": "{S}UpperArm",
+            "lower_arm": "{S}LowerArm",
+            "hand": "{S}Hand",
+            "index1": "{S}IndexProximal",
+            "index2": "{S}IndexIntermediate",
+            "index3": "{S}IndexDistal",
+            "thumb1": "{S}ThumbProximal",
+            "thumb2": "{S}ThumbIntermediate",
+            "thumb3": "{S}ThumbDistal",
+        },
+        {"left": "Left", "right": "Right"},
+    ),
+    "unreal": (
+        {"hips": "pelvis", "spine": "spine_01", "chest": "spine_02", "neck": "neck_01", "head": "head"},
+        {
+            "upper_leg": "thigh_{S}",
+            "lower_leg": "calf_{S}",
+            "foot": "foot_{S}",
+            "toes": "ball_{S}",
+            "shoulder": "clavicle_{S}",
+            "upper_arm": "upperarm_{S}",
+            "lower_arm": "lowerarm_{S}",
+            "hand": "hand_{S}",
+            "index1": "index_01_{S}",
+            "index2": "index_02_{S}",
+            "index3": "index_03_{S}",
+            "thumb1": "thumb_01_{S}",
+            "thumb2": "thumb_02_{S}",
+            "thumb3": "thumb_03_{S}",
+        },
+        {"left": "l", "right": "r"},
+    ),
+    "rigify_def": (
+        {
+            "hips": "DEF-spine",
+            "spine": "DEF-spine.001",
+            "chest": "DEF-spine.003",
+            "neck": "DEF-spine.004",
+            "head": "DEF-spine.006",
+        },
+        {
+            "upper_leg": "DEF-thigh.{S}",
+            "lower_leg": "DEF-shin.{S}",
+            "foot": "DEF-foot.{S}",
+            "toes": "DEF-toe.{S}",
+            "shoulder": "DEF-shoulder.{S}",
+            "upper_arm": "DEF-upper_arm.{S}",
+            "lower_arm": "DEF-forearm.{S}",
+            "hand": "DEF-hand.{S}",
+            "index1": "DEF-f_index.01.{S}",
+            "index2": "DEF-f_index.02.{S}",
+            "index3": "DEF-f_index.03.{S}",
+            "thumb1": "DEF-thumb.01.{S}",
+            "thumb2": "DEF-thumb.02.{S}",
+            "thumb3": "DEF-thumb.03.{S}",
+        },
+        {"left": "L", "right": "R"},
+    ),
+    "rigify_metarig": (
+        {"hips": "spine", "spine": "spine.001", "chest": "spine.003", "neck": "spine.004", "head": "spine.006"},
+        {
+            "upper_leg": "thigh.{S}",
+            "lower_leg": "shin.{S}",
+            "foot": "foot.{S}",
+            "toes": "toe.{S}",
+            "shoulder": "shoulder.{S}",
+            "upper_arm": "upper_arm.{S}",
+            "lower_arm": "forearm.{S}",
+            "hand": "hand.{S}",
+            "index1": "f_index.01.{S}",
+            "index2": "f_index.02.{S}",
+            "index3": "f_index.03.{S}",
+            "thumb1": "thumb.01.{S}",
+            "thumb2": "thumb.02.{S}",
+            "thumb3": "thumb.03.{S}",
+        },
+        {"left": "L", "right": "R"},
+    ),
+    "makehuman": (
+        {"hips": "root", "spine": "spine05", "chest": "spine03", "neck": "neck01", "head": "head"},
+        {
+            "upper_leg": "upperleg01.{S}",
+            "lower_leg": "lowerleg01.{S}",
+            "foot": "foot.{S}",
+            "toes": "toe1-1.{S}",
+            "shoulder": "clavicle.{S}",
+            "upper_arm": "upperarm01.{S}",
+            "lower_arm": "lowerarm01.{S}",
+            "hand": "wrist.{S}",
+            "index1": "finger2-1.{S}",
+            "index2": "finger2-2.{S}",
+            "index3": "finger2-3.{S}",
+            "thumb1": "finger1-1.{S}",
+            "thumb2": "finger1-2.{S}",
+            "thumb3": "finger1-3.{S}",
+        },
+        {"left": "L", "right": "R"},
+    ),
+    "cmu": (
+        {"hips": "Hips", "spine": "LowerBack", "chest": "Spine1", "neck": "Neck", "head": "Head"},
+        {
+            "upper_leg": "{S}UpLeg",
+            "lower_leg": "{S}Leg",
+            "foot": "{S}Foot",
+            "toes": "{S}ToeBase",
+            "shoulder": "{S}Shoulder",
+            "upper_arm": "{S}Arm",
+            "lower_arm": "{S}ForeArm",
+            "hand": "{S}Hand",
+            "index1": "{S}FingerBase",
+            "index2": "{S}HandFinger1",
+            "index3": "{S}HandFinger1_end",
+            "thumb1": "{s}Thumb",
+            "thumb2": "{s}Thumb_2",
+            "thumb3": "{s}Thumb_3",
+        },
+        {"left": "Left", "right": "Right", "l": "L", "r": "R"},
+    ),
+    "biovision": (
+        {"hips": "Hips", "spine": "Ab", "chest": "Chest", "neck": "Neck", "head": "Head"},
+        {
+            "upper_leg": "{S}Hip",
+            "lower_leg": "{S}Knee",
+            "foot": "{S}Ankle",
+            "toes": "{S}Toe",
+            "shoulder": "{S}Collar",
+            "upper_arm": "{S}Shoulder",
+            "lower_arm": "{S}Elbow",
+            "hand": "{S}Wrist",
+            "index1": "{S}Index1",
+            "index2": "{S}Index2",
+            "index3": "{S}Index3",
+            "thumb1": "{S}Thumb1",
+            "thumb2": "{S}Thumb2",
+            "thumb3": "{S}Thumb3",
+        },
+        {"left": "Left", "right": "Right"},
+    ),
+    "vrm": (
+        {
+            "hips": "J_Bip_C_Hips",
+            "spine": "J_Bip_C_Spine",
+            "chest": "J_Bip_C_Chest",
+            "neck": "J_Bip_C_Neck",
+            "head": "J_Bip_C_Head",
+        },
+        {
+            "upper_leg": "J_Bip_{S}_UpperLeg",
+            "lower_leg": "J_Bip_{S}_LowerLeg",
+            "foot": "J_Bip_{S}_Foot",
+            "toes": "J_Bip_{S}_ToeBase",
+            "shoulder": "J_Bip_{S}_Shoulder",
+            "upper_arm": "J_Bip_{S}_UpperArm",
+            "lower_arm": "J_Bip_{S}_LowerArm",
+            "hand": "J_Bip_{S}_Hand",
+            "index1": "J_Bip_{S}_Index1",
+            "index2": "J_Bip_{S}_Index2",
+            "index3": "J_Bip_{S}_Index3",
+            "thumb1": "J_Bip_{S}_Thumb1",
+            "thumb2": "J_Bip_{S}_Thumb2",
+            "thumb3": "J_Bip_{S}_Thumb3",
+        },
+        {"left": "L", "right": "R"},
+    ),
 }
-for marker, sides in ((".{S}", ("L", "R")), ("_{S}", ("l", "r")), ("{S}_", ("L", "R")), ("{S} ", ("left", "right")),
-                      ("{S}", ("left", "Right"))):
-    fmt = (lambda base: (marker.replace("{S}", "{S}") + base) if marker.endswith(("_", " ")) or marker == "{S}" else base + marker)
+for marker, sides in (
+    (".{S}", ("L", "R")),
+    ("_{S}", ("l", "r")),
+    ("{S}_", ("L", "R")),
+    ("{S} ", ("left", "right")),
+    ("{S}", ("left", "Right")),
+):
+    fmt = lambda base: (
+        (marker.replace("{S}", "{S}") + base) if marker.endswith(("_", " ")) or marker == "{S}" else base + marker
+    )
     CONV[f"anatomical {marker!r}"] = (
         {"hips": "pelvis", "spine": "spine", "chest": "chest", "neck": "neck", "head": "head"},
-        {"upper_leg": fmt("hip"), "lower_leg": fmt("knee"), "foot": fmt("ankle"), "toes": fmt("toe"), "shoulder": fmt("clavicle"),
-         "upper_arm": fmt("shoulder"), "lower_arm": fmt("elbow"), "hand": fmt("wrist"), "index1": fmt("index1"), "index2": fmt("index2"),
-         "index3": fmt("index3"), "thumb1": fmt("thumb1"), "thumb2": fmt("thumb2"), "thumb3": fmt("thumb3")},
-        {"left": sides[0], "right": sides[1]})
+        {
+            "upper_leg": fmt("hip"),
+            "lower_leg": fmt("knee"),
+            "foot": fmt("ankle"),
+            "toes": fmt("toe"),
+            "shoulder": fmt("clavicle"),
+            "upper_arm": fmt("shoulder"),
+            "lower_arm": fmt("elbow"),
+            "hand": fmt("wrist"),
+            "index1": fmt("index1"),
+            "index2": fmt("index2"),
+            "index3": fmt("index3"),
+            "thumb1": fmt("thumb1"),
+            "thumb2": fmt("thumb2"),
+            "thumb3": fmt("thumb3"),
+        },
+        {"left": sides[0], "right": sides[1]},
+    )
 
 
 def build(conv, extra_root=False):
     centre, sided, sides = conv
     keys, names, parents, heads, tails = [], [], [], [], []
     for k, (par, h, t) in CENTRE.items():
-        keys.append(k); names.append(centre[k]); parents.append(par); heads.append(h); tails.append(t)
+        keys.append(k)
+        names.append(centre[k])
+        parents.append(par)
+        heads.append(h)
+        tails.append(t)
     for side, sgn in (("left", 1.0), ("right", -1.0)):
         for k, (par, h, t) in L.items():
             keys.append(f"{side}_{k}")
@@ -95,17 +278,25 @@ def build(conv, extra_root=False):
             s_lo = sides.get(side[0], s_up)
             names.append(sided[k].replace("{S}", s_up).replace("{s}", s_lo))
             parents.append(par if par in CENTRE else f"{side}_{par}")
-            heads.append((sgn * h[0], h[1], h[2])); tails.append((sgn * t[0], t[1], t[2]))
+            heads.append((sgn * h[0], h[1], h[2]))
+            tails.append((sgn * t[0], t[1], t[2]))
     if extra_root:
-        keys.insert(0, "root"); names.insert(0, "root"); parents.insert(0, None); heads.insert(0, (0, 0, 0)); tails.insert(0, (0, -0.2, 0))
+        keys.insert(0, "root")
+        names.insert(0, "root")
+        parents.insert(0, None)
+        heads.insert(0, (0, 0, 0))
+        tails.insert(0, (0, -0.2, 0))
         parents[keys.index("hips")] = "root"
     idx = {k: i for i, k in enumerate(keys)}
     par = np.array([idx[p] if p else -1 for p in parents])
     return keys, BoneInfo(names, par, np.array(heads, float), np.array(tails, float))
 
 
-EXPECT = ["hips", "head", "spine"] + [f"{s}_{r}" for s in ("left", "right")
-                                      for r in ("upper_leg", "lower_leg", "foot", "upper_arm", "lower_arm", "hand", "shoulder")]
+EXPECT = ["hips", "head", "spine"] + [
+    f"{s}_{r}"
+    for s in ("left", "right")
+    for r in ("upper_leg", "lower_leg", "foot", "upper_arm", "lower_arm", "hand", "shoulder")
+]
 
 
 @pytest.mark.parametrize("name", sorted(CONV))
@@ -117,7 +308,10 @@ def test_every_convention_maps_the_humanoid(name):
         assert got.get(role) == role, (name, role, got.get(role), info.names)
     assert [keys[b] for b in hm.spine_chain] == ["spine", "chest", "neck"]
     for side in ("left", "right"):
-        assert [keys[b] for b in hm.fingers[side]["index"]][:2] == [f"{side}_index1", f"{side}_index2"], (name, hm.fingers)
+        assert [keys[b] for b in hm.fingers[side]["index"]][:2] == [f"{side}_index1", f"{side}_index2"], (
+            name,
+            hm.fingers,
+        )
         assert keys[hm.fingers[side]["thumb"][0]] == f"{side}_thumb1"
 
 
@@ -155,8 +349,12 @@ def test_unmappable_rigs_name_the_missing_roles_and_bone_map_fixes_them():
     with pytest.raises(MappingError) as ei:
         map_humanoid(info, rig_name="odd.fbx")
     msg = str(ei.value)
-    assert msg.startswith("odd.fbx: not a humanoid rig") and "left_upper_arm (nearest:" in msg and "--bone-map" in msg, msg
-    over = {f"{s}_{k}": f"Anhang{k.title()}{s[0]}" for s in ("left", "right") for k in ("upper_arm", "lower_arm", "hand")}
+    assert (
+        msg.startswith("odd.fbx: not a humanoid rig") and "left_upper_arm (nearest:" in msg and "--bone-map" in msg
+    ), msg
+    over = {
+        f"{s}_{k}": f"Anhang{k.title()}{s[0]}" for s in ("left", "right") for k in ("upper_arm", "lower_arm", "hand")
+    }
     hm = map_humanoid(info, overrides=over)
     assert keys[hm.roles["left_hand"]] == "left_hand" and hm.convention.endswith("+map")
     with pytest.raises(MappingError, match="no such bone"):
@@ -165,7 +363,11 @@ def test_unmappable_rigs_name_the_missing_roles_and_bone_map_fixes_them():
 
 def test_a_non_humanoid_chain_is_refused():
     n = 12
-    info = BoneInfo([f"Bone.{i:03d}" for i in range(n)], np.arange(-1, n - 1), np.array([[0, 0, 0.1 * i] for i in range(n)], float),
-                    np.array([[0, 0, 0.1 * i + 0.1] for i in range(n)], float))
+    info = BoneInfo(
+        [f"Bone.{i:03d}" for i in range(n)],
+        np.arange(-1, n - 1),
+        np.array([[0, 0, 0.1 * i] for i in range(n)], float),
+        np.array([[0, 0, 0.1 * i + 0.1] for i in range(n)], float),
+    )
     with pytest.raises(MappingError, match="not a humanoid rig"):
         map_humanoid(info, rig_name="snake")

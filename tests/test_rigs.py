@@ -36,7 +36,9 @@ def test_a_pose_rigs_get_a_t_pose_arms_level_legs_straight(name):
     for b in range(len(rig.names)):
         p = rig.parents[b]
         if p >= 0:
-            assert np.linalg.norm(tp.pos[b] - tp.pos[p]) == pytest.approx(np.linalg.norm(rig.rest_pos[b] - rig.rest_pos[p]), abs=1e-6)
+            assert np.linalg.norm(tp.pos[b] - tp.pos[p]) == pytest.approx(
+                np.linalg.norm(rig.rest_pos[b] - rig.rest_pos[p]), abs=1e-6
+            )
     assert 1.3 < tp.eye_height < 1.8
 
 
@@ -79,8 +81,16 @@ def test_demo_runs_without_rendering(tmp_path):
     assert r.returncode == 0, r.stderr
     assert "exact offsets: error vs the performer's joints" in r.stdout
     assert "live (the add-on's tick on the replayed log)" in r.stdout and "calibration the same as batch" in r.stdout
-    for f in ("avatar_exact.blend", "avatar_fixed.blend", "avatar_exact.fbx", "report_exact.json", "report_fixed.json",
-              "residuals_exact_vs_fixed.png", "live_take.csv", "live_take.calibration.json"):
+    for f in (
+        "avatar_exact.blend",
+        "avatar_fixed.blend",
+        "avatar_exact.fbx",
+        "report_exact.json",
+        "report_fixed.json",
+        "residuals_exact_vs_fixed.png",
+        "live_take.csv",
+        "live_take.calibration.json",
+    ):
         assert (tmp_path / f).stat().st_size > 1000, f
 
 
@@ -110,7 +120,9 @@ def test_an_armature_object_with_rotation_and_centimetre_scale_gives_the_same_mo
         runs[name] = retarget.run(rig, cmu_log_path, out, Options(quiet=True))
         bpy.ops.wm.open_mainfile(filepath=out)
         a = next(o for o in bpy.data.objects if o.type == "ARMATURE")
-        bones = [a.data.bones[i].name for i in (runs[name].rig.idx(r) for r in ("hips", "left_hand", "right_foot", "head"))]
+        bones = [
+            a.data.bones[i].name for i in (runs[name].rig.idx(r) for r in ("hips", "left_hand", "right_foot", "head"))
+        ]
         runs[name] = (runs[name], joint_world_positions(a, bones, [1, 200, 400]))
     assert runs["cm"][0].report["scale"] == pytest.approx(runs["plain"][0].report["scale"], rel=1e-4)
     assert np.abs(runs["cm"][1] - runs["plain"][1]).max() < 1e-3

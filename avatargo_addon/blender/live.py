@@ -53,7 +53,9 @@ def _basis_now(arm) -> np.ndarray:
 class Driver:
     """The live session on one armature, and everything it changed, so that stop can put it back."""
 
-    def __init__(self, arm, source, opts: SessionOptions | None = None, empties: bool = True, period: float | None = None):
+    def __init__(
+        self, arm, source, opts: SessionOptions | None = None, empties: bool = True, period: float | None = None
+    ):
         if arm is None or arm.type != "ARMATURE":
             raise AvatarGoError("select the avatar's armature first")
         names = [b.name for b in arm.data.bones]
@@ -265,9 +267,18 @@ def open_source(replay: str | None, speed: float = 1.0, loop: bool = False, cloc
     return SteamVRSource(clock=clock)
 
 
-def run_headless(rig_path: str, replay: str | None, ticks: int | None = None, record: str | None = None,
-                 fast: bool = False, rate: float = 90.0, speed: float = 1.0, loop: bool = False,
-                 opts: SessionOptions | None = None, out=print) -> dict:
+def run_headless(
+    rig_path: str,
+    replay: str | None,
+    ticks: int | None = None,
+    record: str | None = None,
+    fast: bool = False,
+    rate: float = 90.0,
+    speed: float = 1.0,
+    loop: bool = False,
+    opts: SessionOptions | None = None,
+    out=print,
+) -> dict:
     """``avatargo live``: the modal operator's tick, headless, on a replay (or SteamVR) in real time
     or, with ``fast``, as fast as possible (the replay's clock moves one tick period per tick)."""
     check_tick_rate(rate)
@@ -312,12 +323,18 @@ def run_headless(rig_path: str, replay: str | None, ticks: int | None = None, re
         take = driver.stop_recording(bake_take=s.calib is not None)
     driver.stop(restore=False)
     st = s.stats.summary()
-    out(f"{st['ticks']} ticks ({st['solved']} solved) at {st['rate_hz']:.1f} Hz; tick median {st['tick_us_median']:.0f} us, "
+    out(
+        f"{st['ticks']} ticks ({st['solved']} solved) at {st['rate_hz']:.1f} Hz; "
+        f"tick median {st['tick_us_median']:.0f} us, "
         f"p99 {st['tick_us_p99']:.0f} us; {st['samples']} samples, {st['invalid']} invalid, {st['dropped']} dropped, "
-        f"{st['late']} late ticks")
+        f"{st['late']} late ticks"
+    )
     if s.calib is not None:
-        out(f"calibrated: scale {s.calib.scale:.4f}, T-pose at {s.calib.t_tpose:.2f} s, capture at {s.calib.t_capture:.2f} s, "
-            f"roles {', '.join(f'{r}={d}' for r, d in s.calib.roles.items())}")
+        out(
+            f"calibrated: scale {s.calib.scale:.4f}, T-pose at {s.calib.t_tpose:.2f} s, "
+            f"capture at {s.calib.t_capture:.2f} s, "
+            f"roles {', '.join(f'{r}={d}' for r, d in s.calib.roles.items())}"
+        )
     else:
         out(f"not calibrated: {s.message}")
     if record:

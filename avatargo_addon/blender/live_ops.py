@@ -107,7 +107,8 @@ class AVATARGO_OT_preset_load(_JsonFile, bpy.types.Operator, ImportHelper):
         arm["avatargo_mapping"] = json.dumps(mapping)
         msg = f"Loaded {len(mapping)} roles"
         if unknown:
-            msg += f"; {len(unknown)} bones are not in {arm.name} ({', '.join(unknown[:3])}{'...' if len(unknown) > 3 else ''})"
+            more = "..." if len(unknown) > 3 else ""
+            msg += f"; {len(unknown)} bones are not in {arm.name} ({', '.join(unknown[:3])}{more})"
         if missing:
             msg += f"; missing: {', '.join(missing)}"
         self.report({"WARNING"} if unknown or missing else {"INFO"}, msg)
@@ -116,10 +117,14 @@ class AVATARGO_OT_preset_load(_JsonFile, bpy.types.Operator, ImportHelper):
 
 # --- the session ----------------------------------------------------------------------------------
 
+
 def session_options(settings) -> SessionOptions:
-    return SessionOptions(offsets=settings.offsets, fingers=settings.fingers,
-                          controller=None if settings.controller == "AUTO" else settings.controller,
-                          scale=settings.scale or None)
+    return SessionOptions(
+        offsets=settings.offsets,
+        fingers=settings.fingers,
+        controller=None if settings.controller == "AUTO" else settings.controller,
+        scale=settings.scale or None,
+    )
 
 
 def source_from(settings):
@@ -127,7 +132,9 @@ def source_from(settings):
     if settings.source == "REPLAY":
         if not settings.replay_path:
             raise AvatarGoError("choose a tracker log to replay")
-        return open_source(bpy.path.abspath(settings.replay_path), speed=settings.replay_speed, loop=settings.replay_loop)
+        return open_source(
+            bpy.path.abspath(settings.replay_path), speed=settings.replay_speed, loop=settings.replay_loop
+        )
     return open_source(None)
 
 
@@ -154,8 +161,13 @@ class AVATARGO_OT_session(bpy.types.Operator):
         try:
             source = source_from(settings)
             try:
-                STATE.driver = Driver(active_armature(context), source, session_options(settings),
-                                      empties=settings.show_devices, period=1.0 / settings.rate)
+                STATE.driver = Driver(
+                    active_armature(context),
+                    source,
+                    session_options(settings),
+                    empties=settings.show_devices,
+                    period=1.0 / settings.rate,
+                )
             except BaseException:
                 source.close()
                 raise
@@ -296,7 +308,9 @@ class AVATARGO_OT_record(_InSession, bpy.types.Operator):
         else:
             path = d.session.recorder.path
             name = d.stop_recording(bake_take=True)
-            self.report({"INFO"}, f"Recorded {path}" + (f"; baked as '{name}'" if name else " (not calibrated: not baked)"))
+            self.report(
+                {"INFO"}, f"Recorded {path}" + (f"; baked as '{name}'" if name else " (not calibrated: not baked)")
+            )
         return {"FINISHED"}
 
 
@@ -351,6 +365,17 @@ class AVATARGO_OT_rescale(bpy.types.Operator):
         return {"FINISHED"}
 
 
-CLASSES = (AVATARGO_OT_map_bones, AVATARGO_OT_preset_save, AVATARGO_OT_preset_load, AVATARGO_OT_session,
-           AVATARGO_OT_session_stop, AVATARGO_OT_tpose, AVATARGO_OT_capture, AVATARGO_OT_drive, AVATARGO_OT_record,
-           AVATARGO_OT_calibration_save, AVATARGO_OT_calibration_load, AVATARGO_OT_rescale)
+CLASSES = (
+    AVATARGO_OT_map_bones,
+    AVATARGO_OT_preset_save,
+    AVATARGO_OT_preset_load,
+    AVATARGO_OT_session,
+    AVATARGO_OT_session_stop,
+    AVATARGO_OT_tpose,
+    AVATARGO_OT_capture,
+    AVATARGO_OT_drive,
+    AVATARGO_OT_record,
+    AVATARGO_OT_calibration_save,
+    AVATARGO_OT_calibration_load,
+    AVATARGO_OT_rescale,
+)

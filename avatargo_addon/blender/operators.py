@@ -100,19 +100,42 @@ class AVATARGO_OT_retarget_log(bpy.types.Operator, ImportHelper):
     filename_ext = ".csv"
     filter_glob: StringProperty(default="*.csv", options={"HIDDEN"})
     armature: StringProperty(name="Armature", description="Armature to drive (default: the active object)", default="")
-    offsets: EnumProperty(name="Offsets", items=(("exact", "Exact", "Measured at the walk-in (the paper's method)"),
-                                                 ("fixed", "Fixed", "Constant offsets (the paper's baseline)")), default="exact")
-    fps: FloatProperty(name="FPS", description="Frames per second of the baked action (0: the scene's)", default=0.0, min=0.0, max=1000.0)
-    fingers: BoolProperty(name="Fingers", description="Close the hands on the controllers (rigs with finger bones)", default=True)
+    offsets: EnumProperty(
+        name="Offsets",
+        items=(
+            ("exact", "Exact", "Measured at the walk-in (the paper's method)"),
+            ("fixed", "Fixed", "Constant offsets (the paper's baseline)"),
+        ),
+        default="exact",
+    )
+    fps: FloatProperty(
+        name="FPS",
+        description="Frames per second of the baked action (0: the scene's)",
+        default=0.0,
+        min=0.0,
+        max=1000.0,
+    )
+    fingers: BoolProperty(
+        name="Fingers", description="Close the hands on the controllers (rigs with finger bones)", default=True
+    )
     controller: EnumProperty(
         name="Controller",
         items=[("LOG", "From the log", "The log's controller_model metadata (else the HTC Vive wand)")]
         + [(k.upper(), c.label, f"Hold a {c.label}") for k, c in CONTROLLERS.items()],
-        default="LOG")
-    grip_fit: EnumProperty(name="Hands", items=(
-        ("measured", "Measured", "The hands keep the walk-in's exact offsets"),
-        ("palm", "Controller in the palm", "Each hand moves so the real controller lies in its palm (the paper's rule)")),
-        default="measured")
+        default="LOG",
+    )
+    grip_fit: EnumProperty(
+        name="Hands",
+        items=(
+            ("measured", "Measured", "The hands keep the walk-in's exact offsets"),
+            (
+                "palm",
+                "Controller in the palm",
+                "Each hand moves so the real controller lies in its palm (the paper's rule)",
+            ),
+        ),
+        default="measured",
+    )
 
     @classmethod
     def poll(cls, context):
@@ -126,14 +149,26 @@ class AVATARGO_OT_retarget_log(bpy.types.Operator, ImportHelper):
             return {"CANCELLED"}
         scene = context.scene
         fps = self.fps or scene.render.fps / scene.render.fps_base
-        opts = Options(offsets=self.offsets, fps=fps, quiet=True, own_scene=False, fingers=self.fingers,
-                                controller=None if self.controller == "LOG" else self.controller.lower(),
-                                grip_fit=self.grip_fit)
+        opts = Options(
+            offsets=self.offsets,
+            fps=fps,
+            quiet=True,
+            own_scene=False,
+            fingers=self.fingers,
+            controller=None if self.controller == "LOG" else self.controller.lower(),
+            grip_fit=self.grip_fit,
+        )
         res = retarget.run(None, bpy.path.abspath(self.filepath), None, opts, armature=arm)
         rc = res.report["residual_cm"]
         fr = res.report["fingers"]
-        grip = (f"; fingers on the controllers within {max(h['mean_abs_sdf_mm'] for h in fr['hands'].values()):.1f} mm"
-                if fr["solved"] else f"; fingers not solved ({fr['reason']})")
-        self.report({"INFO"}, f"Baked {res.report['frames']} frames onto {arm.name} (scale {res.report['scale']:.3f}); "
-                              f"mean residual wrists {rc['left_wrist']['mean']:.1f}/{rc['right_wrist']['mean']:.1f} cm{grip}")
+        grip = (
+            f"; fingers on the controllers within {max(h['mean_abs_sdf_mm'] for h in fr['hands'].values()):.1f} mm"
+            if fr["solved"]
+            else f"; fingers not solved ({fr['reason']})"
+        )
+        self.report(
+            {"INFO"},
+            f"Baked {res.report['frames']} frames onto {arm.name} (scale {res.report['scale']:.3f}); "
+            f"mean residual wrists {rc['left_wrist']['mean']:.1f}/{rc['right_wrist']['mean']:.1f} cm{grip}",
+        )
         return {"FINISHED"}

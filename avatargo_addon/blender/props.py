@@ -50,22 +50,52 @@ class AvatarGoSettings(bpy.types.PropertyGroup):
     replay_speed: FloatProperty(name="Speed", default=1.0, min=0.1, max=4.0, description="Replay speed (1: real time)")
     rate: FloatProperty(name="Rate", default=90.0, min=TICK_RATE_RANGE[0], max=TICK_RATE_RANGE[1], soft_max=240.0,
                         subtype="NONE", description="Ticks per second")
-    countdown: IntProperty(name="Countdown", default=3, min=0, max=10, description="Seconds before a T-pose taken with the button")
-    offsets: EnumProperty(name="Offsets", items=(
-        ("exact", "Exact", "Measured at the walk-in (the paper's method)"),
-        ("fixed", "Fixed", "Constant offsets (the paper's baseline)")), default="exact", update=_update_offsets)
-    fingers: BoolProperty(name="Fingers", default=True, update=_update_fingers,
-                          description="Close the hands on the controllers (rigs with finger bones)")
-    controller: EnumProperty(name="Controller", items=[("AUTO", "Automatic", "The source's controller model, else the HTC Vive wand")]
-                             + [(k, c.label, f"Hold a {c.label}") for k, c in CONTROLLERS.items()], default="AUTO")
-    scale: FloatProperty(name="Scale", default=0.0, min=0.0, max=20.0,
-                         description="Avatar scale (0: from the user's eye height at the T-pose)")
-    overlay: BoolProperty(name="Overlay", default=False, update=_update_overlay,
-                          description="Show the avatar semi-transparent over the device empties")
-    show_devices: BoolProperty(name="Device empties", default=True, update=_update_empties,
-                               description="Show every device as a labelled empty")
-    record_dir: StringProperty(name="Folder", subtype="DIR_PATH", default="",
-                               description="Where takes are recorded (empty: the add-on's user folder)")
+    countdown: IntProperty(
+        name="Countdown", default=3, min=0, max=10, description="Seconds before a T-pose taken with the button"
+    )
+    offsets: EnumProperty(
+        name="Offsets",
+        items=(
+            ("exact", "Exact", "Measured at the walk-in (the paper's method)"),
+            ("fixed", "Fixed", "Constant offsets (the paper's baseline)"),
+        ),
+        default="exact",
+        update=_update_offsets,
+    )
+    fingers: BoolProperty(
+        name="Fingers",
+        default=True,
+        update=_update_fingers,
+        description="Close the hands on the controllers (rigs with finger bones)",
+    )
+    controller: EnumProperty(
+        name="Controller",
+        items=[("AUTO", "Automatic", "The source's controller model, else the HTC Vive wand")]
+        + [(k, c.label, f"Hold a {c.label}") for k, c in CONTROLLERS.items()],
+        default="AUTO",
+    )
+    scale: FloatProperty(
+        name="Scale",
+        default=0.0,
+        min=0.0,
+        max=20.0,
+        description="Avatar scale (0: from the user's eye height at the T-pose)",
+    )
+    overlay: BoolProperty(
+        name="Overlay",
+        default=False,
+        update=_update_overlay,
+        description="Show the avatar semi-transparent over the device empties",
+    )
+    show_devices: BoolProperty(
+        name="Device empties", default=True, update=_update_empties, description="Show every device as a labelled empty"
+    )
+    record_dir: StringProperty(
+        name="Folder",
+        subtype="DIR_PATH",
+        default="",
+        description="Where takes are recorded (empty: the add-on's user folder)",
+    )
 
 
 CLASSES = (AvatarGoRole, AvatarGoSettings)

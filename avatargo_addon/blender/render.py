@@ -165,7 +165,8 @@ def render_hand(blend: str, frames: list[int], side: str, labels: list[str] | No
         return dev
 
     dev = place(frames[view_from])
-    cam_dev = dev.inverted() @ Vector(tuple(_clear_view(arm, hand["bone"], dev, dev @ aim, side)))  # camera, controller frame
+    # the camera, in the controller's frame
+    cam_dev = dev.inverted() @ Vector(tuple(_clear_view(arm, hand["bone"], dev, dev @ aim, side)))
     tiles = []
     with tempfile.TemporaryDirectory() as tmp:
         for k, frame in enumerate(frames):

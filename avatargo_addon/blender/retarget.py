@@ -102,10 +102,20 @@ def _tag(arm, sv: Solved, log_path: str) -> None:
     arm["avatargo_mapping"] = json.dumps(sv.hmap.as_names())
     if sv.setup.grip is not None:
         g = sv.setup.grip
-        arm["avatargo_grip"] = json.dumps({
-            "controller": g.ctrl.name, "frame": "hand bone (world metres, bone axes)",
-            "hands": {side: {"bone": sv.rig.names[int(g.hands.hand_bones[h])], "position": g.ctrl_pos[h].round(6).tolist(),
-                             "rotation": g.ctrl_rot[h].round(8).tolist()} for h, side in enumerate(g.hands.sides)}})
+        arm["avatargo_grip"] = json.dumps(
+            {
+                "controller": g.ctrl.name,
+                "frame": "hand bone (world metres, bone axes)",
+                "hands": {
+                    side: {
+                        "bone": sv.rig.names[int(g.hands.hand_bones[h])],
+                        "position": g.ctrl_pos[h].round(6).tolist(),
+                        "rotation": g.ctrl_rot[h].round(8).tolist(),
+                    }
+                    for h, side in enumerate(g.hands.sides)
+                },
+            }
+        )
 
 
 def add_device_empties(log: TrackerLog, calib: Calibration, times: np.ndarray, P: np.ndarray, Q: np.ndarray) -> list:
@@ -139,7 +149,9 @@ def add_held_controllers(arm, rig: Rig, setup: SolverSetup) -> list:
         bone = rig.names[int(grip.hands.hand_bones[h])]
         pb = arm.pose.bones[bone]
         loc, rot, _ = (arm.matrix_world @ pb.matrix).decompose()
-        want = Matrix.LocRotScale(loc + rot @ Vector(grip.ctrl_pos[h].tolist()), rot @ Quaternion(grip.ctrl_rot[h].tolist()), None)
+        want = Matrix.LocRotScale(
+            loc + rot @ Vector(grip.ctrl_pos[h].tolist()), rot @ Quaternion(grip.ctrl_rot[h].tolist()), None
+        )
         ob = capsule(grip.ctrl, f"AG {side} controller (held)", mat)
         ob["avatargo_held"] = side
         ob.parent = arm
@@ -165,14 +177,23 @@ def write_output(path: str, ext: str, arm, frames: int) -> None:
                     o.select_set(False)
                 arm.select_set(True)
                 for o in bpy.data.objects:
-                    if o.type == "MESH" and (o.parent == arm or any(m.type == "ARMATURE" and m.object == arm for m in o.modifiers)):
+                    if o.type == "MESH" and (
+                        o.parent == arm or any(m.type == "ARMATURE" and m.object == arm for m in o.modifiers)
+                    ):
                         o.select_set(True)
                 bpy.context.view_layer.objects.active = arm
                 if ext == ".fbx":
-                    res = bpy.ops.export_scene.fbx(filepath=tmp, use_selection=True, object_types={"ARMATURE", "MESH"},
-                                                   add_leaf_bones=False, bake_anim=True, bake_anim_use_all_actions=False,
-                                                   bake_anim_use_nla_strips=False, bake_anim_force_startend_keying=True,
-                                                   bake_anim_simplify_factor=0.0)
+                    res = bpy.ops.export_scene.fbx(
+                        filepath=tmp,
+                        use_selection=True,
+                        object_types={"ARMATURE", "MESH"},
+                        add_leaf_bones=False,
+                        bake_anim=True,
+                        bake_anim_use_all_actions=False,
+                        bake_anim_use_nla_strips=False,
+                        bake_anim_force_startend_keying=True,
+                        bake_anim_simplify_factor=0.0,
+                    )
                 else:
                     res = bpy.ops.export_anim.bvh(filepath=tmp, frame_start=1, frame_end=frames, rotate_mode="NATIVE")
                 if "FINISHED" not in res:
@@ -198,4 +219,3 @@ def joint_world_positions(arm, bone_names: list[str], frames: list[int]) -> np.n
             h = np.array(list(arm.pose.bones[n].head) + [1.0])
             out[k, j] = (mw @ h)[:3]
     return out
-

@@ -20,7 +20,10 @@ def fbx_light_shim() -> None:
     try:
         import cycles.properties as cp  # type: ignore[import-not-found]
 
-        if not hasattr(cp.CyclesLightSettings, "cast_shadow") or "cast_shadow" not in cp.CyclesLightSettings.__annotations__:
+        if (
+            not hasattr(cp.CyclesLightSettings, "cast_shadow")
+            or "cast_shadow" not in cp.CyclesLightSettings.__annotations__
+        ):
             cp.CyclesLightSettings.cast_shadow = bpy.props.BoolProperty(default=True)
     except Exception:  # noqa: BLE001 - a shim must never break the import itself
         pass
@@ -58,8 +61,14 @@ def import_rig(path: str) -> bpy.types.Object:
             elif ext == ".bvh":
                 clip = read_bvh(path)
                 _, unit = guess_unit(clip)
-                res = bpy.ops.import_anim.bvh(filepath=path, global_scale=unit, rotate_mode="NATIVE",
-                                              use_fps_scale=False, update_scene_fps=False, update_scene_duration=False)
+                res = bpy.ops.import_anim.bvh(
+                    filepath=path,
+                    global_scale=unit,
+                    rotate_mode="NATIVE",
+                    use_fps_scale=False,
+                    update_scene_fps=False,
+                    update_scene_duration=False,
+                )
             else:
                 res = bpy.ops.wm.open_mainfile(filepath=path, load_ui=False)
                 before = set()
@@ -120,5 +129,13 @@ def rig_from_object(arm: bpy.types.Object, name: str | None = None) -> Rig:
     heads_w = rest[:, :3, 3] @ lin.T + om[:3, 3]
     tails_w = tails @ lin.T + om[:3, 3]
     floor, top = floor_and_top(arm, heads_w, tails_w)
-    return Rig(name=name or arm.name, names=names, parents=parents, rest_local=rest, tails_local=tails,
-               object_matrix=om, floor=floor, top=top)
+    return Rig(
+        name=name or arm.name,
+        names=names,
+        parents=parents,
+        rest_local=rest,
+        tails_local=tails,
+        object_matrix=om,
+        floor=floor,
+        top=top,
+    )

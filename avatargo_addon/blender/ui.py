@@ -11,6 +11,7 @@ from ..core.devices import DEVICE_ROLES
 from .runtime import STATE, active_armature, session
 
 STEP_ICON = {True: "CHECKMARK", False: "RADIOBUT_OFF"}
+STATE_ICON = {"tracking": "CHECKMARK", "lost (holding)": "ERROR", "disconnected": "CANCEL"}
 
 
 class _Sub:
@@ -122,7 +123,7 @@ class AVATARGO_PT_devices(_Sub, bpy.types.Panel):
         if not rows:
             box.label(text="No devices yet: switch them on", icon="INFO")
         for r in rows:
-            icon = {"tracking": "CHECKMARK", "lost (holding)": "ERROR", "disconnected": "CANCEL"}.get(r["state"], "TIME")
+            icon = STATE_ICON.get(r["state"], "TIME")
             line = box.row()
             line.label(text=f"{r['class']}: {r['role']}", icon=icon)
             line.label(text=f"{r['serial']} ({r['state']})")
@@ -160,8 +161,10 @@ class AVATARGO_PT_walkin(_Sub, bpy.types.Panel):
         if s.phase == "walk_in" and s.distances:
             box = col.box()
             for role, dist in s.distances.items():
-                box.label(text=f"{role}: {dist * 100:.0f} cm from its place in the avatar",
-                          icon="CHECKMARK" if dist < 0.05 else "FORWARD")
+                box.label(
+                    text=f"{role}: {dist * 100:.0f} cm from its place in the avatar",
+                    icon="CHECKMARK" if dist < 0.05 else "FORWARD",
+                )
         col.prop(settings, "offsets", expand=True)
         col.operator("avatargo.capture", icon="REC")
 
@@ -189,7 +192,9 @@ class AVATARGO_PT_drive(_Sub, bpy.types.Panel):
         box.label(text=f"Samples {st['samples']}: {st['invalid']} invalid, {st['dropped']} dropped")
         held = s.held
         if held.any():
-            box.label(text="Holding (tracking lost): " + ", ".join(r for r, h in zip(DEVICE_ROLES, held) if h), icon="ERROR")
+            box.label(
+                text="Holding (tracking lost): " + ", ".join(r for r, h in zip(DEVICE_ROLES, held) if h), icon="ERROR"
+            )
 
 
 class AVATARGO_PT_record(_Sub, bpy.types.Panel):
@@ -239,5 +244,13 @@ class AVATARGO_PT_batch(_Sub, bpy.types.Panel):
         self.layout.operator("avatargo.retarget_log", icon="ACTION")
 
 
-PANELS = (AVATARGO_PT_main, AVATARGO_PT_avatar, AVATARGO_PT_devices, AVATARGO_PT_walkin, AVATARGO_PT_drive,
-          AVATARGO_PT_record, AVATARGO_PT_calibration, AVATARGO_PT_batch)
+PANELS = (
+    AVATARGO_PT_main,
+    AVATARGO_PT_avatar,
+    AVATARGO_PT_devices,
+    AVATARGO_PT_walkin,
+    AVATARGO_PT_drive,
+    AVATARGO_PT_record,
+    AVATARGO_PT_calibration,
+    AVATARGO_PT_batch,
+)

@@ -127,7 +127,8 @@ def solve_log(inputs: Inputs, rig: Rig, opts: Options, timings: dict[str, float]
     hmap = rig.map(inputs.overrides)
     tpose = compute_tpose(rig)
     timings["map_rig_s"] = time.perf_counter() - t
-    opts.say(f"rig {rig.name}: {len(rig.names)} bones, mapped as {hmap.convention}, eye height {tpose.eye_height:.3f} m")
+    opts.say(f"rig {rig.name}: {len(rig.names)} bones, mapped as {hmap.convention}, "
+             f"eye height {tpose.eye_height:.3f} m")
 
     t = time.perf_counter()
     calib = inputs.calibration
@@ -135,16 +136,21 @@ def solve_log(inputs: Inputs, rig: Rig, opts: Options, timings: dict[str, float]
         if opts.scale is not None and abs(opts.scale - calib.scale) > 1e-9:
             calib = calib.rescaled(opts.scale)
         if calib.rig_name and calib.rig_name != rig.name:
-            msg = (f"the calibration was measured on {calib.rig_name}, not {rig.name}: its offsets point at that rig's "
-                   "joints; calibrate again for this avatar")
+            msg = (
+                f"the calibration was measured on {calib.rig_name}, not {rig.name}: its offsets point at that rig's "
+                "joints; calibrate again for this avatar"
+            )
             calib.warnings.append(msg)
             opts.say(f"warning: {msg}")
     else:
-        calib = calibrate(log, rig, tpose, mode=opts.offsets, scale=opts.scale, t_tpose=opts.tpose_at,
-                          t_capture=opts.capture_at)
+        calib = calibrate(
+            log, rig, tpose, mode=opts.offsets, scale=opts.scale, t_tpose=opts.tpose_at, t_capture=opts.capture_at
+        )
     timings["calibrate_s"] = time.perf_counter() - t
-    opts.say(f"calibrated ({calib.mode} offsets): scale {calib.scale:.4f}, T-pose at {calib.t_tpose:.2f} s, "
-             f"capture at {calib.t_capture:.2f} s")
+    opts.say(
+        f"calibrated ({calib.mode} offsets): scale {calib.scale:.4f}, T-pose at {calib.t_tpose:.2f} s, "
+        f"capture at {calib.t_capture:.2f} s"
+    )
 
     t = time.perf_counter()
     setup = prepare(rig, tpose, calib, finger_options(log, opts))
@@ -153,8 +159,10 @@ def solve_log(inputs: Inputs, rig: Rig, opts: Options, timings: dict[str, float]
         if setup.grip is None:
             opts.say("fingers: the rig has no usable finger bones; hands are not closed")
         else:
-            opts.say(f"fingers: {len(setup.grip.hands.joint_bones)} joints on {' and '.join(setup.grip.hands.sides)} "
-                     f"hand, {setup.grip.ctrl.label}")
+            opts.say(
+                f"fingers: {len(setup.grip.hands.joint_bones)} joints on {' and '.join(setup.grip.hands.sides)} "
+                f"hand, {setup.grip.ctrl.label}"
+            )
     times = frame_times(log, opts.fps)
     P, Q, held = sample_devices(log, calib, times)
     trig = sample_triggers(log, calib, times) if setup.grip is not None else None
@@ -181,7 +189,9 @@ def finger_options(log: TrackerLog, opts: Options) -> FingerOptions | None:
     if opts.controller:
         ctrl = fg.controller_for(opts.controller, "--controller")
     else:
-        ctrl = fg.controller_for(log.meta.get(CONTROLLER_KEY) or fg.DEFAULT_CONTROLLER, f"{log.path}: metadata '{CONTROLLER_KEY}'")
+        ctrl = fg.controller_for(
+            log.meta.get(CONTROLLER_KEY) or fg.DEFAULT_CONTROLLER, f"{log.path}: metadata '{CONTROLLER_KEY}'"
+        )
     return FingerOptions(controller=ctrl.name, curl_deg=opts.finger_curl, fit=opts.grip_fit, mode=opts.finger_descent)
 
 
@@ -191,7 +201,9 @@ def frame_times(log: TrackerLog, fps: float) -> np.ndarray:
     return log.t0 + np.arange(n) / fps
 
 
-def sample_devices(log: TrackerLog, calib: Calibration, times: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
+def sample_devices(
+    log: TrackerLog, calib: Calibration, times: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, dict[str, int]]:
     """Device poses at ``times`` in DEVICE_ROLES order: (F, 6, 3), (F, 6, 4), held frames per role."""
     P, Q, held = [], [], {}
     for r in DEVICE_ROLES:
@@ -227,15 +239,26 @@ def finger_report(setup: SolverSetup, pose: Pose, trig: np.ndarray | None, opts:
         per_hand[side]["iterations_mean"] = round(float(pose.finger_iterations.mean()), 3)
         per_hand[side]["iterations_max"] = int(pose.finger_iterations.max())
         per_hand[side]["controller_to_palm_cm"] = round(float(grip.fit_shift[h]) * 100, 2)
-    return {"solved": True, "controller": grip.ctrl.name, "curl_deg": grip.opts.curl_deg, "fit": grip.opts.fit,
-            "descent": grip.opts.mode,
-            "trigger": trig is not None, "joints": int(grip.hands.joint_bones.size), "hands": per_hand,
-            "notes": list(grip.hands.notes)}
+    return {
+        "solved": True,
+        "controller": grip.ctrl.name,
+        "curl_deg": grip.opts.curl_deg,
+        "fit": grip.opts.fit,
+        "descent": grip.opts.mode,
+        "trigger": trig is not None,
+        "joints": int(grip.hands.joint_bones.size),
+        "hands": per_hand,
+        "notes": list(grip.hands.notes),
+    }
 
 
 def _stats_cm(x: np.ndarray) -> dict:
     x = np.asarray(x) * 100.0
-    return {"mean": round(float(x.mean()), 3), "p95": round(float(np.percentile(x, 95)), 3), "max": round(float(x.max()), 3)}
+    return {
+        "mean": round(float(x.mean()), 3),
+        "p95": round(float(np.percentile(x, 95)), 3),
+        "max": round(float(x.max()), 3),
+    }
 
 
 def make_report(solved: Solved, log_path: str, opts: Options) -> dict:
@@ -244,13 +267,21 @@ def make_report(solved: Solved, log_path: str, opts: Options) -> dict:
     res = residuals(setup, pose)
     limb_names = [f"{lb.side}_{lb.kind}" for lb in setup.limbs]
     return {
-        "rig": solved.rig.name, "log": os.path.basename(log_path), "frames": int(solved.times.shape[0]), "fps": opts.fps,
-        "first_sample_s": float(solved.times[0]), "roles": dict(calib.roles), "scale": calib.scale, "offsets": calib.mode,
+        "rig": solved.rig.name,
+        "log": os.path.basename(log_path),
+        "frames": int(solved.times.shape[0]),
+        "fps": opts.fps,
+        "first_sample_s": float(solved.times[0]),
+        "roles": dict(calib.roles),
+        "scale": calib.scale,
+        "offsets": calib.mode,
         "mapping": {"convention": solved.hmap.convention, "bones": solved.hmap.as_names()},
         "residual_cm": {EFFECTOR_OF[r]: _stats_cm(res[r]) for r in DEVICE_ROLES},
         "out_of_reach_frames": {n: int(pose.out_of_reach[:, k].sum()) for k, n in enumerate(limb_names)},
-        "invalid_samples": dict(solved.invalid), "held_frames": dict(solved.held),
-        "calibration": calib.to_json(), "warnings": list(calib.warnings),
+        "invalid_samples": dict(solved.invalid),
+        "held_frames": dict(solved.held),
+        "calibration": calib.to_json(),
+        "warnings": list(calib.warnings),
         "fingers": finger_report(setup, pose, solved.trigger, opts),
     }
 
@@ -291,8 +322,15 @@ def find_still_tpose(log: TrackerLog, min_duration: float = 1.0) -> tuple[float,
     return None
 
 
-def calibrate(log: TrackerLog, rig: Rig, tpose: TPose, mode: str = "exact", scale: float | None = None,
-              t_tpose: float | None = None, t_capture: float | None = None) -> Calibration:
+def calibrate(
+    log: TrackerLog,
+    rig: Rig,
+    tpose: TPose,
+    mode: str = "exact",
+    scale: float | None = None,
+    t_tpose: float | None = None,
+    t_capture: float | None = None,
+) -> Calibration:
     """Run the whole walk-in on a recorded log: presses -> roles, scale, placement -> offsets."""
     if mode not in ("exact", "fixed"):
         raise CalibrationError(f"unknown offsets mode '{mode}' (exact or fixed)")
@@ -318,13 +356,17 @@ def calibrate(log: TrackerLog, rig: Rig, tpose: TPose, mode: str = "exact", scal
             if win is None:
                 n = len(presses)
                 raise CalibrationError(
-                    f"{log.path}: found {n} trigger press{'es' if n != 1 else ''} (needs 2: T-pose, then capture) and no still "
-                    "T-pose; pass --tpose-at SEC (and --capture-at SEC) with the times of the T-pose")
+                    f"{log.path}: found {n} trigger press{'es' if n != 1 else ''} (needs 2: T-pose, then capture) "
+                    "and no still "
+                    "T-pose; pass --tpose-at SEC (and --capture-at SEC) with the times of the T-pose"
+                )
             a, b = win
             t_tpose, t_capture = a + (b - a) / 3.0, a + 2.0 * (b - a) / 3.0
     for name, t in (("T-pose", t_tpose), ("capture", t_capture)):
         if not (log.t0 - 1e-9 <= t <= log.t1 + 1e-9):
-            raise CalibrationError(f"{log.path}: the {name} time {t:g} s is outside the log ({log.t0:g} .. {log.t1:g} s)")
+            raise CalibrationError(
+                f"{log.path}: the {name} time {t:g} s is outside the log ({log.t0:g} .. {log.t1:g} s)"
+            )
     if t_capture < t_tpose:
         raise CalibrationError(f"{log.path}: capture ({t_capture:g} s) comes before the T-pose ({t_tpose:g} s)")
     pts = {d.id: (d.cls,) + mean_pose(d.in_blender(), t_tpose) for d in log.devices.values()}

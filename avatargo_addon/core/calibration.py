@@ -43,7 +43,9 @@ class Identification:
     warnings: list[str] = field(default_factory=list)
 
 
-def identify_roles(points: dict[str, tuple[str, np.ndarray, np.ndarray]], hints: dict[str, str] | None = None) -> Identification:
+def identify_roles(
+    points: dict[str, tuple[str, np.ndarray, np.ndarray]], hints: dict[str, str] | None = None
+) -> Identification:
     """Identify device roles from the T-pose geometry; when the geometry cannot decide but the log's
     role hints name all six devices consistently, use the hints (with a warning)."""
     try:
@@ -57,11 +59,18 @@ def identify_roles(points: dict[str, tuple[str, np.ndarray, np.ndarray]], hints:
         fwd = rq.qrot(q_h, DEVICE_FORWARD)
         fwd = fwd - UP * np.dot(fwd, UP)
         fwd = fwd / max(np.linalg.norm(fwd), 1e-9)
-        return Identification(roles=hinted, forward=fwd, normal=fwd, hmd_height=float(p_h[2]),
-                              warnings=[f"the T-pose geometry was not usable ({exc}); using the roles named in the log"])
+        return Identification(
+            roles=hinted,
+            forward=fwd,
+            normal=fwd,
+            hmd_height=float(p_h[2]),
+            warnings=[f"the T-pose geometry was not usable ({exc}); using the roles named in the log"],
+        )
 
 
-def _identify_geometric(points: dict[str, tuple[str, np.ndarray, np.ndarray]], hints: dict[str, str] | None = None) -> Identification:
+def _identify_geometric(
+    points: dict[str, tuple[str, np.ndarray, np.ndarray]], hints: dict[str, str] | None = None
+) -> Identification:
     """Identify device roles from one T-pose sample (paper 3.2), for any facing direction.
 
     ``points``: device id -> (class, position (3,), quaternion (4,)) in Blender space.
@@ -87,7 +96,8 @@ def _identify_geometric(points: dict[str, tuple[str, np.ndarray, np.ndarray]], h
     if abs(cos) < 0.5:
         raise CalibrationError(
             f"T-pose: the head is not facing the way the body faces (|cos| = {abs(cos):.2f} < 0.5): "
-            "stand in a T-pose, arms out to the sides, looking straight ahead")
+            "stand in a T-pose, arms out to the sides, looking straight ahead"
+        )
     if cos < 0:
         n = -n
     fwd = n - UP * np.dot(n, UP)
@@ -97,7 +107,9 @@ def _identify_geometric(points: dict[str, tuple[str, np.ndarray, np.ndarray]], h
     right = right_of(fwd)
     h = float(p_h[2])
     if h < 0.8:
-        raise CalibrationError(f"T-pose: the HMD is {h:.2f} m above the floor; stand up straight (is the floor calibrated?)")
+        raise CalibrationError(
+            f"T-pose: the HMD is {h:.2f} m above the floor; stand up straight (is the floor calibrated?)"
+        )
     u = {d: float(np.dot(points[d][1] - p_h, right)) for d in points}
     roles: dict[str, str] = {"head": hmd}
     lefts = [d for d in ctrls if u[d] < 0]
@@ -106,7 +118,9 @@ def _identify_geometric(points: dict[str, tuple[str, np.ndarray, np.ndarray]], h
         lefts = sorted(lefts, key=lambda d: u[d])[:1]
         rights = sorted(rights, key=lambda d: -u[d])[:1]
     if len(lefts) != 1 or len(rights) != 1:
-        raise CalibrationError("T-pose: both controllers are on the same side of the body; hold one in each hand, arms out")
+        raise CalibrationError(
+            "T-pose: both controllers are on the same side of the body; hold one in each hand, arms out"
+        )
     roles["left_hand"], roles["right_hand"] = lefts[0], rights[0]
     horiz = {d: float(np.linalg.norm((points[d][1] - p_h)[:2])) for d in trks}
     zs = {d: float(points[d][1][2]) for d in trks}
@@ -120,7 +134,8 @@ def _identify_geometric(points: dict[str, tuple[str, np.ndarray, np.ndarray]], h
     rf = [d for d in low if u[d] >= 0]
     if len(lf) != 1 or len(rf) != 1:
         raise CalibrationError(
-            f"T-pose: need one tracker on each foot; found {len(lf)} on the left and {len(rf)} on the right foot")
+            f"T-pose: need one tracker on each foot; found {len(lf)} on the left and {len(rf)} on the right foot"
+        )
     roles["left_foot"], roles["right_foot"] = lf[0], rf[0]
     warnings = []
     for d, hint in hints.items():
@@ -128,7 +143,9 @@ def _identify_geometric(points: dict[str, tuple[str, np.ndarray, np.ndarray]], h
             continue
         got = next((r for r, dd in roles.items() if dd == d), None)
         if got != hint:
-            warnings.append(f"device {d}: the log says '{hint}', the T-pose geometry says '{got or 'unused'}'; using the geometry")
+            warnings.append(
+                f"device {d}: the log says '{hint}', the T-pose geometry says '{got or 'unused'}'; using the geometry"
+            )
     return Identification(roles=roles, forward=fwd, normal=n, hmd_height=h, warnings=warnings)
 
 
@@ -151,7 +168,9 @@ class Placement:
         return rq.qmul(self.rotation(), q)
 
 
-def place_avatar(tpose: TPose, ident: Identification, scale: float | None = None, hmd_pos: np.ndarray | None = None) -> Placement:
+def place_avatar(
+    tpose: TPose, ident: Identification, scale: float | None = None, hmd_pos: np.ndarray | None = None
+) -> Placement:
     """Scale the avatar to the user's eye height and stand it where the user stands, facing forward.
 
     The avatar's eye point goes to the HMD's position, its feet to the floor, its forward to the
@@ -202,14 +221,25 @@ class Calibration:
     def to_json(self) -> dict:
         pl = self.placement
         return {
-            "format": "avatargo-calibration", "version": 1, "mode": self.mode, "rig": self.rig_name,
-            "roles": dict(self.roles), "scale": pl.scale, "yaw": pl.yaw,
-            "centre": pl.centre.tolist(), "anchor": pl.anchor.tolist(), "forward": self.forward.tolist(),
+            "format": "avatargo-calibration",
+            "version": 1,
+            "mode": self.mode,
+            "rig": self.rig_name,
+            "roles": dict(self.roles),
+            "scale": pl.scale,
+            "yaw": pl.yaw,
+            "centre": pl.centre.tolist(),
+            "anchor": pl.anchor.tolist(),
+            "forward": self.forward.tolist(),
             "offsets": {r: {"position": o.tolist(), "rotation": q.tolist()} for r, (o, q) in self.offsets.items()},
-            "w0": self.w0.tolist(), "t_tpose": self.t_tpose, "t_capture": self.t_capture,
+            "w0": self.w0.tolist(),
+            "t_tpose": self.t_tpose,
+            "t_capture": self.t_capture,
             "space": "blender world (Z up, metres); offsets in each device's frame",
             "warnings": list(self.warnings),
-            "device_poses": {r: {"position": p.tolist(), "rotation": q.tolist()} for r, (p, q) in self.device_poses.items()},
+            "device_poses": {
+                r: {"position": p.tolist(), "rotation": q.tolist()} for r, (p, q) in self.device_poses.items()
+            },
         }
 
     @classmethod
@@ -217,18 +247,37 @@ class Calibration:
         try:
             if d.get("format") != "avatargo-calibration":
                 raise KeyError("format")
-            pl = Placement(scale=float(d["scale"]), yaw=float(d["yaw"]), centre=np.array(d["centre"], float),
-                           anchor=np.array(d["anchor"], float))
-            offs = {r: (np.array(v["position"], float).reshape(3), rq.qnormalize(np.array(v["rotation"], float).reshape(4)))
-                    for r, v in d["offsets"].items()}
+            pl = Placement(
+                scale=float(d["scale"]),
+                yaw=float(d["yaw"]),
+                centre=np.array(d["centre"], float),
+                anchor=np.array(d["anchor"], float),
+            )
+            offs = {
+                r: (np.array(v["position"], float).reshape(3), rq.qnormalize(np.array(v["rotation"], float).reshape(4)))
+                for r, v in d["offsets"].items()
+            }
             missing = [r for r in DEVICE_ROLES if r not in offs or r not in d["roles"]]
             if missing:
                 raise KeyError(", ".join(missing))
-            return cls(mode=str(d["mode"]), roles={k: str(v) for k, v in d["roles"].items()}, placement=pl,
-                       forward=np.array(d["forward"], float), offsets=offs, w0=np.array(d["w0"], float),
-                       t_tpose=float(d["t_tpose"]), t_capture=float(d["t_capture"]), rig_name=str(d.get("rig", "")),
-                       device_poses={r: (np.array(v["position"], float).reshape(3), rq.qnormalize(np.array(v["rotation"], float).reshape(4)))
-                                     for r, v in d.get("device_poses", {}).items()})
+            return cls(
+                mode=str(d["mode"]),
+                roles={k: str(v) for k, v in d["roles"].items()},
+                placement=pl,
+                forward=np.array(d["forward"], float),
+                offsets=offs,
+                w0=np.array(d["w0"], float),
+                t_tpose=float(d["t_tpose"]),
+                t_capture=float(d["t_capture"]),
+                rig_name=str(d.get("rig", "")),
+                device_poses={
+                    r: (
+                        np.array(v["position"], float).reshape(3),
+                        rq.qnormalize(np.array(v["rotation"], float).reshape(4)),
+                    )
+                    for r, v in d.get("device_poses", {}).items()
+                },
+            )
         except (KeyError, TypeError, ValueError) as exc:
             raise CalibrationError(f"{source}: not a valid avatargo calibration ({exc})") from None
 
@@ -256,8 +305,12 @@ class Calibration:
         return json.dumps(self.to_json(), indent=1)
 
 
-def tpose_step(pts: dict[str, tuple[str, np.ndarray, np.ndarray]], tpose: TPose, hints: dict[str, str] | None = None,
-               scale: float | None = None) -> tuple[Identification, Placement]:
+def tpose_step(
+    pts: dict[str, tuple[str, np.ndarray, np.ndarray]],
+    tpose: TPose,
+    hints: dict[str, str] | None = None,
+    scale: float | None = None,
+) -> tuple[Identification, Placement]:
     """The T-pose press: device roles from the geometry, the avatar scaled to the user's eye height
     and placed where the user stands. ``pts``: device id -> (class, position, quaternion), Blender
     space, each averaged over the moment before the press (:func:`sampling.mean_pose`)."""
@@ -266,9 +319,17 @@ def tpose_step(pts: dict[str, tuple[str, np.ndarray, np.ndarray]], tpose: TPose,
     return ident, placement
 
 
-def capture_step(rig: Rig, tpose: TPose, ident: Identification, placement: Placement,
-                 pts: dict[str, tuple[str, np.ndarray, np.ndarray]], capture: dict[str, tuple[np.ndarray, np.ndarray]],
-                 mode: str, t_tpose: float, t_capture: float) -> Calibration:
+def capture_step(
+    rig: Rig,
+    tpose: TPose,
+    ident: Identification,
+    placement: Placement,
+    pts: dict[str, tuple[str, np.ndarray, np.ndarray]],
+    capture: dict[str, tuple[np.ndarray, np.ndarray]],
+    mode: str,
+    t_tpose: float,
+    t_capture: float,
+) -> Calibration:
     """The capture press, once the user stands inside the avatar: the offset between every device
     and its joint (eq. 1-3). ``capture``: device id -> (position, quaternion) at the capture
     (exact offsets); ``pts`` the T-pose poses (fixed offsets)."""
@@ -297,6 +358,16 @@ def capture_step(rig: Rig, tpose: TPose, ident: Identification, placement: Place
         offsets[role] = (o, Q)
         device_poses[role] = (pT, qT)
     w0 = man_pos[rig.idx("head")] - man_pos[rig.idx("hips")]
-    return Calibration(mode=mode, roles=dict(roles), placement=placement, forward=ident.forward, offsets=offsets,
-                       w0=w0, t_tpose=float(t_tpose), t_capture=float(t_capture), rig_name=rig.name,
-                       warnings=list(ident.warnings), device_poses=device_poses)
+    return Calibration(
+        mode=mode,
+        roles=dict(roles),
+        placement=placement,
+        forward=ident.forward,
+        offsets=offsets,
+        w0=w0,
+        t_tpose=float(t_tpose),
+        t_capture=float(t_capture),
+        rig_name=rig.name,
+        warnings=list(ident.warnings),
+        device_poses=device_poses,
+    )

@@ -45,7 +45,8 @@ CURL_DEG = 110.0
 #: base (towards the front of the palm), then flexion towards the little finger; its open pose is the
 #: low end (the thumb a little extended), its closed pose the high end
 THUMB_DEG = ((-40.0, 40.0), (-35.0, 55.0), (-20.0, 75.0))
-PENALTY = 4.0  # eq. 6: negative distances count this many times (the original used 2; 4 keeps joints within 1 mm of the surface)
+#: eq. 6: negative distances count this many times (the original used 2; 4 keeps joints within 1 mm of the surface)
+PENALTY = 4.0
 THICKNESS = 0.005  # finger radius added to the capsule (metres): the joints are on the bone axis
 TIP_FRACTION = 0.75  # the fingertip pad: this fraction of the distal bone's length along it
 SEPARATOR_WEIGHT = 1.0
@@ -92,15 +93,36 @@ def _ovr(*xyz: float) -> np.ndarray:
 
 CONTROLLERS: dict[str, ControllerModel] = {
     "vive_wand": ControllerModel(
-        "vive_wand", "HTC Vive wand", _ovr(0.0, -0.01, 0.02), _ovr(0.0, -0.015, 0.16), 0.02, 0.015, 0.012,
-        "capsule of the original AvatarGo (Unity), converted to OpenVR's raw pose frame; trigger estimated"),
+        "vive_wand",
+        "HTC Vive wand",
+        _ovr(0.0, -0.01, 0.02),
+        _ovr(0.0, -0.015, 0.16),
+        0.02,
+        0.015,
+        0.012,
+        "capsule of the original AvatarGo (Unity), converted to OpenVR's raw pose frame; trigger estimated",
+    ),
     "index": ControllerModel(
-        "index", "Valve Index controller", _ovr(0.0, -0.012, 0.035), _ovr(0.0, -0.004, 0.135), 0.018, 0.012, 0.010,
+        "index",
+        "Valve Index controller",
+        _ovr(0.0, -0.012, 0.035),
+        _ovr(0.0, -0.004, 0.135),
+        0.018,
+        0.012,
+        0.010,
         "estimated from the SteamVR render model (trigger pivot about 5 cm behind the raw origin) and the "
-        "handle's size; approximate"),
+        "handle's size; approximate",
+    ),
     "quest_touch": ControllerModel(
-        "quest_touch", "Meta Quest Touch", _ovr(0.0, -0.020, 0.025), _ovr(0.0, -0.035, 0.115), 0.019, 0.010, 0.010,
-        "estimated from the controller's size; approximate"),
+        "quest_touch",
+        "Meta Quest Touch",
+        _ovr(0.0, -0.020, 0.025),
+        _ovr(0.0, -0.035, 0.115),
+        0.019,
+        0.010,
+        0.010,
+        "estimated from the controller's size; approximate",
+    ),
 }
 DEFAULT_CONTROLLER = "vive_wand"
 
@@ -109,12 +131,21 @@ def controller_for(name: str | None, where: str = "") -> ControllerModel:
     """The controller model called ``name`` (aliases and case allowed; None: the default). An
     unknown name raises :class:`ControllerError`, its message starting with ``where`` when given."""
     key = (name or DEFAULT_CONTROLLER).strip().lower().replace("-", "_").replace(" ", "_")
-    aliases = {"vive": "vive_wand", "htc_vive": "vive_wand", "wand": "vive_wand", "knuckles": "index",
-               "valve_index": "index", "quest": "quest_touch", "touch": "quest_touch", "oculus_touch": "quest_touch"}
+    aliases = {
+        "vive": "vive_wand",
+        "htc_vive": "vive_wand",
+        "wand": "vive_wand",
+        "knuckles": "index",
+        "valve_index": "index",
+        "quest": "quest_touch",
+        "touch": "quest_touch",
+        "oculus_touch": "quest_touch",
+    }
     key = aliases.get(key, key)
     if key not in CONTROLLERS:
-        raise ControllerError(f"{where + ': ' if where else ''}unknown controller model '{name}' "
-                              f"(known: {', '.join(CONTROLLERS)})")
+        raise ControllerError(
+            f"{where + ': ' if where else ''}unknown controller model '{name}' (known: {', '.join(CONTROLLERS)})"
+        )
     return CONTROLLERS[key]
 
 
@@ -180,8 +211,14 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
 
 
-def build_hands(rig, ref_pos: np.ndarray, ref_rot: np.ndarray, scale: float = 1.0, curl_deg: float = CURL_DEG,
-                thumb_deg: tuple[tuple[float, float], ...] = THUMB_DEG) -> Hands | None:
+def build_hands(
+    rig,
+    ref_pos: np.ndarray,
+    ref_rot: np.ndarray,
+    scale: float = 1.0,
+    curl_deg: float = CURL_DEG,
+    thumb_deg: tuple[tuple[float, float], ...] = THUMB_DEG,
+) -> Hands | None:
     """The hand model from the humanoid mapping and a reference pose (world heads ``ref_pos`` and
     orientations ``ref_rot``, e.g. the placed T-pose mannequin; the fingers are open there).
     ``scale`` is the factor from the rig's rest lengths to the reference (calibration scale).
@@ -224,9 +261,18 @@ def build_hands(rig, ref_pos: np.ndarray, ref_rot: np.ndarray, scale: float = 1.
         h = len(per_hand)
         per_hand.append((side, hb, n, D, K, kn, mcp[four[0]]))
         for f in range(5):
-            row = {"hand": h, "kind": f, "bones": [-1] * NJ, "pivot": np.zeros(3), "seg": np.zeros((NJ, 3)),
-                   "axis": np.tile([1.0, 0.0, 0.0], (NJ, 1)), "lo": np.zeros(NJ), "range": np.zeros(NJ),
-                   "axis_local": np.tile([1.0, 0.0, 0.0], (NJ, 1)), "present": f in chains}
+            row = {
+                "hand": h,
+                "kind": f,
+                "bones": [-1] * NJ,
+                "pivot": np.zeros(3),
+                "seg": np.zeros((NJ, 3)),
+                "axis": np.tile([1.0, 0.0, 0.0], (NJ, 1)),
+                "lo": np.zeros(NJ),
+                "range": np.zeros(NJ),
+                "axis_local": np.tile([1.0, 0.0, 0.0], (NJ, 1)),
+                "present": f in chains,
+            }
             if f in chains:
                 ch = chains[f]
                 heads = np.array([to_h(ref_pos[b]) for b in ch])
@@ -261,12 +307,27 @@ def build_hands(rig, ref_pos: np.ndarray, ref_rot: np.ndarray, scale: float = 1.
         return None
     st = lambda key: np.array([r[key] for r in rows])
     ph = lambda i: np.array([p[i] for p in per_hand])
-    return Hands(sides=tuple(p[0] for p in per_hand), hand_bones=np.array([p[1] for p in per_hand], dtype=np.int64),
-                 finger_hand=st("hand").astype(np.int64), kind=st("kind").astype(np.int64),
-                 bones=st("bones").astype(np.int64), present=st("present").astype(bool), pivot=st("pivot"),
-                 seg=st("seg"), axis=st("axis"), theta_lo=st("lo"), theta_range=st("range"),
-                 axis_local=st("axis_local"), palm_normal=ph(2), finger_dir=ph(3), knuckle_dir=ph(4),
-                 knuckles=ph(5), index_knuckle=ph(6), scale=scale, notes=notes)
+    return Hands(
+        sides=tuple(p[0] for p in per_hand),
+        hand_bones=np.array([p[1] for p in per_hand], dtype=np.int64),
+        finger_hand=st("hand").astype(np.int64),
+        kind=st("kind").astype(np.int64),
+        bones=st("bones").astype(np.int64),
+        present=st("present").astype(bool),
+        pivot=st("pivot"),
+        seg=st("seg"),
+        axis=st("axis"),
+        theta_lo=st("lo"),
+        theta_range=st("range"),
+        axis_local=st("axis_local"),
+        palm_normal=ph(2),
+        finger_dir=ph(3),
+        knuckle_dir=ph(4),
+        knuckles=ph(5),
+        index_knuckle=ph(6),
+        scale=scale,
+        notes=notes,
+    )
 
 
 # --------------------------------------------------------------------------------------------------
@@ -277,8 +338,9 @@ GRIP_PROXIMAL = 0.012  # the handle's axis is this far towards the wrist from th
 PALM_DEPTH = 0.013  # knuckle joint centre to the skin of the palm
 
 
-def grip_frame(K: np.ndarray, D: np.ndarray, n: np.ndarray, knuckles: np.ndarray, index_knuckle: np.ndarray,
-               ctrl: ControllerModel) -> tuple[np.ndarray, np.ndarray]:
+def grip_frame(
+    K: np.ndarray, D: np.ndarray, n: np.ndarray, knuckles: np.ndarray, index_knuckle: np.ndarray, ctrl: ControllerModel
+) -> tuple[np.ndarray, np.ndarray]:
     """The controller pose (position, quaternion) in a hand frame for a natural power grip: the
     handle under the palm along the knuckle line, its top towards the index, the trackpad facing
     the wrist, the index finger level with the trigger. ``K`` little->index, ``D`` wrist->knuckles,
@@ -301,8 +363,17 @@ def grip_frame(K: np.ndarray, D: np.ndarray, n: np.ndarray, knuckles: np.ndarray
 
 def grip_in_hands(hands: Hands, ctrl: ControllerModel) -> tuple[np.ndarray, np.ndarray]:
     """(H, 3), (H, 4): :func:`grip_frame` for each hand of the model."""
-    out = [grip_frame(hands.knuckle_dir[h], hands.finger_dir[h], hands.palm_normal[h], hands.knuckles[h],
-                      hands.index_knuckle[h], ctrl) for h in range(len(hands.sides))]
+    out = [
+        grip_frame(
+            hands.knuckle_dir[h],
+            hands.finger_dir[h],
+            hands.palm_normal[h],
+            hands.knuckles[h],
+            hands.index_knuckle[h],
+            ctrl,
+        )
+        for h in range(len(hands.sides))
+    ]
     return np.array([o[0] for o in out]), np.array([o[1] for o in out])
 
 
@@ -331,10 +402,19 @@ def _feature_tables(hands: Hands) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     # 32 cosine arguments: U (4 rows x 3) then V (4 rows x 5); each is k1*t1 + k2*phi2 + k3*phi3 + off
     k = np.zeros((32, 3))
     off = np.zeros(32)
-    u_rows = [[(None, 0.0), (0, 0.0), (0, -h)], [(None, h), (0, h), (0, 0.0)], [(None, 0.0), (0, 0.0), (0, -h)],
-              [(None, 0.0), (0, 0.0), (0, -h)]]
+    u_rows = [
+        [(None, 0.0), (0, 0.0), (0, -h)],
+        [(None, h), (0, h), (0, 0.0)],
+        [(None, 0.0), (0, 0.0), (0, -h)],
+        [(None, 0.0), (0, 0.0), (0, -h)],
+    ]
     v0 = [(None, 0.0), (1, 0.0), (1, -h), (2, 0.0), (2, -h)]
-    v_rows = [v0, v0, [(None, h), (1, h), (1, 0.0), (2, h), (2, 0.0)], [(None, h), (None, h), (None, h), (2, h), (2, 0.0)]]
+    v_rows = [
+        v0,
+        v0,
+        [(None, h), (1, h), (1, 0.0), (2, h), (2, 0.0)],
+        [(None, h), (None, h), (None, h), (2, h), (2, 0.0)],
+    ]
     i = 0
     for rows in (u_rows, v_rows):
         for row in rows:
@@ -498,8 +578,14 @@ def trigger_lift(hands: Hands, ctrl: ControllerModel, trigger: np.ndarray) -> np
     return (1.0 - finger_triggers(hands, trigger))[..., None] * hands.lift_share * ctrl.trigger_travel
 
 
-def grip_target(hands: Hands, ctrl: ControllerModel, pos: np.ndarray, quat: np.ndarray,
-                trigger: np.ndarray | None = None, const: bool = False) -> GripTarget:
+def grip_target(
+    hands: Hands,
+    ctrl: ControllerModel,
+    pos: np.ndarray,
+    quat: np.ndarray,
+    trigger: np.ndarray | None = None,
+    const: bool = False,
+) -> GripTarget:
     """The controller at ``pos`` (F, H, 3), ``quat`` (F, H, 4) in the hand frames; ``trigger`` (F, H)
     in [0, 1] (NaN or None: no trigger data, the index holds the handle like the others)."""
     pos = np.asarray(pos, dtype=np.float64)[:, hands.finger_hand]
@@ -572,8 +658,9 @@ class GripResult:
     cost: np.ndarray  # (F, H) paper cost per hand
 
 
-def step_gauss_newton(hands: Hands, g: GripTarget, t: np.ndarray, iters: int = 4,
-                      damping: float = DAMPING) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def step_gauss_newton(
+    hands: Hands, g: GripTarget, t: np.ndarray, iters: int = 4, damping: float = DAMPING
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Up to ``iters`` damped Gauss-Newton steps on every finger of every frame at once (``t`` and
     ``g`` with a leading frame axis F). A frame stops once its step promises less than
     :data:`MIN_GAIN` off the cost (the sum of squared residuals). Returns the new ``t`` (F, N, 3),
@@ -687,7 +774,9 @@ def metrics(hands: Hands, g: GripTarget, t: np.ndarray) -> dict[str, dict[str, f
         ang = np.degrees(t[:, m] * hands.theta_range[m])
         jit = float(np.mean(np.abs(np.diff(ang, axis=0)))) if ang.shape[0] > 1 else 0.0
         pen = -np.min(sdf[:, m])
-        out[side] = {"mean_abs_sdf_mm": round(float(np.mean(np.abs(dh))) * 1000, 3),
-                     "max_penetration_mm": round(float(max(0.0, pen)) * 1000, 3),
-                     "jitter_deg": round(jit, 4)}
+        out[side] = {
+            "mean_abs_sdf_mm": round(float(np.mean(np.abs(dh))) * 1000, 3),
+            "max_penetration_mm": round(float(max(0.0, pen)) * 1000, 3),
+            "jitter_deg": round(jit, 4),
+        }
     return out

@@ -123,7 +123,8 @@ def prepare_grip(rig: Rig, ref_pos: np.ndarray, ref_rot: np.ndarray, calib: Cali
     handle_pt = ctrl.a + ctrl.trigger_along * ctrl.axis
     p_c = gp + rq.qrot(gq, handle_pt) - rq.qrot(q_c, handle_pt)
     shift = np.linalg.norm(p_c - p_meas, axis=-1)
-    full_palm = np.array([hands.present[(hands.finger_hand == h) & (hands.kind > 0)].all() for h in range(len(devices))])
+    four = hands.kind > 0
+    full_palm = np.array([hands.present[(hands.finger_hand == h) & four].all() for h in range(len(devices))])
     if opts.fit == "palm":
         if calib.mode != "exact":
             hands.notes.append("palm fit applies to exact offsets only; the fixed offsets are kept")
@@ -135,8 +136,9 @@ def prepare_grip(rig: Rig, ref_pos: np.ndarray, ref_rot: np.ndarray, calib: Cali
             offs_o[devices] = -rq.qrot(offs_q[devices], p_c)
     g = fg.grip_target(hands, ctrl, p_c[None], q_c[None])
     t_rest = fg.solve_grip(hands, g).t[0]
-    return GripSetup(hands=hands, ctrl=ctrl, devices=devices, ctrl_pos=p_c, ctrl_rot=q_c, t_rest=t_rest,
-                     fit_shift=shift, opts=opts), offs_o
+    return GripSetup(
+        hands=hands, ctrl=ctrl, devices=devices, ctrl_pos=p_c, ctrl_rot=q_c, t_rest=t_rest, fit_shift=shift, opts=opts
+    ), offs_o
 
 
 @dataclass
@@ -161,8 +163,9 @@ def live_fingers(grip: GripSetup, trigger: np.ndarray | None, state: GripState) 
     the previous tick's grip. ``state`` is updated in place."""
     v = None if trigger is None else fg.pressed_if_missing(trigger[0, grip.devices])
     state.ticks += 1
-    same = (v is None and state.trigger is None) or (v is not None and state.trigger is not None
-                                                     and abs(v - state.trigger).max() < 1e-6)
+    same = (v is None and state.trigger is None) or (
+        v is not None and state.trigger is not None and abs(v - state.trigger).max() < 1e-6
+    )
     if state.settled and same:
         state.skipped += 1
         return state.t[None], np.zeros(1, dtype=np.int64)
@@ -175,8 +178,13 @@ def live_fingers(grip: GripSetup, trigger: np.ndarray | None, state: GripState) 
     return t, k
 
 
-def solve_fingers(grip: GripSetup, frames: int, trigger: np.ndarray | None = None, t0: np.ndarray | None = None,
-                  iters: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def solve_fingers(
+    grip: GripSetup,
+    frames: int,
+    trigger: np.ndarray | None = None,
+    t0: np.ndarray | None = None,
+    iters: int | None = None,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The finger grip for ``frames`` frames: (F, N, 3) factors, (F,) steps and (F,) which frames
     converged (their last step promised little; never in the paper's mode). The controller is
     fixed in the hand (attached, as in the paper), so frames differ only by their trigger values.

@@ -26,23 +26,87 @@ ALL_ROLES = REQUIRED + ("neck", "chest") + tuple(f"{s}_{r}" for s in SIDES for r
 
 # Per convention: role -> accepted normalised base names (sided roles). Order matters only for ties.
 CONVENTIONS: dict[str, dict[str, tuple[str, ...]]] = {
-    "mixamo": {"upper_leg": ("upleg",), "lower_leg": ("leg",), "foot": ("foot",), "toes": ("toebase",),
-               "shoulder": ("shoulder",), "upper_arm": ("arm",), "lower_arm": ("forearm",), "hand": ("hand",)},
-    "unity": {"upper_leg": ("upperleg",), "lower_leg": ("lowerleg",), "foot": ("foot",), "toes": ("toes", "toebase"),
-              "shoulder": ("shoulder",), "upper_arm": ("upperarm",), "lower_arm": ("lowerarm",), "hand": ("hand",)},
-    "unreal": {"upper_leg": ("thigh",), "lower_leg": ("calf",), "foot": ("foot",), "toes": ("ball",),
-               "shoulder": ("clavicle",), "upper_arm": ("upperarm",), "lower_arm": ("lowerarm",), "hand": ("hand",)},
-    "rigify": {"head": ("spine6", "head"), "upper_leg": ("thigh",), "lower_leg": ("shin",), "foot": ("foot",), "toes": ("toe",),
-               "shoulder": ("shoulder",), "upper_arm": ("upperarm",), "lower_arm": ("forearm",), "hand": ("hand",)},
-    "makehuman": {"upper_leg": ("upperleg1",), "lower_leg": ("lowerleg1",), "foot": ("foot",), "toes": ("toe",),
-                  "shoulder": ("clavicle",), "upper_arm": ("upperarm1",), "lower_arm": ("lowerarm1",), "hand": ("wrist",)},
-    "biovision": {"upper_leg": ("hip",), "lower_leg": ("knee",), "foot": ("ankle",), "toes": ("toe", "toes"),
-                  "shoulder": ("collar", "clavicle"), "upper_arm": ("shoulder",), "lower_arm": ("elbow",), "hand": ("wrist",)},
-    "anatomical": {"upper_leg": ("hip", "thigh", "femur"), "lower_leg": ("knee", "shin"), "foot": ("ankle", "foot"),
-                   "toes": ("toe", "toes"), "shoulder": ("clavicle", "collar"), "upper_arm": ("shoulder", "humerus"),
-                   "lower_arm": ("elbow", "forearm"), "hand": ("wrist", "hand")},
-    "3dsmax": {"upper_leg": ("thigh",), "lower_leg": ("calf",), "foot": ("foot",), "toes": ("toe0", "toe"),
-               "shoulder": ("clavicle",), "upper_arm": ("upperarm",), "lower_arm": ("forearm",), "hand": ("hand",)},
+    "mixamo": {
+        "upper_leg": ("upleg",),
+        "lower_leg": ("leg",),
+        "foot": ("foot",),
+        "toes": ("toebase",),
+        "shoulder": ("shoulder",),
+        "upper_arm": ("arm",),
+        "lower_arm": ("forearm",),
+        "hand": ("hand",),
+    },
+    "unity": {
+        "upper_leg": ("upperleg",),
+        "lower_leg": ("lowerleg",),
+        "foot": ("foot",),
+        "toes": ("toes", "toebase"),
+        "shoulder": ("shoulder",),
+        "upper_arm": ("upperarm",),
+        "lower_arm": ("lowerarm",),
+        "hand": ("hand",),
+    },
+    "unreal": {
+        "upper_leg": ("thigh",),
+        "lower_leg": ("calf",),
+        "foot": ("foot",),
+        "toes": ("ball",),
+        "shoulder": ("clavicle",),
+        "upper_arm": ("upperarm",),
+        "lower_arm": ("lowerarm",),
+        "hand": ("hand",),
+    },
+    "rigify": {
+        "head": ("spine6", "head"),
+        "upper_leg": ("thigh",),
+        "lower_leg": ("shin",),
+        "foot": ("foot",),
+        "toes": ("toe",),
+        "shoulder": ("shoulder",),
+        "upper_arm": ("upperarm",),
+        "lower_arm": ("forearm",),
+        "hand": ("hand",),
+    },
+    "makehuman": {
+        "upper_leg": ("upperleg1",),
+        "lower_leg": ("lowerleg1",),
+        "foot": ("foot",),
+        "toes": ("toe",),
+        "shoulder": ("clavicle",),
+        "upper_arm": ("upperarm1",),
+        "lower_arm": ("lowerarm1",),
+        "hand": ("wrist",),
+    },
+    "biovision": {
+        "upper_leg": ("hip",),
+        "lower_leg": ("knee",),
+        "foot": ("ankle",),
+        "toes": ("toe", "toes"),
+        "shoulder": ("collar", "clavicle"),
+        "upper_arm": ("shoulder",),
+        "lower_arm": ("elbow",),
+        "hand": ("wrist",),
+    },
+    "anatomical": {
+        "upper_leg": ("hip", "thigh", "femur"),
+        "lower_leg": ("knee", "shin"),
+        "foot": ("ankle", "foot"),
+        "toes": ("toe", "toes"),
+        "shoulder": ("clavicle", "collar"),
+        "upper_arm": ("shoulder", "humerus"),
+        "lower_arm": ("elbow", "forearm"),
+        "hand": ("wrist", "hand"),
+    },
+    "3dsmax": {
+        "upper_leg": ("thigh",),
+        "lower_leg": ("calf",),
+        "foot": ("foot",),
+        "toes": ("toe0", "toe"),
+        "shoulder": ("clavicle",),
+        "upper_arm": ("upperarm",),
+        "lower_arm": ("forearm",),
+        "hand": ("hand",),
+    },
 }
 HEAD_NAMES = ("head",)
 EYE_NAMES = ("eye", "faceeye", "eyeball")
@@ -98,7 +162,9 @@ class HumanoidMap:
         return {r: self.names[i] for r, i in self.roles.items()}
 
 
-_SIDE_SUFFIX = re.compile(r"^(?P<base>.+?)[\s._\-]*(?:(?P<s>left|right)|[\s._\-](?P<c>[lLrR]))(?P<num>[\s._\-]*\d+)?$", re.IGNORECASE)
+_SIDE_SUFFIX = re.compile(
+    r"^(?P<base>.+?)[\s._\-]*(?:(?P<s>left|right)|[\s._\-](?P<c>[lLrR]))(?P<num>[\s._\-]*\d+)?$", re.IGNORECASE
+)
 _SIDE_PREFIX = re.compile(r"^(?:(?P<s>[Ll]eft|[Rr]ight|LEFT|RIGHT)|(?P<c>[lLrR])(?:[\s._\-]+|(?=[A-Z])))(?P<base>.+)$")
 
 
@@ -208,7 +274,11 @@ def _structural(info: BoneInfo) -> dict[str, int]:
     low = sorted(leaves, key=lambda i: tip[i][2])
     feet_l = [i for i in low if tip[i][0] > cx + 0.02 * stature and rel(tip[i]) < 0.1]
     feet_r = [i for i in low if tip[i][0] < cx - 0.02 * stature and rel(tip[i]) < 0.1]
-    tops = [i for i in sorted(leaves, key=lambda i: -tip[i][2]) if abs(tip[i][0] - cx) < 0.05 * stature and rel(tip[i]) > 0.85]
+    tops = [
+        i
+        for i in sorted(leaves, key=lambda i: -tip[i][2])
+        if abs(tip[i][0] - cx) < 0.05 * stature and rel(tip[i]) > 0.85
+    ]
     if not (feet_l and feet_r and tops):
         return {}
     top = tops[0]
@@ -228,7 +298,9 @@ def _structural(info: BoneInfo) -> dict[str, int]:
         path = [b for b in path if rel(heads[b]) < rel(heads[hips]) - 0.02 or b == path[-1]]
         if len(path) < 3:
             return {}
-        pick = lambda h, excl: min((b for b in path if b not in excl), key=lambda b: abs(rel(heads[b]) - h))  # noqa: E731
+        def pick(h: float, excl: tuple[int, ...], path: list[int] = path) -> int:
+            return min((b for b in path if b not in excl), key=lambda b: abs(rel(heads[b]) - h))
+
         ul = pick(0.50, ())
         ll = pick(0.28, (ul,))
         ft = pick(0.045, (ul, ll))
@@ -254,8 +326,15 @@ def _structural(info: BoneInfo) -> dict[str, int]:
         la = min((b for b in arm if b != ua and _chain_ok(info, ua, b)), key=lambda b: abs(dist(b) - 0.27), default=-1)
         # the hand is where the arm branches into fingers; else the bone about 42 % of stature out
         forks = [b for b in arm if la >= 0 and len(ch[b]) >= 2 and _chain_ok(info, la, b)]
-        hd = forks[0] if forks else min((b for b in arm if la >= 0 and b not in (ua, la) and _chain_ok(info, la, b)),
-                                        key=lambda b: abs(dist(b) - 0.42), default=-1)
+        hd = (
+            forks[0]
+            if forks
+            else min(
+                (b for b in arm if la >= 0 and b not in (ua, la) and _chain_ok(info, la, b)),
+                key=lambda b: abs(dist(b) - 0.42),
+                default=-1,
+            )
+        )
         if la < 0 or hd < 0:
             return {}
         out.update({f"{side}_upper_arm": ua, f"{side}_lower_arm": la, f"{side}_hand": hd})
@@ -271,8 +350,16 @@ def _fingers(info: BoneInfo, hand: int) -> dict[str, list[int]]:
     while stack:
         b = stack.pop()
         side, base = normalise(info.names[b])
-        kind = next((f for f, keys in FINGER_KEYS.items()
-                     if any(base.startswith(k) or ("hand" in base and k in base and not k.startswith("finger")) for k in keys)), None)
+        kind = next(
+            (
+                f
+                for f, keys in FINGER_KEYS.items()
+                if any(
+                    base.startswith(k) or ("hand" in base and k in base and not k.startswith("finger")) for k in keys
+                )
+            ),
+            None,
+        )
         if base.startswith("metacarpal") or base.startswith("palm") or base.startswith("carpal"):
             kind = None
         if kind is None:
@@ -316,11 +403,18 @@ def map_humanoid(info: BoneInfo, overrides: dict[str, str] | None = None, rig_na
     if overrides:
         for role, bone in overrides.items():
             if bone not in name_index:
-                raise MappingError(f"{rig_name}: --bone-map names bone '{bone}' for role '{role}', but the rig has no such bone")
+                raise MappingError(
+                    f"{rig_name}: --bone-map names bone '{bone}' for role '{role}', but the rig has no such bone"
+                )
             best[role] = name_index[bone]
         best_conv = (best_conv + "+map") if best_conv else "map"
     # hips = lowest common ancestor of the legs and the head (handles Root -> pelvis and Rigify)
-    if "head" in best and "left_upper_leg" in best and "right_upper_leg" in best and not (overrides and "hips" in overrides):
+    if (
+        "head" in best
+        and "left_upper_leg" in best
+        and "right_upper_leg" in best
+        and not (overrides and "hips" in overrides)
+    ):
         lca = _lca(info, [best["left_upper_leg"], best["right_upper_leg"], best["head"]])
         if lca >= 0:
             best["hips"] = lca
@@ -356,7 +450,9 @@ def map_humanoid(info: BoneInfo, overrides: dict[str, str] | None = None, rig_na
         kids = info.children()[ft]
         if f"{side}_toes" not in best and len(kids) == 1:
             best[f"{side}_toes"] = kids[0]
-        eyes = [i for i, (s, b) in enumerate(norm) if s == side and b in EYE_NAMES and best["head"] in info.ancestors(i)]
+        eyes = [
+            i for i, (s, b) in enumerate(norm) if s == side and b in EYE_NAMES and best["head"] in info.ancestors(i)
+        ]
         if eyes:
             best[f"{side}_eye"] = eyes[0]
     fingers = {side: _fingers(info, best[f"{side}_hand"]) for side in SIDES}
@@ -372,5 +468,9 @@ def _missing_message(info: BoneInfo, missing: list[str], rig_name: str) -> str:
         scored = sorted(info.names, key=lambda n: -max(difflib.SequenceMatcher(None, norm[n], w).ratio() for w in want))
         hints.append(f"{role} (nearest: {', '.join(scored[:3]) if scored else 'none'})")
     more = f" and {len(missing) - 4} more ({', '.join(missing[4:])})" if len(missing) > 4 else ""
-    return (f"{rig_name}: not a humanoid rig this tool can map; missing roles: " + "; ".join(hints) + more
-            + ". Pass --bone-map MAP.json ({role: bone}) to name them")
+    return (
+        f"{rig_name}: not a humanoid rig this tool can map; missing roles: "
+        + "; ".join(hints)
+        + more
+        + ". Pass --bone-map MAP.json ({role: bone}) to name them"
+    )

@@ -236,14 +236,24 @@ class Session:
         self.phase = "walk_in"
         self.warnings = list(ident.warnings)
         self._show_mannequin()
-        self.message = f"Scale {placement.scale:.3f}: walk into the avatar, match its pose, then press a trigger (or Capture)"
+        self.message = (f"Scale {placement.scale:.3f}: walk into the avatar, match its pose, "
+                        "then press a trigger (or Capture)")
 
     def _show_mannequin(self) -> None:
         """The scaled, placed avatar in its T-pose (what the user walks into)."""
         assert self.ident is not None and self.placement is not None and self.t_tpose is not None
         zero = {r: (np.zeros(3), rq.IDENTITY.copy()) for r in DEVICE_ROLES}
-        cal = Calibration(mode="tpose", roles=dict(self.ident.roles), placement=self.placement, forward=self.ident.forward,
-                          offsets=zero, w0=np.zeros(3), t_tpose=self.t_tpose, t_capture=self.t_tpose, rig_name=self.rig.name)
+        cal = Calibration(
+            mode="tpose",
+            roles=dict(self.ident.roles),
+            placement=self.placement,
+            forward=self.ident.forward,
+            offsets=zero,
+            w0=np.zeros(3),
+            t_tpose=self.t_tpose,
+            t_capture=self.t_tpose,
+            rig_name=self.rig.name,
+        )
         st = prepare(self.rig, self.tpose, cal)
         rot, loc = to_basis(st, Pose.reference(st))
         self.basis[:] = self.initial
@@ -257,8 +267,17 @@ class Session:
         capture = {}
         for serial in self.ident.roles.values():
             capture[serial] = mean_pose(self.track(rows[serial]), t)
-        calib = capture_step(self.rig, self.tpose, self.ident, self.placement, self.tpose_pts, capture,
-                             self.opts.offsets, self.t_tpose, t)
+        calib = capture_step(
+            self.rig,
+            self.tpose,
+            self.ident,
+            self.placement,
+            self.tpose_pts,
+            capture,
+            self.opts.offsets,
+            self.t_tpose,
+            t,
+        )
         self._capture = (capture, t)
         self.use_calibration(calib)
         self.message = "Captured: the avatar follows you" if self.driving else "Captured: press Drive"
@@ -271,7 +290,9 @@ class Session:
             raise CalibrationError(f"the calibration's devices are not here: {', '.join(missing)}; calibrate again")
         fopts = None
         if self.opts.fingers:
-            ctrl = fg.controller_for(self.opts.controller or self.source.meta.get(CONTROLLER_KEY) or fg.DEFAULT_CONTROLLER)
+            ctrl = fg.controller_for(
+                self.opts.controller or self.source.meta.get(CONTROLLER_KEY) or fg.DEFAULT_CONTROLLER
+            )
             fopts = FingerOptions(controller=ctrl.name, curl_deg=self.opts.finger_curl)
         setup = prepare(self.rig, self.tpose, calib, fopts)
         if setup.grip is not None:
@@ -289,11 +310,20 @@ class Session:
         """Exact or fixed offsets; after a capture the solve switches at once (both come from the
         same T-pose and capture moments)."""
         self.opts.offsets = mode
-        if (self.phase == "ready" and self.ident is not None and self._capture is not None and self.placement is not None
-                and self.tpose_pts is not None and self.t_tpose is not None):
+        if (
+            self.phase == "ready"
+            and self.ident is not None
+            and self._capture is not None
+            and self.placement is not None
+            and self.tpose_pts is not None
+            and self.t_tpose is not None
+        ):
             capture, t = self._capture
-            self.use_calibration(capture_step(self.rig, self.tpose, self.ident, self.placement, self.tpose_pts, capture,
-                                              mode, self.t_tpose, t))
+            self.use_calibration(
+                capture_step(
+                    self.rig, self.tpose, self.ident, self.placement, self.tpose_pts, capture, mode, self.t_tpose, t
+                )
+            )
 
     def set_fingers(self, on: bool) -> None:
         self.opts.fingers = bool(on)
@@ -382,8 +412,11 @@ class Session:
         the T-pose, so the take includes its walk-in and replays and retargets on its own)."""
         if self.recorder is not None:
             raise OutputError("already recording")
-        meta = {"source": f"{LIVE_SOURCE} ({self.source.kind})", "recorded": time.strftime("%Y-%m-%d %H:%M:%S"),
-                "rig": self.rig.name}
+        meta = {
+            "source": f"{LIVE_SOURCE} ({self.source.kind})",
+            "recorded": time.strftime("%Y-%m-%d %H:%M:%S"),
+            "rig": self.rig.name,
+        }
         meta.update(self.source.meta)
         if self.opts.controller:
             meta[CONTROLLER_KEY] = self.opts.controller
@@ -433,8 +466,15 @@ class Session:
                 state = "silent (holding)"
             else:
                 state = "tracking"
-            out.append({"serial": d.serial, "class": d.cls, "role": roles.get(d.serial, d.hint or "?"), "state": state,
-                        "model": d.model})
+            out.append(
+                {
+                    "serial": d.serial,
+                    "class": d.cls,
+                    "role": roles.get(d.serial, d.hint or "?"),
+                    "state": state,
+                    "model": d.model,
+                }
+            )
         return out
 
     def needs(self) -> str:

@@ -60,8 +60,9 @@ class DeviceTrack:
     def in_blender(self) -> PoseTrack:
         """The samples in Blender world space (converted once), for :mod:`.sampling`."""
         if self._blender is None:
-            self._blender = PoseTrack(self.id, self.t, vr_to_blender_pos(self.p), vr_to_blender_quat(self.q), self.valid,
-                                      self.trigger)
+            self._blender = PoseTrack(
+                self.id, self.t, vr_to_blender_pos(self.p), vr_to_blender_quat(self.q), self.valid, self.trigger
+            )
         return self._blender
 
 
@@ -92,7 +93,9 @@ class TrackerLog:
         """Raise unless the log has at least 1 HMD, 2 controllers and 3 trackers."""
         have = {c: len(self.by_class(c)) for c in CLASSES}
         if any(have[c] < NEEDED[c] for c in CLASSES):
-            raise LogFormatError(f"{self.path}: too few devices: needs {counts_text(NEEDED)}; found {counts_text(have)}")
+            raise LogFormatError(
+                f"{self.path}: too few devices: needs {counts_text(NEEDED)}; found {counts_text(have)}"
+            )
 
 
 def _fail(path: str, line: int | None, msg: str) -> LogFormatError:
@@ -257,9 +260,11 @@ def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bo
         if allowed is not None:
             for u in sorted(uniq - set(allowed)):
                 j = vals.index(u)
-                what = {"class": f"unknown class '{u}' (expected hmd, controller or tracker)",
-                        "role": f"unknown role '{u}' (expected one of {', '.join(DEVICE_ROLES)} or empty)",
-                        "valid": f"column 'valid': expected 1 or 0, got '{u}'"}[name]
+                what = {
+                    "class": f"unknown class '{u}' (expected hmd, controller or tracker)",
+                    "role": f"unknown role '{u}' (expected one of {', '.join(DEVICE_ROLES)} or empty)",
+                    "valid": f"column 'valid': expected 1 or 0, got '{u}'",
+                }[name]
                 raise _fail(path, int(line_no[j]), what)
         return vals
 
@@ -324,7 +329,11 @@ def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bo
         back = np.diff(tt) < 0
         if back.any():
             j = int(np.argmax(back)) + 1
-            raise _fail(path, int(line_no[sel[j]]), f"time goes backwards for device '{did}' ({tt[j]:g} s after {tt[j - 1]:g} s)")
+            raise _fail(
+                path,
+                int(line_no[sel[j]]),
+                f"time goes backwards for device '{did}' ({tt[j]:g} s after {tt[j - 1]:g} s)",
+            )
         devices[did] = DeviceTrack(
             id=did,
             cls=classes[did][0],
@@ -384,9 +393,17 @@ def format_log(log: TrackerLog) -> str:
         trig = d.trigger if d.trigger is not None else np.full(n, np.nan)
         grip = d.grip if d.grip is not None else np.full(n, np.nan)
         cols = [
-            _fmt(d.t), [d.id] * n, [d.cls] * n, [d.role] * n,
-            _fmt(d.p[:, 0]), _fmt(d.p[:, 1]), _fmt(d.p[:, 2]),
-            _fmt(d.q[:, 0]), _fmt(d.q[:, 1]), _fmt(d.q[:, 2]), _fmt(d.q[:, 3]),
+            _fmt(d.t),
+            [d.id] * n,
+            [d.cls] * n,
+            [d.role] * n,
+            _fmt(d.p[:, 0]),
+            _fmt(d.p[:, 1]),
+            _fmt(d.p[:, 2]),
+            _fmt(d.q[:, 0]),
+            _fmt(d.q[:, 1]),
+            _fmt(d.q[:, 2]),
+            _fmt(d.q[:, 3]),
             ["1" if v else "0" for v in d.valid],
             ["" if not np.isfinite(x) else repr(float(x)) for x in trig],
             ["" if not np.isfinite(x) else repr(float(x)) for x in grip],

@@ -46,7 +46,9 @@ class PressDetector:
         """Samples in time order (times, device rows, trigger values with NaN for none) and which
         device rows are controllers; returns the presses among them (also kept in :attr:`presses`)."""
         if self._down.shape[0] < is_controller.shape[0]:
-            self._down = np.concatenate((self._down, np.zeros(is_controller.shape[0] - self._down.shape[0], dtype=bool)))
+            self._down = np.concatenate(
+                (self._down, np.zeros(is_controller.shape[0] - self._down.shape[0], dtype=bool))
+            )
         ctrl = is_controller[dev]
         down = ctrl & (trigger >= PRESS_THRESHOLD)  # NaN (no trigger) is not pressed
         if not down.any() and not self._down.any():

@@ -52,7 +52,9 @@ class Recorder:
         try:
             self._fh = open(path, "x", encoding="utf-8", newline="")  # exclusive: a take made meanwhile is kept
         except FileExistsError:
-            raise OutputError(f"{path}: exists already; choose another name (earlier takes are never overwritten)") from None
+            raise OutputError(
+                f"{path}: exists already; choose another name (earlier takes are never overwritten)"
+            ) from None
         except OSError as exc:
             raise OutputError(f"{path}: cannot write: {exc.strerror or exc}") from None
         self._fh.write(format_header(meta))
@@ -78,8 +80,10 @@ class Recorder:
         for k in range(s.n):
             d = int(s.dev[k])
             p, q = s.p[k], s.q[k]
-            lines.append(f"{s.t[k]!r},{ids[d]},{cls[d]},{hint[d]},{p[0]!r},{p[1]!r},{p[2]!r},{q[0]!r},{q[1]!r},"
-                         f"{q[2]!r},{q[3]!r},{1 if s.valid[k] else 0},{f(s.trigger[k])},{f(s.grip[k])}\n")
+            lines.append(
+                f"{s.t[k]!r},{ids[d]},{cls[d]},{hint[d]},{p[0]!r},{p[1]!r},{p[2]!r},{q[0]!r},{q[1]!r},"
+                f"{q[2]!r},{q[3]!r},{1 if s.valid[k] else 0},{f(s.trigger[k])},{f(s.grip[k])}\n"
+            )
         self._fh.write("".join(lines))  # one write per tick: whole lines
         self._fh.flush()
         self.rows += s.n
@@ -118,7 +122,7 @@ class SampleHistory:
         h.append(s)
         self._unmerged += 1
         if self._unmerged >= HISTORY_MERGE:
-            h[-self._unmerged:] = [Samples.concat(h[-self._unmerged:])]
+            h[-self._unmerged :] = [Samples.concat(h[-self._unmerged :])]
             self._unmerged = 0
         now = float(s.t[-1])
         keep_from = now - HISTORY_S

@@ -21,16 +21,39 @@ _SMALL = 256
 
 def _product_tensor() -> tuple[np.ndarray, np.ndarray]:
     t = np.zeros((4, 4, 4))
-    for i, j, k, s in ((0, 0, 0, 1), (1, 1, 0, -1), (2, 2, 0, -1), (3, 3, 0, -1), (0, 1, 1, 1), (1, 0, 1, 1), (2, 3, 1, 1),
-                       (3, 2, 1, -1), (0, 2, 2, 1), (1, 3, 2, -1), (2, 0, 2, 1), (3, 1, 2, 1), (0, 3, 3, 1), (1, 2, 3, 1),
-                       (2, 1, 3, -1), (3, 0, 3, 1)):
+    for i, j, k, s in (
+        (0, 0, 0, 1),
+        (1, 1, 0, -1),
+        (2, 2, 0, -1),
+        (3, 3, 0, -1),
+        (0, 1, 1, 1),
+        (1, 0, 1, 1),
+        (2, 3, 1, 1),
+        (3, 2, 1, -1),
+        (0, 2, 2, 1),
+        (1, 3, 2, -1),
+        (2, 0, 2, 1),
+        (3, 1, 2, 1),
+        (0, 3, 3, 1),
+        (1, 2, 3, 1),
+        (2, 1, 3, -1),
+        (3, 0, 3, 1),
+    ):
         t[i, j, k] = s
     # rotation matrix entries from q_i q_j: R = (q (x) q) @ r, laid out row-major (3 x 3)
     r = np.zeros((4, 4, 9))
     w, x, y, z = range(4)
-    entries = {0: [(w, w, 1), (x, x, 1), (y, y, -1), (z, z, -1)], 1: [(x, y, 2), (w, z, -2)], 2: [(x, z, 2), (w, y, 2)],
-               3: [(x, y, 2), (w, z, 2)], 4: [(w, w, 1), (x, x, -1), (y, y, 1), (z, z, -1)], 5: [(y, z, 2), (w, x, -2)],
-               6: [(x, z, 2), (w, y, -2)], 7: [(y, z, 2), (w, x, 2)], 8: [(w, w, 1), (x, x, -1), (y, y, -1), (z, z, 1)]}
+    entries = {
+        0: [(w, w, 1), (x, x, 1), (y, y, -1), (z, z, -1)],
+        1: [(x, y, 2), (w, z, -2)],
+        2: [(x, z, 2), (w, y, 2)],
+        3: [(x, y, 2), (w, z, 2)],
+        4: [(w, w, 1), (x, x, -1), (y, y, 1), (z, z, -1)],
+        5: [(y, z, 2), (w, x, -2)],
+        6: [(x, z, 2), (w, y, -2)],
+        7: [(y, z, 2), (w, x, 2)],
+        8: [(w, w, 1), (x, x, -1), (y, y, -1), (z, z, 1)],
+    }
     for k, terms in entries.items():
         for i, j, s in terms:
             r[i, j, k] += s
@@ -47,7 +70,11 @@ _CROSS9 = _CROSS9.reshape(9, 3)
 
 def norm(x: np.ndarray, keepdims: bool = False) -> np.ndarray:
     """Euclidean norm over the last axis (a few times cheaper than ``np.linalg.norm`` on small arrays)."""
-    return np.sqrt(np.einsum("...i,...i->...", x, x))[..., None] if keepdims else np.sqrt(np.einsum("...i,...i->...", x, x))
+    return (
+        np.sqrt(np.einsum("...i,...i->...", x, x))[..., None]
+        if keepdims
+        else np.sqrt(np.einsum("...i,...i->...", x, x))
+    )
 
 
 def dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -87,15 +114,29 @@ def qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def qleft(a: np.ndarray) -> np.ndarray:
     """(..., 4, 4) matrices with ``qmul(a, x) == qleft(a) @ x`` (``a`` fixed on the left)."""
     w, x, y, z = np.moveaxis(np.asarray(a, dtype=np.float64), -1, 0)
-    return np.stack((np.stack((w, -x, -y, -z), -1), np.stack((x, w, -z, y), -1),
-                     np.stack((y, z, w, -x), -1), np.stack((z, -y, x, w), -1)), -2)
+    return np.stack(
+        (
+            np.stack((w, -x, -y, -z), -1),
+            np.stack((x, w, -z, y), -1),
+            np.stack((y, z, w, -x), -1),
+            np.stack((z, -y, x, w), -1),
+        ),
+        -2,
+    )
 
 
 def qright(b: np.ndarray) -> np.ndarray:
     """(..., 4, 4) matrices with ``qmul(x, b) == qright(b) @ x`` (``b`` fixed on the right)."""
     w, x, y, z = np.moveaxis(np.asarray(b, dtype=np.float64), -1, 0)
-    return np.stack((np.stack((w, -x, -y, -z), -1), np.stack((x, w, z, -y), -1),
-                     np.stack((y, -z, w, x), -1), np.stack((z, y, -x, w), -1)), -2)
+    return np.stack(
+        (
+            np.stack((w, -x, -y, -z), -1),
+            np.stack((x, w, z, -y), -1),
+            np.stack((y, -z, w, x), -1),
+            np.stack((z, y, -x, w), -1),
+        ),
+        -2,
+    )
 
 
 def qconj(q: np.ndarray) -> np.ndarray:
@@ -140,7 +181,9 @@ def qrot(q: np.ndarray, v: np.ndarray) -> np.ndarray:
     tx = 2.0 * (y * vz - z * vy)
     ty = 2.0 * (z * vx - x * vz)
     tz = 2.0 * (x * vy - y * vx)
-    return np.stack((vx + w * tx + (y * tz - z * ty), vy + w * ty + (z * tx - x * tz), vz + w * tz + (x * ty - y * tx)), axis=-1)
+    return np.stack(
+        (vx + w * tx + (y * tz - z * ty), vy + w * ty + (z * tx - x * tz), vz + w * tz + (x * ty - y * tx)), axis=-1
+    )
 
 
 def qtomat(q: np.ndarray) -> np.ndarray:
@@ -188,10 +231,30 @@ def _shepperd() -> np.ndarray:
     e = lambda i, j: 3 * i + j  # noqa: E731  (row-major index of m[i, j])
     one = 9
     rows = [  # candidate k: 4 components, each a list of (entry, sign)
-        [[(one, 1), (e(0, 0), 1), (e(1, 1), 1), (e(2, 2), 1)], [(e(2, 1), 1), (e(1, 2), -1)], [(e(0, 2), 1), (e(2, 0), -1)], [(e(1, 0), 1), (e(0, 1), -1)]],
-        [[(e(2, 1), 1), (e(1, 2), -1)], [(one, 1), (e(0, 0), 1), (e(1, 1), -1), (e(2, 2), -1)], [(e(0, 1), 1), (e(1, 0), 1)], [(e(0, 2), 1), (e(2, 0), 1)]],
-        [[(e(0, 2), 1), (e(2, 0), -1)], [(e(0, 1), 1), (e(1, 0), 1)], [(one, 1), (e(0, 0), -1), (e(1, 1), 1), (e(2, 2), -1)], [(e(1, 2), 1), (e(2, 1), 1)]],
-        [[(e(1, 0), 1), (e(0, 1), -1)], [(e(0, 2), 1), (e(2, 0), 1)], [(e(1, 2), 1), (e(2, 1), 1)], [(one, 1), (e(0, 0), -1), (e(1, 1), -1), (e(2, 2), 1)]],
+        [
+            [(one, 1), (e(0, 0), 1), (e(1, 1), 1), (e(2, 2), 1)],
+            [(e(2, 1), 1), (e(1, 2), -1)],
+            [(e(0, 2), 1), (e(2, 0), -1)],
+            [(e(1, 0), 1), (e(0, 1), -1)],
+        ],
+        [
+            [(e(2, 1), 1), (e(1, 2), -1)],
+            [(one, 1), (e(0, 0), 1), (e(1, 1), -1), (e(2, 2), -1)],
+            [(e(0, 1), 1), (e(1, 0), 1)],
+            [(e(0, 2), 1), (e(2, 0), 1)],
+        ],
+        [
+            [(e(0, 2), 1), (e(2, 0), -1)],
+            [(e(0, 1), 1), (e(1, 0), 1)],
+            [(one, 1), (e(0, 0), -1), (e(1, 1), 1), (e(2, 2), -1)],
+            [(e(1, 2), 1), (e(2, 1), 1)],
+        ],
+        [
+            [(e(1, 0), 1), (e(0, 1), -1)],
+            [(e(0, 2), 1), (e(2, 0), 1)],
+            [(e(1, 2), 1), (e(2, 1), 1)],
+            [(one, 1), (e(0, 0), -1), (e(1, 1), -1), (e(2, 2), 1)],
+        ],
     ]
     for k, comps in enumerate(rows):
         for c, terms in enumerate(comps):
@@ -270,11 +333,17 @@ def qpow(q: np.ndarray, t: np.ndarray) -> np.ndarray:
         sh = np.sin(half)[..., None]
         out = np.concatenate((np.cos(half)[..., None], sh * (k * x), sh * (k * y), sh * (k * z)), axis=-1)
         lead = q.shape[:-1]
-        return out if out.shape[:-1] == np.broadcast_shapes(lead, t.shape) else np.broadcast_to(out, np.broadcast_shapes(lead, t.shape) + (4,)).copy()
+        return (
+            out
+            if out.shape[:-1] == np.broadcast_shapes(lead, t.shape)
+            else np.broadcast_to(out, np.broadcast_shapes(lead, t.shape) + (4,)).copy()
+        )
     if q.size <= 4 * _TINY and t.size <= _TINY:
         shape = np.broadcast_shapes(q.shape[:-1], t.shape)
         out = []
-        for (w, x, y, z), k in zip(np.broadcast_to(q, shape + (4,)).reshape(-1, 4).tolist(), np.broadcast_to(t, shape).reshape(-1).tolist()):
+        for (w, x, y, z), k in zip(
+            np.broadcast_to(q, shape + (4,)).reshape(-1, 4).tolist(), np.broadcast_to(t, shape).reshape(-1).tolist()
+        ):
             if w < 0:
                 w, x, y, z = -w, -x, -y, -z
             s = math.sqrt(x * x + y * y + z * z)
@@ -296,8 +365,9 @@ def qslerp(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
     if _tiny(a, b) and np.size(t) <= _TINY:
         shape = a.shape
         tt = np.broadcast_to(np.asarray(t, dtype=np.float64), shape[:-1]).reshape(-1).tolist()
-        return np.array([_slerp_py(x, y, k) for x, y, k in zip(a.reshape(-1, 4).tolist(), b.reshape(-1, 4).tolist(), tt)]
-                        ).reshape(shape)
+        return np.array(
+            [_slerp_py(x, y, k) for x, y, k in zip(a.reshape(-1, 4).tolist(), b.reshape(-1, 4).tolist(), tt)]
+        ).reshape(shape)
     t = np.asarray(t, dtype=np.float64)[..., None]
     d = dot(a, b)
     b = b * np.where(d < 0, -1.0, 1.0)
@@ -346,8 +416,9 @@ def basis_to_quat(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     x = np.asarray(x, dtype=np.float64)
     y = np.asarray(y, dtype=np.float64)
     if _tiny(x, y):
-        return np.array([_frame_quat_py(a, b) for a, b in zip(x.reshape(-1, 3).tolist(), y.reshape(-1, 3).tolist())]
-                        ).reshape(x.shape[:-1] + (4,))
+        return np.array(
+            [_frame_quat_py(a, b) for a, b in zip(x.reshape(-1, 3).tolist(), y.reshape(-1, 3).tolist())]
+        ).reshape(x.shape[:-1] + (4,))
     x = x / np.maximum(norm(x, keepdims=True), _EPS)
     y = y - dot(y, x) * x
     y = y / np.maximum(norm(y, keepdims=True), _EPS)

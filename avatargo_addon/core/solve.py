@@ -202,14 +202,38 @@ def prepare(rig: Rig, tpose: TPose, calib: Calibration, fingers: FingerOptions |
         s_out = s * rig.object_scale
         hips_maps = (rq.qleft(ro_c) @ rq.qright(c1), rq.qleft(ro_c) @ rq.qright(rq.qmul(c1, rig.rest_local_rot[hips])),
                      rq.qrot(ro_c, ref_pos[hp] - s * rig.object_matrix[:3, 3]) / s_out)
-    return SolverSetup(rig=rig, calib=calib, ref_pos=ref_pos, ref_rot=ref_rot, offs_o=offs_o, offs_q=offs_q,
-                       hips=hips, head=head, chain=chain, chain_frac=frac, chest=chest, limbs=limbs, driven=driven,
-                       keyed=keyed, slot=slot, slot_pre=slot_pre, spine_rel=ref_pos[spine_pts[1:]] - ref_pos[spine_pts[:-1]],
-                       slot_fin=slot[_drivers(rig, driven, hips_sub)], pre_paths=pre_paths, pre_row=pre_row,
-                       limb_arrays=limb_arrays, forward0=fwd0, out_rot=rig.object_rot, out_scale=s * rig.object_scale,
-                       out_loc=s * rig.object_matrix[:3, 3], rest_local_rot=rig.rest_local_rot,
-                       rest_local_pos=rig.rest_local[:, :3, 3], grip=grip, basis_maps=maps,
-                       hips_maps=hips_maps)
+    return SolverSetup(
+        rig=rig,
+        calib=calib,
+        ref_pos=ref_pos,
+        ref_rot=ref_rot,
+        offs_o=offs_o,
+        offs_q=offs_q,
+        hips=hips,
+        head=head,
+        chain=chain,
+        chain_frac=frac,
+        chest=chest,
+        limbs=limbs,
+        driven=driven,
+        keyed=keyed,
+        slot=slot,
+        slot_pre=slot_pre,
+        spine_rel=ref_pos[spine_pts[1:]] - ref_pos[spine_pts[:-1]],
+        slot_fin=slot[_drivers(rig, driven, hips_sub)],
+        pre_paths=pre_paths,
+        pre_row=pre_row,
+        limb_arrays=limb_arrays,
+        forward0=fwd0,
+        out_rot=rig.object_rot,
+        out_scale=s * rig.object_scale,
+        out_loc=s * rig.object_matrix[:3, 3],
+        rest_local_rot=rig.rest_local_rot,
+        rest_local_pos=rig.rest_local[:, :3, 3],
+        grip=grip,
+        basis_maps=maps,
+        hips_maps=hips_maps,
+    )
 
 
 def _limbs(rig: Rig, ref_pos: np.ndarray, fwd0: np.ndarray) -> list[Limb]:
@@ -217,8 +241,10 @@ def _limbs(rig: Rig, ref_pos: np.ndarray, fwd0: np.ndarray) -> list[Limb]:
     forward is ``fwd0``: knees bend forward, elbows down and back (:data:`ELBOW_POLE`)."""
     limbs = []
     for side in SIDES:
-        for kind, (ra, rm, re_), dev in (("arm", ("upper_arm", "lower_arm", "hand"), f"{side}_hand"),
-                                          ("leg", ("upper_leg", "lower_leg", "foot"), f"{side}_foot")):
+        for kind, (ra, rm, re_), dev in (
+            ("arm", ("upper_arm", "lower_arm", "hand"), f"{side}_hand"),
+            ("leg", ("upper_leg", "lower_leg", "foot"), f"{side}_foot"),
+        ):
             a, m, e = rig.idx(f"{side}_{ra}"), rig.idx(f"{side}_{rm}"), rig.idx(f"{side}_{re_}")
             if kind == "leg":
                 pole0 = fwd0.copy()
@@ -230,13 +256,35 @@ def _limbs(rig: Rig, ref_pos: np.ndarray, fwd0: np.ndarray) -> list[Limb]:
             fu = rq.basis_to_quat(xu, pole0)
             nz = rq.qrot(fu, np.array([0.0, 0.0, 1.0]))
             fl = rq.basis_to_quat(xl, rq.cross(nz, xl / np.linalg.norm(xl)))
-            limbs.append(Limb(side, kind, a, m, e, float(np.linalg.norm(xu)), float(np.linalg.norm(xl)),
-                              DEVICE_ROLES.index(dev), xl / np.linalg.norm(xl), fu, fl, pole0))
+            limbs.append(
+                Limb(
+                    side,
+                    kind,
+                    a,
+                    m,
+                    e,
+                    float(np.linalg.norm(xu)),
+                    float(np.linalg.norm(xl)),
+                    DEVICE_ROLES.index(dev),
+                    xl / np.linalg.norm(xl),
+                    fu,
+                    fl,
+                    pole0,
+                )
+            )
     return limbs
 
 
-def _limb_arrays(rig: Rig, limbs: list[Limb], ref_rot: np.ndarray, fwd0: np.ndarray, pre_row: dict[int, int],
-                 slot: np.ndarray, slot_pre: np.ndarray, shoulder_of: dict[str, int]) -> dict:
+def _limb_arrays(
+    rig: Rig,
+    limbs: list[Limb],
+    ref_rot: np.ndarray,
+    fwd0: np.ndarray,
+    pre_row: dict[int, int],
+    slot: np.ndarray,
+    slot_pre: np.ndarray,
+    shoulder_of: dict[str, int],
+) -> dict:
     """The limbs' constants stacked along a leading axis of 4 (``limbs`` order), so that the four
     two-bone IKs of a frame are one vectorised pass. Keys, each (4, ...) unless said:
 
@@ -260,11 +308,17 @@ def _limb_arrays(rig: Rig, limbs: list[Limb], ref_rot: np.ndarray, fwd0: np.ndar
     return {
         "rows": np.array([pre_row[lb.a] for lb in limbs]),
         "dev": np.array([lb.device for lb in limbs]),
-        "sa": slot[[lb.a for lb in limbs]], "sm": slot[[lb.m for lb in limbs]], "se": slot[[lb.e for lb in limbs]],
-        "l1": np.array([lb.l1 for lb in limbs]), "l2": np.array([lb.l2 for lb in limbs]),
-        "f0u_c": rq.qconj(np.array([lb.f0u for lb in limbs])), "f0l_c": rq.qconj(np.array([lb.f0l for lb in limbs])),
-        "pole0": pole0, "xl0": np.array([lb.xl0 for lb in limbs]),
-        "w_end": w_end, "w_ref": w_ref,
+        "sa": slot[[lb.a for lb in limbs]],
+        "sm": slot[[lb.m for lb in limbs]],
+        "se": slot[[lb.e for lb in limbs]],
+        "l1": np.array([lb.l1 for lb in limbs]),
+        "l2": np.array([lb.l2 for lb in limbs]),
+        "f0u_c": rq.qconj(np.array([lb.f0u for lb in limbs])),
+        "f0l_c": rq.qconj(np.array([lb.f0l for lb in limbs])),
+        "pole0": pole0,
+        "xl0": np.array([lb.xl0 for lb in limbs]),
+        "w_end": w_end,
+        "w_ref": w_ref,
         "ref_is_chest": ~is_leg[:, None],
         "pole_alt": np.stack((pole0, alt), axis=1),
         "twist": np.where(is_leg, 0.0, FOREARM_TWIST)[:, None],
@@ -278,7 +332,9 @@ def _limb_arrays(rig: Rig, limbs: list[Limb], ref_rot: np.ndarray, fwd0: np.ndar
     }
 
 
-def _basis_maps(rig: Rig, keyed: np.ndarray, slot_fin: np.ndarray, ref_rot: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _basis_maps(
+    rig: Rig, keyed: np.ndarray, slot_fin: np.ndarray, ref_rot: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """A keyed bone's matrix_basis rotation is ``conj(X) A``: ``A = o* D_k r_k`` its armature-space
     orientation (``o`` the object's rotation, ``r_k`` its reference orientation) and ``X`` where its
     parent's pose puts its rest frame, ``o* D_p r_p l_p* l_k`` (``l`` the rest orientations in the
@@ -337,8 +393,14 @@ class Pose:
         user walks into."""
         K = setup.keyed.size
         D = np.broadcast_to(rq.IDENTITY, (1, K + 1, 4)).copy()
-        return cls(setup, D, setup.ref_pos[setup.hips][None], np.zeros((1, 6, 3)), np.zeros((1, 6, 4)),
-                   np.zeros((1, 4), dtype=bool))
+        return cls(
+            setup,
+            D,
+            setup.ref_pos[setup.hips][None],
+            np.zeros((1, 6, 3)),
+            np.zeros((1, 6, 4)),
+            np.zeros((1, 4), dtype=bool),
+        )
 
     @classmethod
     def concat(cls, poses: list[Pose]) -> Pose:
@@ -349,13 +411,26 @@ class Pose:
         def cat(f: str) -> np.ndarray | None:
             return None if getattr(poses[0], f) is None else np.concatenate([getattr(p, f) for p in poses])
 
-        return cls(poses[0].setup, *(cat(f) for f in ("driven", "hips_pos", "targets", "target_rot", "out_of_reach")),
-                   fingers=cat("fingers"), finger_iterations=cat("finger_iterations"))
+        return cls(
+            poses[0].setup,
+            *(cat(f) for f in ("driven", "hips_pos", "targets", "target_rot", "out_of_reach")),
+            fingers=cat("fingers"),
+            finger_iterations=cat("finger_iterations"),
+        )
 
     def __getitem__(self, frames) -> "Pose":
         sub = lambda x: None if x is None else x[frames]  # noqa: E731
-        return Pose(self.setup, self.driven[frames], self.hips_pos[frames], self.targets[frames], self.target_rot[frames],
-                    self.out_of_reach[frames], sub(self._pos), sub(self.fingers), sub(self.finger_iterations))
+        return Pose(
+            self.setup,
+            self.driven[frames],
+            self.hips_pos[frames],
+            self.targets[frames],
+            self.target_rot[frames],
+            self.out_of_reach[frames],
+            sub(self._pos),
+            sub(self.fingers),
+            sub(self.finger_iterations),
+        )
 
 
 def joint_targets(setup: SolverSetup, dev_p: np.ndarray, dev_q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -404,8 +479,13 @@ def _two_bone(a, l1, l2, t, pole, alt_pole):
     return mid, end, perp, out
 
 
-def solve(setup: SolverSetup, dev_p: np.ndarray, dev_q: np.ndarray, trigger: np.ndarray | None = None,
-          grip_state: GripState | None = None) -> Pose:
+def solve(
+    setup: SolverSetup,
+    dev_p: np.ndarray,
+    dev_q: np.ndarray,
+    trigger: np.ndarray | None = None,
+    grip_state: GripState | None = None,
+) -> Pose:
     """Solve F frames at once. ``dev_p`` (F, 6, 3) and ``dev_q`` (F, 6, 4): device poses in Blender
     world space, in :data:`DEVICE_ROLES` order (head, left_hand, right_hand, waist, left_foot,
     right_foot). ``trigger`` (F, 6) trigger values (NaN: none) for the finger grip. ``grip_state``
@@ -497,7 +577,8 @@ def solve(setup: SolverSetup, dev_p: np.ndarray, dev_q: np.ndarray, trigger: np.
 
 def to_basis(setup: SolverSetup, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
     """Blender ``matrix_basis`` of the keyed bones: rotations (F, K, 4) in ``setup.out_bones`` order
-    (the body's keyed bones, then the finger joints when the grip is solved) and the hips' location (F, 3). The armature object keeps its imported rotation and location, scaled by
+    (the body's keyed bones, then the finger joints when the grip is solved) and the hips' location
+    (F, 3). The armature object keeps its imported rotation and location, scaled by
     the calibration scale; the other bones keep an identity basis (they follow their parents)."""
     rig = setup.rig
     keyed = setup.keyed

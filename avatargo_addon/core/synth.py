@@ -51,7 +51,9 @@ def rig_from_bvh(clip: BvhClip, unit: float, name: str = "bvh") -> Rig:
                object_matrix=np.eye(4), floor=float(allz.min()))
 
 
-def _mounts(rng: np.random.Generator, fwd: np.ndarray, right: np.ndarray, eye_off: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+def _mounts(
+    rng: np.random.Generator, fwd: np.ndarray, right: np.ndarray, eye_off: np.ndarray
+) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Device pose relative to its joint, in the T-pose body frame (world axes of the T-pose)."""
     U = lambda a, b: rng.uniform(a, b)  # noqa: E731
 
@@ -87,8 +89,15 @@ def _serial(rng: np.random.Generator) -> str:
     return "LHR-" + "".join(rng.choice(list("0123456789ABCDEF"), 8))
 
 
-def synthesize(clip: BvhClip, seed: int = 0, noise_mm: float = 0.0, rate: float = RATE,
-               unit: float | None = None, max_seconds: float | None = None, min_seconds: float | None = None) -> TrackerLog:
+def synthesize(
+    clip: BvhClip,
+    seed: int = 0,
+    noise_mm: float = 0.0,
+    rate: float = RATE,
+    unit: float | None = None,
+    max_seconds: float | None = None,
+    min_seconds: float | None = None,
+) -> TrackerLog:
     """Turn ``clip`` into a tracker log (see the module docstring).
 
     ``max_seconds`` cuts the clip; ``min_seconds`` plays it forwards and backwards until the motion
@@ -113,7 +122,9 @@ def synthesize(clip: BvhClip, seed: int = 0, noise_mm: float = 0.0, rate: float 
     yaw0 = np.arctan2(fwd[0] * f0[1] - fwd[1] * f0[0], fwd @ f0)
     q_yaw0 = rq.qfrom_axis_angle(UP, np.array(yaw0))
     hips0 = wp[0, h]
-    place = lambda x: np.array([hips0[0], hips0[1], 0.0]) + rq.qrot(q_yaw0, x - np.array([tp.pos[h][0], tp.pos[h][1], tp.floor]))  # noqa: E731
+    place = lambda x: (
+        np.array([hips0[0], hips0[1], 0.0]) + rq.qrot(q_yaw0, x - np.array([tp.pos[h][0], tp.pos[h][1], tp.floor]))
+    )  # noqa: E731
 
     # T-pose world joints (at the first placement) and device poses
     tpos = place(tp.pos)
@@ -185,12 +196,14 @@ def synthesize(clip: BvhClip, seed: int = 0, noise_mm: float = 0.0, rate: float 
             cp, cr = walk(cp, cr)
             # blend from the walked-in T-pose to the clip's first frames
             b = np.clip((times[post] - T_BLEND0) / (T_BLEND1 - T_BLEND0), 0.0, 1.0)
-            b = (0.5 - 0.5 * np.cos(np.pi * b))
+            b = 0.5 - 0.5 * np.cos(np.pi * b)
             blend = b < 1.0
             if blend.any():
                 bb = b[blend]
                 cp_b = tp_p[None] + bb[:, None, None] * (cp[blend] - tp_p[None])
-                cr_b = rq.qslerp(np.broadcast_to(tp_r, cr[blend].shape), cr[blend], np.broadcast_to(bb[:, None], cr[blend].shape[:2]))
+                cr_b = rq.qslerp(
+                    np.broadcast_to(tp_r, cr[blend].shape), cr[blend], np.broadcast_to(bb[:, None], cr[blend].shape[:2])
+                )
                 # keep limbs rigid during the blend: positions from blended rotations via the hierarchy
                 cp_b = _fk_from_world_rot(rig, cr_b, cp_b[:, rig.roots[0]], rest_rot)
                 cp[blend], cr[blend] = cp_b, cr_b
@@ -198,8 +211,14 @@ def synthesize(clip: BvhClip, seed: int = 0, noise_mm: float = 0.0, rate: float 
         dp, dq = devices_at(jp, jr)[r]
         if noise_mm > 0:
             dp = dp + rng.normal(0.0, noise_mm * 1e-3, dp.shape)
-            dq = rq.qnormalize(rq.qmul(rq.qfrom_axis_angle(rng.normal(size=(dq.shape[0], 3)),
-                                                             np.radians(rng.normal(0.0, noise_mm * 0.1, dq.shape[0]))), dq))
+            dq = rq.qnormalize(
+                rq.qmul(
+                    rq.qfrom_axis_angle(
+                        rng.normal(size=(dq.shape[0], 3)), np.radians(rng.normal(0.0, noise_mm * 0.1, dq.shape[0]))
+                    ),
+                    dq,
+                )
+            )
         cls = CLASS_OF[r]
         trig = grip = None
         if cls == "controller":
@@ -218,10 +237,16 @@ def synthesize(clip: BvhClip, seed: int = 0, noise_mm: float = 0.0, rate: float 
             trig = np.round(trig, 4)
         # float32-like precision, as SteamVR reports poses: micrometres, 1e-8 on quaternion components
         tracks[ids[r]] = DeviceTrack(
-            id=ids[r], cls=cls, role=r if cls == "controller" else "", t=np.round(times, 6),
-            p=np.round(blender_to_vr_pos(dp), 6), q=np.round(blender_to_vr_quat(rq.qnormalize(dq)), 8),
+            id=ids[r],
+            cls=cls,
+            role=r if cls == "controller" else "",
+            t=np.round(times, 6),
+            p=np.round(blender_to_vr_pos(dp), 6),
+            q=np.round(blender_to_vr_quat(rq.qnormalize(dq)), 8),
             valid=np.ones(times.size, dtype=bool),
-            trigger=trig, grip=grip)
+            trigger=trig,
+            grip=grip,
+        )
     # tracks in a stable order: hmd, controllers, trackers
     order = sorted(tracks.values(), key=lambda d: ("hmd", "controller", "tracker").index(d.cls))
     meta = {
@@ -242,8 +267,10 @@ def synthesize(clip: BvhClip, seed: int = 0, noise_mm: float = 0.0, rate: float 
         inv_q = rq.qconj(mq)
         off = rq.qrot(inv_q, -mp)
         rel_q = rq.qmul(inv_q, tp.rot[j])
-        meta[f"truth.{ids[r]}"] = (f"role={r} joint={clip.names[j]} offset={' '.join(f'{v:.9g}' for v in blender_to_vr_pos(off))} "
-                                   f"rotation={' '.join(f'{v:.9g}' for v in blender_to_vr_quat(rel_q))}")
+        meta[f"truth.{ids[r]}"] = (
+            f"role={r} joint={clip.names[j]} offset={' '.join(f'{v:.9g}' for v in blender_to_vr_pos(off))} "
+            f"rotation={' '.join(f'{v:.9g}' for v in blender_to_vr_quat(rel_q))}"
+        )
     return TrackerLog(meta=meta, devices={d.id: d for d in order}, path="<synth>")
 
 
@@ -268,8 +295,12 @@ def truth_offsets(log: TrackerLog) -> dict[str, tuple[str, str, np.ndarray, np.n
                 parts[cur] = [val]
             elif cur:
                 parts[cur].append(tok)
-        out[k[len("truth."):]] = (parts["role"][0], parts["joint"][0], np.array(parts["offset"], float),
-                                  np.array(parts["rotation"], float))
+        out[k[len("truth.") :]] = (
+            parts["role"][0],
+            parts["joint"][0],
+            np.array(parts["offset"], float),
+            np.array(parts["rotation"], float),
+        )
     return out
 
 
