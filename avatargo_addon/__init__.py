@@ -6,12 +6,12 @@ so ``python -m avatargo_addon`` and the Blender-free ``core`` work without bpy.
 
 
 def register() -> None:
-    from .blender import registration
+    from .blender import registration  # noqa: PLC0415 - keeps bpy out of `import avatargo_addon`
 
     registration.register()
 
 
 def unregister() -> None:
-    from .blender import registration
+    from .blender import registration  # noqa: PLC0415 - keeps bpy out of `import avatargo_addon`
 
     registration.unregister()

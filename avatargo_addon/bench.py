@@ -45,8 +45,8 @@ def _finger_rows(setup, log, cal, times90, P, Q) -> list[tuple[str, str, str]]:
     # the live case, one tick per frame through the live state: the default table tick, and the
     # descent tick (one Gauss-Newton step from the previous tick's grip); a tick whose trigger has
     # not moved since a settled one is skipped by both
-    for label, live in (("table", "table"), ("descent", "descent")):
-        g_live = replace(grip, opts=replace(grip.opts, live=live))
+    for label, mode in (("table", "table"), ("descent", "descent")):
+        g_live = replace(grip, opts=replace(grip.opts, live=mode))
         state = g_live.initial_state()
         ticks, moved = [], []
         for k in range(min(F, 3000)):
@@ -60,25 +60,17 @@ def _finger_rows(setup, log, cal, times90, P, Q) -> list[tuple[str, str, str]]:
             (
                 f"fingers, one warm tick (live, {label})",
                 f"{np.median(ticks[moved]):.0f} us median",
-                f"while a trigger moves ({moved.mean() * 100:.0f} % of ticks; "
-                f"p99 {np.percentile(ticks[moved], 99):.0f} us); "
-                f"all ticks: median {np.median(ticks):.0f} us, {state.skipped} of {state.ticks} skipped as settled",
+                (
+                    f"while a trigger moves ({moved.mean() * 100:.0f} % of ticks; "
+                    f"p99 {np.percentile(ticks[moved], 99):.0f} us); "
+                    f"all ticks: median {np.median(ticks):.0f} us, {state.skipped} of {state.ticks} skipped as settled"
+                ),
             )
         )
     # body + fingers, one frame at a time, with matrix_basis: what the live add-on calls per tick
-    one, state = [], grip.initial_state()
-    for k in range(min(F, 600)):
-        t0 = time.perf_counter()
-        to_basis(setup, solve(setup, P[k : k + 1], Q[k : k + 1], trig[k : k + 1], state))
-        one.append(time.perf_counter() - t0)
-    one = np.array(one) * 1e6
-    rows.append(
-        (
-            "one frame at a time (live), body + fingers",
-            f"{np.median(one):.0f} us median",
-            f"p99 {np.percentile(one, 99):.0f} us",
-        )
-    )
+    state = grip.initial_state()
+    rows.append(_one_frame_row("body + fingers", F, lambda k: to_basis(
+        setup, solve(setup, P[k : k + 1], Q[k : k + 1], trig[k : k + 1], state))))
     # the paper's descent (eq. 7, one forward-difference step per joint per frame) against ours,
     # from open hands to the same cost
     g = grip.target(None, 1)
@@ -111,8 +103,10 @@ def _finger_rows(setup, log, cal, times90, P, Q) -> list[tuple[str, str, str]]:
         (
             "fingers: ours, open -> same cost",
             f"{n_ours} ticks, {time_ours * 1e3:.1f} ms",
-            f"{time_paper / max(time_ours, 1e-9):.0f}x less time, {n_paper / max(n_ours, 1)}x fewer ticks; "
-            f"converged cost {c_ours:.4f}",
+            (
+                f"{time_paper / max(time_ours, 1e-9):.0f}x less time, {n_paper / max(n_ours, 1)}x fewer ticks; "
+                f"converged cost {c_ours:.4f}"
+            ),
         )
     )
     return rows
@@ -181,6 +175,19 @@ def _live_rows(log, rigs: list[str], rounds: int = 6, ticks: int = 500) -> list[
     return rows
 
 
+def _one_frame_row(what: str, frames: int, tick) -> tuple[str, str, str]:
+    """The solve one frame at a time, with matrix_basis, as the live add-on calls it per tick:
+    ``tick(k)`` for the first 600 frames."""
+    one = []
+    for k in range(min(frames, 600)):
+        t0 = time.perf_counter()
+        tick(k)
+        one.append(time.perf_counter() - t0)
+    us = np.array(one) * 1e6
+    return (f"one frame at a time (live), {what}", f"{np.median(us):.0f} us median",
+            f"p99 {np.percentile(us, 99):.0f} us")
+
+
 def _t(fn, repeat: int = 1):
     best = float("inf")
     out = None
@@ -226,7 +233,7 @@ def run_bench(rig: str | None = None, seconds: float = 60.0) -> int:
         times90 = np.arange(log.t0, log.t1, 1.0 / 90.0)
         P, Q, _ = sample_devices(log, cal, times90)
         t_solve, pose = _t(lambda: solve(setup, P, Q), 3)
-        t_basis, (rot, loc) = _t(lambda: to_basis(setup, pose), 3)
+        t_basis, _ = _t(lambda: to_basis(setup, pose), 3)
         F90 = len(times90)
         rows.append(
             (
@@ -236,19 +243,7 @@ def run_bench(rig: str | None = None, seconds: float = 60.0) -> int:
             )
         )
         rows.append(("  + matrix_basis of the keyed bones", f"{(t_solve + t_basis) / F90 * 1e6:.1f} us/frame", ""))
-        one = []
-        for k in range(0, min(F90, 600)):
-            t0 = time.perf_counter()
-            to_basis(setup, solve(setup, P[k : k + 1], Q[k : k + 1]))
-            one.append(time.perf_counter() - t0)
-        one = np.array(one) * 1e6
-        rows.append(
-            (
-                "one frame at a time (live), body",
-                f"{np.median(one):.0f} us median",
-                f"p99 {np.percentile(one, 99):.0f} us",
-            )
-        )
+        rows.append(_one_frame_row("body", F90, lambda k: to_basis(setup, solve(setup, P[k : k + 1], Q[k : k + 1]))))
         rows.extend(_finger_rows(full, log, cal, times90, P, Q))
 
         # bake only (bulk F-curves), at 30 fps: the run's own rotations (body and fingers)

@@ -12,6 +12,7 @@ import sys
 
 from .core.batch import Options
 from .core.bvh import read_bvh
+from .core.calibration import OFFSET_MODES
 from .core.errors import AvatarGoError
 from .core.fingers import CONTROLLERS, CURL_DEG, controller_for
 from .core.live import SessionOptions
@@ -27,7 +28,7 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("rig", help="humanoid rig: .fbx, .glb/.gltf, .bvh or .blend")
     r.add_argument("log", help="tracker log (AvatarGo CSV, version 1)")
     r.add_argument("-o", "--out", required=True, help="output: .blend, .fbx or .bvh (by extension)")
-    r.add_argument("--offsets", choices=("exact", "fixed"), default="exact",
+    r.add_argument("--offsets", choices=OFFSET_MODES, default="exact",
                    help="exact: measured at the walk-in (default); fixed: the paper's constant-offset baseline")
     r.add_argument("--fps", type=float, default=30.0, help="frames per second of the baked action (default 30)")
     r.add_argument("--bone-map", metavar="MAP.json", help="JSON {role: bone} overriding the automatic mapping")
@@ -95,7 +96,7 @@ def _parser() -> argparse.ArgumentParser:
     lv.add_argument("--rate", type=float, default=90.0, help="ticks per second (default 90)")
     lv.add_argument("--speed", type=float, default=1.0, help="replay speed (default 1)")
     lv.add_argument("--loop", action="store_true", help="loop the replay")
-    lv.add_argument("--offsets", choices=("exact", "fixed"), default="exact", help="exact (default) or fixed offsets")
+    lv.add_argument("--offsets", choices=OFFSET_MODES, default="exact", help="exact (default) or fixed offsets")
     lv.add_argument("--no-fingers", action="store_true", help="do not close the hands on the controllers")
     lv.add_argument("--controller", metavar="MODEL", help=f"controller model: {', '.join(CONTROLLERS)}")
 
@@ -109,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
         if args.cmd == "retarget":
-            from .blender import retarget
+            from .blender import retarget  # noqa: PLC0415 - bpy only for the commands that need it
 
             opts = Options(
                 offsets=args.offsets,
@@ -165,16 +166,16 @@ def main(argv: list[str] | None = None) -> int:
             )
             return 0
         if args.cmd == "demo":
-            from .demo import run_demo
+            from .demo import run_demo  # noqa: PLC0415
 
             return run_demo(args.out_dir, rig=args.rig, render=not args.no_render)
         if args.cmd == "build-extension":
-            from .extension import build
+            from .extension import build  # noqa: PLC0415
 
             print(build(args.out_dir))
             return 0
         if args.cmd == "live":
-            from .blender.live import run_headless
+            from .blender.live import run_headless  # noqa: PLC0415
 
             if args.controller is not None:
                 controller_for(args.controller, "--controller")
@@ -192,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
             )
             return 0
         if args.cmd == "bench":
-            from .bench import run_bench
+            from .bench import run_bench  # noqa: PLC0415
 
             return run_bench(rig=args.rig, seconds=args.seconds)
     except AvatarGoError as exc:

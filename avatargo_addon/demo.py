@@ -14,6 +14,7 @@ from .blender.live import run_headless
 from .blender.render import render_frames, render_hand, save_png
 from .core.batch import Options, sample_triggers
 from .core.bvh import read_bvh
+from .core.calibration import OFFSET_MODES
 from .core.errors import AvatarGoError
 from .core.logio import read_log, write_log
 from .core.recorder import calibration_path
@@ -33,7 +34,7 @@ def _say(msg: str) -> None:
 def run_demo(out_dir: str, rig: str | None = None, render: bool = True) -> int:
     rig = rig or RIG
     try:
-        import matplotlib  # noqa: F401
+        import matplotlib  # noqa: F401, PLC0415 - the demo's optional extra
     except ImportError:
         raise AvatarGoError("the demo draws its plot with matplotlib: pip install -e '.[demo]'") from None
     for need in (CLIP, rig):
@@ -47,7 +48,7 @@ def run_demo(out_dir: str, rig: str | None = None, render: bool = True) -> int:
 
     results = {}
     outputs = {}
-    for mode in ("exact", "fixed"):
+    for mode in OFFSET_MODES:
         blend = os.path.join(out_dir, f"avatar_{mode}.blend")
         rep = os.path.join(out_dir, f"report_{mode}.json")
         _say(f"retargeting onto {os.path.basename(rig)} with {mode} offsets")
@@ -61,7 +62,7 @@ def run_demo(out_dir: str, rig: str | None = None, render: bool = True) -> int:
 
     # accuracy against the performer's own joints: the performer's skeleton as the avatar
     truth_err = {}
-    for mode in ("exact", "fixed"):
+    for mode in OFFSET_MODES:
         res = retarget.run(CLIP, log_path, None, Options(offsets=mode, quiet=True))
         errs = {role: np.linalg.norm(res.pose.pos[:, res.rig.names.index(joint)] - true, axis=-1) * 100
                 for role, (joint, true) in truth_joints(log, res.times).items()}
@@ -115,7 +116,7 @@ def run_demo(out_dir: str, rig: str | None = None, render: bool = True) -> int:
     lv = run_headless(rig, log_path, record=take, fast=True, out=lines.append)
     outputs["live take (replayed, recorded)"] = take
     print("AvatarGo demo: CMU 01_01 -> synthesised HMD + 2 controllers + 3 trackers -> " + os.path.basename(rig))
-    for mode in ("exact", "fixed"):
+    for mode in OFFSET_MODES:
         e = truth_err[mode][1]
         print(
             f"  {mode:5s} offsets: error vs the performer's joints (cm, mean): root {e['waist'].mean():.2f}, "
@@ -146,10 +147,10 @@ def run_demo(out_dir: str, rig: str | None = None, render: bool = True) -> int:
 
 
 def _plot(path, results, truth_err, residuals) -> None:
-    import matplotlib
+    import matplotlib  # noqa: PLC0415 - the demo's optional extra
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # noqa: PLC0415 - after choosing the headless backend
 
     fig, axes = plt.subplots(2, 1, figsize=(10, 7), sharex=True)
     colours = {"waist": "C0", "left_foot": "C1", "right_foot": "C2", "left_hand": "C3", "right_hand": "C4"}

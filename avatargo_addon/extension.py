@@ -74,6 +74,7 @@ def fetch_wheels(cache: str = WHEEL_CACHE) -> list[str]:
                 ],
                 capture_output=True,
                 text=True,
+                check=False,
             )
             if r.returncode != 0 or not os.path.isfile(path):
                 last = (r.stdout + r.stderr).strip().splitlines()
@@ -97,7 +98,8 @@ def stage(dst: str, manifest: str | None = None) -> str:
 
 
 def validate(source: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, blender_ext_tool(), "validate", source], capture_output=True, text=True)
+    return subprocess.run([sys.executable, blender_ext_tool(), "validate", source], capture_output=True, text=True,
+                          check=False)
 
 
 def build(out_dir: str, manifest: str | None = None) -> str:
@@ -120,6 +122,7 @@ def build(out_dir: str, manifest: str | None = None) -> str:
             ],
             capture_output=True,
             text=True,
+            check=False,
         )
         if r.returncode != 0:
             raise AvatarGoError(f"Blender's extension build failed: {(r.stdout + r.stderr).strip().splitlines()[-1]}")

@@ -60,6 +60,11 @@ RIGS = {
 }
 
 
+
+def _json(path: str):
+    with open(path, encoding="utf-8") as fh:
+        return json.load(fh)
+
 def mpfb_dir() -> str:
     root = os.path.join(CACHE, "mpfb2")
     if os.path.isdir(os.path.join(root, "rigs")):
@@ -122,10 +127,10 @@ def build(out_name: str, spec) -> None:
     rig_json, weights_json, scale, legs, arms, desc = spec
     root = mpfb_dir()
     verts, faces = load_obj(os.path.join(root, "3dobjs", "base.obj"))
-    groups = json.load(open(os.path.join(root, "mesh_metadata", "basemesh_vertex_groups.json")))
-    rig = json.load(open(os.path.join(root, "rigs", rig_json)))
+    groups = _json(os.path.join(root, "mesh_metadata", "basemesh_vertex_groups.json"))
+    rig = _json(os.path.join(root, "rigs", rig_json))
     bones = rig.get("bones", rig)
-    weights = json.load(open(os.path.join(root, "rigs", weights_json)))["weights"]
+    weights = _json(os.path.join(root, "rigs", weights_json))["weights"]
     heads = {n: joint_position(b["head"], verts, groups) for n, b in bones.items()}
     tails = {n: joint_position(b["tail"], verts, groups) for n, b in bones.items()}
     lift = -verts[:BODY_VERTS, 2].min()

@@ -18,7 +18,7 @@ NON_HUMANOID = [os.path.join(DATA, "animation_with_skeleton.fbx"), os.path.join(
 def run_cli(*args: str, cwd: str | None = None) -> subprocess.CompletedProcess:
     """Run ``python -m avatargo_addon ARGS`` as a user would; capture output."""
     return subprocess.run([sys.executable, "-m", "avatargo_addon", *args], capture_output=True, text=True,
-                          cwd=cwd or ROOT, timeout=600)
+                          cwd=cwd or ROOT, timeout=600, check=False)
 
 
 @pytest.fixture(scope="session")

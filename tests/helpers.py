@@ -12,7 +12,7 @@ from avatargo_addon.core.synth import T_BLEND1
 
 def truth_joints(log, times: np.ndarray) -> dict[str, np.ndarray]:
     """joint name -> true world positions (F, 3) at ``times`` (device pose + true mounting)."""
-    return {joint: pos for joint, pos in synth.truth_joints(log, times).values()}
+    return dict(synth.truth_joints(log, times).values())
 
 
 def flexion_deg(hip: np.ndarray, knee: np.ndarray, ankle: np.ndarray) -> np.ndarray:

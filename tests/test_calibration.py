@@ -3,8 +3,8 @@ import numpy as np
 import pytest
 
 from avatargo_addon.core import rotations as rq
-from avatargo_addon.core.bvh import guess_unit
 from avatargo_addon.core.batch import calibrate
+from avatargo_addon.core.bvh import guess_unit
 from avatargo_addon.core.calibration import identify_roles
 from avatargo_addon.core.devices import DEVICE_ROLES, JOINT_OF
 from avatargo_addon.core.errors import CalibrationError
@@ -83,7 +83,7 @@ def solved(cmu_clip, cmu_log_path):
 
 
 def test_calibration_finds_the_presses_roles_and_scale(solved):
-    rig, tp, log, cal = solved
+    _, _, log, cal = solved
     assert cal.t_tpose == pytest.approx(1.5, abs=0.02) and cal.t_capture == pytest.approx(5.5, abs=0.02)
     hints = {d.role: d.id for d in log.devices.values() if d.role}
     assert cal.roles["left_hand"] == hints["left_hand"] and cal.roles["right_hand"] == hints["right_hand"]
@@ -103,7 +103,7 @@ def test_exact_offsets_reproduce_the_mannequin_at_capture(solved):
 
 
 def test_moving_a_device_rigidly_moves_its_joint_rigidly(solved):
-    rig, tp, log, cal = solved
+    rig, tp, _, cal = solved
     setup = prepare(rig, tp, cal)
     o, Q = cal.offsets["waist"]
     p0, q0 = cal.device_poses["waist"]
@@ -132,7 +132,7 @@ def test_two_bone_ik_reaches_keeps_lengths_and_bends_toward_the_pole():
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     t = a + d * rng.uniform(0.06, 0.54, size=(n, 1))
     pole = rng.normal(size=(n, 3))
-    mid, end, perp, out = _two_bone(a, l1, l2, t, pole, pole)
+    mid, end, _, out = _two_bone(a, l1, l2, t, pole, pole)
     assert not out.any()
     assert np.allclose(end, t, atol=1e-6)
     assert np.allclose(np.linalg.norm(mid - a, axis=1), l1)

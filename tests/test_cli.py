@@ -3,11 +3,10 @@ import json
 import os
 
 import pytest
-
-from avatargo_addon.core.logio import read_log
-
 from conftest import CMU_CLIP, NON_HUMANOID, RIGS, run_cli
 from test_logio import BAD, HEADER
+
+from avatargo_addon.core.logio import read_log
 
 CONVENTION = {"mixamo": "mixamo", "unreal": "unreal", "cmu": "cmu", "default": "makehuman"}
 
@@ -103,7 +102,7 @@ def test_no_presses_and_no_still_tpose_asks_for_times(tmp_path, cmu_log_path):
 
 
 @pytest.mark.parametrize(
-    "args,expect",
+    ("args", "expect"),
     [
         (["--bone-map", "{missing}"], "cannot read the bone map"),
         (["--bone-map", "{badjson}"], "not valid JSON"),
@@ -128,7 +127,7 @@ def test_bad_options_exit_2(tmp_path, cmu_log_path, args, expect):
 
 
 @pytest.mark.parametrize(
-    "rig,out,expect",
+    ("rig", "out", "expect"),
     [
         ("missing.fbx", "out.blend", "no such file"),
         (CMU_CLIP, "out.txt", "unsupported output format '.txt'"),

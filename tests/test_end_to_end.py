@@ -8,12 +8,11 @@ import os
 
 import numpy as np
 import pytest
+from conftest import CMU_CLIP, run_cli
+from helpers import flexion_deg, long_legged_bvh, performer_knee_flexion, truth_joints
 
 from avatargo_addon.core.logio import read_log
 from avatargo_addon.core.synth import T_BLEND1, T_WALK0
-
-from conftest import CMU_CLIP, run_cli
-from helpers import flexion_deg, long_legged_bvh, performer_knee_flexion, truth_joints
 
 END_EFFECTORS = {
     "Hips": None,

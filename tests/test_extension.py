@@ -5,7 +5,6 @@ import sys
 import textwrap
 
 import pytest
-
 from conftest import RIGS, ROOT
 
 
@@ -34,6 +33,7 @@ def test_manifest_validates_and_a_broken_one_does_not(tmp_path):
 def test_cli_builds_the_zip(tmp_path):
     r = subprocess.run(
         [sys.executable, "-m", "avatargo_addon", "build-extension", "-o", str(tmp_path)],
+        check=False,
         capture_output=True,
         text=True,
         cwd=ROOT,
@@ -115,6 +115,7 @@ def test_zip_installs_enables_and_runs_the_same_code_as_the_cli(tmp_path, zip_pa
     # run from a folder where the repository's own package is not importable: the installed copy is used
     r = subprocess.run(
         [sys.executable, str(script), zip_path, RIGS["mixamo"], cmu_log_path],
+        check=False,
         capture_output=True,
         text=True,
         cwd=str(tmp_path),

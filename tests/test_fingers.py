@@ -7,12 +7,11 @@ import json
 
 import numpy as np
 import pytest
+from conftest import RIGS, run_cli
 
 from avatargo_addon.core import fingers as fg
 from avatargo_addon.core import rotations as rq
 from avatargo_addon.core.skeleton import compute_tpose
-
-from conftest import RIGS, run_cli
 
 FULL_HANDS = ("mixamo", "unreal", "default")
 WAND = fg.CONTROLLERS["vive_wand"]
@@ -74,7 +73,7 @@ def _perturbed_grips(hands, rng, n):
 
 @pytest.mark.parametrize("name", FULL_HANDS)
 def test_both_hands_hold_the_controller_at_several_orientations(hands_of, name):
-    rig, hands = hands_of(name)
+    _, hands = hands_of(name)
     assert hands.sides == ("left", "right") and hands.joint_bones.size == 30
     P, Q = _perturbed_grips(hands, np.random.default_rng(7), 12)
     g = fg.grip_target(hands, WAND, P, Q)
@@ -339,9 +338,9 @@ def test_live_ticks_follow_the_trigger_like_the_batch_solve(tmp_path, cmu_log_pa
     from dataclasses import replace
 
     from avatargo_addon.blender import retarget
-    from avatargo_addon.core.logio import read_log
     from avatargo_addon.core.batch import Options, sample_triggers
     from avatargo_addon.core.grip import live_fingers, solve_fingers
+    from avatargo_addon.core.logio import read_log
 
     res = retarget.run(RIGS["mixamo"], cmu_log_path, None, Options(quiet=True, fps=90))
     grip = res.setup.grip

@@ -10,7 +10,6 @@ import time
 
 import numpy as np
 import pytest
-
 from conftest import RIGS, ROOT, run_cli
 
 bpy = pytest.importorskip("bpy")
@@ -426,9 +425,9 @@ def test_steamvr_source_on_fake_hardware_keys_devices_by_serial(addon, cmu_log_p
 
     from avatargo_addon.blender import rigio
     from avatargo_addon.core.batch import sample_devices, sample_triggers
+    from avatargo_addon.core.grip import FingerOptions
     from avatargo_addon.core.live import Session
     from avatargo_addon.core.skeleton import compute_tpose
-    from avatargo_addon.core.grip import FingerOptions
     from avatargo_addon.core.solve import prepare, solve
     from avatargo_addon.core.sources import SteamVRSource, VirtualClock
 
@@ -558,7 +557,7 @@ def test_mapping_presets_save_and_load(addon, tmp_path):
     assert "hips" in missing  # flagged in the panel, to be picked by hand
     bad = tmp_path / "bad.json"
     bad.write_text("{not json")
-    with pytest.raises(RuntimeError, match="bad.json"):
+    with pytest.raises(RuntimeError, match=r"bad\.json"):
         bpy.ops.avatargo.preset_load(filepath=str(bad))
 
 
@@ -653,7 +652,7 @@ def test_samples_kept_for_a_recording_stay_bounded(cmu_log_path):
         np.full(D, t),
         np.arange(D),
         np.zeros((D, 3)),
-        np.tile([1.0, 0, 0, 0], (D, 1)),  # noqa: E731
+        np.tile([1.0, 0, 0, 0], (D, 1)),
         np.ones(D, dtype=bool),
         np.full(D, np.nan),
         np.full(D, np.nan),
@@ -692,7 +691,7 @@ def test_the_modal_operator_ticks_on_timer_events_passes_others_through_and_esc_
     STATE.driver.session.source.use_clock(clock)
     op = types.SimpleNamespace(_timer=None, _n=0, report=lambda *a: None)
     op._finish = types.MethodType(AVATARGO_OT_session._finish, op)
-    modal = lambda ev: AVATARGO_OT_session.modal(op, bpy.context, ev)  # noqa: E731
+    modal = lambda ev: AVATARGO_OT_session.modal(op, bpy.context, ev)
     for _ in range(700):
         clock.advance(1.0 / 90.0)
         assert modal(_Event("TIMER")) == {"PASS_THROUGH"}

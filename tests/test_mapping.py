@@ -237,9 +237,9 @@ for marker, sides in (
     ("{S} ", ("left", "right")),
     ("{S}", ("left", "Right")),
 ):
-    fmt = lambda base: (
-        (marker.replace("{S}", "{S}") + base) if marker.endswith(("_", " ")) or marker == "{S}" else base + marker
-    )
+    def fmt(base: str, marker: str = marker) -> str:
+        return (marker + base) if marker.endswith(("_", " ")) or marker == "{S}" else base + marker
+
     CONV[f"anatomical {marker!r}"] = (
         {"hips": "pelvis", "spine": "spine", "chest": "chest", "neck": "neck", "head": "head"},
         {

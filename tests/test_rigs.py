@@ -1,7 +1,6 @@
 """Rig import through Blender's importers (FBX, glTF, BVH, .blend) and the computed T-pose."""
 import numpy as np
 import pytest
-
 from conftest import CMU_CLIP, RIGS, run_cli
 
 
@@ -100,8 +99,8 @@ def test_an_armature_object_with_rotation_and_centimetre_scale_gives_the_same_mo
     from mathutils import Matrix
 
     from avatargo_addon.blender import retarget
-    from avatargo_addon.core.batch import Options
     from avatargo_addon.blender.retarget import joint_world_positions
+    from avatargo_addon.core.batch import Options
 
     arm, _ = load(RIGS["mixamo"])
     m = Matrix.Rotation(np.radians(90.0), 4, "X") @ Matrix.Diagonal((0.01, 0.01, 0.01, 1.0))

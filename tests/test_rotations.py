@@ -1,8 +1,14 @@
 """Rotations and coordinate conventions (core, no bpy)."""
 import numpy as np
+
 from avatargo_addon.core import rotations as rq
-from avatargo_addon.core.conventions import (C, blender_to_vr_pos, blender_to_vr_quat, vr_to_blender_pos,
-                                             vr_to_blender_quat)
+from avatargo_addon.core.conventions import (
+    C,
+    blender_to_vr_pos,
+    blender_to_vr_quat,
+    vr_to_blender_pos,
+    vr_to_blender_quat,
+)
 
 rng = np.random.default_rng(7)
 

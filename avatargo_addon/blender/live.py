@@ -7,6 +7,7 @@ call it headless. Nothing here runs the solve: that is :mod:`avatargo_addon.core
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import time
@@ -145,10 +146,8 @@ class Driver:
 
     def remove_empties(self) -> None:
         for e in list(self.empties.values()):
-            try:
+            with contextlib.suppress(ReferenceError):  # the user deleted it already
                 bpy.data.objects.remove(e, do_unlink=True)
-            except ReferenceError:
-                pass
         self.empties.clear()
         coll = bpy.data.collections.get(DEVICES_COLLECTION)
         if coll is not None and not coll.objects:

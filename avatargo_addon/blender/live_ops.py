@@ -19,7 +19,6 @@ from .live import Driver, open_source
 from .operators import fill_roles, reports_errors
 from .runtime import STATE, active_armature, redraw, redraw_every, stop_session, user_dir
 
-
 # --- bone mapping and presets -----------------------------------------------------------------------
 
 class _JsonFile:
@@ -205,7 +204,7 @@ class AVATARGO_OT_session(bpy.types.Operator):
             except ReferenceError:  # the armature was deleted
                 STATE.message = "the avatar's armature was deleted; the session stopped"
                 return self._finish(context, restore=False)
-            except Exception as exc:  # a bug must not take Blender down: stop, restore, say so
+            except Exception as exc:  # noqa: BLE001 - a bug must not take Blender down: stop, restore, say so
                 STATE.message = f"the session stopped: {type(exc).__name__}: {exc}"
                 traceback.print_exc()
                 self.report({"ERROR"}, STATE.message)

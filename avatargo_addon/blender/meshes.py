@@ -1,6 +1,9 @@
 """Small meshes and materials the outputs and pictures share."""
 from __future__ import annotations
 
+import itertools
+
+import bmesh
 import bpy
 import numpy as np
 
@@ -21,8 +24,6 @@ def material(name: str, rgba) -> bpy.types.Material:
 
 def capsule(ctrl, name: str, mat) -> bpy.types.Object:
     """A mesh of the controller's capsule (eq. 5's shape) in the device frame."""
-    import bmesh
-
     bm = bmesh.new()
     a, b, r = np.asarray(ctrl.a), np.asarray(ctrl.b), ctrl.radius
     axis = (b - a) / np.linalg.norm(b - a)
@@ -38,14 +39,13 @@ def capsule(ctrl, name: str, mat) -> bpy.types.Object:
         z, rad = -np.cos(phi) * r, np.sin(phi) * r
         centre = a if i <= rings // 2 else b
         if i == rings // 2:
-            for c in (a, b):
-                verts.append([bm.verts.new(tuple(c + rad * (np.cos(t) * u + np.sin(t) * v)))
-                              for t in np.linspace(0, 2 * np.pi, seg, endpoint=False)])
+            verts.extend([bm.verts.new(tuple(c + rad * (np.cos(t) * u + np.sin(t) * v)))
+                          for t in np.linspace(0, 2 * np.pi, seg, endpoint=False)] for c in (a, b))
             continue
         ring_c = centre + z * axis
         verts.append([bm.verts.new(tuple(ring_c + rad * (np.cos(t) * u + np.sin(t) * v)))
                       for t in np.linspace(0, 2 * np.pi, seg, endpoint=False)])
-    for r0, r1 in zip(verts[:-1], verts[1:], strict=True):
+    for r0, r1 in itertools.pairwise(verts):
         for k in range(seg):
             bm.faces.new((r0[k], r0[(k + 1) % seg], r1[(k + 1) % seg], r1[k]))
     me = bpy.data.meshes.new(name)

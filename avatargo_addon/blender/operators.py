@@ -18,6 +18,7 @@ from ..core.errors import AvatarGoError
 from ..core.fingers import CONTROLLERS
 from ..core.humanoid import ALL_ROLES, REQUIRED
 from . import retarget, rigio
+from .props import OFFSET_ITEMS
 from .runtime import active_armature
 
 
@@ -100,14 +101,7 @@ class AVATARGO_OT_retarget_log(bpy.types.Operator, ImportHelper):
     filename_ext = ".csv"
     filter_glob: StringProperty(default="*.csv", options={"HIDDEN"})
     armature: StringProperty(name="Armature", description="Armature to drive (default: the active object)", default="")
-    offsets: EnumProperty(
-        name="Offsets",
-        items=(
-            ("exact", "Exact", "Measured at the walk-in (the paper's method)"),
-            ("fixed", "Fixed", "Constant offsets (the paper's baseline)"),
-        ),
-        default="exact",
-    )
+    offsets: EnumProperty(name="Offsets", items=OFFSET_ITEMS, default="exact")
     fps: FloatProperty(
         name="FPS",
         description="Frames per second of the baked action (0: the scene's)",

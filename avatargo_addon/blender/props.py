@@ -2,9 +2,18 @@
 ``Object.avatargo_roles``). The run-time state is :mod:`.runtime`'s."""
 from __future__ import annotations
 
+import contextlib
+
 import bpy
-from bpy.props import (BoolProperty, CollectionProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty,
-                       StringProperty)
+from bpy.props import (
+    BoolProperty,
+    CollectionProperty,
+    EnumProperty,
+    FloatProperty,
+    IntProperty,
+    PointerProperty,
+    StringProperty,
+)
 
 from ..core.fingers import CONTROLLERS
 from ..core.live import TICK_RATE_RANGE
@@ -35,6 +44,13 @@ def _update_offsets(self, context):
         d.session.set_offsets(self.offsets)
 
 
+#: the offsets modes (:data:`~avatargo_addon.core.calibration.OFFSET_MODES`) as the panel shows them
+OFFSET_ITEMS = (
+    ("exact", "Exact", "Measured at the walk-in (the paper's method)"),
+    ("fixed", "Fixed", "Constant offsets (the paper's baseline)"),
+)
+
+
 class AvatarGoRole(bpy.types.PropertyGroup):
     role: StringProperty(name="Role")
     bone: StringProperty(name="Bone", description="The armature's bone for this role (empty: missing)")
@@ -53,15 +69,7 @@ class AvatarGoSettings(bpy.types.PropertyGroup):
     countdown: IntProperty(
         name="Countdown", default=3, min=0, max=10, description="Seconds before a T-pose taken with the button"
     )
-    offsets: EnumProperty(
-        name="Offsets",
-        items=(
-            ("exact", "Exact", "Measured at the walk-in (the paper's method)"),
-            ("fixed", "Fixed", "Constant offsets (the paper's baseline)"),
-        ),
-        default="exact",
-        update=_update_offsets,
-    )
+    offsets: EnumProperty(name="Offsets", items=OFFSET_ITEMS, default="exact", update=_update_offsets)
     fingers: BoolProperty(
         name="Fingers",
         default=True,
@@ -113,7 +121,5 @@ def unregister() -> None:
         if hasattr(owner, attr):
             delattr(owner, attr)
     for c in reversed(CLASSES):
-        try:
+        with contextlib.suppress(RuntimeError):  # already unregistered
             bpy.utils.unregister_class(c)
-        except RuntimeError:
-            pass

@@ -2,6 +2,8 @@
 handler that ends a live session when another file is loaded."""
 from __future__ import annotations
 
+import contextlib
+
 import bpy
 from bpy.app.handlers import persistent
 
@@ -34,8 +36,6 @@ def unregister() -> None:
         if getattr(h, "__name__", "") == "_on_load_pre" and getattr(h, "__module__", "") == __name__:
             bpy.app.handlers.load_pre.remove(h)
     for cls in reversed(CLASSES):
-        try:
+        with contextlib.suppress(RuntimeError):  # already unregistered: keep unregistering the rest
             bpy.utils.unregister_class(cls)
-        except RuntimeError:  # already unregistered: keep unregistering the rest
-            pass
     props.unregister()

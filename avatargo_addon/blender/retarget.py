@@ -27,6 +27,7 @@ from ..core.solve import Pose, SolverSetup
 from . import bake, rigio
 from .meshes import capsule, material
 
+
 @dataclass
 class Result:
     report: dict
@@ -66,7 +67,7 @@ def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options
     t = time.perf_counter()
     scene = bpy.context.scene
     if opts.own_scene:
-        scene.render.fps = int(round(opts.fps))
+        scene.render.fps = round(opts.fps)
         scene.render.fps_base = scene.render.fps / opts.fps
         scene.frame_start, scene.frame_end = 1, F
     arm.matrix_world = Matrix.Diagonal((sv.calib.scale,) * 3 + (1.0,)) @ arm.matrix_world

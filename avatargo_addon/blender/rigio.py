@@ -18,7 +18,7 @@ RIG_EXTENSIONS = (".fbx", ".glb", ".gltf", ".bvh", ".blend")
 def fbx_light_shim() -> None:
     """bpy 5.0.1's FBX importer fails on any file with a light ('cast_shadow'); give it the property."""
     try:
-        import cycles.properties as cp  # type: ignore[import-not-found]
+        import cycles.properties as cp  # type: ignore[import-not-found]  # noqa: PLC0415 - Blender's own add-on, loaded late
 
         if (
             not hasattr(cp.CyclesLightSettings, "cast_shadow")

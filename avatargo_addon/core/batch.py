@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import fingers as fg
-from .calibration import Calibration, capture_step, tpose_step
+from .calibration import Calibration, capture_step, check_offsets_mode, tpose_step
 from .devices import DEVICE_ROLES
 from .errors import AvatarGoError, CalibrationError
 from .files import check_output, load_bone_map, load_calibration
@@ -332,8 +332,7 @@ def calibrate(
     t_capture: float | None = None,
 ) -> Calibration:
     """Run the whole walk-in on a recorded log: presses -> roles, scale, placement -> offsets."""
-    if mode not in ("exact", "fixed"):
-        raise CalibrationError(f"unknown offsets mode '{mode}' (exact or fixed)")
+    check_offsets_mode(mode)
     log.require_full_set()
     if t_tpose is None and t_capture is None and "tpose_at" in log.meta and "capture_at" in log.meta:
         # a live recording names the moments its session calibrated at (buttons or triggers)

@@ -8,6 +8,7 @@ This module works on device poses; :mod:`.batch` finds the moments in a recorded
 """
 from __future__ import annotations
 
+import copy
 import json
 from dataclasses import dataclass, field
 
@@ -18,6 +19,10 @@ from .conventions import DEVICE_FORWARD
 from .devices import CLASS_OF, DEVICE_ROLES, JOINT_OF, NEEDED, counts_text
 from .errors import CalibrationError
 from .skeleton import UP, Rig, TPose, right_of
+
+#: how the offsets are found: "exact", measured at the walk-in (the paper's method), or "fixed",
+#: constants (the paper's baseline)
+OFFSET_MODES = ("exact", "fixed")
 
 #: ``--offsets fixed``: the paper's baseline, no per-user measurement. Joint = device + offset, the
 #: offset fixed in the device's own frame (Blender device axes: +Y forward, +Z up) for the HMD and
@@ -32,6 +37,13 @@ FIXED_BODY_OFFSETS = {  # (forward, right, up) metres
     "left_foot": np.array([-0.09, 0.0, 0.0]),  # ankle 9 cm behind the tracker on the instep
     "right_foot": np.array([-0.09, 0.0, 0.0]),
 }
+
+
+def check_offsets_mode(mode: str) -> str:
+    """``mode`` when it is one of :data:`OFFSET_MODES`, else a one-line error."""
+    if mode not in OFFSET_MODES:
+        raise CalibrationError(f"unknown offsets mode '{mode}' ({' or '.join(OFFSET_MODES)})")
+    return mode
 
 
 @dataclass
@@ -243,7 +255,7 @@ class Calibration:
         }
 
     @classmethod
-    def from_json(cls, d: dict, source: str = "calibration") -> "Calibration":
+    def from_json(cls, d: dict, source: str = "calibration") -> Calibration:
         try:
             if d.get("format") != "avatargo-calibration":
                 raise KeyError("format")
@@ -281,11 +293,9 @@ class Calibration:
         except (KeyError, TypeError, ValueError) as exc:
             raise CalibrationError(f"{source}: not a valid avatargo calibration ({exc})") from None
 
-    def rescaled(self, scale: float) -> "Calibration":
+    def rescaled(self, scale: float) -> Calibration:
         """The same calibration for the avatar at another scale: the joints (and so the offsets)
         move with the avatar, scaled about the point on the floor below the user's eyes."""
-        import copy
-
         c = copy.deepcopy(self)
         k = scale / self.placement.scale
         c.placement.scale = scale
@@ -333,8 +343,7 @@ def capture_step(
     """The capture press, once the user stands inside the avatar: the offset between every device
     and its joint (eq. 1-3). ``capture``: device id -> (position, quaternion) at the capture
     (exact offsets); ``pts`` the T-pose poses (fixed offsets)."""
-    if mode not in ("exact", "fixed"):
-        raise CalibrationError(f"unknown offsets mode '{mode}' (exact or fixed)")
+    check_offsets_mode(mode)
     roles = ident.roles
     man_pos, man_rot = mannequin(tpose, placement)
     offsets: dict[str, tuple[np.ndarray, np.ndarray]] = {}

@@ -29,6 +29,7 @@ Two descents minimise it, both vectorised over frames, hands and fingers:
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -55,6 +56,7 @@ TRIGGER_SHARE = np.array([0.0, 0.5, 1.0])
 SMOOTH = 3e-4  # metres: the width over which the penalty and the separator's hinge are smoothed
 THUMB_PLANE_WEIGHT = 0.15
 MIN_GAIN = 1e-9  # m^2: a frame stops once a step promises less than this off its cost
+CONVERGE_ITERATIONS = 50  # steps at most to solve a grip from open fingers to convergence
 DAMPING = 4e-4  # Levenberg damping (m^2 per unit t^2): keeps the steps short where a point cannot reach
 
 
@@ -261,7 +263,7 @@ def build_hands(
         h = len(per_hand)
         per_hand.append((side, hb, n, D, K, kn, mcp[four[0]]))
         for f in range(5):
-            row = {
+            row: dict[str, Any] = {
                 "hand": h,
                 "kind": f,
                 "bones": [-1] * NJ,
@@ -305,8 +307,12 @@ def build_hands(
             rows.append(row)
     if not per_hand:
         return None
-    st = lambda key: np.array([r[key] for r in rows])
-    ph = lambda i: np.array([p[i] for p in per_hand])
+    def st(key: str) -> np.ndarray:
+        return np.array([r[key] for r in rows])
+
+    def ph(i: int) -> np.ndarray:
+        return np.array([p[i] for p in per_hand])
+
     return Hands(
         sides=tuple(p[0] for p in per_hand),
         hand_bones=np.array([p[1] for p in per_hand], dtype=np.int64),
@@ -455,7 +461,6 @@ def _feature_tables(hands: Hands) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return arg, arg_off, C
 
 
-_ROWS = np.array([0, 1, 2, 0, 1, 2])  # residual row -> the point it depends on
 _EYE3 = np.eye(3)
 
 
@@ -498,7 +503,7 @@ class GripTarget:
     const: bool = False  # the same controller pose in every frame (the live and batch solves)
 
     def __post_init__(self) -> None:
-        self._tables = None
+        self._tables: tuple[np.ndarray, np.ndarray] | None = None
         c = self.ctrl
         self.radius = c.radius + THICKNESS
         self.a_c = np.asarray(c.a, dtype=np.float64)
@@ -515,7 +520,7 @@ class GripTarget:
         self.axes_cap = self.axes @ cap
         self.rl = self.radius + self.lift
 
-    def take(self, idx) -> "GripTarget":
+    def take(self, idx) -> GripTarget:
         if self.const:
             return self.with_lift(self.lift[idx], self.origin[idx], self.axes[idx])
         return GripTarget(self.origin[idx], self.axes[idx], self.ctrl, self.lift[idx])
@@ -545,7 +550,7 @@ class GripTarget:
     def b(self) -> np.ndarray:
         return self.origin + self.axes @ (self.a_c + self.ab_c)
 
-    def with_lift(self, lift: np.ndarray, origin=None, axes=None) -> "GripTarget":
+    def with_lift(self, lift: np.ndarray, origin=None, axes=None) -> GripTarget:
         """The same controller with other trigger lifts (no recomputation of the frames); for a
         constant controller ``origin`` and ``axes`` may give it another number of frames."""
         out = object.__new__(GripTarget)
@@ -734,7 +739,7 @@ def solve_grip(hands: Hands, g: GripTarget, t0: np.ndarray | None = None, iters:
     if t0 is not None:
         t[:] = t0
     else:
-        first, k0, _ = step_gauss_newton(hands, g.take(slice(0, 1)), t[:1], iters=50)
+        first, k0, _ = step_gauss_newton(hands, g.take(slice(0, 1)), t[:1], iters=CONVERGE_ITERATIONS)
         t[:] = first[0]
         its[0] += k0[0]
     t, k, _ = step_gauss_newton(hands, g, t, iters)

@@ -20,6 +20,10 @@ from .skeleton import Rig
 
 #: the grip is solved to convergence once at this many trigger values (the live table, batch's warm start)
 TRIGGER_LEVELS = 17
+#: Gauss-Newton steps at most for each level of that table (it stops once converged)
+TABLE_ITERATIONS = 40
+#: Gauss-Newton steps at most per batch frame, from the table's grip at its trigger values
+FRAME_ITERATIONS = 4
 
 
 @dataclass
@@ -35,7 +39,7 @@ class FingerOptions:
     curl_deg: float = fg.CURL_DEG
     fit: str = "measured"
     mode: str = "gauss-newton"
-    iterations: int = 4
+    iterations: int = FRAME_ITERATIONS
     #: the live tick: "table" (the grip solved at TRIGGER_LEVELS trigger values, interpolated: the
     #: grip depends on nothing else once the controller is fixed in the hand) or "descent" (one
     #: Gauss-Newton step from the previous tick's grip)
@@ -67,11 +71,12 @@ class GripSetup:
             levels = np.linspace(0.0, 1.0, TRIGGER_LEVELS)
             g = self.target(np.repeat(levels[:, None], len(DEVICE_ROLES), axis=1), levels.size)
             t, _, _ = fg.step_gauss_newton(self.hands, g,
-                                           np.broadcast_to(self.t_rest, (levels.size,) + self.t_rest.shape), iters=40)
+                                           np.broadcast_to(self.t_rest, (levels.size,) + self.t_rest.shape),
+                                           iters=TABLE_ITERATIONS)
             self._grid = (levels, t)
         return self._grid
 
-    def initial_state(self) -> "GripState":
+    def initial_state(self) -> GripState:
         """The live state before the first tick: the held grip (open hands for the paper's descent,
         which settles over frames as in the original)."""
         return GripState(t=np.zeros_like(self.t_rest) if self.opts.mode == "paper" else self.t_rest.copy())

@@ -313,15 +313,16 @@ def _structural(info: BoneInfo) -> dict[str, int]:
         if not lat:
             return {}
         far = max(lat, key=lambda i: sign * (tip[i][0] - cx))
-        path = [b for b in [far] + info.ancestors(far)][::-1]
+        path = [far, *info.ancestors(far)][::-1]
         root = next((b for b in path[::-1] if b in head_anc), -1)
         if root < 0:
             return {}
         arm = path[path.index(root) + 1 :]
         if len(arm) < 3:
             return {}
-        base = heads[arm[0]]
-        dist = lambda b: float(np.linalg.norm(heads[b] - base)) / stature  # noqa: E731
+        def dist(b: int, base: np.ndarray = heads[arm[0]]) -> float:
+            return float(np.linalg.norm(heads[b] - base)) / stature
+
         ua = min(arm, key=lambda b: abs(dist(b) - 0.09))
         la = min((b for b in arm if b != ua and _chain_ok(info, ua, b)), key=lambda b: abs(dist(b) - 0.27), default=-1)
         # the hand is where the arm branches into fingers; else the bone about 42 % of stature out
@@ -349,7 +350,7 @@ def _fingers(info: BoneInfo, hand: int) -> dict[str, list[int]]:
     stack = list(ch[hand])
     while stack:
         b = stack.pop()
-        side, base = normalise(info.names[b])
+        base = normalise(info.names[b])[1]
         kind = next(
             (
                 f
@@ -360,7 +361,7 @@ def _fingers(info: BoneInfo, hand: int) -> dict[str, list[int]]:
             ),
             None,
         )
-        if base.startswith("metacarpal") or base.startswith("palm") or base.startswith("carpal"):
+        if base.startswith(("metacarpal", "palm", "carpal")):
             kind = None
         if kind is None:
             stack.extend(ch[b])

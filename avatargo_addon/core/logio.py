@@ -183,11 +183,11 @@ def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bo
     while i < len(all_lines) and (all_lines[i].startswith("#") or not all_lines[i].strip()):
         s = all_lines[i]
         if s.startswith("#"):
-            body = s[1:].strip()
-            if ":" in body:
-                k, v = body.split(":", 1)
-                meta[k.strip()] = v.strip()
-            elif body:
+            entry = s[1:].strip()
+            if ":" in entry:
+                key, value = entry.split(":", 1)
+                meta[key.strip()] = value.strip()
+            elif entry:
                 raise _fail(path, i + 1, f"metadata line is not '# key: value': {s!r}")
         i += 1
     if meta.get("avatargo-log") is None:
@@ -235,11 +235,11 @@ def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bo
         n = body_text.count("\n") + 1
         flat = body_text.replace("\n", ",").split(",")
         if verify_fields or len(flat) != n * ncol:
-            raw = np.frombuffer(body_text.encode("utf-8"), dtype=np.uint8)
-            ends = np.concatenate((np.flatnonzero(raw == 10), [raw.size]))
-            commas = np.flatnonzero(raw == 44)
+            codes = np.frombuffer(body_text.encode("utf-8"), dtype=np.uint8)
+            ends = np.concatenate((np.flatnonzero(codes == 10), [codes.size]))
+            commas = np.flatnonzero(codes == 44)
             lens = np.diff(np.concatenate(([0], np.searchsorted(commas, ends)))) + 1
-            del raw
+            del codes
         else:
             lens = np.full(n, ncol)
     if line_no is None:
@@ -250,7 +250,7 @@ def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bo
     col = {h: flat[k::ncol] for k, h in enumerate(header)}
     del flat
 
-    def text(name: str, allowed: tuple[str, ...] | None) -> list[str]:
+    def text_column(name: str, allowed: tuple[str, ...] | None) -> list[str]:
         """A text column, stripped, every value checked against ``allowed``."""
         vals = col[name]
         uniq = set(vals)
@@ -268,7 +268,7 @@ def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bo
                 raise _fail(path, int(line_no[j]), what)
         return vals
 
-    def per_device(name: str, devs: list[str], vals: list[str]) -> dict[str, list[str]]:
+    def per_device(devs: list[str], vals: list[str]) -> dict[str, list[str]]:
         """The distinct values of a column for each device (one pass over (device, value) pairs)."""
         out: dict[str, list[str]] = {}
         for d, v in set(zip(devs, vals)):
@@ -280,7 +280,7 @@ def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bo
         num[name] = _parse_float_column(path, name, col[name], line_no, optional=False)
     valid = np.ones(n, dtype=bool)
     if "valid" in col:
-        vv = text("valid", ("1", "0", ""))
+        vv = text_column("valid", ("1", "0", ""))
         if "0" in set(vv):
             valid = np.fromiter(map("0".__ne__, vv), dtype=bool, count=n)
     analog = {}
@@ -293,15 +293,15 @@ def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bo
                 raise _fail(path, int(line_no[j]), f"column '{name}': {col[name][j].strip()} is outside 0..1")
             analog[name] = vals
 
-    devs = text("device", None)
+    devs = text_column("device", None)
     dev_u = list(dict.fromkeys(devs))
     if "" in dev_u:
         j = devs.index("")
         raise _fail(path, int(line_no[j]), "empty device id")
     index = {u: k for k, u in enumerate(dev_u)}
     dev_c = np.fromiter(map(index.__getitem__, devs), dtype=np.int64, count=n)
-    classes = per_device("class", devs, text("class", CLASSES))
-    roles_of = per_device("role", devs, text("role", DEVICE_ROLES + ("",))) if "role" in col else {}
+    classes = per_device(devs, text_column("class", CLASSES))
+    roles_of = per_device(devs, text_column("role", DEVICE_ROLES + ("",))) if "role" in col else {}
 
     q = np.stack((num["qw"], num["qx"], num["qy"], num["qz"]), axis=-1)
     qn = np.linalg.norm(q, axis=-1)

@@ -50,7 +50,8 @@ class Recorder:
         path = check_recording_path(path)
         self.path = path
         try:
-            self._fh = open(path, "x", encoding="utf-8", newline="")  # exclusive: a take made meanwhile is kept
+            # exclusive: a take made meanwhile is kept; open for the whole recording, closed by close()
+            self._fh = open(path, "x", encoding="utf-8", newline="")  # noqa: SIM115
         except FileExistsError:
             raise OutputError(
                 f"{path}: exists already; choose another name (earlier takes are never overwritten)"

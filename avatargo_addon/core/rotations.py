@@ -277,7 +277,7 @@ def qfrom_axis_angle(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
     return np.concatenate((np.cos(half), np.sin(half) * axis), axis=-1)
 
 
-def _qbetween_py(u: list, v: list) -> list:
+def _qbetween_py(u: list, v: list) -> list | None:
     ux, uy, uz = u
     vx, vy, vz = v
     nn = math.sqrt((ux * ux + uy * uy + uz * uz) * (vx * vx + vy * vy + vz * vz))
@@ -340,7 +340,7 @@ def qpow(q: np.ndarray, t: np.ndarray) -> np.ndarray:
         )
     if q.size <= 4 * _TINY and t.size <= _TINY:
         shape = np.broadcast_shapes(q.shape[:-1], t.shape)
-        out = []
+        rows = []
         for (w, x, y, z), k in zip(
             np.broadcast_to(q, shape + (4,)).reshape(-1, 4).tolist(), np.broadcast_to(t, shape).reshape(-1).tolist()
         ):
@@ -349,13 +349,13 @@ def qpow(q: np.ndarray, t: np.ndarray) -> np.ndarray:
             s = math.sqrt(x * x + y * y + z * z)
             half = math.atan2(s, w) * k
             c, f = math.cos(half), math.sin(half) / max(s, _EPS)
-            out.append((c, f * x, f * y, f * z))
-        return np.array(out).reshape(shape + (4,))
+            rows.append((c, f * x, f * y, f * z))
+        return np.array(rows).reshape(shape + (4,))
     q = q * np.where(q[..., :1] < 0, -1.0, 1.0)
     v = q[..., 1:]
-    s = norm(v, keepdims=True)
-    half = np.arctan2(s, q[..., :1]) * t[..., None]
-    return np.concatenate((np.cos(half), np.sin(half) * (v / np.maximum(s, _EPS))), axis=-1)
+    sn = norm(v, keepdims=True)
+    hv = np.arctan2(sn, q[..., :1]) * t[..., None]
+    return np.concatenate((np.cos(hv), np.sin(hv) * (v / np.maximum(sn, _EPS))), axis=-1)
 
 
 def qslerp(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -409,7 +409,7 @@ def qaverage(q: np.ndarray) -> np.ndarray:
 
 
 def basis_to_quat(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Quaternion of the right-handed frame whose columns are ``x``, ``y`` and ``x × y``.
+    """Quaternion of the right-handed frame whose columns are ``x``, ``y`` and ``x x y``.
 
     ``y`` is orthogonalised against ``x`` first. Shapes (..., 3) -> (..., 4).
     """

@@ -198,6 +198,7 @@ def eye_point(rig: Rig, pos: np.ndarray, forward: np.ndarray) -> np.ndarray:
         return 0.5 * (pos[rig.idx("left_eye")] + pos[rig.idx("right_eye")])
     h = pos[rig.idx("head")]
     lo, hi = EYE_ABOVE_HEAD_JOINT
+    assert rig.top is not None  # set on construction
     z = float(np.clip(rig.floor + EYE_HEIGHT_FRACTION * (rig.top - rig.floor), h[2] + lo, h[2] + hi))
     e = h + forward * EYE_FORWARD_FRACTION * float(h[2] - rig.floor)
     e[2] = z

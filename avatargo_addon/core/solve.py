@@ -86,17 +86,16 @@ class SolverSetup:
     #: the four limbs (setup.limbs order) stacked along a leading axis of 4, for one vectorised IK
     #: pass (see :func:`_limb_arrays`)
     limb_arrays: dict
-    forward0: np.ndarray  # (3,) the mannequin's forward, world
     # matrix_basis conversion
     out_rot: np.ndarray  # (4,) the armature object's rotation
     out_scale: float  # the armature object's scale once scaled by the calibration
     out_loc: np.ndarray  # (3,) its location, likewise
     rest_local_rot: np.ndarray  # (B, 4) Bone.matrix_local rotations (armature space)
     rest_local_pos: np.ndarray  # (B, 3) Bone.matrix_local heads (armature space)
-    grip: GripSetup | None = None
     #: to_basis's constants: each keyed bone's driving parent slot and the (K, 4, 4) map taking
     #: ``conj(D_parent) D_bone`` to its matrix_basis rotation (see :func:`_basis_maps`)
-    basis_maps: tuple[np.ndarray, np.ndarray] | None = None
+    basis_maps: tuple[np.ndarray, np.ndarray]
+    grip: GripSetup | None = None
     #: the hips' location: 4x4 maps of its parent's delta to that parent's and its own rest frames,
     #: and the parent's fixed head in armature space (unused when the hips are a root)
     hips_maps: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
@@ -131,6 +130,7 @@ def prepare(rig: Rig, tpose: TPose, calib: Calibration, fingers: FingerOptions |
     ref_pos, ref_rot = mannequin(tpose, calib.placement)
     fwd0 = rq.qrot(calib.placement.rotation(), tpose.forward)
     hips, head = rig.idx("hips"), rig.idx("head")
+    assert rig.hmap is not None, "map the rig first (Rig.map)"
     chain = np.array(rig.hmap.spine_chain, dtype=np.int64)
     w = np.array([NECK_WEIGHT if normalise(rig.names[b])[1].startswith("neck") else 1.0 for b in chain])
     frac = np.cumsum(w) / w.sum() if w.size else w
@@ -224,7 +224,6 @@ def prepare(rig: Rig, tpose: TPose, calib: Calibration, fingers: FingerOptions |
         pre_paths=pre_paths,
         pre_row=pre_row,
         limb_arrays=limb_arrays,
-        forward0=fwd0,
         out_rot=rig.object_rot,
         out_scale=s * rig.object_scale,
         out_loc=s * rig.object_matrix[:3, 3],
@@ -360,7 +359,7 @@ class Pose:
     """Solve output for F frames. ``pos`` and ``rot`` (every bone, world) are computed on first use:
     Blender needs only :func:`to_basis`, so the hot path never pays for a full forward pass."""
 
-    setup: "SolverSetup"
+    setup: SolverSetup
     driven: np.ndarray  # (F, K + 1, 4) world deltas of the driven bones (setup.keyed order), then identity
     hips_pos: np.ndarray  # (F, 3)
     targets: np.ndarray  # (F, 6, 3) joint targets from the devices, DEVICE_ROLES order
@@ -411,14 +410,21 @@ class Pose:
         def cat(f: str) -> np.ndarray | None:
             return None if getattr(poses[0], f) is None else np.concatenate([getattr(p, f) for p in poses])
 
+        def req(f: str) -> np.ndarray:
+            return np.concatenate([getattr(p, f) for p in poses])
+
         return cls(
             poses[0].setup,
-            *(cat(f) for f in ("driven", "hips_pos", "targets", "target_rot", "out_of_reach")),
+            req("driven"),
+            req("hips_pos"),
+            req("targets"),
+            req("target_rot"),
+            req("out_of_reach"),
             fingers=cat("fingers"),
             finger_iterations=cat("finger_iterations"),
         )
 
-    def __getitem__(self, frames) -> "Pose":
+    def __getitem__(self, frames) -> Pose:
         sub = lambda x: None if x is None else x[frames]  # noqa: E731
         return Pose(
             self.setup,
@@ -600,6 +606,7 @@ def to_basis(setup: SolverSetup, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
     else:
         # ancestors of the hips stay at their reference pose: mp = o* D_p r_p l_p* places the
         # parent's rest frame, the hips' rest frame is mp l_h
+        assert setup.hips_maps is not None  # prepared for every hips bone with a parent
         m_p, m_h, a_p = setup.hips_maps
         Dp = D[:, fin[p]]
         mp = (m_p @ Dp[..., None])[..., 0]

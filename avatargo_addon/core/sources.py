@@ -8,6 +8,7 @@ code path.
 """
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import time
 from dataclasses import dataclass
@@ -211,7 +212,7 @@ class SteamVRSource(Source):
     def __init__(self, system=None, clock=None) -> None:
         super().__init__()
         try:
-            import openvr
+            import openvr  # noqa: PLC0415 - only a SteamVR session needs it (a replay does not)
         except ImportError:
             raise SourceError("the openvr package is not available: reinstall the AvatarGo extension") from None
         self.openvr = openvr
@@ -315,7 +316,7 @@ class SteamVRSource(Source):
                         grip = 1.0 if (int(state.ulButtonPressed) >> _BUTTON_GRIP) & 1 else 0.0
                 TR.append(trig)
                 GR.append(grip)
-        except Exception as exc:  # SteamVR went away mid-session: hold the poses, say so
+        except (self.openvr.error_code.OpenVRError, OSError) as exc:  # SteamVR went away: hold the poses, say so
             self.status = f"SteamVR stopped answering ({type(exc).__name__}); the last poses are held"
             return None
         self.status = ""
@@ -327,8 +328,6 @@ class SteamVRSource(Source):
 
     def close(self) -> None:
         if self._owns and self.vr is not None:
-            try:
+            with contextlib.suppress(self.openvr.error_code.OpenVRError, OSError):
                 self.openvr.shutdown()
-            except Exception:
-                pass
         self.vr = None

@@ -16,8 +16,8 @@ import numpy as np
 from . import rotations as rq
 from .bvh import BvhClip, fk_world, guess_unit, local_rotations, rest_positions
 from .calibration import identify_roles
-from .devices import CLASS_OF, DEVICE_ROLES, JOINT_OF
 from .conventions import C, blender_to_vr_pos, blender_to_vr_quat, vr_to_blender_pos
+from .devices import CLASS_OF, DEVICE_ROLES, JOINT_OF
 from .fingers import CONTROLLERS, DEFAULT_CONTROLLER, grip_frame
 from .logio import CONTROLLER_KEY, DeviceTrack, TrackerLog
 from .sampling import sample_track
@@ -55,7 +55,7 @@ def _mounts(
     rng: np.random.Generator, fwd: np.ndarray, right: np.ndarray, eye_off: np.ndarray
 ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Device pose relative to its joint, in the T-pose body frame (world axes of the T-pose)."""
-    U = lambda a, b: rng.uniform(a, b)  # noqa: E731
+    U = rng.uniform
 
     def frame(forward: np.ndarray, up: np.ndarray) -> np.ndarray:
         # device axes: +Y forward, +Z up
@@ -122,9 +122,8 @@ def synthesize(
     yaw0 = np.arctan2(fwd[0] * f0[1] - fwd[1] * f0[0], fwd @ f0)
     q_yaw0 = rq.qfrom_axis_angle(UP, np.array(yaw0))
     hips0 = wp[0, h]
-    place = lambda x: (
-        np.array([hips0[0], hips0[1], 0.0]) + rq.qrot(q_yaw0, x - np.array([tp.pos[h][0], tp.pos[h][1], tp.floor]))
-    )  # noqa: E731
+    def place(x: np.ndarray) -> np.ndarray:
+        return np.array([hips0[0], hips0[1], 0.0]) + rq.qrot(q_yaw0, x - np.array([*tp.pos[h][:2], tp.floor]))
 
     # T-pose world joints (at the first placement) and device poses
     tpos = place(tp.pos)
