@@ -248,11 +248,10 @@ def run_bench(rig: str | None = None, seconds: float = 60.0) -> int:
 
         # bake only (bulk F-curves), at 30 fps: the run's own rotations (body and fingers)
         rot30, loc30 = to_basis(full, res.pose)
-        hips = r.idx("hips")
         bones = list(full.out_bones)
 
         def bulk():
-            return bake.bake_armature(arm, bones, rot30, hips, loc30, "bench bulk")
+            return bake.bake_armature(arm, bones, rot30, full.loc_bone, loc30, "bench bulk")
 
         t_bake, _ = _t(bulk, 3)
         rows.append(("bake, bulk F-curve writes", f"{F30 / t_bake:,.0f} frames/s", f"{F30} frames, {len(bones)} bones"))
@@ -260,7 +259,7 @@ def run_bench(rig: str | None = None, seconds: float = 60.0) -> int:
         # the naive way: pose bones set through Python, keyframe_insert per bone per frame
         names = [b.name for b in arm.data.bones]
         keyed = [arm.pose.bones[names[b]] for b in bones]
-        hip_pb = arm.pose.bones[names[hips]]
+        hip_pb = arm.pose.bones[names[full.loc_bone]]
 
         def naive():
             arm.animation_data_clear()

@@ -137,6 +137,9 @@ def main(argv: list[str] | None = None) -> int:
                 f"ankles {rc['left_ankle']['mean']:.2f}/{rc['right_ankle']['mean']:.2f}, "
                 f"wrists {rc['left_wrist']['mean']:.2f}/{rc['right_wrist']['mean']:.2f}"
             )
+            bc = rep["blender_check"]
+            print(f"Blender's evaluation of the baked action: the solve's end effectors within "
+                  f"{bc['worst']['mm']:.3f} mm on {bc['frames']} frames")
             fr = rep["fingers"]
             if fr["solved"]:
                 print(

@@ -26,7 +26,7 @@ from ..core.recorder import check_recording_path
 from ..core.skeleton import compute_tpose
 from ..core.solve import solve, to_basis
 from ..core.sources import ReplaySource, Source, SteamVRSource, VirtualClock
-from . import bake, rigio
+from . import bake, rigio, verify
 
 DEVICES_COLLECTION = "AvatarGo Live Devices"
 
@@ -77,6 +77,8 @@ class Driver:
             ad.action = None
             ad.use_nla = False
         self._scaled_for = None
+        self._checked = None  # the calibration the last Blender check was made under
+        self.check: dict | None = None  # that check (verify.summary)
         self.empties: dict[str, object] = {}
         self.show_empties = empties
         self.takes: list[str] = []
@@ -96,7 +98,21 @@ class Driver:
         if self.show_empties:
             self._update_empties()
         s.stats.add((time.perf_counter() - t0) * 1e6, t0, self.period)
+        if changed and s.last_pose is not None and s.calib is not None and self._checked is not s.calib:
+            self.verify_pose()
         return changed
+
+    def verify_pose(self) -> dict:
+        """Blender's evaluation of the pose just written against the solve's (once after each
+        capture or calibration; a warning joins the session's when it differs by over 1 mm)."""
+        s = self.session
+        assert s.last_pose is not None
+        self.check = verify.check_now(self.arm, s.rig, s.last_pose)
+        self._checked = s.calib
+        warn = verify.warning(self.check)
+        if warn:
+            s.warnings.append(warn)
+        return self.check
 
     def _apply_scale(self, scale: float) -> None:
         self.arm.matrix_world = Matrix.Diagonal((scale, scale, scale, 1.0)) @ self.start_matrix
@@ -186,7 +202,7 @@ class Driver:
         if self.current is not None:
             _to_nla(arm, self.current)  # the earlier take (or the armature's own action) is kept
         name = f"AvatarGo take {len(self.takes) + 1} ({os.path.basename(path)})"
-        action = bake.bake_armature(arm, list(st.out_bones), rot, st.hips, loc, name=name, start=scene.frame_start)
+        action = bake.bake_armature(arm, list(st.out_bones), rot, st.loc_bone, loc, name=name, start=scene.frame_start)
         action["avatargo_log"] = path
         action.use_fake_user = True
         self.takes.append(action.name)

@@ -24,7 +24,7 @@ from ..core.files import tmp_beside, write_json_atomic
 from ..core.logio import TrackerLog
 from ..core.skeleton import Rig
 from ..core.solve import Pose, SolverSetup
-from . import bake, rigio
+from . import bake, rigio, verify
 from .meshes import capsule, material
 
 
@@ -71,13 +71,21 @@ def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options
         scene.render.fps_base = scene.render.fps / opts.fps
         scene.frame_start, scene.frame_end = 1, F
     arm.matrix_world = Matrix.Diagonal((sv.calib.scale,) * 3 + (1.0,)) @ arm.matrix_world
-    bake.bake_armature(arm, list(sv.setup.out_bones), sv.rot, rig.idx("hips"), sv.loc,
+    bake.bake_armature(arm, list(sv.setup.out_bones), sv.rot, sv.setup.loc_bone, sv.loc,
                        name=f"AvatarGo {os.path.basename(log_path)}")
     _tag(arm, sv, log_path)
     timings["bake_s"] = time.perf_counter() - t
     timings["bake_frames_per_s"] = F / max(timings["bake_s"], 1e-9)
 
     report = make_report(sv, log_path, opts)
+    t = time.perf_counter()
+    capture_frame = round((sv.calib.t_capture - float(sv.times[0])) * opts.fps) + 1
+    report["blender_check"] = check = verify.check_bake(arm, rig, sv.pose, capture_frame)
+    timings["blender_check_s"] = time.perf_counter() - t
+    warn = verify.warning(check)
+    if warn:
+        report["warnings"].append(warn)
+        opts.warn(warn)
     if inputs.out_ext is not None and out_path is not None:
         t = time.perf_counter()
         if inputs.out_ext == ".blend":

@@ -18,7 +18,8 @@ RIG_EXTENSIONS = (".fbx", ".glb", ".gltf", ".bvh", ".blend")
 def fbx_light_shim() -> None:
     """bpy 5.0.1's FBX importer fails on any file with a light ('cast_shadow'); give it the property."""
     try:
-        import cycles.properties as cp  # type: ignore[import-not-found]  # noqa: PLC0415 - Blender's own add-on, loaded late
+        # Blender's own add-on, loaded late
+        import cycles.properties as cp  # type: ignore[import-not-found]  # noqa: PLC0415
 
         if (
             not hasattr(cp.CyclesLightSettings, "cast_shadow")
@@ -129,6 +130,11 @@ def rig_from_object(arm: bpy.types.Object, name: str | None = None) -> Rig:
     heads_w = rest[:, :3, 3] @ lin.T + om[:3, 3]
     tails_w = tails @ lin.T + om[:3, 3]
     floor, top = floor_and_top(arm, heads_w, tails_w)
+    flags = {}
+    for prop in ("use_connect", "use_local_location", "use_inherit_rotation"):
+        buf = np.empty(B, dtype=bool)
+        bones.foreach_get(prop, buf)
+        flags[prop] = buf
     return Rig(
         name=name or arm.name,
         names=names,
@@ -138,4 +144,7 @@ def rig_from_object(arm: bpy.types.Object, name: str | None = None) -> Rig:
         object_matrix=om,
         floor=floor,
         top=top,
+        connected=flags["use_connect"],
+        local_location=flags["use_local_location"],
+        inherit_rotation=flags["use_inherit_rotation"],
     )

@@ -8,6 +8,7 @@ from __future__ import annotations
 import bpy
 
 from ..core.devices import DEVICE_ROLES
+from . import verify
 from .runtime import STATE, active_armature, session
 
 STEP_ICON = {True: "CHECKMARK", False: "RADIOBUT_OFF"}
@@ -190,6 +191,11 @@ class AVATARGO_PT_drive(_Sub, bpy.types.Panel):
         box.label(text=f"Tick {st['tick_us_median']:.0f} us median, {st['tick_us_p99']:.0f} us p99")
         box.label(text=f"Rate {st['rate_hz']:.0f} Hz, {st['solved']} poses, {st['late']} late ticks")
         box.label(text=f"Samples {st['samples']}: {st['invalid']} invalid, {st['dropped']} dropped")
+        d = STATE.driver
+        if d is not None and d.check is not None:
+            w = d.check["worst"]
+            box.label(text=f"Blender's pose within {w['mm']:.2f} mm of the solve",
+                      icon="ERROR" if w["mm"] > verify.WARN_MM else "CHECKMARK")
         held = s.held
         if held.any():
             box.label(

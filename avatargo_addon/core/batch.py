@@ -17,7 +17,7 @@ import numpy as np
 
 from . import fingers as fg
 from .calibration import Calibration, capture_step, check_offsets_mode, tpose_step
-from .devices import DEVICE_ROLES
+from .devices import DEVICE_ROLES, EFFECTOR_OF
 from .errors import AvatarGoError, CalibrationError
 from .files import check_output, load_bone_map, load_calibration
 from .grip import FingerOptions
@@ -31,9 +31,6 @@ from .solve import Pose, SolverSetup, prepare, residuals, solve, to_basis
 #: what ``avatargo retarget`` writes, by extension
 OUT_EXTENSIONS = (".blend", ".fbx", ".bvh")
 CHUNK = 4096  # frames per solve call, for progress on long logs
-#: the name each device's residual has in the report
-EFFECTOR_OF = {"waist": "root", "left_foot": "left_ankle", "right_foot": "right_ankle", "left_hand": "left_wrist",
-               "right_hand": "right_wrist", "head": "head"}
 
 
 @dataclass
@@ -71,6 +68,10 @@ class Options:
         """Progress on stderr, unless quiet."""
         if not self.quiet:
             print(f"avatargo: {msg}", file=sys.stderr, flush=True)
+
+    def warn(self, msg: str) -> None:
+        """A warning on stderr, quiet or not."""
+        print(f"avatargo: warning: {msg}", file=sys.stderr, flush=True)
 
 
 @dataclass

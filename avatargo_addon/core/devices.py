@@ -17,6 +17,9 @@ CLASS_OF = {"head": "hmd", "left_hand": "controller", "right_hand": "controller"
 #: the joint (humanoid role) each device drives
 JOINT_OF = {"head": "head", "left_hand": "left_hand", "right_hand": "right_hand", "waist": "hips",
             "left_foot": "left_foot", "right_foot": "right_foot"}
+#: the name of each device's end effector in reports (the joint it drives)
+EFFECTOR_OF = {"head": "head", "left_hand": "left_wrist", "right_hand": "right_wrist", "waist": "root",
+               "left_foot": "left_ankle", "right_foot": "right_ankle"}
 #: rows of :data:`DEVICE_ROLES` that are controllers (the hands, whose triggers close the grip)
 HAND_ROWS = tuple(k for k, r in enumerate(DEVICE_ROLES) if CLASS_OF[r] == "controller")
 

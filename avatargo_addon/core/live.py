@@ -257,7 +257,7 @@ class Session:
         st = prepare(self.rig, self.tpose, cal)
         rot, loc = to_basis(st, Pose.reference(st))
         self.basis[:] = self.initial
-        self._write(st.out_bones, rot[0], st.hips, loc[0])
+        self._write(st.out_bones, rot[0], st.loc_bone, loc[0])
 
     def do_capture(self, t: float) -> None:
         """The capture at source time ``t``: the exact offsets, then the solve is prepared."""
@@ -376,21 +376,21 @@ class Session:
             # the grip has not changed since the last tick: its rows of the buffer stand as they are
             body = self.body_setup
             rot, loc = to_basis(body, pose)
-            self._write(body.out_bones, rot[0], body.hips, loc[0])
+            self._write(body.out_bones, rot[0], body.loc_bone, loc[0])
         else:
             rot, loc = to_basis(st, pose)
-            self._write(st.out_bones, rot[0], st.hips, loc[0])
+            self._write(st.out_bones, rot[0], st.loc_bone, loc[0])
         self.held = held | self._stale
         self.last_pose = pose
         self.stats.solved += 1
         return pose
 
-    def _write(self, bones: np.ndarray, rot: np.ndarray, hips: int, loc: np.ndarray) -> None:
+    def _write(self, bones: np.ndarray, rot: np.ndarray, loc_bone: int, loc: np.ndarray) -> None:
         m = rq.qtomat(rot)  # (K, 3, 3)
         b = self.basis
         b[bones, :3, :3] = m.transpose(0, 2, 1)  # stored transposed: Blender's matrices are column-major
         b[bones, 3, :3] = 0.0
-        b[hips, 3, :3] = loc
+        b[loc_bone, 3, :3] = loc
         self.dirty = True
 
     def _walk_in_distances(self) -> None:

@@ -36,9 +36,20 @@ class Rig:
     top: float | None = None  # z of the top of the head (mesh, else highest bone); None: from the bones
     hmap: HumanoidMap | None = None
     levels: list[np.ndarray] = field(default_factory=list)
+    #: Blender's per-bone flags (B,): ``use_connect`` (the head is glued to the parent's tail: a
+    #: location does nothing), ``use_local_location`` and ``use_inherit_rotation``; empty: Blender's
+    #: defaults (not connected, local location, inherited rotation)
+    connected: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    local_location: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    inherit_rotation: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
 
     def __post_init__(self) -> None:
         self.parents = np.asarray(self.parents, dtype=np.int64)
+        B = len(self.names)
+        self.connected = np.asarray(self.connected, bool) if len(self.connected) else np.zeros(B, bool)
+        self.local_location = np.asarray(self.local_location, bool) if len(self.local_location) else np.ones(B, bool)
+        self.inherit_rotation = (np.asarray(self.inherit_rotation, bool) if len(self.inherit_rotation)
+                                 else np.ones(B, bool))
         m = self.object_matrix
         lin = m[:3, :3]
         self.object_scale = float(np.cbrt(abs(np.linalg.det(lin))))

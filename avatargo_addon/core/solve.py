@@ -12,7 +12,7 @@ Frames: every position and orientation here is in Blender world space; a bone's 
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -96,9 +96,10 @@ class SolverSetup:
     #: ``conj(D_parent) D_bone`` to its matrix_basis rotation (see :func:`_basis_maps`)
     basis_maps: tuple[np.ndarray, np.ndarray]
     grip: GripSetup | None = None
-    #: the hips' location: 4x4 maps of its parent's delta to that parent's and its own rest frames,
-    #: and the parent's fixed head in armature space (unused when the hips are a root)
-    hips_maps: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+    #: the bone whose location moves the hips (:func:`_location_bone`) and the conjugate of the
+    #: frame (4,) its location is written in
+    loc_bone: int = -1
+    loc_frame_c: np.ndarray = field(default_factory=rq.IDENTITY.copy)
 
     def __post_init__(self) -> None:
         self.ref_rot_c = rq.qconj(self.ref_rot)
@@ -193,15 +194,8 @@ def prepare(rig: Rig, tpose: TPose, calib: Calibration, fingers: FingerOptions |
     limb_arrays = _limb_arrays(rig, limbs, ref_rot, fwd0, pre_row, slot, slot_pre, shoulder_of)
     spine_pts = np.concatenate(([hips], chain, [head]))
     s = calib.placement.scale
-    maps = _basis_maps(rig, keyed, slot[_drivers(rig, driven, hips_sub)], ref_rot)
-    hp = int(rig.parents[hips])
-    hips_maps = None
-    if hp >= 0:
-        ro_c = rq.qconj(rig.object_rot)
-        c1 = rq.qmul(ref_rot[hp], rq.qconj(rig.rest_local_rot[hp]))
-        s_out = s * rig.object_scale
-        hips_maps = (rq.qleft(ro_c) @ rq.qright(c1), rq.qleft(ro_c) @ rq.qright(rq.qmul(c1, rig.rest_local_rot[hips])),
-                     rq.qrot(ro_c, ref_pos[hp] - s * rig.object_matrix[:3, 3]) / s_out)
+    maps = _basis_maps(rig, keyed, slot[_drivers(rig, driven, hips_sub)], ref_rot, hips_sub)
+    loc_bone, loc_frame = _location_bone(rig, hips)
     return SolverSetup(
         rig=rig,
         calib=calib,
@@ -231,7 +225,8 @@ def prepare(rig: Rig, tpose: TPose, calib: Calibration, fingers: FingerOptions |
         rest_local_pos=rig.rest_local[:, :3, 3],
         grip=grip,
         basis_maps=maps,
-        hips_maps=hips_maps,
+        loc_bone=loc_bone,
+        loc_frame_c=rq.qconj(loc_frame),
     )
 
 
@@ -331,21 +326,41 @@ def _limb_arrays(
     }
 
 
+def _location_bone(rig: Rig, hips: int) -> tuple[int, np.ndarray]:
+    """Where Blender applies the hips' motion: the hips, or, when they are connected to their parent
+    (``use_connect``: Blender ignores a connected bone's location), the first ancestor that is not,
+    with the chain between them at rest. Returns that bone and the frame its location is expressed
+    in: its own rest orientation (``use_local_location``, Blender's default), else its parent's (the
+    armature's for a root)."""
+    b = hips
+    while rig.connected[b] and rig.parents[b] >= 0:
+        b = int(rig.parents[b])
+    if rig.local_location[b]:
+        frame = rig.rest_local_rot[b]
+    else:
+        p = int(rig.parents[b])
+        frame = rig.rest_local_rot[p] if p >= 0 else rq.IDENTITY
+    return b, np.asarray(frame, dtype=np.float64)
+
+
 def _basis_maps(
-    rig: Rig, keyed: np.ndarray, slot_fin: np.ndarray, ref_rot: np.ndarray
+    rig: Rig, keyed: np.ndarray, slot_fin: np.ndarray, ref_rot: np.ndarray, hips_sub: set[int]
 ) -> tuple[np.ndarray, np.ndarray]:
     """A keyed bone's matrix_basis rotation is ``conj(X) A``: ``A = o* D_k r_k`` its armature-space
     orientation (``o`` the object's rotation, ``r_k`` its reference orientation) and ``X`` where its
     parent's pose puts its rest frame, ``o* D_p r_p l_p* l_k`` (``l`` the rest orientations in the
-    armature; a root's is ``l_k``). The constants fold into one 4x4 map ``M_k`` per bone:
-    ``basis_k = M_k (conj(D_p) D_k)``, with ``D_p`` the identity for a root. One matmul per frame."""
+    armature). Where the bone's orientation does not follow a solved parent, ``X = l_k``: a root, a
+    bone whose parent is outside the hips' subtree (the ancestors of the hips are never keyed, so
+    Blender keeps them at rest), and a bone that does not inherit its parent's rotation
+    (``use_inherit_rotation`` off). The constants fold into one 4x4 map ``M_k`` per bone:
+    ``basis_k = M_k (conj(D_p) D_k)``, with ``D_p`` the identity in those cases. One matmul per frame."""
     K = keyed.size
     rl = rig.rest_local_rot
     par = rig.parents[keyed]
     par_slot = np.full(K, K, dtype=np.int64)  # K: the identity slot of the solve's delta array
     c = np.empty((K, 4))
     for k, (b, p) in enumerate(zip(keyed, par)):
-        if p >= 0:
+        if p >= 0 and p in hips_sub and rig.inherit_rotation[b]:
             par_slot[k] = slot_fin[p]
             c[k] = rq.qmul(ref_rot[p], rq.qmul(rq.qconj(rl[p]), rl[b]))
         else:
@@ -583,35 +598,22 @@ def solve(
 
 def to_basis(setup: SolverSetup, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
     """Blender ``matrix_basis`` of the keyed bones: rotations (F, K, 4) in ``setup.out_bones`` order
-    (the body's keyed bones, then the finger joints when the grip is solved) and the hips' location
-    (F, 3). The armature object keeps its imported rotation and location, scaled by
+    (the body's keyed bones, then the finger joints when the grip is solved) and the location (F, 3)
+    of ``setup.loc_bone`` (the hips, or the ancestor that moves connected hips). The armature
+    object keeps its imported rotation and location, scaled by
     the calibration scale; the other bones keep an identity basis (they follow their parents)."""
-    rig = setup.rig
     keyed = setup.keyed
     ro_c = rq.qconj(setup.out_rot)
-    rl = setup.rest_local_rot
     D = pose.driven
-    fin = setup.slot_fin
     par_slot, M = setup.basis_maps
     rel = rq.qmul(rq.qconj(D[:, par_slot]), D[:, : keyed.size])
     rot = (M @ rel[..., None])[..., 0]
     rot = rot * np.where(rot[..., :1] < 0, -1.0, 1.0)
-    # the hips' location: its head relative to where its parent's pose puts its rest head
+    # the hips' location: its head's displacement in the armature from its rest head (everything
+    # above the hips stays at rest), written on the bone Blender moves it with (setup.loc_bone)
     h = setup.hips
-    hl = setup.rest_local_pos
     a_h = rq.qrot(ro_c, pose.hips_pos - setup.out_loc) / setup.out_scale
-    p = int(rig.parents[h])
-    if p < 0:
-        loc = rq.qrot(rq.qconj(rl[h]), a_h - hl[h])
-    else:
-        # ancestors of the hips stay at their reference pose: mp = o* D_p r_p l_p* places the
-        # parent's rest frame, the hips' rest frame is mp l_h
-        assert setup.hips_maps is not None  # prepared for every hips bone with a parent
-        m_p, m_h, a_p = setup.hips_maps
-        Dp = D[:, fin[p]]
-        mp = (m_p @ Dp[..., None])[..., 0]
-        Xr_h = (m_h @ Dp[..., None])[..., 0]
-        loc = rq.qrot(rq.qconj(Xr_h), a_h - (a_p + rq.qrot(mp, hl[h] - hl[p])))
+    loc = rq.qrot(setup.loc_frame_c, a_h - setup.rest_local_pos[h])
     if setup.grip is not None and pose.fingers is not None:
         rot = np.concatenate((rot, fg.basis_quats(setup.grip.hands, pose.fingers)), axis=1)
     return rot, loc

@@ -1,0 +1,94 @@
+"""Blender's own evaluation as the judge of a result: where Blender puts the end effectors (hips,
+ankles, wrists, head) once the pose is written, against where the solve put them.
+
+The solve's forward kinematics agrees with itself by construction; what a user sees is what Blender
+evaluates from the written ``matrix_basis`` (a baked action, or the live bulk write), through the
+rig's own hierarchy, connections, inheritance flags and constraints. Any difference above
+:data:`WARN_MM` is a bug or a rig this tool does not handle, and is said so.
+"""
+from __future__ import annotations
+
+import bpy
+import numpy as np
+
+from ..core.devices import DEVICE_ROLES, EFFECTOR_OF, JOINT_OF
+from ..core.skeleton import Rig
+from ..core.solve import Pose
+
+#: every frame of a bake up to this many is evaluated; longer bakes are sampled to this many (and
+#: the capture frame)
+ALL_FRAMES = 600
+#: a difference above this (mm) is reported as a warning
+WARN_MM = 1.0
+
+
+def check_frames(frames: int, capture_frame: int | None) -> np.ndarray:
+    """The 1-based frames of a bake of ``frames`` frames to evaluate: all of them, or an even
+    sample of :data:`ALL_FRAMES`, always with the capture frame."""
+    if frames <= ALL_FRAMES:
+        out = np.arange(1, frames + 1)
+    else:
+        out = np.unique(np.linspace(1, frames, ALL_FRAMES).round().astype(np.int64))
+    if capture_frame is not None and 1 <= capture_frame <= frames:
+        out = np.union1d(out, [capture_frame])
+    return out
+
+
+def effector_bones(rig: Rig) -> list[int]:
+    """The bones whose heads are the end effectors, in :data:`DEVICE_ROLES` order."""
+    return [rig.idx(JOINT_OF[r]) for r in DEVICE_ROLES]
+
+
+def evaluated_heads(arm, bones: list[int]) -> np.ndarray:
+    """World positions (len(bones), 3) of the bone heads in Blender's current evaluation of ``arm``."""
+    pb = arm.pose.bones
+    buf = np.empty(len(pb) * 3, dtype=np.float32)
+    pb.foreach_get("head", buf)
+    mw = np.array(arm.matrix_world, dtype=np.float64)
+    return buf.reshape(-1, 3)[bones].astype(np.float64) @ mw[:3, :3].T + mw[:3, 3]
+
+
+def summary(errors_m: np.ndarray, frames: np.ndarray) -> dict:
+    """Per effector (report names) the mean and max difference in mm over ``frames``, and the worst."""
+    mm = np.asarray(errors_m) * 1000.0  # (n, 6)
+    names = [EFFECTOR_OF[r] for r in DEVICE_ROLES]
+    k = np.unravel_index(int(np.argmax(mm)), mm.shape)
+    return {"frames": len(frames), "mean_mm": {n: round(float(mm[:, j].mean()), 4) for j, n in enumerate(names)},
+            "max_mm": {n: round(float(mm[:, j].max()), 4) for j, n in enumerate(names)},
+            "worst": {"effector": names[k[1]], "frame": int(frames[k[0]]), "mm": round(float(mm[k]), 4)}}
+
+
+def check_bake(arm, rig: Rig, pose: Pose, capture_frame: int | None) -> dict:
+    """Evaluate the action baked on ``arm`` (frame 1 = the pose's first frame) with ``frame_set``
+    on :func:`check_frames` and compare with the solve. Leaves the scene at its current frame."""
+    scene = bpy.context.scene
+    keep = scene.frame_current
+    F = pose.hips_pos.shape[0]
+    frames = check_frames(F, capture_frame)
+    bones = effector_bones(rig)
+    want = pose.pos[frames - 1][:, bones]
+    got = np.empty_like(want)
+    for k, f in enumerate(frames):
+        scene.frame_set(int(f))
+        got[k] = evaluated_heads(arm, bones)
+    scene.frame_set(keep)
+    return summary(np.linalg.norm(got - want, axis=-1), frames)
+
+
+def check_now(arm, rig: Rig, pose: Pose) -> dict:
+    """The live case: the pose just written with ``foreach_set`` (one frame), after one depsgraph
+    update."""
+    bpy.context.view_layer.update()
+    bones = effector_bones(rig)
+    got = evaluated_heads(arm, bones)
+    return summary(np.linalg.norm(got - pose.pos[0, bones], axis=-1)[None], np.array([0]))
+
+
+def warning(check: dict) -> str | None:
+    """A one-line warning when Blender's evaluation differs by more than :data:`WARN_MM`, else None."""
+    w = check["worst"]
+    if w["mm"] <= WARN_MM:
+        return None
+    return (f"Blender's evaluation differs from the solve by {w['mm']:.1f} mm at the {w['effector'].replace('_', ' ')}"
+            f" (frame {w['frame']}): the rig has something this tool does not handle (constraints, drivers, "
+            "a parent that moves)")
