@@ -94,3 +94,38 @@ def bake_object(obj: bpy.types.Object, p: np.ndarray, q: np.ndarray, name: str) 
 
 def _esc(name: str) -> str:
     return name.replace("\\", "\\\\").replace('"', '\\"')
+
+
+def keep_in_nla(arm: bpy.types.Object, action: bpy.types.Action) -> None:
+    """Keep ``action`` as a muted NLA track of ``arm`` (an earlier take, the rig's own animation)."""
+    ad = arm.animation_data_create() if arm.animation_data is None else arm.animation_data
+    for tr in ad.nla_tracks:
+        if any(st.action == action for st in tr.strips):
+            tr.mute = True
+            return
+    tr = ad.nla_tracks.new()
+    tr.name = action.name
+    strip = tr.strips.new(action.name, int(action.frame_range[0]), action)
+    slot = getattr(strip, "action_slot", None)
+    if slot is None and hasattr(strip, "action_slot") and len(action.slots):
+        strip.action_slot = action.slots[0]
+    tr.mute = True
+
+
+def set_animation_aside(arm: bpy.types.Object) -> dict:
+    """Before baking onto a rig that is animated already: its active action goes to a muted NLA
+    track and its NLA tracks are muted, all kept (they would move the bones the bake drives).
+    Shape-key and other objects' animation is left alone. Returns what was done, for the report."""
+    ad = arm.animation_data
+    out: dict = {"kept_action": None, "muted_nla_tracks": []}
+    if ad is None:
+        return out
+    if ad.action is not None:
+        out["kept_action"] = ad.action.name
+        keep_in_nla(arm, ad.action)
+        ad.action = None
+    for tr in ad.nla_tracks:
+        if not tr.mute:
+            tr.mute = True
+            out["muted_nla_tracks"].append(tr.name)
+    return out

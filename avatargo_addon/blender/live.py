@@ -62,12 +62,16 @@ class Driver:
         names = [b.name for b in arm.data.bones]
         if [p.name for p in arm.pose.bones] != names:
             raise AvatarGoError(f"{arm.name}: pose bones and bones differ in order; re-import the rig")
+        scale_note = rigio.apply_object_scale(arm)
         rig = rigio.rig_from_object(arm)
         rig.map(mapping_overrides(arm))
         self.arm = arm
         self.arm_name = arm.name
         self.period = period
         self.session = Session(rig, compute_tpose(rig), source, opts, _basis_now(arm))
+        if scale_note:
+            self.session.warnings.append(f"{arm.name}: {scale_note}")
+        self.muted: list[dict] = []  # constraints muted while driving (restored on stop)
         self.start_matrix = arm.matrix_world.copy()
         ad = arm.animation_data
         # the armature's own animation would overwrite the live pose: set it aside while driving
@@ -99,6 +103,12 @@ class Driver:
             self._update_empties()
         s.stats.add((time.perf_counter() - t0) * 1e6, t0, self.period)
         if changed and s.last_pose is not None and s.calib is not None and self._checked is not s.calib:
+            if not self.muted and s.setup is not None:
+                self.muted = rigio.mute_constraints(self.arm, s.rig, s.setup.out_bones)
+                if self.muted:
+                    what = ", ".join(f"{m['bone']} {m['type']}" for m in self.muted)
+                    s.warnings.append(f"muted while driving: {what}")
+                    self.arm.update_tag()
             self.verify_pose()
         return changed
 
@@ -200,7 +210,7 @@ class Driver:
         arm = self.arm
         ad = arm.animation_data_create() if arm.animation_data is None else arm.animation_data
         if self.current is not None:
-            _to_nla(arm, self.current)  # the earlier take (or the armature's own action) is kept
+            bake.keep_in_nla(arm, self.current)  # the earlier take (or the armature's own action) is kept
         name = f"AvatarGo take {len(self.takes) + 1} ({os.path.basename(path)})"
         action = bake.bake_armature(arm, list(st.out_bones), rot, st.loc_bone, loc, name=name, start=scene.frame_start)
         action["avatargo_log"] = path
@@ -251,6 +261,7 @@ class Driver:
                     arm.pose.bones.foreach_set("matrix_basis", self.session.initial.ravel())
                     if not self.takes:
                         arm.matrix_world = self.start_matrix
+                rigio.unmute_constraints(arm, self.muted)
                 if arm.animation_data is not None:
                     arm.animation_data.action = self.current
                     arm.animation_data.use_nla = self.use_nla
@@ -258,21 +269,6 @@ class Driver:
             except ReferenceError:  # the armature is gone (file loaded, object deleted)
                 pass
             self.remove_empties()
-
-
-def _to_nla(arm, action) -> None:
-    """Keep ``action`` as a muted NLA track of ``arm`` (an earlier take)."""
-    ad = arm.animation_data
-    for tr in ad.nla_tracks:
-        if any(st.action == action for st in tr.strips):
-            return
-    tr = ad.nla_tracks.new()
-    tr.name = action.name
-    strip = tr.strips.new(action.name, int(action.frame_range[0]), action)
-    slot = getattr(strip, "action_slot", None)
-    if slot is None and hasattr(strip, "action_slot") and len(action.slots):
-        strip.action_slot = action.slots[0]
-    tr.mute = True
 
 
 def open_source(replay: str | None, speed: float = 1.0, loop: bool = False, clock=None) -> Source:

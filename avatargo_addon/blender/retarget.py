@@ -59,6 +59,12 @@ def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options
     else:
         arm = armature
         rig_name = arm.name
+    changes: dict = bake.set_animation_aside(arm)
+    changes["applied_scale"] = rigio.apply_object_scale(arm)
+    for k, what in (("kept_action", "its action kept in a muted NLA track"),
+                    ("applied_scale", "")):
+        if changes[k]:
+            opts.say(f"rig {rig_name}: {changes[k]}{': ' + what if what else ''}")
     rig = rigio.rig_from_object(arm, name=rig_name)
     timings["import_rig_s"] = time.perf_counter() - t
     sv = solve_log(inputs, rig, opts, timings)
@@ -70,6 +76,7 @@ def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options
         scene.render.fps = round(opts.fps)
         scene.render.fps_base = scene.render.fps / opts.fps
         scene.frame_start, scene.frame_end = 1, F
+    changes["muted_constraints"] = rigio.mute_constraints(arm, rig, sv.setup.out_bones)
     arm.matrix_world = Matrix.Diagonal((sv.calib.scale,) * 3 + (1.0,)) @ arm.matrix_world
     bake.bake_armature(arm, list(sv.setup.out_bones), sv.rot, sv.setup.loc_bone, sv.loc,
                        name=f"AvatarGo {os.path.basename(log_path)}")
@@ -78,6 +85,10 @@ def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options
     timings["bake_frames_per_s"] = F / max(timings["bake_s"], 1e-9)
 
     report = make_report(sv, log_path, opts)
+    report["rig_changes"] = changes
+    if changes["muted_constraints"]:
+        opts.say("muted constraints that would override the pose: " + ", ".join(
+            f"{m['bone']}: {m['constraint']} ({m['type']})" for m in changes["muted_constraints"]))
     t = time.perf_counter()
     capture_frame = round((sv.calib.t_capture - float(sv.times[0])) * opts.fps) + 1
     report["blender_check"] = check = verify.check_bake(arm, rig, sv.pose, capture_frame)

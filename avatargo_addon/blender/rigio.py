@@ -83,8 +83,6 @@ def import_rig(path: str) -> bpy.types.Object:
     if not arms:
         raise RigError(f"{path}: no armature in the file (a humanoid rig is needed)")
     arm = max(arms, key=lambda o: len(o.data.bones))
-    if arm.animation_data is not None:
-        arm.animation_data.action = None
     for pb in arm.pose.bones:
         pb.matrix_basis.identity()
     return arm
@@ -148,3 +146,76 @@ def rig_from_object(arm: bpy.types.Object, name: str | None = None) -> Rig:
         local_location=flags["use_local_location"],
         inherit_rotation=flags["use_inherit_rotation"],
     )
+
+
+IK_TYPES = ("IK", "SPLINE_IK")
+
+
+def mute_constraints(arm: bpy.types.Object, rig: Rig, keyed: np.ndarray) -> list[dict]:
+    """Mute the bone constraints that would override the solved pose: every enabled constraint on a
+    keyed bone or on one of its ancestors (a control rig's IK, Copy Rotation, Copy Transforms...),
+    and IK constraints elsewhere whose chain reaches a keyed bone. Returns what was muted
+    (bone, constraint, type), for the report and to restore it (:func:`unmute_constraints`)."""
+    affects = np.zeros(len(rig.names), dtype=bool)
+    for b in keyed.tolist():
+        while b >= 0 and not affects[b]:
+            affects[b] = True
+            b = int(rig.parents[b])
+    out = []
+    for i, pb in enumerate(arm.pose.bones):
+        for c in pb.constraints:
+            if c.mute or not getattr(c, "enabled", True):
+                continue
+            hit = bool(affects[i])
+            if not hit and c.type in IK_TYPES:
+                b, n = int(rig.parents[i]), int(getattr(c, "chain_count", 0))
+                depth = 1
+                while b >= 0 and (n == 0 or depth < n) and not hit:
+                    hit = bool(affects[b])
+                    b, depth = int(rig.parents[b]), depth + 1
+            if hit:
+                c.mute = True
+                out.append({"bone": pb.name, "constraint": c.name, "type": c.type})
+    return out
+
+
+def unmute_constraints(arm: bpy.types.Object, muted: list[dict]) -> None:
+    """Undo :func:`mute_constraints`."""
+    for m in muted:
+        pb = arm.pose.bones.get(m["bone"])
+        c = pb.constraints.get(m["constraint"]) if pb is not None else None
+        if c is not None:
+            c.mute = False
+
+
+def apply_object_scale(arm: bpy.types.Object) -> str | None:
+    """A rig whose world matrix scales unevenly or mirrors (a non-uniform or negative scale, its own
+    or a parent's) cannot be posed to world targets: its bones would shear. Such a scale is applied
+    to the armature (Blender's *Apply Scale*; an armature with such a parent is first unparented,
+    keeping its place), so the bones carry it and the object scales evenly. Returns what was done,
+    or None when the scale was fine."""
+    mw = np.array(arm.matrix_world, dtype=np.float64)
+    lin = mw[:3, :3]
+    sv = np.linalg.svd(lin, compute_uv=False)
+    if np.linalg.det(lin) > 0 and sv.max() - sv.min() <= 1e-6 * sv.max():
+        return None
+    what = f"object scale {tuple(round(float(x), 4) for x in arm.matrix_world.to_scale())}"
+    if arm.parent is not None:
+        keep = arm.matrix_world.copy()
+        arm.parent = None
+        arm.matrix_world = keep
+        what += " (from its parent; unparented, kept in place)"
+    view = bpy.context.view_layer
+    selected = [o for o in view.objects if o.select_get()]
+    active = view.objects.active
+    for o in selected:
+        o.select_set(False)
+    arm.select_set(True)
+    view.objects.active = arm
+    with quiet():
+        bpy.ops.object.transform_apply(location=False, rotation=False, scale=True)
+    arm.select_set(False)
+    for o in selected:
+        o.select_set(True)
+    view.objects.active = active
+    return f"{what} applied to the armature"

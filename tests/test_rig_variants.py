@@ -1,0 +1,202 @@
+"""Rigs as they come, judged by Blender's own evaluation.
+
+Every variant is built here from a sample rig (re-parented, connected, flagged, constrained, scaled,
+animated, exported with leaf bones and imported again), saved, and retargeted as a user would; the
+report's ``blender_check`` (Blender's ``frame_set`` evaluation of the baked action against the solve)
+must put every end effector within 0.5 mm.
+"""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from conftest import RIGS, run_cli
+
+bpy = pytest.importorskip("bpy")
+
+TOL_MM = 0.5
+
+
+def _fresh(rig: str):
+    from avatargo_addon.blender import rigio
+
+    rigio.reset_scene()
+    arm = rigio.import_rig(RIGS[rig])
+    bpy.context.view_layer.objects.active = arm
+    return arm
+
+
+def _edit(arm):
+    for o in bpy.context.view_layer.objects:
+        o.select_set(False)
+    arm.select_set(True)
+    bpy.context.view_layer.objects.active = arm
+    bpy.ops.object.mode_set(mode="EDIT")
+    return arm.data.edit_bones
+
+
+def _object_mode():
+    bpy.ops.object.mode_set(mode="OBJECT")
+
+
+def _save(path) -> str:
+    bpy.ops.wm.save_as_mainfile(filepath=str(path), check_existing=False)
+    return str(path)
+
+
+def _connected_hips(arm):
+    eb = _edit(arm)
+    hips = eb["mixamorig:Hips"]
+    root = eb.new("Root")
+    root.head = (hips.head[0], hips.head[1], 0.0)
+    root.tail = hips.head.copy()
+    hips.parent = root
+    hips.use_connect = True
+    _object_mode()
+
+
+def _flags(arm):
+    b = arm.data.bones
+    b["mixamorig:Hips"].use_local_location = False
+    b["mixamorig:Spine1"].use_inherit_rotation = False
+    b["mixamorig:LeftHand"].use_inherit_rotation = False
+    b["mixamorig:RightForeArm"].inherit_scale = "NONE"
+    b["mixamorig:Neck"].use_local_location = False
+
+
+def _animated(arm):
+    """An action of its own, an NLA track and a shape key with its own animation."""
+    arm.animation_data_create()
+    act = bpy.data.actions.new("user walk")
+    arm.animation_data.action = act
+    pb = arm.pose.bones["mixamorig:Spine"]
+    pb.rotation_mode = "QUATERNION"
+    pb.rotation_quaternion = (0.9, 0.3, 0.0, 0.0)
+    pb.keyframe_insert("rotation_quaternion", frame=1)
+    pb.rotation_quaternion = (1.0, 0.0, 0.0, 0.0)
+    track = arm.animation_data.nla_tracks.new()
+    track.name = "user idle"
+    track.strips.new("user idle", 1, act)
+    mesh = next(o for o in bpy.data.objects if o.type == "MESH")
+    mesh.shape_key_add(name="Basis")
+    key = mesh.shape_key_add(name="smile")
+    key.value = 0.0
+    key.keyframe_insert("value", frame=1)
+    key.value = 1.0
+    key.keyframe_insert("value", frame=20)
+
+
+def _constrained(arm):
+    """A control rig's constraints on driven bones: IK on a forearm (to an empty), Copy Rotation
+    on a hand and Copy Transforms on the head."""
+    target = bpy.data.objects.new("IK target", None)
+    bpy.context.scene.collection.objects.link(target)
+    target.location = (0.5, -0.3, 1.0)
+    ik = arm.pose.bones["mixamorig:LeftForeArm"].constraints.new("IK")
+    ik.target, ik.chain_count = target, 2
+    cr = arm.pose.bones["mixamorig:RightHand"].constraints.new("COPY_ROTATION")
+    cr.target = target
+    ct = arm.pose.bones["mixamorig:Head"].constraints.new("COPY_TRANSFORMS")
+    ct.target = target
+
+
+def _parented(arm):
+    holder = bpy.data.objects.new("Holder", None)
+    bpy.context.scene.collection.objects.link(holder)
+    holder.location = (1.5, -0.5, 0.2)
+    holder.rotation_euler = (0.0, 0.0, 0.7)
+    arm.parent = holder
+
+
+def _non_uniform(arm):
+    arm.scale = (1.0, 1.15, 0.9)
+
+
+def _mirrored(arm):
+    arm.scale = (-1.0, 1.0, 1.0)
+
+
+VARIANTS = {
+    "connected hips": ("mixamo", _connected_hips),
+    "local location and inheritance off": ("mixamo", _flags),
+    "own action, NLA and shape keys": ("mixamo", _animated),
+    "constrained": ("mixamo", _constrained),
+    "parented to a moved object": ("mixamo", _parented),
+    "non-uniform object scale": ("mixamo", _non_uniform),
+    "negative object scale": ("mixamo", _mirrored),
+}
+
+
+def _retarget(rig_path: str, log: str, tmp_path, name: str) -> dict:
+    out = tmp_path / f"{name}.blend"
+    rep = tmp_path / f"{name}.json"
+    r = run_cli("retarget", rig_path, log, "-o", str(out), "--report", str(rep), "-q")
+    assert r.returncode == 0, r.stderr
+    return json.loads(rep.read_text())
+
+
+def _assert_blender_agrees(report: dict) -> None:
+    bc = report["blender_check"]
+    assert bc["frames"] >= 100
+    for eff, mm in bc["max_mm"].items():
+        assert mm <= TOL_MM, (eff, bc)
+
+
+@pytest.mark.parametrize("rig", sorted(RIGS))
+def test_every_sample_rig_is_where_the_solve_puts_it_in_blender(rig, cmu_log_path, tmp_path):
+    _assert_blender_agrees(_retarget(RIGS[rig], cmu_log_path, tmp_path, rig))
+
+
+@pytest.mark.parametrize("variant", sorted(VARIANTS))
+def test_rig_variants_are_where_the_solve_puts_them_in_blender(variant, cmu_log_path, tmp_path):
+    rig, make = VARIANTS[variant]
+    arm = _fresh(rig)
+    make(arm)
+    path = _save(tmp_path / "variant.blend")
+    rep = _retarget(path, cmu_log_path, tmp_path, "out")
+    _assert_blender_agrees(rep)
+    assert rep["frames"] > 300
+
+
+def test_a_rig_that_is_animated_already_keeps_its_animation(cmu_log_path, tmp_path):
+    arm = _fresh("mixamo")
+    _animated(arm)
+    path = _save(tmp_path / "animated.blend")
+    out = tmp_path / "out.blend"
+    r = run_cli("retarget", path, cmu_log_path, "-o", str(out), "-q")
+    assert r.returncode == 0, r.stderr
+    bpy.ops.wm.open_mainfile(filepath=str(out))
+    arm = next(o for o in bpy.data.objects if o.type == "ARMATURE")
+    ad = arm.animation_data
+    assert ad.action.name.startswith("AvatarGo")
+    kept = {s.action.name for t in ad.nla_tracks for s in t.strips}
+    assert "user walk" in kept  # the armature's own action, and its NLA track, are still there
+    assert all(t.mute for t in ad.nla_tracks)  # muted: they would move the avatar's bones too
+    mesh = next(o for o in bpy.data.objects if o.type == "MESH" and o.data.shape_keys)
+    assert mesh.data.shape_keys.animation_data.action is not None  # the face keeps its animation
+
+
+def test_constraints_on_driven_bones_are_muted_and_reported(cmu_log_path, tmp_path):
+    arm = _fresh("mixamo")
+    _constrained(arm)
+    rep = _retarget(_save(tmp_path / "c.blend"), cmu_log_path, tmp_path, "c")
+    muted = rep["rig_changes"]["muted_constraints"]
+    assert {m["bone"] for m in muted} == {"mixamorig:LeftForeArm", "mixamorig:RightHand", "mixamorig:Head"}
+    assert all(m["type"] in ("IK", "COPY_ROTATION", "COPY_TRANSFORMS") for m in muted)
+
+
+def test_fbx_exported_with_leaf_bones_retargets_and_keeps_its_scale(cmu_log_path, tmp_path):
+    """Blender's FBX exporter adds a leaf ``_end`` bone at every chain's end ("add leaf bones"):
+    imported again, those must not change the floor, the eye height or the mapping."""
+    _fresh("mixamo")
+    fbx = tmp_path / "leafy.fbx"
+    for o in bpy.context.view_layer.objects:
+        o.select_set(True)
+    bpy.ops.export_scene.fbx(filepath=str(fbx), use_selection=True, add_leaf_bones=True, bake_anim=False)
+    base = _retarget(RIGS["mixamo"], cmu_log_path, tmp_path, "base")
+    leafy = _retarget(str(fbx), cmu_log_path, tmp_path, "leafy")
+    _assert_blender_agrees(leafy)
+    assert abs(leafy["scale"] - base["scale"]) / base["scale"] < 0.005
+    assert not any(b.endswith("_end") for b in leafy["mapping"]["bones"].values())
+    assert np.isclose(leafy["residual_cm"]["root"]["mean"], base["residual_cm"]["root"]["mean"], atol=0.05)
