@@ -708,3 +708,9 @@ def test_the_modal_operator_ticks_on_timer_events_passes_others_through_and_esc_
     assert modal(_Event("TIMER")) in ({"CANCELLED"}, {"FINISHED"})
     assert STATE.driver is None and "ZeroDivisionError" in STATE.message
     STATE.message = ""
+
+
+def test_the_live_driver_checks_blender_s_evaluation_once_after_the_capture(replay_run):
+    d = replay_run["driver"]
+    assert d.check is not None and d.check["frames"] == 1
+    assert d.check["worst"]["mm"] <= 0.5, d.check

@@ -200,3 +200,25 @@ def test_fbx_exported_with_leaf_bones_retargets_and_keeps_its_scale(cmu_log_path
     assert abs(leafy["scale"] - base["scale"]) / base["scale"] < 0.005
     assert not any(b.endswith("_end") for b in leafy["mapping"]["bones"].values())
     assert np.isclose(leafy["residual_cm"]["root"]["mean"], base["residual_cm"]["root"]["mean"], atol=0.05)
+
+
+def test_live_driving_mutes_constraints_checks_blender_once_and_restores_them(cmu_log_path):
+    """The live driver on a constrained rig: the constraints are muted while it drives, Blender's
+    evaluation of the first pose after the capture agrees with the solve, and stop unmutes them."""
+    from avatargo_addon.blender.live import Driver
+    from avatargo_addon.core.logio import read_log
+    from avatargo_addon.core.sources import ReplaySource, VirtualClock
+
+    arm = _fresh("mixamo")
+    _constrained(arm)
+    clock = VirtualClock()
+    d = Driver(arm, ReplaySource(read_log(cmu_log_path), clock=clock), empties=False, period=1 / 90)
+    for _ in range(900):
+        clock.advance(1 / 90)
+        d.tick()
+    assert d.session.phase == "ready" and d.check is not None
+    assert d.check["worst"]["mm"] <= TOL_MM, d.check
+    assert {m["bone"] for m in d.muted} == {"mixamorig:LeftForeArm", "mixamorig:RightHand", "mixamorig:Head"}
+    assert all(c.mute for m in d.muted for c in arm.pose.bones[m["bone"]].constraints)
+    d.stop()
+    assert not any(c.mute for pb in arm.pose.bones for c in pb.constraints)
