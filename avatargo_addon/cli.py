@@ -9,6 +9,9 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import warnings
+
+import numpy as np
 
 from .core.batch import Options
 from .core.bvh import read_bvh
@@ -108,6 +111,16 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    if os.environ.get("AVATARGO_DEBUG"):
+        return _main(args)
+    # no numpy warning reaches a user: bad input is refused with one line before it can overflow,
+    # and what is left (an arccos at exactly 1, a mean of nothing) is handled where it happens
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return _main(args)
+
+
+def _main(args: argparse.Namespace) -> int:
     try:
         if args.cmd == "retarget":
             from .blender import retarget  # noqa: PLC0415 - bpy only for the commands that need it
@@ -154,8 +167,12 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"fingers: not solved ({fr['reason']})")
             return 0
         if args.cmd == "synth":
-            if args.noise_mm < 0:
-                raise AvatarGoError(f"--noise-mm {args.noise_mm:g}: must be 0 or more")
+            if not (0 <= args.noise_mm <= 100):  # written so that NaN fails too
+                raise AvatarGoError(f"--noise-mm {args.noise_mm:g}: must be between 0 and 100")
+            if not (0 <= args.seed < 2**63):
+                raise AvatarGoError(f"--seed {args.seed}: must be 0 or more")
+            if args.seconds is not None and not (0 < args.seconds <= 86400):
+                raise AvatarGoError(f"--seconds {args.seconds:g}: must be more than 0 (and at most a day)")
             if not (1.0 <= args.rate <= 2000.0):
                 raise AvatarGoError(f"--rate {args.rate:g}: must be between 1 and 2000 Hz")
             if not os.path.isdir(os.path.dirname(os.path.abspath(args.out))):

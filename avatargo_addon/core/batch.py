@@ -23,7 +23,7 @@ from .files import check_output, load_bone_map, load_calibration
 from .grip import FingerOptions
 from .humanoid import HumanoidMap
 from .logio import CONTROLLER_KEY, TrackerLog, read_log
-from .presses import find_presses
+from .presses import PRESS_DEBOUNCE_S, find_presses
 from .sampling import mean_pose, sample_track, sample_trigger
 from .skeleton import Rig, TPose, compute_tpose
 from .solve import Pose, SolverSetup, prepare, residuals, solve, to_basis
@@ -55,7 +55,7 @@ class Options:
 
     def validate(self) -> None:
         """One-line errors for values no run can use."""
-        if self.fps <= 0 or self.fps > 1000:
+        if not (0 < self.fps <= 1000):  # written so that NaN fails too
             raise AvatarGoError(f"--fps {self.fps:g}: must be between 0 and 1000")
         if self.scale is not None and not (0.05 < self.scale < 20):
             raise AvatarGoError(f"--scale {self.scale:g}: must be between 0.05 and 20")
@@ -148,6 +148,8 @@ def solve_log(inputs: Inputs, rig: Rig, opts: Options, timings: dict[str, float]
             log, rig, tpose, mode=opts.offsets, scale=opts.scale, t_tpose=opts.tpose_at, t_capture=opts.capture_at
         )
     timings["calibrate_s"] = time.perf_counter() - t
+    for w in calib.warnings:
+        opts.warn(w)
     opts.say(
         f"calibrated ({calib.mode} offsets): scale {calib.scale:.4f}, T-pose at {calib.t_tpose:.2f} s, "
         f"capture at {calib.t_capture:.2f} s"
@@ -196,9 +198,16 @@ def finger_options(log: TrackerLog, opts: Options) -> FingerOptions | None:
     return FingerOptions(controller=ctrl.name, curl_deg=opts.finger_curl, fit=opts.grip_fit, mode=opts.finger_descent)
 
 
+#: the most frames one retarget bakes (92 hours at 30 fps): longer logs are split first
+MAX_FRAMES = 10_000_000
+
+
 def frame_times(log: TrackerLog, fps: float) -> np.ndarray:
     """The times of the baked frames: the log's first sample, then every 1/fps to its last."""
     n = int(np.floor((log.t1 - log.t0) * fps + 1e-9)) + 1
+    if n > MAX_FRAMES:
+        raise AvatarGoError(f"{log.path}: {log.t1 - log.t0:.0f} s at {fps:g} fps is {n} frames, "
+                            f"more than {MAX_FRAMES}: split the log or lower --fps")
     return log.t0 + np.arange(n) / fps
 
 
@@ -211,7 +220,10 @@ def sample_devices(
         dev = calib.roles[r]
         if dev not in log.devices:
             raise AvatarGoError(f"{log.path}: the calibration's {r} device '{dev}' is not in this log")
-        p, q, h = sample_track(log.devices[dev].in_blender(), times)
+        track = log.devices[dev]
+        if not track.valid.any():
+            raise AvatarGoError(f"{log.path}: the {r} device '{dev}' has no valid sample (valid=0 on every row)")
+        p, q, h = sample_track(track.in_blender(), times)
         P.append(p)
         Q.append(q)
         held[r] = int(h.sum())
@@ -295,14 +307,14 @@ def find_still_tpose(log: TrackerLog, min_duration: float = 1.0) -> tuple[float,
         return None
     pos = {}
     for d in log.devices.values():
-        p, _, _ = sample_track(d.in_blender(), times)
-        pos[d.id] = p
+        if d.valid.any():
+            pos[d.id] = sample_track(d.in_blender(), times)[0]
     speed = np.zeros(times.size)
     for p in pos.values():
         v = np.linalg.norm(np.gradient(p, 1.0 / rate, axis=0), axis=1)
         speed = np.maximum(speed, v)
-    hmd = log.by_class("hmd")
-    ctrls = log.by_class("controller")
+    hmd = [d for d in log.by_class("hmd") if d.id in pos]
+    ctrls = [d for d in log.by_class("controller") if d.id in pos]
     if not hmd or len(ctrls) < 2:
         return None
     h = pos[hmd[0].id][:, 2]
@@ -341,7 +353,9 @@ def calibrate(
             t_tpose, t_capture = float(log.meta["tpose_at"]), float(log.meta["capture_at"])
         except ValueError:
             raise CalibrationError(f"{log.path}: metadata tpose_at/capture_at are not numbers") from None
-    presses = find_presses(log)
+    found = find_presses(log)
+    presses = found.used
+    notes: list[str] = []
     if t_tpose is None or t_capture is None:
         if t_tpose is None and t_capture is None and len(presses) >= 2:
             t_tpose, t_capture = presses[0], presses[1]
@@ -352,16 +366,20 @@ def calibrate(
             earlier = [p for p in presses if p < t_capture - 0.5]
             t_tpose = earlier[0] if earlier else t_capture
         else:
+            n = len(presses)
+            what = f"found {n} trigger press{'es' if n != 1 else ''} (needs 2: T-pose, then capture)"
+            if presses or found.ignored:  # the user pressed: never guess around their presses
+                ignored = "".join(f"; {m}" for m in found.messages()[:2])
+                raise CalibrationError(f"{log.path}: {what}{ignored}; pass --tpose-at SEC and --capture-at SEC "
+                                       "with the times of the T-pose and of the capture")
             win = find_still_tpose(log)
             if win is None:
-                n = len(presses)
-                raise CalibrationError(
-                    f"{log.path}: found {n} trigger press{'es' if n != 1 else ''} (needs 2: T-pose, then capture) "
-                    "and no still "
-                    "T-pose; pass --tpose-at SEC (and --capture-at SEC) with the times of the T-pose"
-                )
+                raise CalibrationError(f"{log.path}: {what} and no still T-pose; pass --tpose-at SEC "
+                                       "(and --capture-at SEC) with the times of the T-pose")
             a, b = win
             t_tpose, t_capture = a + (b - a) / 3.0, a + 2.0 * (b - a) / 3.0
+            notes.append(f"no trigger presses: the T-pose and the capture were taken from a still T-pose "
+                         f"at {a:.2f}-{b:.2f} s")
     for name, t in (("T-pose", t_tpose), ("capture", t_capture)):
         if not (log.t0 - 1e-9 <= t <= log.t1 + 1e-9):
             raise CalibrationError(
@@ -369,7 +387,12 @@ def calibrate(
             )
     if t_capture < t_tpose:
         raise CalibrationError(f"{log.path}: capture ({t_capture:g} s) comes before the T-pose ({t_tpose:g} s)")
-    pts = {d.id: (d.cls,) + mean_pose(d.in_blender(), t_tpose) for d in log.devices.values()}
+    # devices that never tracked (valid=0 throughout) have no pose: the T-pose names what is missing
+    pts = {d.id: (d.cls,) + mean_pose(d.in_blender(), t_tpose) for d in log.devices.values() if d.valid.any()}
     ident, placement = tpose_step(pts, tpose, {d.id: d.role for d in log.devices.values() if d.role}, scale)
     capture = {dev: mean_pose(log.devices[dev].in_blender(), t_capture) for dev in ident.roles.values()}
-    return capture_step(rig, tpose, ident, placement, pts, capture, mode, float(t_tpose), float(t_capture))
+    calib = capture_step(rig, tpose, ident, placement, pts, capture, mode, float(t_tpose), float(t_capture))
+    # the presses the debounce ignored up to the capture (the ones the walk-in may have lost)
+    calib.warnings.extend(notes + [m for (t, _), m in zip(found.ignored, found.messages())
+                                   if t <= t_capture + PRESS_DEBOUNCE_S])
+    return calib

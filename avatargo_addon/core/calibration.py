@@ -11,6 +11,7 @@ from __future__ import annotations
 import copy
 import json
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -255,42 +256,64 @@ class Calibration:
         }
 
     @classmethod
-    def from_json(cls, d: dict, source: str = "calibration") -> Calibration:
+    def from_json(cls, d: Any, source: str = "calibration") -> Calibration:
+        """A calibration from :meth:`to_json`'s shape; anything else (another JSON value, missing or
+        mistyped keys, non-finite numbers, a scale that is not positive, an unknown mode or role)
+        raises :class:`CalibrationError` naming ``source`` and what is wrong."""
+
+        def vec(v: Any, n: int, what: str) -> np.ndarray:
+            a = np.array(v, dtype=float)
+            if a.shape != (n,) or not np.isfinite(a).all():
+                raise ValueError(f"'{what}' must be {n} finite numbers")
+            return a
+
+        def num(v: Any, what: str) -> float:
+            if isinstance(v, bool) or not isinstance(v, int | float) or not np.isfinite(v):
+                raise ValueError(f"'{what}' must be a finite number")
+            return float(v)
+
+        def quat(v: Any, what: str) -> np.ndarray:
+            q = vec(v, 4, what)
+            if np.linalg.norm(q) < 1e-9:
+                raise ValueError(f"'{what}' is a zero quaternion")
+            return rq.qnormalize(q)
+
+        def poses(v: Any, what: str) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+            if not isinstance(v, dict) or not all(isinstance(x, dict) for x in v.values()):
+                raise ValueError(f"'{what}' must be an object of role -> {{position, rotation}}")
+            unknown = [r for r in v if r not in DEVICE_ROLES]
+            if unknown:
+                raise ValueError(f"unknown role(s) in '{what}': {', '.join(map(str, unknown))}")
+            return {r: (vec(x["position"], 3, f"{what}.{r}.position"), quat(x["rotation"], f"{what}.{r}.rotation"))
+                    for r, x in v.items()}
+
         try:
+            if not isinstance(d, dict):
+                raise ValueError(f"a JSON object is needed, not {type(d).__name__}")
             if d.get("format") != "avatargo-calibration":
-                raise KeyError("format")
-            pl = Placement(
-                scale=float(d["scale"]),
-                yaw=float(d["yaw"]),
-                centre=np.array(d["centre"], float),
-                anchor=np.array(d["anchor"], float),
-            )
-            offs = {
-                r: (np.array(v["position"], float).reshape(3), rq.qnormalize(np.array(v["rotation"], float).reshape(4)))
-                for r, v in d["offsets"].items()
-            }
-            missing = [r for r in DEVICE_ROLES if r not in offs or r not in d["roles"]]
+                raise ValueError("its 'format' is not 'avatargo-calibration'")
+            scale = num(d["scale"], "scale")
+            if not scale > 0:
+                raise ValueError(f"'scale' must be positive, not {scale:g}")
+            pl = Placement(scale=scale, yaw=num(d["yaw"], "yaw"), centre=vec(d["centre"], 3, "centre"),
+                           anchor=vec(d["anchor"], 3, "anchor"))
+            offs = poses(d["offsets"], "offsets")
+            roles = d["roles"]
+            if not isinstance(roles, dict) or not all(isinstance(x, str) and x for x in roles.values()):
+                raise ValueError("'roles' must be an object of role -> device serial")
+            missing = [r for r in DEVICE_ROLES if r not in offs or r not in roles]
             if missing:
-                raise KeyError(", ".join(missing))
-            return cls(
-                mode=str(d["mode"]),
-                roles={k: str(v) for k, v in d["roles"].items()},
-                placement=pl,
-                forward=np.array(d["forward"], float),
-                offsets=offs,
-                w0=np.array(d["w0"], float),
-                t_tpose=float(d["t_tpose"]),
-                t_capture=float(d["t_capture"]),
-                rig_name=str(d.get("rig", "")),
-                device_poses={
-                    r: (
-                        np.array(v["position"], float).reshape(3),
-                        rq.qnormalize(np.array(v["rotation"], float).reshape(4)),
-                    )
-                    for r, v in d.get("device_poses", {}).items()
-                },
-            )
-        except (KeyError, TypeError, ValueError) as exc:
+                raise ValueError(f"no offsets or device for {', '.join(missing)}")
+            mode = d["mode"]
+            if mode not in OFFSET_MODES:
+                raise ValueError(f"'mode' must be one of {', '.join(OFFSET_MODES)}")
+            return cls(mode=mode, roles={r: roles[r] for r in DEVICE_ROLES}, placement=pl,
+                       forward=vec(d["forward"], 3, "forward"), offsets=offs, w0=vec(d["w0"], 3, "w0"),
+                       t_tpose=num(d["t_tpose"], "t_tpose"), t_capture=num(d["t_capture"], "t_capture"),
+                       rig_name=str(d.get("rig", "")), device_poses=poses(d.get("device_poses", {}), "device_poses"))
+        except KeyError as exc:
+            raise CalibrationError(f"{source}: not a valid avatargo calibration (no {exc})") from None
+        except (TypeError, ValueError) as exc:
             raise CalibrationError(f"{source}: not a valid avatargo calibration ({exc})") from None
 
     def rescaled(self, scale: float) -> Calibration:

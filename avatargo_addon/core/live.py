@@ -156,8 +156,11 @@ class Session:
         self.stats.invalid += int((~s.valid).sum())
         if self._ctrl.shape[0] != len(devices):
             self._ctrl = np.array([d.cls == "controller" for d in devices])
+        seen = len(self.press.found.ignored)
         for t in self.press.feed(s.t, s.dev, s.trigger, self._ctrl):
             self.on_press(t)
+        if len(self.press.found.ignored) > seen and self.phase != "ready":
+            self.warnings.extend(self.press.found.messages()[seen:])  # the panel says a press was lost
         if self.recorder is not None:
             self.recorder.write(s, devices)
         else:
@@ -234,7 +237,7 @@ class Session:
         self._capture = None
         self.driving = False
         self.phase = "walk_in"
-        self.warnings = list(ident.warnings)
+        self.warnings = list(ident.warnings) + self.press.found.messages()  # presses lost so far
         self._show_mannequin()
         self.message = (f"Scale {placement.scale:.3f}: walk into the avatar, match its pose, "
                         "then press a trigger (or Capture)")

@@ -30,6 +30,11 @@ from .sampling import PoseTrack
 
 VERSION = "1"
 REQUIRED_COLUMNS = ("t", "device", "class", "px", "py", "pz", "qw", "qx", "qy", "qz")
+#: the bounds beyond which a value is refused: positions (metres from the play area's origin), the
+#: components of a quaternion (written unit or close to it), times (seconds; about 31 years)
+MAX_POSITION_M = 1000.0
+MAX_QUATERNION = 1000.0
+MAX_TIME_S = 1.0e9
 ALL_COLUMNS = ("t", "device", "class", "role", "px", "py", "pz", "qw", "qx", "qy", "qz", "valid", "trigger", "grip")
 #: the ``source`` metadata of logs recorded by the live add-on (they are written line by line)
 LIVE_SOURCE = "avatargo live"
@@ -106,28 +111,30 @@ def _fail(path: str, line: int | None, msg: str) -> LogFormatError:
 def _parse_float_column(path: str, name: str, col: list[str], lines: np.ndarray, optional: bool) -> np.ndarray:
     """Strings -> float64 in one C-level pass; on failure find the first offending line for the message.
 
-    Empty fields of optional columns become NaN (missing); NaN or inf written in the file are errors.
+    Empty (or blank) fields of optional columns become NaN (missing); NaN or inf written in the
+    file are errors.
     """
-    empty_mark = -1.0e300  # stands for an empty field while parsing; never a valid value here
     try:
         if optional:
-            vals = np.array([float(x) if x else empty_mark for x in col], dtype=np.float64)
+            vals = np.array([float(x) if x else np.nan for x in col], dtype=np.float64)
         else:
             vals = np.fromiter(map(float, col), dtype=np.float64, count=len(col))
     except ValueError:
+        vals = np.empty(len(col))
         for i, x in enumerate(col):
             if not x.strip():
                 if optional:
+                    vals[i] = np.nan
                     continue
                 raise _fail(path, int(lines[i]), f"column '{name}': empty value") from None
             try:
-                float(x)
+                vals[i] = float(x)
             except ValueError:
                 raise _fail(path, int(lines[i]), f"column '{name}': cannot parse '{x.strip()}' as a number") from None
-        raise
     bad = ~np.isfinite(vals)
-    if optional:
-        vals[vals == empty_mark] = np.nan
+    if optional and bad.any():
+        # NaN from an empty field is fine
+        bad &= np.fromiter((bool(x.strip()) for x in col), dtype=bool, count=len(col))
     if bad.any():
         i = int(np.argmax(bad))
         raise _fail(path, int(lines[i]), f"column '{name}': non-finite value '{col[i].strip()}'")
@@ -228,7 +235,8 @@ def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bo
     if '"' in body_text:
         body = body_text.split("\n")
         n = len(body)
-        rows = list(csv.reader(body))
+        # line by line: a stray quote must not join lines into one row
+        rows = [next(csv.reader([line]), []) for line in body]
         lens = np.fromiter((len(r) for r in rows), dtype=np.int64, count=n)
         flat = [f for r in rows for f in r] if (lens == ncol).all() else []
     else:
@@ -303,6 +311,15 @@ def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bo
     classes = per_device(devs, text_column("class", CLASSES))
     roles_of = per_device(devs, text_column("role", DEVICE_ROLES + ("",))) if "role" in col else {}
 
+    for names, bound, what in ((("px", "py", "pz"), MAX_POSITION_M, "m: no tracked room is that large"),
+                               (("qw", "qx", "qy", "qz"), MAX_QUATERNION, ": not an orientation"),
+                               (("t",), MAX_TIME_S, " s: not a time in seconds")):
+        for name in names:
+            big = np.abs(num[name]) > bound
+            if big.any():
+                j = int(np.argmax(big))
+                value = col[name][j].strip()
+                raise _fail(path, int(line_no[j]), f"column '{name}': {value} is beyond ±{bound:g}{what}")
     q = np.stack((num["qw"], num["qx"], num["qy"], num["qz"]), axis=-1)
     qn = np.linalg.norm(q, axis=-1)
     if (qn < 1e-9).any():

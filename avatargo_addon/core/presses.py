@@ -1,24 +1,56 @@
 """Trigger presses, the Walk-In-Avatar's two signals (no bpy): one rule for logs and live sessions.
 
 A press is a controller's trigger rising through :data:`PRESS_THRESHOLD` (a sample without a
-trigger value is not pressed). Presses closer than :data:`PRESS_DEBOUNCE_S` to the last one count
-once, whichever controller made them (a press seen on both controllers, and the input block after
-each step of the original).
+trigger value is not pressed). A press less than :data:`PRESS_DEBOUNCE_S` after the last one that
+counted, on any controller, is ignored: a double click, a trigger that bounces about the threshold,
+or both triggers pulled together for one step. The debounce is the shortest that rejects a double
+click: desktop systems take two clicks up to 500 ms apart as one double click (Windows' default
+double-click time is 500 ms; people's own double clicks are about 100-300 ms apart), while the two
+steps of the walk-in are seconds apart (the user walks into the avatar between them). An ignored
+press that was not simultaneous with the counted one (more than :data:`SIMULTANEOUS_S` after it) is
+kept in :attr:`Presses.ignored`, so that the user is told instead of the press vanishing.
 """
 from __future__ import annotations
 
-import math
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from .logio import TrackerLog
 
 PRESS_THRESHOLD = 0.5
-PRESS_DEBOUNCE_S = 1.0
+PRESS_DEBOUNCE_S = 0.5
+#: presses this close to the counted one are the same press (both triggers pulled at once): not reported
+SIMULTANEOUS_S = 0.05
 
 
-def find_presses(log: TrackerLog, threshold: float = PRESS_THRESHOLD) -> list[float]:
-    """Times of the presses in a recorded log, in order (see the module docstring)."""
+@dataclass
+class Presses:
+    """The presses that counted (times, in order) and the ones the debounce ignored: (time, seconds
+    after the press that counted before it)."""
+
+    used: list[float] = field(default_factory=list)
+    ignored: list[tuple[float, float]] = field(default_factory=list)
+
+    def add(self, t: float) -> bool:
+        """One rising edge at ``t`` (in time order): True when it counts as a press."""
+        if self.used and t - self.used[-1] <= PRESS_DEBOUNCE_S:
+            gap = t - self.used[-1]
+            if gap > SIMULTANEOUS_S:
+                self.ignored.append((t, gap))
+            return False
+        self.used.append(t)
+        return True
+
+    def messages(self) -> list[str]:
+        """One line per ignored press, for stderr, the report and the panel."""
+        return [f"a trigger press at {t:.2f} s came {gap:.2f} s after the one before and was ignored "
+                f"(presses less than {PRESS_DEBOUNCE_S:g} s apart count once: press again, a moment later)"
+                for t, gap in self.ignored]
+
+
+def find_presses(log: TrackerLog, threshold: float = PRESS_THRESHOLD) -> Presses:
+    """The presses in a recorded log (see the module docstring)."""
     times: list[float] = []
     for d in log.by_class("controller"):
         if d.trigger is None:
@@ -26,11 +58,9 @@ def find_presses(log: TrackerLog, threshold: float = PRESS_THRESHOLD) -> list[fl
         tr = np.nan_to_num(d.trigger, nan=0.0) >= threshold
         prev = np.concatenate(([False], tr[:-1]))
         times.extend(float(x) for x in d.t[tr & ~prev])
-    times.sort()
-    out: list[float] = []
-    for t in times:
-        if not out or t - out[-1] > PRESS_DEBOUNCE_S:
-            out.append(t)
+    out = Presses()
+    for t in sorted(times):
+        out.add(t)
     return out
 
 
@@ -39,16 +69,18 @@ class PressDetector:
 
     def __init__(self) -> None:
         self._down = np.zeros(0, dtype=bool)  # per device row: the trigger was down at its last sample
-        self._last = -math.inf
-        self.presses: list[float] = []
+        self.found = Presses()
+
+    @property
+    def presses(self) -> list[float]:
+        return self.found.used
 
     def feed(self, t: np.ndarray, dev: np.ndarray, trigger: np.ndarray, is_controller: np.ndarray) -> list[float]:
         """Samples in time order (times, device rows, trigger values with NaN for none) and which
-        device rows are controllers; returns the presses among them (also kept in :attr:`presses`)."""
+        device rows are controllers; returns the presses among them that count."""
         if self._down.shape[0] < is_controller.shape[0]:
-            self._down = np.concatenate(
-                (self._down, np.zeros(is_controller.shape[0] - self._down.shape[0], dtype=bool))
-            )
+            more = is_controller.shape[0] - self._down.shape[0]
+            self._down = np.concatenate((self._down, np.zeros(more, dtype=bool)))
         ctrl = is_controller[dev]
         down = ctrl & (trigger >= PRESS_THRESHOLD)  # NaN (no trigger) is not pressed
         if not down.any() and not self._down.any():
@@ -56,11 +88,8 @@ class PressDetector:
         new = []
         for k in np.nonzero(ctrl)[0]:
             d = int(dev[k])
-            if down[k] and not self._down[d]:
-                tk = float(t[k])
-                if tk - self._last > PRESS_DEBOUNCE_S:
-                    self._last = tk
-                    self.presses.append(tk)
-                    new.append(tk)
+            if down[k] and not self._down[d] and self.found.add(float(t[k])):
+                new.append(float(t[k]))
             self._down[d] = bool(down[k])
         return new
+
