@@ -23,8 +23,16 @@ from .core.logio import write_log
 from .core.synth import synthesize
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, with its errors as one line like every other error (``-h`` prints the usage)."""
+
+    def error(self, message: str):  # type: ignore[override]
+        where = self.prog.removeprefix("avatargo").strip()
+        self.exit(2, f"avatargo: error: {where + ': ' if where else ''}{message} (see {self.prog} -h)\n")
+
+
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="avatargo", description="AvatarGo: plug-and-play self-avatars from VR trackers.")
+    p = _Parser(prog="avatargo", description="AvatarGo: plug-and-play self-avatars from VR trackers.")
     sub = p.add_subparsers(dest="cmd", required=True)
 
     r = sub.add_parser("retarget", help="retarget a recorded tracker log onto a humanoid rig")

@@ -714,3 +714,28 @@ def test_the_live_driver_checks_blender_s_evaluation_once_after_the_capture(repl
     d = replay_run["driver"]
     assert d.check is not None and d.check["frames"] == 1
     assert d.check["worst"]["mm"] <= 0.5, d.check
+
+
+def test_map_bones_and_apply_scale_report_errors_instead_of_raising(addon, cmu_log_path):
+    """An operator's error is a report (in Python, bpy.ops raises it as a RuntimeError carrying the
+    message), never a Python traceback out of the operator."""
+    bpy.ops.wm.read_homefile(use_empty=True)
+    data = bpy.data.armatures.new("empty")
+    ob = bpy.data.objects.new("Empty rig", data)
+    bpy.context.scene.collection.objects.link(ob)
+    bpy.context.view_layer.objects.active = ob
+    with pytest.raises(RuntimeError) as err:
+        bpy.ops.avatargo.map_bones()
+    assert "has no bones" in str(err.value) and "Traceback" not in str(err.value)
+    bpy.ops.avatargo.import_avatar(filepath=RIGS["mixamo"])
+    sc = bpy.context.scene.avatargo
+    sc.source, sc.replay_path = "REPLAY", cmu_log_path
+    d = _drive(700)
+    assert d.session.phase == "ready"
+    d.session.calib.device_poses.clear()  # a calibration that cannot be rescaled
+    sc.scale = 1.3
+    with pytest.raises(RuntimeError) as err:
+        bpy.ops.avatargo.rescale()
+    assert "cannot be rescaled" in str(err.value) and "Traceback" not in str(err.value)
+    sc.scale = 0.0
+    bpy.ops.avatargo.session_stop()

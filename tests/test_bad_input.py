@@ -1,0 +1,139 @@
+"""Inputs found, tried as a new user would, to end in an internal error: each is now a result or
+one line and exit 2, nothing written, no numpy warning."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from avatargo_addon.core.logio import read_log, write_log
+
+from conftest import CMU_CLIP, RIGS, run_cli
+
+
+def _one_error_line(r, needle: str) -> None:
+    assert r.returncode == 2, (r.returncode, r.stderr)
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("avatargo: error:"), r.stderr
+    assert needle in lines[0], lines[0]
+    assert "Warning" not in r.stderr and "Traceback" not in r.stderr
+
+
+def test_blank_optional_fields_read_as_missing(tmp_path):
+    p = tmp_path / "w.csv"
+    p.write_text("# avatargo-log: 1\nt,device,class,role,px,py,pz,qw,qx,qy,qz,valid,trigger,grip\n"
+                 "0.0,A,controller,,0,1,0,1,0,0,0,1, ,  \n0.1,A,controller,,0,1,0,1,0,0,0,1,0.5,1\n")
+    d = read_log(str(p)).devices["A"]
+    assert np.isnan(d.trigger[0]) and np.isnan(d.grip[0]) and d.trigger[1] == 0.5
+
+
+def test_a_value_of_minus_1e300_is_a_number_not_a_missing_field(tmp_path):
+    p = tmp_path / "m.csv"
+    p.write_text("# avatargo-log: 1\nt,device,class,role,px,py,pz,qw,qx,qy,qz,valid,trigger,grip\n"
+                 "0.0,A,controller,,0,1,0,1,0,0,0,1,-1e300,\n")
+    with pytest.raises(Exception, match="outside 0..1"):
+        read_log(str(p))
+
+
+@pytest.mark.parametrize(("column", "value", "needle"), [
+    ("px", "1e20", "no tracked room"), ("pz", "-1e300", "no tracked room"), ("qx", "1e200", "not an orientation"),
+    ("t", "1e15", "not a time")])
+def test_values_no_room_holds_are_refused(cmu_log_path, tmp_path, column, value, needle):
+    log = read_log(cmu_log_path)
+    d = next(iter(log.devices.values()))
+    k = {"px": 0, "py": 1, "pz": 2}.get(column)
+    if column == "t":
+        d.t = d.t.copy()
+        d.t[-1] = float(value)
+    elif k is not None:
+        d.p = d.p.copy()
+        d.p[5, k] = float(value)
+    else:
+        d.q = d.q.copy()
+        d.q[5, 1] = float(value)
+    p = tmp_path / "big.csv"
+    write_log(p, log)
+    r = run_cli("retarget", RIGS["cmu"], str(p), "-o", str(tmp_path / "o.bvh"), "-q", "--no-fingers")
+    _one_error_line(r, needle)
+    assert not (tmp_path / "o.bvh").exists()
+
+
+def test_a_device_that_never_tracked_is_named(cmu_log_path, tmp_path):
+    log = read_log(cmu_log_path)
+    d = next(x for x in log.devices.values() if x.cls == "tracker")
+    d.valid = np.zeros(d.n, dtype=bool)
+    p = tmp_path / "dead.csv"
+    write_log(p, log)
+    r = run_cli("retarget", RIGS["cmu"], str(p), "-o", str(tmp_path / "o.bvh"), "-q", "--no-fingers")
+    _one_error_line(r, "T-pose needs 1 hmd, 2 controllers, 3 trackers; found 1 hmd, 2 controllers, 2 trackers")
+
+
+@pytest.mark.parametrize(("flag", "needle"), [("--fps", "--fps"), ("--scale", "--scale"),
+                                             ("--finger-curl", "--finger-curl"), ("--tpose-at", "the T-pose time")])
+@pytest.mark.parametrize("value", ["nan", "inf"])
+def test_nan_and_inf_flags_are_refused(cmu_log_path, tmp_path, flag, needle, value):
+    r = run_cli("retarget", RIGS["cmu"], cmu_log_path, "-o", str(tmp_path / "o.bvh"), "-q", flag, value)
+    _one_error_line(r, needle)
+
+
+@pytest.mark.parametrize(("args", "needle"), [
+    (["--seed", "-1"], "--seed"), (["--seconds", "0"], "--seconds"), (["--noise-mm", "nan"], "--noise-mm"),
+    (["--seconds", "nan"], "--seconds"), (["--rate", "inf"], "--rate")])
+def test_synth_flags_out_of_range_are_refused(tmp_path, args, needle):
+    out = tmp_path / "s.csv"
+    r = run_cli("synth", CMU_CLIP, "-o", str(out), *args)
+    _one_error_line(r, needle)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize(("content", "needle"), [
+    ("[1, 2, 3]", "a JSON object is needed"), ('{"format": "avatargo-calibration"}', "no 'scale'"),
+    (None, "'scale' must be positive")])
+def test_bad_calibration_files_are_one_line(cmu_log_path, tmp_path, content, needle):
+    cal = tmp_path / "cal.json"
+    if content is None:  # a real calibration with a zero scale
+        rep = tmp_path / "r.json"
+        assert run_cli("retarget", RIGS["cmu"], cmu_log_path, "-o", str(tmp_path / "a.bvh"), "--report", str(rep),
+                       "-q", "--no-fingers").returncode == 0
+        data = json.loads(rep.read_text())["calibration"]
+        data["scale"] = 0
+        content = json.dumps(data)
+    cal.write_text(content)
+    r = run_cli("retarget", RIGS["cmu"], cmu_log_path, "-o", str(tmp_path / "o.bvh"), "--calibration", str(cal), "-q")
+    _one_error_line(r, needle)
+
+
+def test_a_double_click_is_reported_and_the_run_says_what_to_do(cmu_log_path, tmp_path):
+    """The capture press made as a double click 0.3 s after the T-pose's: the debounce ignores it,
+    and the run says so instead of stopping with a bare 'found 1 trigger press'."""
+    log = read_log(cmu_log_path)
+    for c in log.by_class("controller"):  # no later presses at all
+        c.trigger = np.where(c.t > 3.0, 0.0, c.trigger)
+    right = next(x for x in log.devices.values() if x.role == "right_hand")
+    trig = right.trigger.copy()
+    t_double = 1.5 + 0.3  # the press lasts 0.25 s: pressed again 50 ms after letting go
+    trig[(right.t >= t_double) & (right.t < t_double + 0.1)] = 1.0
+    right.trigger = trig
+    p = tmp_path / "dbl.csv"
+    write_log(p, log)
+    r = run_cli("retarget", RIGS["cmu"], str(p), "-o", str(tmp_path / "o.bvh"), "-q", "--no-fingers")
+    _one_error_line(r, "found 1 trigger press")
+    assert "came 0.30 s after the one before and was ignored" in r.stderr
+
+
+def test_an_ignored_press_before_the_capture_is_in_the_report(cmu_log_path, tmp_path):
+    log = read_log(cmu_log_path)
+    right = next(x for x in log.devices.values() if x.role == "right_hand")
+    trig = right.trigger.copy()
+    t_double = 5.5 + 0.35  # a double click on the capture press (held 0.25 s, pressed again 0.1 s later)
+    trig[(right.t >= t_double) & (right.t < t_double + 0.1)] = 1.0
+    right.trigger = trig
+    p = tmp_path / "dbl.csv"
+    write_log(p, log)
+    rep = tmp_path / "r.json"
+    r = run_cli("retarget", RIGS["cmu"], str(p), "-o", str(tmp_path / "o.bvh"), "--report", str(rep), "-q",
+                "--no-fingers")
+    assert r.returncode == 0, r.stderr
+    assert "was ignored" in r.stderr  # on stderr even with -q
+    assert any("was ignored" in w for w in json.loads(rep.read_text())["warnings"])

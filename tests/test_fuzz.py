@@ -1,0 +1,191 @@
+"""Property-based fuzzing (hypothesis) of everything a user hands the tool: tracker logs, calibration
+files, bone maps and the command line's flags. Whatever comes in, the outcome is a result or one
+clear error (exit 2), never an internal error, a traceback, a numpy warning or a partial file.
+
+The budgets are bounded so the suite stays quick; ``AVATARGO_FUZZ=N`` multiplies them.
+"""
+from __future__ import annotations
+
+import json
+import os
+import warnings
+
+import numpy as np
+import pytest
+from conftest import RIGS, run_cli
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from avatargo_addon.core.errors import AvatarGoError
+from avatargo_addon.core.files import load_bone_map, load_calibration
+from avatargo_addon.core.logio import read_log
+
+SCALE = int(os.environ.get("AVATARGO_FUZZ", "1"))
+FAST = settings(max_examples=300 * SCALE, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+SLOW = settings(max_examples=12 * SCALE, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+
+HEADER = "# avatargo-log: 1\nt,device,class,role,px,py,pz,qw,qx,qy,qz,valid,trigger,grip\n"
+ROW = "{t},{d},{c},,{x},1.5,0.2,1,0,0,0,{v},{tr},\n"
+
+numbers = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-10**12, 10**12),
+                    st.sampled_from(["1e20", "1e300", "-0", " ", "", "nan", "inf", "0x10", "1,5", '"3"', "1_0"]))
+
+
+def _clean(fn, *args):
+    """Run ``fn``: a user's error is fine, anything else (and any RuntimeWarning) fails."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        try:
+            return fn(*args)
+        except AvatarGoError as exc:
+            msg = str(exc)
+    assert msg and "\n" not in msg, msg  # one line, saying something
+    return None
+
+
+@pytest.fixture(scope="module")
+def log_text(cmu_log_path):
+    with open(cmu_log_path, encoding="utf-8") as fh:
+        return fh.read()
+
+
+@FAST
+@given(data=st.data())
+def test_the_log_reader_never_fails_inside_on_mutated_logs(tmp_path, log_text, data):
+    """A real log with a few bytes flipped, lines cut, duplicated or dropped."""
+    head = log_text[:30000]
+    raw = bytearray(head.encode())
+    for _ in range(data.draw(st.integers(1, 8))):
+        op = data.draw(st.sampled_from(["flip", "insert", "delete", "swapline"]))
+        i = data.draw(st.integers(0, len(raw) - 1))
+        if op == "flip":
+            raw[i] = data.draw(st.integers(0, 255))
+        elif op == "insert":
+            raw[i:i] = data.draw(st.binary(min_size=1, max_size=6))
+        elif op == "delete":
+            del raw[i : i + data.draw(st.integers(1, 40))]
+        else:
+            lines = bytes(raw).split(b"\n")
+            j = data.draw(st.integers(0, len(lines) - 1))
+            lines.insert(data.draw(st.integers(0, len(lines))), lines[j])
+            raw = bytearray(b"\n".join(lines))
+    p = tmp_path / "m.csv"
+    p.write_bytes(bytes(raw))
+    _clean(read_log, str(p))
+
+
+@FAST
+@given(values=st.lists(st.tuples(numbers, numbers, st.sampled_from(["0", "1", "", " 1", "2"]), numbers),
+                       min_size=1, max_size=8),
+       cls=st.sampled_from(["hmd", "controller", "tracker", "HMD", ""]))
+def test_the_log_reader_never_fails_inside_on_odd_values(tmp_path, values, cls):
+    text = HEADER + "".join(ROW.format(t=t, d="D1", c=cls, x=x, v=v, tr=tr) for t, x, v, tr in values)
+    p = tmp_path / "v.csv"
+    p.write_text(text)
+    log = _clean(read_log, str(p))
+    if log is not None:  # what is read is finite and bounded
+        d = log.devices["D1"]
+        assert np.isfinite(d.p).all() and np.isfinite(d.q).all() and (np.abs(d.p) <= 1000).all()
+
+
+def _calibration(cmu_log_path) -> dict:
+    from conftest import CMU_CLIP
+
+    from avatargo_addon.core.batch import calibrate
+    from avatargo_addon.core.bvh import guess_unit, read_bvh
+    from avatargo_addon.core.skeleton import compute_tpose
+    from avatargo_addon.core.synth import rig_from_bvh
+
+    clip = read_bvh(CMU_CLIP)
+    rig = rig_from_bvh(clip, guess_unit(clip)[1])
+    rig.map()
+    return calibrate(read_log(cmu_log_path), rig, compute_tpose(rig)).to_json()
+
+
+json_values = st.recursive(st.one_of(st.none(), st.booleans(), st.floats(), st.integers(), st.text(max_size=5)),
+                           lambda kids: st.one_of(st.lists(kids, max_size=4), st.dictionaries(st.text(max_size=5), kids,
+                                                                                                max_size=4)),
+                           max_leaves=12)
+
+
+@FAST
+@given(data=st.data())
+def test_calibration_files_load_or_say_why(tmp_path, cmu_log_path, data):
+    """A real calibration with keys dropped or replaced by any JSON value, or any JSON at all."""
+    good = _calibration(cmu_log_path)
+    if data.draw(st.booleans()):
+        d = json.loads(json.dumps(good))
+        for _ in range(data.draw(st.integers(1, 3))):
+            path = [data.draw(st.sampled_from(sorted(d)))]
+            node = d
+            while isinstance(node.get(path[-1]), dict) and data.draw(st.booleans()) and node[path[-1]]:
+                node = node[path[-1]]
+                path.append(data.draw(st.sampled_from(sorted(node))))
+            if data.draw(st.booleans()):
+                del node[path[-1]]
+            else:
+                node[path[-1]] = data.draw(json_values)
+    else:
+        d = data.draw(json_values)
+    p = tmp_path / "cal.json"
+    p.write_text(json.dumps(d))
+    cal = _clean(load_calibration, str(p))
+    if cal is not None:
+        assert cal.scale > 0 and np.isfinite(cal.placement.centre).all()
+
+
+@FAST
+@given(d=json_values)
+def test_bone_maps_load_or_say_why(tmp_path, d):
+    p = tmp_path / "map.json"
+    p.write_text(json.dumps(d))
+    m = _clean(load_bone_map, str(p))
+    assert m is None or all(isinstance(v, str) for v in m.values())
+
+
+flag_values = st.one_of(st.sampled_from(["nan", "inf", "-inf", "0", "-1", "1e9", "abc", "", "-0.0", "2"]),
+                        st.floats(allow_nan=False).map(repr), st.integers(-5, 10**6).map(str))
+RETARGET_FLAGS = ["--fps", "--scale", "--tpose-at", "--capture-at", "--finger-curl"]
+SYNTH_FLAGS = ["--seed", "--noise-mm", "--rate", "--seconds"]
+
+
+def _only_finished_files(folder, allowed: set[str]) -> None:
+    left = set(os.listdir(folder)) - allowed
+    assert not any(n.startswith(".avatargo-") or n.endswith(".part") for n in left), left
+
+
+@SLOW
+@given(flag=st.sampled_from(RETARGET_FLAGS), value=flag_values,
+       choice=st.sampled_from(["--controller", "--grip-fit", "--offsets", "--finger-descent", None]),
+       cval=st.sampled_from(["wiimote", "", "INDEX", "palm", "fixed", "paper", "nan"]))
+def test_every_retarget_flag_gives_a_result_or_one_line(tmp_path_factory, cmu_log_path, flag, value, choice, cval):
+    d = tmp_path_factory.mktemp("fz")
+    out = d / "out.bvh"
+    args = ["retarget", RIGS["cmu"], cmu_log_path, "-o", str(out), "--report", str(d / "r.json"), "--no-fingers",
+            "-q", flag, value] + ([choice, cval] if choice else [])
+    r = run_cli(*args)
+    assert r.returncode in (0, 2), r.stderr
+    assert "Traceback" not in r.stderr and "internal error" not in r.stderr and "Warning" not in r.stderr, r.stderr
+    if r.returncode == 2:
+        errors = [x for x in r.stderr.strip().splitlines() if "error" in x]
+        assert len(errors) == 1, r.stderr
+        assert not out.exists()
+    _only_finished_files(d, {"out.bvh", "r.json"})
+
+
+@SLOW
+@given(flag=st.sampled_from(SYNTH_FLAGS), value=flag_values)
+def test_every_synth_flag_gives_a_log_or_one_line(tmp_path_factory, flag, value):
+    from conftest import CMU_CLIP
+
+    d = tmp_path_factory.mktemp("fs")
+    out = d / "s.csv"
+    extra = [] if flag == "--seconds" else ["--seconds", "2"]
+    r = run_cli("synth", CMU_CLIP, "-o", str(out), flag, value, *extra)
+    assert r.returncode in (0, 2), r.stderr
+    assert "Traceback" not in r.stderr and "internal error" not in r.stderr, r.stderr
+    if r.returncode == 0:
+        assert read_log(str(out)).rows > 0
+    else:
+        assert not out.exists() and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    _only_finished_files(d, {"s.csv"})
