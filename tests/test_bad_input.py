@@ -6,10 +6,9 @@ import json
 
 import numpy as np
 import pytest
+from conftest import CMU_CLIP, RIGS, run_cli
 
 from avatargo_addon.core.logio import read_log, write_log
-
-from conftest import CMU_CLIP, RIGS, run_cli
 
 
 def _one_error_line(r, needle: str) -> None:
