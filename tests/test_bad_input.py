@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from conftest import CMU_CLIP, RIGS, run_cli
 
+from avatargo_addon.core.errors import LogFormatError
 from avatargo_addon.core.logio import read_log, write_log
 
 
@@ -31,7 +32,7 @@ def test_a_value_of_minus_1e300_is_a_number_not_a_missing_field(tmp_path):
     p = tmp_path / "m.csv"
     p.write_text("# avatargo-log: 1\nt,device,class,role,px,py,pz,qw,qx,qy,qz,valid,trigger,grip\n"
                  "0.0,A,controller,,0,1,0,1,0,0,0,1,-1e300,\n")
-    with pytest.raises(Exception, match="outside 0..1"):
+    with pytest.raises(LogFormatError, match=r"outside 0\.\.1"):
         read_log(str(p))
 
 
