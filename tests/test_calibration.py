@@ -102,25 +102,38 @@ def test_exact_offsets_reproduce_the_mannequin_at_capture(solved):
     assert np.allclose(cal.w0, setup.ref_pos[rig.idx("head")] - setup.ref_pos[rig.idx("hips")])
 
 
-def test_moving_a_device_rigidly_moves_its_joint_rigidly(solved):
-    rig, tp, _, cal = solved
+def test_the_user_turning_and_stepping_moves_the_whole_solved_pose_rigidly(solved):
+    """Every device turned about the vertical and moved: the solve's joints (all of them, from the
+    kernel) turn and move the same way, frame by frame through the motion."""
+    rig, tp, log, cal = solved
     setup = prepare(rig, tp, cal)
-    o, Q = cal.offsets["waist"]
-    p0, q0 = cal.device_poses["waist"]
-    turn = rq.qfrom_axis_angle(np.array([0.3, -0.2, 1.0]), np.array(0.7))
-    move = np.array([0.2, -0.4, 0.05])
-    j0 = p0 + rq.qrot(q0, o)
-    p1, q1 = rq.qrot(turn, p0) + move, rq.qmul(turn, q0)
-    j1 = p1 + rq.qrot(q1, o)
-    assert np.allclose(j1, rq.qrot(turn, j0) + move)
-    assert np.allclose(np.abs(rq.qmul(q1, Q) @ rq.qmul(turn, setup.ref_rot[rig.idx("hips")])), 1.0)
+    times = np.arange(9.0, 13.0, 0.25)
+    P, Q = device_poses(log, cal, times)
+    turn = rq.qfrom_axis_angle(np.array([0.0, 0.0, 1.0]), np.array(0.9))
+    move = np.array([0.4, -1.2, 0.0])
+    a = solve(setup, P, Q).pos
+    b = solve(setup, rq.qrot(turn, P) + move, rq.qmul(turn, Q)).pos
+    err = np.linalg.norm(b - (rq.qrot(turn, a) + move), axis=-1)
+    assert err.max() < 1e-6, (rig.names[int(err.max(0).argmax())], err.max())
 
 
 def test_fixed_offsets_put_the_root_at_the_back_tracker(solved):
+    """With fixed offsets the solved hips sit on the back tracker and each wrist 10 cm behind its
+    controller, whatever the user does (measured on the solve's output through the motion)."""
     rig, tp, log, _ = solved
     cal = calibrate(log, rig, tp, "fixed")
-    assert np.allclose(cal.offsets["waist"][0], 0.0)
-    assert np.linalg.norm(cal.offsets["left_hand"][0]) == pytest.approx(0.10)
+    setup = prepare(rig, tp, cal)
+    times = np.arange(9.0, 13.0, 0.1)
+    P, Q = device_poses(log, cal, times)
+    pose = solve(setup, P, Q)
+    k = DEVICE_ROLES.index("waist")
+    assert np.abs(pose.pos[:, rig.idx("hips")] - P[:, k]).max() < 1e-9
+    for side in ("left", "right"):
+        c = DEVICE_ROLES.index(f"{side}_hand")
+        arm = [lb.side == side and lb.kind == "arm" for lb in setup.limbs].index(True)
+        reach = ~pose.out_of_reach[:, arm]
+        d = np.linalg.norm(pose.pos[:, rig.idx(f"{side}_hand")] - P[:, c], axis=-1)
+        assert reach.mean() > 0.5 and np.abs(d[reach] - 0.10).max() < 1e-6
 
 
 def test_two_bone_ik_reaches_keeps_lengths_and_bends_toward_the_pole():

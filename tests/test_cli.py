@@ -45,7 +45,8 @@ def test_every_sample_rig_retargets(tmp_path, cmu_log_path, name):
     data = json.load(open(rep))
     assert data["mapping"]["convention"] == CONVENTION[name]
     res = data["residual_cm"]
-    assert res["root"]["max"] < 0.01
+    # the root is placed on its target by construction: Blender's evaluation is what can fail
+    assert data["blender_check"]["max_mm"]["root"] <= 0.5, data["blender_check"]
     for k in ("left_ankle", "right_ankle", "left_wrist", "right_wrist"):
         assert res[k]["mean"] < 1.0, (k, res[k])
     assert 0.7 < data["scale"] < 1.3
@@ -86,19 +87,14 @@ def test_no_presses_and_no_still_tpose_asks_for_times(tmp_path, cmu_log_path):
     rewrite_log(cmu_log_path, log, lambda f, cols: None if float(f[0]) < 6.6 else no_trigger(f, cols))
     r = run_cli("retarget", RIGS["mixamo"], str(log), "-o", str(tmp_path / "out.blend"))
     assert_clean_failure(r, tmp_path, "pass --tpose-at SEC")
-    # with the times given, the same log retargets (the T-pose moment here is just the clip's start)
-    r = run_cli(
-        "retarget",
-        RIGS["mixamo"],
-        cmu_log_path,
-        "-o",
-        str(tmp_path / "out.blend"),
-        "--tpose-at",
-        "1.5",
-        "--capture-at",
-        "5.5",
-    )
+    # with the times given, the same stripped log retargets (at the start of the blend into the clip,
+    # the performer is still close to the T-pose) and calibrates at exactly those times
+    rep = tmp_path / "given.json"
+    r = run_cli("retarget", RIGS["mixamo"], str(log), "-o", str(tmp_path / "out.blend"), "--tpose-at", "6.7",
+                "--capture-at", "6.8", "--report", str(rep), "-q")
     assert r.returncode == 0, r.stderr
+    cal = json.load(open(rep))["calibration"]
+    assert cal["t_tpose"] == 6.7 and cal["t_capture"] == 6.8
 
 
 @pytest.mark.parametrize(
@@ -201,6 +197,12 @@ def test_without_presses_a_still_t_pose_is_found(tmp_path, cmu_log_path):
     rep = tmp_path / "r.json"
     r = run_cli("retarget", CMU_CLIP, str(log), "-o", str(tmp_path / "out.blend"), "--report", str(rep), "-q")
     assert r.returncode == 0, r.stderr
-    cal = json.load(open(rep))["calibration"]
+    data = json.load(open(rep))
+    cal = data["calibration"]
     assert 0.0 <= cal["t_tpose"] < cal["t_capture"] <= 6.5  # inside the still T-pose before the clip
-    assert json.load(open(rep))["residual_cm"]["root"]["max"] < 0.01
+    assert any("still T-pose" in w for w in data["warnings"])  # and the run says so
+    # the same roles and scale as the presses give
+    rep2 = tmp_path / "r2.json"
+    r = run_cli("retarget", CMU_CLIP, cmu_log_path, "-o", str(tmp_path / "p.blend"), "--report", str(rep2), "-q")
+    pressed = json.load(open(rep2))
+    assert data["roles"] == pressed["roles"] and abs(data["scale"] - pressed["scale"]) < 0.005

@@ -71,8 +71,9 @@ def test_report_holds_residuals_roles_scale_and_calibration(exact_run):
     rep = json.load(open(rep_path))
     assert rep["frames"] > 400 and rep["fps"] == 30 and rep["offsets"] == "exact"
     assert set(rep["residual_cm"]) == {"root", "left_ankle", "right_ankle", "left_wrist", "right_wrist", "head"}
-    for k in ("root", "left_ankle", "right_ankle"):
+    for k in ("left_ankle", "right_ankle"):  # the root is on its target by construction; the ankles need reach
         assert rep["residual_cm"][k]["p95"] < 0.1
+    assert max(rep["blender_check"]["max_mm"].values()) <= 0.5  # and Blender puts them where the solve does
     assert rep["scale"] == pytest.approx(1.0, abs=1e-3)
     assert len(set(rep["roles"].values())) == 6
     assert rep["calibration"]["format"] == "avatargo-calibration"
@@ -170,21 +171,25 @@ def test_cli_retargets_to_fbx_and_bvh_and_reuses_a_calibration(tmp_path, cmu_log
     arm = next(o for o in bpy.data.objects if o.type == "ARMATURE")
     start, end = arm.animation_data.action.frame_range
     assert end - start >= json.load(open(rep))["frames"] - 2
-    r = run_cli(
-        "retarget",
-        CMU_CLIP,
-        cmu_log_path,
-        "-o",
-        str(tmp_path / "o.bvh"),
-        "--calibration",
-        str(rep),
-        "--fps",
-        "24",
-        "-q",
-    )
+    # the calibration in the report, reused: the very same motion
+    r = run_cli("retarget", CMU_CLIP, cmu_log_path, "-o", str(tmp_path / "a.bvh"), "-q")
+    assert r.returncode == 0, r.stderr
+    r = run_cli("retarget", CMU_CLIP, cmu_log_path, "-o", str(tmp_path / "b.bvh"), "--calibration", str(rep), "-q")
+    assert r.returncode == 0, r.stderr
+    a, b = (_bvh_motion(tmp_path / f"{n}.bvh") for n in "ab")
+    assert a.shape == b.shape and a.shape[0] >= 600 and np.abs(a - b).max() < 1e-3
+    r = run_cli("retarget", CMU_CLIP, cmu_log_path, "-o", str(tmp_path / "o.bvh"), "--calibration", str(rep),
+                "--fps", "24", "-q")
     assert r.returncode == 0, r.stderr
     text = (tmp_path / "o.bvh").read_text()
     assert "HIERARCHY" in text and "Frame Time: 0.041667" in text
     first = json.load(open(rep))
     assert first["calibration"]["roles"] == first["roles"]
     assert [f for f in os.listdir(tmp_path) if f.startswith(".avatargo")] == []
+
+
+def _bvh_motion(path) -> np.ndarray:
+    """The MOTION block of a BVH file as a (frames, channels) array."""
+    text = path.read_text()
+    lines = text[text.index("MOTION"):].splitlines()[3:]
+    return np.array([[float(v) for v in ln.split()] for ln in lines if ln.strip()])

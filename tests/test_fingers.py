@@ -371,3 +371,33 @@ def test_the_papers_descent_is_available_as_the_reference(tmp_path, cmu_log_path
     assert fr["descent"] == "paper" and fr["solved"]
     # it converges over frames from open hands, to a worse grip than the default's
     assert all(h["mean_abs_sdf_mm"] > 2.0 for h in fr["hands"].values()), fr
+
+
+@pytest.mark.parametrize("fit", ["palm", "measured"])
+def test_grip_fit_palm_puts_the_real_controller_in_the_hand_blender_shows(tmp_path, cmu_log_path, fit):
+    """``--grip-fit palm`` with the fingers on: in the saved .blend, as Blender evaluates it, the
+    controller the fingers hold (parented to the hand) is where the real controller is (the device
+    empty), on every frame the arm reaches; with ``measured`` it is the report's
+    ``controller_to_palm_cm`` away."""
+    import json
+
+    import bpy
+
+    out = tmp_path / "p.blend"
+    rep = tmp_path / "p.json"
+    r = run_cli("retarget", RIGS["mixamo"], cmu_log_path, "-o", str(out), "--report", str(rep), "--grip-fit", fit, "-q")
+    assert r.returncode == 0, r.stderr
+    data = json.loads(rep.read_text())
+    assert data["fingers"]["solved"] and data["fingers"]["fit"] == fit
+    bpy.ops.wm.open_mainfile(filepath=str(out))
+    scene = bpy.context.scene
+    for side in ("left", "right"):
+        held = next(o for o in bpy.data.objects if o.get("avatargo_held") == side)
+        dev = next(o for o in bpy.data.objects if o.get("avatargo_role") == f"{side}_hand")
+        d = []
+        for f in range(int(scene.frame_start) + 200, int(scene.frame_end), 15):
+            scene.frame_set(f)
+            d.append((held.matrix_world.translation - dev.matrix_world.translation).length)
+        d = np.array(d) * 100
+        want = 0.0 if fit == "palm" else data["fingers"]["hands"][side]["controller_to_palm_cm"]
+        assert np.median(np.abs(d - want)) < 0.3, (side, want, d.round(2))

@@ -2,22 +2,22 @@
 against batch retargeting, SteamVR without a runtime, recordings (whole and killed mid-way)."""
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
 import sys
 import time
 
+import bpy
 import numpy as np
 import pytest
 from conftest import RIGS, ROOT, run_cli
 
-bpy = pytest.importorskip("bpy")
-
-import avatargo_addon  # noqa: E402
-from avatargo_addon.core.batch import calibrate  # noqa: E402
-from avatargo_addon.core.devices import DEVICE_ROLES  # noqa: E402
-from avatargo_addon.core.logio import read_log  # noqa: E402
+import avatargo_addon
+from avatargo_addon.core.batch import calibrate
+from avatargo_addon.core.devices import DEVICE_ROLES
+from avatargo_addon.core.logio import read_log
 
 
 @pytest.fixture(scope="module")
@@ -365,8 +365,14 @@ def test_cli_live_fast_prints_statistics_and_records_a_log_that_retargets(cmu_lo
     r2 = run_cli("retarget", RIGS["mixamo"], str(rec), "-o", str(out))
     assert r2.returncode == 0, r2.stderr
     assert out.is_file()
-    # the same calibration: the recording names its moments
-    assert "scale" in r2.stdout
+    # the same calibration: the recording names its moments, and batch takes them
+    rep = tmp_path / "take.json"
+    assert run_cli("retarget", RIGS["mixamo"], str(rec), "-o", str(tmp_path / "t2.blend"), "--report", str(rep),
+                   "-q").returncode == 0
+    got = json.loads(rep.read_text())["calibration"]
+    live = json.loads((tmp_path / "take.calibration.json").read_text())
+    assert got["roles"] == live["roles"] and abs(got["scale"] - live["scale"]) < 1e-9
+    assert abs(got["t_tpose"] - live["t_tpose"]) < 1e-9 and abs(got["t_capture"] - live["t_capture"]) < 1e-9
     r3 = run_cli("live", RIGS["mixamo"], "--replay", cmu_log_path, "--fast", "--record", str(rec))
     assert r3.returncode == 2 and "exists already" in r3.stderr  # an earlier take is never overwritten
 

@@ -9,11 +9,10 @@ from __future__ import annotations
 
 import json
 
+import bpy
 import numpy as np
 import pytest
 from conftest import RIGS, run_cli
-
-bpy = pytest.importorskip("bpy")
 
 TOL_MM = 0.5
 

@@ -1,4 +1,6 @@
 """Rig import through Blender's importers (FBX, glTF, BVH, .blend) and the computed T-pose."""
+import json
+
 import numpy as np
 import pytest
 from conftest import CMU_CLIP, RIGS, run_cli
@@ -60,9 +62,19 @@ def test_gltf_and_blend_rigs_import_and_retarget(tmp_path, cmu_log_path, ext):
         bpy.ops.export_scene.gltf(filepath=path, export_format="GLB")
     else:
         bpy.ops.wm.save_as_mainfile(filepath=path)
-    r = run_cli("retarget", path, cmu_log_path, "-o", str(tmp_path / "out.blend"), "-q")
+    rep = tmp_path / "r.json"
+    r = run_cli("retarget", path, cmu_log_path, "-o", str(tmp_path / "out.blend"), "--report", str(rep), "-q")
     assert r.returncode == 0, r.stderr
-    assert "exact offsets" in r.stdout
+    base = tmp_path / "fbx.json"
+    assert run_cli("retarget", RIGS["unreal"], cmu_log_path, "-o", str(tmp_path / "fbx.blend"), "--report", str(base),
+                   "-q").returncode == 0
+    got, want = json.load(open(rep)), json.load(open(base))
+    # the same rig through another format: the same mapping, scale and motion, as Blender evaluates it
+    assert got["mapping"]["bones"] == want["mapping"]["bones"]
+    assert abs(got["scale"] - want["scale"]) < 1e-3 * want["scale"]
+    assert max(got["blender_check"]["max_mm"].values()) <= 0.5, got["blender_check"]
+    for eff in ("left_wrist", "right_ankle", "head"):
+        assert abs(got["residual_cm"][eff]["mean"] - want["residual_cm"][eff]["mean"]) < 0.2, eff
 
 
 def test_mixamo_prefixes_of_any_number_map(tmp_path):
