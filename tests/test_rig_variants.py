@@ -116,7 +116,27 @@ def _mirrored(arm):
     arm.scale = (-1.0, 1.0, 1.0)
 
 
+def _odd_core(arm):
+    """Recognisable limbs, an unusual core: the hips named ``pelvis``, the head ``face``, side bones
+    ``pelvis.L``/``pelvis.R`` beside the legs, and arms that end at the forearm (no hand bones)."""
+    eb = _edit(arm)
+    for side in ("Left", "Right"):
+        hand = eb[f"mixamorig:{side}Hand"]
+        for b in [hand, *hand.children_recursive]:
+            eb.remove(b)
+    eb["mixamorig:Hips"].name = "pelvis"
+    eb["mixamorig:Head"].name = "face"
+    pelvis = eb["pelvis"]
+    for side, x in (("L", 1.0), ("R", -1.0)):
+        b = eb.new(f"pelvis.{side}")
+        b.head = pelvis.head + type(pelvis.head)((0.06 * x, 0.0, 0.0))
+        b.tail = b.head + type(pelvis.head)((0.04 * x, 0.0, -0.03))
+        b.parent = pelvis
+    _object_mode()
+
+
 VARIANTS = {
+    "unusual core, no hands": ("mixamo", _odd_core),
     "connected hips": ("mixamo", _connected_hips),
     "local location and inheritance off": ("mixamo", _flags),
     "own action, NLA and shape keys": ("mixamo", _animated),
@@ -221,3 +241,16 @@ def test_live_driving_mutes_constraints_checks_blender_once_and_restores_them(cm
     assert all(c.mute for m in d.muted for c in arm.pose.bones[m["bone"]].constraints)
     d.stop()
     assert not any(c.mute for pb in arm.pose.bones for c in pb.constraints)
+
+
+def test_a_rig_with_an_unusual_core_maps_by_role_and_says_what_it_inferred(cmu_log_path, tmp_path):
+    arm = _fresh("mixamo")
+    _odd_core(arm)
+    rep = _retarget(_save(tmp_path / "odd.blend"), cmu_log_path, tmp_path, "odd")
+    bones, inferred = rep["mapping"]["bones"], rep["mapping"]["inferred"]
+    assert bones["hips"] == "pelvis" and bones["head"] == "face"
+    assert bones["left_upper_leg"] == "mixamorig:LeftUpLeg" and bones["right_lower_arm"] == "mixamorig:RightForeArm"
+    assert set(inferred) == {"hips", "head", "left_hand", "right_hand"}
+    assert "left_hand" not in bones  # no hand bone: the wrist is the forearm's tail
+    assert "mixamorig:LeftForeArm" in inferred["left_hand"]
+    assert rep["residual_cm"]["left_wrist"]["mean"] < 1.0

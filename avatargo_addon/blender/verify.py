@@ -39,13 +39,19 @@ def effector_bones(rig: Rig) -> list[int]:
     return [rig.idx(JOINT_OF[r]) for r in DEVICE_ROLES]
 
 
-def evaluated_heads(arm, bones: list[int]) -> np.ndarray:
-    """World positions (len(bones), 3) of the bone heads in Blender's current evaluation of ``arm``."""
+def evaluated_heads(arm, bones: list[int], rig: Rig) -> np.ndarray:
+    """World positions (len(bones), 3) of the bone heads in Blender's current evaluation of ``arm``
+    (a virtual wrist's head is its forearm's tail)."""
     pb = arm.pose.bones
     buf = np.empty(len(pb) * 3, dtype=np.float32)
     pb.foreach_get("head", buf)
+    pts = buf.reshape(-1, 3).astype(np.float64)
+    if max(bones) >= rig.n_real:
+        tails = np.empty(len(pb) * 3, dtype=np.float32)
+        pb.foreach_get("tail", tails)
+        pts = np.concatenate((pts, tails.reshape(-1, 3)[rig.parents[rig.n_real:]]))
     mw = np.array(arm.matrix_world, dtype=np.float64)
-    return buf.reshape(-1, 3)[bones].astype(np.float64) @ mw[:3, :3].T + mw[:3, 3]
+    return pts[bones] @ mw[:3, :3].T + mw[:3, 3]
 
 
 def summary(errors_m: np.ndarray, frames: np.ndarray) -> dict:
@@ -70,7 +76,7 @@ def check_bake(arm, rig: Rig, pose: Pose, capture_frame: int | None) -> dict:
     got = np.empty_like(want)
     for k, f in enumerate(frames):
         scene.frame_set(int(f))
-        got[k] = evaluated_heads(arm, bones)
+        got[k] = evaluated_heads(arm, bones, rig)
     scene.frame_set(keep)
     return summary(np.linalg.norm(got - want, axis=-1), frames)
 
@@ -80,7 +86,7 @@ def check_now(arm, rig: Rig, pose: Pose) -> dict:
     update."""
     bpy.context.view_layer.update()
     bones = effector_bones(rig)
-    got = evaluated_heads(arm, bones)
+    got = evaluated_heads(arm, bones, rig)
     return summary(np.linalg.norm(got - pose.pos[0, bones], axis=-1)[None], np.array([0]))
 
 

@@ -128,8 +128,10 @@ def solve_log(inputs: Inputs, rig: Rig, opts: Options, timings: dict[str, float]
     hmap = rig.map(inputs.overrides)
     tpose = compute_tpose(rig)
     timings["map_rig_s"] = time.perf_counter() - t
-    opts.say(f"rig {rig.name}: {len(rig.names)} bones, mapped as {hmap.convention}, "
+    opts.say(f"rig {rig.name}: {rig.n_real} bones, mapped as {hmap.convention}, "
              f"eye height {tpose.eye_height:.3f} m")
+    for role, how in hmap.inferred.items():
+        opts.say(f"rig {rig.name}: {role} inferred: {how}")
 
     t = time.perf_counter()
     calib = inputs.calibration
@@ -288,7 +290,8 @@ def make_report(solved: Solved, log_path: str, opts: Options) -> dict:
         "roles": dict(calib.roles),
         "scale": calib.scale,
         "offsets": calib.mode,
-        "mapping": {"convention": solved.hmap.convention, "bones": solved.hmap.as_names()},
+        "mapping": {"convention": solved.hmap.convention, "bones": solved.hmap.as_names(),
+                    "inferred": dict(solved.hmap.inferred)},
         "residual_cm": {EFFECTOR_OF[r]: _stats_cm(res[r]) for r in DEVICE_ROLES},
         "out_of_reach_frames": {n: int(pose.out_of_reach[:, k].sum()) for k, n in enumerate(limb_names)},
         "invalid_samples": dict(solved.invalid),

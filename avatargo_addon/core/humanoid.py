@@ -154,12 +154,17 @@ class HumanoidMap:
     fingers: dict[str, dict[str, list[int]]] = field(default_factory=dict)
     convention: str = ""
     names: list[str] = field(default_factory=list)
+    #: roles found by the rig's structure rather than by name: role -> how (for the report)
+    inferred: dict[str, str] = field(default_factory=dict)
+    #: hand roles with no hand bone: role -> the forearm whose tail is the wrist (see :meth:`Rig.map`)
+    wrists: dict[str, int] = field(default_factory=dict)
 
     def name(self, role: str) -> str:
         return self.names[self.roles[role]]
 
     def as_names(self) -> dict[str, str]:
-        return {r: self.names[i] for r, i in self.roles.items()}
+        """role -> bone name, the rig's own bones only (not the wrists a hand role stands for)."""
+        return {r: self.names[i] for r, i in self.roles.items() if r not in self.wrists}
 
 
 _SIDE_SUFFIX = re.compile(
@@ -396,11 +401,21 @@ def map_humanoid(info: BoneInfo, overrides: dict[str, str] | None = None, rig_na
             best, best_conv = found, conv
     if best_conv == "mixamo" and any(normalise(n)[1] in ("lowerback", "hipjoint") for n in info.names):
         best_conv = "cmu"  # MotionBuilder / CMU names share Mixamo's limb names
-    limbs_ok = all(f"{s}_{r}" in best for s in SIDES for r in LIMB_ROLES)
-    if not limbs_ok:
+    limb_roles = [f"{s}_{r}" for s in SIDES for r in LIMB_ROLES]
+    named = sum(r in best for r in limb_roles)
+    inferred: dict[str, str] = {}
+    if named < len(limb_roles):
         struct = _structural(info)
-        if struct and _score(struct) > _score(best):
-            best, best_conv = struct, "structure"
+        if named < len(limb_roles) // 2:  # the names say little: the structure maps the rig
+            if struct and _score(struct) > _score(best):
+                best, best_conv = struct, "structure"
+        else:  # the names map most roles: the structure only fills in the ones they missed
+            for role, b in struct.items():  # limbs only: the core comes from the limbs found (below)
+                if role.startswith(("left_", "right_")) and role not in best and b not in best.values():
+                    best[role] = b
+                    inferred[role] = f"{info.names[b]}, from the rig's structure"
+            best = _validate_limbs(info, best)
+            inferred = {r: v for r, v in inferred.items() if r in best}
     if overrides:
         for role, bone in overrides.items():
             if bone not in name_index:
@@ -409,6 +424,12 @@ def map_humanoid(info: BoneInfo, overrides: dict[str, str] | None = None, rig_na
                 )
             best[role] = name_index[bone]
         best_conv = (best_conv + "+map") if best_conv else "map"
+    if "head" not in best and not (overrides and "head" in overrides):
+        h = _top_of_spine(info, best)
+        if h >= 0:
+            best["head"] = h
+            inferred["head"] = f"{info.names[h]}, the top of the spine chain"
+    had_hips = "hips" in best
     # hips = lowest common ancestor of the legs and the head (handles Root -> pelvis and Rigify)
     if (
         "head" in best
@@ -419,6 +440,8 @@ def map_humanoid(info: BoneInfo, overrides: dict[str, str] | None = None, rig_na
         lca = _lca(info, [best["left_upper_leg"], best["right_upper_leg"], best["head"]])
         if lca >= 0:
             best["hips"] = lca
+            if not had_hips:
+                inferred["hips"] = f"{info.names[lca]}, the common ancestor of the legs and the spine"
     chain: list[int] = []
     if "hips" in best and "head" in best:
         chain = _spine_chain(info, best["hips"], best["head"])
@@ -437,7 +460,13 @@ def map_humanoid(info: BoneInfo, overrides: dict[str, str] | None = None, rig_na
                 c = _lca(info, arms)  # type: ignore[arg-type]
                 if c in chain and c != chain[0]:
                     best["chest"] = c
-    missing = [r for r in REQUIRED if r not in best]
+    wrists: dict[str, int] = {}  # a hand role with no hand bone: the wrist is that forearm's tail
+    for side in SIDES:
+        la = best.get(f"{side}_lower_arm")
+        if f"{side}_hand" not in best and la is not None:
+            wrists[f"{side}_hand"] = la
+            inferred[f"{side}_hand"] = f"the tail of {info.names[la]} (no hand bone: the wrist, without a hand)"
+    missing = [r for r in REQUIRED if r not in best and r not in wrists]
     if missing:
         raise MappingError(_missing_message(info, missing, rig_name))
     norm = [normalise(n) for n in info.names]
@@ -456,8 +485,52 @@ def map_humanoid(info: BoneInfo, overrides: dict[str, str] | None = None, rig_na
         ]
         if eyes:
             best[f"{side}_eye"] = eyes[0]
-    fingers = {side: _fingers(info, best[f"{side}_hand"]) for side in SIDES}
-    return HumanoidMap(roles=best, spine_chain=chain, fingers=fingers, convention=best_conv, names=list(info.names))
+    fingers = {side: _fingers(info, best[f"{side}_hand"]) for side in SIDES if f"{side}_hand" in best}
+    return HumanoidMap(roles=best, spine_chain=chain, fingers=fingers, convention=best_conv, names=list(info.names),
+                       inferred=inferred, wrists=wrists)
+
+
+def _top_of_spine(info: BoneInfo, found: dict[str, int]) -> int:
+    """The head when no name says which bone it is: from the bone the arms hang from (else the one
+    the legs do) up the central chain (away from the limbs, towards the highest point), its last
+    real bone: not an end nub at the top of the skull (named ..end, ..nub, ..top or ..tip, or
+    starting above 97 % of the stature, or shorter than 2 % of it)."""
+    arms = [found.get(f"{s}_upper_arm") for s in SIDES]
+    legs = [found.get(f"{s}_upper_leg") for s in SIDES]
+    base = next((_lca(info, [b for b in group if b is not None]) for group in (arms, legs)
+                 if all(b is not None for b in group)), -1)
+    if base < 0:
+        return -1
+    pts = np.concatenate((info.heads, info.tails))
+    zmin, zmax = float(pts[:, 2].min()), float(pts[:, 2].max())
+    stature = max(zmax - zmin, 1e-6)
+    ch = info.children()
+    # the limbs' branches (a shoulder, a hip joint) are not the spine
+    off_limb = set()
+    for role, b in found.items():
+        if role.startswith(("left_", "right_")):
+            off_limb.update([b, *info.ancestors(b)])
+
+    def top(b: int) -> float:
+        stack, best = [b], -np.inf
+        while stack:
+            x = stack.pop()
+            best = max(best, float(info.heads[x][2]), float(info.tails[x][2]))
+            stack.extend(ch[x])
+        return best
+
+    path, b = [], base
+    while ch[b]:
+        kids = [k for k in ch[b] if k not in off_limb]
+        if not kids:
+            break
+        b = max(kids, key=top)
+        path.append(b)
+    length = np.linalg.norm(info.tails - info.heads, axis=-1) / stature
+    while path and (normalise(info.names[path[-1]])[1].endswith(("end", "nub", "top", "tip"))
+                    or (info.heads[path[-1]][2] - zmin) / stature > 0.97 or length[path[-1]] < 0.02):
+        path.pop()  # an end nub at the top of the skull (an exporter's leaf bone)
+    return path[-1] if path else -1
 
 
 def _missing_message(info: BoneInfo, missing: list[str], rig_name: str) -> str:

@@ -105,7 +105,7 @@ class Session:
                  initial_basis: np.ndarray | None = None) -> None:
         self.rig, self.tpose, self.source = rig, tpose, source
         self.opts = opts or SessionOptions()
-        B = len(rig.names)
+        B = rig.n_real  # Blender's bones (a virtual wrist is solved, never written)
         if initial_basis is None:
             initial_basis = np.broadcast_to(np.eye(4), (B, 4, 4)).copy()
         self.initial = np.array(initial_basis, dtype=np.float32).reshape(B, 4, 4)

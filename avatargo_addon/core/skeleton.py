@@ -39,6 +39,8 @@ class Rig:
     #: Blender's per-bone flags (B,): ``use_connect`` (the head is glued to the parent's tail: a
     #: location does nothing), ``use_local_location`` and ``use_inherit_rotation``; empty: Blender's
     #: defaults (not connected, local location, inherited rotation)
+    #: how many of the bones are Blender's (virtual bones, :meth:`map`'s wrists, come after them)
+    n_real: int = -1
     connected: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     local_location: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     inherit_rotation: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
@@ -46,6 +48,8 @@ class Rig:
     def __post_init__(self) -> None:
         self.parents = np.asarray(self.parents, dtype=np.int64)
         B = len(self.names)
+        if self.n_real < 0:
+            self.n_real = B
         self.connected = np.asarray(self.connected, bool) if len(self.connected) else np.zeros(B, bool)
         self.local_location = np.asarray(self.local_location, bool) if len(self.local_location) else np.ones(B, bool)
         self.inherit_rotation = (np.asarray(self.inherit_rotation, bool) if len(self.inherit_rotation)
@@ -77,8 +81,40 @@ class Rig:
         return BoneInfo(self.names, self.parents, self.rest_pos, self.rest_tails)
 
     def map(self, overrides: dict[str, str] | None = None) -> HumanoidMap:
-        self.hmap = map_humanoid(self.info, overrides, rig_name=self.name)
-        return self.hmap
+        """Map the bones to humanoid roles. A hand role with no hand bone becomes a *virtual* bone
+        at its forearm's tail (the wrist), appended after the rig's own bones: the solve places it
+        like any bone, nothing writes it to Blender (see :attr:`n_real`)."""
+        self._drop_virtual()
+        hmap = map_humanoid(self.info, overrides, rig_name=self.name)
+        for role, forearm in hmap.wrists.items():
+            hmap.roles[role] = self._add_virtual(forearm, f"{self.names[forearm]} (wrist)")
+        hmap.names = list(self.names)
+        self.hmap = hmap
+        return hmap
+
+    def _add_virtual(self, parent: int, name: str) -> int:
+        """A bone at ``parent``'s tail, oriented like it, a quarter of its length long."""
+        rest = self.rest_local[parent].copy()
+        rest[:3, 3] = self.tails_local[parent]
+        tail = self.tails_local[parent] + 0.25 * (self.tails_local[parent] - self.rest_local[parent][:3, 3])
+        self.names = [*self.names, name]
+        self.parents = np.append(self.parents, parent)
+        self.rest_local = np.concatenate((self.rest_local, rest[None]))
+        self.tails_local = np.concatenate((self.tails_local, tail[None]))
+        for flag, v in (("connected", True), ("local_location", True), ("inherit_rotation", True)):
+            setattr(self, flag, np.append(getattr(self, flag), v))
+        self.__post_init__()
+        return len(self.names) - 1
+
+    def _drop_virtual(self) -> None:
+        if len(self.names) == self.n_real:
+            return
+        n = self.n_real
+        self.names, self.parents = self.names[:n], self.parents[:n]
+        self.rest_local, self.tails_local = self.rest_local[:n], self.tails_local[:n]
+        for flag in ("connected", "local_location", "inherit_rotation"):
+            setattr(self, flag, getattr(self, flag)[:n])
+        self.__post_init__()
 
     def idx(self, role: str) -> int:
         assert self.hmap is not None

@@ -100,14 +100,18 @@ class SolverSetup:
     #: frame (4,) its location is written in
     loc_bone: int = -1
     loc_frame_c: np.ndarray = field(default_factory=rq.IDENTITY.copy)
+    #: (K,) which keyed bones are Blender's (None: all of them; a virtual wrist is solved, not written)
+    keyed_real: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.ref_rot_c = rq.qconj(self.ref_rot)
 
     @property
     def out_bones(self) -> np.ndarray:
-        """Bones :func:`to_basis` returns rotations for: the keyed body bones, then the fingers."""
-        return self.keyed if self.grip is None else np.concatenate((self.keyed, self.grip.hands.joint_bones))
+        """Bones :func:`to_basis` returns rotations for: the keyed body bones that Blender has (not
+        a virtual wrist), then the fingers."""
+        body = self.keyed if self.keyed_real is None else self.keyed[self.keyed_real]
+        return body if self.grip is None else np.concatenate((body, self.grip.hands.joint_bones))
 
 
 def _drivers(rig: Rig, driven: np.ndarray, hips_sub: set[int]) -> np.ndarray:
@@ -227,6 +231,7 @@ def prepare(rig: Rig, tpose: TPose, calib: Calibration, fingers: FingerOptions |
         basis_maps=maps,
         loc_bone=loc_bone,
         loc_frame_c=rq.qconj(loc_frame),
+        keyed_real=None if (keyed < rig.n_real).all() else keyed < rig.n_real,
     )
 
 
@@ -609,6 +614,8 @@ def to_basis(setup: SolverSetup, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
     rel = rq.qmul(rq.qconj(D[:, par_slot]), D[:, : keyed.size])
     rot = (M @ rel[..., None])[..., 0]
     rot = rot * np.where(rot[..., :1] < 0, -1.0, 1.0)
+    if setup.keyed_real is not None:
+        rot = rot[:, setup.keyed_real]
     # the hips' location: its head's displacement in the armature from its rest head (everything
     # above the hips stays at rest), written on the bone Blender moves it with (setup.loc_bone)
     h = setup.hips
