@@ -254,3 +254,55 @@ def test_a_rig_with_an_unusual_core_maps_by_role_and_says_what_it_inferred(cmu_l
     assert "left_hand" not in bones  # no hand bone: the wrist is the forearm's tail
     assert "mixamorig:LeftForeArm" in inferred["left_hand"]
     assert rep["residual_cm"]["left_wrist"]["mean"] < 1.0
+
+
+def _bvh_without_head_end_site(src: str, dst: str) -> None:
+    """The BVH with the Head joint's End Site taken out (it becomes a joint with no end)."""
+    lines = open(src).read().split("\n")
+    out, i, in_head = [], 0, False
+    while i < len(lines):
+        ln = lines[i]
+        if ln.strip().startswith("JOINT"):
+            in_head = ln.strip().split()[1] == "Head"
+        if in_head and ln.strip() == "End Site":
+            i += 4  # End Site, {, OFFSET, }
+            continue
+        out.append(ln)
+        i += 1
+    with open(dst, "w") as fh:
+        fh.write("\n".join(out))
+
+
+@pytest.mark.parametrize("variant", ["as BVH", "as armature-only FBX", "BVH without a head End Site",
+                                     "long legs, as armature-only FBX"])
+def test_bare_skeletons_scale_as_their_bvh_import(variant, cmu_log_path, tmp_path):
+    """A skeleton with no mesh: the floor comes from the joints (never a leaf bone's tail, which
+    Blender's FBX importer invents) and the eyes from the head and shoulder joints, so the same
+    skeleton scales the same whichever way it came in (within 2 %), and the report says which rule
+    gave the floor and the eyes."""
+    from conftest import CMU_CLIP
+    from helpers import long_legged_bvh
+
+    from avatargo_addon.blender import rigio
+
+    src = CMU_CLIP
+    if variant.startswith("long legs"):
+        src = str(tmp_path / "long.bvh")
+        long_legged_bvh(CMU_CLIP, src, 1.3)
+    base = _retarget(src, cmu_log_path, tmp_path, "base")
+    path = src
+    if "FBX" in variant:
+        rigio.reset_scene()
+        arm = rigio.import_rig(src)
+        for o in bpy.context.view_layer.objects:
+            o.select_set(o == arm)
+        path = str(tmp_path / "bare.fbx")
+        bpy.ops.export_scene.fbx(filepath=path, use_selection=True, object_types={"ARMATURE"}, add_leaf_bones=False,
+                                 bake_anim=False)
+    elif "End Site" in variant:
+        path = str(tmp_path / "nohead.bvh")
+        _bvh_without_head_end_site(src, path)
+    rep = _retarget(path, cmu_log_path, tmp_path, "v")
+    assert abs(rep["scale"] - base["scale"]) / base["scale"] < 0.02, (rep["scale"], base["scale"])
+    assert "joints" in rep["avatar"]["floor_rule"] and "head joint" in rep["avatar"]["eye_rule"]
+    _assert_blender_agrees(rep)

@@ -88,8 +88,9 @@ def import_rig(path: str) -> bpy.types.Object:
     return arm
 
 
-def floor_and_top(arm: bpy.types.Object, heads: np.ndarray, tails: np.ndarray) -> tuple[float, float]:
-    """z of the soles and of the top of the head: the meshes the armature deforms, else its bones."""
+def floor_and_top(arm: bpy.types.Object) -> tuple[float | None, float | None]:
+    """z of the soles and of the top of the head from the meshes the armature deforms (None, None
+    for a bare skeleton)."""
     zs, tops = [], []
     for o in bpy.data.objects:
         if o.type != "MESH":
@@ -102,7 +103,7 @@ def floor_and_top(arm: bpy.types.Object, heads: np.ndarray, tails: np.ndarray) -
             tops.append(bb[:, 2].max())
     if zs:
         return float(min(zs)), float(max(tops))
-    return float(min(heads[:, 2].min(), tails[:, 2].min())), float(max(heads[:, 2].max(), tails[:, 2].max()))
+    return None, None  # a bare skeleton: its leaf tails are not evidence (see skeleton.sole_of)
 
 
 def rig_from_object(arm: bpy.types.Object, name: str | None = None) -> Rig:
@@ -124,10 +125,7 @@ def rig_from_object(arm: bpy.types.Object, name: str | None = None) -> Rig:
     u, _, vt = np.linalg.svd(rest[:, :3, :3])
     rest[:, :3, :3] = u @ vt
     om = np.array(arm.matrix_world, dtype=np.float64)
-    lin = om[:3, :3]
-    heads_w = rest[:, :3, 3] @ lin.T + om[:3, 3]
-    tails_w = tails @ lin.T + om[:3, 3]
-    floor, top = floor_and_top(arm, heads_w, tails_w)
+    floor, top = floor_and_top(arm)
     flags = {}
     for prop in ("use_connect", "use_local_location", "use_inherit_rotation"):
         buf = np.empty(B, dtype=bool)

@@ -132,6 +132,7 @@ def solve_log(inputs: Inputs, rig: Rig, opts: Options, timings: dict[str, float]
              f"eye height {tpose.eye_height:.3f} m")
     for role, how in hmap.inferred.items():
         opts.say(f"rig {rig.name}: {role} inferred: {how}")
+    opts.say(f"rig {rig.name}: the floor from {tpose.floor_rule}; the eyes from {tpose.eye_rule}")
 
     t = time.perf_counter()
     calib = inputs.calibration
@@ -292,6 +293,8 @@ def make_report(solved: Solved, log_path: str, opts: Options) -> dict:
         "offsets": calib.mode,
         "mapping": {"convention": solved.hmap.convention, "bones": solved.hmap.as_names(),
                     "inferred": dict(solved.hmap.inferred)},
+        "avatar": {"floor_rule": solved.tpose.floor_rule, "eye_rule": solved.tpose.eye_rule,
+                   "eye_height_m": round(solved.tpose.eye_height, 5)},
         "residual_cm": {EFFECTOR_OF[r]: _stats_cm(res[r]) for r in DEVICE_ROLES},
         "out_of_reach_frames": {n: int(pose.out_of_reach[:, k].sum()) for k, n in enumerate(limb_names)},
         "invalid_samples": dict(solved.invalid),

@@ -23,7 +23,9 @@ class Rig:
 
     ``rest_pos`` (B, 3) bone heads and ``rest_rot`` (B, 4) bone orientations in world space;
     ``rest_local`` (B, 4, 4) Blender ``Bone.matrix_local`` (armature space); ``object_matrix`` (4, 4)
-    the armature object's world matrix at import; ``floor`` the z of the soles.
+    the armature object's world matrix at import; ``floor`` and ``top`` the z of the soles and of the
+    top of the head when a mesh says (None for a bare skeleton: :func:`compute_tpose` then finds the
+    floor from the joints).
     """
 
     name: str
@@ -32,8 +34,8 @@ class Rig:
     rest_local: np.ndarray
     tails_local: np.ndarray
     object_matrix: np.ndarray
-    floor: float
-    top: float | None = None  # z of the top of the head (mesh, else highest bone); None: from the bones
+    floor: float | None  # z of the soles (the mesh's bottom); None: a bare skeleton
+    top: float | None = None  # z of the top of the head (the mesh's top); None: a bare skeleton
     hmap: HumanoidMap | None = None
     levels: list[np.ndarray] = field(default_factory=list)
     #: Blender's per-bone flags (B,): ``use_connect`` (the head is glued to the parent's tail: a
@@ -73,8 +75,6 @@ class Rig:
         self.depth = depth
         self.levels = [np.nonzero(depth == d)[0] for d in range(1, int(depth.max()) + 1)] if len(depth) else []
         self.roots = np.nonzero(self.parents < 0)[0]
-        if self.top is None:
-            self.top = float(max(self.rest_pos[:, 2].max(), self.rest_tails[:, 2].max()))
 
     @property
     def info(self) -> BoneInfo:
@@ -188,6 +188,8 @@ class TPose:
     right: np.ndarray
     eye: np.ndarray  # (3,)
     floor: float
+    floor_rule: str = ""  # which rule gave the floor (for the report)
+    eye_rule: str = ""  # which rule gave the eye point
 
     @property
     def eye_height(self) -> float:
@@ -225,28 +227,69 @@ def compute_tpose(rig: Rig) -> TPose:
                 D[rig.subtree(ie)] = rq.IDENTITY
     pos = fk(rig, rig.rest_pos, D)
     rot = rq.qmul(D, rig.rest_rot)
-    floor = rig.floor
-    eye = eye_point(rig, pos, fwd)
-    return TPose(deltas=D, pos=pos, rot=rot, forward=fwd, right=right, eye=eye, floor=floor)
+    if rig.floor is not None:
+        floor, floor_rule = float(rig.floor), "the bottom of the rig's mesh"
+    else:
+        floor, floor_rule = sole_of(rig, pos)
+    eye, eye_rule = eye_point(rig, pos, fwd, floor)
+    return TPose(deltas=D, pos=pos, rot=rot, forward=fwd, right=right, eye=eye, floor=floor, floor_rule=floor_rule,
+                 eye_rule=eye_rule)
 
 
-#: Without eye bones the eyes are at this fraction of the avatar's height (floor to the top of the
-#: head), the anthropometric mean eye height (about 0.936 of stature), kept between 1 and 12 cm above
-#: the head joint, and in front of the head joint by 4.5 % of its height above the floor.
+#: A bare skeleton (no mesh) has no sole to stand on, and its leaf bones' tails are not evidence
+#: (Blender's FBX and glTF importers give a leaf bone an invented length; a BVH End Site is not the
+#: skin either): the floor comes from the joints. The ankle joint is 0.039 of the stature above the
+#: floor and the hip joint 0.530 (Drillis & Contini, "Body segment parameters", 1966; Winter,
+#: "Biomechanics and motor control of human movement", table 4.1), so the sole is below the ankle
+#: by 0.0794 of the leg (hip joint to ankle); a toe joint (the ball of the foot) is at least 2 % of
+#: the leg above it.
+ANKLE_SOLE_OF_LEG = 0.039 / (0.530 - 0.039)
+TOE_SOLE_OF_LEG = 0.02
+
+
+def sole_of(rig: Rig, pos: np.ndarray) -> tuple[float, str]:
+    """The floor under a bare skeleton in its T-pose ``pos``: the lower of the soles the ankle and
+    toe joints imply (see :data:`ANKLE_SOLE_OF_LEG`), never a leaf bone's tail."""
+    cands = []
+    for side in ("left", "right"):
+        ankle, hip = pos[rig.idx(f"{side}_foot")], pos[rig.idx(f"{side}_upper_leg")]
+        leg = float(hip[2] - ankle[2])
+        cands.append(ankle[2] - ANKLE_SOLE_OF_LEG * leg)
+        if rig.has(f"{side}_toes"):
+            cands.append(pos[rig.idx(f"{side}_toes")][2] - TOE_SOLE_OF_LEG * leg)
+    return float(min(cands)), "the ankle and toe joints (no mesh: the sole at 0.079 of the leg below the ankle)"
+
+
+#: Without eye bones, on a rig with a mesh, the eyes are at this fraction of the avatar's height
+#: (floor to the top of the mesh): the mean eye height is 0.936 of stature (Drillis & Contini 1966).
 EYE_HEIGHT_FRACTION = 0.935
+#: On a bare skeleton the top of the head is unknown, so the eyes are placed from the head joint and
+#: the shoulders: above the head joint by this fraction of the head joint's height over the shoulder
+#: joints (stature fractions: shoulder 0.818-0.84, head joint 0.90, eyes 0.936, so about 0.55; on
+#: CMU 01_01 and a Biovision boxing skeleton this lands within 0.5 % of the End Site's estimate where
+#: that one is plausible)
+EYE_OVER_HEAD_OF_NECK = 0.55
+#: either way the eyes are kept between 1 and 12 cm above the head joint, and in front of it by 4.5 %
+#: of its height above the floor
 EYE_ABOVE_HEAD_JOINT = (0.01, 0.12)
 EYE_FORWARD_FRACTION = 0.045
 
 
-def eye_point(rig: Rig, pos: np.ndarray, forward: np.ndarray) -> np.ndarray:
-    """The point between the eyes for bone heads ``pos``: the eye bones' midpoint if the rig has
-    both, else the rule of :data:`EYE_HEIGHT_FRACTION` (documented in the README)."""
+def eye_point(rig: Rig, pos: np.ndarray, forward: np.ndarray, floor: float) -> tuple[np.ndarray, str]:
+    """The point between the eyes for bone heads ``pos`` standing on ``floor``, and the rule that
+    gave it: the eye bones' midpoint if the rig has both, else :data:`EYE_HEIGHT_FRACTION` of the
+    mesh's height, else (a bare skeleton) :data:`EYE_OVER_HEAD_OF_NECK` (documented in the README)."""
     if rig.has("left_eye") and rig.has("right_eye"):
-        return 0.5 * (pos[rig.idx("left_eye")] + pos[rig.idx("right_eye")])
+        return 0.5 * (pos[rig.idx("left_eye")] + pos[rig.idx("right_eye")]), "the eye bones"
     h = pos[rig.idx("head")]
     lo, hi = EYE_ABOVE_HEAD_JOINT
-    assert rig.top is not None  # set on construction
-    z = float(np.clip(rig.floor + EYE_HEIGHT_FRACTION * (rig.top - rig.floor), h[2] + lo, h[2] + hi))
-    e = h + forward * EYE_FORWARD_FRACTION * float(h[2] - rig.floor)
+    if rig.top is not None:
+        z, rule = floor + EYE_HEIGHT_FRACTION * (rig.top - floor), "0.935 of the mesh's height"
+    else:
+        shoulders = 0.5 * (pos[rig.idx("left_upper_arm")][2] + pos[rig.idx("right_upper_arm")][2])
+        z = h[2] + EYE_OVER_HEAD_OF_NECK * max(float(h[2] - shoulders), 0.0)
+        rule = "the head joint and the shoulders (no mesh, no eye bones)"
+    z = float(np.clip(z, h[2] + lo, h[2] + hi))
+    e = h + forward * EYE_FORWARD_FRACTION * float(h[2] - floor)
     e[2] = z
-    return e
+    return e, rule

@@ -46,9 +46,8 @@ def rig_from_bvh(clip: BvhClip, unit: float, name: str = "bvh") -> Rig:
             tails[j] = heads[j] + np.array([0.0, 0.0, 0.01])
     rest = np.tile(np.eye(4), (J, 1, 1))
     rest[:, :3, 3] = heads
-    allz = np.concatenate((heads[:, 2], tails[:, 2]))
     return Rig(name=name, names=list(clip.names), parents=clip.parents, rest_local=rest, tails_local=tails,
-               object_matrix=np.eye(4), floor=float(allz.min()))
+               object_matrix=np.eye(4), floor=None)
 
 
 def _mounts(
