@@ -37,3 +37,22 @@ def cmu_log_path(tmp_path_factory, cmu_clip):
     path = tmp_path_factory.mktemp("logs") / "cmu_01_01.csv"
     write_log(path, synthesize(cmu_clip, seed=3, max_seconds=14.0))
     return str(path)
+
+
+_EXIT = {"status": 0}
+
+
+def pytest_sessionfinish(session, exitstatus):
+    _EXIT["status"] = int(exitstatus)
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_unconfigure(config):
+    """bpy 4.5's wheel can deadlock in its own C exit handlers (its delayed-close thread waits on a
+    lock the exit holds) after a session that saved and opened .blend files; the results are printed
+    by now, so the test process leaves without running them."""
+    bpy = sys.modules.get("bpy")
+    if bpy is not None and bpy.app.version < (5, 0, 0):
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(_EXIT["status"])
