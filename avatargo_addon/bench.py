@@ -21,13 +21,14 @@ import numpy as np
 
 from .blender import bake, live, retarget, rigio
 from .core import fingers as fg
-from .core.batch import Options, sample_devices, sample_triggers
-from .core.bvh import read_bvh
+from .core.batch import Options, calibrate, sample_devices, sample_triggers
+from .core.bvh import guess_unit, read_bvh
 from .core.grip import live_fingers, solve_fingers
 from .core.logio import read_log, write_log
-from .core.solve import solve, to_basis
+from .core.skeleton import compute_tpose
+from .core.solve import prepare, solve, to_basis
 from .core.sources import ReplaySource, VirtualClock
-from .core.synth import T_BLEND1, synthesize
+from .core.synth import T_BLEND1, joint_errors_mm, rig_from_bvh, synthesize
 from .demo import CLIP, RIG
 
 
@@ -188,6 +189,23 @@ def _one_frame_row(what: str, frames: int, tick) -> tuple[str, str, str]:
             f"p99 {np.percentile(us, 99):.0f} us")
 
 
+def _joint_rows(clip) -> list[tuple[str, str, str]]:
+    """Every joint of the performer's own skeleton (the avatar) against the mocap skeleton itself,
+    after a perfect walk-in, through the clip: what the end effectors alone do not show."""
+    rig = rig_from_bvh(clip, guess_unit(clip)[1])
+    rig.map()
+    tp = compute_tpose(rig)
+    log = synthesize(clip, seed=3, max_seconds=14.0)
+    cal = calibrate(log, rig, tp)
+    setup = prepare(rig, tp, cal)
+    times = np.arange(T_BLEND1 + 0.05, log.t1 - 0.1, 1 / 30)
+    P, Q, _ = sample_devices(log, cal, times)
+    err = joint_errors_mm(log, clip, rig.names, solve(setup, P, Q).pos, times)
+    groups = ", ".join(f"{g} {v['mean']:.0f}" for g, v in err.items() if g != "mpjpe")
+    return [(f"joints vs the mocap skeleton ({os.path.basename(clip.path)}, exact)", f"MPJPE {err['mpjpe']:.1f} mm",
+             f"mean mm: {groups}; max elbow {err['elbows']['max']:.0f} mm, knee {err['knees']['max']:.0f} mm")]
+
+
 def _t(fn, repeat: int = 1):
     best = float("inf")
     out = None
@@ -297,6 +315,7 @@ def run_bench(rig: str | None = None, seconds: float = 60.0) -> int:
                 else [rig],
             )
         )
+        rows.extend(_joint_rows(clip))
         rows.append(
             (
                 "solve + bake vs naive solve + bake",

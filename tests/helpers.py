@@ -49,3 +49,4 @@ def long_legged_bvh(src: str, dst: str, factor: float) -> None:
         out.append(line)
     with open(dst, "w") as fh:
         fh.writelines(out)
+

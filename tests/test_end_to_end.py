@@ -193,3 +193,27 @@ def _bvh_motion(path) -> np.ndarray:
     text = path.read_text()
     lines = text[text.index("MOTION"):].splitlines()[3:]
     return np.array([[float(v) for v in ln.split()] for ln in lines if ln.strip()])
+
+
+def test_elbows_and_knees_are_where_the_performers_are(cmu_clip, cmu_log_path):
+    """The performer's own skeleton as the avatar, a perfect walk-in: every joint against the mocap
+    skeleton itself (not the devices), frame by frame through the clip. The elbows follow the
+    controllers' orientation (the forearm as the hand holds it), the knees the feet and the hips."""
+    from avatargo_addon.core.batch import calibrate, sample_devices
+    from avatargo_addon.core.bvh import guess_unit
+    from avatargo_addon.core.skeleton import compute_tpose
+    from avatargo_addon.core.solve import prepare, solve
+    from avatargo_addon.core.synth import joint_errors_mm, rig_from_bvh
+
+    log = read_log(cmu_log_path)
+    rig = rig_from_bvh(cmu_clip, guess_unit(cmu_clip)[1])
+    rig.map()
+    tp = compute_tpose(rig)
+    cal = calibrate(log, rig, tp)
+    setup = prepare(rig, tp, cal)
+    times = np.arange(T_BLEND1 + 0.05, log.t1 - 0.1, 1 / 30)
+    P, Q, _ = sample_devices(log, cal, times)
+    err = joint_errors_mm(log, cmu_clip, rig.names, solve(setup, P, Q).pos, times)
+    assert err["elbows"]["mean"] <= 40.0 and err["knees"]["mean"] <= 40.0, err
+    assert err["mpjpe"] <= 25.0, err
+    assert err["wrists"]["mean"] <= 5.0 and err["ankles"]["mean"] <= 5.0, err

@@ -34,6 +34,9 @@ ELBOW_POLE = (-0.5, -0.85)
 #: the pole of each limb is a blend of the end's (foot, hand) pole and the reference's (hips, chest)
 KNEE_POLE_WEIGHTS = (0.75, 0.25)  # knees: 0.75 along the foot, 0.25 along the hips
 ELBOW_POLE_WEIGHTS = (0.5, 0.5)  # elbows: half the hand's, half the chest's
+#: the elbows follow the hands (see :func:`solve`); this much (metres) of the fixed pole above is
+#: added so that a straight arm, whose swivel the hand cannot tell, still bends down and back
+ELBOW_FROM_HAND_BIAS = 0.02
 
 
 @dataclass
@@ -320,6 +323,8 @@ def _limb_arrays(
         "w_ref": w_ref,
         "ref_is_chest": ~is_leg[:, None],
         "pole_alt": np.stack((pole0, alt), axis=1),
+        "end_vecs": np.stack((pole0, np.array([lb.xl0 for lb in limbs])), axis=1),
+        "is_arm": ~is_leg[:, None],
         "twist": np.where(is_leg, 0.0, FOREARM_TWIST)[:, None],
         "ref_rot_end_c": rq.qconj(ref_rot[[lb.e for lb in limbs]]),
         "shrug": {
@@ -570,10 +575,15 @@ def solve(
         a[:, k] = ps + rq.qrot(q_sh, v)
     d_end = rq.qmul(qj[:, L["dev"]], L["ref_rot_end_c"])
     d_ref = np.where(L["ref_is_chest"], d_chest[:, None, :], d_hips[:, None, :])  # (F, 4, 4)
-    # one rotation each: the end's pole, and the reference's pole and fallback pole
-    e_pole = rq.qrot(d_end, L["pole0"])
+    # one rotation each: the end's pole and its lower segment, the reference's pole and fallback pole
+    e_both = rq.qrot(d_end[:, :, None, :], L["end_vecs"])  # (F, 4, 2, 3)
     r_both = rq.qrot(d_ref[:, :, None, :], L["pole_alt"])  # (F, 4, 2, 3)
-    pole = L["w_end"] * e_pole + L["w_ref"] * r_both[:, :, 0]
+    pole = L["w_end"] * e_both[:, :, 0] + L["w_ref"] * r_both[:, :, 0]
+    # an elbow is where the forearm, as the hand holds it, comes from: the wrist target less the
+    # forearm along the hand's own axis (the mannequin's forearm carried by the hand's rotation); its
+    # offset from the shoulder-wrist line is the arm's swivel, the fixed pole only breaks a tie
+    elbow = t - L["l2"][:, None] * e_both[:, :, 1]
+    pole = np.where(L["is_arm"], (elbow - a) + ELBOW_FROM_HAND_BIAS * pole, pole)
     alt = r_both[:, :, 1]
     mid, end, perp, out = _two_bone(a, L["l1"], L["l2"], t, pole, alt)
     fu = rq.basis_to_quat(mid - a, perp)

@@ -255,6 +255,9 @@ def synthesize(
         "noise_mm": f"{noise_mm:g}",
         "unit": f"{unit_name} ({unit_v:g} m per file unit)",
         "presses": f"{T_PRESS1:g} {T_PRESS2:g}",
+        # for measuring only: the clip's world joints are its forward kinematics turned by this
+        # walk-in (about the vertical through x, y by the angle, radians), from T_BLEND1 on
+        "truth_walk": f"{pivot[0]:.9g} {pivot[1]:.9g} {float(delta):.9g}",
         CONTROLLER_KEY: DEFAULT_CONTROLLER,
     }
     for r in DEVICE_ROLES:
@@ -309,4 +312,44 @@ def truth_joints(log: TrackerLog, times: np.ndarray) -> dict[str, tuple[str, np.
     for dev, (role, joint, off, _) in truth_offsets(log).items():
         p, q, _ = sample_track(log.devices[dev].in_blender(), times)
         out[role] = (joint, p + rq.qrot(q, vr_to_blender_pos(off)))
+    return out
+
+
+def performer_joints(log, clip: BvhClip, times: np.ndarray) -> dict[str, np.ndarray]:
+    """The performer's own joints (the mocap skeleton, not the tool's) in world space at log
+    ``times`` during the clip (from T_BLEND1, within the clip's length): the clip's forward
+    kinematics, interpolated between frames as the synthesiser plays it, turned by the walk-in the
+    synthesiser recorded (``truth_walk``). For measuring only."""
+    px, py, delta = (float(v) for v in log.meta["truth_walk"].split())
+    fidx = (times - T_BLEND1) / clip.frame_time
+    i0 = np.clip(np.floor(fidx).astype(int), 0, clip.n_frames - 1)
+    i1 = np.clip(i0 + 1, 0, clip.n_frames - 1)
+    a = (fidx - i0)[:, None]
+    lq, rt = local_rotations(clip)
+    lqi = rq.qslerp(lq[i0], lq[i1], np.broadcast_to(a, lq[i0].shape[:2]))
+    wp, _ = fk_world(clip, lqi, rt[i0] + a * (rt[i1] - rt[i0]), guess_unit(clip)[1])
+    pivot = np.array([px, py, 0.0])
+    turn = rq.qfrom_axis_angle(np.array([0.0, 0.0, 1.0]), np.array(delta))
+    wp = pivot + rq.qrot(turn, wp - pivot)
+    return {n: wp[:, j] for j, n in enumerate(clip.names)}
+
+
+#: the mocap joints whose errors the benchmark and the tests measure (CMU / MotionBuilder names)
+MEASURED_JOINTS = {"elbows": ("LeftForeArm", "RightForeArm"), "knees": ("LeftLeg", "RightLeg"),
+                   "shoulders": ("LeftArm", "RightArm"), "neck": ("Neck",), "wrists": ("LeftHand", "RightHand"),
+                   "ankles": ("LeftFoot", "RightFoot"), "hips": ("Hips",), "head": ("Head",)}
+
+
+def joint_errors_mm(log: TrackerLog, clip: BvhClip, names: list[str], pos: np.ndarray, times: np.ndarray) -> dict:
+    """Per joint group (:data:`MEASURED_JOINTS`) the mean and max distance in mm between solved
+    joints ``pos`` (F, B, 3) of a rig whose bones are ``names`` (the performer's own skeleton) and
+    :func:`performer_joints` at ``times``, and the MPJPE over every joint the two share."""
+    truth = performer_joints(log, clip, times)
+    out: dict = {}
+    for group, joints in MEASURED_JOINTS.items():
+        e = np.concatenate([np.linalg.norm(pos[:, names.index(n)] - truth[n], axis=-1) for n in joints if n in names])
+        out[group] = {"mean": float(e.mean() * 1000), "max": float(e.max() * 1000)}
+    shared = [n for n in names if n in truth]
+    per_joint = [np.linalg.norm(pos[:, names.index(n)] - truth[n], axis=-1).mean() for n in shared]
+    out["mpjpe"] = float(np.mean(per_joint) * 1000)
     return out
