@@ -301,6 +301,17 @@ def _drive(ticks, record_at=None):
     return d
 
 
+def _calibrated_replay(cmu_log_path):
+    """A replay session on the Mixamo-named rig, driven until the log's presses have calibrated it."""
+    bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.ops.avatargo.import_avatar(filepath=RIGS["mixamo"])
+    sc = bpy.context.scene.avatargo
+    sc.source, sc.replay_path = "REPLAY", cmu_log_path
+    d = _drive(700)
+    assert d.session.phase == "ready"
+    return d, sc
+
+
 def test_stop_restores_the_pose_and_keeps_the_take_as_the_action(addon, cmu_log_path, tmp_path):
     from avatargo_addon.blender.runtime import STATE
 
@@ -572,12 +583,7 @@ def test_calibration_saved_and_loaded_by_serial_and_rescaled(addon, cmu_log_path
 
     from avatargo_addon.blender.runtime import STATE
 
-    bpy.ops.wm.read_homefile(use_empty=True)
-    bpy.ops.avatargo.import_avatar(filepath=RIGS["mixamo"])
-    sc = bpy.context.scene.avatargo
-    sc.source, sc.replay_path = "REPLAY", cmu_log_path
-    d = _drive(700)
-    assert d.session.phase == "ready"
+    d, sc = _calibrated_replay(cmu_log_path)
     cal = tmp_path / "cal.json"
     assert bpy.ops.avatargo.calibration_save(filepath=str(cal)) == {"FINISHED"}
     data = json.loads(cal.read_text())
@@ -617,12 +623,7 @@ def test_every_calibration_file_has_one_shape_and_loads_back(addon, cmu_log_path
 
     from avatargo_addon.core.files import load_calibration
 
-    bpy.ops.wm.read_homefile(use_empty=True)
-    bpy.ops.avatargo.import_avatar(filepath=RIGS["mixamo"])
-    sc = bpy.context.scene.avatargo
-    sc.source, sc.replay_path = "REPLAY", cmu_log_path
-    d = _drive(700)
-    assert d.session.phase == "ready"
+    d, _ = _calibrated_replay(cmu_log_path)
     take = tmp_path / "take.csv"
     d.start_recording(str(take))
     d.stop_recording(bake_take=False)
