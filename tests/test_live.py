@@ -746,3 +746,21 @@ def test_map_bones_and_apply_scale_report_errors_instead_of_raising(addon, cmu_l
     assert "cannot be rescaled" in str(err.value) and "Traceback" not in str(err.value)
     sc.scale = 0.0
     bpy.ops.avatargo.session_stop()
+
+
+def test_retarget_log_on_a_constrained_armature_in_the_scene_mutes_and_reports(addon, cmu_log_path, capfd):
+    """The panel's Retarget Log on the user's own armature: the constraint that would override the
+    pose is muted, the rig's own action kept in a muted NLA track, and both are said in the UI."""
+    bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.ops.avatargo.import_avatar(filepath=RIGS["mixamo"])
+    arm = bpy.context.active_object
+    arm.animation_data_create()
+    arm.animation_data.action = bpy.data.actions.new("the user's own")
+    c = arm.pose.bones["mixamorig:RightHand"].constraints.new("COPY_ROTATION")
+    c.target = arm
+    assert bpy.ops.avatargo.retarget_log(filepath=cmu_log_path, fingers=False) == {"FINISHED"}
+    assert c.mute and arm.animation_data.action.name.startswith("AvatarGo")
+    assert any(s.action.name == "the user's own" for t in arm.animation_data.nla_tracks for s in t.strips)
+    out = capfd.readouterr()
+    text = out.out + out.err
+    assert "muted 1 constraints" in text and "kept its action" in text, text[-2000:]
