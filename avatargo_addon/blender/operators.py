@@ -165,10 +165,7 @@ class AVATARGO_OT_retarget_log(bpy.types.Operator, ImportHelper):
             f"Baked {res.report['frames']} frames onto {arm.name} (scale {res.report['scale']:.3f}); "
             f"mean residual wrists {rc['left_wrist']['mean']:.1f}/{rc['right_wrist']['mean']:.1f} cm{grip}",
         )
-        ch = res.report["rig_changes"]
-        done = [f"muted {len(ch['muted_constraints'])} constraints"] if ch["muted_constraints"] else []
-        done += [f"kept its action '{ch['kept_action']}' in a muted NLA track"] if ch["kept_action"] else []
-        done += [ch["applied_scale"]] if ch["applied_scale"] else []
-        for line in done + res.report["warnings"]:  # what the CLI says on stderr, the user sees too
+        # what the CLI says on stderr, the user sees too
+        for line in retarget.describe_changes(res.report["rig_changes"]) + res.report["warnings"]:
             self.report({"WARNING"}, line)
         return {"FINISHED"}

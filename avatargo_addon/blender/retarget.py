@@ -61,10 +61,6 @@ def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options
         rig_name = arm.name
     changes: dict = bake.set_animation_aside(arm)
     changes["applied_scale"] = rigio.apply_object_scale(arm)
-    for k, what in (("kept_action", "its action kept in a muted NLA track"),
-                    ("applied_scale", "")):
-        if changes[k]:
-            opts.say(f"rig {rig_name}: {changes[k]}{': ' + what if what else ''}")
     rig = rigio.rig_from_object(arm, name=rig_name)
     timings["import_rig_s"] = time.perf_counter() - t
     sv = solve_log(inputs, rig, opts, timings)
@@ -86,9 +82,8 @@ def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options
 
     report = make_report(sv, log_path, opts)
     report["rig_changes"] = changes
-    if changes["muted_constraints"]:
-        opts.say("muted constraints that would override the pose: " + ", ".join(
-            f"{m['bone']}: {m['constraint']} ({m['type']})" for m in changes["muted_constraints"]))
+    for line in describe_changes(changes):
+        opts.say(f"rig {rig_name}: {line}")
     t = time.perf_counter()
     capture_frame = round((sv.calib.t_capture - float(sv.times[0])) * opts.fps) + 1
     report["blender_check"] = check = verify.check_bake(arm, rig, sv.pose, capture_frame)
@@ -113,6 +108,23 @@ def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options
         opts.say(f"wrote {opts.report}")
     return Result(report=report, rig=rig, setup=sv.setup, pose=sv.pose, armature=arm, times=sv.times, dev_p=sv.dev_p,
                   dev_q=sv.dev_q, timings=timings)
+
+
+def describe_changes(changes: dict) -> list[str]:
+    """One line per change :func:`run` made on the rig (its report's ``rig_changes``), for stderr and
+    the panel alike."""
+    out = []
+    muted = changes.get("muted_constraints") or []
+    if muted:
+        out.append(f"muted {len(muted)} constraints that would override the pose: "
+                   + ", ".join(f"{m['bone']}: {m['constraint']} ({m['type']})" for m in muted))
+    if changes.get("kept_action"):
+        out.append(f"kept its action '{changes['kept_action']}' in a muted NLA track")
+    if changes.get("muted_nla_tracks"):
+        out.append(f"muted its NLA tracks {', '.join(changes['muted_nla_tracks'])} (kept)")
+    if changes.get("applied_scale"):
+        out.append(changes["applied_scale"])
+    return out
 
 
 def _tag(arm, sv: Solved, log_path: str) -> None:

@@ -299,7 +299,9 @@ def _limb_arrays(
     reference pole and the fallback used when the pole lies along the limb; ``twist`` (4, 1) the
     forearm's share of the hand's twist; ``ref_rot_end_c`` (4, 4) the end bones' conjugated
     mannequin orientations; ``shrug`` the arms whose clavicle may turn for reach (their limb index,
-    FK row, delta slot and parent's delta slot)."""
+    FK row, delta slot and parent's delta slot); ``l2_col`` (4, 1) the lower lengths as a column,
+    ``end_vecs`` (4, 2, 3) the mannequin's pole and lower segment carried by the end's rotation, and
+    ``is_arm`` (4, 1) (the elbows' swivel from the hands)."""
     is_leg = np.array([lb.kind == "leg" for lb in limbs])
     w_end = np.where(is_leg, KNEE_POLE_WEIGHTS[0], ELBOW_POLE_WEIGHTS[0])[:, None]
     w_ref = np.where(is_leg, KNEE_POLE_WEIGHTS[1], ELBOW_POLE_WEIGHTS[1])[:, None]
@@ -315,6 +317,7 @@ def _limb_arrays(
         "se": slot[[lb.e for lb in limbs]],
         "l1": np.array([lb.l1 for lb in limbs]),
         "l2": np.array([lb.l2 for lb in limbs]),
+        "l2_col": np.array([lb.l2 for lb in limbs])[:, None],
         "f0u_c": rq.qconj(np.array([lb.f0u for lb in limbs])),
         "f0l_c": rq.qconj(np.array([lb.f0l for lb in limbs])),
         "pole0": pole0,
@@ -582,7 +585,7 @@ def solve(
     # an elbow is where the forearm, as the hand holds it, comes from: the wrist target less the
     # forearm along the hand's own axis (the mannequin's forearm carried by the hand's rotation); its
     # offset from the shoulder-wrist line is the arm's swivel, the fixed pole only breaks a tie
-    elbow = t - L["l2"][:, None] * e_both[:, :, 1]
+    elbow = t - L["l2_col"] * e_both[:, :, 1]
     pole = np.where(L["is_arm"], (elbow - a) + ELBOW_FROM_HAND_BIAS * pole, pole)
     alt = r_both[:, :, 1]
     mid, end, perp, out = _two_bone(a, L["l1"], L["l2"], t, pole, alt)
