@@ -22,14 +22,15 @@ import numpy as np
 from .blender import bake, live, retarget, rigio
 from .core import fingers as fg
 from .core.batch import Options, calibrate, sample_devices, sample_triggers
-from .core.bvh import guess_unit, read_bvh
+from .core.bvh import read_bvh
 from .core.grip import live_fingers, solve_fingers
 from .core.logio import read_log, write_log
 from .core.skeleton import compute_tpose
 from .core.solve import prepare, solve, to_basis
 from .core.sources import ReplaySource, VirtualClock
-from .core.synth import T_BLEND1, joint_errors_mm, rig_from_bvh, synthesize
-from .demo import CLIP, RIG
+from .core.synth import PERFECT, REALISTIC, T_BLEND1, joint_errors_mm
+from .core.walkin import performer_avatar, walk_in_log
+from .demo import CLIP, RIG, SAMPLES
 
 
 def _finger_rows(setup, log, cal, times90, P, Q) -> list[tuple[str, str, str]]:
@@ -189,21 +190,35 @@ def _one_frame_row(what: str, frames: int, tick) -> tuple[str, str, str]:
             f"p99 {np.percentile(us, 99):.0f} us")
 
 
-def _joint_rows(clip) -> list[tuple[str, str, str]]:
-    """Every joint of the performer's own skeleton (the avatar) against the mocap skeleton itself,
-    after a perfect walk-in, through the clip: what the end effectors alone do not show."""
-    rig = rig_from_bvh(clip, guess_unit(clip)[1])
-    rig.map()
-    tp = compute_tpose(rig)
-    log = synthesize(clip, seed=3, max_seconds=14.0)
-    cal = calibrate(log, rig, tp)
-    setup = prepare(rig, tp, cal)
-    times = np.arange(T_BLEND1 + 0.05, log.t1 - 0.1, 1 / 30)
-    P, Q, _ = sample_devices(log, cal, times)
-    err = joint_errors_mm(log, clip, rig.names, solve(setup, P, Q).pos, times)
-    groups = ", ".join(f"{g} {v['mean']:.0f}" for g, v in err.items() if g != "mpjpe")
-    return [(f"joints vs the mocap skeleton ({os.path.basename(clip.path)}, exact)", f"MPJPE {err['mpjpe']:.1f} mm",
-             f"mean mm: {groups}; max elbow {err['elbows']['max']:.0f} mm, knee {err['knees']['max']:.0f} mm")]
+#: the clips the joint rows measure: CMU 01_01 and 01_03 (playground: climbing, swinging, hanging,
+#: walking between), and Biovision boxing (assimp's test model)
+JOINT_CLIPS = (CLIP, os.path.join(SAMPLES, "mocap", "cmu_01_03.bvh"),
+               os.path.join(os.path.dirname(SAMPLES), "tests", "data", "boxing_toes.bvh"))
+
+
+def _joint_rows() -> list[tuple[str, str, str]]:
+    """Every joint of the performer's own body as the avatar against the mocap skeleton itself,
+    through the clip: after a perfect walk-in (scale 1, no misfit) and after a realistic one (the
+    eye-height scale, 1-2 cm and 1-3 degrees of misfit, the HMD's fit error)."""
+    rows = []
+    for path in JOINT_CLIPS:
+        if not os.path.isfile(path):
+            continue
+        clip = read_bvh(path)
+        rig = performer_avatar(clip)
+        tp = compute_tpose(rig)
+        for what, misfit, scale in (("perfect", PERFECT, 1.0), ("realistic", REALISTIC, None)):
+            log = walk_in_log(clip, rig, scale=scale, misfit=misfit, seed=3, max_seconds=20.0)
+            cal = calibrate(log, rig, tp, scale=scale)
+            setup = prepare(rig, tp, cal)
+            times = np.arange(T_BLEND1 + 0.05, log.t1 - 0.1, 1 / 30)
+            P, Q, _ = sample_devices(log, cal, times)
+            err = joint_errors_mm(log, clip, rig.names, solve(setup, P, Q).pos, times)
+            ends = np.mean([err[g]["mean"] for g in ("wrists", "ankles", "hips", "head")])
+            groups = ", ".join(f"{g} {v['mean']:.0f}" for g, v in err.items() if g != "mpjpe")
+            rows.append((f"joints vs the mocap ({os.path.basename(path)}, {what} walk-in)",
+                         f"MPJPE {err['mpjpe']:.1f} mm", f"end effectors {ends:.1f} mm; mean mm: {groups}"))
+    return rows
 
 
 def _t(fn, repeat: int = 1):
@@ -222,10 +237,12 @@ def run_bench(rig: str | None = None, seconds: float = 60.0) -> int:
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         log_path = os.path.join(tmp, "bench.csv")
-        log = synthesize(clip, seed=2, noise_mm=0.5, min_seconds=max(seconds - T_BLEND1, 1.0))
+        avatar = rigio.load_rig(rig)
+        log = walk_in_log(clip, avatar, misfit=REALISTIC, seed=2, noise_mm=0.5,
+                          min_seconds=max(seconds - T_BLEND1, 1.0))
         write_log(log_path, log)
         big = os.path.join(tmp, "ten_minutes.csv")
-        write_log(big, synthesize(clip, seed=2, min_seconds=600.0 - T_BLEND1))
+        write_log(big, walk_in_log(clip, avatar, misfit=REALISTIC, seed=2, min_seconds=600.0 - T_BLEND1))
         t_big, big_log = _t(lambda: read_log(big), 3)
         rows.append(
             (
@@ -315,7 +332,7 @@ def run_bench(rig: str | None = None, seconds: float = 60.0) -> int:
                 else [rig],
             )
         )
-        rows.extend(_joint_rows(clip))
+        rows.extend(_joint_rows())
         rows.append(
             (
                 "solve + bake vs naive solve + bake",

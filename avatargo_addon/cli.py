@@ -14,13 +14,15 @@ import warnings
 import numpy as np
 
 from .core.batch import Options
-from .core.bvh import read_bvh
+from .core.bvh import guess_unit, read_bvh, rig_from_bvh
 from .core.calibration import OFFSET_MODES
 from .core.errors import AvatarGoError
 from .core.fingers import CONTROLLERS, CURL_DEG, controller_for
 from .core.live import SessionOptions
 from .core.logio import write_log
-from .core.synth import synthesize
+from .core.skeleton import Rig
+from .core.synth import MISFITS
+from .core.walkin import walk_in_log
 
 
 class _Parser(argparse.ArgumentParser):
@@ -29,6 +31,16 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message: str):  # type: ignore[override]
         where = self.prog.removeprefix("avatargo").strip()
         self.exit(2, f"avatargo: error: {where + ': ' if where else ''}{message} (see {self.prog} -h)\n")
+
+
+def _avatar_rig(path: str) -> Rig:
+    """The rig a synthesised performer walks into: a BVH skeleton without Blender, else imported."""
+    if path.lower().endswith(".bvh"):
+        clip = read_bvh(path)
+        return rig_from_bvh(clip, guess_unit(clip)[1], name=os.path.basename(path))
+    from .blender import rigio  # noqa: PLC0415
+
+    return rigio.load_rig(path)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -89,6 +101,11 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--noise-mm", type=float, default=0.0, help="tracking noise, standard deviation in mm (default 0)")
     s.add_argument("--rate", type=float, default=90.0, help="device sample rate in Hz (default 90)")
     s.add_argument("--seconds", type=float, help="use at most this much of the clip")
+    s.add_argument("--avatar", metavar="RIG",
+                   help="the avatar the performer walks into, as this tool shows it (default: the clip's own skeleton)")
+    s.add_argument("--misfit", choices=sorted(MISFITS), default="realistic",
+                   help="how well the performer fits the avatar at the capture (default realistic: 1-2 cm, 1-3 deg)")
+    s.add_argument("--scale", type=float, help="the avatar's scale, as given to retarget (default: eye heights)")
 
     d = sub.add_parser("demo", help="synthesise a log from a CMU clip, retarget it, render a picture")
     d.add_argument("-o", "--out-dir", default="avatargo-demo", help="folder for the results (default ./avatargo-demo)")
@@ -185,12 +202,16 @@ def _main(args: argparse.Namespace) -> int:
                 raise AvatarGoError(f"--rate {args.rate:g}: must be between 1 and 2000 Hz")
             if not os.path.isdir(os.path.dirname(os.path.abspath(args.out))):
                 raise AvatarGoError(f"{args.out}: the folder does not exist")
+            if args.scale is not None and not (0.05 <= args.scale <= 20.0):
+                raise AvatarGoError(f"--scale {args.scale:g}: must be between 0.05 and 20")
             clip = read_bvh(args.mocap)
-            log = synthesize(clip, seed=args.seed, noise_mm=args.noise_mm, rate=args.rate, max_seconds=args.seconds)
+            avatar = _avatar_rig(args.avatar or args.mocap)
+            log = walk_in_log(clip, avatar, scale=args.scale, misfit=MISFITS[args.misfit], seed=args.seed,
+                              noise_mm=args.noise_mm, rate=args.rate, max_seconds=args.seconds)
             write_log(args.out, log)
             print(
                 f"{args.out}: {log.rows} samples, {len(log.devices)} devices, {log.t1 - log.t0:.1f} s "
-                f"(presses at {log.meta['presses']} s)"
+                f"(presses at {log.meta['presses']} s; walked into {log.meta['walked_into']})"
             )
             return 0
         if args.cmd == "demo":

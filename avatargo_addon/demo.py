@@ -9,17 +9,18 @@ import sys
 
 import numpy as np
 
-from .blender import retarget
+from .blender import retarget, rigio
 from .blender.live import run_headless
 from .blender.render import render_frames, render_hand, save_png
 from .core.batch import Options, sample_triggers
-from .core.bvh import read_bvh
+from .core.bvh import guess_unit, read_bvh, rig_from_bvh
 from .core.calibration import OFFSET_MODES
 from .core.errors import AvatarGoError
 from .core.logio import read_log, write_log
 from .core.recorder import calibration_path
 from .core.solve import residuals
-from .core.synth import T_BLEND1, synthesize, truth_joints
+from .core.synth import REALISTIC, T_BLEND1, truth_joints
+from .core.walkin import walk_in_log
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 SAMPLES = os.path.join(os.path.dirname(HERE), "sample_rigs")
@@ -42,8 +43,10 @@ def run_demo(out_dir: str, rig: str | None = None, render: bool = True) -> int:
             raise AvatarGoError(f"{need}: missing (run the demo from a clone of the repository)")
     os.makedirs(out_dir, exist_ok=True)
     log_path = os.path.join(out_dir, "cmu_01_01.csv")
-    _say(f"synthesising a tracker log from {os.path.relpath(CLIP)} (CMU mocap 01_01)")
-    write_log(log_path, synthesize(read_bvh(CLIP), seed=1, noise_mm=0.5))
+    clip = read_bvh(CLIP)
+    _say(f"synthesising a tracker log from {os.path.relpath(CLIP)} (CMU mocap 01_01): a performer walking into "
+         f"{os.path.basename(rig)}")
+    write_log(log_path, walk_in_log(clip, rigio.load_rig(rig), misfit=REALISTIC, seed=1, noise_mm=0.5))
     log = read_log(log_path)
 
     results = {}
@@ -60,12 +63,16 @@ def run_demo(out_dir: str, rig: str | None = None, render: bool = True) -> int:
             retarget.write_output(fbx, ".fbx", res.armature, len(res.times))
             outputs["exact .fbx"] = fbx
 
-    # accuracy against the performer's own joints: the performer's skeleton as the avatar
+    # accuracy against the performer's own joints: the performer walks into its own skeleton
+    own_path = os.path.join(out_dir, "cmu_01_01_own_skeleton.csv")
+    write_log(own_path, walk_in_log(clip, rig_from_bvh(clip, guess_unit(clip)[1]), misfit=REALISTIC, seed=1,
+                                    noise_mm=0.5))
+    own_log = read_log(own_path)
     truth_err = {}
     for mode in OFFSET_MODES:
-        res = retarget.run(CLIP, log_path, None, Options(offsets=mode, quiet=True))
+        res = retarget.run(CLIP, own_path, None, Options(offsets=mode, quiet=True))
         errs = {role: np.linalg.norm(res.pose.pos[:, res.rig.names.index(joint)] - true, axis=-1) * 100
-                for role, (joint, true) in truth_joints(log, res.times).items()}
+                for role, (joint, true) in truth_joints(own_log, res.times).items()}
         truth_err[mode] = (res.times, errs)
 
     plot = os.path.join(out_dir, "residuals_exact_vs_fixed.png")

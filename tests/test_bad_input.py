@@ -10,6 +10,7 @@ from conftest import CMU_CLIP, RIGS, run_cli
 
 from avatargo_addon.core.errors import LogFormatError
 from avatargo_addon.core.logio import read_log, write_log
+from avatargo_addon.core.synth import T_PRESS1, T_PRESS2
 
 
 def _one_error_line(r, needle: str) -> None:
@@ -112,7 +113,7 @@ def test_a_double_click_is_reported_and_the_run_says_what_to_do(cmu_log_path, tm
         c.trigger = np.where(c.t > 3.0, 0.0, c.trigger)
     right = next(x for x in log.devices.values() if x.role == "right_hand")
     trig = right.trigger.copy()
-    t_double = 1.5 + 0.3  # the press lasts 0.25 s: pressed again 50 ms after letting go
+    t_double = T_PRESS1 + 0.3  # the press lasts 0.25 s: pressed again 50 ms after letting go
     trig[(right.t >= t_double) & (right.t < t_double + 0.1)] = 1.0
     right.trigger = trig
     p = tmp_path / "dbl.csv"
@@ -126,7 +127,7 @@ def test_an_ignored_press_before_the_capture_is_in_the_report(cmu_log_path, tmp_
     log = read_log(cmu_log_path)
     right = next(x for x in log.devices.values() if x.role == "right_hand")
     trig = right.trigger.copy()
-    t_double = 5.5 + 0.35  # a double click on the capture press (held 0.25 s, pressed again 0.1 s later)
+    t_double = T_PRESS2 + 0.35  # a double click on the capture press (held 0.25 s, pressed again 0.1 s later)
     trig[(right.t >= t_double) & (right.t < t_double + 0.1)] = 1.0
     right.trigger = trig
     p = tmp_path / "dbl.csv"

@@ -4,7 +4,6 @@ import pytest
 
 from avatargo_addon.core import rotations as rq
 from avatargo_addon.core.batch import calibrate
-from avatargo_addon.core.bvh import guess_unit
 from avatargo_addon.core.calibration import identify_roles
 from avatargo_addon.core.devices import DEVICE_ROLES, JOINT_OF
 from avatargo_addon.core.errors import CalibrationError
@@ -12,7 +11,7 @@ from avatargo_addon.core.logio import read_log
 from avatargo_addon.core.sampling import sample_track
 from avatargo_addon.core.skeleton import compute_tpose
 from avatargo_addon.core.solve import _two_bone, prepare, solve
-from avatargo_addon.core.synth import rig_from_bvh
+from avatargo_addon.core.synth import T_PRESS1, T_PRESS2
 
 # The original's simulator layout (Unity: x right, y up, z forward) -> Blender (x, z, y)
 UNITY = {"hmd": ("hmd", (0, 1.75, 0.1)), "cl": ("controller", (-0.8, 1.5, 0)), "cr": ("controller", (0.8, 1.5, 0)),
@@ -73,22 +72,25 @@ def device_poses(log, cal, times):
 
 
 @pytest.fixture(scope="module")
-def solved(cmu_clip, cmu_log_path):
-    rig = rig_from_bvh(cmu_clip, guess_unit(cmu_clip)[1], "cmu")
+def solved(cmu_clip, cmu_log_path, performer_avatar):
+    """The performer's own body as the avatar, at the scale it walked in at (1)."""
+    rig = performer_avatar[1]
     rig.map()
     tp = compute_tpose(rig)
     log = read_log(cmu_log_path)
-    cal = calibrate(log, rig, tp, "exact")
+    cal = calibrate(log, rig, tp, "exact", scale=1.0)
     return rig, tp, log, cal
 
 
 def test_calibration_finds_the_presses_roles_and_scale(solved):
     _, _, log, cal = solved
-    assert cal.t_tpose == pytest.approx(1.5, abs=0.02) and cal.t_capture == pytest.approx(5.5, abs=0.02)
+    assert cal.t_tpose == pytest.approx(T_PRESS1, abs=0.02) and cal.t_capture == pytest.approx(T_PRESS2, abs=0.02)
     hints = {d.role: d.id for d in log.devices.values() if d.role}
     assert cal.roles["left_hand"] == hints["left_hand"] and cal.roles["right_hand"] == hints["right_hand"]
-    # the synthesiser puts the HMD at the eyes of the same skeleton: the scale is 1
-    assert cal.scale == pytest.approx(1.0, abs=1e-4)
+    # the eye-height rule on the performer's own body, whose eyes are the synthesiser's own convention
+    # (and whose HMD sits a few mm off them): within 3 % of 1
+    rig, tp = solved[0], solved[1]
+    assert 0.97 < calibrate(log, rig, tp, "exact").scale < 1.03
 
 
 def test_exact_offsets_reproduce_the_mannequin_at_capture(solved):
@@ -133,7 +135,7 @@ def test_fixed_offsets_put_the_root_at_the_back_tracker(solved):
         arm = [lb.side == side and lb.kind == "arm" for lb in setup.limbs].index(True)
         reach = ~pose.out_of_reach[:, arm]
         d = np.linalg.norm(pose.pos[:, rig.idx(f"{side}_hand")] - P[:, c], axis=-1)
-        assert reach.mean() > 0.5 and np.abs(d[reach] - 0.10).max() < 1e-6
+        assert reach.mean() > 0.5 and np.abs(d[reach] - 0.10).max() < 5e-4
 
 
 def test_two_bone_ik_reaches_keeps_lengths_and_bends_toward_the_pole():

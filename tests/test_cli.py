@@ -7,6 +7,7 @@ from conftest import CMU_CLIP, NON_HUMANOID, RIGS, run_cli
 from test_logio import BAD, HEADER
 
 from avatargo_addon.core.logio import read_log
+from avatargo_addon.core.synth import T_BLEND0, T_WALK0
 
 CONVENTION = {"mixamo": "mixamo", "unreal": "unreal", "cmu": "cmu", "default": "makehuman"}
 
@@ -84,17 +85,17 @@ def test_too_few_devices_and_a_failed_run_keeps_the_old_out(tmp_path):
 def test_no_presses_and_no_still_tpose_asks_for_times(tmp_path, cmu_log_path):
     log = tmp_path / "nopress.csv"
     # drop the whole calibration phase: no presses, no still T-pose
-    rewrite_log(cmu_log_path, log, lambda f, cols: None if float(f[0]) < 6.6 else no_trigger(f, cols))
+    rewrite_log(cmu_log_path, log, lambda f, cols: None if float(f[0]) < T_BLEND0 + 0.5 else no_trigger(f, cols))
     r = run_cli("retarget", RIGS["mixamo"], str(log), "-o", str(tmp_path / "out.blend"))
     assert_clean_failure(r, tmp_path, "pass --tpose-at SEC")
     # with the times given, the same stripped log retargets (at the start of the blend into the clip,
     # the performer is still close to the T-pose) and calibrates at exactly those times
     rep = tmp_path / "given.json"
-    r = run_cli("retarget", RIGS["mixamo"], str(log), "-o", str(tmp_path / "out.blend"), "--tpose-at", "6.7",
-                "--capture-at", "6.8", "--report", str(rep), "-q")
+    r = run_cli("retarget", RIGS["mixamo"], str(log), "-o", str(tmp_path / "out.blend"), "--tpose-at", "8.1",
+                "--capture-at", "8.2", "--report", str(rep), "-q")
     assert r.returncode == 0, r.stderr
     cal = json.load(open(rep))["calibration"]
-    assert cal["t_tpose"] == 6.7 and cal["t_capture"] == 6.8
+    assert cal["t_tpose"] == 8.1 and cal["t_capture"] == 8.2
 
 
 @pytest.mark.parametrize(
@@ -199,7 +200,7 @@ def test_without_presses_a_still_t_pose_is_found(tmp_path, cmu_log_path):
     assert r.returncode == 0, r.stderr
     data = json.load(open(rep))
     cal = data["calibration"]
-    assert 0.0 <= cal["t_tpose"] < cal["t_capture"] <= 6.5  # inside the still T-pose before the clip
+    assert 0.0 <= cal["t_tpose"] < cal["t_capture"] <= T_WALK0  # inside the still T-pose before the walk-in
     assert any("still T-pose" in w for w in data["warnings"])  # and the run says so
     # the same roles and scale as the presses give
     rep2 = tmp_path / "r2.json"

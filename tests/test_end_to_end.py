@@ -1,7 +1,9 @@
 """End to end on real mocap (CMU 01_01): synthesised log -> retarget -> baked .blend, measured.
 
-The rig is the performer's own skeleton (Blender's BVH importer), so with exact offsets the avatar
-must land on the truth; fixed offsets show the paper's Figure 2 (bent knees on a long-legged avatar).
+The avatar is the performer's own body (its skeleton and a mesh from its soles to its crown) and the
+performer walked into it perfectly at scale 1, so with exact offsets the avatar must land on the
+truth; a realistic walk-in lands within a documented bound; fixed offsets show the paper's Figure 2
+(bent knees on a long-legged avatar).
 """
 import json
 import os
@@ -11,6 +13,7 @@ import pytest
 from conftest import CMU_CLIP, run_cli
 from helpers import flexion_deg, long_legged_bvh, performer_knee_flexion, truth_joints
 
+from avatargo_addon.core.bvh import guess_unit
 from avatargo_addon.core.logio import read_log
 from avatargo_addon.core.synth import T_BLEND1, T_WALK0
 
@@ -24,13 +27,14 @@ END_EFFECTORS = {
 
 
 @pytest.fixture(scope="module")
-def exact_run(tmp_path_factory, cmu_log_path):
+def exact_run(tmp_path_factory, cmu_log_path, performer_avatar):
     from avatargo_addon.blender import retarget
     from avatargo_addon.core.batch import Options
 
     d = tmp_path_factory.mktemp("e2e")
     out = str(d / "exact.blend")
-    res = retarget.run(CMU_CLIP, cmu_log_path, out, Options(report=str(d / "exact.json"), quiet=True))
+    res = retarget.run(performer_avatar[0], cmu_log_path, out,
+                       Options(report=str(d / "exact.json"), quiet=True, scale=1.0))
     return res, out, str(d / "exact.json")
 
 
@@ -74,7 +78,8 @@ def test_report_holds_residuals_roles_scale_and_calibration(exact_run):
     for k in ("left_ankle", "right_ankle"):  # the root is on its target by construction; the ankles need reach
         assert rep["residual_cm"][k]["p95"] < 0.1
     assert max(rep["blender_check"]["max_mm"].values()) <= 0.5  # and Blender puts them where the solve does
-    assert rep["scale"] == pytest.approx(1.0, abs=1e-3)
+    assert rep["scale"] == 1.0  # as given
+    assert rep["avatar"]["floor_rule"] == "the bottom of the rig's mesh"
     assert len(set(rep["roles"].values())) == 6
     assert rep["calibration"]["format"] == "avatargo-calibration"
     assert set(rep["timings"]) >= {"read_log_s", "solve_s", "bake_s", "total_s"}
@@ -103,17 +108,28 @@ def test_the_baked_action_is_quaternion_grouped_and_sign_continuous(exact_run):
 
 
 @pytest.fixture(scope="module")
-def figure2(tmp_path_factory, cmu_log_path, cmu_clip):
+def figure2(tmp_path_factory, cmu_log_path, cmu_clip, performer_avatar):
     from avatargo_addon.blender import retarget
     from avatargo_addon.core.batch import Options
 
     d = tmp_path_factory.mktemp("fig2")
     long_rig = str(d / "long_legs.bvh")
-    long_legged_bvh(CMU_CLIP, long_rig, 1.12)
+    long_legged_bvh(CMU_CLIP, long_rig, 1.2)
+    # the performer walks into the long-legged avatar as the tool shows it (its own eye-height scale)
+    from avatargo_addon.core.bvh import read_bvh, rig_from_bvh
+    from avatargo_addon.core.logio import write_log
+    from avatargo_addon.core.walkin import walk_in_log
+
+    long_clip = read_bvh(long_rig)
+    long_log = str(d / "into_long_legs.csv")
+    write_log(long_log, walk_in_log(cmu_clip, rig_from_bvh(long_clip, guess_unit(long_clip)[1]), seed=3,
+                                    max_seconds=14.0))
     out = {}
-    for rig_name, rig in (("same", CMU_CLIP), ("long", long_rig)):
+    for rig_name, rig, log, scale in (("same", performer_avatar[0], cmu_log_path, 1.0),
+                                      ("long", long_rig, long_log, None)):
         for mode in ("exact", "fixed"):
-            out[rig_name, mode] = retarget.run(rig, cmu_log_path, None, Options(offsets=mode, quiet=True))
+            out[rig_name, mode] = retarget.run(rig, log, None, Options(offsets=mode, quiet=True, scale=scale))
+    out["long_log"] = long_log
     return out
 
 
@@ -132,8 +148,8 @@ def test_fixed_offsets_are_centimetres_off_where_exact_ones_are_not(figure2, cmu
         assert errs["fixed"][j] > 0.005 and errs["fixed"][j] > 10 * errs["exact"][j], (j, errs)
 
 
-def test_fixed_offsets_bend_the_knees_of_a_long_legged_avatar_figure_2(figure2, cmu_clip, cmu_log_path):
-    log = read_log(cmu_log_path)
+def test_fixed_offsets_bend_the_knees_of_a_long_legged_avatar_figure_2(figure2, cmu_clip):
+    log = read_log(figure2["long_log"])
     flex = {}
     for mode in ("exact", "fixed"):
         res = figure2["long", mode]
@@ -150,11 +166,14 @@ def test_fixed_offsets_bend_the_knees_of_a_long_legged_avatar_figure_2(figure2, 
     times = figure2["long", "exact"].times
     perf = performer_knee_flexion(cmu_clip, times, log.t0)
     perf[times < T_BLEND1] = 0.0  # standing in the T-pose before the clip: straight legs
-    straight = (perf < 5.0) & ((times < T_WALK0) | (times > T_BLEND1))[:, None]
-    assert straight.sum() > 100
+    straight = ((perf < 5.0).all(axis=1)) & ((times < T_WALK0) | (times > T_BLEND1))
+    assert straight.sum() > 60
+    # where the performer's legs are straight: exact offsets keep the avatar's straight, fixed ones
+    # bend its knees (the more bent knee of each frame: a fixed foot offset can also put one ankle
+    # out of reach, which straightens that leg)
+    bent = {m: f[straight].max(axis=1) for m, f in flex.items()}
     assert flex["exact"][straight].mean() < 3.0
-    assert flex["fixed"][straight].mean() > 15.0
-    assert flex["fixed"][straight].mean() > 5 * flex["exact"][straight].mean()
+    assert bent["fixed"].mean() > 15.0 and bent["fixed"].mean() > 5 * bent["exact"].mean()
 
 
 def test_cli_retargets_to_fbx_and_bvh_and_reuses_a_calibration(tmp_path, cmu_log_path):
@@ -195,21 +214,20 @@ def _bvh_motion(path) -> np.ndarray:
     return np.array([[float(v) for v in ln.split()] for ln in lines if ln.strip()])
 
 
-def test_elbows_and_knees_are_where_the_performers_are(cmu_clip, cmu_log_path):
-    """The performer's own skeleton as the avatar, a perfect walk-in: every joint against the mocap
+def test_elbows_and_knees_are_where_the_performers_are(cmu_clip, cmu_log_path, performer_avatar):
+    """The performer's own body as the avatar, a perfect walk-in: every joint against the mocap
     skeleton itself (not the devices), frame by frame through the clip. The elbows follow the
     controllers' orientation (the forearm as the hand holds it), the knees the feet and the hips."""
     from avatargo_addon.core.batch import calibrate, sample_devices
-    from avatargo_addon.core.bvh import guess_unit
     from avatargo_addon.core.skeleton import compute_tpose
     from avatargo_addon.core.solve import prepare, solve
-    from avatargo_addon.core.synth import joint_errors_mm, rig_from_bvh
+    from avatargo_addon.core.synth import joint_errors_mm
 
     log = read_log(cmu_log_path)
-    rig = rig_from_bvh(cmu_clip, guess_unit(cmu_clip)[1])
+    rig = performer_avatar[1]
     rig.map()
     tp = compute_tpose(rig)
-    cal = calibrate(log, rig, tp)
+    cal = calibrate(log, rig, tp, scale=1.0)
     setup = prepare(rig, tp, cal)
     times = np.arange(T_BLEND1 + 0.05, log.t1 - 0.1, 1 / 30)
     P, Q, _ = sample_devices(log, cal, times)
@@ -217,3 +235,25 @@ def test_elbows_and_knees_are_where_the_performers_are(cmu_clip, cmu_log_path):
     assert err["elbows"]["mean"] <= 40.0 and err["knees"]["mean"] <= 40.0, err
     assert err["mpjpe"] <= 25.0, err
     assert err["wrists"]["mean"] <= 5.0 and err["ankles"]["mean"] <= 5.0, err
+
+
+#: the documented bound of a realistic walk-in (README, "The walk-in"): the performer 1-2 cm and 1-3
+#: degrees off the avatar, the HMD's fit error, the tool's own eye-height scale. Seeds 0-9 measured
+#: 15-24 mm mean over the end effectors and 22-32 mm MPJPE on CMU 01_01.
+REALISTIC_END_EFFECTORS_MM, REALISTIC_MPJPE_MM = 30.0, 40.0
+
+
+def test_a_realistic_walk_in_lands_within_the_documented_bound(cmu_clip, realistic_log_path, performer_avatar):
+    from avatargo_addon.blender import retarget
+    from avatargo_addon.core.batch import Options
+    from avatargo_addon.core.synth import joint_errors_mm
+
+    res = retarget.run(performer_avatar[0], realistic_log_path, None, Options(quiet=True))
+    assert max(res.report["blender_check"]["max_mm"].values()) <= 0.5  # what Blender shows is the solve
+    assert 0.95 < res.report["scale"] < 1.05 and res.report["scale"] != 1.0  # the eye-height rule, not given
+    log = read_log(realistic_log_path)
+    sel = (res.times > T_BLEND1) & (res.times < log.t1 - 0.1)
+    err = joint_errors_mm(log, cmu_clip, res.rig.names, res.pose.pos[sel], res.times[sel])
+    ends = np.mean([err[k]["mean"] for k in ("wrists", "ankles", "hips", "head")])
+    assert 3.0 < ends <= REALISTIC_END_EFFECTORS_MM, err  # worse than perfect, within the bound
+    assert err["mpjpe"] <= REALISTIC_MPJPE_MM, err

@@ -75,7 +75,8 @@ SCRIPT = textwrap.dedent("""
     assert act is not None and abs(act.frame_range[1] - act.frame_range[0]) > 100
     assert bpy.context.scene.render.fps == 24  # the user's scene is left as it was
     bpy.context.scene.frame_set(int(act.frame_range[1]) - 20)  # the fingers hold the controller
-    assert arm.pose.bones["mixamorig:RightHandMiddle2"].rotation_quaternion.angle > 0.3
+    curl = sum(arm.pose.bones[f"mixamorig:RightHandMiddle{k}"].rotation_quaternion.angle for k in (1, 2, 3))
+    assert curl > 1.0, curl  # the middle finger wraps the handle (radians over its three joints)
     res = bpy.ops.avatargo.retarget_log(filepath=log, fingers=False, controller="INDEX", grip_fit="palm")
     assert res == {"FINISHED"}
     try:  # an operator that reports an error raises in Python; in the UI the user sees the report

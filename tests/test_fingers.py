@@ -279,7 +279,7 @@ def test_the_baked_fingers_hold_the_controller_in_blender(retargeted):
     assert 'pose.bones["mixamorig:RightHandIndex2"].rotation_quaternion' in paths
 
 
-def test_no_fingers_flag_and_bad_controller_names(tmp_path, cmu_log_path):
+def test_no_fingers_flag_and_bad_controller_names(tmp_path, cmu_log_path, cmu_clip, performer_avatar):
     rep = tmp_path / "r.json"
     r = run_cli("retarget", RIGS["mixamo"], cmu_log_path, "-o", str(tmp_path / "out.blend"), "--report", str(rep),
                 "--no-fingers")
@@ -297,8 +297,14 @@ def test_no_fingers_flag_and_bad_controller_names(tmp_path, cmu_log_path):
     log.write_text(text)
     r = run_cli("retarget", RIGS["mixamo"], str(log), "-o", str(tmp_path / "j.blend"))
     assert r.returncode == 2 and "metadata 'controller_model': unknown controller model 'joycon'" in r.stderr
-    # another model from the table
-    r = run_cli("retarget", RIGS["unreal"], cmu_log_path, "-o", str(tmp_path / "i.blend"), "--report", str(rep),
+    # another model from the table: a performer holding Index controllers
+    from avatargo_addon.core.logio import write_log
+    from avatargo_addon.core.walkin import walk_in_log
+
+    index_log = tmp_path / "index.csv"
+    write_log(index_log, walk_in_log(cmu_clip, performer_avatar[1], scale=1.0, seed=3, max_seconds=4.0,
+                                     controller="index"))
+    r = run_cli("retarget", RIGS["unreal"], str(index_log), "-o", str(tmp_path / "i.blend"), "--report", str(rep),
                 "--controller", "index")
     assert r.returncode == 0, r.stderr
     fr = json.load(open(rep))["fingers"]

@@ -92,9 +92,8 @@ def _calibration(cmu_log_path) -> dict:
     from conftest import CMU_CLIP
 
     from avatargo_addon.core.batch import calibrate
-    from avatargo_addon.core.bvh import guess_unit, read_bvh
+    from avatargo_addon.core.bvh import guess_unit, read_bvh, rig_from_bvh
     from avatargo_addon.core.skeleton import compute_tpose
-    from avatargo_addon.core.synth import rig_from_bvh
 
     clip = read_bvh(CMU_CLIP)
     rig = rig_from_bvh(clip, guess_unit(clip)[1])

@@ -106,6 +106,12 @@ def floor_and_top(arm: bpy.types.Object) -> tuple[float | None, float | None]:
     return None, None  # a bare skeleton: its leaf tails are not evidence (see skeleton.sole_of)
 
 
+def load_rig(path: str) -> Rig:
+    """The tool's :class:`Rig` of the rig file ``path``, imported into an empty scene."""
+    reset_scene()
+    return rig_from_object(import_rig(path), name=os.path.basename(path))
+
+
 def rig_from_object(arm: bpy.types.Object, name: str | None = None) -> Rig:
     """Read the armature's rest pose with bulk ``foreach_get`` calls."""
     bones = arm.data.bones

@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import fingers as fg
-from .calibration import Calibration, capture_step, check_offsets_mode, tpose_step
+from .calibration import Calibration, capture_step, check_offsets_mode, shown_joints, tpose_step
 from .devices import DEVICE_ROLES, EFFECTOR_OF
 from .errors import AvatarGoError, CalibrationError
 from .files import check_output, load_bone_map, load_calibration
@@ -300,6 +300,9 @@ def make_report(solved: Solved, log_path: str, opts: Options) -> dict:
         "invalid_samples": dict(solved.invalid),
         "held_frames": dict(solved.held),
         "calibration": calib.to_json(),
+        # where the avatar stood to be walked into: its joints by role, world metres
+        "mannequin": {r: [round(float(v), 6) for v in p]
+                      for r, p in shown_joints(solved.rig, solved.tpose, calib.placement).items()},
         "warnings": list(calib.warnings),
         "fingers": finger_report(setup, pose, solved.trigger, opts),
     }

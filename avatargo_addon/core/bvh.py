@@ -14,6 +14,7 @@ import numpy as np
 from . import rotations as rq
 from .conventions import C
 from .errors import RigError
+from .skeleton import Rig
 
 #: metres per file unit, candidates tried in order of preference when guessing a clip's unit
 UNIT_CANDIDATES = (("m", 1.0), ("cm", 0.01), ("cmu", 0.056444), ("inch", 0.0254), ("mm", 0.001), ("dm", 0.1))
@@ -164,3 +165,26 @@ def guess_unit(clip: BvhClip) -> tuple[str, float]:
     if height <= 0:
         return "m", 1.0
     return min(UNIT_CANDIDATES, key=lambda c: abs(np.log(height * c[1] / 1.7)))
+
+
+def rig_from_bvh(clip: BvhClip, unit: float, name: str = "bvh") -> Rig:
+    """A :class:`Rig` for a BVH skeleton (bones along world axes at rest), Blender space, metres."""
+    p, ends = rest_positions(clip)
+    J = len(clip.names)
+    heads = (p @ C.T) * unit
+    tails = heads.copy()
+    kids: dict[int, list[int]] = {}
+    for j in range(J):
+        if clip.parents[j] >= 0:
+            kids.setdefault(int(clip.parents[j]), []).append(j)
+    for j in range(J):
+        if j in ends:
+            tails[j] = (ends[j] @ C.T) * unit
+        elif j in kids:
+            tails[j] = heads[kids[j]].mean(axis=0)
+        if np.linalg.norm(tails[j] - heads[j]) < 1e-6:
+            tails[j] = heads[j] + np.array([0.0, 0.0, 0.01])
+    rest = np.tile(np.eye(4), (J, 1, 1))
+    rest[:, :3, 3] = heads
+    return Rig(name=name, names=list(clip.names), parents=clip.parents, rest_local=rest, tails_local=tails,
+               object_matrix=np.eye(4), floor=None)

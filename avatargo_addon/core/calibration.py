@@ -206,6 +206,16 @@ def mannequin(tpose: TPose, placement: Placement) -> tuple[np.ndarray, np.ndarra
     return placement.apply_points(tpose.pos), placement.apply_rotations(tpose.rot)
 
 
+def shown_joints(rig: Rig, tpose: TPose, placement: Placement) -> dict[str, np.ndarray]:
+    """role -> world position of the avatar's joint for that role (hips, head, wrists, ankles) where
+    the tool shows the mannequin to walk into: what a user sees, and what the report's
+    ``mannequin`` lists; ``forward`` is the way it faces."""
+    pos, _ = mannequin(tpose, placement)
+    shown = {role: pos[rig.idx(JOINT_OF[role])] for role in DEVICE_ROLES}
+    shown["forward"] = rq.qrot(placement.rotation(), tpose.forward)
+    return shown
+
+
 @dataclass
 class Calibration:
     """Everything the per-frame solve needs from the walk-in, independent of Blender.

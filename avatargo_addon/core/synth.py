@@ -1,91 +1,318 @@
-"""Mocap clip -> realistic tracker log (no bpy): the test and demo data generator.
+"""Mocap clip -> the tracker log of a person calibrating and moving (no bpy): test, demo and bench data.
 
-The performer first stands still in a T-pose and presses the trigger (roles, scale); then walks into
-the avatar the tool shows (the tool's own placement rule, applied to an avatar of the performer's
-proportions: a perfect walk-in), holds still and presses again (capture); then blends into the clip.
-Devices are mounted with randomised, realistic offsets: a tracker on the lower back, trackers on top
-of the feet, the HMD at the eyes (where SteamVR puts the head pose), controllers held in the palms.
-The true mounting is written into the metadata (``truth.<device>``) for measuring only; the solver
-never reads it. (With ``noise_mm`` the noise is added to the device poses, so joints recovered from
-them and the mounting carry that noise too.)
+**Independent of what it tests.** This module never calls the tool's mapping, calibration, solve or
+grip code: it uses only the BVH reader and its forward kinematics, quaternion maths, the log format
+and the tables of device roles and controller shapes. The performer is the mocap skeleton itself:
+
+- its T-pose is the BVH rest pose (CMU and Biovision clips are authored in a T-pose), standing with
+  its ankles as high as they are when it stands in the clip (the clip's floor is z = 0);
+- the joints that carry the six devices come from the clip's joint names (:data:`ROLE_JOINTS`:
+  MotionBuilder/CMU and Biovision names); its right from its hips, its forward from its right;
+- its eye point from its head (:func:`eye_point`);
+- its devices are mounted with seeded, realistic offsets: the HMD at the eye point with a fit error
+  (``hmd_fit_mm``), controllers held in a power grip, trackers on the lower back and the insteps.
+
+**A person's timeline.** A T-pose and a trigger press (``T_PRESS1``); then (``T_WALK0`` ..
+``T_WALK1``) the arms come down, the performer steps out, turns round to look at the avatar the
+tool now shows, walks back into it and turns to face its way, puts feet, hips and head where the
+avatar's are and raises its arms into the avatar's hands; it holds still and presses again (the
+capture, ``T_PRESS2``); then it blends into the clip from where it now stands (``T_BLEND0`` ..
+``T_BLEND1``) and plays it.
+
+The avatar to walk into is an input, ``mannequin``: where the tool shows the avatar's joints (its
+public result: the ``mannequin`` of a retarget report), so a log is made in two passes
+(:mod:`.walkin`): the tool calibrates the first pass's T-pose, the second pass walks into what it
+showed. The T-pose part of both passes is the same, sample for sample (separate random streams).
+Without a mannequin the performer stays where it stood (the first pass). :class:`Misfit` says how
+well it fits.
+
+Ground truth, written into the metadata for measuring only (the solver never reads it):
+``truth.<device>`` (the device's mounting on its joint) and ``truth_motion`` (where the clip was
+placed in the world).
 """
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
 from . import rotations as rq
 from .bvh import BvhClip, fk_world, guess_unit, local_rotations, rest_positions
-from .calibration import identify_roles
 from .conventions import C, blender_to_vr_pos, blender_to_vr_quat, vr_to_blender_pos
-from .devices import CLASS_OF, DEVICE_ROLES, JOINT_OF
-from .fingers import CONTROLLERS, DEFAULT_CONTROLLER, grip_frame
+from .devices import CLASS_OF, DEVICE_ROLES
+from .errors import RigError
+from .fingers import CONTROLLERS, DEFAULT_CONTROLLER, ControllerModel
 from .logio import CONTROLLER_KEY, DeviceTrack, TrackerLog
 from .sampling import sample_track
-from .skeleton import UP, Rig, compute_tpose, fk
 
 RATE = 90.0
-T_PRESS1, T_WALK0, T_WALK1, T_PRESS2, T_BLEND0, T_BLEND1 = 1.5, 2.5, 4.0, 5.5, 6.5, 8.0
+#: the timeline (seconds): T-pose press; walk-in; capture press; blend into the clip; the clip
+T_PRESS1, T_WALK0, T_WALK1, T_PRESS2, T_BLEND0, T_BLEND1 = 1.5, 2.5, 5.5, 6.5, 7.5, 9.0
+PRESS_S = 0.25  # how long the trigger stays down
+
+#: the clip joints that carry the devices, by role: the first name the clip has (MotionBuilder/CMU,
+#: then Biovision). The upper arm and thigh are the wrist's and ankle's grandparents.
+ROLE_JOINTS = {
+    "head": ("Head",),
+    "waist": ("Hips",),
+    "left_hand": ("LeftHand", "LeftWrist"),
+    "right_hand": ("RightHand", "RightWrist"),
+    "left_foot": ("LeftFoot", "LeftAnkle"),
+    "right_foot": ("RightFoot", "RightAnkle"),
+}
+
+#: The eye point (SteamVR's head pose is the point between the eyes): level with the middle of the
+#: head segment, from the head joint (the top of the neck, near the ear canal) to the crown (the
+#: head's End Site), and EYE_FORWARD in front of the head's axis (eyes about 8-9 cm in front of the
+#: ear canal: head length glabella-opisthocranion about 19-20 cm, ANSUR II, Gordon et al. 2014).
+#: Without an End Site the crown is HEAD_TOP_M above the head joint. This is the synthesiser's own
+#: convention, deliberately not the tool's estimate: the two differ by a few per cent, as a real
+#: skeleton and a real person's eyes do.
+EYE_ALONG, EYE_FORWARD, HEAD_TOP_M = 0.5, 0.085, 0.17
+#: the HMD's seeded fit error on the face (mm, per axis, standard deviation)
+HMD_FIT_MM = 4.0
 
 
-def rig_from_bvh(clip: BvhClip, unit: float, name: str = "bvh") -> Rig:
-    """A :class:`Rig` for a BVH skeleton (bones along world axes at rest), Blender space, metres."""
-    p, ends = rest_positions(clip)
-    J = len(clip.names)
-    heads = (p @ C.T) * unit
-    tails = heads.copy()
-    kids: dict[int, list[int]] = {}
-    for j in range(J):
-        if clip.parents[j] >= 0:
-            kids.setdefault(int(clip.parents[j]), []).append(j)
-    for j in range(J):
-        if j in ends:
-            tails[j] = (ends[j] @ C.T) * unit
-        elif j in kids:
-            tails[j] = heads[kids[j]].mean(axis=0)
-        if np.linalg.norm(tails[j] - heads[j]) < 1e-6:
-            tails[j] = heads[j] + np.array([0.0, 0.0, 0.01])
-    rest = np.tile(np.eye(4), (J, 1, 1))
-    rest[:, :3, 3] = heads
-    return Rig(name=name, names=list(clip.names), parents=clip.parents, rest_local=rest, tails_local=tails,
-               object_matrix=np.eye(4), floor=None)
+@dataclass(frozen=True)
+class Misfit:
+    """How well the performer fits the avatar at the capture: where it stands is off by a distance in
+    ``position_m`` (uniform, random horizontal direction), its heading by an angle in ``angle_deg``
+    (random sign), and each hand and foot by a distance in ``position_m`` (random direction)."""
+
+    position_m: tuple[float, float] = (0.0, 0.0)
+    angle_deg: tuple[float, float] = (0.0, 0.0)
+
+    @classmethod
+    def named(cls, name: str) -> Misfit:
+        return MISFITS[name]
 
 
-def _mounts(
-    rng: np.random.Generator, fwd: np.ndarray, right: np.ndarray, eye_off: np.ndarray
-) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-    """Device pose relative to its joint, in the T-pose body frame (world axes of the T-pose)."""
+PERFECT = Misfit()
+#: a person who walks in with care: 1-2 cm and 1-3 degrees off
+REALISTIC = Misfit((0.01, 0.02), (1.0, 3.0))
+MISFITS = {"perfect": PERFECT, "realistic": REALISTIC}
+
+_CQ = rq.qfrommat(C)
+_UP = np.array([0.0, 0.0, 1.0])
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def _to_file(q: np.ndarray) -> np.ndarray:
+    """A rotation in Blender axes -> the same rotation in the clip's file axes (for local rotations)."""
+    return rq.qmul(rq.qmul(rq.qconj(_CQ), q), _CQ)
+
+
+def _yaw_q(a: np.ndarray) -> np.ndarray:
+    return rq.qfrom_axis_angle(_UP, np.asarray(a, dtype=np.float64))
+
+
+def _heading(v: np.ndarray) -> np.ndarray:
+    return np.arctan2(v[..., 1], v[..., 0])
+
+
+@dataclass
+class Performer:
+    """The mocap skeleton as a person: its joints, T-pose, eye point and device joints."""
+
+    clip: BvhClip
+    unit: float
+    unit_name: str
+    joint: dict[str, int]  # role -> clip joint
+    rt_tpose: np.ndarray  # root translation of the standing T-pose (file units)
+    tpose: np.ndarray  # (J, 3) T-pose joint positions, Blender space, metres
+    forward: np.ndarray
+    right: np.ndarray
+    eye: np.ndarray
+
+    @classmethod
+    def of(cls, clip: BvhClip, unit: float | None = None) -> Performer:
+        unit_name, unit_v = guess_unit(clip) if unit is None else ("given", float(unit))
+        joint = {}
+        for role, names in ROLE_JOINTS.items():
+            found = [n for n in names if n in clip.names]
+            if not found:
+                raise RigError(f"{clip.path or 'clip'}: no joint named {' or '.join(names)} (the {role}'s)")
+            joint[role] = clip.names.index(found[0])
+        par = clip.parents
+
+        def grand(j: int) -> int:
+            g = int(par[par[j]]) if par[j] >= 0 and par[par[j]] >= 0 else -1
+            if g < 0:
+                raise RigError(f"{clip.path or 'clip'}: joint {clip.names[j]} has no grandparent")
+            return g
+
+        for side in ("left", "right"):
+            joint[f"{side}_upper_arm"] = grand(joint[f"{side}_hand"])
+            joint[f"{side}_upper_leg"] = grand(joint[f"{side}_foot"])
+        rest, ends = rest_positions(clip)
+        rest = (rest @ C.T) * unit_v
+        right = rest[joint["right_upper_leg"]] - rest[joint["left_upper_leg"]]
+        right[2] = 0.0
+        if np.linalg.norm(right) < 1e-6:
+            raise RigError(f"{clip.path or 'clip'}: the hips have no width at rest")
+        right = _unit(right)
+        forward = np.cross(_UP, right)
+        # stand the T-pose on the clip's floor with the ankles as high as when the clip stands
+        lq, rt = local_rotations(clip)
+        wp, _ = fk_world(clip, lq[:: max(1, clip.n_frames // 400)], rt[:: max(1, clip.n_frames // 400)], unit_v)
+        feet = [joint["left_foot"], joint["right_foot"]]
+        ankle_h = float(np.percentile(wp[:, feet, 2].min(axis=1), 10))
+        lift = ankle_h - rest[feet, 2].min()
+        rt_tpose = np.zeros(3)
+        rt_tpose[1] = lift / unit_v  # file axes: Y up
+        tpose = rest + np.array([0.0, 0.0, lift])
+        h = joint["head"]
+        top = (ends[h] @ C.T) * unit_v + np.array([0.0, 0.0, lift]) if h in ends else tpose[h] + HEAD_TOP_M * _UP
+        eye = tpose[h] + EYE_ALONG * (top - tpose[h]) + EYE_FORWARD * forward
+        return cls(clip, unit_v, unit_name, joint, rt_tpose, tpose, forward, right, eye)
+
+    def pose(self, lq_file: np.ndarray, rt: np.ndarray, yaw: np.ndarray, txy: np.ndarray, dz: np.ndarray):
+        """World joint positions (n, J, 3) and orientations (n, J, 4) of the clip's forward kinematics
+        for local rotations (file axes) and root translations, turned by ``yaw`` about the vertical
+        through the origin, then moved by ``(txy, dz)``."""
+        wp, wq = fk_world(self.clip, lq_file, rt, self.unit)
+        qy = _yaw_q(yaw)[:, None, :]
+        shift = np.concatenate([txy, dz[:, None]], axis=1)[:, None, :]
+        return rq.qrot(qy, wp) + shift, rq.qmul(qy, wq)
+
+
+def eye_point(performer: Performer) -> np.ndarray:
+    """The performer's eye point in its T-pose (see :data:`EYE_ALONG`)."""
+    return performer.eye
+
+
+def _mounts(rng: np.random.Generator, pf: Performer, hmd_fit_mm: float,
+            ctrl: ControllerModel) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Each device's pose relative to its joint, in the T-pose (where every joint's orientation is
+    the identity, so these are also the mounts in the joints' own frames)."""
     U = rng.uniform
+    fwd, right = pf.forward, pf.right
 
     def frame(forward: np.ndarray, up: np.ndarray) -> np.ndarray:
-        # device axes: +Y forward, +Z up
+        # device axes (Blender device frame): +Y forward, +Z up
         return rq.qfrommat(np.stack((np.cross(forward, up), forward, up), axis=-1))
 
-    def jitter(q: np.ndarray, deg: float) -> np.ndarray:
-        axis = rng.normal(size=3)
-        return rq.qmul(rq.qfrom_axis_angle(axis, np.radians(U(-deg, deg))), q)
+    def tilt(q: np.ndarray, deg: float) -> np.ndarray:
+        return rq.qmul(rq.qfrom_axis_angle(rng.normal(size=3), np.radians(U(-deg, deg))), q)
 
     m: dict[str, tuple[np.ndarray, np.ndarray]] = {}
-    # HMD: the head pose is the point between the eyes; worn with a little pitch and roll
-    m["head"] = (eye_off.copy(), jitter(frame(fwd, UP), 6.0))
-    ctrl = CONTROLLERS[DEFAULT_CONTROLLER]
+    h = pf.joint["head"]
+    fit = rng.normal(0.0, hmd_fit_mm * 1e-3, 3)
+    m["head"] = (pf.eye - pf.tpose[h] + fit, tilt(frame(fwd, _UP), 5.0))
     for side, sgn in (("left", -1.0), ("right", 1.0)):
-        hand_dir = sgn * right
-        # the controller held in a natural power grip (see fingers.grip_frame) by a hand of typical
-        # size, palm down in the T-pose: knuckles 9.5 cm from the wrist, the thumb side forward
-        knuckles = U(0.09, 0.10) * hand_dir
-        pos, q = grip_frame(fwd, hand_dir, -UP, knuckles, knuckles + 0.028 * fwd, ctrl)
-        m[f"{side}_hand"] = (pos + rng.normal(0, 0.004, 3), jitter(q, 6.0))
+        out = sgn * right  # wrist -> knuckles in the T-pose, palm down, thumb forward
+        # A power grip: the handle runs across the palm from the index (its top) to the little
+        # finger, its bottom a little towards the wrist, the buttons facing the wrist; it lies just
+        # proximal of the knuckles (7.5-9 cm from the wrist joint: palm length 10-11 cm, ANSUR II),
+        # its axis a radius plus the palm's depth below the hand's mid-plane; the middle finger,
+        # about 2 cm below the trigger, is on the hand's mid-line.
+        lean = np.radians(U(8.0, 22.0))
+        axis_w = _unit(-np.cos(lean) * fwd - np.sin(lean) * out)
+        to_wrist = _unit(-out - (-out @ axis_w) * axis_w)
+        ax_d = ctrl.axis
+        up_d = np.array([0.0, 0.0, 1.0])
+        up_d = _unit(up_d - (up_d @ ax_d) * ax_d)
+        src = np.stack((ax_d, up_d, np.cross(ax_d, up_d)), axis=-1)
+        dst = np.stack((axis_w, to_wrist, np.cross(axis_w, to_wrist)), axis=-1)
+        R = dst @ src.T
+        c_dev = ctrl.a + (ctrl.trigger_along + U(0.015, 0.025)) * ax_d
+        c_w = U(0.075, 0.09) * out - (ctrl.radius + U(0.012, 0.018)) * _UP + rng.normal(0, 0.002, 3)
+        m[f"{side}_hand"] = (c_w - R @ c_dev, tilt(rq.qfrommat(R), 3.0))
         # foot tracker on the instep, looking along the foot
-        pos = U(0.06, 0.12) * fwd + U(-0.015, 0.03) * UP + sgn * rng.normal(0, 0.008) * right
-        m[f"{side}_foot"] = (pos, jitter(frame(fwd, UP), 8.0))
+        pos = U(0.06, 0.12) * fwd + U(-0.015, 0.03) * _UP + sgn * rng.normal(0, 0.008) * right
+        m[f"{side}_foot"] = (pos, tilt(frame(fwd, _UP), 8.0))
     # waist tracker on the lower back, facing backwards
-    pos = -U(0.10, 0.14) * fwd + U(-0.05, 0.03) * UP + rng.normal(0, 0.008) * right
-    m["waist"] = (pos, jitter(frame(-fwd, UP), 10.0))
+    pos = -U(0.10, 0.14) * fwd + U(-0.05, 0.03) * _UP + rng.normal(0, 0.008) * right
+    m["waist"] = (pos, tilt(frame(-fwd, _UP), 10.0))
     return m
+
+
+@dataclass
+class _Fit:
+    """The performer inside the avatar at the capture: its placement and limb adjustments."""
+
+    yaw: float
+    txy: np.ndarray
+    limbs: dict[int, np.ndarray]  # clip joint -> local rotation (file axes) at the capture
+
+
+def _fit(pf: Performer, mannequin: dict[str, np.ndarray] | None, misfit: Misfit, rng: np.random.Generator) -> _Fit:
+    """Where the performer stands, turned how, with which arm and leg rotations, to fit ``mannequin``
+    (role -> the avatar's joint, world; ``forward``: the way it faces): it faces the avatar's way with
+    its hips on the avatar's (a person turns and steps; it cannot change its height), then turns
+    each arm at the shoulder towards the avatar's hand and each leg at the hip towards its ankle."""
+    if mannequin is None:
+        return _Fit(0.0, np.zeros(2), {})
+    # face the way the avatar faces, hips on the avatar's hips
+    yaw = float(_heading(np.asarray(mannequin["forward"], float)) - _heading(pf.forward))
+    c, s = np.cos(yaw), np.sin(yaw)
+    Rz = np.array([[c, -s], [s, c]])
+    pc = pf.tpose[pf.joint["waist"], :2]
+    txy = np.asarray(mannequin["waist"], float)[:2] - Rz @ pc
+    lo, hi = misfit.position_m
+    if hi > 0:
+        d = rng.uniform(0, 2 * np.pi)
+        txy = txy + rng.uniform(lo, hi) * np.array([np.cos(d), np.sin(d)])
+    alo, ahi = misfit.angle_deg
+    if ahi > 0:
+        dyaw = np.radians(rng.uniform(alo, ahi)) * rng.choice([-1.0, 1.0])
+        pivot = Rz @ pc + txy  # turning on the spot where its hips are
+        yaw += float(dyaw)
+        c, s = np.cos(yaw), np.sin(yaw)
+        Rz = np.array([[c, -s], [s, c]])
+        txy = pivot - Rz @ pc
+    qy = _yaw_q(np.array(yaw))
+
+    def world(x: np.ndarray) -> np.ndarray:
+        return np.array([*(Rz @ x[:2] + txy), x[2]])
+
+    limbs: dict[int, np.ndarray] = {}
+    for side in ("left", "right"):
+        for root, _end, role in (("upper_arm", "hand", f"{side}_hand"), ("upper_leg", "foot", f"{side}_foot")):
+            j0, j1 = pf.joint[f"{side}_{root}"], pf.joint[role]
+            s0, e0 = world(pf.tpose[j0]), world(pf.tpose[j1])
+            target = np.asarray(mannequin[role], float).copy()
+            if hi > 0:
+                target = target + rng.uniform(lo, hi) * _unit(rng.normal(size=3))
+            length = np.linalg.norm(e0 - s0)
+            if root == "upper_leg":  # a foot stays on the floor: only where it is placed changes
+                flat = target[:2] - s0[:2]
+                reach = min(np.linalg.norm(flat), 0.95 * length)
+                flat = flat / max(np.linalg.norm(flat), 1e-9) * reach
+                target = np.array([*(s0[:2] + flat), s0[2] - np.sqrt(length**2 - reach**2)])
+            R = rq.qbetween(e0 - s0, target - s0)  # world; the parents are at the T-pose (identity)
+            limbs[j0] = _to_file(rq.qmul(rq.qconj(qy), rq.qmul(R, qy)))
+    return _Fit(yaw, txy, limbs)
+
+
+def _ease(x: np.ndarray) -> np.ndarray:
+    x = np.clip(x, 0.0, 1.0)
+    return 0.5 - 0.5 * np.cos(np.pi * x)
+
+
+def _arms_down(pf: Performer) -> dict[int, np.ndarray]:
+    """Local rotations (file axes) that lower both arms by the side (walking about)."""
+    out = {}
+    for side, sgn in (("left", -1.0), ("right", 1.0)):
+        q = rq.qbetween(sgn * pf.right, _unit(-_UP + 0.15 * sgn * pf.right))
+        out[pf.joint[f"{side}_upper_arm"]] = _to_file(q)
+    return out
 
 
 def _serial(rng: np.random.Generator) -> str:
     return "LHR-" + "".join(rng.choice(list("0123456789ABCDEF"), 8))
+
+
+def _clip_frames(clip: BvhClip, lq: np.ndarray, rt: np.ndarray, tc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Local rotations and root translations at clip times ``tc``, interpolated between frames."""
+    fidx = tc / clip.frame_time
+    i0 = np.clip(np.floor(fidx).astype(int), 0, clip.n_frames - 1)
+    i1 = np.clip(i0 + 1, 0, clip.n_frames - 1)
+    a = np.clip(fidx - i0, 0.0, 1.0)[:, None]
+    return rq.qslerp(lq[i0], lq[i1], np.broadcast_to(a, lq[i0].shape[:2])), rt[i0] + a * (rt[i1] - rt[i0])
 
 
 def synthesize(
@@ -96,127 +323,119 @@ def synthesize(
     unit: float | None = None,
     max_seconds: float | None = None,
     min_seconds: float | None = None,
+    mannequin: dict[str, np.ndarray] | None = None,
+    misfit: Misfit = PERFECT,
+    hmd_fit_mm: float = HMD_FIT_MM,
+    controller: str = DEFAULT_CONTROLLER,
 ) -> TrackerLog:
     """Turn ``clip`` into a tracker log (see the module docstring).
 
     ``max_seconds`` cuts the clip; ``min_seconds`` plays it forwards and backwards until the motion
-    lasts that long (for long benchmark logs from a short clip)."""
-    rng = np.random.default_rng(seed)
-    unit_name, unit_v = guess_unit(clip) if unit is None else ("given", unit)
-    rig = rig_from_bvh(clip, unit_v, name="performer")
-    rig.map()
-    tp = compute_tpose(rig)
+    lasts that long (for long benchmark logs from a short clip). ``mannequin``: role -> world
+    position (Blender space) of the avatar's joint for that role, as the tool shows it (and
+    ``forward``, the way it faces). ``controller``: the model the performer holds (a name in the
+    controllers' table)."""
+    rng_body = np.random.default_rng([seed, 0])  # mounts, serials, phases: the same in both passes
+    rng_fit = np.random.default_rng([seed, 1])
+    pf = Performer.of(clip, unit)
     J = len(clip.names)
-    fwd, right = tp.forward, tp.right
-    joints = {r: rig.idx(JOINT_OF[r]) for r in DEVICE_ROLES}
-    mounts = _mounts(rng, fwd, right, tp.eye - tp.pos[joints["head"]])
-
-    # clip joint world poses at its own rate; the T-pose is placed at the clip's first frame
-    lq, rt = local_rotations(clip)
-    wp, wq = fk_world(clip, lq, rt, unit_v)
-    h = rig.idx("hips")
-    f0 = rq.qrot(wq[0, h], fwd)  # BVH rest orientations are the identity
-    f0[2] = 0.0
-    f0 /= np.linalg.norm(f0)
-    yaw0 = np.arctan2(fwd[0] * f0[1] - fwd[1] * f0[0], fwd @ f0)
-    q_yaw0 = rq.qfrom_axis_angle(UP, np.array(yaw0))
-    hips0 = wp[0, h]
-    def place(x: np.ndarray) -> np.ndarray:
-        return np.array([hips0[0], hips0[1], 0.0]) + rq.qrot(q_yaw0, x - np.array([*tp.pos[h][:2], tp.floor]))
-
-    # T-pose world joints (at the first placement) and device poses
-    tpos = place(tp.pos)
-    trot = rq.qmul(q_yaw0, tp.rot)
-    rest_rot = rig.rest_rot  # identity for BVH rigs
-
-    def devices_at(jpos: np.ndarray, jrot: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray]]:
-        """jpos (..., J, 3), jrot (..., J, 4): world joint poses -> device poses."""
-        out = {}
-        for r in DEVICE_ROLES:
-            j = joints[r]
-            mp, mq = mounts[r]
-            # the mount is expressed in the T-pose body frame; carry it with the joint's delta from T-pose
-            dq = rq.qmul(jrot[..., j, :], rq.qconj(tp.rot[j]))
-            out[r] = (jpos[..., j, :] + rq.qrot(dq, mp), rq.qmul(dq, mq))
-        return out
-
-    dev_t = devices_at(tpos, trot)
-    pts = {r: (CLASS_OF[r], dev_t[r][0], dev_t[r][1]) for r in DEVICE_ROLES}
-    ident = identify_roles(pts)
-    est = ident.forward
-    true_f = rq.qrot(q_yaw0, fwd)
-    delta = np.arctan2(true_f[0] * est[1] - true_f[1] * est[0], true_f @ est)
-    # the walk-in: turn about the vertical through the eyes to face the avatar's (estimated) forward
-    eye_w = dev_t["head"][0]
-    pivot = np.array([eye_w[0], eye_w[1], 0.0])
-
-    turn = rq.qfrom_axis_angle(UP, np.array(delta))
-
-    def walk(x: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The pose after the walk-in turn."""
-        return pivot + rq.qrot(turn, x - pivot), rq.qmul(turn, q)
-
-    tp_p, tp_r = walk(tpos, trot)
+    mounts = _mounts(rng_body, pf, hmd_fit_mm, CONTROLLERS[controller])
+    fit = _fit(pf, mannequin, misfit, rng_fit)
+    lq_clip, rt_clip = local_rotations(clip)
 
     dur_clip = (clip.n_frames - 1) * clip.frame_time
     if max_seconds is not None:
         dur_clip = min(dur_clip, max_seconds)
     dur_motion = max(dur_clip, min_seconds or 0.0)
     total = T_BLEND1 + dur_motion
-    tracks: dict[str, DeviceTrack] = {}
-    ids = {r: _serial(rng) for r in DEVICE_ROLES}
-    for r in DEVICE_ROLES:
-        phase = rng.uniform(0, 1.0 / rate)
-        times = np.arange(phase, total, 1.0 / rate)
-        jp = np.empty((times.size, J, 3))
-        jr = np.empty((times.size, J, 4))
-        # 1) still T-pose, 2) walk-in turn, 3) still, 4) blend into the clip, 5) the clip
-        a_walk = np.clip((times - T_WALK0) / (T_WALK1 - T_WALK0), 0.0, 1.0)
-        a_walk = 0.5 - 0.5 * np.cos(np.pi * a_walk)
-        pre = times < T_BLEND0
-        if pre.any():
-            rr = rq.qfrom_axis_angle(UP, a_walk[pre] * delta)  # (n, 4)
-            jp[pre] = pivot + rq.qrot(rr[:, None, :], tpos[None] - pivot)
-            jr[pre] = rq.qmul(rr[:, None, :], trot[None])
-        post = ~pre
+
+    # the fitted pose (the capture) and the clip's placement so that its first frame starts there
+    ident = np.tile(rq.IDENTITY, (J, 1))
+    lq_fit = ident.copy()
+    for j, q in fit.limbs.items():
+        lq_fit[j] = q
+    hips = pf.joint["waist"]
+    p0, q0 = pf.pose(lq_clip[:1], rt_clip[:1], np.zeros(1), np.zeros((1, 2)), np.zeros(1))
+    h_clip = p0[0, hips]
+    f_clip = rq.qrot(q0[0, hips], pf.forward)
+    yaw_m = fit.yaw + float(_heading(pf.forward) - _heading(f_clip))
+    c, s = np.cos(fit.yaw), np.sin(fit.yaw)
+    h_fit = np.array([[c, -s], [s, c]]) @ pf.tpose[hips, :2] + fit.txy
+    c, s = np.cos(yaw_m), np.sin(yaw_m)
+    t_m = h_fit - np.array([[c, -s], [s, c]]) @ h_clip[:2]
+
+    # the walk-in path: hips position and heading at key moments (step out, turn round, come back)
+    walks = mannequin is not None
+    hips_t = pf.tpose[hips, :2]
+    out_spot = hips_t + 0.8 * pf.forward[:2]
+    down = _arms_down(pf)
+
+    def timeline(times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        n = times.size
+        lq = np.broadcast_to(ident, (n, J, 4)).copy()
+        rt = np.broadcast_to(pf.rt_tpose, (n, 3)).copy()
+        yaw = np.zeros(n)
+        spot = np.broadcast_to(hips_t, (n, 2)).copy()  # where the hips are (world xy)
+        dz = np.zeros(n)
+        walk = (times >= T_WALK0) & (times < T_BLEND0)
+        if walks and walk.any():
+            u = np.clip((times[walk] - T_WALK0) / (T_WALK1 - T_WALK0), 0.0, 1.0)
+            a_out, a_back = _ease(u / 0.4), _ease((u - 0.55) / 0.4)
+            spot[walk] = np.where((u < 0.55)[:, None], hips_t + a_out[:, None] * (out_spot - hips_t),
+                                  out_spot + a_back[:, None] * (h_fit - out_spot))
+            # a turn round on the way out, and round again on the way back, to face the avatar's way
+            yaw[walk] = np.pi * a_out + (np.pi + np.angle(np.exp(1j * fit.yaw))) * a_back
+            moving = (u < 0.4) | ((u > 0.55) & (u < 0.95))
+            dz[walk] = np.where(moving, -0.012 * np.sin(2.0 * np.pi * 1.8 * (times[walk] - T_WALK0)) ** 2, 0.0)
+            # arms: down while walking, then raised into the avatar's hands; legs set at the end
+            a_down = _ease((u - 0.02) / 0.12) * (1.0 - _ease((u - 0.8) / 0.18))
+            a_fit = _ease((u - 0.8) / 0.18)
+            one = np.broadcast_to(rq.IDENTITY, (u.size, 4))
+            for j in {*down, *fit.limbs}:
+                q = rq.qslerp(one, np.broadcast_to(down[j], (u.size, 4)), a_down) if j in down else one
+                if j in fit.limbs:
+                    q = rq.qslerp(q, np.broadcast_to(fit.limbs[j], (u.size, 4)), a_fit)
+                lq[walk, j] = q
+        post = times >= T_BLEND0
         if post.any():
             tc = np.clip(times[post] - T_BLEND1, 0.0, dur_motion) % (2.0 * dur_clip)
             tc = np.where(tc > dur_clip, 2.0 * dur_clip - tc, tc)  # ping-pong past the clip's end
-            fidx = tc / clip.frame_time
-            i0 = np.clip(np.floor(fidx).astype(int), 0, clip.n_frames - 1)
-            i1 = np.clip(i0 + 1, 0, clip.n_frames - 1)
-            a = (fidx - i0)[:, None]
-            # interpolate local rotations and root translation between mocap frames, then FK
-            lq0, lq1 = lq[i0], lq[i1]
-            lqi = rq.qslerp(lq0, lq1, np.broadcast_to(a, lq0.shape[:2]))
-            rti = rt[i0] + a * (rt[i1] - rt[i0])
-            cp, cr = fk_world(clip, lqi, rti, unit_v)
-            cp, cr = walk(cp, cr)
-            # blend from the walked-in T-pose to the clip's first frames
-            b = np.clip((times[post] - T_BLEND0) / (T_BLEND1 - T_BLEND0), 0.0, 1.0)
-            b = 0.5 - 0.5 * np.cos(np.pi * b)
-            blend = b < 1.0
-            if blend.any():
-                bb = b[blend]
-                cp_b = tp_p[None] + bb[:, None, None] * (cp[blend] - tp_p[None])
-                cr_b = rq.qslerp(
-                    np.broadcast_to(tp_r, cr[blend].shape), cr[blend], np.broadcast_to(bb[:, None], cr[blend].shape[:2])
-                )
-                # keep limbs rigid during the blend: positions from blended rotations via the hierarchy
-                cp_b = _fk_from_world_rot(rig, cr_b, cp_b[:, rig.roots[0]], rest_rot)
-                cp[blend], cr[blend] = cp_b, cr_b
-            jp[post], jr[post] = cp, cr
-        dp, dq = devices_at(jp, jr)[r]
+            lqc, rtc = _clip_frames(clip, lq_clip, rt_clip, tc)
+            b = _ease((times[post] - T_BLEND0) / (T_BLEND1 - T_BLEND0))
+            bb = b[:, None]
+            lq_from = np.broadcast_to(lq_fit, lqc.shape)
+            lq[post] = rq.qslerp(lq_from, lqc, np.broadcast_to(bb, lqc.shape[:2]))
+            rt[post] = pf.rt_tpose + bb * (rtc - pf.rt_tpose)
+            dyaw = np.angle(np.exp(1j * (yaw_m - fit.yaw)))
+            yaw[post] = fit.yaw + b * dyaw
+            spot[post] = np.nan  # placed by the translation below
+        # translation: the hips at ``spot`` for the T-pose and walk, blended into the clip's placement
+        c, s = np.cos(yaw), np.sin(yaw)
+        rot_h = np.stack([c * hips_t[0] - s * hips_t[1], s * hips_t[0] + c * hips_t[1]], axis=1)
+        txy = spot - rot_h
+        if post.any():
+            b = _ease((times[post] - T_BLEND0) / (T_BLEND1 - T_BLEND0))
+            c0, s0 = np.cos(fit.yaw), np.sin(fit.yaw)
+            t_fit = h_fit - np.array([c0 * hips_t[0] - s0 * hips_t[1], s0 * hips_t[0] + c0 * hips_t[1]])
+            txy[post] = t_fit + b[:, None] * (t_m - t_fit)
+        return pf.pose(lq, rt, yaw, txy, dz)
+
+    tracks: dict[str, DeviceTrack] = {}
+    ids = {r: _serial(rng_body) for r in DEVICE_ROLES}
+    phases = {r: rng_body.uniform(0, 1.0 / rate) for r in DEVICE_ROLES}
+    for k, r in enumerate(DEVICE_ROLES):
+        rng_dev = np.random.default_rng([seed, 2, k])
+        times = np.arange(phases[r], total, 1.0 / rate)
+        jp, jr = timeline(times)
+        j = pf.joint[r]
+        mp, mq = mounts[r]
+        dp = jp[:, j] + rq.qrot(jr[:, j], mp)
+        dq = rq.qmul(jr[:, j], mq)
         if noise_mm > 0:
-            dp = dp + rng.normal(0.0, noise_mm * 1e-3, dp.shape)
-            dq = rq.qnormalize(
-                rq.qmul(
-                    rq.qfrom_axis_angle(
-                        rng.normal(size=(dq.shape[0], 3)), np.radians(rng.normal(0.0, noise_mm * 0.1, dq.shape[0]))
-                    ),
-                    dq,
-                )
-            )
+            dp = dp + rng_dev.normal(0.0, noise_mm * 1e-3, dp.shape)
+            turn = rq.qfrom_axis_angle(rng_dev.normal(size=(times.size, 3)),
+                                       np.radians(rng_dev.normal(0.0, noise_mm * 0.1, times.size)))
+            dq = rq.qnormalize(rq.qmul(turn, dq))
         cls = CLASS_OF[r]
         trig = grip = None
         if cls == "controller":
@@ -224,14 +443,14 @@ def synthesize(
             grip = np.zeros(times.size)
             if r == "right_hand":
                 for tpress in (T_PRESS1, T_PRESS2):
-                    trig[(times >= tpress) & (times < tpress + 0.25)] = 1.0
+                    trig[(times >= tpress) & (times < tpress + PRESS_S)] = 1.0
             # during the motion the performer pulls the trigger now and then (the index follows)
-            t_pull = T_BLEND1 + rng.uniform(1.0, 3.0)
+            t_pull = T_BLEND1 + rng_dev.uniform(1.0, 3.0)
             while t_pull < total - 1.0:
-                length, depth = rng.uniform(0.4, 0.9), rng.uniform(0.6, 1.0)
-                k = np.clip((times - t_pull) / length, 0.0, 1.0)
-                trig = np.maximum(trig, depth * (0.5 - 0.5 * np.cos(2.0 * np.pi * k)) * ((k > 0) & (k < 1)))
-                t_pull += length + rng.uniform(2.0, 5.0)
+                length, depth = rng_dev.uniform(0.4, 0.9), rng_dev.uniform(0.6, 1.0)
+                x = np.clip((times - t_pull) / length, 0.0, 1.0)
+                trig = np.maximum(trig, depth * (0.5 - 0.5 * np.cos(2.0 * np.pi * x)) * ((x > 0) & (x < 1)))
+                t_pull += length + rng_dev.uniform(2.0, 5.0)
             trig = np.round(trig, 4)
         # float32-like precision, as SteamVR reports poses: micrometres, 1e-8 on quaternion components
         tracks[ids[r]] = DeviceTrack(
@@ -240,55 +459,48 @@ def synthesize(
             role=r if cls == "controller" else "",
             t=np.round(times, 6),
             p=np.round(blender_to_vr_pos(dp), 6),
-            q=np.round(blender_to_vr_quat(rq.qnormalize(dq)), 8),
+            q=np.round(blender_to_vr_quat(rq.qnormalize(rq.qcontinuous(dq))), 8),
             valid=np.ones(times.size, dtype=bool),
             trigger=trig,
             grip=grip,
         )
-    # tracks in a stable order: hmd, controllers, trackers
     order = sorted(tracks.values(), key=lambda d: ("hmd", "controller", "tracker").index(d.cls))
     meta = {
         "avatargo-log": "1",
-        "source": f"synth from {clip.path.split('/')[-1] if clip.path else 'clip'} (CMU mocap data, mocap.cs.cmu.edu)",
+        "source": f"synth from {clip.path.split('/')[-1] if clip.path else 'clip'} (mocap)",
         "rate_hz": f"{rate:g}",
         "seed": str(seed),
         "noise_mm": f"{noise_mm:g}",
-        "unit": f"{unit_name} ({unit_v:g} m per file unit)",
+        "unit": f"{pf.unit_name} ({pf.unit:g} m per file unit)",
         "presses": f"{T_PRESS1:g} {T_PRESS2:g}",
-        # for measuring only: the clip's world joints are its forward kinematics turned by this
-        # walk-in (about the vertical through x, y by the angle, radians), from T_BLEND1 on
-        "truth_walk": f"{pivot[0]:.9g} {pivot[1]:.9g} {float(delta):.9g}",
-        CONTROLLER_KEY: DEFAULT_CONTROLLER,
+        "walk_in": (f"into the avatar shown, misfit {misfit.position_m[0]:g}-{misfit.position_m[1]:g} m, "
+                    f"{misfit.angle_deg[0]:g}-{misfit.angle_deg[1]:g} deg") if walks else "none (stays in place)",
+        # for measuring only: the clip's world joints are its forward kinematics turned by yaw
+        # (radians, about the vertical through the origin) and moved by x, y, from T_BLEND1 on
+        "truth_motion": f"{yaw_m:.12g} {t_m[0]:.12g} {t_m[1]:.12g}",
+        CONTROLLER_KEY: controller,
     }
     for r in DEVICE_ROLES:
         mp, mq = mounts[r]
-        j = joints[r]
-        # truth: the joint in the device's own frame (SteamVR device axes) for measuring accuracy
-        # device = joint_T * (mp, mq) in the T-pose frame -> joint = device * inverse(mount)
+        # truth: the joint in the device's own frame (SteamVR device axes): joint = device * mount^-1
         inv_q = rq.qconj(mq)
-        off = rq.qrot(inv_q, -mp)
-        rel_q = rq.qmul(inv_q, tp.rot[j])
         meta[f"truth.{ids[r]}"] = (
-            f"role={r} joint={clip.names[j]} offset={' '.join(f'{v:.9g}' for v in blender_to_vr_pos(off))} "
-            f"rotation={' '.join(f'{v:.9g}' for v in blender_to_vr_quat(rel_q))}"
+            f"role={r} joint={clip.names[pf.joint[r]]} "
+            f"offset={' '.join(f'{v:.9g}' for v in blender_to_vr_pos(rq.qrot(inv_q, -mp)))} "
+            f"rotation={' '.join(f'{v:.9g}' for v in blender_to_vr_quat(inv_q))}"
         )
     return TrackerLog(meta=meta, devices={d.id: d for d in order}, path="<synth>")
 
 
-def _fk_from_world_rot(rig: Rig, wrot: np.ndarray, root_pos: np.ndarray, rest_rot: np.ndarray) -> np.ndarray:
-    """Joint positions for world joint orientations of a rig whose rest orientations are ``rest_rot``."""
-    D = rq.qmul(wrot, rq.qconj(rest_rot))
-    return fk(rig, rig.rest_pos, D, root_pos=root_pos[..., None, :])
-
-
 def truth_offsets(log: TrackerLog) -> dict[str, tuple[str, str, np.ndarray, np.ndarray]]:
     """device id -> (role, joint name, offset (3,), rotation (4,)) from the synthesiser's metadata,
-    in SteamVR device-local axes: the joint is at ``p + R offset`` with orientation ``R rotation``."""
+    in SteamVR device-local axes: the joint is at ``p + R offset`` with orientation ``R rotation``
+    (the joint's orientation relative to its T-pose, which is the identity in a BVH clip)."""
     out = {}
     for k, v in log.meta.items():
         if not k.startswith("truth."):
             continue
-        parts = {}
+        parts: dict[str, list[str]] = {}
         cur = None
         for tok in v.split():
             if "=" in tok:
@@ -315,29 +527,25 @@ def truth_joints(log: TrackerLog, times: np.ndarray) -> dict[str, tuple[str, np.
     return out
 
 
-def performer_joints(log, clip: BvhClip, times: np.ndarray) -> dict[str, np.ndarray]:
+def performer_joints(log: TrackerLog, clip: BvhClip, times: np.ndarray) -> dict[str, np.ndarray]:
     """The performer's own joints (the mocap skeleton, not the tool's) in world space at log
     ``times`` during the clip (from T_BLEND1, within the clip's length): the clip's forward
-    kinematics, interpolated between frames as the synthesiser plays it, turned by the walk-in the
-    synthesiser recorded (``truth_walk``). For measuring only."""
-    px, py, delta = (float(v) for v in log.meta["truth_walk"].split())
-    fidx = (times - T_BLEND1) / clip.frame_time
-    i0 = np.clip(np.floor(fidx).astype(int), 0, clip.n_frames - 1)
-    i1 = np.clip(i0 + 1, 0, clip.n_frames - 1)
-    a = (fidx - i0)[:, None]
-    lq, rt = local_rotations(clip)
-    lqi = rq.qslerp(lq[i0], lq[i1], np.broadcast_to(a, lq[i0].shape[:2]))
-    wp, _ = fk_world(clip, lqi, rt[i0] + a * (rt[i1] - rt[i0]), guess_unit(clip)[1])
-    pivot = np.array([px, py, 0.0])
-    turn = rq.qfrom_axis_angle(np.array([0.0, 0.0, 1.0]), np.array(delta))
-    wp = pivot + rq.qrot(turn, wp - pivot)
-    return {n: wp[:, j] for j, n in enumerate(clip.names)}
+    kinematics, interpolated between frames as the synthesiser plays it, placed where the
+    synthesiser recorded (``truth_motion``). For measuring only."""
+    yaw, tx, ty = (float(v) for v in log.meta["truth_motion"].split())
+    lq, rt = _clip_frames(clip, *local_rotations(clip), times - T_BLEND1)
+    wp, _ = fk_world(clip, lq, rt, guess_unit(clip)[1])
+    return {n: rq.qrot(_yaw_q(np.array(yaw)), wp[:, j]) + np.array([tx, ty, 0.0]) for j, n in enumerate(clip.names)}
 
 
-#: the mocap joints whose errors the benchmark and the tests measure (CMU / MotionBuilder names)
-MEASURED_JOINTS = {"elbows": ("LeftForeArm", "RightForeArm"), "knees": ("LeftLeg", "RightLeg"),
-                   "shoulders": ("LeftArm", "RightArm"), "neck": ("Neck",), "wrists": ("LeftHand", "RightHand"),
-                   "ankles": ("LeftFoot", "RightFoot"), "hips": ("Hips",), "head": ("Head",)}
+#: the mocap joints whose errors the benchmark and the tests measure (CMU / MotionBuilder names, then
+#: Biovision names)
+MEASURED_JOINTS = {"elbows": ("LeftForeArm", "RightForeArm", "LeftElbow", "RightElbow"),
+                   "knees": ("LeftLeg", "RightLeg", "LeftKnee", "RightKnee"),
+                   "shoulders": ("LeftArm", "RightArm", "LeftShoulder", "RightShoulder"), "neck": ("Neck",),
+                   "wrists": ("LeftHand", "RightHand", "LeftWrist", "RightWrist"),
+                   "ankles": ("LeftFoot", "RightFoot", "LeftAnkle", "RightAnkle"), "hips": ("Hips",),
+                   "head": ("Head",)}
 
 
 def joint_errors_mm(log: TrackerLog, clip: BvhClip, names: list[str], pos: np.ndarray, times: np.ndarray) -> dict:
@@ -347,7 +555,13 @@ def joint_errors_mm(log: TrackerLog, clip: BvhClip, names: list[str], pos: np.nd
     truth = performer_joints(log, clip, times)
     out: dict = {}
     for group, joints in MEASURED_JOINTS.items():
-        e = np.concatenate([np.linalg.norm(pos[:, names.index(n)] - truth[n], axis=-1) for n in joints if n in names])
+        have = [n for n in joints if n in names and n in truth]
+        if not have:
+            continue
+        # Biovision's LeftShoulder is the upper arm; MotionBuilder's is the collar: measure by role
+        if group == "shoulders" and "LeftArm" in names:
+            have = [n for n in have if n in ("LeftArm", "RightArm")]
+        e = np.concatenate([np.linalg.norm(pos[:, names.index(n)] - truth[n], axis=-1) for n in have])
         out[group] = {"mean": float(e.mean() * 1000), "max": float(e.max() * 1000)}
     shared = [n for n in names if n in truth]
     per_joint = [np.linalg.norm(pos[:, names.index(n)] - truth[n], axis=-1).mean() for n in shared]
