@@ -4,7 +4,9 @@
 world delta, head position and the ``matrix_basis`` rotations Blender needs. Root and feet follow
 their trackers through the calibrated offsets (eq. 2-3); the spine bends so the head joint reaches
 its HMD target (eq. 4, spread over the spine chain and refined :data:`SPINE_ITERATIONS` times); the
-head turns with the HMD; arms and legs use analytic two-bone IK with elbow and knee pole directions.
+head turns with the HMD; each clavicle turns so its shoulder is an upper arm's length from the elbow
+the hand's orientation gives; arms and legs use analytic two-bone IK, the elbows' swivel from the
+hands and the knees' from the feet and the hips.
 The fingers, when the rig has them, are :mod:`.grip`'s.
 
 Frames: every position and orientation here is in Blender world space; a bone's pose is its world
@@ -28,7 +30,9 @@ FOREARM_TWIST = 0.5  # share of the hand's twist about the forearm that the fore
 REACH_SLACK = 1e-3  # metres beyond full extension before a frame counts as out of reach
 SPINE_ITERATIONS = 3  # swings of the spine chain towards the head target per frame
 NECK_WEIGHT = 0.6  # a neck bone's share of the spine's swing, against 1 for the other spine bones
-SHRUG_MAX_DEG = 20.0  # how far a clavicle may turn to bring a hand target within reach
+#: how far a clavicle may turn (either way) to put its shoulder an upper arm's length from the elbow
+#: the hand's orientation gives (a raised arm lifts the shoulder by up to about 5 cm)
+CLAVICLE_MAX_DEG = 20.0
 #: the elbows' bend direction in the mannequin's body frame: (forward, up) components, normalised
 ELBOW_POLE = (-0.5, -0.85)
 #: the pole of each limb is a blend of the end's (foot, hand) pole and the reference's (hips, chest)
@@ -36,7 +40,7 @@ KNEE_POLE_WEIGHTS = (0.75, 0.25)  # knees: 0.75 along the foot, 0.25 along the h
 ELBOW_POLE_WEIGHTS = (0.5, 0.5)  # elbows: half the hand's, half the chest's
 #: the elbows follow the hands (see :func:`solve`); this much (metres) of the fixed pole above is
 #: added so that a straight arm, whose swivel the hand cannot tell, still bends down and back
-ELBOW_FROM_HAND_BIAS = 0.02
+ELBOW_FROM_HAND_BIAS = 0.05
 
 
 @dataclass
@@ -146,7 +150,7 @@ def prepare(rig: Rig, tpose: TPose, calib: Calibration, fingers: FingerOptions |
     driven = np.zeros(len(rig.names), dtype=bool)
     driven[[hips, head]] = True
     driven[chain] = True
-    # clavicles the solve may turn for reach: each side's shoulder bone, when it is not on the spine
+    # clavicles the solve turns with the arms: each side's shoulder bone, when it is not on the spine
     shoulder_of = {side: rig.idx(f"{side}_shoulder") for side in SIDES
                    if rig.has(f"{side}_shoulder") and rig.idx(f"{side}_shoulder") not in (hips, head)}
     driven[list(shoulder_of.values())] = True
@@ -298,7 +302,7 @@ def _limb_arrays(
     reference's (hips for legs, chest for arms: ``ref_is_chest`` (4, 1)); ``pole_alt`` (4, 2, 3) the
     reference pole and the fallback used when the pole lies along the limb; ``twist`` (4, 1) the
     forearm's share of the hand's twist; ``ref_rot_end_c`` (4, 4) the end bones' conjugated
-    mannequin orientations; ``shrug`` the arms whose clavicle may turn for reach (their limb index,
+    mannequin orientations; ``shrug`` the arms whose clavicle turns with the arm (their limb index,
     FK row, delta slot and parent's delta slot); ``l2_col`` (4, 1) the lower lengths as a column,
     ``end_vecs`` (4, 2, 3) the mannequin's pole and lower segment carried by the end's rotation, and
     ``is_arm`` (4, 1) (the elbows' swivel from the hands)."""
@@ -560,18 +564,22 @@ def solve(
     t = pj[:, L["dev"]]
     sh = L["shrug"]
     if sh["limbs"].size:
-        # a hand target beyond the arm's length: the shoulder follows, turning the clavicle toward
-        # the target just enough to bring it within reach (at most SHRUG_MAX_DEG)
+        # the shoulder follows the arm: each clavicle turns (at most CLAVICLE_MAX_DEG either way) so
+        # that the shoulder is an upper arm's length from the elbow the hand's orientation gives
+        # (the wrist target less the forearm carried by the hand's rotation). A raised arm lifts
+        # its shoulder, a hand reaching out brings it forward, and a hand target beyond the arm's
+        # length comes within reach.
         k = sh["limbs"]
         ps = pos[:, sh["rows"]]
         v = a[:, k] - ps
-        w = t[:, k] - ps
-        R = (L["l1"] + L["l2"])[k] * (1.0 - 1e-6)
+        d_e = rq.qmul(qj[:, L["dev"][k]], L["ref_rot_end_c"][k])
+        w = t[:, k] - L["l2_col"][k] * rq.qrot(d_e, L["end_vecs"][k, 1]) - ps
+        R = L["l1"][k]
         nv, nw = rq.norm(v), rq.norm(w)
         theta = np.arccos(np.clip(rq.dot(v, w)[..., 0] / np.maximum(nv * nw, 1e-12), -1.0, 1.0))
         c = (nw * nw + nv * nv - R * R) / np.maximum(2.0 * nv * nw, 1e-12)
         need = theta - np.arccos(np.clip(c, -1.0, 1.0))
-        phi = np.clip(need, 0.0, np.radians(SHRUG_MAX_DEG))
+        phi = np.clip(need, -np.radians(CLAVICLE_MAX_DEG), np.radians(CLAVICLE_MAX_DEG))
         q_sh = rq.qfrom_axis_angle(rq.cross(v, w), phi)  # towards the target, by phi (none when phi is 0)
         D[:, sh["slots"]] = rq.qmul(q_sh, D[:, sh["parent_slots"]])
         a = a.copy()
