@@ -22,6 +22,7 @@ from .core.live import SessionOptions
 from .core.logio import write_log
 from .core.skeleton import Rig
 from .core.synth import MISFITS
+from .core.vmc import VMC_PORT
 from .core.walkin import walk_in_log
 
 
@@ -123,6 +124,14 @@ def _parser() -> argparse.ArgumentParser:
     lv.add_argument("--fast", action="store_true", help="as fast as possible: the replay moves one tick per tick")
     lv.add_argument("--rate", type=float, default=90.0, help="ticks per second (default 90)")
     lv.add_argument("--speed", type=float, default=1.0, help="replay speed (default 1)")
+    lv.add_argument("--vmc", type=int, nargs="?", const=VMC_PORT, metavar="PORT",
+                    help=f"receive device poses from a VMC sender on this UDP port (default {VMC_PORT})")
+    lv.add_argument("--vmc-host", default="127.0.0.1", metavar="ADDRESS",
+                    help="the address to listen on for VMC (default 127.0.0.1: this computer only)")
+    lv.add_argument("--tpose-at", type=float, metavar="SEC",
+                    help="the T-pose this many seconds after the first sample (a sender without trigger messages)")
+    lv.add_argument("--capture-at", type=float, metavar="SEC",
+                    help="the capture this many seconds after the first sample")
     lv.add_argument("--loop", action="store_true", help="loop the replay")
     lv.add_argument("--offsets", choices=OFFSET_MODES, default="exact", help="exact (default) or fixed offsets")
     lv.add_argument("--no-fingers", action="store_true", help="do not close the hands on the controllers")
@@ -226,6 +235,9 @@ def _main(args: argparse.Namespace) -> int:
         if args.cmd == "live":
             from .blender.live import run_headless  # noqa: PLC0415
 
+            if args.vmc is not None and args.replay:
+                raise AvatarGoError("--vmc and --replay: pick one device source")
+
             if args.controller is not None:
                 controller_for(args.controller, "--controller")
             opts = SessionOptions(offsets=args.offsets, fingers=not args.no_fingers, controller=args.controller)
@@ -239,6 +251,10 @@ def _main(args: argparse.Namespace) -> int:
                 speed=args.speed,
                 loop=args.loop,
                 opts=opts,
+                vmc=args.vmc,
+                vmc_host=args.vmc_host,
+                tpose_at=args.tpose_at,
+                capture_at=args.capture_at,
             )
             return 0
         if args.cmd == "bench":

@@ -26,6 +26,7 @@ from ..core.recorder import check_recording_path
 from ..core.skeleton import compute_tpose
 from ..core.solve import solve, to_basis
 from ..core.sources import ReplaySource, Source, SteamVRSource, VirtualClock
+from ..core.vmc import VMCSource
 from . import bake, rigio, verify
 
 DEVICES_COLLECTION = "AvatarGo Live Devices"
@@ -99,6 +100,9 @@ class Driver:
         if changed:
             self.arm.pose.bones.foreach_set("matrix_basis", s.basis.ravel())
             self.arm.update_tag()
+            if s.used_arrivals is not None:  # the latency this tick added, arrival to bone write
+                s.stats.add_latency((time.perf_counter() - s.used_arrivals) * 1e3, s.behind_s * 1e3)
+                s.used_arrivals = None
         if self.show_empties:
             self._update_empties()
         s.stats.add((time.perf_counter() - t0) * 1e6, t0, self.period)
@@ -271,11 +275,19 @@ class Driver:
             self.remove_empties()
 
 
-def open_source(replay: str | None, speed: float = 1.0, loop: bool = False, clock=None) -> Source:
-    """A replay of ``replay`` (a tracker log), else SteamVR. Raises one-line errors."""
+def open_source(replay: str | None, speed: float = 1.0, loop: bool = False, clock=None,
+                vmc: int | None = None, vmc_host: str = "127.0.0.1") -> Source:
+    """A replay of ``replay`` (a tracker log), a VMC listener on port ``vmc``, else SteamVR. Raises
+    one-line errors."""
     if replay:
         return ReplaySource(read_log(replay, require_full_set=True), speed=speed, loop=loop, clock=clock)
+    if vmc is not None:
+        return VMCSource(vmc, vmc_host)
     return SteamVRSource(clock=clock)
+
+
+#: ``avatargo live --vmc`` ends once the sender has been silent this long (seconds) after sending
+VMC_IDLE_STOP_S = 3.0
 
 
 def run_headless(
@@ -289,19 +301,36 @@ def run_headless(
     loop: bool = False,
     opts: SessionOptions | None = None,
     out=print,
+    vmc: int | None = None,
+    vmc_host: str = "127.0.0.1",
+    tpose_at: float | None = None,
+    capture_at: float | None = None,
 ) -> dict:
-    """``avatargo live``: the modal operator's tick, headless, on a replay (or SteamVR) in real time
-    or, with ``fast``, as fast as possible (the replay's clock moves one tick period per tick)."""
+    """``avatargo live``: the modal operator's tick, headless, on a replay, a VMC sender (``vmc``: the
+    UDP port) or SteamVR in real time or, with ``fast``, as fast as possible (the replay's clock moves
+    one tick period per tick). ``tpose_at``/``capture_at``: the two steps at these seconds from the
+    first sample received (a sender without trigger messages)."""
     check_tick_rate(rate)
     if ticks is not None and ticks < 1:
         raise AvatarGoError(f"--ticks {ticks}: must be 1 or more")
+    for name, v in (("--tpose-at", tpose_at), ("--capture-at", capture_at)):
+        if v is not None and not (0.0 <= v <= 86400.0):
+            raise AvatarGoError(f"{name} {v:g}: must be between 0 and 86400 seconds")
+    if tpose_at is not None and capture_at is not None and capture_at <= tpose_at:
+        raise AvatarGoError(f"--capture-at {capture_at:g} must come after --tpose-at {tpose_at:g}")
     if record:
         check_recording_path(record)  # before anything runs
     period = 1.0 / rate
     clock = VirtualClock() if fast else None
-    source = open_source(replay, speed=speed, loop=loop, clock=clock)
-    rigio.reset_scene()
-    arm = rigio.import_rig(rig_path)
+    if fast and vmc is not None:
+        raise AvatarGoError("--fast replays a log; a VMC sender runs in real time")
+    source = open_source(replay, speed=speed, loop=loop, clock=clock, vmc=vmc, vmc_host=vmc_host)
+    try:
+        rigio.reset_scene()
+        arm = rigio.import_rig(rig_path)
+    except BaseException:
+        source.close()  # a VMC listener's port is free again
+        raise
     driver = Driver(arm, source, opts, empties=False, period=period)
     if isinstance(source, ReplaySource):
         source.rewind()  # the replay starts now, not before the rig was imported
@@ -311,6 +340,9 @@ def run_headless(
     n = 0
     next_t = time.perf_counter()
     phase = s.phase
+    first_seen = None
+    steps = [(k, v) for k, v in (("tpose", tpose_at), ("capture", capture_at)) if v is not None]
+    status = ""
     try:
         while ticks is None or n < ticks:
             if fast:
@@ -322,10 +354,22 @@ def run_headless(
                     time.sleep(delay)
             driver.tick()
             n += 1
+            if first_seen is None and s.stats.samples:
+                first_seen = float(s.rings.newest_times().max())
+                # the steps at their times from the first sample (the presses of a sender without them)
+                s.pending.extend((k, first_seen + v) for k, v in steps)
             if s.phase != phase:
                 phase = s.phase
                 out(f"t={s.now():.2f} s: {s.message}")
+            if source.status != status:
+                status = source.status
+                if status:
+                    out(f"t={s.now():.2f} s: {status}")
             if source.finished and not s.pending:
+                break
+            if isinstance(source, VMCSource) and source.last_arrival is not None \
+                    and source.now() - source.last_arrival > VMC_IDLE_STOP_S:
+                out(f"the VMC sender has been silent for {VMC_IDLE_STOP_S:g} s: stopping")
                 break
     except KeyboardInterrupt:
         out("interrupted")
@@ -340,6 +384,14 @@ def run_headless(
         f"p99 {st['tick_us_p99']:.0f} us; {st['samples']} samples, {st['invalid']} invalid, {st['dropped']} dropped, "
         f"{st['late']} late ticks"
     )
+    if np.isfinite(st["latency_ms_median"]):
+        out(f"added latency ({source.kind}: sample arrival to bone write) median {st['latency_ms_median']:.2f} ms, "
+            f"p99 {st['latency_ms_p99']:.2f} ms; the moment solved is {st['behind_ms_median']:.1f} ms behind the "
+            "newest sample (median)")
+    if isinstance(source, VMCSource):
+        out(f"VMC {source.host}:{source.port}: {source.datagrams} datagrams, {source.malformed} malformed, "
+            f"{source.unknown} messages of other addresses; device poses "
+            f"{'raw (/Local)' if source.raw and all(source.raw.get(d.serial) for d in source.devices) else 'as sent'}")
     if s.calib is not None:
         out(
             f"calibrated: scale {s.calib.scale:.4f}, T-pose at {s.calib.t_tpose:.2f} s, "

@@ -75,6 +75,9 @@ class Stats:
     late: int = 0  # ticks that came more than twice the timer period after the previous one
     tick_us: list[float] = field(default_factory=list)  # the last 1000 tick times (whole tick)
     tick_wall: list[float] = field(default_factory=list)  # when they ran (s, perf_counter)
+    #: the last 6000 latencies added (ms): a role device's sample arriving -> the bone write using it
+    latency_ms: list[float] = field(default_factory=list)
+    behind_ms: list[float] = field(default_factory=list)  # the newest sample ahead of the moment solved (ms)
 
     def add(self, dt_us: float, wall: float, period: float | None = None) -> None:
         if period and self.tick_wall and wall - self.tick_wall[-1] > 2.0 * period:
@@ -84,13 +87,25 @@ class Stats:
         if len(self.tick_us) > 1000:
             del self.tick_us[:-1000], self.tick_wall[:-1000]
 
+    def add_latency(self, ms: np.ndarray, behind_ms: float) -> None:
+        self.latency_ms.extend(ms.tolist())
+        self.behind_ms.append(behind_ms)
+        if len(self.latency_ms) > 6000:
+            del self.latency_ms[:-6000]
+        if len(self.behind_ms) > 1000:
+            del self.behind_ms[:-1000]
+
     def summary(self) -> dict:
         a = np.array(self.tick_us) if self.tick_us else np.zeros(1)
+        lat = np.array(self.latency_ms) if self.latency_ms else np.full(1, np.nan)
+        beh = np.array(self.behind_ms) if self.behind_ms else np.full(1, np.nan)
         w = np.array(self.tick_wall)
         rate = (len(w) - 1) / (w[-1] - w[0]) if len(w) > 2 and w[-1] > w[0] else 0.0
         return {"ticks": self.ticks, "solved": self.solved, "samples": self.samples, "invalid": self.invalid,
                 "dropped": self.dropped, "late": self.late, "tick_us_median": float(np.median(a)),
-                "tick_us_p99": float(np.percentile(a, 99)), "rate_hz": float(rate)}
+                "tick_us_p99": float(np.percentile(a, 99)), "rate_hz": float(rate),
+                "latency_ms_median": float(np.median(lat)), "latency_ms_p99": float(np.percentile(lat, 99)),
+                "behind_ms_median": float(np.median(beh))}
 
 
 class Session:
@@ -137,6 +152,10 @@ class Session:
         self._stale = np.zeros(len(DEVICE_ROLES), dtype=bool)
         self.held = np.zeros(len(DEVICE_ROLES), dtype=bool)  # role devices holding their last pose
         self.last_pose: Pose | None = None
+        #: when the samples of the last pose solved arrived (perf_counter, 6) and how far the newest
+        #: sample was ahead of its moment (s): the driver turns them into latencies once it has written
+        self.used_arrivals: np.ndarray | None = None
+        self.behind_s = 0.0
         self.dirty = True  # the buffer changed since the last write
 
     @property
@@ -233,6 +252,7 @@ class Session:
         hints = {d.serial: d.hint for d in self.source.devices if d.hint}
         ident, placement = tpose_step(pts, self.tpose, hints, self.opts.scale)
         self.ident, self.placement, self.tpose_pts, self.t_tpose = ident, placement, pts, t
+        self.source.roles_known(dict(ident.roles))
         self.calib = self.setup = self.body_setup = self.grip_state = None
         self._capture = None
         self.driving = False
@@ -386,6 +406,7 @@ class Session:
         self.held = held | self._stale
         self.last_pose = pose
         self.stats.solved += 1
+        self.used_arrivals, self.behind_s = self.rings.arrivals_at(t)
         return pose
 
     def _write(self, bones: np.ndarray, rot: np.ndarray, loc_bone: int, loc: np.ndarray) -> None:

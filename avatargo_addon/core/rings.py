@@ -35,6 +35,7 @@ class DeviceRings:
         self.q = np.zeros((0, RING, 4))
         self.v = np.zeros((0, RING), dtype=bool)
         self.trig = np.full((0, RING), np.nan)
+        self.arr = np.zeros((0, RING))  # when each sample arrived (time.perf_counter)
         self.count = np.zeros(0, dtype=np.int64)
         self.grow(devices)
         self._back = np.arange(WINDOW)[None, :]
@@ -59,6 +60,7 @@ class DeviceRings:
         self.q = np.concatenate((self.q, np.tile(rq.IDENTITY, (n, RING, 1))))
         self.v = np.concatenate((self.v, np.zeros((n, RING), dtype=bool)))
         self.trig = np.concatenate((self.trig, np.full((n, RING), np.nan)))
+        self.arr = np.concatenate((self.arr, np.zeros((n, RING))))
         self.count = np.concatenate((self.count, np.zeros(n, dtype=np.int64)))
 
     def ingest(self, s: Samples) -> tuple[Samples, int]:
@@ -88,6 +90,7 @@ class DeviceRings:
         self.q[dev, slot] = vr_to_blender_quat(s.q)
         self.v[dev, slot] = s.valid
         self.trig[dev, slot] = s.trigger
+        self.arr[dev, slot] = s.arrived
         self.count += np.bincount(dev, minlength=self.count.shape[0])
         return s, dropped
 
@@ -131,6 +134,16 @@ class DeviceRings:
         if stale.all():
             stale[:] = False
         return float(newest[~stale].min()), stale
+
+    def arrivals_at(self, t: float) -> tuple[np.ndarray, float]:
+        """(6,) when the newest sample at or before source time ``t`` of each role device arrived
+        (``time.perf_counter``), and how far (seconds) the newest sample of any role device is ahead
+        of ``t`` (what solving the moment all six have reached costs)."""
+        rows = self.role_rows
+        idx = (self.count[rows][:, None] - 1 - self._back) % RING
+        tt = self.t[rows[:, None], idx]
+        at = np.argmax(tt <= t, axis=1)
+        return self.arr[rows, idx[self._r6, at]], float(tt[:, 0].max() - t)
 
     def sample_at(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The six role devices at source time ``t`` (Blender space), as batch samples a log:

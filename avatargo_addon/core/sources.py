@@ -20,7 +20,7 @@ from .errors import SourceError
 from .logio import CONTROLLER_KEY, TrackerLog
 from .silence import silenced
 
-_FIELDS = ("t", "dev", "p", "q", "valid", "trigger", "grip")
+_FIELDS = ("t", "dev", "p", "q", "valid", "trigger", "grip", "arrived")
 
 
 @dataclass
@@ -44,6 +44,13 @@ class Samples:
     valid: np.ndarray  # (n,) bool
     trigger: np.ndarray  # (n,) 0..1, NaN: none
     grip: np.ndarray  # (n,) 0..1, NaN: none
+    #: (n,) when each sample reached this process (``time.perf_counter`` seconds): the start of the
+    #: latency the tick adds (None: now)
+    arrived: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        if self.arrived is None:
+            self.arrived = np.full(self.t.shape[0], time.perf_counter())
 
     @property
     def n(self) -> int:
@@ -78,6 +85,10 @@ class Source:
 
     def close(self) -> None:
         pass
+
+    def roles_known(self, roles: dict[str, str]) -> None:
+        """The T-pose identified the devices' roles (role -> device id); a source may use it (VMC:
+        which controller a hand's trigger messages belong to)."""
 
     @property
     def finished(self) -> bool:
@@ -160,8 +171,12 @@ class ReplaySource(Source):
             end = int(np.searchsorted(self._t, now - off, side="right"))
             if end > self._next:
                 s = slice(self._next, end)
+                if self.clock is time.perf_counter:  # each sample arrived when it fell due
+                    arrived = self._start + (self._t[s] + off - self.t0) / self.speed
+                else:
+                    arrived = np.full(end - self._next, time.perf_counter())
                 parts.append(Samples(self._t[s] + off, self._dev[s], self._p[s], self._q[s], self._valid[s],
-                                     self._trig[s], self._grip[s]))
+                                     self._trig[s], self._grip[s], arrived))
                 self._next = end
             if self.loop and self._next >= self._t.shape[0]:
                 self._loops += 1
