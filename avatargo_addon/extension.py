@@ -37,8 +37,10 @@ def blender_ext_tool() -> str:
 
 
 #: the wheels the manifest lists: (file name, SHA-256). openvr is pure Python (it carries
-#: libopenvr_api for Windows, Linux and macOS), BSD-3-Clause, as is Valve's OpenVR SDK.
-WHEELS = (("openvr-2.12.1401-py3-none-any.whl", "ef761cef3162843a8025a7812d5e244fd94ab3a992ca8f5ef0d1b0188ad56cb3"),)
+#: libopenvr_api for Windows, Linux and macOS), BSD-3-Clause, as is Valve's OpenVR SDK; python-osc
+#: (the VMC protocol) is pure Python, public domain (the Unlicense).
+WHEELS = (("openvr-2.12.1401-py3-none-any.whl", "ef761cef3162843a8025a7812d5e244fd94ab3a992ca8f5ef0d1b0188ad56cb3"),
+          ("python_osc-1.10.2-py3-none-any.whl", "018b28e1cc06427c2c3d695f4e8d87d0caecfe604ff889acc45235cfd94183a2"))
 WHEEL_CACHE = os.path.join(REPO, ".cache", "wheels")
 
 

@@ -59,10 +59,14 @@ SCRIPT = textwrap.dedent("""
     # openvr comes from the bundled wheel, installed beside the extension (no pip at run time)
     import glob, os
     ext = os.path.join(os.environ["BLENDER_USER_RESOURCES"], "extensions")
-    found = [d for d, _, files in os.walk(ext)
-             if d.endswith(os.path.join("site-packages", "openvr")) and "__init__.py" in files]
-    assert found, [d for d, _, _ in os.walk(ext)]
-    assert glob.glob(os.path.join(ext, "user_default", "avatargo", "wheels", "openvr-*.whl"))
+    for pkg, wheel in (("openvr", "openvr-*.whl"), ("pythonosc", "python_osc-*.whl")):
+        found = [d for d, _, files in os.walk(ext)
+                 if d.endswith(os.path.join("site-packages", pkg)) and "__init__.py" in files]
+        assert found, (pkg, [d for d, _, _ in os.walk(ext)])
+        assert glob.glob(os.path.join(ext, "user_default", "avatargo", "wheels", wheel)), wheel
+    import tomllib
+    with open(os.path.join(ext, "user_default", "avatargo", "blender_manifest.toml"), "rb") as fh:
+        assert "VMC" in tomllib.load(fh)["permissions"]["network"]
     for name in ("AVATARGO_PT_avatar", "AVATARGO_PT_devices", "AVATARGO_PT_walkin", "AVATARGO_PT_drive",
                  "AVATARGO_PT_record"):
         assert getattr(bpy.types, name).bl_parent_id == "AVATARGO_PT_main", name

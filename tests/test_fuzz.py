@@ -188,3 +188,42 @@ def test_every_synth_flag_gives_a_log_or_one_line(tmp_path_factory, flag, value)
     else:
         assert not out.exists() and len(r.stderr.strip().splitlines()) == 1, r.stderr
     _only_finished_files(d, {"s.csv"})
+
+
+@pytest.fixture(scope="module")
+def vmc_source():
+    from test_vmc import free_port
+
+    from avatargo_addon.core.vmc import VMCSource
+
+    src = VMCSource(free_port())
+    yield src
+    src.close()
+
+
+_osc_arg = st.one_of(st.integers(-2**31, 2**31 - 1), st.floats(allow_nan=True, allow_infinity=True, width=32),
+                     st.text(st.characters(blacklist_characters="\x00"), max_size=12), st.booleans())
+
+
+@FAST
+@given(data=st.data())
+def test_no_datagram_breaks_the_vmc_source(vmc_source, data):
+    """Bytes that are no OSC, OSC with every argument type in every place, bundles of them: the
+    source counts what it cannot use and never raises; what it returns is finite and unit."""
+    from test_vmc import bundle, msg
+
+    address = st.sampled_from(["/VMC/Ext/Hmd/Pos", "/VMC/Ext/Con/Pos/Local", "/VMC/Ext/Tra/Pos", "/VMC/Ext/T",
+                               "/VMC/Ext/Con", "/VMC/Ext/OK", "/VMC/Ext/Bone/Pos", "/x", "/VMC/Ext/Tra/Pos/Other"])
+    kind = data.draw(st.sampled_from(["bytes", "message", "bundle", "cut"]))
+    if kind == "bytes":
+        dgram = data.draw(st.binary(max_size=200))
+    else:
+        msgs = data.draw(st.lists(st.tuples(address, st.lists(_osc_arg, max_size=10)), min_size=1, max_size=4))
+        dgram = msg(msgs[0][0], *msgs[0][1]) if kind == "message" else bundle(*[(a, *p) for a, p in msgs])
+        if kind == "cut":
+            dgram = dgram[: data.draw(st.integers(0, len(dgram)))]
+    vmc_source._queue.append((0.0, dgram))
+    s = vmc_source.poll()
+    if s is not None:
+        assert (np.abs(s.p) <= 1000.0).all() and np.allclose(np.linalg.norm(s.q, axis=1), 1.0)
+        assert np.isfinite(s.t).all()

@@ -157,6 +157,7 @@ class Session:
         self.used_arrivals: np.ndarray | None = None
         self.behind_s = 0.0
         self.dirty = True  # the buffer changed since the last write
+        self._fingers_due = False
 
     @property
     def presses(self) -> list[float]:
@@ -328,6 +329,7 @@ class Session:
         self.phase = "ready"
         self.driving = self.opts.drive
         self.t_solved = -math.inf
+        self._fingers_due = True  # the first pose writes the grip, even one that has not moved since prepare
 
     def set_offsets(self, mode: str) -> None:
         """Exact or fixed offsets; after a capture the solve switches at once (both come from the
@@ -352,6 +354,7 @@ class Session:
         self.opts.fingers = bool(on)
         if self.calib is not None and on and (self.setup is None or self.setup.grip is None):
             self.use_calibration(self.calib)
+        self._fingers_due = self._fingers_due or on
         if not on and self.setup is not None and self.setup.grip is not None:
             fb = self.setup.grip.hands.joint_bones
             self.basis[fb] = self.initial[fb]
@@ -395,7 +398,7 @@ class Session:
         state = self.grip_state if fingers else None
         skipped = state.skipped if state is not None else 0
         pose = solve(st, P, Q, trig if fingers else None, state)
-        if state is not None and state.skipped > skipped:
+        if state is not None and state.skipped > skipped and not self._fingers_due:
             # the grip has not changed since the last tick: its rows of the buffer stand as they are
             body = self.body_setup
             rot, loc = to_basis(body, pose)
@@ -403,6 +406,7 @@ class Session:
         else:
             rot, loc = to_basis(st, pose)
             self._write(st.out_bones, rot[0], st.loc_bone, loc[0])
+            self._fingers_due = self._fingers_due and not fingers
         self.held = held | self._stale
         self.last_pose = pose
         self.stats.solved += 1

@@ -25,6 +25,7 @@ tick parses them. **Out** (:class:`VMCSender`): the driven avatar as a VMC perfo
 """
 from __future__ import annotations
 
+import logging
 import math
 import socket
 import struct
@@ -35,6 +36,7 @@ from collections import deque
 import numpy as np
 
 from .errors import SourceError
+from .logio import MAX_POSITION_M
 from .sources import DeviceInfo, Samples, Source
 
 VMC_PORT = 39539  # the Marionette's (receiver's) conventional port
@@ -60,6 +62,16 @@ def vr_to_unity(p: np.ndarray, q_wxyz: np.ndarray) -> tuple[np.ndarray, np.ndarr
     p = np.asarray(p, dtype=np.float64)
     q = np.asarray(q_wxyz, dtype=np.float64)
     return p * np.array([1.0, 1.0, -1.0]), np.stack((-q[..., 1], -q[..., 2], q[..., 3], q[..., 0]), axis=-1)
+
+
+class _QuietOsc(logging.Filter):
+    """python-osc logs what it cannot parse on the root logger; the source counts it instead."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return "pythonosc" not in record.pathname
+
+
+logging.getLogger().addFilter(_QuietOsc())
 
 
 def _parse(dgram: bytes):
@@ -174,6 +186,8 @@ class VMCSource(Source):
                     self._controller_input(params)
                 elif addr == "/VMC/Ext/OK" and params and isinstance(params[0], int):
                     self.sender_ok = int(params[0])
+                elif addr.endswith("/Pos/Local") and params and isinstance(params[0], str):
+                    self.raw[params[0]] = True  # before its scaled twin in the same datagram is read
             for addr, params in msgs:
                 parts = addr.split("/")
                 # /VMC/Ext/<Hmd|Con|Tra>/Pos[/Local]
@@ -182,14 +196,13 @@ class VMCSource(Source):
                     if addr not in ("/VMC/Ext/T", "/VMC/Ext/Con", "/VMC/Ext/OK"):
                         self.unknown += 1
                     continue
-                if len(params) < 8 or not isinstance(params[0], str) or not params[0] or not _finite(*params[1:8]):
-                    self.malformed += 1
+                if len(params) < 8 or not isinstance(params[0], str) or not params[0] or not _finite(*params[1:8]) \
+                        or max(abs(v) for v in params[1:4]) > MAX_POSITION_M or max(abs(v) for v in params[4:8]) > 1e3:
+                    self.malformed += 1  # (positions no room holds are refused, as in a log)
                     continue
                 serial, local = params[0], len(parts) == 6
                 if self.raw.get(serial) and not local:
                     continue  # the raw pose of this device is what counts
-                if local:
-                    self.raw[serial] = True
                 p, qv = unity_to_vr(np.array(params[1:4]), np.array(params[4:8]))
                 nq = float(np.linalg.norm(qv))
                 if nq < 1e-6:
