@@ -23,6 +23,7 @@ from .blender import bake, live, retarget, rigio
 from .core import fingers as fg
 from .core.batch import Options, calibrate, sample_devices, sample_triggers
 from .core.bvh import read_bvh
+from .core.filters import PRESETS, filter_track, parse_filter
 from .core.grip import live_fingers, solve_fingers
 from .core.logio import read_log, write_log
 from .core.skeleton import compute_tpose
@@ -221,6 +222,53 @@ def _joint_rows() -> list[tuple[str, str, str]]:
     return rows
 
 
+def _effectors(log, rig, tp, times):
+    """(F, 6, 3) the solved hips, head, wrists and ankles of ``log`` at ``times``."""
+    cal = calibrate(log, rig, tp, scale=1.0)
+    P, Q, _ = sample_devices(log, cal, times)
+    pos = solve(prepare(rig, tp, cal), P, Q).pos
+    return pos[:, [rig.idx(b) for b in ("hips", "head", "left_hand", "right_hand", "left_foot", "right_foot")]]
+
+
+def _filter_rows() -> list[tuple[str, str, str]]:
+    """The One Euro presets on a log with 2 mm of noise: end-effector jitter (frame-to-frame
+    acceleration RMS, m/s^2) and lag (ms, on the clip's fast motions: the shift that best lines the
+    filtered effectors up with the noise-free log's), against no filter."""
+    clip = read_bvh(CLIP)
+    rig = performer_avatar(clip)
+    tp = compute_tpose(rig)
+    clean = walk_in_log(clip, rig, scale=1.0, seed=5, max_seconds=14.0)
+    noisy = walk_in_log(clip, rig, scale=1.0, seed=5, max_seconds=14.0, noise_mm=2.0)
+    dt = 1.0 / 90.0
+    times = np.arange(T_BLEND1 + 0.5, clean.t1 - 0.5, dt)
+    ref = _effectors(clean, rig, tp, times)
+    speed = np.linalg.norm(np.gradient(ref, dt, axis=0), axis=-1)  # (F, 6)
+    fast = speed > 1.0
+    acc0 = np.diff(ref, 2, axis=0) / dt**2
+    rows = [("One Euro filter: the noise-free log (the motion's own)",
+             f"jitter {float(np.sqrt(np.mean(np.sum(acc0**2, axis=-1)))):.1f} m/s^2", "")]
+    for name in ("off", *PRESETS):
+        params = parse_filter(name)
+        log = noisy
+        if params is not None:
+            log = replace(noisy, devices={k: filter_track(d, params) for k, d in noisy.devices.items()})
+        got = _effectors(log, rig, tp, times)
+        acc = np.diff(got, 2, axis=0) / dt**2
+        jitter = float(np.sqrt(np.mean(np.sum(acc**2, axis=-1))))
+        lags = np.arange(0.0, 0.15, 0.001)
+        cost = []
+        for lag in lags:  # the noise-free effectors, delayed by lag
+            shifted = np.stack([np.stack([np.interp(times - lag, times, ref[:, e, c]) for c in range(3)], -1)
+                                for e in range(ref.shape[1])], 1)
+            cost.append(float(np.mean(np.linalg.norm(got - shifted, axis=-1)[fast])))
+        lag_ms = 1000.0 * float(lags[int(np.argmin(cost))])
+        what = "no filter" if params is None else f"{name} ({params.text()})"
+        rows.append((f"One Euro filter, 2 mm noise: {what}", f"jitter {jitter:.1f} m/s^2",
+                     (f"lag {lag_ms:.0f} ms on fast motions ({fast.mean() * 100:.0f} % of effector-frames > 1 m/s); "
+                     f"error {min(cost) * 1000:.1f} mm there")))
+    return rows
+
+
 def _t(fn, repeat: int = 1):
     best = float("inf")
     out = None
@@ -333,6 +381,7 @@ def run_bench(rig: str | None = None, seconds: float = 60.0) -> int:
             )
         )
         rows.extend(_joint_rows())
+        rows.extend(_filter_rows())
         rows.append(
             (
                 "solve + bake vs naive solve + bake",

@@ -17,6 +17,7 @@ from .core.batch import Options
 from .core.bvh import guess_unit, read_bvh, rig_from_bvh
 from .core.calibration import OFFSET_MODES
 from .core.errors import AvatarGoError
+from .core.filters import PRESETS, parse_filter
 from .core.fingers import CONTROLLERS, CURL_DEG, controller_for
 from .core.live import SessionOptions
 from .core.logio import write_log
@@ -66,6 +67,9 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--calibration", metavar="CAL.json", help="reuse a saved calibration (a report holds one)")
     r.add_argument("--report", metavar="REPORT.json", help="write residuals, roles, scale and timings as JSON")
     r.add_argument("--no-fingers", action="store_true", help="do not close the hands on the controllers")
+    r.add_argument("--filter", metavar="PRESET", default="off",
+                    help=f"One Euro jitter filter on every device: off (default), {', '.join(PRESETS)}, or "
+                    "MIN_CUTOFF,BETA,D_CUTOFF")
     r.add_argument(
         "--controller",
         metavar="MODEL",
@@ -135,6 +139,9 @@ def _parser() -> argparse.ArgumentParser:
     lv.add_argument("--loop", action="store_true", help="loop the replay")
     lv.add_argument("--offsets", choices=OFFSET_MODES, default="exact", help="exact (default) or fixed offsets")
     lv.add_argument("--no-fingers", action="store_true", help="do not close the hands on the controllers")
+    lv.add_argument("--filter", metavar="PRESET", default="off",
+                    help=f"One Euro jitter filter on every device: off (default), {', '.join(PRESETS)}, or "
+                    "MIN_CUTOFF,BETA,D_CUTOFF")
     lv.add_argument("--controller", metavar="MODEL", help=f"controller model: {', '.join(CONTROLLERS)}")
 
     b = sub.add_parser("bench", help="benchmark: solve, bake and end-to-end against the naive keyframe_insert path")
@@ -174,6 +181,7 @@ def _main(args: argparse.Namespace) -> int:
                 finger_curl=args.finger_curl,
                 grip_fit=args.grip_fit,
                 finger_descent=args.finger_descent,
+                filter=parse_filter(args.filter),
             )
             res = retarget.run(args.rig, args.log, args.out, opts)
             rep = res.report
@@ -240,7 +248,8 @@ def _main(args: argparse.Namespace) -> int:
 
             if args.controller is not None:
                 controller_for(args.controller, "--controller")
-            opts = SessionOptions(offsets=args.offsets, fingers=not args.no_fingers, controller=args.controller)
+            opts = SessionOptions(offsets=args.offsets, fingers=not args.no_fingers, controller=args.controller,
+                                  filter=parse_filter(args.filter))
             run_headless(
                 args.rig,
                 args.replay,

@@ -20,6 +20,7 @@ from .calibration import Calibration, capture_step, check_offsets_mode, shown_jo
 from .devices import DEVICE_ROLES, EFFECTOR_OF
 from .errors import AvatarGoError, CalibrationError
 from .files import check_output, load_bone_map, load_calibration
+from .filters import OneEuro, filter_track
 from .grip import FingerOptions
 from .humanoid import HumanoidMap
 from .logio import CONTROLLER_KEY, TrackerLog, read_log
@@ -52,6 +53,7 @@ class Options:
     grip_fit: str = "measured"
     finger_descent: str = "gauss-newton"
     own_scene: bool = True  # the CLI owns its scene (fps, frame range); the add-on never changes the user's
+    filter: OneEuro | None = None  # the One Euro filter on every device's samples (None: off)
 
     def validate(self) -> None:
         """One-line errors for values no run can use."""
@@ -94,6 +96,11 @@ def load_inputs(log_path: str, out_path: str | None, opts: Options, timings: dic
     log = read_log(log_path, require_full_set=True)
     timings["read_log_s"] = time.perf_counter() - t
     opts.say(f"read {log.rows} samples from {len(log.devices)} devices ({log.t1 - log.t0:.1f} s)")
+    if opts.filter is not None:
+        t = time.perf_counter()
+        log.devices = {k: filter_track(d, opts.filter) for k, d in log.devices.items()}
+        timings["filter_s"] = time.perf_counter() - t
+        opts.say(f"filtered every device (One Euro: {opts.filter.text()})")
     overrides = load_bone_map(opts.bone_map) if opts.bone_map else None
     calib = load_calibration(opts.calibration) if opts.calibration else None
     return Inputs(log, overrides, calib, ext)

@@ -30,6 +30,7 @@ from . import rotations as rq
 from .calibration import Calibration, Identification, Placement, capture_step, tpose_step
 from .devices import CLASSES, DEVICE_ROLES, needs_message
 from .errors import AvatarGoError, CalibrationError, OutputError
+from .filters import OneEuro, filter_samples
 from .grip import FingerOptions, GripState
 from .logio import CONTROLLER_KEY, LIVE_SOURCE
 from .presses import PressDetector
@@ -63,6 +64,7 @@ class SessionOptions:
     finger_curl: float = fg.CURL_DEG
     scale: float | None = None  # None: the user's eye height over the avatar's
     drive: bool = True  # drive the avatar as soon as the offsets are captured
+    filter: OneEuro | None = None  # the One Euro filter on every device's samples (None: off)
 
 
 @dataclass
@@ -133,6 +135,7 @@ class Session:
         self.press = PressDetector()
         self.history = SampleHistory()
         self.recorder: Recorder | None = None
+        self._filters: dict = {}  # device row -> its One Euro filter's state
         self.ident: Identification | None = None
         self.placement: Placement | None = None
         self.t_tpose: float | None = None
@@ -168,7 +171,14 @@ class Session:
         """Take one batch from the source: rings, presses, then the recording or the kept history."""
         devices = self.source.devices
         self.rings.grow(len(devices))
+        raw = s
+        filtered = False
+        if self.opts.filter is not None and s.n > 0:
+            p, q = filter_samples(self._filters, self.opts.filter, s.t, s.dev, s.p, s.q, s.valid)
+            s, filtered = replace(s, p=p, q=q), True
         s, dropped = self.rings.ingest(s)
+        # a recording holds the samples as they came (retargeted with the same --filter, the same pose)
+        raw = raw.select(self.rings.last_keep) if filtered else s
         self.stats.dropped += dropped
         if s.n == 0:
             return
@@ -182,9 +192,9 @@ class Session:
         if len(self.press.found.ignored) > seen and self.phase != "ready":
             self.warnings.extend(self.press.found.messages()[seen:])  # the panel says a press was lost
         if self.recorder is not None:
-            self.recorder.write(s, devices)
+            self.recorder.write(raw, devices)
         else:
-            self.history.add(s, self.t_tpose)
+            self.history.add(raw, self.t_tpose)
 
     def on_press(self, t: float) -> None:
         """A trigger press at source time ``t``: the T-pose, then the capture."""

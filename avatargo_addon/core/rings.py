@@ -43,6 +43,7 @@ class DeviceRings:
         self._hand_roles = list(HAND_ROWS)
         self._hk = np.arange(len(HAND_ROWS))
         self.role_rows = np.zeros(0, dtype=np.int64)
+        self.last_keep = np.zeros(0, dtype=bool)
         self._hand_rows = np.zeros((0, 1), dtype=np.int64)
 
     @property
@@ -76,6 +77,7 @@ class DeviceRings:
             prev_t = np.where(earlier, s.t[None, :], -np.inf).max(axis=1)
             keep &= s.t > prev_t
         dropped = int((~keep).sum())
+        self.last_keep = keep  # which samples of the batch were stored
         if dropped:
             s = s.select(keep)
             dev = s.dev
