@@ -132,6 +132,8 @@ def _parser() -> argparse.ArgumentParser:
                     help=f"receive device poses from a VMC sender on this UDP port (default {VMC_PORT})")
     lv.add_argument("--vmc-host", default="127.0.0.1", metavar="ADDRESS",
                     help="the address to listen on for VMC (default 127.0.0.1: this computer only)")
+    lv.add_argument("--vmc-out", metavar="HOST:PORT",
+                    help="send the driven avatar to a VMC receiver (e.g. 127.0.0.1:39540 for VSeeFace or VRM4U)")
     lv.add_argument("--tpose-at", type=float, metavar="SEC",
                     help="the T-pose this many seconds after the first sample (a sender without trigger messages)")
     lv.add_argument("--capture-at", type=float, metavar="SEC",
@@ -264,6 +266,7 @@ def _main(args: argparse.Namespace) -> int:
                 vmc_host=args.vmc_host,
                 tpose_at=args.tpose_at,
                 capture_at=args.capture_at,
+                vmc_out=args.vmc_out,
             )
             return 0
         if args.cmd == "bench":

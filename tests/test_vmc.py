@@ -247,3 +247,70 @@ def test_avatargo_live_vmc_records_a_log_that_retargets(vmc_log, tmp_path):
     assert take.meta["source"] == "avatargo live (vmc)" and len(take.devices) == 6
     r = run_cli("retarget", RIGS["unreal"], str(rec), "-o", str(tmp_path / "take.bvh"), "-q")
     assert r.returncode == 0, r.stderr
+
+
+def test_the_avatar_sent_out_reproduces_its_pose_by_forward_kinematics(cmu_log_path):
+    """A receiving OSC server collects the bundles; forward kinematics of the received rotations on the
+    same T-pose puts every humanoid joint where Blender shows the avatar's (within 1 mm)."""
+    import threading
+
+    from pythonosc.osc_packet import OscPacket
+
+    from avatargo_addon.blender.live import run_headless
+    from avatargo_addon.core.vmc import blender_to_unity
+
+    port = free_port()
+    rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    rx.bind(("127.0.0.1", port))
+    rx.settimeout(0.2)
+    got = []
+    stop = threading.Event()
+
+    def receive():
+        while not stop.is_set():
+            try:
+                got.append(rx.recv(65536))
+            except TimeoutError:
+                continue
+
+    th = threading.Thread(target=receive, daemon=True)
+    th.start()
+    try:
+        res = run_headless(RIGS["mixamo"], cmu_log_path, fast=True, ticks=1100, vmc_out=f"127.0.0.1:{port}",
+                           out=lambda *_: None)
+        time.sleep(0.3)
+    finally:
+        stop.set()
+        th.join()
+        rx.close()
+    driver = res["driver"]
+    assert driver.vmc_out.sent > 100 and len(got) >= driver.vmc_out.sent - 2
+    msgs = [(m.message.address, m.message.params) for m in OscPacket(got[-1]).messages]
+    bones = {p[0]: (np.array(p[1:4]), np.array(p[4:8])) for a, p in msgs if a == "/VMC/Ext/Bone/Pos"}
+    assert {"Hips", "Spine", "Chest", "UpperChest", "Neck", "Head", "LeftUpperArm", "RightHand", "LeftFoot",
+            "RightToes"} <= set(bones)
+    assert ("/VMC/Ext/OK", [1]) in [(a, list(p)) for a, p in msgs]
+    sender = driver.vmc_out
+    # forward kinematics in Unity's frame: the received local rotations down the humanoid hierarchy
+    world_q, world_p = {}, {}
+    for k, name in enumerate(sender.names):
+        p, q_xyzw = bones[name]
+        q = np.array([q_xyzw[3], *q_xyzw[:3]])  # (w, x, y, z), Unity's axes (a rotation's algebra is the same)
+        par = sender.parent_rows[k]
+        if par < 0:
+            world_q[k], world_p[k] = q, p
+        else:
+            world_q[k] = rq.qmul(world_q[par], q)
+            world_p[k] = world_p[par] + rq.qrot(world_q[par], p)  # the same algebra in a mirrored frame
+    import bpy
+
+    arm = driver.arm
+    bpy.context.view_layer.update()
+    mw = np.array(arm.matrix_world)
+    err = []
+    for k, b in enumerate(sender.bones):
+        head = mw[:3, :3] @ np.array(arm.pose.bones[int(b)].head) + mw[:3, 3]
+        want, _ = blender_to_unity(head, rq.IDENTITY)
+        err.append(np.linalg.norm(world_p[k] - want) * 1000)
+    assert max(err) <= 1.0, dict(zip(sender.names, np.round(err, 3)))
+

@@ -26,7 +26,7 @@ from ..core.recorder import check_recording_path
 from ..core.skeleton import compute_tpose
 from ..core.solve import solve, to_basis
 from ..core.sources import ReplaySource, Source, SteamVRSource, VirtualClock
-from ..core.vmc import VMCSource
+from ..core.vmc import VMCSender, VMCSource
 from . import bake, rigio, verify
 
 DEVICES_COLLECTION = "AvatarGo Live Devices"
@@ -88,6 +88,17 @@ class Driver:
         self.show_empties = empties
         self.takes: list[str] = []
         self.alive = True
+        self.vmc_out: VMCSender | None = None  # the avatar sent out as a VMC performer (start_vmc_out)
+        self._vmc_setup = None
+
+    def start_vmc_out(self, target: str) -> None:
+        """Send every pose to a VMC receiver at ``HOST:PORT`` (``PORT`` alone: this computer)."""
+        host, _, port = target.rpartition(":")
+        try:
+            port_n = int(port)
+        except ValueError:
+            raise AvatarGoError(f"VMC output '{target}': use HOST:PORT, e.g. 127.0.0.1:39540") from None
+        self.vmc_out = VMCSender(host or "127.0.0.1", port_n, None)
 
     # --- the tick ---------------------------------------------------------------------------------
     def tick(self) -> bool:
@@ -103,6 +114,11 @@ class Driver:
             if s.used_arrivals is not None:  # the latency this tick added, arrival to bone write
                 s.stats.add_latency((time.perf_counter() - s.used_arrivals) * 1e3, s.behind_s * 1e3)
                 s.used_arrivals = None
+            if self.vmc_out is not None and s.last_pose is not None and s.setup is not None and s.phase == "ready":
+                if self._vmc_setup is not s.setup:
+                    self.vmc_out.prepare(s.setup)
+                    self._vmc_setup = s.setup
+                self.vmc_out.send(s.last_pose)
         if self.show_empties:
             self._update_empties()
         s.stats.add((time.perf_counter() - t0) * 1e6, t0, self.period)
@@ -259,6 +275,8 @@ class Driver:
                 self.stop_recording(bake_take=True)
         finally:
             self.session.close()
+            if self.vmc_out is not None:
+                self.vmc_out.close()
             try:
                 arm = self.arm
                 if restore:
@@ -305,6 +323,7 @@ def run_headless(
     vmc_host: str = "127.0.0.1",
     tpose_at: float | None = None,
     capture_at: float | None = None,
+    vmc_out: str | None = None,
 ) -> dict:
     """``avatargo live``: the modal operator's tick, headless, on a replay, a VMC sender (``vmc``: the
     UDP port) or SteamVR in real time or, with ``fast``, as fast as possible (the replay's clock moves
@@ -332,6 +351,8 @@ def run_headless(
         source.close()  # a VMC listener's port is free again
         raise
     driver = Driver(arm, source, opts, empties=False, period=period)
+    if vmc_out:
+        driver.start_vmc_out(vmc_out)
     if isinstance(source, ReplaySource):
         source.rewind()  # the replay starts now, not before the rig was imported
     s = driver.session
@@ -388,6 +409,8 @@ def run_headless(
         out(f"added latency ({source.kind}: sample arrival to bone write) median {st['latency_ms_median']:.2f} ms, "
             f"p99 {st['latency_ms_p99']:.2f} ms; the moment solved is {st['behind_ms_median']:.1f} ms behind the "
             "newest sample (median)")
+    if driver.vmc_out is not None:
+        out(f"sent {driver.vmc_out.sent} poses to VMC {driver.vmc_out.addr[0]}:{driver.vmc_out.addr[1]}")
     if isinstance(source, VMCSource):
         out(f"VMC {source.host}:{source.port}: {source.datagrams} datagrams, {source.malformed} malformed, "
             f"{source.unknown} messages of other addresses; device poses "

@@ -35,6 +35,8 @@ from collections import deque
 
 import numpy as np
 
+from . import rotations as rq
+from .conventions import blender_to_vr_pos, blender_to_vr_quat
 from .errors import SourceError
 from .logio import MAX_POSITION_M
 from .sources import DeviceInfo, Samples, Source
@@ -268,3 +270,113 @@ class VMCSource(Source):
         self._stop.set()
         self._sock.close()
         self._thread.join(timeout=1.0)
+
+
+# --- out: the avatar as a VMC performer -----------------------------------------------------------
+
+#: Unity's HumanBodyBones names for this tool's roles (the spine chain fills Spine, Chest, UpperChest)
+UNITY_LIMBS = {
+    "upper_leg": "UpperLeg", "lower_leg": "LowerLeg", "foot": "Foot", "toes": "Toes", "shoulder": "Shoulder",
+    "upper_arm": "UpperArm", "lower_arm": "LowerArm", "hand": "Hand",
+}
+UNITY_SPINE = ("Spine", "Chest", "UpperChest")
+
+
+def blender_to_unity(p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Blender world position and ``(w, x, y, z)`` rotation -> Unity position and ``(x, y, z, w)``."""
+    return vr_to_unity(blender_to_vr_pos(p), blender_to_vr_quat(q))
+
+
+class VMCSender:
+    """Sends each pose of a solved avatar to a VMC receiver (VSeeFace, VRM4U, Unity, another
+    Blender) as a performer: ``/VMC/Ext/Root/Pos`` (the room's origin), ``/VMC/Ext/Bone/Pos`` for
+    every humanoid bone the rig maps (Unity names; the hips in room coordinates, every other bone
+    relative to its humanoid parent), ``/VMC/Ext/OK 1`` and ``/VMC/Ext/T``, in one bundle.
+
+    The rotations are a humanoid's *normalised* ones, as the protocol's receivers apply them to their
+    own model: each bone's turn from the avatar's T-pose facing Unity's +Z, relative to its parent's;
+    the positions are the T-pose's bone offsets (metres, the avatar's scale). So a receiver that runs
+    forward kinematics on the same T-pose puts every joint where this avatar's are."""
+
+    def __init__(self, host: str, port: int, setup) -> None:
+        if not (1 <= int(port) <= 65535):
+            raise SourceError(f"VMC output port {port}: must be between 1 and 65535")
+        try:
+            self.addr = (socket.gethostbyname(host), int(port))
+        except OSError:
+            raise SourceError(f"VMC output: cannot resolve the host '{host}'") from None
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sent = 0
+        self.errors = 0
+        if setup is not None:
+            self.prepare(setup)
+
+    def prepare(self, setup) -> None:
+        """The bone table of a solve setup (again after each calibration)."""
+        rig = setup.rig
+        hm = rig.hmap
+        roles = hm.roles
+        names: list[tuple[str, int]] = [("Hips", roles["hips"])]
+        spine = [b for b in hm.spine_chain if b != roles.get("neck")]
+        names += [(UNITY_SPINE[k], b) for k, b in enumerate(spine[: len(UNITY_SPINE)])]
+        if "neck" in roles:
+            names.append(("Neck", roles["neck"]))
+        names.append(("Head", roles["head"]))
+        for side in ("left", "right"):
+            for role, unity in UNITY_LIMBS.items():
+                b = roles.get(f"{side}_{role}")
+                if b is not None and b < rig.n_real:
+                    names.append((f"{side.capitalize()}{unity}", b))
+        # each bone's humanoid parent: its nearest ancestor in the table
+        sent = {b for _, b in names}
+        parents = []
+        for _, b in names:
+            p = int(rig.parents[b])
+            while p >= 0 and p not in sent:
+                p = int(rig.parents[p])
+            parents.append(p)
+        self.names = [n for n, _ in names]
+        self.bones = np.array([b for _, b in names])
+        self.parent_rows = np.array([-1 if p < 0 else int(np.flatnonzero(self.bones == p)[0]) for p in parents])
+        fwd = setup.calib.forward
+        # the placed T-pose faces the calibrated forward; the normalised one faces Unity's +Z, which is
+        # SteamVR's -Z and Blender's +Y (conventions: Blender = (x, -z, y) of SteamVR)
+        yaw = math.atan2(float(fwd[1]), float(fwd[0])) - 0.5 * math.pi  # about the vertical, from +Y
+        self.face = rq.qfrom_axis_angle(np.array([0.0, 0.0, 1.0]), np.array(yaw))
+        ref = setup.ref_pos[self.bones]
+        off = np.where((self.parent_rows >= 0)[:, None], ref - ref[np.maximum(self.parent_rows, 0)], ref)
+        self.offsets = rq.qrot(rq.qconj(self.face), off)  # in the normalised (Unity-facing) T-pose, Blender axes
+
+    def message_args(self, pose) -> list[tuple[str, list]]:
+        """The bundle's messages for the first frame of ``pose``: (address, arguments)."""
+        D = pose.deltas[0, self.bones]  # world deltas from the placed T-pose
+        W = rq.qmul(D, self.face)  # from the normalised T-pose (facing +Z in Unity)
+        par = self.parent_rows
+        L = np.where((par >= 0)[:, None], rq.qmul(rq.qconj(W[np.maximum(par, 0)]), W), W)
+        pos = self.offsets.copy()
+        pos[0] = pose.pos[0, self.bones[0]]  # the hips in the room
+        up, uq = blender_to_unity(pos, L)
+        out: list[tuple[str, list]] = [("/VMC/Ext/Root/Pos", ["root", 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0])]
+        for k, name in enumerate(self.names):
+            out.append(("/VMC/Ext/Bone/Pos", [name, *(float(v) for v in up[k]), *(float(v) for v in uq[k])]))
+        out.append(("/VMC/Ext/OK", [1]))
+        out.append(("/VMC/Ext/T", [float(time.perf_counter())]))
+        return out
+
+    def send(self, pose) -> None:
+        from pythonosc import osc_bundle_builder, osc_message_builder  # noqa: PLC0415
+
+        b = osc_bundle_builder.OscBundleBuilder(osc_bundle_builder.IMMEDIATELY)
+        for address, args in self.message_args(pose):
+            m = osc_message_builder.OscMessageBuilder(address=address)
+            for a in args:
+                m.add_arg(a)
+            b.add_content(m.build())
+        try:
+            self._sock.sendto(b.build().dgram, self.addr)
+            self.sent += 1
+        except OSError:
+            self.errors += 1  # nobody listening is no error for UDP; a full buffer drops a pose
+
+    def close(self) -> None:
+        self._sock.close()
