@@ -269,6 +269,76 @@ def _filter_rows() -> list[tuple[str, str, str]]:
     return rows
 
 
+SENDER = os.path.join(os.path.dirname(SAMPLES), "tests", "vmc_sender.py")
+
+
+def _vmc_latency_rows(rig_path: str) -> list[tuple[str, str, str]]:
+    """The added latency (sample arrival to bone write) in real time at 90 and 180 Hz ticks, from a VMC
+    sender over loopback (the tests' python-osc client replaying a synthesised log), without and
+    with prediction; and what prediction costs: its effectors against batch's at the same moment."""
+    import subprocess  # noqa: PLC0415
+
+    from .core.live import SessionOptions  # noqa: PLC0415
+    from .core.vmc import VMCSource  # noqa: PLC0415
+
+    if not os.path.isfile(SENDER):
+        return []
+    clip = read_bvh(CLIP)
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        log_path = os.path.join(tmp, "vmc.csv")
+        write_log(log_path, walk_in_log(clip, rigio.load_rig(rig_path), misfit=REALISTIC, seed=6, max_seconds=6.0))
+        log = read_log(log_path)
+        for predict, rate in ((False, 90.0), (True, 90.0), (True, 180.0)):
+            src = VMCSource(_free_port())
+            port = src.port
+            rigio.reset_scene()
+            arm = rigio.import_rig(rig_path)
+            driver = live.Driver(arm, src, SessionOptions(predict=predict), empties=False, period=1 / rate)
+            proc = subprocess.Popen([sys.executable, SENDER, log_path, str(port), "--delay", "0.3"])
+            errs = []
+            next_t = time.perf_counter()
+            try:
+                while True:
+                    next_t += 1 / rate
+                    time.sleep(max(0.0, next_t - time.perf_counter()))
+                    changed = driver.tick()
+                    s = driver.session
+                    if predict and changed and s.phase == "ready" and s.last_pose is not None:
+                        errs.append((s.t_solved, s.last_pose.pos[0].copy()))
+                    quiet = src.last_arrival is not None and src.now() - src.last_arrival > 1.0
+                    if proc.poll() is not None and quiet:
+                        break
+            finally:
+                proc.kill()
+                driver.stop(restore=False)
+            st = driver.session.stats.summary()
+            what = "with prediction" if predict else "newest moment all six reached (batch's pose)"
+            extra = f"the moment solved {st['behind_ms_median']:.1f} ms behind the newest sample (median)"
+            if predict and errs and driver.session.calib is not None:
+                s = driver.session
+                times = np.array([t for t, _ in errs]) + log.t0 - src._offset
+                P, Q, _ = sample_devices(log, s.calib, times)
+                ref = solve(s.body_setup, P, Q).pos
+                idx = [s.rig.idx(b) for b in ("hips", "head", "left_hand", "right_hand", "left_foot", "right_foot")]
+                e = np.linalg.norm(np.array([p for _, p in errs])[:, idx] - ref[:, idx], axis=-1) * 1000
+                extra = (f"prediction's cost: end effectors {e.mean():.1f} mm mean, "
+                         f"{np.percentile(e, 99):.1f} mm p99 off")
+            rows.append((f"added latency, VMC over loopback, {rate:.0f} Hz ticks, {what}",
+                         f"{st['latency_ms_median']:.1f} / {st['latency_ms_p99']:.1f} ms",
+                         f"median / p99; {extra}"))
+    return rows
+
+
+def _free_port() -> int:
+    """A free UDP port on 127.0.0.1."""
+    import socket  # noqa: PLC0415
+
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
 def _t(fn, repeat: int = 1):
     best = float("inf")
     out = None
@@ -382,6 +452,7 @@ def run_bench(rig: str | None = None, seconds: float = 60.0) -> int:
         )
         rows.extend(_joint_rows())
         rows.extend(_filter_rows())
+        rows.extend(_vmc_latency_rows(rig))
         rows.append(
             (
                 "solve + bake vs naive solve + bake",

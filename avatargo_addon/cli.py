@@ -132,6 +132,8 @@ def _parser() -> argparse.ArgumentParser:
                     help=f"receive device poses from a VMC sender on this UDP port (default {VMC_PORT})")
     lv.add_argument("--vmc-host", default="127.0.0.1", metavar="ADDRESS",
                     help="the address to listen on for VMC (default 127.0.0.1: this computer only)")
+    lv.add_argument("--predict", action="store_true",
+                    help="solve the newest sample's moment, extrapolating the devices behind it (less latency)")
     lv.add_argument("--vmc-out", metavar="HOST:PORT",
                     help="send the driven avatar to a VMC receiver (e.g. 127.0.0.1:39540 for VSeeFace or VRM4U)")
     lv.add_argument("--tpose-at", type=float, metavar="SEC",
@@ -251,7 +253,7 @@ def _main(args: argparse.Namespace) -> int:
             if args.controller is not None:
                 controller_for(args.controller, "--controller")
             opts = SessionOptions(offsets=args.offsets, fingers=not args.no_fingers, controller=args.controller,
-                                  filter=parse_filter(args.filter))
+                                  filter=parse_filter(args.filter), predict=args.predict)
             run_headless(
                 args.rig,
                 args.replay,

@@ -314,3 +314,58 @@ def test_the_avatar_sent_out_reproduces_its_pose_by_forward_kinematics(cmu_log_p
         err.append(np.linalg.norm(world_p[k] - want) * 1000)
     assert max(err) <= 1.0, dict(zip(sender.names, np.round(err, 3)))
 
+
+
+def test_the_panel_connects_to_vmc_and_says_when_the_port_is_taken(tmp_path):
+    import bpy
+
+    import avatargo_addon
+    from avatargo_addon.blender import rigio
+    from avatargo_addon.blender.runtime import STATE
+
+    avatargo_addon.register()
+    try:
+        rigio.reset_scene()
+        arm = rigio.import_rig(RIGS["mixamo"])
+        bpy.context.view_layer.objects.active = arm
+        settings = bpy.context.scene.avatargo
+        settings.source = "VMC"
+        settings.vmc_port = free_port()
+        settings.predict = True
+        settings.filter_on = True
+        assert bpy.ops.avatargo.session() == {"FINISHED"}
+        d = STATE.driver
+        assert d is not None and d.session.source.kind == "vmc" and d.session.opts.predict
+        assert d.session.opts.filter is not None and d.session.opts.filter.beta == settings.filter_beta
+        assert d.session.source.status.startswith("waiting for VMC data")
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as taken:  # a second listener on the same port
+            taken.bind(("127.0.0.1", free_port()))
+            bpy.ops.avatargo.session_stop()
+            assert STATE.driver is None
+            settings.vmc_port = taken.getsockname()[1]
+            with pytest.raises(RuntimeError, match="already in use"):
+                bpy.ops.avatargo.session()
+            assert "already in use" in STATE.message and STATE.driver is None
+    finally:
+        if STATE.driver is not None:
+            bpy.ops.avatargo.session_stop()
+        avatargo_addon.unregister()
+
+
+def test_prediction_solves_the_newest_moment_a_few_mm_from_batch(cmu_log_path):
+    from avatargo_addon.blender.live import run_headless
+    from avatargo_addon.core.batch import sample_devices
+    from avatargo_addon.core.live import SessionOptions
+    from avatargo_addon.core.logio import read_log
+    from avatargo_addon.core.solve import solve
+
+    base = run_headless(RIGS["unreal"], cmu_log_path, fast=True, out=lambda *_: None)["stats"]
+    res = run_headless(RIGS["unreal"], cmu_log_path, fast=True, opts=SessionOptions(predict=True),
+                       out=lambda *_: None)
+    st, s = res["stats"], res["driver"].session
+    assert base["behind_ms_median"] > 3.0 and st["behind_ms_median"] == 0.0  # the newest sample's moment
+    log = read_log(cmu_log_path)
+    P, Q, _ = sample_devices(log, s.calib, np.array([s.t_solved]))
+    ref = solve(s.body_setup, P, Q).pos[0]
+    idx = [s.rig.idx(b) for b in ("hips", "head", "left_hand", "right_hand", "left_foot", "right_foot")]
+    assert np.linalg.norm(s.last_pose.pos[0, idx] - ref[idx], axis=-1).max() < 0.01  # extrapolated, within 1 cm

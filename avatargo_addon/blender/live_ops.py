@@ -13,6 +13,7 @@ from bpy_extras.io_utils import ExportHelper, ImportHelper
 
 from ..core.errors import AvatarGoError
 from ..core.files import load_bone_map, save_bone_map
+from ..core.filters import OneEuro
 from ..core.live import SessionOptions
 from . import rigio
 from .live import Driver, open_source
@@ -123,6 +124,9 @@ def session_options(settings) -> SessionOptions:
         fingers=settings.fingers,
         controller=None if settings.controller == "AUTO" else settings.controller,
         scale=settings.scale or None,
+        filter=OneEuro(settings.filter_min_cutoff, settings.filter_beta, settings.filter_d_cutoff)
+        if settings.filter_on else None,
+        predict=settings.predict,
     )
 
 
@@ -134,6 +138,8 @@ def source_from(settings):
         return open_source(
             bpy.path.abspath(settings.replay_path), speed=settings.replay_speed, loop=settings.replay_loop
         )
+    if settings.source == "VMC":
+        return open_source(None, vmc=settings.vmc_port, vmc_host=settings.vmc_host or "127.0.0.1")
     return open_source(None)
 
 
@@ -160,13 +166,20 @@ class AVATARGO_OT_session(bpy.types.Operator):
         try:
             source = source_from(settings)
             try:
-                STATE.driver = Driver(
+                driver = Driver(
                     active_armature(context),
                     source,
                     session_options(settings),
                     empties=settings.show_devices,
                     period=1.0 / settings.rate,
                 )
+                try:
+                    if settings.vmc_out:
+                        driver.start_vmc_out(settings.vmc_out_target)
+                except BaseException:
+                    driver.stop()
+                    raise
+                STATE.driver = driver
             except BaseException:
                 source.close()
                 raise

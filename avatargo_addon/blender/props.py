@@ -17,6 +17,7 @@ from bpy.props import (
 
 from ..core.fingers import CONTROLLERS
 from ..core.live import TICK_RATE_RANGE
+from ..core.vmc import VMC_PORT
 from .runtime import STATE, apply_overlay
 
 
@@ -60,7 +61,24 @@ class AvatarGoRole(bpy.types.PropertyGroup):
 class AvatarGoSettings(bpy.types.PropertyGroup):
     source: EnumProperty(name="Source", items=(
         ("STEAMVR", "SteamVR", "Live devices from a running SteamVR"),
+        ("VMC", "VMC", "Device poses from a VMC sender (SlimeVR, VirtualMotionCapture) over UDP"),
         ("REPLAY", "Replay", "Play a recorded tracker log as if it were live")), default="STEAMVR")
+    vmc_port: IntProperty(name="Port", default=VMC_PORT, min=1, max=65535, description="UDP port to listen on")
+    vmc_host: StringProperty(name="Address", default="127.0.0.1",
+                             description="Address to listen on (127.0.0.1: this computer only; 0.0.0.0: the network)")
+    vmc_out: BoolProperty(name="Send VMC", default=False,
+                          description="Send the driven avatar to a VMC receiver (VSeeFace, VRM4U, Unity...)")
+    vmc_out_target: StringProperty(name="To", default="127.0.0.1:39540", description="HOST:PORT of the receiver")
+    predict: BoolProperty(name="Predict", default=False,
+                          description="Solve the newest sample's moment, extrapolating the devices behind it "
+                          "(about 10 ms less latency, under a millimetre off on average)")
+    filter_on: BoolProperty(name="Filter", default=False, description="One Euro jitter filter on every device")
+    filter_min_cutoff: FloatProperty(name="Min cutoff", default=1.0, min=0.01, max=100.0, unit="NONE",
+                                     description="Cutoff holding still (Hz): lower, less jitter")
+    filter_beta: FloatProperty(name="Beta", default=5.0, min=0.0, max=1000.0,
+                               description="How fast the cutoff rises with speed: higher, less lag")
+    filter_d_cutoff: FloatProperty(name="D cutoff", default=1.0, min=0.01, max=100.0,
+                                   description="Cutoff of the speed's own low-pass (Hz)")
     replay_path: StringProperty(name="Log", subtype="FILE_PATH", description="Tracker log (.csv) to replay")
     replay_loop: BoolProperty(name="Loop", default=False, description="Start the replay again at its end")
     replay_speed: FloatProperty(name="Speed", default=1.0, min=0.1, max=4.0, description="Replay speed (1: real time)")

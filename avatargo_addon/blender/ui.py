@@ -104,7 +104,23 @@ class AVATARGO_PT_devices(_Sub, bpy.types.Panel):
             row = col.row(align=True)
             row.prop(settings, "replay_speed")
             row.prop(settings, "replay_loop")
+        elif settings.source == "VMC":
+            row = col.row(align=True)
+            row.prop(settings, "vmc_host")
+            row.prop(settings, "vmc_port")
         col.prop(settings, "rate")
+        col.prop(settings, "predict")
+        row = col.row(align=True)
+        row.prop(settings, "filter_on")
+        if settings.filter_on:
+            row = col.row(align=True)
+            row.prop(settings, "filter_min_cutoff")
+            row.prop(settings, "filter_beta")
+            row.prop(settings, "filter_d_cutoff")
+        row = col.row(align=True)
+        row.prop(settings, "vmc_out")
+        if settings.vmc_out:
+            row.prop(settings, "vmc_out_target")
         row = layout.row(align=True)
         if s is None:
             row.operator("avatargo.session", icon="PLAY")
@@ -191,6 +207,9 @@ class AVATARGO_PT_drive(_Sub, bpy.types.Panel):
         box.label(text=f"Tick {st['tick_us_median']:.0f} us median, {st['tick_us_p99']:.0f} us p99")
         box.label(text=f"Rate {st['rate_hz']:.0f} Hz, {st['solved']} poses, {st['late']} late ticks")
         box.label(text=f"Samples {st['samples']}: {st['invalid']} invalid, {st['dropped']} dropped")
+        if st["latency_ms_median"] == st["latency_ms_median"]:  # not NaN
+            box.label(text=f"Added latency {st['latency_ms_median']:.1f} ms median, {st['latency_ms_p99']:.1f} ms p99 "
+                      f"({s.source.kind})")
         d = STATE.driver
         if d is not None and d.check is not None:
             w = d.check["worst"]

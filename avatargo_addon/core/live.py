@@ -65,6 +65,9 @@ class SessionOptions:
     scale: float | None = None  # None: the user's eye height over the avatar's
     drive: bool = True  # drive the avatar as soon as the offsets are captured
     filter: OneEuro | None = None  # the One Euro filter on every device's samples (None: off)
+    #: solve the newest sample's moment, extrapolating the devices behind it (less latency), instead
+    #: of the newest moment all six have reached (batch's pose exactly)
+    predict: bool = False
 
 
 @dataclass
@@ -377,7 +380,7 @@ class Session:
         disconnected is left out: it holds its last pose."""
         devs = self.source.devices
         gone = np.array([not devs[r].connected for r in self.rings.role_rows.tolist()])
-        t, self._stale = self.rings.solve_time(gone)
+        t, self._stale = self.rings.solve_time(gone, self.opts.predict)
         return t
 
     def tick(self) -> bool:
@@ -402,7 +405,7 @@ class Session:
     def solve_now(self, t: float) -> Pose:
         """Solve and write the pose at source time ``t`` (the sampling of :mod:`.rings`)."""
         assert self.setup is not None and self.body_setup is not None
-        P, Q, trig, held = self.rings.sample_at(t)
+        P, Q, trig, held = self.rings.sample_at(t, self.opts.predict)
         fingers = self.opts.fingers and self.setup.grip is not None
         st = self.setup if fingers else self.body_setup
         state = self.grip_state if fingers else None

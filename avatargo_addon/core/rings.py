@@ -22,6 +22,9 @@ WINDOW = 32  # newest samples per device the general sampling looks at (held pos
 #: a role device that has sent nothing for this long (seconds of source time) is left out of the
 #: solve time and held at its last pose, while the others keep driving the avatar
 STALE_S = 0.25
+#: with prediction, a device behind the moment solved is extrapolated at most this far (seconds)
+#: past its newest sample (about three samples at 90 Hz); further, it holds
+PREDICT_MAX_S = 0.035
 
 
 class DeviceRings:
@@ -126,16 +129,17 @@ class DeviceRings:
         self.role_rows = np.asarray(role_rows, dtype=np.int64)
         self._hand_rows = self.role_rows[self._hand_roles][:, None]
 
-    def solve_time(self, gone: np.ndarray) -> tuple[float, np.ndarray]:
-        """The newest moment all six role devices have reached, and which role devices are left out:
-        those that have sent nothing for :data:`STALE_S` and those in ``gone`` (6,) (disconnected):
-        they hold their last pose (all of them stale counts as none)."""
+    def solve_time(self, gone: np.ndarray, predict: bool = False) -> tuple[float, np.ndarray]:
+        """The newest moment all six role devices have reached (with ``predict``: the newest any has
+        reached), and which role devices are left out: those that have sent nothing for
+        :data:`STALE_S` and those in ``gone`` (6,) (disconnected): they hold their last pose (all of
+        them stale counts as none)."""
         rows = self.role_rows
         newest = self.t[rows, (self.count[rows] - 1) % RING]
         stale = (newest < newest.max() - STALE_S) | gone
         if stale.all():
             stale[:] = False
-        return float(newest[~stale].min()), stale
+        return float(newest[~stale].max() if predict else newest[~stale].min()), stale
 
     def arrivals_at(self, t: float) -> tuple[np.ndarray, float]:
         """(6,) when the newest sample at or before source time ``t`` of each role device arrived
@@ -147,14 +151,16 @@ class DeviceRings:
         at = np.argmax(tt <= t, axis=1)
         return self.arr[rows, idx[self._r6, at]], float(tt[:, 0].max() - t)
 
-    def sample_at(self, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def sample_at(self, t: float, predict: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The six role devices at source time ``t`` (Blender space), as batch samples a log:
         (1, 6, 3), (1, 6, 4), (1, 6) triggers (NaN: none) and (6,) held. The last two samples of
-        each device settle almost every tick; lost tracking and sparse triggers look further back."""
-        out = self._sample_last_two(t)
+        each device settle almost every tick; lost tracking and sparse triggers look further back.
+        With ``predict``, a device whose newest sample is before ``t`` is extrapolated from its last
+        two (lerp and slerp past the newest, at most :data:`PREDICT_MAX_S`) instead of held."""
+        out = self._sample_last_two(t, predict)
         return out if out is not None else self._sample(t)
 
-    def _sample_last_two(self, t: float):
+    def _sample_last_two(self, t: float, predict: bool = False):
         """The common case: every device's newest sample is at ``t`` (exact) or just after it, the
         one before at or before ``t``, and the samples used are valid and carry their triggers."""
         rows = self.role_rows
@@ -167,8 +173,12 @@ class DeviceRings:
         interp = ~exact & v0
         if not ((exact & v0) | (~exact & (t1 <= t) & v1)).all():
             return None  # lost tracking at t, or a device more than one sample ahead
-        a = np.where(interp, (t - t1) / np.where(interp, t0 - t1, 1.0), 0.0)
-        use = np.where(exact, i0, i1)  # the sample at or before t
+        ahead = exact & (t0 < t) & v1 & (t1 < t0) if predict else np.zeros(rows.size, dtype=bool)
+        if ahead.any():  # extrapolate from the sample before the newest, past it
+            interp = interp | ahead
+        tt = np.where(ahead, np.minimum(t, t0 + PREDICT_MAX_S), t)
+        a = np.where(interp, (tt - t1) / np.where(interp, t0 - t1, 1.0), 0.0)
+        use = np.where(exact & ~ahead, i0, i1)  # the sample at or before t
         p = self.p[rows, use]
         q = self.q[rows, use]
         if interp.any():
@@ -182,7 +192,7 @@ class DeviceRings:
         if not (np.isfinite(tr_use).all() and (np.isfinite(tr_new) | ~ih).all()):
             return None  # a trigger missing around t: batch interpolates over the ones that exist
         v_use = np.clip(tr_use, 0.0, 1.0)
-        trig[h] = np.where(ih, v_use + a[h] * (np.clip(tr_new, 0.0, 1.0) - v_use), v_use)
+        trig[h] = np.clip(np.where(ih, v_use + a[h] * (np.clip(tr_new, 0.0, 1.0) - v_use), v_use), 0.0, 1.0)
         return p[None], q[None], trig[None], np.zeros(rows.size, dtype=bool)
 
     def _sample(self, t: float):

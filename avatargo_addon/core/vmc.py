@@ -131,6 +131,7 @@ class VMCSource(Source):
         self.datagrams = 0
         self.sender_ok: int | None = None
         self.meta = {"vmc": f"{host}:{self.port}"}
+        self._status()
 
     # --- the receiving thread (nothing else) --------------------------------------------------------
     def _receive(self) -> None:
