@@ -45,14 +45,8 @@ def _avatar_rig(path: str) -> Rig:
     return rigio.load_rig(path)
 
 
-def _parser() -> argparse.ArgumentParser:
-    p = _Parser(prog="avatargo", description="AvatarGo: plug-and-play self-avatars from VR trackers.")
-    sub = p.add_subparsers(dest="cmd", required=True)
-
-    r = sub.add_parser("retarget", help="retarget a recorded tracker log onto a humanoid rig")
-    r.add_argument("rig", help="humanoid rig: .fbx, .glb/.gltf, .bvh or .blend")
-    r.add_argument("log", help="tracker log (AvatarGo CSV, version 1)")
-    r.add_argument("-o", "--out", required=True, help="output: .blend, .fbx or .bvh (by extension)")
+def add_retarget_options(r: argparse.ArgumentParser) -> None:
+    """The options of one retarget (``retarget``'s, ``batch``'s, a manifest row's)."""
     r.add_argument("--offsets", choices=OFFSET_MODES, default="exact",
                    help="exact: measured at the walk-in (default); fixed: the paper's constant-offset baseline")
     r.add_argument("--fps", type=float, default=30.0, help="frames per second of the baked action (default 30)")
@@ -65,7 +59,6 @@ def _parser() -> argparse.ArgumentParser:
         "--capture-at", type=float, metavar="SEC", help="time of the walk-in capture instead of the second press"
     )
     r.add_argument("--calibration", metavar="CAL.json", help="reuse a saved calibration (a report holds one)")
-    r.add_argument("--report", metavar="REPORT.json", help="write residuals, roles, scale and timings as JSON")
     r.add_argument("--no-fingers", action="store_true", help="do not close the hands on the controllers")
     r.add_argument("--filter", metavar="PRESET", default="off",
                     help=f"One Euro jitter filter on every device: off (default), {', '.join(PRESETS)}, or "
@@ -97,6 +90,59 @@ def _parser() -> argparse.ArgumentParser:
         help="gauss-newton: analytic, several steps per frame (default); paper: the original's "
         "numerical gradient, one step per joint per frame (the reference)",
     )
+
+
+def retarget_options(args: argparse.Namespace, **extra) -> Options:
+    """:class:`Options` from :func:`add_retarget_options`' arguments."""
+    return Options(
+        offsets=args.offsets,
+        fps=args.fps,
+        bone_map=args.bone_map,
+        scale=args.scale,
+        tpose_at=args.tpose_at,
+        capture_at=args.capture_at,
+        calibration=args.calibration,
+        fingers=not args.no_fingers,
+        controller=args.controller,
+        finger_curl=args.finger_curl,
+        grip_fit=args.grip_fit,
+        finger_descent=args.finger_descent,
+        filter=parse_filter(args.filter),
+        **extra,
+    )
+
+
+class _RowParser(argparse.ArgumentParser):
+    """A manifest row's retarget flags: errors raise, with the row's place."""
+
+    where = ""
+
+    def error(self, message: str):  # type: ignore[override]
+        raise AvatarGoError(f"{self.where}: options: {message}")
+
+
+def _row_options(argv: list[str], where: str) -> Options:
+    p = _RowParser(prog="options", add_help=False)
+    p.where = where
+    add_retarget_options(p)
+    opts = retarget_options(p.parse_args(argv))
+    try:
+        opts.validate()
+    except AvatarGoError as exc:
+        raise AvatarGoError(f"{where}: options: {exc}") from None
+    return opts
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="avatargo", description="AvatarGo: plug-and-play self-avatars from VR trackers.")
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    r = sub.add_parser("retarget", help="retarget a recorded tracker log onto a humanoid rig")
+    r.add_argument("rig", help="humanoid rig: .fbx, .glb/.gltf, .bvh or .blend")
+    r.add_argument("log", help="tracker log (AvatarGo CSV, version 1)")
+    r.add_argument("-o", "--out", required=True, help="output: .blend, .fbx or .bvh (by extension)")
+    r.add_argument("--report", metavar="REPORT.json", help="write residuals, roles, scale and timings as JSON")
+    add_retarget_options(r)
     r.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
 
     s = sub.add_parser("synth", help="turn a mocap clip (BVH) into a realistic tracker log")
@@ -111,6 +157,19 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--misfit", choices=sorted(MISFITS), default="realistic",
                    help="how well the performer fits the avatar at the capture (default realistic: 1-2 cm, 1-3 deg)")
     s.add_argument("--scale", type=float, help="the avatar's scale, as given to retarget (default: eye heights)")
+
+    b = sub.add_parser("batch", help="retarget many logs (and rigs) on worker processes or a Ray cluster")
+    b.add_argument("inputs", nargs="*", metavar="RIG LOG",
+                   help="a rig, then logs: files, folders (their *.csv) or globs")
+    b.add_argument("-o", "--out-dir", required=True, help="folder for the outputs, their reports and the summary")
+    b.add_argument("--manifest", metavar="M.csv", help="a CSV of tasks: log, rig[, output][, options]")
+    b.add_argument("--format", default="blend", help="output format: blend (default), fbx or bvh")
+    b.add_argument("--workers", type=int, help="worker processes (default: one per core)")
+    b.add_argument("--cluster", metavar="ADDRESS",
+                   help="run the tasks on Ray at ADDRESS (ray start's address, or 'local' to start one here)")
+    b.add_argument("--resume", action="store_true", help="skip the logs whose output and report are complete")
+    b.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
+    add_retarget_options(b)
 
     d = sub.add_parser("demo", help="synthesise a log from a CMU clip, retarget it, render a picture")
     d.add_argument("-o", "--out-dir", default="avatargo-demo", help="folder for the results (default ./avatargo-demo)")
@@ -170,23 +229,7 @@ def _main(args: argparse.Namespace) -> int:
         if args.cmd == "retarget":
             from .blender import retarget  # noqa: PLC0415 - bpy only for the commands that need it
 
-            opts = Options(
-                offsets=args.offsets,
-                fps=args.fps,
-                bone_map=args.bone_map,
-                scale=args.scale,
-                tpose_at=args.tpose_at,
-                capture_at=args.capture_at,
-                calibration=args.calibration,
-                report=args.report,
-                quiet=args.quiet,
-                fingers=not args.no_fingers,
-                controller=args.controller,
-                finger_curl=args.finger_curl,
-                grip_fit=args.grip_fit,
-                finger_descent=args.finger_descent,
-                filter=parse_filter(args.filter),
-            )
+            opts = retarget_options(args, report=args.report, quiet=args.quiet)
             res = retarget.run(args.rig, args.log, args.out, opts)
             rep = res.report
             rc = rep["residual_cm"]
@@ -212,6 +255,10 @@ def _main(args: argparse.Namespace) -> int:
             else:
                 print(f"fingers: not solved ({fr['reason']})")
             return 0
+        if args.cmd == "batch":
+            from .batchrun import run as run_batch  # noqa: PLC0415
+
+            return run_batch(args, retarget_options(args), _row_options)
         if args.cmd == "synth":
             if not (0 <= args.noise_mm <= 100):  # written so that NaN fails too
                 raise AvatarGoError(f"--noise-mm {args.noise_mm:g}: must be between 0 and 100")

@@ -41,7 +41,8 @@ class Result:
     timings: dict = field(default_factory=dict)
 
 
-def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options, armature=None) -> Result:
+def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options, armature=None,
+        rig_name: str | None = None) -> Result:
     """The whole retarget. Writes nothing until everything has been solved; OUT is written to a
     temporary file and renamed, so a failure never leaves a partial OUT.
 
@@ -58,7 +59,7 @@ def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options
         rig_name = os.path.basename(rig_path)
     else:
         arm = armature
-        rig_name = arm.name
+        rig_name = rig_name or arm.name
     changes: dict = bake.set_animation_aside(arm)
     changes["applied_scale"] = rigio.apply_object_scale(arm)
     rig = rigio.rig_from_object(arm, name=rig_name)
