@@ -202,7 +202,8 @@ def vmc_source():
 
 
 _osc_arg = st.one_of(st.integers(-2**31, 2**31 - 1), st.floats(allow_nan=True, allow_infinity=True, width=32),
-                     st.text(st.characters(blacklist_categories=("Cs",), blacklist_characters="\x00"), max_size=12), st.booleans())
+                     st.text(st.characters(blacklist_categories=("Cs",), blacklist_characters="\x00"), max_size=12),
+                     st.booleans())
 
 
 @FAST
