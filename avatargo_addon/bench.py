@@ -29,7 +29,7 @@ from .core.logio import read_log, write_log
 from .core.skeleton import compute_tpose
 from .core.solve import prepare, solve, to_basis
 from .core.sources import ReplaySource, VirtualClock
-from .core.synth import PERFECT, REALISTIC, T_BLEND1, joint_errors_mm
+from .core.synth import PERFECT, REALISTIC, T_BLEND1, joint_errors_mm, synthesize
 from .core.walkin import performer_avatar, walk_in_log
 from .demo import CLIP, RIG, SAMPLES
 
@@ -339,6 +339,74 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+BENCH_CACHE = os.path.join(os.path.dirname(SAMPLES), ".cache", "bench")
+
+
+def _long_log(minutes: int) -> str:
+    """A ``minutes``-long six-device 90 Hz log (CMU 01_01 played back and forth), made once and kept
+    in ``.cache/bench`` (synthesising an hour takes about two minutes)."""
+    os.makedirs(BENCH_CACHE, exist_ok=True)
+    path = os.path.join(BENCH_CACHE, f"long_{minutes}min.csv")
+    if not os.path.isfile(path):
+        write_log(path, synthesize(read_bvh(CLIP), seed=2, min_seconds=minutes * 60.0 - T_BLEND1))
+    return path
+
+
+def _timed_child(args: list[str]) -> tuple[float, float, int]:
+    """Run ``python -m avatargo_addon ARGS`` in a fresh process: (seconds, peak memory in MB, exit code)."""
+    import subprocess  # noqa: PLC0415
+
+    t = time.perf_counter()
+    p = subprocess.Popen([sys.executable, "-m", "avatargo_addon", *args], stdout=subprocess.DEVNULL,
+                         stderr=subprocess.DEVNULL)
+    _, status, usage = os.wait4(p.pid, 0)
+    p.returncode = os.waitstatus_to_exitcode(status)
+    return time.perf_counter() - t, usage.ru_maxrss / 1024.0, p.returncode
+
+
+def _long_rows(rig_path: str) -> list[tuple[str, str, str]]:
+    """A whole retarget (CLI, its own process) of 1-, 10- and 60-minute logs: time and peak memory."""
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for minutes in (1, 10, 60):
+            log = _long_log(minutes)
+            dt, mb, rc = _timed_child(["retarget", rig_path, log, "-o", os.path.join(tmp, "long.blend"), "-q"])
+            rows.append((f"retarget a {minutes}-minute log end to end (own process)", f"{dt:.1f} s",
+                         f"peak {mb:,.0f} MB" + ("" if rc == 0 else f"; exit {rc}")))
+    return rows
+
+
+def _throughput_rows(rig_path: str) -> list[tuple[str, str, str]]:
+    """``avatargo batch`` on 20 one-minute logs with 1 and 2 workers: logs per minute, and the share of
+    a log's time spent starting bpy and importing (or opening) the rig."""
+    import csv  # noqa: PLC0415
+    import shutil  # noqa: PLC0415
+
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        logs = os.path.join(tmp, "logs")
+        os.makedirs(logs)
+        one = _long_log(1)
+        for k in range(20):
+            shutil.copy(one, os.path.join(logs, f"take{k:02d}.csv"))
+        dt, _, _ = _timed_child(["retarget", rig_path, one, "-o", os.path.join(tmp, "one.blend"), "-q"])
+        rows.append(("one avatargo retarget process per one-minute log (for comparison)", f"{60 / dt:.1f} logs/min",
+                     f"{dt:.2f} s a log, about half of it starting Python and bpy and importing the rig"))
+        for workers in (1, 2):
+            out = os.path.join(tmp, f"out{workers}")
+            dt, _, rc = _timed_child(["batch", rig_path, logs, "-o", out, "--workers", str(workers), "-q"])
+            with open(os.path.join(out, "batch_summary.csv")) as fh:
+                summary = list(csv.DictReader(fh))
+            total = sum(float(r["total_s"]) for r in summary)
+            start = sum(float(r["startup_s"]) + float(r["import_rig_s"]) for r in summary)
+            rows.append((f"batch, 20 one-minute logs, {workers} worker{'s' if workers > 1 else ''}",
+                         f"{20 / dt * 60:.1f} logs/min",
+                         f"{dt:.1f} s wall; bpy start-up and rig import {start / total * 100:.0f} % of the logs' "
+                         f"time (each worker imports the rig once, then opens its saved scene)"
+                         + ("" if rc == 0 else f"; exit {rc}")))
+    return rows
+
+
 def _t(fn, repeat: int = 1):
     best = float("inf")
     out = None
@@ -359,8 +427,7 @@ def run_bench(rig: str | None = None, seconds: float = 60.0) -> int:
         log = walk_in_log(clip, avatar, misfit=REALISTIC, seed=2, noise_mm=0.5,
                           min_seconds=max(seconds - T_BLEND1, 1.0))
         write_log(log_path, log)
-        big = os.path.join(tmp, "ten_minutes.csv")
-        write_log(big, walk_in_log(clip, avatar, misfit=REALISTIC, seed=2, min_seconds=600.0 - T_BLEND1))
+        big = _long_log(10)
         t_big, big_log = _t(lambda: read_log(big), 3)
         rows.append(
             (
@@ -453,6 +520,8 @@ def run_bench(rig: str | None = None, seconds: float = 60.0) -> int:
         rows.extend(_joint_rows())
         rows.extend(_filter_rows())
         rows.extend(_vmc_latency_rows(rig))
+        rows.extend(_throughput_rows(rig))
+        rows.extend(_long_rows(rig))
         rows.append(
             (
                 "solve + bake vs naive solve + bake",

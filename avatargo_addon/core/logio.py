@@ -168,6 +168,7 @@ def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bo
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
         raise LogFormatError(f"{path}: not UTF-8 text (byte {exc.start})") from None
+    del raw
     if not text.strip():
         raise LogFormatError(f"{path}: empty file")
     if "\r" in text:
@@ -231,27 +232,115 @@ def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bo
         body_text = "\n".join(x for x, k in zip(body, keep) if k)
     if not body_text:
         raise _fail(path, None, "no samples after the header")
+    if line_no is None:
+        n_all = body_text.count("\n") + 1
+        line_no = np.arange(header_line + 1, header_line + 1 + n_all)
+    # the body in chunks of READ_CHUNK_ROWS lines: the fields of a chunk at a time, never the whole
+    # file's (an hour of six devices is two million rows)
+    lines = body_text.split("\n")
+    del body_text
+    dev_index: dict[str, int] = {}
+    parts = []
+    for start in range(0, len(lines), READ_CHUNK_ROWS):
+        chunk = lines[start : start + READ_CHUNK_ROWS]
+        parts.append(_parse_rows(path, header, chunk, line_no[start : start + len(chunk)], verify_fields, dev_index))
+    del lines
+    num = {k: np.concatenate([pt["num"][k] for pt in parts]) for k in parts[0]["num"]}
+    valid = np.concatenate([pt["valid"] for pt in parts])
+    analog = {k: np.concatenate([pt["analog"][k] for pt in parts]) for k in parts[0]["analog"]}
+    dev_c = np.concatenate([pt["dev"] for pt in parts])
+    cls_c = np.concatenate([pt["cls"] for pt in parts])
+    role_c = np.concatenate([pt["role"] for pt in parts]) if "role" in header else None
+    del parts
+    dev_u = list(dev_index)
+
+    for names, bound, what in ((("px", "py", "pz"), MAX_POSITION_M, "m: no tracked room is that large"),
+                               (("qw", "qx", "qy", "qz"), MAX_QUATERNION, ": not an orientation"),
+                               (("t",), MAX_TIME_S, " s: not a time in seconds")):
+        for name in names:
+            big = np.abs(num[name]) > bound
+            if big.any():
+                j = int(np.argmax(big))
+                raise _fail(path, int(line_no[j]), f"column '{name}': {num[name][j]:g} is beyond ±{bound:g}{what}")
+    q = np.stack((num["qw"], num["qx"], num["qy"], num["qz"]), axis=-1)
+    qn = np.linalg.norm(q, axis=-1)
+    if (qn < 1e-9).any():
+        j = int(np.argmax(qn < 1e-9))
+        raise _fail(path, int(line_no[j]), "zero quaternion (qw, qx, qy, qz are all 0)")
+    off = np.abs(qn - 1.0) > 1e-6  # leave (nearly) unit quaternions bit-exact, so logs round-trip
+    q[off] = q[off] / qn[off, None]
+    p = np.stack((num["px"], num["py"], num["pz"]), axis=-1)
+    t = num["t"]
+    del num
+
+    order = np.argsort(dev_c, kind="stable")
+    bounds = np.searchsorted(dev_c[order], np.arange(len(dev_u) + 1))
+    devices: dict[str, DeviceTrack] = {}
+    for k, did in enumerate(dev_u):
+        sel = order[bounds[k] : bounds[k + 1]]
+        cs = cls_c[sel]
+        if (cs != cs[0]).any():
+            j = int(sel[int(np.argmax(cs != cs[0]))])
+            raise _fail(path, int(line_no[j]),
+                        f"device '{did}' changes class from '{CLASSES[cs[0]]}' to '{CLASSES[cls_c[j]]}'")
+        roles = [] if role_c is None else sorted(ROLE_VALUES[r] for r in set(role_c[sel].tolist()) if ROLE_VALUES[r])
+        if len(roles) > 1:
+            raise _fail(path, int(line_no[sel[0]]), f"device '{did}' has several roles: {', '.join(roles)}")
+        tt = t[sel]
+        back = np.diff(tt) < 0
+        if back.any():
+            j = int(np.argmax(back)) + 1
+            raise _fail(
+                path,
+                int(line_no[sel[j]]),
+                f"time goes backwards for device '{did}' ({tt[j]:g} s after {tt[j - 1]:g} s)",
+            )
+        devices[did] = DeviceTrack(
+            id=did,
+            cls=CLASSES[cs[0]],
+            role=roles[0] if roles else "",
+            t=tt,
+            p=p[sel],
+            q=q[sel],
+            valid=valid[sel],
+            trigger=analog["trigger"][sel] if "trigger" in analog else None,
+            grip=analog["grip"][sel] if "grip" in analog else None,
+            lines=line_no[sel],
+        )
+    log = TrackerLog(meta=meta, devices=devices, path=path)
+    if require_full_set:
+        log.require_full_set()
+    return log
+
+
+#: rows parsed at a time by :func:`read_log` (their fields are Python strings until converted)
+READ_CHUNK_ROWS = 100_000
+ROLE_VALUES = (*DEVICE_ROLES, "")
+
+
+def _parse_rows(path: str, header: list[str], body: list[str], line_no: np.ndarray, verify_fields: bool,
+                dev_index: dict[str, int]) -> dict:
+    """One chunk of body lines -> its columns as arrays; device ids coded through ``dev_index``
+    (shared by the chunks, in order of first appearance), classes and roles as small codes."""
     ncol = len(header)
-    if '"' in body_text:
-        body = body_text.split("\n")
-        n = len(body)
+    n = len(body)
+    text = "\n".join(body)
+    if '"' in text:
         # line by line: a stray quote must not join lines into one row
         rows = [next(csv.reader([line]), []) for line in body]
         lens = np.fromiter((len(r) for r in rows), dtype=np.int64, count=n)
         flat = [f for r in rows for f in r] if (lens == ncol).all() else []
     else:
-        n = body_text.count("\n") + 1
-        flat = body_text.replace("\n", ",").split(",")
+        flat = text.replace("\n", ",").split(",")
         if verify_fields or len(flat) != n * ncol:
-            codes = np.frombuffer(body_text.encode("utf-8"), dtype=np.uint8)
+            codes = np.frombuffer(text.encode("utf-8"), dtype=np.uint8)
             ends = np.concatenate((np.flatnonzero(codes == 10), [codes.size]))
             commas = np.flatnonzero(codes == 44)
             lens = np.diff(np.concatenate(([0], np.searchsorted(commas, ends)))) + 1
             del codes
         else:
             lens = np.full(n, ncol)
-    if line_no is None:
-        line_no = np.arange(header_line + 1, header_line + 1 + n)
+    del text
     if (lens != ncol).any():
         j = int(np.argmax(lens != ncol))
         raise _fail(path, int(line_no[j]), f"expected {ncol} fields, got {int(lens[j])}")
@@ -276,16 +365,12 @@ def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bo
                 raise _fail(path, int(line_no[j]), what)
         return vals
 
-    def per_device(devs: list[str], vals: list[str]) -> dict[str, list[str]]:
-        """The distinct values of a column for each device (one pass over (device, value) pairs)."""
-        out: dict[str, list[str]] = {}
-        for d, v in set(zip(devs, vals)):
-            out.setdefault(d, []).append(v)
-        return out
+    def coded(vals: list[str], table: tuple[str, ...]) -> np.ndarray:
+        idx = {v: k for k, v in enumerate(table)}
+        return np.fromiter(map(idx.__getitem__, vals), dtype=np.int8, count=n)
 
-    num = {}
-    for name in ("t", "px", "py", "pz", "qw", "qx", "qy", "qz"):
-        num[name] = _parse_float_column(path, name, col[name], line_no, optional=False)
+    num = {name: _parse_float_column(path, name, col[name], line_no, optional=False)
+           for name in ("t", "px", "py", "pz", "qw", "qx", "qy", "qz")}
     valid = np.ones(n, dtype=bool)
     if "valid" in col:
         vv = text_column("valid", ("1", "0", ""))
@@ -300,73 +385,15 @@ def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bo
                 j = int(np.argmax(bad))
                 raise _fail(path, int(line_no[j]), f"column '{name}': {col[name][j].strip()} is outside 0..1")
             analog[name] = vals
-
     devs = text_column("device", None)
-    dev_u = list(dict.fromkeys(devs))
-    if "" in dev_u:
-        j = devs.index("")
-        raise _fail(path, int(line_no[j]), "empty device id")
-    index = {u: k for k, u in enumerate(dev_u)}
-    dev_c = np.fromiter(map(index.__getitem__, devs), dtype=np.int64, count=n)
-    classes = per_device(devs, text_column("class", CLASSES))
-    roles_of = per_device(devs, text_column("role", DEVICE_ROLES + ("",))) if "role" in col else {}
-
-    for names, bound, what in ((("px", "py", "pz"), MAX_POSITION_M, "m: no tracked room is that large"),
-                               (("qw", "qx", "qy", "qz"), MAX_QUATERNION, ": not an orientation"),
-                               (("t",), MAX_TIME_S, " s: not a time in seconds")):
-        for name in names:
-            big = np.abs(num[name]) > bound
-            if big.any():
-                j = int(np.argmax(big))
-                value = col[name][j].strip()
-                raise _fail(path, int(line_no[j]), f"column '{name}': {value} is beyond ±{bound:g}{what}")
-    q = np.stack((num["qw"], num["qx"], num["qy"], num["qz"]), axis=-1)
-    qn = np.linalg.norm(q, axis=-1)
-    if (qn < 1e-9).any():
-        j = int(np.argmax(qn < 1e-9))
-        raise _fail(path, int(line_no[j]), "zero quaternion (qw, qx, qy, qz are all 0)")
-    off = np.abs(qn - 1.0) > 1e-6  # leave (nearly) unit quaternions bit-exact, so logs round-trip
-    q[off] = q[off] / qn[off, None]
-    p = np.stack((num["px"], num["py"], num["pz"]), axis=-1)
-    t = num["t"]
-
-    order = np.argsort(dev_c, kind="stable")
-    bounds = np.searchsorted(dev_c[order], np.arange(len(dev_u) + 1))
-    devices: dict[str, DeviceTrack] = {}
-    for k, did in enumerate(dev_u):
-        sel = order[bounds[k] : bounds[k + 1]]
-        if len(classes[did]) > 1:
-            cl = col["class"]
-            j = next(int(i) for i in sel if cl[i] != cl[sel[0]])
-            raise _fail(path, int(line_no[j]), f"device '{did}' changes class from '{cl[sel[0]]}' to '{cl[j]}'")
-        roles = sorted(r for r in roles_of.get(did, []) if r)
-        if len(roles) > 1:
-            raise _fail(path, int(line_no[sel[0]]), f"device '{did}' has several roles: {', '.join(roles)}")
-        tt = t[sel]
-        back = np.diff(tt) < 0
-        if back.any():
-            j = int(np.argmax(back)) + 1
-            raise _fail(
-                path,
-                int(line_no[sel[j]]),
-                f"time goes backwards for device '{did}' ({tt[j]:g} s after {tt[j - 1]:g} s)",
-            )
-        devices[did] = DeviceTrack(
-            id=did,
-            cls=classes[did][0],
-            role=roles[0] if roles else "",
-            t=tt,
-            p=p[sel],
-            q=q[sel],
-            valid=valid[sel],
-            trigger=analog["trigger"][sel] if "trigger" in analog else None,
-            grip=analog["grip"][sel] if "grip" in analog else None,
-            lines=line_no[sel],
-        )
-    log = TrackerLog(meta=meta, devices=devices, path=path)
-    if require_full_set:
-        log.require_full_set()
-    return log
+    for u in dict.fromkeys(devs):
+        if u == "":
+            raise _fail(path, int(line_no[devs.index("")]), "empty device id")
+        dev_index.setdefault(u, len(dev_index))
+    dev = np.fromiter(map(dev_index.__getitem__, devs), dtype=np.int64, count=n)
+    cls = coded(text_column("class", CLASSES), CLASSES)
+    role = coded(text_column("role", ROLE_VALUES), ROLE_VALUES) if "role" in col else np.zeros(0, np.int8)
+    return {"num": num, "valid": valid, "analog": analog, "dev": dev, "cls": cls, "role": role}
 
 
 def _fmt(a: np.ndarray) -> list[str]:
