@@ -289,7 +289,8 @@ def _vmc_latency_rows(rig_path: str) -> list[tuple[str, str, str]]:
         log_path = os.path.join(tmp, "vmc.csv")
         write_log(log_path, walk_in_log(clip, rigio.load_rig(rig_path), misfit=REALISTIC, seed=6, max_seconds=6.0))
         log = read_log(log_path)
-        for predict, rate in ((False, 90.0), (True, 90.0), (True, 180.0)):
+        for predict, rate, wake in ((False, 90.0, False), (True, 90.0, False), (True, 180.0, False),
+                                    (True, 90.0, True)):
             src = VMCSource(_free_port())
             port = src.port
             rigio.reset_scene()
@@ -301,7 +302,11 @@ def _vmc_latency_rows(rig_path: str) -> list[tuple[str, str, str]]:
             try:
                 while True:
                     next_t += 1 / rate
-                    time.sleep(max(0.0, next_t - time.perf_counter()))
+                    if wake:  # as avatargo live --vmc runs: a datagram wakes the tick at once
+                        src.wait(next_t - time.perf_counter())
+                        next_t = min(next_t, time.perf_counter())
+                    else:  # a timer, as Blender's modal operator runs
+                        time.sleep(max(0.0, next_t - time.perf_counter()))
                     changed = driver.tick()
                     s = driver.session
                     if predict and changed and s.phase == "ready" and s.last_pose is not None:
@@ -314,6 +319,7 @@ def _vmc_latency_rows(rig_path: str) -> list[tuple[str, str, str]]:
                 driver.stop(restore=False)
             st = driver.session.stats.summary()
             what = "with prediction" if predict else "newest moment all six reached (batch's pose)"
+            what += ", woken by each datagram (avatargo live)" if wake else ", on a timer (the panel)"
             extra = f"the moment solved {st['behind_ms_median']:.1f} ms behind the newest sample (median)"
             if predict and errs and driver.session.calib is not None:
                 s = driver.session
@@ -324,7 +330,8 @@ def _vmc_latency_rows(rig_path: str) -> list[tuple[str, str, str]]:
                 e = np.linalg.norm(np.array([p for _, p in errs])[:, idx] - ref[:, idx], axis=-1) * 1000
                 extra = (f"prediction's cost: end effectors {e.mean():.1f} mm mean, "
                          f"{np.percentile(e, 99):.1f} mm p99 off")
-            rows.append((f"added latency, VMC over loopback, {rate:.0f} Hz ticks, {what}",
+            ticks = f"ticks on each datagram (at least {rate:.0f} Hz)" if wake else f"{rate:.0f} Hz ticks"
+            rows.append((f"added latency, VMC over loopback, {ticks}, {what}",
                          f"{st['latency_ms_median']:.1f} / {st['latency_ms_p99']:.1f} ms",
                          f"median / p99; {extra}"))
     return rows

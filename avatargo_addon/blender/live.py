@@ -370,9 +370,10 @@ def run_headless(
                 clock.advance(period * speed)
             else:
                 next_t += period
-                delay = next_t - time.perf_counter()
-                if delay > 0:
-                    time.sleep(delay)
+                source.wait(next_t - time.perf_counter())  # a VMC sender's sample wakes the tick at once
+                now = time.perf_counter()
+                if now < next_t:
+                    next_t = now  # woken early: the next regular tick is a period after this one
             driver.tick()
             n += 1
             if first_seen is None and s.stats.samples:

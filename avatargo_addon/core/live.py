@@ -80,7 +80,7 @@ class Stats:
     late: int = 0  # ticks that came more than twice the timer period after the previous one
     tick_us: list[float] = field(default_factory=list)  # the last 1000 tick times (whole tick)
     tick_wall: list[float] = field(default_factory=list)  # when they ran (s, perf_counter)
-    #: the last 6000 latencies added (ms): a role device's sample arriving -> the bone write using it
+    #: the last 6000 latencies added (ms): a role device's sample arriving -> the first bone write using it
     latency_ms: list[float] = field(default_factory=list)
     behind_ms: list[float] = field(default_factory=list)  # the newest sample ahead of the moment solved (ms)
 
@@ -162,6 +162,7 @@ class Session:
         #: sample was ahead of its moment (s): the driver turns them into latencies once it has written
         self.used_arrivals: np.ndarray | None = None
         self.behind_s = 0.0
+        self._counted = np.full(len(DEVICE_ROLES), -np.inf)  # the newest sample time counted, per role
         self.dirty = True  # the buffer changed since the last write
         self._fingers_due = False
 
@@ -423,7 +424,10 @@ class Session:
         self.held = held | self._stale
         self.last_pose = pose
         self.stats.solved += 1
-        self.used_arrivals, self.behind_s = self.rings.arrivals_at(t)
+        arrived, used_t, self.behind_s = self.rings.arrivals_at(t)
+        new = used_t > self._counted  # each sample counts once: at the first pose that uses it
+        self._counted = np.maximum(self._counted, used_t)
+        self.used_arrivals = arrived[new]
         return pose
 
     def _write(self, bones: np.ndarray, rot: np.ndarray, loc_bone: int, loc: np.ndarray) -> None:

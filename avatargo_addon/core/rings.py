@@ -141,15 +141,15 @@ class DeviceRings:
             stale[:] = False
         return float(newest[~stale].max() if predict else newest[~stale].min()), stale
 
-    def arrivals_at(self, t: float) -> tuple[np.ndarray, float]:
-        """(6,) when the newest sample at or before source time ``t`` of each role device arrived
-        (``time.perf_counter``), and how far (seconds) the newest sample of any role device is ahead
-        of ``t`` (what solving the moment all six have reached costs)."""
+    def arrivals_at(self, t: float) -> tuple[np.ndarray, np.ndarray, float]:
+        """(6,) the newest sample at or before source time ``t`` of each role device: when it
+        arrived (``time.perf_counter``) and its time; and how far (seconds) the newest sample of any
+        role device is ahead of ``t`` (what solving the moment all six have reached costs)."""
         rows = self.role_rows
         idx = (self.count[rows][:, None] - 1 - self._back) % RING
         tt = self.t[rows[:, None], idx]
         at = np.argmax(tt <= t, axis=1)
-        return self.arr[rows, idx[self._r6, at]], float(tt[:, 0].max() - t)
+        return self.arr[rows, idx[self._r6, at]], tt[self._r6, at], float(tt[:, 0].max() - t)
 
     def sample_at(self, t: float, predict: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """The six role devices at source time ``t`` (Blender space), as batch samples a log:

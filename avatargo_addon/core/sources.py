@@ -86,6 +86,12 @@ class Source:
     def close(self) -> None:
         pass
 
+    def wait(self, timeout: float) -> None:
+        """Sleep until the next tick is due (``timeout`` seconds); a source whose samples can be
+        waited for (VMC) wakes up as soon as one arrives."""
+        if timeout > 0:
+            time.sleep(timeout)
+
     def roles_known(self, roles: dict[str, str]) -> None:
         """The T-pose identified the devices' roles (role -> device id); a source may use it (VMC:
         which controller a hand's trigger messages belong to)."""

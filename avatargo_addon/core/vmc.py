@@ -115,6 +115,7 @@ class VMCSource(Source):
         self._sock.settimeout(0.1)
         self._queue: deque[tuple[float, bytes]] = deque(maxlen=MAX_QUEUE)
         self._stop = threading.Event()
+        self._arrived = threading.Event()  # set by the receiving thread: a tick may run at once
         self._start = self.clock()
         self._thread = threading.Thread(target=self._receive, name="avatargo-vmc", daemon=True)
         self._thread.start()
@@ -144,10 +145,17 @@ class VMCSource(Source):
             except OSError:
                 return  # closed
             self._queue.append((time.perf_counter(), data))
+            self._arrived.set()
 
     # --- Source ---------------------------------------------------------------------------------------
     def now(self) -> float:
         return self.clock() - self._start
+
+    def wait(self, timeout: float) -> None:
+        """Until a datagram arrives or ``timeout`` seconds pass (headless ticks wake on data)."""
+        if timeout > 0 and not self._queue:
+            self._arrived.wait(timeout)
+        self._arrived.clear()
 
     def roles_known(self, roles: dict[str, str]) -> None:
         """The T-pose named the hands: their controllers carry their own hand's trigger from now on."""
