@@ -8,7 +8,7 @@ and the tables of device roles and controller shapes. The performer is the mocap
   its ankles as high as they are when it stands in the clip (the clip's floor is z = 0);
 - the joints that carry the six devices come from the clip's joint names (:data:`ROLE_JOINTS`:
   MotionBuilder/CMU and Biovision names); its right from its hips, its forward from its right;
-- its eye point from its head (:func:`eye_point`);
+- its eye point from its head (:data:`EYE_ALONG`);
 - its devices are mounted with seeded, realistic offsets: the HMD at the eye point with a fit error
   (``hmd_fit_mm``), controllers held in a power grip, trackers on the lower back and the insteps.
 
@@ -81,10 +81,6 @@ class Misfit:
 
     position_m: tuple[float, float] = (0.0, 0.0)
     angle_deg: tuple[float, float] = (0.0, 0.0)
-
-    @classmethod
-    def named(cls, name: str) -> Misfit:
-        return MISFITS[name]
 
 
 PERFECT = Misfit()
@@ -177,11 +173,6 @@ class Performer:
         qy = _yaw_q(yaw)[:, None, :]
         shift = np.concatenate([txy, dz[:, None]], axis=1)[:, None, :]
         return rq.qrot(qy, wp) + shift, rq.qmul(qy, wq)
-
-
-def eye_point(performer: Performer) -> np.ndarray:
-    """The performer's eye point in its T-pose (see :data:`EYE_ALONG`)."""
-    return performer.eye
 
 
 def _mounts(rng: np.random.Generator, pf: Performer, hmd_fit_mm: float,
