@@ -28,6 +28,10 @@ from .skeleton import UP, Rig, TPose
 
 FOREARM_TWIST = 0.5  # share of the hand's twist about the forearm that the forearm takes (skinning)
 REACH_SLACK = 1e-3  # metres beyond full extension before a frame counts as out of reach
+#: the spine's swing is over-relaxed by this factor: its shares (cumulative up the chain, so the
+#: top bone turns by less than the whole swing) then reach the head target in about two
+#: iterations instead of five; measured on the sample rigs and three clips, never worse
+SPINE_GAIN = 1.5
 SPINE_ITERATIONS = 3  # swings of the spine chain towards the head target per frame
 NECK_WEIGHT = 0.6  # a neck bone's share of the spine's swing, against 1 for the other spine bones
 #: how far a clavicle may turn (either way) to put its shoulder an upper arm's length from the elbow
@@ -551,7 +555,7 @@ def solve(
         for _ in range(SPINE_ITERATIONS):
             reach = rq.qrot(D[:, cs], rel[1:]).sum(axis=1)  # chain[0] -> head for the current deltas
             swing = rq.qbetween(reach, to_head)
-            steps = rq.qpow(swing[:, None, :], setup.chain_frac[None, :])
+            steps = rq.qpow(swing[:, None, :], SPINE_GAIN * setup.chain_frac[None, :])
             D[:, cs] = rq.qmul(steps, D[:, cs])
     D[:, S[setup.head]] = rq.qmul(qj[:, 0], setup.ref_rot_c[setup.head])
     # place the limb roots: FK only along the paths from the hips to the shoulders and hip joints
