@@ -235,11 +235,12 @@ def test_elbows_and_knees_are_where_the_performers_are(cmu_clip, cmu_log_path, p
     assert err["elbows"]["mean"] <= 40.0 and err["knees"]["mean"] <= 40.0, err
     assert err["mpjpe"] <= 25.0, err
     assert err["wrists"]["mean"] <= 5.0 and err["ankles"]["mean"] <= 5.0, err
+    assert err["head"]["mean"] <= 5.0 and err["hips"]["mean"] <= 5.0, err  # every end effector
 
 
 #: the documented bound of a realistic walk-in (README, "The walk-in"): the performer 1-2 cm and 1-3
 #: degrees off the avatar, the HMD's fit error, the tool's own eye-height scale. Seeds 0-9 measured
-#: 15-24 mm mean over the end effectors and 20-30 mm MPJPE on CMU 01_01.
+#: 16-23 mm mean over the end effectors and 20-30 mm MPJPE on CMU 01_01.
 REALISTIC_END_EFFECTORS_MM, REALISTIC_MPJPE_MM = 30.0, 40.0
 
 
