@@ -29,7 +29,7 @@ import tempfile
 import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from .core.batch import Options
 from .core.errors import AvatarGoError
@@ -142,7 +142,7 @@ def run_task(task: Task) -> dict:
         t = time.perf_counter()
         arm = _open_rig(task.rig, rigio)
         cached_s = time.perf_counter() - t
-        opts = Options(**{**task.options.__dict__, "report": task.report, "quiet": True})
+        opts = replace(task.options, report=task.report, quiet=True)
         res = retarget.run(None, task.log, task.out, opts, armature=arm, rig_name=os.path.basename(task.rig))
         rep = res.report
         row.update(status="ok", frames=rep["frames"], scale=round(rep["scale"], 6),

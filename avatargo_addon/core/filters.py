@@ -16,7 +16,7 @@ filter at the next valid one.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -139,9 +139,7 @@ def filter_track(track: DeviceTrack, params: OneEuro) -> DeviceTrack:
             st.reset()
             continue
         p[k], q[k] = st.step(t[k], P[k], Q[k])
-    out = DeviceTrack(id=track.id, cls=track.cls, role=track.role, t=track.t, p=p, q=q, valid=track.valid,
-                      trigger=track.trigger, grip=track.grip)
-    return out
+    return replace(track, p=p, q=q)
 
 
 def filter_samples(states: dict[int, OneEuroState], params: OneEuro, t: np.ndarray, dev: np.ndarray, p: np.ndarray,
