@@ -103,7 +103,7 @@ def test_no_presses_and_no_still_tpose_asks_for_times(tmp_path, cmu_log_path):
     [
         (["--bone-map", "{missing}"], "cannot read the bone map"),
         (["--bone-map", "{badjson}"], "not valid JSON"),
-        (["--bone-map", "{badrole}"], "unknown role(s) elbow_thing"),
+        (["--bone-map", "{badrole}"], "unknown role(s) \"elbow_thing\""),
         (["--calibration", "{badjson}"], "not valid JSON"),
         (["--calibration", "{badrole}"], "not a valid avatargo calibration"),
         (["--fps", "0"], "--fps 0: must be between 0 and 1000"),

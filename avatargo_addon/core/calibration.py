@@ -293,7 +293,7 @@ class Calibration:
                 raise ValueError(f"'{what}' must be an object of role -> {{position, rotation}}")
             unknown = [r for r in v if r not in DEVICE_ROLES]
             if unknown:
-                raise ValueError(f"unknown role(s) in '{what}': {', '.join(map(str, unknown))}")
+                raise ValueError(f"unknown role(s) in '{what}': {', '.join(map(repr, unknown))}")
             return {r: (vec(x["position"], 3, f"{what}.{r}.position"), quat(x["rotation"], f"{what}.{r}.rotation"))
                     for r, x in v.items()}
 

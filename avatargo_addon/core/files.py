@@ -83,7 +83,8 @@ def load_bone_map(path: str) -> dict[str, str]:
         raise MappingError(f"{path}: the bone map must be a JSON object of role -> bone name strings")
     bad = [k for k in data if k not in ALL_ROLES]
     if bad:
-        raise MappingError(f"{path}: unknown role(s) {', '.join(bad)} (known: {', '.join(sorted(ALL_ROLES))})")
+        names = ", ".join(map(json.dumps, bad))  # quoted: a name with a newline stays on one line
+        raise MappingError(f"{path}: unknown role(s) {names} (known: {', '.join(sorted(ALL_ROLES))})")
     return data
 
 
