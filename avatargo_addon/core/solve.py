@@ -42,8 +42,10 @@ ELBOW_POLE = (-0.5, -0.85)
 #: the pole of each limb is a blend of the end's (foot, hand) pole and the reference's (hips, chest)
 KNEE_POLE_WEIGHTS = (0.75, 0.25)  # knees: 0.75 along the foot, 0.25 along the hips
 ELBOW_POLE_WEIGHTS = (0.5, 0.5)  # elbows: half the hand's, half the chest's
-#: the elbows follow the hands (see :func:`solve`); this much (metres) of the fixed pole above is
-#: added so that a straight arm, whose swivel the hand cannot tell, still bends down and back
+#: the elbows follow the hands (see :func:`solve`); this much of the fixed pole above (against 1 for
+#: the hand's cue) is added so that an arm whose swivel the hand cannot tell (the hand along the
+#: arm) still bends down and back. Measured on three clips, 0.05-0.15 trade the walking clips'
+#: elbows (2-5 mm) against boxing's (57-50 mm)
 ELBOW_FROM_HAND_BIAS = 0.05
 
 
@@ -300,7 +302,7 @@ def _limb_arrays(
 
     ``rows`` each limb root's row in the limb-root FK (``pre_row``); ``dev`` its device's row in
     DEVICE_ROLES; ``sa``, ``sm``, ``se`` the delta slots of its upper, middle and end bones;
-    ``l1``, ``l2`` segment lengths (m); ``f0u_c``, ``f0l_c`` the conjugated IK frames of the upper
+    ``l1``, ``l2`` segment lengths (m); ``f0_c`` (4, 2, 4) the conjugated IK frames of the upper
     and lower segments in the mannequin; ``pole0`` the mannequin's bend directions and ``xl0`` its
     unit lower segments (4, 3); ``w_end``, ``w_ref`` (4, 1) the pole's blend of the end's and the
     reference's (hips for legs, chest for arms: ``ref_is_chest`` (4, 1)); ``pole_alt`` (4, 2, 3) the
@@ -326,8 +328,7 @@ def _limb_arrays(
         "l1": np.array([lb.l1 for lb in limbs]),
         "l2": np.array([lb.l2 for lb in limbs]),
         "l2_col": np.array([lb.l2 for lb in limbs])[:, None],
-        "f0u_c": rq.qconj(np.array([lb.f0u for lb in limbs])),
-        "f0l_c": rq.qconj(np.array([lb.f0l for lb in limbs])),
+        "f0_c": rq.qconj(np.array([[lb.f0u, lb.f0l] for lb in limbs])),
         "pole0": pole0,
         "xl0": np.array([lb.xl0 for lb in limbs]),
         "w_end": w_end,
@@ -498,7 +499,12 @@ def _fk_anchor(rig: Rig, ref: np.ndarray, D: np.ndarray, anchor: int, anchor_pos
 def _two_bone(a, l1, l2, t, pole, alt_pole):
     """Analytic two-bone IK. ``a`` root, ``t`` target, ``pole`` and ``alt_pole`` (used when the pole
     is along the limb) bend directions, all (..., 3); ``l1``, ``l2`` segment lengths broadcasting
-    against the leading axes. Returns the middle joint, the end, the bend direction and out-of-reach."""
+    against the leading axes. Returns the middle joint, the end, the two segments' frames (..., 2, 4)
+    (x along the segment, y in the bend plane, z the bend axis) and out-of-reach.
+
+    The frames are the limb's plane frame (x towards the target, y the pole) turned about its z by
+    each segment's angle, so no matrix is built per segment: the upper segment is at angle ``+alpha``
+    (law of cosines), the lower at ``-gamma`` on the other side of the root-target line."""
     l1 = np.asarray(l1, dtype=np.float64)
     l2 = np.asarray(l2, dtype=np.float64)
     d = t - a
@@ -518,7 +524,16 @@ def _two_bone(a, l1, l2, t, pole, alt_pole):
     sin_a = np.sqrt(1.0 - cos_a * cos_a)
     mid = a + l1[..., None] * (cos_a[..., None] * dhat + sin_a[..., None] * perp)
     end = a + dc[..., None] * dhat
-    return mid, end, perp, out
+    # the lower segment's direction in the plane: (dc - l1 cos_a, -l1 sin_a) / l2
+    cos_g = np.clip((dc - l1 * cos_a) / l2, -1.0, 1.0)
+    half = np.empty(cos_a.shape + (2, 4))
+    half[..., 1:3] = 0.0
+    half[..., 0, 0] = np.sqrt(0.5 * (1.0 + cos_a))
+    half[..., 0, 3] = np.sqrt(0.5 * (1.0 - cos_a))
+    half[..., 1, 0] = np.sqrt(0.5 * (1.0 + cos_g))
+    half[..., 1, 3] = -np.sqrt(0.5 * (1.0 - cos_g))
+    frames = rq.qmul(rq.basis_to_quat(dhat, perp)[..., None, :], half)
+    return mid, end, frames, out
 
 
 def solve(
@@ -566,6 +581,9 @@ def solve(
     d_chest = D[:, setup.slot_pre[setup.chest]]
     a = pos[:, L["rows"]]  # (F, 4, 3)
     t = pj[:, L["dev"]]
+    d_end = rq.qmul(qj[:, L["dev"]], L["ref_rot_end_c"])
+    # one rotation each: the end's pole and its lower segment (the reference's below)
+    e_both = rq.qrot(d_end[:, :, None, :], L["end_vecs"])  # (F, 4, 2, 3)
     sh = L["shrug"]
     if sh["limbs"].size:
         # the shoulder follows the arm: each clavicle turns (at most CLAVICLE_MAX_DEG either way) so
@@ -576,8 +594,7 @@ def solve(
         k = sh["limbs"]
         ps = pos[:, sh["rows"]]
         v = a[:, k] - ps
-        d_e = rq.qmul(qj[:, L["dev"][k]], L["ref_rot_end_c"][k])
-        w = t[:, k] - L["l2_col"][k] * rq.qrot(d_e, L["end_vecs"][k, 1]) - ps
+        w = t[:, k] - L["l2_col"][k] * e_both[:, k, 1] - ps
         R = L["l1"][k]
         nv, nw = rq.norm(v), rq.norm(w)
         theta = np.arccos(np.clip(rq.dot(v, w)[..., 0] / np.maximum(nv * nw, 1e-12), -1.0, 1.0))
@@ -588,25 +605,24 @@ def solve(
         D[:, sh["slots"]] = rq.qmul(q_sh, D[:, sh["parent_slots"]])
         a = a.copy()
         a[:, k] = ps + rq.qrot(q_sh, v)
-    d_end = rq.qmul(qj[:, L["dev"]], L["ref_rot_end_c"])
     d_ref = np.where(L["ref_is_chest"], d_chest[:, None, :], d_hips[:, None, :])  # (F, 4, 4)
-    # one rotation each: the end's pole and its lower segment, the reference's pole and fallback pole
-    e_both = rq.qrot(d_end[:, :, None, :], L["end_vecs"])  # (F, 4, 2, 3)
     r_both = rq.qrot(d_ref[:, :, None, :], L["pole_alt"])  # (F, 4, 2, 3)
     pole = L["w_end"] * e_both[:, :, 0] + L["w_ref"] * r_both[:, :, 0]
-    # an elbow is where the forearm, as the hand holds it, comes from: the wrist target less the
-    # forearm along the hand's own axis (the mannequin's forearm carried by the hand's rotation); its
-    # offset from the shoulder-wrist line is the arm's swivel, the fixed pole only breaks a tie
-    elbow = t - L["l2_col"] * e_both[:, :, 1]
-    pole = np.where(L["is_arm"], (elbow - a) + ELBOW_FROM_HAND_BIAS * pole, pole)
+    # an elbow's swivel is the one that bends the wrist least: of the elbows on the circle the
+    # shoulder, the wrist target and the arm's lengths allow, the one whose forearm is closest to the
+    # hand's own axis (the mannequin's forearm carried by the hand's rotation), that is the circle's
+    # point opposite that axis; the fixed pole only breaks a tie (a straight arm, a hand along the arm)
+    d_st = t - a
+    d_st = d_st / np.maximum(rq.norm(d_st, keepdims=True), 1e-9)
+    h_ax = e_both[:, :, 1]
+    away = rq.dot(h_ax, d_st) * d_st - h_ax
+    away = away / np.maximum(rq.norm(away, keepdims=True), 1e-9)
+    pole = np.where(L["is_arm"], away + ELBOW_FROM_HAND_BIAS * pole, pole)
     alt = r_both[:, :, 1]
-    mid, end, perp, out = _two_bone(a, L["l1"], L["l2"], t, pole, alt)
-    fu = rq.basis_to_quat(mid - a, perp)
-    D[:, L["sa"]] = rq.qmul(fu, L["f0u_c"])
-    nz = rq.qrot(fu, np.array([0.0, 0.0, 1.0]))
-    xl = end - mid
-    xl_n = xl / np.maximum(rq.norm(xl, keepdims=True), 1e-9)
-    d_low = rq.qmul(rq.basis_to_quat(xl, rq.cross(nz, xl_n)), L["f0l_c"])
+    _, _, frames, out = _two_bone(a, L["l1"], L["l2"], t, pole, alt)
+    ul = rq.qmul(frames, L["f0_c"])  # (F, 4, 2, 4): the upper and lower segments' deltas
+    D[:, L["sa"]] = ul[:, :, 0]
+    d_low = ul[:, :, 1]
     # the forearm takes part of the hand's twist about its own axis, as the radius does (the wrist
     # and the hand's orientation stay exactly where they are); legs take none
     rel = rq.qmul(rq.qconj(d_low), d_end)
