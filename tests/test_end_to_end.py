@@ -101,10 +101,35 @@ def test_the_baked_action_is_quaternion_grouped_and_sign_continuous(exact_run):
     for (path, _), fc in curves.items():
         assert fc.group is not None and fc.group.name in path
     bones = {p for p, _ in quat}
-    for p in bones:
-        q = np.array([[kp.co[1] for kp in curves[(p, i)].keyframe_points] for i in range(4)]).T
+    frames = range(int(action.frame_range[0]), int(action.frame_range[1]) + 1)
+    for p in bones:  # as Blender evaluates the curves, every frame (runs of equal keys are held)
+        q = np.array([[curves[(p, i)].evaluate(f) for f in frames] for i in range(4)]).T
         assert np.all(np.sum(q[1:] * q[:-1], axis=1) > 0), p
     assert curves[quat[0]].keyframe_points[0].co[0] == 1.0
+
+
+def test_held_runs_bake_to_two_keys_and_blender_evaluates_every_frame_as_solved():
+    """Runs of equal values keep only their ends; Blender's own evaluation of the curve gives every
+    frame's value back (linear interpolation), and a value that changes by one float32 step is kept."""
+    import bpy
+
+    from avatargo_addon.blender import bake
+
+    ob = bpy.data.objects.new("probe", None)  # in whatever scene is open, removed below
+    rng = np.random.default_rng(0)
+    held = np.repeat(rng.uniform(-1, 1, 12), rng.integers(1, 40, 12)).astype(np.float32)
+    held[50] = np.nextafter(held[50], np.float32(2.0))  # one ulp: a change, kept
+    moving = np.sin(np.arange(held.size) * 0.1).astype(np.float32)
+    action, bag = bake.new_action(ob, "probe")
+    frames = np.arange(1, held.size + 1, dtype=np.float64)
+    bake.write_curves(bag, frames, [("location", 0, "t", held), ("location", 1, "t", moving)])
+    fx, fy = bag.fcurves[0], bag.fcurves[1]
+    assert len(fx.keyframe_points) < held.size // 2 and len(fy.keyframe_points) == held.size
+    ev = np.array([fx.evaluate(f) for f in frames], dtype=np.float32)
+    assert np.array_equal(ev, held)
+    assert np.abs(np.array([fy.evaluate(f) for f in frames]) - moving).max() < 1e-7
+    bpy.data.objects.remove(ob)
+    bpy.data.actions.remove(action)
 
 
 @pytest.fixture(scope="module")

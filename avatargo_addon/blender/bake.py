@@ -32,12 +32,22 @@ def new_action(obj: bpy.types.Object, name: str) -> tuple[bpy.types.Action, obje
     return action, channelbag_for(action, slot)
 
 
+def kept_keys(values: np.ndarray) -> np.ndarray:
+    """Which keys of one channel (F,) to write: all but those inside a run of equal values (as
+    stored, float32). With linear interpolation the curve is the same at every frame: a run is
+    held between its first and last key. A finger that does not move, a bone the solve leaves
+    still, costs two keys instead of one per frame."""
+    v = np.asarray(values, dtype=np.float32)
+    keep = np.ones(v.shape[0], dtype=bool)
+    if v.shape[0] > 2:
+        same = v[1:] == v[:-1]
+        keep[1:-1] = ~(same[:-1] & same[1:])
+    return keep
+
+
 def write_curves(bag, frames: np.ndarray, channels: list[tuple[str, int, str, np.ndarray]]) -> None:
-    """Bulk-fill F-curves: ``channels`` = [(data_path, index, group, values (F,))]."""
-    n = frames.shape[0]
-    co = np.empty(2 * n, dtype=np.float32)
-    co[0::2] = frames
-    interp = np.full(n, LINEAR, dtype=np.int32)
+    """Bulk-fill F-curves: ``channels`` = [(data_path, index, group, values (F,))], linear
+    interpolation, the keys inside runs of equal values left out (:func:`kept_keys`)."""
     groups: dict[str, object] = {}
     for path, index, group, values in channels:
         try:
@@ -47,10 +57,14 @@ def write_curves(bag, frames: np.ndarray, channels: list[tuple[str, int, str, np
             if group not in groups:
                 groups[group] = bag.groups.get(group) or bag.groups.new(group)
             fc.group = groups[group]
+        keep = kept_keys(values)
+        n = int(keep.sum())
+        co = np.empty(2 * n, dtype=np.float32)
+        co[0::2] = frames[keep]
+        co[1::2] = np.asarray(values)[keep]
         fc.keyframe_points.add(n)
-        co[1::2] = values
         fc.keyframe_points.foreach_set("co", co)
-        fc.keyframe_points.foreach_set("interpolation", interp)
+        fc.keyframe_points.foreach_set("interpolation", np.full(n, LINEAR, dtype=np.int32))
         fc.update()
 
 

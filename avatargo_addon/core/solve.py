@@ -118,6 +118,12 @@ class SolverSetup:
 
     def __post_init__(self) -> None:
         self.ref_rot_c = rq.qconj(self.ref_rot)
+        # the deltas the devices give directly (hips, head, the four limb ends): a device's rotation
+        # times one constant each (its joint's offset, then the mannequin's orientation undone)
+        L = self.limb_arrays
+        self.delta_dev = np.concatenate(([DEVICE_ROLES.index("waist"), DEVICE_ROLES.index("head")], L["dev"]))
+        ref_c = np.concatenate((self.ref_rot_c[[self.hips, self.head]], L["ref_rot_end_c"]))
+        self.delta_q = rq.qmul(self.offs_q[self.delta_dev], ref_c)
 
     @property
     def out_bones(self) -> np.ndarray:
@@ -400,7 +406,6 @@ class Pose:
     driven: np.ndarray  # (F, K + 1, 4) world deltas of the driven bones (setup.keyed order), then identity
     hips_pos: np.ndarray  # (F, 3)
     targets: np.ndarray  # (F, 6, 3) joint targets from the devices, DEVICE_ROLES order
-    target_rot: np.ndarray  # (F, 6, 4)
     out_of_reach: np.ndarray  # (F, 4) bool, limbs in setup.limbs order
     _pos: np.ndarray | None = None
     fingers: np.ndarray | None = None  # (F, N, 3) grip interpolation factors (setup.grip.hands order)
@@ -434,7 +439,6 @@ class Pose:
             D,
             setup.ref_pos[setup.hips][None],
             np.zeros((1, 6, 3)),
-            np.zeros((1, 6, 4)),
             np.zeros((1, 4), dtype=bool),
         )
 
@@ -455,7 +459,6 @@ class Pose:
             req("driven"),
             req("hips_pos"),
             req("targets"),
-            req("target_rot"),
             req("out_of_reach"),
             fingers=cat("fingers"),
             finger_iterations=cat("finger_iterations"),
@@ -468,19 +471,11 @@ class Pose:
             self.driven[frames],
             self.hips_pos[frames],
             self.targets[frames],
-            self.target_rot[frames],
             self.out_of_reach[frames],
             sub(self._pos),
             sub(self.fingers),
             sub(self.finger_iterations),
         )
-
-
-def joint_targets(setup: SolverSetup, dev_p: np.ndarray, dev_q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Eq. 2-3 for all six devices: joint positions (F, 6, 3) and orientations (F, 6, 4)."""
-    pj = dev_p + rq.qrot(dev_q, setup.offs_o)
-    qj = rq.qmul(dev_q, setup.offs_q)
-    return pj, qj
 
 
 def _fk_anchor(rig: Rig, ref: np.ndarray, D: np.ndarray, anchor: int, anchor_pos: np.ndarray) -> np.ndarray:
@@ -549,13 +544,15 @@ def solve(
     is the live case (F = 1): the grip carried between ticks, updated in place (see
     :func:`.grip.live_fingers`). Pure numpy; nothing else is kept between calls."""
     F = dev_p.shape[0]
-    pj, qj = joint_targets(setup, dev_p, dev_q)
+    # eq. 2-3: each device's joint, and the deltas of the joints the devices turn
+    pj = dev_p + rq.qrot(dev_q, setup.offs_o)
+    dd = rq.qmul(dev_q[:, setup.delta_dev], setup.delta_q)  # (F, 6, 4): hips, head, limb ends
     S = setup.slot
     K = setup.keyed.size
     D = np.empty((F, K + 1, 4))  # deltas of the driven bones only; the last slot is the identity
     D[:, K] = rq.IDENTITY
     h = setup.hips
-    d_hips = rq.qmul(qj[:, 3], setup.ref_rot_c[h])
+    d_hips = dd[:, 0]
     D[:, S[h]] = d_hips
     chain = setup.chain
     cs = S[chain]
@@ -572,7 +569,7 @@ def solve(
             swing = rq.qbetween(reach, to_head)
             steps = rq.qpow(swing[:, None, :], SPINE_GAIN * setup.chain_frac[None, :])
             D[:, cs] = rq.qmul(steps, D[:, cs])
-    D[:, S[setup.head]] = rq.qmul(qj[:, 0], setup.ref_rot_c[setup.head])
+    D[:, S[setup.head]] = dd[:, 1]
     # place the limb roots: FK only along the paths from the hips to the shoulders and hip joints
     seg_slots, segs, path = setup.pre_paths
     pos = p_hips[:, None, :] + path @ rq.qrot(D[:, seg_slots], segs)
@@ -581,7 +578,7 @@ def solve(
     d_chest = D[:, setup.slot_pre[setup.chest]]
     a = pos[:, L["rows"]]  # (F, 4, 3)
     t = pj[:, L["dev"]]
-    d_end = rq.qmul(qj[:, L["dev"]], L["ref_rot_end_c"])
+    d_end = dd[:, 2:]
     # one rotation each: the end's pole and its lower segment (the reference's below)
     e_both = rq.qrot(d_end[:, :, None, :], L["end_vecs"])  # (F, 4, 2, 3)
     sh = L["shrug"]
@@ -633,7 +630,7 @@ def solve(
     half = (np.arctan2(tw_s * sg, tw_w * sg) * L["twist"][..., 0])[..., None]
     D[:, L["sm"]] = rq.qmul(d_low, np.concatenate((np.cos(half), np.sin(half) * ax), axis=-1))
     D[:, L["se"]] = d_end
-    pose = Pose(setup=setup, driven=D, hips_pos=p_hips, targets=pj, target_rot=qj, out_of_reach=out)
+    pose = Pose(setup=setup, driven=D, hips_pos=p_hips, targets=pj, out_of_reach=out)
     if setup.grip is not None:
         if grip_state is not None:
             pose.fingers, pose.finger_iterations = live_fingers(setup.grip, trigger, grip_state)
