@@ -133,8 +133,12 @@ def _parse_float_column(path: str, name: str, col: list[str], lines: np.ndarray,
                 raise _fail(path, int(lines[i]), f"column '{name}': cannot parse '{x.strip()}' as a number") from None
     bad = ~np.isfinite(vals)
     if optional and bad.any():
-        # NaN from an empty field is fine
-        bad &= np.fromiter((bool(x.strip()) for x in col), dtype=bool, count=len(col))
+        # NaN from an empty field is fine (the lengths first: a C-level pass; only the few
+        # non-empty fields among the NaNs are looked at for blanks)
+        bad &= np.fromiter(map(len, col), dtype=np.int64, count=len(col)) > 0
+        for i in np.flatnonzero(bad).tolist():
+            if not col[i].strip():
+                bad[i] = False
     if bad.any():
         i = int(np.argmax(bad))
         raise _fail(path, int(lines[i]), f"column '{name}': non-finite value '{col[i].strip()}'")

@@ -664,10 +664,17 @@ def to_basis(setup: SolverSetup, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
     return rot, loc
 
 
+#: frames whose forward kinematics :func:`residuals` evaluates at a time (an hour's take at once
+#: would hold every bone's position of every frame)
+RESIDUAL_CHUNK = 8192
+
+
 def residuals(setup: SolverSetup, pose: Pose) -> dict[str, np.ndarray]:
     """Distance (m, per frame) between each end effector and where its device puts it."""
-    out = {}
-    for k, role in enumerate(DEVICE_ROLES):
-        j = setup.rig.idx(JOINT_OF[role])
-        out[role] = np.linalg.norm(pose.pos[:, j] - pose.targets[:, k], axis=-1)
-    return out
+    joints = [setup.rig.idx(JOINT_OF[role]) for role in DEVICE_ROLES]
+    F = pose.driven.shape[0]
+    d = np.empty((F, len(DEVICE_ROLES)))
+    for a in range(0, F, RESIDUAL_CHUNK):
+        part = pose if F <= RESIDUAL_CHUNK else pose[a : a + RESIDUAL_CHUNK]
+        d[a : a + RESIDUAL_CHUNK] = np.linalg.norm(part.pos[:, joints] - part.targets, axis=-1)
+    return {role: d[:, k] for k, role in enumerate(DEVICE_ROLES)}
