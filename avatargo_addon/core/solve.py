@@ -14,6 +14,7 @@ Frames: every position and orientation here is in Blender world space; a bone's 
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -28,15 +29,12 @@ from .skeleton import UP, Rig, TPose
 
 FOREARM_TWIST = 0.5  # share of the hand's twist about the forearm that the forearm takes (skinning)
 REACH_SLACK = 1e-3  # metres beyond full extension before a frame counts as out of reach
-#: the spine's swing is over-relaxed by this factor: its shares (cumulative up the chain, so the
-#: top bone turns by less than the whole swing) then reach the head target in about two
-#: iterations instead of five; measured on the sample rigs and three clips, never worse
-SPINE_GAIN = 1.5
-SPINE_ITERATIONS = 3  # swings of the spine chain towards the head target per frame
+SPINE_NEWTON_STEPS = 3  # Newton steps on the spine's swing angle per frame (see :func:`_spine_swing`)
 NECK_WEIGHT = 0.6  # a neck bone's share of the spine's swing, against 1 for the other spine bones
 #: how far a clavicle may turn (either way) to put its shoulder an upper arm's length from the elbow
 #: the hand's orientation gives (a raised arm lifts the shoulder by up to about 5 cm)
 CLAVICLE_MAX_DEG = 20.0
+CLAVICLE_MAX_RAD = math.radians(CLAVICLE_MAX_DEG)
 #: the elbows' bend direction in the mannequin's body frame: (forward, up) components, normalised
 ELBOW_POLE = (-0.5, -0.85)
 #: the pole of each limb is a blend of the end's (foot, hand) pole and the reference's (hips, chest)
@@ -491,6 +489,50 @@ def _fk_anchor(rig: Rig, ref: np.ndarray, D: np.ndarray, anchor: int, anchor_pos
     return pos
 
 
+def _spine_swing(setup: SolverSetup, d_hips: np.ndarray, p_hips: np.ndarray, head_t: np.ndarray) -> np.ndarray:
+    """The spine chain's deltas (F, n, 4) that bend it (eq. 4) so the head joint points at its
+    target ``head_t`` (F, 3) from the chain's first joint (which hangs off the hips, fixed here).
+
+    The chain turns about one axis, square to its reach (first joint to head, as the hips carry it)
+    and to the target's direction, each bone by its share ``chain_frac`` of one angle; the reach's
+    part along that axis is zero, so the angle that points the reach at the target is a 1-D root,
+    found by Newton's method on the reach's angle in the bending plane (quadratic: three steps are
+    exact to well under a micrometre). Only a target nearer or farther than the chain reaches is
+    left over."""
+    rel = setup.spine_rel
+    frac = setup.chain_frac
+    r = rq.qrot(d_hips[:, None, :], rel)  # (F, n + 1, 3): the segments as the hips carry them
+    to_head = head_t - (p_hips + r[:, 0])
+    r = r[:, 1:]
+    reach = r.sum(axis=1)
+    k = rq.cross(reach, to_head)
+    kn = rq.norm(k, keepdims=True)
+    if (kn < 1e-12).any():  # target along the reach (no swing) or straight behind it (any axis)
+        alt = rq.cross(reach, np.array([1.0, 0.0, 0.0]))
+        alt = np.where(rq.norm(alt, keepdims=True) > 1e-9, alt, rq.cross(reach, np.array([0.0, 1.0, 0.0])))
+        k = np.where(kn < 1e-12, alt, k)
+        kn = rq.norm(k, keepdims=True)
+    k = k / np.maximum(kn, 1e-300)
+    e1 = reach / np.maximum(rq.norm(reach, keepdims=True), 1e-12)
+    e2 = rq.cross(k, e1)
+    # each segment in the bending plane (x along the reach, y towards the target), and the target's angle
+    x = np.einsum("fnc,fc->fn", r, e1)
+    y = np.einsum("fnc,fc->fn", r, e2)
+    beta = np.arctan2(rq.dot(to_head, e2)[:, 0], rq.dot(to_head, e1)[:, 0])  # in [0, pi]
+    theta = beta.copy()
+    for _ in range(SPINE_NEWTON_STEPS):
+        a = theta[:, None] * frac
+        c, sn = np.cos(a), np.sin(a)
+        xi, yi = x * c - y * sn, x * sn + y * c  # the segments turned
+        X, Y = xi.sum(axis=1), yi.sum(axis=1)
+        dX, dY = -(frac * yi).sum(axis=1), (frac * xi).sum(axis=1)
+        slope = (X * dY - Y * dX) / np.maximum(X * X + Y * Y, 1e-300)
+        theta = theta - (np.arctan2(Y, X) - beta) / np.maximum(slope, 1e-3)
+    half = 0.5 * theta[:, None] * frac  # (F, n)
+    steps = np.concatenate((np.cos(half)[..., None], np.sin(half)[..., None] * k[:, None, :]), axis=-1)
+    return rq.qmul(steps, d_hips[:, None, :])
+
+
 def _two_bone(a, l1, l2, t, pole, alt_pole):
     """Analytic two-bone IK. ``a`` root, ``t`` target, ``pole`` and ``alt_pole`` (used when the pole
     is along the limb) bend directions, all (..., 3); ``l1``, ``l2`` segment lengths broadcasting
@@ -507,7 +549,7 @@ def _two_bone(a, l1, l2, t, pole, alt_pole):
     dhat = d / np.maximum(dist, 1e-9)[..., None]
     reach = l1 + l2
     out = dist > reach + REACH_SLACK
-    dc = np.clip(dist, abs(l1 - l2) + 1e-4, reach * (1.0 - 1e-6))
+    dc = np.minimum(np.maximum(dist, abs(l1 - l2) + 1e-4), reach * (1.0 - 1e-6))  # (np.clip costs twice this)
     perp = pole - rq.dot(pole, dhat) * dhat
     pn = rq.norm(perp, keepdims=True)
     if (pn <= 1e-3).any():
@@ -515,12 +557,12 @@ def _two_bone(a, l1, l2, t, pole, alt_pole):
         perp = np.where(pn > 1e-3, perp, alt)
         pn = rq.norm(perp, keepdims=True)
     perp = perp / np.maximum(pn, 1e-9)
-    cos_a = np.clip((l1 * l1 + dc * dc - l2 * l2) / (2.0 * l1 * dc), -1.0, 1.0)
+    cos_a = np.minimum(np.maximum((l1 * l1 + dc * dc - l2 * l2) / (2.0 * l1 * dc), -1.0), 1.0)
     sin_a = np.sqrt(1.0 - cos_a * cos_a)
     mid = a + l1[..., None] * (cos_a[..., None] * dhat + sin_a[..., None] * perp)
     end = a + dc[..., None] * dhat
     # the lower segment's direction in the plane: (dc - l1 cos_a, -l1 sin_a) / l2
-    cos_g = np.clip((dc - l1 * cos_a) / l2, -1.0, 1.0)
+    cos_g = np.minimum(np.maximum((dc - l1 * cos_a) / l2, -1.0), 1.0)
     half = np.empty(cos_a.shape + (2, 4))
     half[..., 1:3] = 0.0
     half[..., 0, 0] = np.sqrt(0.5 * (1.0 + cos_a))
@@ -558,17 +600,7 @@ def solve(
     cs = S[chain]
     p_hips = pj[:, 3]
     if chain.size:
-        D[:, cs] = d_hips[:, None, :]
-        head_t = pj[:, 0]
-        rel = setup.spine_rel
-        # the chain's first joint hangs off the hips (fixed here); the swing turns the rest
-        base = p_hips + rq.qrot(d_hips, rel[0])
-        to_head = head_t - base
-        for _ in range(SPINE_ITERATIONS):
-            reach = rq.qrot(D[:, cs], rel[1:]).sum(axis=1)  # chain[0] -> head for the current deltas
-            swing = rq.qbetween(reach, to_head)
-            steps = rq.qpow(swing[:, None, :], SPINE_GAIN * setup.chain_frac[None, :])
-            D[:, cs] = rq.qmul(steps, D[:, cs])
+        D[:, cs] = _spine_swing(setup, d_hips, p_hips, pj[:, 0])
     D[:, S[setup.head]] = dd[:, 1]
     # place the limb roots: FK only along the paths from the hips to the shoulders and hip joints
     seg_slots, segs, path = setup.pre_paths
@@ -594,10 +626,10 @@ def solve(
         w = t[:, k] - L["l2_col"][k] * e_both[:, k, 1] - ps
         R = L["l1"][k]
         nv, nw = rq.norm(v), rq.norm(w)
-        theta = np.arccos(np.clip(rq.dot(v, w)[..., 0] / np.maximum(nv * nw, 1e-12), -1.0, 1.0))
+        theta = np.arccos(np.minimum(np.maximum(rq.dot(v, w)[..., 0] / np.maximum(nv * nw, 1e-12), -1.0), 1.0))
         c = (nw * nw + nv * nv - R * R) / np.maximum(2.0 * nv * nw, 1e-12)
-        need = theta - np.arccos(np.clip(c, -1.0, 1.0))
-        phi = np.clip(need, -np.radians(CLAVICLE_MAX_DEG), np.radians(CLAVICLE_MAX_DEG))
+        need = theta - np.arccos(np.minimum(np.maximum(c, -1.0), 1.0))
+        phi = np.minimum(np.maximum(need, -CLAVICLE_MAX_RAD), CLAVICLE_MAX_RAD)
         q_sh = rq.qfrom_axis_angle(rq.cross(v, w), phi)  # towards the target, by phi (none when phi is 0)
         D[:, sh["slots"]] = rq.qmul(q_sh, D[:, sh["parent_slots"]])
         a = a.copy()
