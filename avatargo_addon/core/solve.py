@@ -291,6 +291,17 @@ def _limbs(rig: Rig, ref_pos: np.ndarray, fwd0: np.ndarray) -> list[Limb]:
     return limbs
 
 
+#: the half angles' sine signs of the upper (+alpha) and lower (-gamma) segments, (2, 1)
+_UPPER_LOWER_SIGN = np.array([[1.0], [-1.0]])
+
+
+def _turned_frames(c: np.ndarray) -> np.ndarray:
+    """(..., 2, 4) conjugated mannequin frames -> (..., 2, 2, 4): each ``C`` and ``z (x) C`` (the
+    unit quaternion along z times it), so that a turn about z by an angle is their blend."""
+    z = np.array([0.0, 0.0, 0.0, 1.0])
+    return np.stack((c, rq.qmul(z, c)), axis=-2)
+
+
 def _limb_arrays(
     rig: Rig,
     limbs: list[Limb],
@@ -306,9 +317,9 @@ def _limb_arrays(
 
     ``rows`` each limb root's row in the limb-root FK (``pre_row``); ``dev`` its device's row in
     DEVICE_ROLES; ``sa``, ``sm``, ``se`` the delta slots of its upper, middle and end bones;
-    ``l1``, ``l2`` segment lengths (m); ``f0_c`` (4, 2, 4) the conjugated IK frames of the upper
-    and lower segments in the mannequin; ``pole0`` the mannequin's bend directions and ``xl0`` its
-    unit lower segments (4, 3); ``w_end``, ``w_ref`` (4, 1) the pole's blend of the end's and the
+    ``l1``, ``l2`` segment lengths (m); ``f0_cz`` (4, 2, 2, 4) the conjugated IK frames of the
+    upper and lower segments in the mannequin, each with its turned twin (:func:`_turned_frames`);
+    ``pole0`` the mannequin's bend directions and ``xl0`` its unit lower segments (4, 3); ``w_end``, ``w_ref`` (4, 1) the pole's blend of the end's and the
     reference's (hips for legs, chest for arms: ``ref_is_chest`` (4, 1)); ``pole_alt`` (4, 2, 3) the
     reference pole and the fallback used when the pole lies along the limb; ``twist`` (4, 1) the
     forearm's share of the hand's twist; ``ref_rot_end_c`` (4, 4) the end bones' conjugated
@@ -332,7 +343,7 @@ def _limb_arrays(
         "l1": np.array([lb.l1 for lb in limbs]),
         "l2": np.array([lb.l2 for lb in limbs]),
         "l2_col": np.array([lb.l2 for lb in limbs])[:, None],
-        "f0_c": rq.qconj(np.array([[lb.f0u, lb.f0l] for lb in limbs])),
+        "f0_cz": _turned_frames(rq.qconj(np.array([[lb.f0u, lb.f0l] for lb in limbs]))),
         "pole0": pole0,
         "xl0": np.array([lb.xl0 for lb in limbs]),
         "w_end": w_end,
@@ -533,17 +544,12 @@ def _spine_swing(setup: SolverSetup, d_hips: np.ndarray, p_hips: np.ndarray, hea
     return rq.qmul(steps, d_hips[:, None, :])
 
 
-def _two_bone(a, l1, l2, t, pole, alt_pole):
-    """Analytic two-bone IK. ``a`` root, ``t`` target, ``pole`` and ``alt_pole`` (used when the pole
-    is along the limb) bend directions, all (..., 3); ``l1``, ``l2`` segment lengths broadcasting
-    against the leading axes. Returns the middle joint, the end, the two segments' frames (..., 2, 4)
-    (x along the segment, y in the bend plane, z the bend axis) and out-of-reach.
-
-    The frames are the limb's plane frame (x towards the target, y the pole) turned about its z by
-    each segment's angle, so no matrix is built per segment: the upper segment is at angle ``+alpha``
-    (law of cosines), the lower at ``-gamma`` on the other side of the root-target line."""
-    l1 = np.asarray(l1, dtype=np.float64)
-    l2 = np.asarray(l2, dtype=np.float64)
+def _limb_plane(a, l1, l2, t, pole, alt_pole):
+    """The plane of a two-bone limb. ``a`` root, ``t`` target, ``pole`` and ``alt_pole`` (used when
+    the pole is along the limb) bend directions, all (..., 3); ``l1``, ``l2`` segment lengths
+    broadcasting against the leading axes. Returns the unit direction to the target, the unit bend
+    direction square to it, the cosine of the upper segment's angle from the first (law of
+    cosines), the root-end distance (clamped to what the limb reaches) and out-of-reach."""
     d = t - a
     dist = rq.norm(d)
     dhat = d / np.maximum(dist, 1e-9)[..., None]
@@ -558,19 +564,18 @@ def _two_bone(a, l1, l2, t, pole, alt_pole):
         pn = rq.norm(perp, keepdims=True)
     perp = perp / np.maximum(pn, 1e-9)
     cos_a = np.minimum(np.maximum((l1 * l1 + dc * dc - l2 * l2) / (2.0 * l1 * dc), -1.0), 1.0)
+    return dhat, perp, cos_a, dc, out
+
+
+def _two_bone(a, l1, l2, t, pole, alt_pole):
+    """Analytic two-bone IK as points (see :func:`_limb_plane`): the middle joint, the end, the
+    bend direction and out-of-reach."""
+    l1 = np.asarray(l1, dtype=np.float64)
+    l2 = np.asarray(l2, dtype=np.float64)
+    dhat, perp, cos_a, dc, out = _limb_plane(a, l1, l2, t, pole, alt_pole)
     sin_a = np.sqrt(1.0 - cos_a * cos_a)
     mid = a + l1[..., None] * (cos_a[..., None] * dhat + sin_a[..., None] * perp)
-    end = a + dc[..., None] * dhat
-    # the lower segment's direction in the plane: (dc - l1 cos_a, -l1 sin_a) / l2
-    cos_g = np.minimum(np.maximum((dc - l1 * cos_a) / l2, -1.0), 1.0)
-    half = np.empty(cos_a.shape + (2, 4))
-    half[..., 1:3] = 0.0
-    half[..., 0, 0] = np.sqrt(0.5 * (1.0 + cos_a))
-    half[..., 0, 3] = np.sqrt(0.5 * (1.0 - cos_a))
-    half[..., 1, 0] = np.sqrt(0.5 * (1.0 + cos_g))
-    half[..., 1, 3] = -np.sqrt(0.5 * (1.0 - cos_g))
-    frames = rq.qmul(rq.basis_to_quat(dhat, perp)[..., None, :], half)
-    return mid, end, frames, out
+    return mid, a + dc[..., None] * dhat, perp, out
 
 
 def solve(
@@ -648,8 +653,18 @@ def solve(
     away = away / np.maximum(rq.norm(away, keepdims=True), 1e-9)
     pole = np.where(L["is_arm"], away + ELBOW_FROM_HAND_BIAS * pole, pole)
     alt = r_both[:, :, 1]
-    _, _, frames, out = _two_bone(a, L["l1"], L["l2"], t, pole, alt)
-    ul = rq.qmul(frames, L["f0_c"])  # (F, 4, 2, 4): the upper and lower segments' deltas
+    dhat, perp, cos_a, dc, out = _limb_plane(a, L["l1"], L["l2"], t, pole, alt)
+    # each segment's frame is the limb plane's (x to the target, y the bend, z their normal) turned
+    # about its z: the upper one by +alpha (law of cosines), the lower one by -gamma, where the
+    # lower segment runs (dc - l1 cos_a, -l1 sin_a) / l2 in the plane. A turn about z is
+    # (cos, 0, 0, sin) of the half angle, so plane (x) turn (x) mannequin^-1 is
+    # cos * (plane (x) C) + sin * (plane (x) z (x) C) with the constants C, z (x) C of :func:`_limb_arrays`
+    cos_g = np.minimum(np.maximum((dc - L["l1"] * cos_a) / L["l2"], -1.0), 1.0)
+    c2 = np.stack((cos_a, cos_g), axis=-1)[..., None]  # (F, 4, 2, 1)
+    hw = np.sqrt(0.5 * (1.0 + c2))
+    hz = np.sqrt(0.5 * (1.0 - c2)) * _UPPER_LOWER_SIGN
+    bc = rq.qmul(rq.basis_to_quat(dhat, perp)[:, :, None, None, :], L["f0_cz"])  # (F, 4, 2, 2, 4)
+    ul = hw * bc[:, :, :, 0] + hz * bc[:, :, :, 1]  # (F, 4, 2, 4): the upper and lower segments' deltas
     D[:, L["sa"]] = ul[:, :, 0]
     d_low = ul[:, :, 1]
     # the forearm takes part of the hand's twist about its own axis, as the radius does (the wrist
