@@ -320,13 +320,14 @@ def _limb_arrays(
     ``l1``, ``l2`` segment lengths (m); ``f0_cz`` (4, 2, 2, 4) the conjugated IK frames of the
     upper and lower segments in the mannequin, each with its turned twin (:func:`_turned_frames`);
     ``pole0`` the mannequin's bend directions and ``xl0`` its unit lower segments (4, 3);
-    ``w_end``, ``w_ref`` (4, 1) the pole's blend of the end's and the reference's (hips for legs, chest for arms: ``ref_is_chest`` (4, 1)); ``pole_alt`` (4, 2, 3) the
-    reference pole and the fallback used when the pole lies along the limb; ``twist`` (4, 1) the
-    forearm's share of the hand's twist; ``ref_rot_end_c`` (4, 4) the end bones' conjugated
-    mannequin orientations; ``shrug`` the arms whose clavicle turns with the arm (their limb index,
-    FK row, delta slot and parent's delta slot); ``l2_col`` (4, 1) the lower lengths as a column,
-    ``end_vecs`` (4, 2, 3) the mannequin's pole and lower segment carried by the end's rotation, and
-    ``is_arm`` (4, 1) (the elbows' swivel from the hands)."""
+    ``w_end``, ``w_ref`` (4, 1) the pole's blend of the end's and the reference's (hips for legs,
+    chest for arms: ``ref_is_chest`` (4, 1)); ``pole_alt`` (4, 2, 3) the reference pole and the
+    fallback used when the pole lies along the limb; ``twist`` (4, 1) the forearm's share of the
+    hand's twist; ``ref_rot_end_c`` (4, 4) the end bones' conjugated mannequin orientations;
+    ``shrug`` the arms whose clavicle turns with the arm (their limb index, FK row, delta slot and
+    parent's delta slot); ``l2_col`` (4, 1) the lower lengths as a column, ``end_vecs`` (4, 2, 3)
+    the mannequin's pole and lower segment carried by the end's rotation, and ``is_arm`` (4, 1)
+    (the elbows' swivel from the hands)."""
     is_leg = np.array([lb.kind == "leg" for lb in limbs])
     w_end = np.where(is_leg, KNEE_POLE_WEIGHTS[0], ELBOW_POLE_WEIGHTS[0])[:, None]
     w_ref = np.where(is_leg, KNEE_POLE_WEIGHTS[1], ELBOW_POLE_WEIGHTS[1])[:, None]
