@@ -295,11 +295,14 @@ def _limbs(rig: Rig, ref_pos: np.ndarray, fwd0: np.ndarray) -> list[Limb]:
 _UPPER_LOWER_SIGN = np.array([[1.0], [-1.0]])
 
 
-def _turned_frames(c: np.ndarray) -> np.ndarray:
-    """(..., 2, 4) conjugated mannequin frames -> (..., 2, 2, 4): each ``C`` and ``z (x) C`` (the
-    unit quaternion along z times it), so that a turn about z by an angle is their blend."""
+def _turned_frames(c: np.ndarray, ax: np.ndarray) -> np.ndarray:
+    """(4, 2, 4) conjugated mannequin frames of each limb's two segments and (4, 3) its twist axis
+    -> (4, 2, 4, 4): ``C``, ``z (x) C`` (the unit quaternion along z times it: a turn about z by
+    an angle is their blend), and both times ``(0, ax)`` on the right (for the forearm's twist)."""
     z = np.array([0.0, 0.0, 0.0, 1.0])
-    return np.stack((c, rq.qmul(z, c)), axis=-2)
+    zc = rq.qmul(z, c)
+    axq = np.concatenate((np.zeros((ax.shape[0], 1, 1)), ax[:, None, :]), axis=-1)  # (4, 1, 4)
+    return np.stack((c, zc, rq.qmul(c, axq), rq.qmul(zc, axq)), axis=-2)
 
 
 def _limb_arrays(
@@ -318,7 +321,7 @@ def _limb_arrays(
     ``rows`` each limb root's row in the limb-root FK (``pre_row``); ``dev`` its device's row in
     DEVICE_ROLES; ``sa``, ``sm``, ``se`` the delta slots of its upper, middle and end bones;
     ``l1``, ``l2`` segment lengths (m); ``f0_cz`` (4, 2, 2, 4) the conjugated IK frames of the
-    upper and lower segments in the mannequin, each with its turned twin (:func:`_turned_frames`);
+    upper and lower segments in the mannequin with their turned and twist twins (:func:`_turned_frames`);
     ``pole0`` the mannequin's bend directions and ``xl0`` its unit lower segments (4, 3);
     ``w_end``, ``w_ref`` (4, 1) the pole's blend of the end's and the reference's (hips for legs,
     chest for arms: ``ref_is_chest`` (4, 1)); ``pole_alt`` (4, 2, 3) the reference pole and the
@@ -344,7 +347,8 @@ def _limb_arrays(
         "l1": np.array([lb.l1 for lb in limbs]),
         "l2": np.array([lb.l2 for lb in limbs]),
         "l2_col": np.array([lb.l2 for lb in limbs])[:, None],
-        "f0_cz": _turned_frames(rq.qconj(np.array([[lb.f0u, lb.f0l] for lb in limbs]))),
+        "f0_cz": _turned_frames(rq.qconj(np.array([[lb.f0u, lb.f0l] for lb in limbs])),
+                                np.array([lb.xl0 for lb in limbs])),
         "pole0": pole0,
         "xl0": np.array([lb.xl0 for lb in limbs]),
         "w_end": w_end,
@@ -664,19 +668,20 @@ def solve(
     c2 = np.stack((cos_a, cos_g), axis=-1)[..., None]  # (F, 4, 2, 1)
     hw = np.sqrt(0.5 * (1.0 + c2))
     hz = np.sqrt(0.5 * (1.0 - c2)) * _UPPER_LOWER_SIGN
-    bc = rq.qmul(rq.basis_to_quat(dhat, perp)[:, :, None, None, :], L["f0_cz"])  # (F, 4, 2, 2, 4)
-    ul = hw * bc[:, :, :, 0] + hz * bc[:, :, :, 1]  # (F, 4, 2, 4): the upper and lower segments' deltas
+    bc = rq.qmul(rq.basis_to_quat(dhat, perp)[:, :, None, None, :], L["f0_cz"])  # (F, 4, 2, 4, 4)
+    ul = hw * bc[..., 0, :] + hz * bc[..., 1, :]  # (F, 4, 2, 4): the upper and lower segments' deltas
     D[:, L["sa"]] = ul[:, :, 0]
     d_low = ul[:, :, 1]
-    # the forearm takes part of the hand's twist about its own axis, as the radius does (the wrist
-    # and the hand's orientation stay exactly where they are); legs take none
-    rel = rq.qmul(rq.qconj(d_low), d_end)
-    ax = L["xl0"]
-    # the twist part of rel is (w, (v.ax) ax): the forearm turns by its share of that angle about ax
-    tw_w, tw_s = rel[..., 0], rq.dot(rel[..., 1:], ax)[..., 0]
+    d_low_ax = (hw * bc[..., 2, :] + hz * bc[..., 3, :])[:, :, 1]  # d_low (x) (0, ax), likewise
+    # the forearm takes part of the hand's twist about its own axis ax, as the radius does (the
+    # wrist and the hand's orientation stay exactly where they are); legs take none. The twist
+    # part of conj(d_low) (x) d_end is (w, s ax) with w = <d_low, d_end>, s = <d_low (x) ax, d_end>;
+    # the forearm turns by its share of that angle: d_low (x) (cos, sin ax) = cos d_low + sin d_low (x) ax
+    tw_w = np.einsum("...i,...i->...", d_low, d_end)
+    tw_s = np.einsum("...i,...i->...", d_low_ax, d_end)
     sg = np.where(tw_w < 0, -1.0, 1.0)
     half = (np.arctan2(tw_s * sg, tw_w * sg) * L["twist"][..., 0])[..., None]
-    D[:, L["sm"]] = rq.qmul(d_low, np.concatenate((np.cos(half), np.sin(half) * ax), axis=-1))
+    D[:, L["sm"]] = np.cos(half) * d_low + np.sin(half) * d_low_ax
     D[:, L["se"]] = d_end
     pose = Pose(setup=setup, driven=D, hips_pos=p_hips, targets=pj, out_of_reach=out)
     if setup.grip is not None:
