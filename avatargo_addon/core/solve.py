@@ -531,19 +531,17 @@ def _spine_swing(setup: SolverSetup, d_hips: np.ndarray, p_hips: np.ndarray, hea
     k = k / np.maximum(kn, 1e-300)
     e1 = reach / np.maximum(rq.norm(reach, keepdims=True), 1e-12)
     e2 = rq.cross(k, e1)
-    # each segment in the bending plane (x along the reach, y towards the target), and the target's angle
-    x = np.einsum("fnc,fc->fn", r, e1)
-    y = np.einsum("fnc,fc->fn", r, e2)
-    beta = np.arctan2(rq.dot(to_head, e2)[:, 0], rq.dot(to_head, e1)[:, 0])  # in [0, pi]
+    # each segment in the bending plane as a complex number (real along the reach, imaginary towards
+    # the target); turning segment i by f_i theta multiplies it by exp(i f_i theta)
+    z = (r @ e1[:, :, None])[..., 0] + 1j * (r @ e2[:, :, None])[..., 0]  # (F, n)
+    beta = np.arctan2(rq.dot(to_head, e2)[:, 0], rq.dot(to_head, e1)[:, 0])  # the target's angle, [0, pi]
     theta = beta.copy()
+    ifrac = 1j * frac
     for _ in range(SPINE_NEWTON_STEPS):
-        a = theta[:, None] * frac
-        c, sn = np.cos(a), np.sin(a)
-        xi, yi = x * c - y * sn, x * sn + y * c  # the segments turned
-        X, Y = xi.sum(axis=1), yi.sum(axis=1)
-        dX, dY = -(frac * yi).sum(axis=1), (frac * xi).sum(axis=1)
-        slope = (X * dY - Y * dX) / np.maximum(X * X + Y * Y, 1e-300)
-        theta = theta - (np.arctan2(Y, X) - beta) / np.maximum(slope, 1e-3)
+        w = z * np.exp(theta[:, None] * ifrac)
+        Z = w.sum(axis=1)
+        slope = ((frac * w).sum(axis=1) / Z).real  # d arg(Z) / d theta
+        theta = theta - (np.arctan2(Z.imag, Z.real) - beta) / np.maximum(slope, 1e-3)
     half = 0.5 * theta[:, None] * frac  # (F, n)
     steps = np.concatenate((np.cos(half)[..., None], np.sin(half)[..., None] * k[:, None, :]), axis=-1)
     return rq.qmul(steps, d_hips[:, None, :])
