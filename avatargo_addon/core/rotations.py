@@ -362,16 +362,10 @@ def qslerp(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
     """Spherical interpolation from ``a`` to ``b`` (..., 4) at ``t`` (...) along the short arc."""
     a = np.asarray(a, dtype=np.float64)
     b = np.asarray(b, dtype=np.float64)
-    if _tiny(a, b) and np.size(t) <= _TINY:
-        shape = a.shape
-        tt = np.broadcast_to(np.asarray(t, dtype=np.float64), shape[:-1]).reshape(-1).tolist()
-        return np.array(
-            [_slerp_py(x, y, k) for x, y, k in zip(a.reshape(-1, 4).tolist(), b.reshape(-1, 4).tolist(), tt)]
-        ).reshape(shape)
     t = np.asarray(t, dtype=np.float64)[..., None]
-    d = dot(a, b)
-    b = b * np.where(d < 0, -1.0, 1.0)
-    theta = np.arccos(np.minimum(np.abs(d), 1.0))
+    d = np.einsum("...i,...i->...", a, b)[..., None]
+    sgn = np.where(d < 0, -1.0, 1.0)  # the short arc: b on a's hemisphere
+    theta = np.arccos(np.minimum(d * sgn, 1.0))
     s = np.sin(theta)
     near = s < 1e-6
     if near.any():
@@ -381,7 +375,8 @@ def qslerp(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
     else:
         wa = np.sin((1.0 - t) * theta) / s
         wb = np.sin(t * theta) / s
-    return qnormalize(wa * a + wb * b)
+    out = wa * a + (wb * sgn) * b
+    return out / np.maximum(np.sqrt(np.einsum("...i,...i->...", out, out))[..., None], _EPS)
 
 
 def qcontinuous(q: np.ndarray, axis: int = 0) -> np.ndarray:
@@ -453,18 +448,3 @@ def _frame_quat_py(x: list, y: list) -> tuple:
     if q[0] < 0:
         n = -n
     return (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
-
-
-def _slerp_py(a: list, b: list, t: float) -> tuple:
-    d = a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3]
-    if d < 0:
-        b, d = [-c for c in b], -d
-    theta = math.acos(min(d, 1.0))
-    s = math.sin(theta)
-    if s < 1e-6:
-        wa, wb = 1.0 - t, t
-    else:
-        wa, wb = math.sin((1.0 - t) * theta) / s, math.sin(t * theta) / s
-    q = [wa * x + wb * y for x, y in zip(a, b)]
-    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-    return tuple(c / n for c in q) if n > _EPS else (1.0, 0.0, 0.0, 0.0)
