@@ -178,6 +178,45 @@ def _live_rows(log, rigs: list[str], rounds: int = 6, ticks: int = 500) -> list[
     return rows
 
 
+def _realtime_rows(log, rig_path: str, ticks: int = 900) -> list[tuple[str, str, str]]:
+    """Why the tick costs more in real time than back to back: the same tick (a replay advanced
+    1/90 s a tick) back to back, between 90 Hz sleeps (as on a timer), between 90 Hz busy waits
+    (the core never idles), and back to back with 8 MB touched between ticks (cold caches)."""
+    rigio.reset_scene()
+    arm = rigio.import_rig(rig_path)
+    clock = VirtualClock()
+    d = live.Driver(arm, ReplaySource(log, clock=clock), empties=False, period=1.0 / 90.0)
+    while d.session.phase != "ready" and not d.session.source.finished:
+        clock.advance(1.0 / 90.0)
+        d.tick()
+    junk = np.zeros(1 << 20)  # 8 MB
+    rows = []
+    for mode, what in (("b2b", "back to back"), ("sleep", "90 Hz, sleeping between ticks (a timer)"),
+                       ("spin", "90 Hz, busy-waiting between ticks"),
+                       ("cold", "back to back, 8 MB touched between ticks (cold caches)")):
+        ts = []
+        nxt = time.perf_counter()
+        for _ in range(ticks):
+            if d.session.source.finished:
+                break
+            clock.advance(1.0 / 90.0)
+            nxt += 1.0 / 90.0
+            if mode == "sleep":
+                time.sleep(max(0.0, nxt - time.perf_counter()))
+            elif mode == "spin":
+                while time.perf_counter() < nxt:
+                    pass
+            elif mode == "cold":
+                junk += 1.0
+            t0 = time.perf_counter()
+            d.tick()
+            ts.append(time.perf_counter() - t0)
+        us = np.array(ts) * 1e6
+        rows.append((f"  live tick, {what}", f"{np.median(us):.0f} us median", f"p99 {np.percentile(us, 99):.0f} us"))
+    d.stop(restore=False)
+    return [(f"live tick in real time, {os.path.basename(rig_path)}", "", "")] + rows
+
+
 def _one_frame_row(what: str, frames: int, tick) -> tuple[str, str, str]:
     """The solve one frame at a time, with matrix_basis, as the live add-on calls it per tick:
     ``tick(k)`` for the first 600 frames."""
@@ -372,15 +411,70 @@ def _timed_child(args: list[str]) -> tuple[float, float, int]:
 
 
 def _long_rows(rig_path: str) -> list[tuple[str, str, str]]:
-    """A whole retarget (CLI, its own process) of 1-, 10- and 60-minute logs: time and peak memory."""
+    """A whole retarget (CLI, its own process) of 1-, 10- and 60-minute logs: time and peak memory,
+    and where the time goes (the report's timings) and how many keyframes the .blend holds."""
+    import json  # noqa: PLC0415
+
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for minutes in (1, 10, 60):
             log = _long_log(minutes)
-            dt, mb, rc = _timed_child(["retarget", rig_path, log, "-o", os.path.join(tmp, "long.blend"), "-q"])
+            rep = os.path.join(tmp, "long.json")
+            dt, mb, rc = _timed_child(["retarget", rig_path, log, "-o", os.path.join(tmp, "long.blend"), "-q",
+                                       "--report", rep])
+            detail = ""
+            if rc == 0:
+                with open(rep, encoding="utf-8") as fh:
+                    r = json.load(fh)
+                tm, keys = r["timings"], r.get("keyframes", {})
+                detail = ("; read {:.1f}, solve {:.1f}, bake {:.1f}, Blender's check {:.1f}, write {:.1f} s; "
+                          "{:.1f}M keyframes (armature {:.1f}M, device empties {:.1f}M)").format(
+                    tm["read_log_s"], tm["solve_s"], tm["bake_s"], tm["blender_check_s"], tm.get("write_s", 0.0),
+                    sum(keys.values()) / 1e6, keys.get("armature", 0) / 1e6, keys.get("device_empties", 0) / 1e6)
             rows.append((f"retarget a {minutes}-minute log end to end (own process)", f"{dt:.1f} s",
-                         f"peak {mb:,.0f} MB" + ("" if rc == 0 else f"; exit {rc}")))
+                         f"peak {mb:,.0f} MB" + ("" if rc == 0 else f"; exit {rc}") + detail))
+    rows.append(_blend_write_row())
     return rows
+
+
+def blend_write_probe(compress: bool) -> None:
+    """In a fresh process: key 2 million keyframes on an empty, save a .blend, print how much the
+    peak RSS grew (MB) with the keys and then with the save (see :func:`_blend_write_row`)."""
+    import resource  # noqa: PLC0415
+
+    def peak() -> float:
+        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+    ob = bpy.data.objects.new("probe", None)
+    bpy.context.scene.collection.objects.link(ob)
+    _, bag = bake.new_action(ob, "probe")
+    F = 100_000
+    chans = [(f'["p{c}"]', 0, "g", np.sin(np.arange(F) * 0.01 * (c + 1)).astype(np.float32)) for c in range(20)]
+    a = peak()
+    bake.write_curves(bag, np.arange(1, F + 1, dtype=np.float64), chans)
+    b = peak()
+    with tempfile.TemporaryDirectory() as d, rigio.quiet():
+        bpy.ops.wm.save_as_mainfile(filepath=os.path.join(d, "k.blend"), copy=True, compress=compress)
+    print(b - a, peak() - b)
+
+
+def _blend_write_row() -> tuple[str, str, str]:
+    """What Blender's own .blend writer costs in memory, with and without compression."""
+    import subprocess  # noqa: PLC0415
+
+    out = []
+    for compress in (False, True):
+        probe = f"from avatargo_addon.bench import blend_write_probe as f; f({compress})"
+        p = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=False,
+                           cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+        try:
+            keys_mb, save_mb = (float(v) for v in p.stdout.split()[-2:])
+        except ValueError:
+            return ("Blender's .blend writer and keyframes", "not measured", p.stderr.strip()[-200:])
+        out.append((keys_mb, save_mb))
+    return ("Blender's .blend writer and keyframes", f"{out[0][0] / 2.0:.0f} B/key",
+            (f"2M keys take {out[0][0]:.0f} MB; saving adds {out[0][1]:.0f} MB more uncompressed, "
+             f"{out[1][1]:.0f} MB compressed (the writer holds another copy of the animation)"))
 
 
 def _throughput_rows(rig_path: str) -> list[tuple[str, str, str]]:
@@ -524,6 +618,7 @@ def run_bench(rig: str | None = None, seconds: float = 60.0) -> int:
                 else [rig],
             )
         )
+        rows.extend(_realtime_rows(log, rig))
         rows.extend(_joint_rows())
         rows.extend(_filter_rows())
         rows.extend(_vmc_latency_rows(rig))

@@ -45,6 +45,12 @@ def kept_keys(values: np.ndarray) -> np.ndarray:
     return keep
 
 
+def key_count(action: bpy.types.Action) -> int:
+    """How many keyframes ``action`` holds, over all its layers, strips and channel bags."""
+    return sum(len(fc.keyframe_points) for layer in action.layers for strip in layer.strips
+               for bag in strip.channelbags for fc in bag.fcurves)
+
+
 def write_curves(bag, frames: np.ndarray, channels: list[tuple[str, int, str, np.ndarray]]) -> None:
     """Bulk-fill F-curves: ``channels`` = [(data_path, index, group, values (F,))], linear
     interpolation, the keys inside runs of equal values left out (:func:`kept_keys`)."""

@@ -75,8 +75,9 @@ def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options
         scene.frame_start, scene.frame_end = 1, F
     changes["muted_constraints"] = rigio.mute_constraints(arm, rig, sv.setup.out_bones)
     arm.matrix_world = Matrix.Diagonal((sv.calib.scale,) * 3 + (1.0,)) @ arm.matrix_world
-    bake.bake_armature(arm, list(sv.setup.out_bones), sv.rot, sv.setup.loc_bone, sv.loc,
-                       name=f"AvatarGo {os.path.basename(log_path)}")
+    action = bake.bake_armature(arm, list(sv.setup.out_bones), sv.rot, sv.setup.loc_bone, sv.loc,
+                                name=f"AvatarGo {os.path.basename(log_path)}")
+    keys = {"armature": bake.key_count(action)}
     _tag(arm, sv, log_path)
     timings["bake_s"] = time.perf_counter() - t
     timings["bake_frames_per_s"] = F / max(timings["bake_s"], 1e-9)
@@ -96,12 +97,14 @@ def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options
     if inputs.out_ext is not None and out_path is not None:
         t = time.perf_counter()
         if inputs.out_ext == ".blend":
-            add_device_empties(inputs.log, sv.calib, sv.times, sv.dev_p, sv.dev_q)
+            empties = add_device_empties(inputs.log, sv.calib, sv.times, sv.dev_p, sv.dev_q)
+            keys["device_empties"] = sum(bake.key_count(e.animation_data.action) for e in empties)
             if sv.setup.grip is not None:
                 add_held_controllers(arm, rig, sv.setup)
         write_output(out_path, inputs.out_ext, arm, F)
         timings["write_s"] = time.perf_counter() - t
         opts.say(f"wrote {out_path}")
+    report["keyframes"] = keys  # runs of equal values keep only their ends (bake.kept_keys)
     timings["total_s"] = time.perf_counter() - t_all
     report["timings"] = {k: round(v, 4) for k, v in timings.items()}
     if opts.report:
