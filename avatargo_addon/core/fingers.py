@@ -770,8 +770,16 @@ def metrics(hands: Hands, g: GripTarget, t: np.ndarray) -> dict[str, dict[str, f
     """Per hand: mean |SDF| of the finger joints the grip moves (mm; the index points a released
     trigger holds off the handle are measured against that lift instead), the largest penetration
     (mm), the frame-to-frame jitter of the finger angles (deg, mean absolute change per frame)."""
-    sdf = point_sdf(hands, g, t)
-    d = sdf - g.lift
+    F = t.shape[0]
+    # frames with the same grip (the same trigger values) have the same SDF: each distinct grip
+    # and lift once, weighted by how many frames hold it
+    lift = np.broadcast_to(g.lift, t.shape)
+    rows = np.concatenate((t.reshape(F, -1), lift.reshape(F, -1)), axis=1)
+    _, first, counts = np.unique(rows, axis=0, return_index=True, return_counts=True)
+    gu = g.take(first) if g.lift.shape[0] == F else g
+    sdf = point_sdf(hands, gu, t[first])
+    d = sdf - lift[first]
+    w = counts / F
     out = {}
     for h, side in enumerate(hands.sides):
         m = (hands.finger_hand == h)[:, None] & hands.live
@@ -780,7 +788,7 @@ def metrics(hands: Hands, g: GripTarget, t: np.ndarray) -> dict[str, dict[str, f
         jit = float(np.mean(np.abs(np.diff(ang, axis=0)))) if ang.shape[0] > 1 else 0.0
         pen = -np.min(sdf[:, m])
         out[side] = {
-            "mean_abs_sdf_mm": round(float(np.mean(np.abs(dh))) * 1000, 3),
+            "mean_abs_sdf_mm": round(float(w @ np.mean(np.abs(dh), axis=1)) * 1000, 3),
             "max_penetration_mm": round(float(max(0.0, pen)) * 1000, 3),
             "jitter_deg": round(jit, 4),
         }

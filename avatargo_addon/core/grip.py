@@ -196,6 +196,16 @@ def solve_fingers(
     Live (``t0``, the previous frame's grip): a warm tick from there. Batch: each frame starts from
     the grip solved at the neighbouring trigger values (solved once), then descends on its own; in
     the paper's mode the frames are solved in order instead, one step each."""
+    if t0 is None and trigger is not None and frames > 1 and grip.opts.mode != "paper":
+        # a frame's grip depends on its hands' trigger values alone: each distinct pair is solved
+        # once and shared (bit for bit what solving every frame gives; a take whose triggers rest
+        # for minutes solves a few thousand grips, not one per frame)
+        key = np.nan_to_num(trigger[:, grip.devices], nan=-1.0)
+        _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
+        if first.size < frames:
+            t, steps, conv = solve_fingers(grip, first.size, trigger[first], iters=iters)
+            inv = inv.reshape(-1)
+            return t[inv], steps[inv], conv[inv]
     g = grip.target(trigger, frames)
     if grip.opts.mode == "paper":
         # the paper's reference: one forward-difference step per joint per frame, each frame
