@@ -122,6 +122,10 @@ class SolverSetup:
         self.delta_dev = np.concatenate(([DEVICE_ROLES.index("waist"), DEVICE_ROLES.index("head")], L["dev"]))
         ref_c = np.concatenate((self.ref_rot_c[[self.hips, self.head]], L["ref_rot_end_c"]))
         self.delta_q = rq.qmul(self.offs_q[self.delta_dev], ref_c)
+        # to_basis: the hips' world position into the armature, then into the frame of the bone that
+        # carries their location, less its rest head there
+        self.loc_rot = rq.qmul(self.loc_frame_c, rq.qconj(self.out_rot))
+        self.loc_rest = rq.qrot(self.loc_frame_c, self.rest_local_pos[self.hips])
 
     @property
     def out_bones(self) -> np.ndarray:
@@ -697,7 +701,6 @@ def to_basis(setup: SolverSetup, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
     object keeps its imported rotation and location, scaled by
     the calibration scale; the other bones keep an identity basis (they follow their parents)."""
     keyed = setup.keyed
-    ro_c = rq.qconj(setup.out_rot)
     D = pose.driven
     par_slot, M = setup.basis_maps
     rel = rq.qmul(rq.qconj(D[:, par_slot]), D[:, : keyed.size])
@@ -707,9 +710,7 @@ def to_basis(setup: SolverSetup, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
         rot = rot[:, setup.keyed_real]
     # the hips' location: its head's displacement in the armature from its rest head (everything
     # above the hips stays at rest), written on the bone Blender moves it with (setup.loc_bone)
-    h = setup.hips
-    a_h = rq.qrot(ro_c, pose.hips_pos - setup.out_loc) / setup.out_scale
-    loc = rq.qrot(setup.loc_frame_c, a_h - setup.rest_local_pos[h])
+    loc = rq.qrot(setup.loc_rot, pose.hips_pos - setup.out_loc) / setup.out_scale - setup.loc_rest
     if setup.grip is not None and pose.fingers is not None:
         rot = np.concatenate((rot, fg.basis_quats(setup.grip.hands, pose.fingers)), axis=1)
     return rot, loc
