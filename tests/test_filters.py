@@ -80,11 +80,36 @@ def test_filter_flags():
             parse_filter(bad)
 
 
+def test_a_filtered_copy_is_what_the_solve_samples():
+    """A track already sampled in Blender space (its conversion cached) and then filtered: the copy's
+    Blender-space samples are the filtered ones, not the cached raw ones."""
+    rng = np.random.default_rng(3)
+    t = np.arange(0, 4, 1 / 90)
+    raw = _track(t, rng.normal(0, 0.002, (t.size, 3)), np.tile(rq.IDENTITY, (t.size, 1)))
+    before = raw.in_blender().p.copy()
+    f = filter_track(raw, PRESETS["smooth"])
+    assert np.abs(f.in_blender().p - before).max() > 1e-4  # it moved
+    assert np.std(f.in_blender().p[90:], axis=0).max() < 0.5 * np.std(before[90:], axis=0).min()
+    assert np.array_equal(raw.in_blender().p, before)  # the raw track is untouched
+
+
+def _bvh_jitter(path) -> float:
+    """RMS of the second difference of every channel of a BVH's motion."""
+    text = path.read_text()
+    rows = [ln.split() for ln in text[text.index("Frame Time"):].splitlines()[1:] if ln.strip()]
+    m = np.array(rows, dtype=float)
+    return float(np.sqrt(np.mean(np.diff(m, 2, axis=0) ** 2)))
+
+
 def test_retarget_with_a_filter(tmp_path, cmu_log_path):
     rep = tmp_path / "r.json"
     r = run_cli("retarget", RIGS["mixamo"], cmu_log_path, "-o", str(tmp_path / "o.bvh"), "--filter", "smooth",
                 "--report", str(rep))
     assert r.returncode == 0, r.stderr
     assert "filtered every device (One Euro: min_cutoff 1 Hz" in r.stderr
+    # the filter is applied, not just announced: the baked motion is smoother than without it
+    r = run_cli("retarget", RIGS["mixamo"], cmu_log_path, "-o", str(tmp_path / "n.bvh"), "-q")
+    assert r.returncode == 0, r.stderr
+    assert _bvh_jitter(tmp_path / "o.bvh") < 0.9 * _bvh_jitter(tmp_path / "n.bvh")
     r = run_cli("retarget", RIGS["mixamo"], cmu_log_path, "-o", str(tmp_path / "p.bvh"), "--filter", "1,2")
     assert r.returncode == 2 and r.stderr.strip().splitlines()[-1].startswith("avatargo: error: --filter 1,2")

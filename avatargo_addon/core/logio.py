@@ -56,7 +56,9 @@ class DeviceTrack:
     trigger: np.ndarray | None = None
     grip: np.ndarray | None = None
     lines: np.ndarray | None = None  # source line numbers (1-based), for messages
-    _blender: PoseTrack | None = field(default=None, repr=False, compare=False)
+    #: the Blender-space cache of :meth:`in_blender`; not an init field, so ``dataclasses.replace``
+    #: (a filtered copy with other poses) starts without it instead of carrying the old poses
+    _blender: PoseTrack | None = field(default=None, init=False, repr=False, compare=False)
 
     @property
     def n(self) -> int:
