@@ -438,24 +438,27 @@ def _long_rows(rig_path: str) -> list[tuple[str, str, str]]:
 
 
 def blend_write_probe(compress: bool) -> None:
-    """In a fresh process: key 2 million keyframes on an empty, save a .blend, print how much the
-    peak RSS grew (MB) with the keys and then with the save (see :func:`_blend_write_row`)."""
+    """In a fresh process: key 5 million keyframes on an empty, save a .blend, print the resident
+    memory (MB) the keys added and how far the peak rose above that while saving
+    (see :func:`_blend_write_row`)."""
     import resource  # noqa: PLC0415
 
-    def peak() -> float:
-        return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    def rss() -> float:
+        with open("/proc/self/status", encoding="ascii") as fh:
+            return float(fh.read().split("VmRSS:")[1].split()[0]) / 1024.0
 
     ob = bpy.data.objects.new("probe", None)
     bpy.context.scene.collection.objects.link(ob)
     _, bag = bake.new_action(ob, "probe")
     F = 100_000
-    chans = [(f'["p{c}"]', 0, "g", np.sin(np.arange(F) * 0.01 * (c + 1)).astype(np.float32)) for c in range(20)]
-    a = peak()
+    chans = [(f'["p{c}"]', 0, "g", np.sin(np.arange(F) * 0.01 * (c + 1)).astype(np.float32)) for c in range(50)]
+    a = rss()
     bake.write_curves(bag, np.arange(1, F + 1, dtype=np.float64), chans)
-    b = peak()
+    del chans
+    b = rss()
     with tempfile.TemporaryDirectory() as d, rigio.quiet():
         bpy.ops.wm.save_as_mainfile(filepath=os.path.join(d, "k.blend"), copy=True, compress=compress)
-    print(b - a, peak() - b)
+    print(b - a, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0 - b)
 
 
 def _blend_write_row() -> tuple[str, str, str]:
@@ -472,8 +475,8 @@ def _blend_write_row() -> tuple[str, str, str]:
         except ValueError:
             return ("Blender's .blend writer and keyframes", "not measured", p.stderr.strip()[-200:])
         out.append((keys_mb, save_mb))
-    return ("Blender's .blend writer and keyframes", f"{out[0][0] / 2.0:.0f} B/key",
-            (f"2M keys take {out[0][0]:.0f} MB; saving adds {out[0][1]:.0f} MB more uncompressed, "
+    return ("Blender's .blend writer and keyframes", f"{out[0][0] * 1e6 / 5e6:.0f} B/key",
+            (f"5M keys take {out[0][0]:.0f} MB; saving adds {out[0][1]:.0f} MB more uncompressed, "
              f"{out[1][1]:.0f} MB compressed (the writer holds another copy of the animation)"))
 
 
