@@ -265,7 +265,7 @@ def test_elbows_and_knees_are_where_the_performers_are(cmu_clip, cmu_log_path, p
 
 #: the documented bound of a realistic walk-in (README, "The walk-in"): the performer 1-2 cm and 1-3
 #: degrees off the avatar, the HMD's fit error, the tool's own eye-height scale. Seeds 0-9 measured
-#: 16-23 mm mean over the end effectors and 20-30 mm MPJPE on CMU 01_01.
+#: 16-23 mm mean over the end effectors and 19-29 mm MPJPE on CMU 01_01.
 REALISTIC_END_EFFECTORS_MM, REALISTIC_MPJPE_MM = 30.0, 40.0
 
 
