@@ -29,7 +29,7 @@ from .core.logio import read_log, write_log
 from .core.skeleton import compute_tpose
 from .core.solve import prepare, solve, to_basis
 from .core.sources import ReplaySource, VirtualClock
-from .core.synth import PERFECT, REALISTIC, T_BLEND1, joint_errors_mm, synthesize
+from .core.synth import PERFECT, REALISTIC, T_BLEND1, elbow_swivel, joint_errors_mm, synthesize
 from .core.walkin import performer_avatar, walk_in_log
 from .demo import CLIP, RIG, SAMPLES
 
@@ -258,6 +258,24 @@ def _joint_rows() -> list[tuple[str, str, str]]:
             groups = ", ".join(f"{g} {v['mean']:.0f}" for g, v in err.items() if g != "mpjpe")
             rows.append((f"joints vs the mocap ({os.path.basename(path)}, {what} walk-in)",
                          f"MPJPE {err['mpjpe']:.1f} mm", f"end effectors {ends:.1f} mm; mean mm: {groups}"))
+    # the elbows on rigs of other proportions: on the performer's side, not popping up
+    clip = read_bvh(CLIP)
+    for name in ("mixamo", "unreal", "default", "cmu"):
+        rig_path = os.path.join(SAMPLES, f"mh_{name}.fbx")
+        rig = rigio.load_rig(rig_path)
+        rig.map()
+        tp = compute_tpose(rig)
+        log = walk_in_log(clip, rig, misfit=REALISTIC, seed=1, max_seconds=20.0)
+        cal = calibrate(log, rig, tp)
+        times = np.arange(T_BLEND1 + 0.05, log.t1 - 0.1, 1 / 30)
+        P, Q, _ = sample_devices(log, cal, times)
+        pos = solve(prepare(rig, tp, cal), P, Q).pos
+        arm = {f"{s}_{b}": pos[:, rig.idx(f"{s}_{b}")] for s in ("left", "right")
+               for b in ("upper_arm", "lower_arm", "hand")}
+        sw = elbow_swivel(log, clip, arm, times)
+        rows.append((f"elbow swivel vs the performer's, realistic walk-in into mh_{name} (CMU 01_01)",
+                     f"{sw['mean_deg']:.1f} deg mean", (f"p90 {sw['p90_deg']:.0f} deg; performer's arm straight, "
+                     f"the avatar's bent: {sw['straight_frames']} frames, elbow up in {100 * sw['popped_up']:.0f} %")))
     return rows
 
 

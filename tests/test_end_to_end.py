@@ -10,7 +10,7 @@ import os
 
 import numpy as np
 import pytest
-from conftest import CMU_CLIP, run_cli
+from conftest import CMU_CLIP, RIGS, run_cli
 from helpers import flexion_deg, long_legged_bvh, performer_knee_flexion, truth_joints
 
 from avatargo_addon.core.bvh import guess_unit
@@ -286,8 +286,8 @@ def test_a_realistic_walk_in_lands_within_the_documented_bound(cmu_clip, realist
 
 
 #: (clip, elbows, knees, MPJPE) bounds in mm with a perfect walk-in into the performer's own body.
-#: The issue's target is 40 / 40 / 25 on each clip. Measured: elbows 2.0 and 8.7 mm on the CMU walks,
-#: 56.8 on boxing, which misses it: its wrists are bent through the clip (10-16 degrees of extension
+#: The issue's target is 40 / 40 / 25 on each clip. Measured: elbows 9.7 and 13.7 mm on the CMU walks,
+#: 51.6 on boxing, which misses it: its wrists are bent through the clip (10-16 degrees of extension
 #: and 10 of deviation on average, against a straight wrist in the T-pose), which the hand's
 #: orientation cannot tell, so the least-bent-wrist swivel is off by about a forearm times that angle.
 JOINT_BOUNDS = [
@@ -321,3 +321,31 @@ def test_every_joint_against_the_mocap_on_three_clips(clip_path, elbows, knees, 
     assert err["elbows"]["mean"] <= elbows and err["knees"]["mean"] <= knees, err
     assert err["mpjpe"] <= mpjpe, err
     assert err["hips"]["mean"] <= 5.0 and err["ankles"]["mean"] <= 5.0 and err["wrists"]["mean"] <= 5.0, err
+
+
+@pytest.mark.parametrize("rig_name", ["mixamo", "unreal", "default", "cmu"])
+def test_the_elbows_are_on_the_performers_side_on_every_sample_rig(rig_name, cmu_clip):
+    """The performer walks into a rig of other proportions (1-2 cm of misfit): the avatar's elbow
+    is on the performer's side of the shoulder-wrist line (the mocap skeleton's), and where the
+    performer's arm is straight but the avatar's longer arm must bend, the elbow does not pop up.
+    Measured on CMU 01_01: 3.6-10.2 deg mean, no elbow up."""
+    from avatargo_addon.blender import rigio
+    from avatargo_addon.core.batch import calibrate, sample_devices
+    from avatargo_addon.core.skeleton import compute_tpose
+    from avatargo_addon.core.solve import prepare, solve
+    from avatargo_addon.core.synth import REALISTIC, elbow_swivel
+    from avatargo_addon.core.walkin import walk_in_log
+
+    rig = rigio.load_rig(RIGS[rig_name])
+    rig.map()
+    tp = compute_tpose(rig)
+    log = walk_in_log(cmu_clip, rig, misfit=REALISTIC, seed=1, max_seconds=20.0)
+    cal = calibrate(log, rig, tp)
+    times = np.arange(T_BLEND1 + 0.05, log.t1 - 0.1, 1 / 30)
+    P, Q, _ = sample_devices(log, cal, times)
+    pos = solve(prepare(rig, tp, cal), P, Q).pos
+    arm = {f"{s}_{b}": pos[:, rig.idx(f"{s}_{b}")] for s in ("left", "right")
+           for b in ("upper_arm", "lower_arm", "hand")}
+    sw = elbow_swivel(log, cmu_clip, arm, times)
+    assert sw["mean_deg"] <= 15.0, sw
+    assert sw["popped_up"] <= 0.2, sw

@@ -40,11 +40,12 @@ ELBOW_POLE = (-0.5, -0.85)
 #: the pole of each limb is a blend of the end's (foot, hand) pole and the reference's (hips, chest)
 KNEE_POLE_WEIGHTS = (0.75, 0.25)  # knees: 0.75 along the foot, 0.25 along the hips
 ELBOW_POLE_WEIGHTS = (0.5, 0.5)  # elbows: half the hand's, half the chest's
-#: the elbows follow the hands (see :func:`solve`); this much of the fixed pole above (against 1 for
-#: the hand's cue) is added so that an arm whose swivel the hand cannot tell (the hand along the
-#: arm) still bends down and back. Measured on three clips, 0.05-0.15 trade the walking clips'
-#: elbows (2-5 mm) against boxing's (57-50 mm)
-ELBOW_FROM_HAND_BIAS = 0.05
+#: the elbows follow the hands (see :func:`solve`): the weight of the fixed pole above against the
+#: hand's cue (at most 1). Measured with the performer walking into each sample rig (1-2 cm of
+#: misfit): 0.1 puts the elbow on the performer's side within 8.8 deg on average and lets it pop up
+#: in 7 % of the frames where the performer's arm is straight and the avatar's bent (0.05: 8.2 deg,
+#: 17 %); into the performer's own body, elbows 10 / 14 / 52 mm on CMU 01_01 / 01_03 / boxing
+ELBOW_FROM_HAND_BIAS = 0.1
 
 
 @dataclass
@@ -551,35 +552,40 @@ def _spine_swing(setup: SolverSetup, d_hips: np.ndarray, p_hips: np.ndarray, hea
     return rq.qmul(steps, d_hips[:, None, :])
 
 
-def _limb_plane(a, l1, l2, t, pole, alt_pole):
-    """The plane of a two-bone limb. ``a`` root, ``t`` target, ``pole`` and ``alt_pole`` (used when
-    the pole is along the limb) bend directions, all (..., 3); ``l1``, ``l2`` segment lengths
-    broadcasting against the leading axes. Returns the unit direction to the target, the unit bend
-    direction square to it, the cosine of the upper segment's angle from the first (law of
-    cosines), the root-end distance (clamped to what the limb reaches) and out-of-reach."""
+def _limb_reach(a, l1, l2, t):
+    """The reach of a two-bone limb from root ``a`` to target ``t`` (..., 3), segment lengths ``l1``,
+    ``l2`` broadcasting against the leading axes: the unit direction to the target, the distance
+    (clamped to what the limb reaches), the cosine of the upper segment's angle from that
+    direction (law of cosines) and out-of-reach."""
     d = t - a
     dist = rq.norm(d)
     dhat = d / np.maximum(dist, 1e-9)[..., None]
     reach = l1 + l2
     out = dist > reach + REACH_SLACK
     dc = np.minimum(np.maximum(dist, abs(l1 - l2) + 1e-4), reach * (1.0 - 1e-6))  # (np.clip costs twice this)
+    cos_a = np.minimum(np.maximum((l1 * l1 + dc * dc - l2 * l2) / (2.0 * l1 * dc), -1.0), 1.0)
+    return dhat, dc, cos_a, out
+
+
+def _limb_bend(dhat, pole, alt_pole):
+    """The unit bend direction square to ``dhat``: ``pole``'s part square to it, or ``alt_pole``'s
+    where the pole lies along the limb."""
     perp = pole - rq.dot(pole, dhat) * dhat
     pn = rq.norm(perp, keepdims=True)
     if (pn <= 1e-3).any():
         alt = alt_pole - rq.dot(alt_pole, dhat) * dhat
         perp = np.where(pn > 1e-3, perp, alt)
         pn = rq.norm(perp, keepdims=True)
-    perp = perp / np.maximum(pn, 1e-9)
-    cos_a = np.minimum(np.maximum((l1 * l1 + dc * dc - l2 * l2) / (2.0 * l1 * dc), -1.0), 1.0)
-    return dhat, perp, cos_a, dc, out
+    return perp / np.maximum(pn, 1e-9)
 
 
 def _two_bone(a, l1, l2, t, pole, alt_pole):
-    """Analytic two-bone IK as points (see :func:`_limb_plane`): the middle joint, the end, the
-    bend direction and out-of-reach."""
+    """Analytic two-bone IK as points (:func:`_limb_reach`, :func:`_limb_bend`): the middle joint,
+    the end, the bend direction and out-of-reach."""
     l1 = np.asarray(l1, dtype=np.float64)
     l2 = np.asarray(l2, dtype=np.float64)
-    dhat, perp, cos_a, dc, out = _limb_plane(a, l1, l2, t, pole, alt_pole)
+    dhat, dc, cos_a, out = _limb_reach(a, l1, l2, t)
+    perp = _limb_bend(dhat, pole, alt_pole)
     sin_a = np.sqrt(1.0 - cos_a * cos_a)
     mid = a + l1[..., None] * (cos_a[..., None] * dhat + sin_a[..., None] * perp)
     return mid, a + dc[..., None] * dhat, perp, out
@@ -652,15 +658,16 @@ def solve(
     # an elbow's swivel is the one that bends the wrist least: of the elbows on the circle the
     # shoulder, the wrist target and the arm's lengths allow, the one whose forearm is closest to the
     # hand's own axis (the mannequin's forearm carried by the hand's rotation), that is the circle's
-    # point opposite that axis; the fixed pole only breaks a tie (a straight arm, a hand along the arm)
-    d_st = t - a
-    d_st = d_st / np.maximum(rq.norm(d_st, keepdims=True), 1e-9)
+    # point opposite that axis. How much the swivel changes the wrist's bend is the sine of the hand
+    # axis' angle to the shoulder-wrist line times the sine of the forearm's: that weighs the hand's
+    # cue against the fixed pole's (ELBOW_FROM_HAND_BIAS), so a hand along the line or a nearly
+    # straight arm (an avatar whose arm is longer than the person's) bends down and back
+    dhat, dc, cos_a, out = _limb_reach(a, L["l1"], L["l2"], t)
     h_ax = e_both[:, :, 1]
-    away = rq.dot(h_ax, d_st) * d_st - h_ax
-    away = away / np.maximum(rq.norm(away, keepdims=True), 1e-9)
-    pole = np.where(L["is_arm"], away + ELBOW_FROM_HAND_BIAS * pole, pole)
-    alt = r_both[:, :, 1]
-    dhat, perp, cos_a, dc, out = _limb_plane(a, L["l1"], L["l2"], t, pole, alt)
+    away = rq.dot(h_ax, dhat) * dhat - h_ax  # its length: the sine of the hand axis' angle to the line
+    sin_f = np.minimum(L["l1"] * np.sqrt(1.0 - cos_a * cos_a) / L["l2"], 1.0)[..., None]
+    pole = np.where(L["is_arm"], sin_f * away + ELBOW_FROM_HAND_BIAS * pole, pole)
+    perp = _limb_bend(dhat, pole, r_both[:, :, 1])
     # each segment's frame is the limb plane's (x to the target, y the bend, z their normal) turned
     # about its z: the upper one by +alpha (law of cosines), the lower one by -gamma, where the
     # lower segment runs (dc - l1 cos_a, -l1 sin_a) / l2 in the plane. A turn about z is

@@ -558,3 +558,45 @@ def joint_errors_mm(log: TrackerLog, clip: BvhClip, names: list[str], pos: np.nd
     per_joint = [np.linalg.norm(pos[:, names.index(n)] - truth[n], axis=-1).mean() for n in shared]
     out["mpjpe"] = float(np.mean(per_joint) * 1000)
     return out
+
+
+#: the performer's arm joints (shoulder, elbow, wrist) per side: CMU / MotionBuilder names, then Biovision's
+_ARM_JOINTS = ((("LeftArm", "LeftForeArm", "LeftHand"), ("RightArm", "RightForeArm", "RightHand")),
+               (("LeftShoulder", "LeftElbow", "LeftWrist"), ("RightShoulder", "RightElbow", "RightWrist")))
+
+
+def _swivel(shoulder: np.ndarray, elbow: np.ndarray, wrist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """An arm's elbow offset from its shoulder-wrist line (F, 3) and the line's unit direction."""
+    d = wrist - shoulder
+    d = d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-12)
+    o = elbow - shoulder
+    return o - np.sum(o * d, axis=-1, keepdims=True) * d, d
+
+
+def elbow_swivel(log: TrackerLog, clip: BvhClip, rig_pos: dict[str, np.ndarray], times: np.ndarray) -> dict:
+    """Whether the avatar's elbows are on the performer's side, whatever the avatar's proportions:
+    the angle (deg) between the avatar's elbow offset from its shoulder-wrist line and the
+    performer's (the mocap skeleton's), over the frames where the performer's elbow is at least
+    5 cm off that line (weighted by the offset: a straight arm has no swivel); and, over the frames
+    where the performer's arm is straight (under 3 cm) but the avatar's is bent (over 4 cm, an arm
+    longer than the person's), the share where the avatar's elbow points up (> 0.3 of its offset).
+    ``rig_pos`` maps ``{side}_upper_arm``, ``{side}_lower_arm``, ``{side}_hand`` to the avatar's
+    solved joints (F, 3). For measuring only."""
+    truth = performer_joints(log, clip, times)
+    names = next(n for n in _ARM_JOINTS if n[0][0] in truth)
+    angs, weights, ups = [], [], []
+    for side, (js, je, jw) in zip(("left", "right"), names):
+        o_t, d_t = _swivel(truth[js], truth[je], truth[jw])
+        o_a, _ = _swivel(rig_pos[f"{side}_upper_arm"], rig_pos[f"{side}_lower_arm"], rig_pos[f"{side}_hand"])
+        o_p = o_a - np.sum(o_a * d_t, axis=-1, keepdims=True) * d_t  # in the plane square to the performer's line
+        w = np.linalg.norm(o_t, axis=-1)
+        c = np.sum(o_t * o_p, axis=-1) / np.maximum(w * np.linalg.norm(o_p, axis=-1), 1e-12)
+        bent = w > 0.05
+        angs.append(np.degrees(np.arccos(np.clip(c[bent], -1.0, 1.0))))
+        weights.append(w[bent])
+        straight = (w < 0.03) & (np.linalg.norm(o_a, axis=-1) > 0.04)
+        ups.append(o_a[straight, 2] / np.linalg.norm(o_a[straight], axis=-1) > 0.3)
+    ang, wt, up = np.concatenate(angs), np.concatenate(weights), np.concatenate(ups)
+    return {"mean_deg": float(np.average(ang, weights=wt)) if ang.size else 0.0,
+            "p90_deg": float(np.percentile(ang, 90)) if ang.size else 0.0,
+            "straight_frames": int(up.size), "popped_up": float(up.mean()) if up.size else 0.0}
