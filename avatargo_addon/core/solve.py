@@ -2,9 +2,9 @@
 
 ``solve(setup, dev_p, dev_q)`` takes device poses for F frames (F may be 1) and returns every bone's
 world delta, head position and the ``matrix_basis`` rotations Blender needs. Root and feet follow
-their trackers through the calibrated offsets (eq. 2-3); the spine bends so the head joint reaches
-its HMD target (eq. 4, spread over the spine chain and refined :data:`SPINE_ITERATIONS` times); the
-head turns with the HMD; each clavicle turns so its shoulder is an upper arm's length from the elbow
+their trackers through the calibrated offsets (eq. 2-3); the spine bends so the head joint points
+at its HMD target (eq. 4: one swing about one axis spread over the spine chain, its angle by
+Newton's method, :func:`_spine_swing`); the head turns with the HMD; each clavicle turns so its shoulder is an upper arm's length from the elbow
 the hand's orientation gives; arms and legs use analytic two-bone IK, the elbows' swivel from the
 hands and the knees' from the feet and the hips.
 The fingers, when the rig has them, are :mod:`.grip`'s.
