@@ -191,8 +191,9 @@ class DeviceRings:
         ih = interp[h]
         if not (np.isfinite(tr_use).all() and (np.isfinite(tr_new) | ~ih).all()):
             return None  # a trigger missing around t: batch interpolates over the ones that exist
-        v_use = np.clip(tr_use, 0.0, 1.0)
-        trig[h] = np.clip(np.where(ih, v_use + a[h] * (np.clip(tr_new, 0.0, 1.0) - v_use), v_use), 0.0, 1.0)
+        v_use = np.minimum(np.maximum(tr_use, 0.0), 1.0)  # (np.clip costs twice this on six values)
+        v_new = np.minimum(np.maximum(tr_new, 0.0), 1.0)
+        trig[h] = np.minimum(np.maximum(np.where(ih, v_use + a[h] * (v_new - v_use), v_use), 0.0), 1.0)
         return p[None], q[None], trig[None], np.zeros(rows.size, dtype=bool)
 
     def _sample(self, t: float):

@@ -4,9 +4,9 @@
 world delta, head position and the ``matrix_basis`` rotations Blender needs. Root and feet follow
 their trackers through the calibrated offsets (eq. 2-3); the spine bends so the head joint points
 at its HMD target (eq. 4: one swing about one axis spread over the spine chain, its angle by
-Newton's method, :func:`_spine_swing`); the head turns with the HMD; each clavicle turns so its shoulder is an upper arm's length from the elbow
-the hand's orientation gives; arms and legs use analytic two-bone IK, the elbows' swivel from the
-hands and the knees' from the feet and the hips.
+Newton's method, :func:`_spine_swing`); the head turns with the HMD; each clavicle turns so its
+shoulder is an upper arm's length from the elbow the hand's orientation gives; arms and legs use
+analytic two-bone IK, the elbows' swivel from the hands and the knees' from the feet and the hips.
 The fingers, when the rig has them, are :mod:`.grip`'s.
 
 Frames: every position and orientation here is in Blender world space; a bone's pose is its world
