@@ -93,23 +93,29 @@ def test_a_filtered_copy_is_what_the_solve_samples():
     assert np.array_equal(raw.in_blender().p, before)  # the raw track is untouched
 
 
-def _bvh_jitter(path) -> float:
-    """RMS of the second difference of every channel of a BVH's motion."""
+def _root_jitter(path) -> float:
+    """RMS of the second difference of a BVH's root position channels (its first three)."""
     text = path.read_text()
-    rows = [ln.split() for ln in text[text.index("Frame Time"):].splitlines()[1:] if ln.strip()]
+    rows = [ln.split()[:3] for ln in text[text.index("Frame Time"):].splitlines()[1:] if ln.strip()]
     m = np.array(rows, dtype=float)
     return float(np.sqrt(np.mean(np.diff(m, 2, axis=0) ** 2)))
 
 
-def test_retarget_with_a_filter(tmp_path, cmu_log_path):
+def test_retarget_with_a_filter(tmp_path, cmu_clip, performer_avatar):
+    from avatargo_addon.core.logio import write_log
+    from avatargo_addon.core.walkin import walk_in_log
+
+    noisy = tmp_path / "noisy.csv"  # the trackers' 2 mm of noise
+    write_log(noisy, walk_in_log(cmu_clip, performer_avatar[1], scale=1.0, seed=3, max_seconds=12.0, noise_mm=2.0))
     rep = tmp_path / "r.json"
-    r = run_cli("retarget", RIGS["mixamo"], cmu_log_path, "-o", str(tmp_path / "o.bvh"), "--filter", "smooth",
-                "--report", str(rep))
+    r = run_cli("retarget", RIGS["mixamo"], str(noisy), "-o", str(tmp_path / "o.bvh"), "--filter", "smooth",
+                "--fps", "90", "--report", str(rep))
     assert r.returncode == 0, r.stderr
     assert "filtered every device (One Euro: min_cutoff 1 Hz" in r.stderr
-    # the filter is applied, not just announced: the baked motion is smoother than without it
-    r = run_cli("retarget", RIGS["mixamo"], cmu_log_path, "-o", str(tmp_path / "n.bvh"), "-q")
+    # the filter is applied, not just announced: the baked root moves far more smoothly than without it
+    r = run_cli("retarget", RIGS["mixamo"], str(noisy), "-o", str(tmp_path / "n.bvh"), "--fps", "90", "-q")
     assert r.returncode == 0, r.stderr
-    assert _bvh_jitter(tmp_path / "o.bvh") < 0.9 * _bvh_jitter(tmp_path / "n.bvh")
-    r = run_cli("retarget", RIGS["mixamo"], cmu_log_path, "-o", str(tmp_path / "p.bvh"), "--filter", "1,2")
+    ratio = _root_jitter(tmp_path / "o.bvh") / _root_jitter(tmp_path / "n.bvh")
+    assert ratio < 0.6, ratio  # measured 0.27
+    r = run_cli("retarget", RIGS["mixamo"], str(noisy), "-o", str(tmp_path / "p.bvh"), "--filter", "1,2")
     assert r.returncode == 2 and r.stderr.strip().splitlines()[-1].startswith("avatargo: error: --filter 1,2")
