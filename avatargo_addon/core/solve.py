@@ -29,7 +29,9 @@ from .skeleton import UP, Rig, TPose
 
 FOREARM_TWIST = 0.5  # share of the hand's twist about the forearm that the forearm takes (skinning)
 REACH_SLACK = 1e-3  # metres beyond full extension before a frame counts as out of reach
-SPINE_NEWTON_STEPS = 3  # Newton steps on the spine's swing angle per frame (see :func:`_spine_swing`)
+SPINE_NEWTON_STEPS = 2  # Newton steps on the spine's curl per frame (see :func:`_spine_swing`)
+SPINE_CURL_MAX = 1.2  # the spine's largest curl (radians at the top of the chain: about 70 deg)
+SPINE_CURL_STEP = 0.25  # the most a Newton step may change it
 NECK_WEIGHT = 0.6  # a neck bone's share of the spine's swing, against 1 for the other spine bones
 #: how far a clavicle may turn (either way) to put its shoulder an upper arm's length from the elbow
 #: the hand's orientation gives (a raised arm lifts the shoulder by up to about 5 cm)
@@ -82,7 +84,7 @@ class SolverSetup:
     hips: int
     head: int
     chain: np.ndarray  # (n,) the spine chain, hips (excluded) to head (excluded), bottom up
-    chain_frac: np.ndarray  # (n,) the share of the spine's swing each chain bone has reached (cumulative)
+    chain_frac: np.ndarray  # (n,) the share of the spine's curl each chain bone has reached (cumulative)
     chest: int  # the bone the arms hang from (their common ancestor on the spine)
     limbs: list[Limb]
     driven: np.ndarray  # (B,) bool: bones whose delta the solve sets
@@ -98,6 +100,7 @@ class SolverSetup:
     #: the four limbs (setup.limbs order) stacked along a leading axis of 4, for one vectorised IK
     #: pass (see :func:`_limb_arrays`)
     limb_arrays: dict
+    forward0: np.ndarray  # (3,) the placed mannequin's forward
     # matrix_basis conversion
     out_rot: np.ndarray  # (4,) the armature object's rotation
     out_scale: float  # the armature object's scale once scaled by the calibration
@@ -123,6 +126,7 @@ class SolverSetup:
         self.delta_dev = np.concatenate(([DEVICE_ROLES.index("waist"), DEVICE_ROLES.index("head")], L["dev"]))
         ref_c = np.concatenate((self.ref_rot_c[[self.hips, self.head]], L["ref_rot_end_c"]))
         self.delta_q = rq.qmul(self.offs_q[self.delta_dev], ref_c)
+        self.chain_dfr2 = (self.chain_frac[:, None] - self.chain_frac[None, :]) ** 2  # the spine's curl
         # to_basis: the hips' world position into the armature, then into the frame of the bone that
         # carries their location, less its rest head there
         self.loc_rot = rq.qmul(self.loc_frame_c, rq.qconj(self.out_rot))
@@ -244,6 +248,7 @@ def prepare(rig: Rig, tpose: TPose, calib: Calibration, fingers: FingerOptions |
         pre_paths=pre_paths,
         pre_row=pre_row,
         limb_arrays=limb_arrays,
+        forward0=fwd0,
         out_rot=rig.object_rot,
         out_scale=s * rig.object_scale,
         out_loc=s * rig.object_matrix[:3, 3],
@@ -511,15 +516,18 @@ def _fk_anchor(rig: Rig, ref: np.ndarray, D: np.ndarray, anchor: int, anchor_pos
 
 
 def _spine_swing(setup: SolverSetup, d_hips: np.ndarray, p_hips: np.ndarray, head_t: np.ndarray) -> np.ndarray:
-    """The spine chain's deltas (F, n, 4) that bend it (eq. 4) so the head joint points at its
-    target ``head_t`` (F, 3) from the chain's first joint (which hangs off the hips, fixed here).
+    """The spine chain's deltas (F, n, 4) that bend it (eq. 4) so the head joint lands on its
+    target ``head_t`` (F, 3), from the chain's first joint (which hangs off the hips, fixed here).
 
-    The chain turns about one axis, square to its reach (first joint to head, as the hips carry it)
-    and to the target's direction, each bone by its share ``chain_frac`` of one angle; the reach's
-    part along that axis is zero, so the angle that points the reach at the target is a 1-D root,
-    found by Newton's method on the reach's angle in the bending plane (quadratic: three steps are
-    exact to well under a micrometre). Only a target nearer or farther than the chain reaches is
-    left over."""
+    The chain turns in one plane (its reach, first joint to head as the hips carry it, and the
+    target's direction), about that plane's normal: every bone by a tilt ``phi`` at the base, and
+    by a curl ``b`` times its cumulative share ``chain_frac``. The curl sets the reach's length: a
+    target nearer than the chain reaches curls it forwards (a slouch, a crouch: flexion, the
+    side the hips face), found by Newton's method on the squared length from its quadratic
+    estimate; a target as far or farther leaves it as the hips carry it. The tilt then points it
+    at the target in closed form. So the head joint lands on its target unless the target is
+    beyond the chain's reach (then it points at it), and a spine the person holds straight turns
+    as a whole at the hips, as the mocap's do."""
     rel = setup.spine_rel
     frac = setup.chain_frac
     r = rq.qrot(d_hips[:, None, :], rel)  # (F, n + 1, 3): the segments as the hips carry them
@@ -528,26 +536,45 @@ def _spine_swing(setup: SolverSetup, d_hips: np.ndarray, p_hips: np.ndarray, hea
     reach = r.sum(axis=1)
     k = rq.cross(reach, to_head)
     kn = rq.norm(k, keepdims=True)
-    if (kn < 1e-12).any():  # target along the reach (no swing) or straight behind it (any axis)
-        alt = rq.cross(reach, np.array([1.0, 0.0, 0.0]))
-        alt = np.where(rq.norm(alt, keepdims=True) > 1e-9, alt, rq.cross(reach, np.array([0.0, 1.0, 0.0])))
-        k = np.where(kn < 1e-12, alt, k)
+    fwd = rq.qrot(d_hips, setup.forward0)  # the body's forward
+    along = kn < 1e-6 * rq.norm(reach, keepdims=True) * rq.norm(to_head, keepdims=True)
+    if along.any():  # the target along the reach: bend (curl) in the plane of the body's forward
+        k = np.where(along, rq.cross(fwd, reach), k)
         kn = rq.norm(k, keepdims=True)
     k = k / np.maximum(kn, 1e-300)
     e1 = reach / np.maximum(rq.norm(reach, keepdims=True), 1e-12)
     e2 = rq.cross(k, e1)
     # each segment in the bending plane as a complex number (real along the reach, imaginary towards
-    # the target); turning segment i by f_i theta multiplies it by exp(i f_i theta)
+    # the target); turning segment i by a_i multiplies it by exp(i a_i)
     z = (r @ e1[:, :, None])[..., 0] + 1j * (r @ e2[:, :, None])[..., 0]  # (F, n)
-    beta = np.arctan2(rq.dot(to_head, e2)[:, 0], rq.dot(to_head, e1)[:, 0])  # the target's angle, [0, pi]
-    theta = beta.copy()
-    ifrac = 1j * frac
-    for _ in range(SPINE_NEWTON_STEPS):
-        w = z * np.exp(theta[:, None] * ifrac)
-        Z = w.sum(axis=1)
-        slope = ((frac * w).sum(axis=1) / Z).real  # d arg(Z) / d theta
-        theta = theta - (np.arctan2(Z.imag, Z.real) - beta) / np.maximum(slope, 1e-3)
-    half = 0.5 * theta[:, None] * frac  # (F, n)
+    aim = np.arctan2(rq.dot(to_head, e2)[:, 0], rq.dot(to_head, e1)[:, 0])  # the target's angle
+    length2 = np.einsum("fc,fc->f", to_head, to_head)
+    Z = z.sum(axis=1)
+    need = (Z * np.conj(Z)).real - length2  # how much shorter the reach must get (squared)
+    b = np.zeros(need.shape)
+    curl = need > 0
+    if curl.any():
+        # |Z(b)|^2 = sum_ij z_i conj(z_j) exp(i b (f_i - f_j)) ~ |Z|^2 - C b^2 / 2 near b = 0, with
+        # C = sum_ij Re(z_i conj(z_j)) (f_i - f_j)^2: the start; the side is the body's front
+        x, y = z.real, z.imag
+        C = np.einsum("fi,fi->f", x @ setup.chain_dfr2, x) + np.einsum("fi,fi->f", y @ setup.chain_dfr2, y)
+        side = np.where(rq.dot(fwd, e2)[:, 0] >= 0.0, 1.0, -1.0)
+        on = curl.astype(np.float64)  # frames whose reach is as long as the target's stay uncurled
+        # the curl's magnitude c = side * b, kept in [0, SPINE_CURL_MAX] and moving at most
+        # SPINE_CURL_STEP a step (the length is not monotonic far from the start)
+        c = np.minimum(np.sqrt(np.maximum(need, 0.0) / np.maximum(0.5 * C, 1e-12)), SPINE_CURL_MAX)
+        ifrac = 1j * frac * side[:, None]
+        for _ in range(SPINE_NEWTON_STEPS):
+            w = z * np.exp(c[:, None] * ifrac)
+            Zb = w.sum(axis=1)
+            g = (Zb * np.conj(Zb)).real - length2
+            slope = 2.0 * (np.conj(Zb) * (ifrac * w).sum(axis=1)).real
+            step = np.minimum(np.maximum(g / (slope + (slope == 0.0)), -SPINE_CURL_STEP), SPINE_CURL_STEP)
+            c = np.minimum(np.maximum(c - on * step, 0.0), SPINE_CURL_MAX)
+        b = on * side * c
+        Z = (z * np.exp(b[:, None] * (1j * frac))).sum(axis=1)
+    phi = aim - np.arctan2(Z.imag, Z.real)
+    half = 0.5 * (phi[:, None] + b[:, None] * frac)  # (F, n)
     steps = np.concatenate((np.cos(half)[..., None], np.sin(half)[..., None] * k[:, None, :]), axis=-1)
     return rq.qmul(steps, d_hips[:, None, :])
 
