@@ -167,8 +167,9 @@ def test_spine_bends_the_head_onto_its_target(solved):
     pose = solve(setup, *device_poses(log, cal, np.arange(log.t0, log.t1, 1 / 30)))
     k = DEVICE_ROLES.index("head")
     err = np.linalg.norm(pose.pos[:, rig.idx(JOINT_OF["head"])] - pose.targets[:, k], axis=-1)
-    # the spine cannot stretch, but it bends the head to within a couple of centimetres
-    assert np.mean(err) < 0.01 and np.percentile(err, 95) < 0.02
+    # the spine cannot stretch, but its curl shortens it: the head joint lands on its target
+    # (measured 0.03-0.9 mm mean on the sample rigs; before the curl, 1.5-15 mm)
+    assert np.mean(err) < 0.002 and np.percentile(err, 95) < 0.005, (np.mean(err), np.percentile(err, 95))
 
 
 def test_role_hints_are_used_when_the_geometry_cannot_decide():
