@@ -287,9 +287,10 @@ def test_a_realistic_walk_in_lands_within_the_documented_bound(cmu_clip, realist
 
 #: (clip, elbows, knees, MPJPE) bounds in mm with a perfect walk-in into the performer's own body.
 #: The issue's target is 40 / 40 / 25 on each clip. Measured: MPJPE 11.4 / 12.1 / 16.0 mm; elbows
-#: 9.9 and 11.7 mm on the CMU walks, 50.5 on boxing, which misses it: its wrists are bent through the clip (10-16 degrees of extension
-#: and 10 of deviation on average, against a straight wrist in the T-pose), which the hand's
-#: orientation cannot tell, so the least-bent-wrist swivel is off by about a forearm times that angle.
+#: 9.9 and 11.7 mm on the CMU walks, 50.5 on boxing, which misses it: its wrists are bent through
+#: the clip (10-16 degrees of extension and 10 of deviation on average, against a straight wrist in
+#: the T-pose), which the hand's orientation cannot tell, so the least-bent-wrist swivel is off by
+#: about a forearm times that angle.
 JOINT_BOUNDS = [
     ("sample_rigs/mocap/cmu_01_01.bvh", 15.0, 40.0, 15.0),
     ("sample_rigs/mocap/cmu_01_03.bvh", 20.0, 40.0, 15.0),
