@@ -10,7 +10,7 @@ from avatargo_addon.core.errors import CalibrationError
 from avatargo_addon.core.logio import read_log
 from avatargo_addon.core.sampling import sample_track
 from avatargo_addon.core.skeleton import compute_tpose
-from avatargo_addon.core.solve import _two_bone, prepare, solve
+from avatargo_addon.core.solve import _limb_bend, _limb_reach, prepare, solve
 from avatargo_addon.core.synth import T_PRESS1, T_PRESS2
 
 # The original's simulator layout (Unity: x right, y up, z forward) -> Blender (x, z, y)
@@ -147,7 +147,14 @@ def test_two_bone_ik_reaches_keeps_lengths_and_bends_toward_the_pole():
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     t = a + d * rng.uniform(0.06, 0.54, size=(n, 1))
     pole = rng.normal(size=(n, 3))
-    mid, end, _, out = _two_bone(a, l1, l2, t, pole, pole)
+
+    def two_bone(target):  # the elbow and wrist the solve's limb plane gives (law of cosines)
+        dhat, dc, cos_a, out = _limb_reach(a, np.full(n, l1), np.full(n, l2), target)
+        perp = _limb_bend(dhat, pole, pole)
+        mid = a + l1 * (cos_a[:, None] * dhat + np.sqrt(1.0 - cos_a * cos_a)[:, None] * perp)
+        return mid, a + dc[:, None] * dhat, out
+
+    mid, end, out = two_bone(t)
     assert not out.any()
     assert np.allclose(end, t, atol=1e-6)
     assert np.allclose(np.linalg.norm(mid - a, axis=1), l1)
@@ -155,7 +162,7 @@ def test_two_bone_ik_reaches_keeps_lengths_and_bends_toward_the_pole():
     side = np.sum((mid - a) * (pole - np.sum(pole * d, axis=1, keepdims=True) * d), axis=1)
     assert (side > 0).all()
     far = a + d * 0.7
-    mid, end, _, out = _two_bone(a, l1, l2, far, pole, pole)
+    mid, end, out = two_bone(far)
     assert out.all()
     assert np.allclose(np.linalg.norm(end - a, axis=1), l1 + l2, atol=2e-4)
     assert np.allclose((end - a) / np.linalg.norm(end - a, axis=1, keepdims=True), d, atol=1e-6)

@@ -2,9 +2,9 @@
 
 ``solve(setup, dev_p, dev_q)`` takes device poses for F frames (F may be 1) and returns every bone's
 world delta, head position and the ``matrix_basis`` rotations Blender needs. Root and feet follow
-their trackers through the calibrated offsets (eq. 2-3); the spine bends so the head joint points
-at its HMD target (eq. 4: one swing about one axis spread over the spine chain, its angle by
-Newton's method, :func:`_spine_swing`); the head turns with the HMD; each clavicle turns so its
+their trackers through the calibrated offsets (eq. 2-3); the spine bends so the head joint lands
+on its HMD target (eq. 4: a tilt at its base and a curl to the target's distance, in one plane,
+:func:`_spine_swing`); the head turns with the HMD; each clavicle turns so its
 shoulder is an upper arm's length from the elbow the hand's orientation gives; arms and legs use
 analytic two-bone IK, the elbows' swivel from the hands and the knees' from the feet and the hips.
 The fingers, when the rig has them, are :mod:`.grip`'s.
@@ -32,7 +32,7 @@ REACH_SLACK = 1e-3  # metres beyond full extension before a frame counts as out 
 SPINE_NEWTON_STEPS = 2  # Newton steps on the spine's curl per frame (see :func:`_spine_swing`)
 SPINE_CURL_MAX = 1.2  # the spine's largest curl (radians at the top of the chain: about 70 deg)
 SPINE_CURL_STEP = 0.25  # the most a Newton step may change it
-NECK_WEIGHT = 0.6  # a neck bone's share of the spine's swing, against 1 for the other spine bones
+NECK_WEIGHT = 0.6  # a neck bone's share of the spine's curl, against 1 for the other spine bones
 #: how far a clavicle may turn (either way) to put its shoulder an upper arm's length from the elbow
 #: the hand's orientation gives (a raised arm lifts the shoulder by up to about 5 cm)
 CLAVICLE_MAX_DEG = 20.0
@@ -44,9 +44,10 @@ KNEE_POLE_WEIGHTS = (0.75, 0.25)  # knees: 0.75 along the foot, 0.25 along the h
 ELBOW_POLE_WEIGHTS = (0.5, 0.5)  # elbows: half the hand's, half the chest's
 #: the elbows follow the hands (see :func:`solve`): the weight of the fixed pole above against the
 #: hand's cue (at most 1). Measured with the performer walking into each sample rig (1-2 cm of
-#: misfit): 0.1 puts the elbow on the performer's side within 8.8 deg on average and lets it pop up
-#: in 7 % of the frames where the performer's arm is straight and the avatar's bent (0.05: 8.2 deg,
-#: 17 %); into the performer's own body, elbows 10 / 14 / 52 mm on CMU 01_01 / 01_03 / boxing
+#: misfit, three clips): 0.1 puts the elbow on the performer's side within 8.7 deg on average and
+#: lets it pop up in 6 % of the frames where the performer's arm is straight and the avatar's bent
+#: (0.05, before the spine's curl: 8.2 deg, 17 %); into the performer's own body, elbows 10 / 12 /
+#: 51 mm on CMU 01_01 / 01_03 / boxing
 ELBOW_FROM_HAND_BIAS = 0.1
 
 
@@ -330,7 +331,7 @@ def _limb_arrays(
 
     ``rows`` each limb root's row in the limb-root FK (``pre_row``); ``dev`` its device's row in
     DEVICE_ROLES; ``sa``, ``sm``, ``se`` the delta slots of its upper, middle and end bones;
-    ``l1``, ``l2`` segment lengths (m); ``f0_cz`` (4, 2, 2, 4) the conjugated IK frames of the
+    ``l1``, ``l2`` segment lengths (m); ``f0_cz`` (4, 2, 4, 4) the conjugated IK frames of the
     upper and lower segments in the mannequin with their turned and twist twins (:func:`_turned_frames`);
     ``pole0`` the mannequin's bend directions and ``xl0`` its unit lower segments (4, 3);
     ``w_end``, ``w_ref`` (4, 1) the pole's blend of the end's and the reference's (hips for legs,
@@ -604,18 +605,6 @@ def _limb_bend(dhat, pole, alt_pole):
         perp = np.where(pn > 1e-3, perp, alt)
         pn = rq.norm(perp, keepdims=True)
     return perp / np.maximum(pn, 1e-9)
-
-
-def _two_bone(a, l1, l2, t, pole, alt_pole):
-    """Analytic two-bone IK as points (:func:`_limb_reach`, :func:`_limb_bend`): the middle joint,
-    the end, the bend direction and out-of-reach."""
-    l1 = np.asarray(l1, dtype=np.float64)
-    l2 = np.asarray(l2, dtype=np.float64)
-    dhat, dc, cos_a, out = _limb_reach(a, l1, l2, t)
-    perp = _limb_bend(dhat, pole, alt_pole)
-    sin_a = np.sqrt(1.0 - cos_a * cos_a)
-    mid = a + l1[..., None] * (cos_a[..., None] * dhat + sin_a[..., None] * perp)
-    return mid, a + dc[..., None] * dhat, perp, out
 
 
 def solve(
