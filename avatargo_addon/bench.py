@@ -29,8 +29,8 @@ from .core.logio import read_log, write_log
 from .core.skeleton import compute_tpose
 from .core.solve import prepare, solve, to_basis
 from .core.sources import ReplaySource, VirtualClock
-from .core.synth import PERFECT, REALISTIC, T_BLEND1, elbow_swivel, joint_errors_mm, synthesize
-from .core.walkin import performer_avatar, walk_in_log
+from .core.synth import PERFECT, REALISTIC, T_BLEND1, joint_errors_mm, synthesize
+from .core.walkin import performer_avatar, walk_in_log, walked_in_elbow_swivel
 from .demo import CLIP, RIG, SAMPLES
 
 
@@ -115,6 +115,19 @@ def _finger_rows(setup, log, cal, times90, P, Q) -> list[tuple[str, str, str]]:
     return rows
 
 
+def _ready_driver(log, rig_path: str):
+    """The rig imported into the current scene and the add-on's driver on a replay of ``log``
+    (a virtual clock, 1/90 s a tick), ticked through the walk-in until it is calibrated (or the
+    replay ends): (armature, clock, driver)."""
+    arm = rigio.import_rig(rig_path)
+    clock = VirtualClock()
+    d = live.Driver(arm, ReplaySource(log, clock=clock), empties=False, period=1.0 / 90.0)
+    while d.session.phase != "ready" and not d.session.source.finished:
+        clock.advance(1.0 / 90.0)
+        d.tick()
+    return arm, clock, d
+
+
 def _live_rows(log, rigs: list[str], rounds: int = 6, ticks: int = 500) -> list[tuple[str, str, str]]:
     """The live tick as the modal operator runs it (``Driver.tick``: drain the source, solve body
     and fingers for the newest moment, one bulk foreach_set), on a replay of the bench log. The rigs
@@ -123,12 +136,7 @@ def _live_rows(log, rigs: list[str], rounds: int = 6, ticks: int = 500) -> list[
     rigio.reset_scene()
     drivers = []
     for path in rigs:
-        arm = rigio.import_rig(path)
-        clock = VirtualClock()
-        d = live.Driver(arm, ReplaySource(log, clock=clock), empties=False, period=1.0 / 90.0)
-        while d.session.phase != "ready" and not d.session.source.finished:
-            clock.advance(1.0 / 90.0)
-            d.tick()
+        arm, clock, d = _ready_driver(log, path)
         for _ in range(50):  # warm up
             clock.advance(1.0 / 90.0)
             d.tick()
@@ -183,12 +191,7 @@ def _realtime_rows(log, rig_path: str, ticks: int = 900) -> list[tuple[str, str,
     1/90 s a tick) back to back, between 90 Hz sleeps (as on a timer), between 90 Hz busy waits
     (the core never idles), and back to back with 8 MB touched between ticks (cold caches)."""
     rigio.reset_scene()
-    arm = rigio.import_rig(rig_path)
-    clock = VirtualClock()
-    d = live.Driver(arm, ReplaySource(log, clock=clock), empties=False, period=1.0 / 90.0)
-    while d.session.phase != "ready" and not d.session.source.finished:
-        clock.advance(1.0 / 90.0)
-        d.tick()
+    _, clock, d = _ready_driver(log, rig_path)
     junk = np.zeros(1 << 20)  # 8 MB
     rows = []
     for mode, what in (("b2b", "back to back"), ("sleep", "90 Hz, sleeping between ticks (a timer)"),
@@ -264,15 +267,7 @@ def _joint_rows() -> list[tuple[str, str, str]]:
         rig_path = os.path.join(SAMPLES, f"mh_{name}.fbx")
         rig = rigio.load_rig(rig_path)
         rig.map()
-        tp = compute_tpose(rig)
-        log = walk_in_log(clip, rig, misfit=REALISTIC, seed=1, max_seconds=20.0)
-        cal = calibrate(log, rig, tp)
-        times = np.arange(T_BLEND1 + 0.05, log.t1 - 0.1, 1 / 30)
-        P, Q, _ = sample_devices(log, cal, times)
-        pos = solve(prepare(rig, tp, cal), P, Q).pos
-        arm = {f"{s}_{b}": pos[:, rig.idx(f"{s}_{b}")] for s in ("left", "right")
-               for b in ("upper_arm", "lower_arm", "hand")}
-        sw = elbow_swivel(log, clip, arm, times)
+        sw = walked_in_elbow_swivel(clip, rig)
         rows.append((f"elbow swivel vs the performer's, realistic walk-in into mh_{name} (CMU 01_01)",
                      f"{sw['mean_deg']:.1f} deg mean", (f"p90 {sw['p90_deg']:.0f} deg; performer's arm straight, "
                      f"the avatar's bent: {sw['straight_frames']} frames, elbow up in {100 * sw['popped_up']:.0f} %")))

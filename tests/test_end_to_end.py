@@ -331,22 +331,10 @@ def test_the_elbows_are_on_the_performers_side_on_every_sample_rig(rig_name, cmu
     performer's arm is straight but the avatar's longer arm must bend, the elbow does not pop up.
     Measured on CMU 01_01: 3.6-10.2 deg mean, no elbow up."""
     from avatargo_addon.blender import rigio
-    from avatargo_addon.core.batch import calibrate, sample_devices
-    from avatargo_addon.core.skeleton import compute_tpose
-    from avatargo_addon.core.solve import prepare, solve
-    from avatargo_addon.core.synth import REALISTIC, elbow_swivel
-    from avatargo_addon.core.walkin import walk_in_log
+    from avatargo_addon.core.walkin import walked_in_elbow_swivel
 
     rig = rigio.load_rig(RIGS[rig_name])
     rig.map()
-    tp = compute_tpose(rig)
-    log = walk_in_log(cmu_clip, rig, misfit=REALISTIC, seed=1, max_seconds=20.0)
-    cal = calibrate(log, rig, tp)
-    times = np.arange(T_BLEND1 + 0.05, log.t1 - 0.1, 1 / 30)
-    P, Q, _ = sample_devices(log, cal, times)
-    pos = solve(prepare(rig, tp, cal), P, Q).pos
-    arm = {f"{s}_{b}": pos[:, rig.idx(f"{s}_{b}")] for s in ("left", "right")
-           for b in ("upper_arm", "lower_arm", "hand")}
-    sw = elbow_swivel(log, cmu_clip, arm, times)
+    sw = walked_in_elbow_swivel(cmu_clip, rig)
     assert sw["mean_deg"] <= 15.0, sw
     assert sw["popped_up"] <= 0.2, sw

@@ -10,12 +10,15 @@ from __future__ import annotations
 
 from typing import Any
 
-from .batch import calibrate
+import numpy as np
+
+from .batch import calibrate, sample_devices
 from .bvh import BvhClip, guess_unit, rig_from_bvh
 from .calibration import shown_joints
 from .logio import TrackerLog
 from .skeleton import Rig, compute_tpose
-from .synth import PERFECT, Misfit, Performer, synthesize
+from .solve import prepare, solve
+from .synth import PERFECT, REALISTIC, T_BLEND1, Misfit, Performer, elbow_swivel, synthesize
 
 
 def walk_in_log(clip: BvhClip, rig: Rig, scale: float | None = None, misfit: Misfit = PERFECT,
@@ -41,3 +44,19 @@ def performer_avatar(clip: BvhClip) -> Rig:
     rig.floor = float(rig.rest_pos[0, 2] - pf.tpose[0, 2])
     rig.map()
     return rig
+
+
+def walked_in_elbow_swivel(clip: BvhClip, rig: Rig, misfit: Misfit = REALISTIC, seed: int = 1,
+                           max_seconds: float = 20.0) -> dict:
+    """``clip``'s performer walks into ``rig`` (mapped) with ``misfit``; the tool calibrates and
+    solves the clip (30 fps); :func:`.synth.elbow_swivel` of the avatar's arms against the
+    performer's. For measuring only (the benchmark and the tests)."""
+    tp = compute_tpose(rig)
+    log = walk_in_log(clip, rig, misfit=misfit, seed=seed, max_seconds=max_seconds)
+    cal = calibrate(log, rig, tp)
+    times = np.arange(T_BLEND1 + 0.05, log.t1 - 0.1, 1 / 30)
+    P, Q, _ = sample_devices(log, cal, times)
+    pos = solve(prepare(rig, tp, cal), P, Q).pos
+    arm = {f"{s}_{b}": pos[:, rig.idx(f"{s}_{b}")] for s in ("left", "right")
+           for b in ("upper_arm", "lower_arm", "hand")}
+    return elbow_swivel(log, clip, arm, times)
