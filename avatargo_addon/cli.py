@@ -13,7 +13,7 @@ import warnings
 
 import numpy as np
 
-from .core.batch import Options
+from .core.batch import CURVE_MODES, SAMPLED_AFTER_S, Options
 from .core.bvh import guess_unit, read_bvh, rig_from_bvh
 from .core.calibration import OFFSET_MODES
 from .core.errors import AvatarGoError
@@ -90,6 +90,13 @@ def add_retarget_options(r: argparse.ArgumentParser) -> None:
         help="gauss-newton: analytic, several steps per frame (default); paper: the original's "
         "numerical gradient, one step per joint per frame (the reference)",
     )
+    r.add_argument(
+        "--curves",
+        choices=CURVE_MODES,
+        default="auto",
+        help="the baked F-curves: keys, or samples (one point a frame, Blender's baked curves: a "
+        f"quarter of the memory); auto (default): samples for takes over {SAMPLED_AFTER_S / 60:g} minutes",
+    )
 
 
 def retarget_options(args: argparse.Namespace, **extra) -> Options:
@@ -108,6 +115,7 @@ def retarget_options(args: argparse.Namespace, **extra) -> Options:
         grip_fit=args.grip_fit,
         finger_descent=args.finger_descent,
         filter=parse_filter(args.filter),
+        curves=args.curves,
         **extra,
     )
 
@@ -229,7 +237,10 @@ def _main(args: argparse.Namespace) -> int:
         if args.cmd == "retarget":
             from .blender import retarget  # noqa: PLC0415 - bpy only for the commands that need it
 
-            opts = retarget_options(args, report=args.report, quiet=args.quiet)
+            # one retarget has the machine to itself: a long log is parsed on every core (at most
+            # four); a batch's workers each read theirs in one
+            opts = retarget_options(args, report=args.report, quiet=args.quiet,
+                                    read_workers=min(os.cpu_count() or 1, 4))
             res = retarget.run(args.rig, args.log, args.out, opts)
             rep = res.report
             rc = rep["residual_cm"]

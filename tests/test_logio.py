@@ -114,3 +114,50 @@ def test_too_few_devices(tmp_path):
         match="too few devices: needs 1 hmd, 2 controllers, 3 trackers; found 1 hmd, 1 controllers, 0 trackers",
     ):
         read_log(write(tmp_path, text), require_full_set=True)
+
+
+def _same_log(a, b):
+    assert list(a.devices) == list(b.devices) and a.meta == b.meta
+    for k, d in a.devices.items():
+        e = b.devices[k]
+        assert (d.cls, d.role) == (e.cls, e.role)
+        for f in ("t", "p", "q", "valid", "trigger", "grip", "lines"):
+            x, y = getattr(d, f), getattr(e, f)
+            assert (x is None and y is None) or np.array_equal(x, y, equal_nan=True), (k, f)
+
+
+def test_a_long_log_read_in_parallel_is_the_same_log(tmp_path, cmu_log_path, monkeypatch):
+    """``read_log(workers=3)`` parses a long log's parts in spawned processes: the same arrays, the
+    same device order (a device that first appears in a later part included), the same errors."""
+    import avatargo_addon.core.logio as logio
+
+    serial = read_log(cmu_log_path)
+    monkeypatch.setattr(logio, "PARALLEL_READ_ROWS", 1000)  # the real log is far below two million rows
+    rows_here = []  # the rows this process parses itself
+    real = logio._parse_part
+    monkeypatch.setattr(logio, "_parse_part", lambda *a: rows_here.append(len(a[3])) or real(*a))
+    lines = open(cmu_log_path, encoding="utf-8").read().split("\n")
+    body = [i for i, s in enumerate(lines) if s and not s.startswith("#")][1:]
+    assert len(body) > 3000
+    _same_log(serial, read_log(cmu_log_path, workers=3))
+    assert 0.3 < rows_here[-1] / len(body) < 0.36  # a third here, two in spawned processes
+    # a late device: its first row in the last third of the file
+    late = lines[:]
+    j = body[-10]
+    late[j] = late[j].split(",", 2)[0] + ",LATE," + late[j].split(",", 2)[2]
+    p = write(tmp_path, "\n".join(late), "late.csv")
+    a, b = read_log(p), read_log(p, workers=3)
+    assert list(b.devices)[-1] == "LATE"
+    _same_log(a, b)
+    # a bad value in the last part: the serial reader's message, line and all
+    bad = lines[:]
+    j = body[-20]
+    f = bad[j].split(",")
+    f[5] = "1.2.3"
+    bad[j] = ",".join(f)
+    p = write(tmp_path, "\n".join(bad), "bad.csv")
+    with pytest.raises(LogFormatError) as e1:
+        read_log(p)
+    with pytest.raises(LogFormatError) as e2:
+        read_log(p, workers=3)
+    assert str(e1.value) == str(e2.value) and f":{j + 1}: column 'py'" in str(e2.value)

@@ -45,15 +45,20 @@ def kept_keys(values: np.ndarray) -> np.ndarray:
     return keep
 
 
-def key_count(action: bpy.types.Action) -> int:
-    """How many keyframes ``action`` holds, over all its layers, strips and channel bags."""
-    return sum(len(fc.keyframe_points) for layer in action.layers for strip in layer.strips
-               for bag in strip.channelbags for fc in bag.fcurves)
+def point_count(action: bpy.types.Action) -> int:
+    """How many keyframes or samples ``action`` holds, over all its layers, strips and channel bags."""
+    return sum(len(fc.keyframe_points) + len(fc.sampled_points) for layer in action.layers
+               for strip in layer.strips for bag in strip.channelbags for fc in bag.fcurves)
 
 
-def write_curves(bag, frames: np.ndarray, channels: list[tuple[str, int, str, np.ndarray]]) -> None:
-    """Bulk-fill F-curves: ``channels`` = [(data_path, index, group, values (F,))], linear
-    interpolation, the keys inside runs of equal values left out (:func:`kept_keys`)."""
+def write_curves(bag, frames: np.ndarray, channels: list[tuple[str, int, str, np.ndarray]],
+                 sampled: bool = False) -> None:
+    """Bulk-fill F-curves: ``channels`` = [(data_path, index, group, values (F,))] at whole
+    ``frames`` (F,), linear interpolation, the keys inside runs of equal values left out
+    (:func:`kept_keys`). With ``sampled``, each curve is then turned into Blender's baked form,
+    one sample point per frame (FCurve.convert_to_samples, the Graph Editor's *Keys to Samples*):
+    the same curve at every frame (samples interpolate linearly too) in a quarter of the memory
+    and a fifth of the file, one curve's keys at a time."""
     groups: dict[str, object] = {}
     for path, index, group, values in channels:
         try:
@@ -72,14 +77,17 @@ def write_curves(bag, frames: np.ndarray, channels: list[tuple[str, int, str, np
         fc.keyframe_points.foreach_set("co", co)
         fc.keyframe_points.foreach_set("interpolation", np.full(n, LINEAR, dtype=np.int32))
         fc.update()
+        if sampled:
+            fc.convert_to_samples(int(frames[0]), int(frames[-1]) + 1)
 
 
 def bake_armature(obj: bpy.types.Object, bones: list[int], rot: np.ndarray, root: int, root_loc: np.ndarray,
-                  name: str, start: int = 1) -> bpy.types.Action:
+                  name: str, start: int = 1, sampled: bool = False) -> bpy.types.Action:
     """Key quaternion channels for ``bones`` (rot (F, K, 4), in ``bones`` order) and the location of
     ``root`` (F, 3).
 
-    Quaternions are made sign-continuous first; curves are grouped per bone; ``start`` is the first frame.
+    Quaternions are made sign-continuous first; curves are grouped per bone; ``start`` is the first
+    frame; ``sampled``: sample points instead of keys (:func:`write_curves`).
     """
     F = rot.shape[0]
     frames = np.arange(start, start + F, dtype=np.float64)
@@ -95,12 +103,13 @@ def bake_armature(obj: bpy.types.Object, bones: list[int], rot: np.ndarray, root
         chans += [(path, i, names[b], q[:, i]) for i in range(4)]
     path = f'pose.bones["{_esc(names[root])}"].location'
     chans += [(path, i, names[root], root_loc[:, i]) for i in range(3)]
-    write_curves(bag, frames, chans)
+    write_curves(bag, frames, chans, sampled)
     return action
 
 
-def bake_object(obj: bpy.types.Object, p: np.ndarray, q: np.ndarray, name: str) -> bpy.types.Action:
-    """Key an object's location (F, 3) and quaternion rotation (F, 4)."""
+def bake_object(obj: bpy.types.Object, p: np.ndarray, q: np.ndarray, name: str,
+                sampled: bool = False) -> bpy.types.Action:
+    """Key an object's location (F, 3) and quaternion rotation (F, 4) (``sampled``: see :func:`write_curves`)."""
     obj.rotation_mode = "QUATERNION"
     F = p.shape[0]
     frames = np.arange(1, F + 1, dtype=np.float64)
@@ -108,7 +117,7 @@ def bake_object(obj: bpy.types.Object, p: np.ndarray, q: np.ndarray, name: str) 
     q = rq.qcontinuous(q, axis=0)
     chans = [("location", i, "Object Transforms", p[:, i]) for i in range(3)]
     chans += [("rotation_quaternion", i, "Object Transforms", q[:, i]) for i in range(4)]
-    write_curves(bag, frames, chans)
+    write_curves(bag, frames, chans, sampled)
     return action
 
 

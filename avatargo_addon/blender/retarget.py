@@ -75,9 +75,12 @@ def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options
         scene.frame_start, scene.frame_end = 1, F
     changes["muted_constraints"] = rigio.mute_constraints(arm, rig, sv.setup.out_bones)
     arm.matrix_world = Matrix.Diagonal((sv.calib.scale,) * 3 + (1.0,)) @ arm.matrix_world
+    sampled = opts.sampled(F)
+    if sampled:
+        opts.say(f"baking sample points, not keys ({F / opts.fps / 60:.0f}-minute take; --curves keys for keys)")
     action = bake.bake_armature(arm, list(sv.setup.out_bones), sv.rot, sv.setup.loc_bone, sv.loc,
-                                name=f"AvatarGo {os.path.basename(log_path)}")
-    keys = {"armature": bake.key_count(action)}
+                                name=f"AvatarGo {os.path.basename(log_path)}", sampled=sampled)
+    keys = {"armature": bake.point_count(action)}
     _tag(arm, sv, log_path)
     timings["bake_s"] = time.perf_counter() - t
     timings["bake_frames_per_s"] = F / max(timings["bake_s"], 1e-9)
@@ -97,14 +100,15 @@ def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options
     if inputs.out_ext is not None and out_path is not None:
         t = time.perf_counter()
         if inputs.out_ext == ".blend":
-            empties = add_device_empties(inputs.log, sv.calib, sv.times, sv.dev_p, sv.dev_q)
-            keys["device_empties"] = sum(bake.key_count(e.animation_data.action) for e in empties)
+            empties = add_device_empties(inputs.log, sv.calib, sv.times, sv.dev_p, sv.dev_q, sampled)
+            keys["device_empties"] = sum(bake.point_count(e.animation_data.action) for e in empties)
             if sv.setup.grip is not None:
                 add_held_controllers(arm, rig, sv.setup)
         write_output(out_path, inputs.out_ext, arm, F)
         timings["write_s"] = time.perf_counter() - t
         opts.say(f"wrote {out_path}")
-    report["keyframes"] = keys  # runs of equal values keep only their ends (bake.kept_keys)
+    report["curves"] = "samples" if sampled else "keys"
+    report["keyframes"] = keys  # keys (runs of equal values keep only their ends: bake.kept_keys) or samples
     timings["total_s"] = time.perf_counter() - t_all
     report["timings"] = {k: round(v, 4) for k, v in timings.items()}
     if opts.report:
@@ -154,8 +158,10 @@ def _tag(arm, sv: Solved, log_path: str) -> None:
         )
 
 
-def add_device_empties(log: TrackerLog, calib: Calibration, times: np.ndarray, P: np.ndarray, Q: np.ndarray) -> list:
-    """Six animated empties showing the devices (the paper's view of the tracking devices)."""
+def add_device_empties(log: TrackerLog, calib: Calibration, times: np.ndarray, P: np.ndarray, Q: np.ndarray,
+                       sampled: bool = False) -> list:
+    """Six animated empties showing the devices (the paper's view of the tracking devices);
+    ``sampled``: sample points instead of keys (:func:`.bake.write_curves`)."""
     coll = bpy.data.collections.new("AvatarGo Devices")
     bpy.context.scene.collection.children.link(coll)
     out = []
@@ -167,7 +173,7 @@ def add_device_empties(log: TrackerLog, calib: Calibration, times: np.ndarray, P
         e["avatargo_device"] = dev
         e["avatargo_role"] = r
         coll.objects.link(e)
-        bake.bake_object(e, P[:, k], Q[:, k], name=f"AvatarGo device {r}")
+        bake.bake_object(e, P[:, k], Q[:, k], name=f"AvatarGo device {r}", sampled=sampled)
         out.append(e)
     return out
 

@@ -34,6 +34,13 @@ OUT_EXTENSIONS = (".blend", ".fbx", ".bvh")
 CHUNK = 4096  # frames per solve call, for progress on long logs
 
 
+#: ``--curves``: how the baked F-curves hold the take
+CURVE_MODES = ("auto", "keys", "samples")
+#: with ``--curves auto``, takes longer than this (seconds) are baked as sample points: an hour's
+#: take holds 13.8 million keys at 70 bytes each, and Blender holds them twice while saving
+SAMPLED_AFTER_S = 600.0
+
+
 @dataclass
 class Options:
     """``avatargo retarget``'s options (the panel's *Retarget Log* sets some of them)."""
@@ -54,6 +61,8 @@ class Options:
     finger_descent: str = "gauss-newton"
     own_scene: bool = True  # the CLI owns its scene (fps, frame range); the add-on never changes the user's
     filter: OneEuro | None = None  # the One Euro filter on every device's samples (None: off)
+    curves: str = "auto"  # the baked F-curves: keys, samples, or auto (see :meth:`sampled`)
+    read_workers: int = 1  # processes that parse a long log (read_log's workers; the CLI's retarget: the cores)
 
     def validate(self) -> None:
         """One-line errors for values no run can use."""
@@ -65,6 +74,15 @@ class Options:
             raise AvatarGoError(f"--finger-curl {self.finger_curl:g}: must be between 10 and 150 degrees")
         if self.controller is not None:
             fg.controller_for(self.controller, "--controller")
+        if self.curves not in CURVE_MODES:
+            raise AvatarGoError(f"--curves {self.curves}: must be one of {', '.join(CURVE_MODES)}")
+
+    def sampled(self, frames: int) -> bool:
+        """Whether a take of ``frames`` frames is baked as sample points rather than keys: with
+        ``--curves auto``, takes longer than :data:`SAMPLED_AFTER_S` (their keys would hold
+        gigabytes while Blender edits and saves them; an animator turns samples back into keys
+        with the Graph Editor's *Channel > Samples to Keys*)."""
+        return self.curves == "samples" or (self.curves == "auto" and frames / self.fps > SAMPLED_AFTER_S)
 
     def say(self, msg: str) -> None:
         """Progress on stderr, unless quiet."""
@@ -93,7 +111,7 @@ def load_inputs(log_path: str, out_path: str | None, opts: Options, timings: dic
         check_output(opts.report, (".json",))
     opts.validate()
     t = time.perf_counter()
-    log = read_log(log_path, require_full_set=True)
+    log = read_log(log_path, require_full_set=True, workers=opts.read_workers)
     timings["read_log_s"] = time.perf_counter() - t
     opts.say(f"read {log.rows} samples from {len(log.devices)} devices ({log.t1 - log.t0:.1f} s)")
     if opts.filter is not None:

@@ -118,6 +118,17 @@ def _parse_float_column(path: str, name: str, col: list[str], lines: np.ndarray,
     """
     try:
         if optional:
+            uniq = set(col)
+            if 4 * len(uniq) < len(col):
+                # few distinct values (the trackers' empty fields, a trigger at rest): each is
+                # converted once, the column looked up
+                table = {u: float(u) if u.strip() else np.nan for u in uniq}
+                vals = np.fromiter(map(table.__getitem__, col), dtype=np.float64, count=len(col))
+                bad_u = {u for u, v in table.items() if u.strip() and not np.isfinite(v)}
+                if bad_u:
+                    i = next(i for i, x in enumerate(col) if x in bad_u)
+                    raise _fail(path, int(lines[i]), f"column '{name}': non-finite value '{col[i].strip()}'")
+                return vals
             vals = np.array([float(x) if x else np.nan for x in col], dtype=np.float64)
         else:
             vals = np.fromiter(map(float, col), dtype=np.float64, count=len(col))
@@ -147,22 +158,99 @@ def _parse_float_column(path: str, name: str, col: list[str], lines: np.ndarray,
     return vals
 
 
-def read_log(path: str | os.PathLike, require_full_set: bool = False) -> TrackerLog:
+def read_log(path: str | os.PathLike, require_full_set: bool = False, workers: int = 1) -> TrackerLog:
     """Read a version-1 tracker log. Raises :class:`LogFormatError` with file and line on bad input.
 
     Vectorised: the body is split once and every numeric column is converted in one C-level pass.
     Non-unit quaternions are normalised; zero quaternions, NaN/inf, time going backwards for a
-    device, unknown classes or roles and missing or unknown columns are errors.
+    device, unknown classes or roles and missing or unknown columns are errors. With ``workers``
+    above 1, a log of more than :data:`PARALLEL_READ_ROWS` rows is parsed in that many parts at
+    once, in spawned processes (the headless command line: inside Blender's UI an add-on's
+    modules cannot be imported by a fresh interpreter, so it reads in one); the result is the
+    same, array for array.
     """
     try:
-        return _read_log(path, require_full_set, verify_fields=False)
+        return _read_log(path, require_full_set, verify_fields=False, workers=workers)
     except LogFormatError:
         # the fast path counts fields per line only when the total is off; a bad line can hide
         # behind another one, so on any error read again, checking every line, for the right message
         return _read_log(path, require_full_set, verify_fields=True)
 
 
-def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bool) -> TrackerLog:
+#: rows from which ``read_log(..., workers=N)`` parses in parallel (below, starting a process
+#: costs more than it saves: about 0.3 s against 3.5 us a row)
+PARALLEL_READ_ROWS = 300_000
+
+
+def _parse_part(path: str, header: list[str], text: str | list[str], line_no: np.ndarray, verify_fields: bool,
+                dev_index: dict[str, int]) -> list[dict]:
+    """Body lines (one string; or in a one-item list, taken from it so that it is freed once split)
+    -> their chunks' columns (:func:`_parse_rows`, READ_CHUNK_ROWS at a time)."""
+    lines = (text.pop() if isinstance(text, list) else text).split("\n")
+    del text
+    return [_parse_rows(path, header, lines[a : a + READ_CHUNK_ROWS], line_no[a : a + READ_CHUNK_ROWS],
+                        verify_fields, dev_index) for a in range(0, len(lines), READ_CHUNK_ROWS)]
+
+
+def _parse_part_apart(path: str, header: list[str], text: str, line_no: np.ndarray,
+                      verify_fields: bool) -> tuple[list[dict], list[str]]:
+    """:func:`_parse_part` in a worker process: its chunks, and its device ids in the order its
+    codes number them."""
+    dev_index: dict[str, int] = {}
+    parts = _parse_part(path, header, text, line_no, verify_fields, dev_index)
+    return parts, list(dev_index)
+
+
+def _parse_body(path: str, header: list[str], box: list[str], line_no: np.ndarray, verify_fields: bool,
+                dev_index: dict[str, int], workers: int) -> list[dict]:
+    """The body's chunks in file order, device codes through ``dev_index`` (first appearance). The
+    body's text comes in a one-item list ``box`` and is taken from it (freed as it is split)."""
+    n = line_no.shape[0]
+    workers = max(1, min(int(workers), n // max(PARALLEL_READ_ROWS // 2, 1)))
+    if workers == 1:
+        return _parse_part(path, header, box, line_no, verify_fields, dev_index)
+    body_text = box.pop()
+    import concurrent.futures as cf  # noqa: PLC0415 - only long logs on the command line get here
+    import multiprocessing as mp  # noqa: PLC0415
+
+    # cut at line ends near equal shares of the text; part k starts at row starts[k]
+    cuts, starts, pos = [], [0], 0
+    for k in range(1, workers):
+        c = body_text.find("\n", max(pos, len(body_text) * k // workers))
+        if c < 0:
+            break
+        starts.append(starts[-1] + body_text.count("\n", pos, c) + 1)
+        cuts.append(c)
+        pos = c + 1
+    bounds = [0, *(c + 1 for c in cuts), len(body_text) + 1]
+    texts = [body_text[bounds[k] : bounds[k + 1] - 1] for k in range(len(bounds) - 1)]
+    del body_text
+    starts.append(n)
+    try:
+        pool = cf.ProcessPoolExecutor(max_workers=len(texts) - 1, mp_context=mp.get_context("spawn"))
+    except (OSError, ValueError):
+        return _parse_part(path, header, "\n".join(texts), line_no, verify_fields, dev_index)
+    try:
+        futures = [pool.submit(_parse_part_apart, path, header, texts[k], line_no[starts[k] : starts[k + 1]],
+                               verify_fields) for k in range(1, len(texts))]
+        mine = texts[:1]
+        del texts[:]
+        out = _parse_part(path, header, mine, line_no[: starts[1]], verify_fields, dev_index)
+        for fut in futures:
+            try:
+                chunks, ids = fut.result()
+            except cf.process.BrokenProcessPool:
+                raise LogFormatError(f"{path}: a reader process died") from None
+            remap = np.array([dev_index.setdefault(u, len(dev_index)) for u in ids] or [0], dtype=np.int64)
+            for ch in chunks:
+                ch["dev"] = remap[ch["dev"]]
+            out.extend(chunks)
+        return out
+    finally:
+        pool.shutdown(wait=False, cancel_futures=True)
+
+
+def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bool, workers: int = 1) -> TrackerLog:
     """See :func:`read_log`."""
     path = os.fspath(path)
     try:
@@ -175,7 +263,7 @@ def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bo
     except UnicodeDecodeError as exc:
         raise LogFormatError(f"{path}: not UTF-8 text (byte {exc.start})") from None
     del raw
-    if not text.strip():
+    if not text or text.isspace():
         raise LogFormatError(f"{path}: empty file")
     if "\r" in text:
         text = text.replace("\r\n", "\n").replace("\r", "\n")
@@ -190,7 +278,7 @@ def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bo
     all_lines = text[:head_end].split("\n")
     if all_lines and all_lines[-1] == "":
         all_lines.pop()
-    body_text = text[head_end:]
+    body_end = len(text)
 
     meta: dict[str, str] = {}
     i = 0
@@ -227,11 +315,14 @@ def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bo
     if not text.endswith("\n") and meta.get("source", "").startswith(LIVE_SOURCE):
         # a live recording ends every row with a newline: a last line without one was cut off
         # when the recording was killed; it is dropped, the rows before it are whole
-        body_text = body_text[: body_text.rfind("\n") + 1]
+        body_end = max(text.rfind("\n", head_end) + 1, head_end)
         meta["cut_last_line"] = "dropped (the recording was interrupted)"
-    body_text = body_text.rstrip("\n")
+    while body_end > head_end and text[body_end - 1] == "\n":
+        body_end -= 1
+    body_text = text[head_end:body_end]  # the one copy of the body (the text is freed)
+    del text
     line_no: np.ndarray | None = None  # file line of each row, when blank lines were skipped
-    if "\n\n" in body_text or (body_text and not body_text.strip()):
+    if "\n\n" in body_text or (body_text and body_text.isspace()):
         body = body_text.split("\n")  # blank lines (rare) are skipped
         keep = np.array([bool(x.strip()) for x in body], dtype=bool)
         line_no = np.arange(header_line + 1, header_line + 1 + len(body))[keep]
@@ -243,14 +334,10 @@ def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bo
         line_no = np.arange(header_line + 1, header_line + 1 + n_all)
     # the body in chunks of READ_CHUNK_ROWS lines: the fields of a chunk at a time, never the whole
     # file's (an hour of six devices is two million rows)
-    lines = body_text.split("\n")
-    del body_text
     dev_index: dict[str, int] = {}
-    parts = []
-    for start in range(0, len(lines), READ_CHUNK_ROWS):
-        chunk = lines[start : start + READ_CHUNK_ROWS]
-        parts.append(_parse_rows(path, header, chunk, line_no[start : start + len(chunk)], verify_fields, dev_index))
-    del lines
+    box = [body_text]
+    del body_text
+    parts = _parse_body(path, header, box, line_no, verify_fields, dev_index, workers)
     num = {k: np.concatenate([pt["num"][k] for pt in parts]) for k in parts[0]["num"]}
     valid = np.concatenate([pt["valid"] for pt in parts])
     analog = {k: np.concatenate([pt["analog"][k] for pt in parts]) for k in parts[0]["analog"]}
@@ -269,7 +356,7 @@ def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bo
                 j = int(np.argmax(big))
                 raise _fail(path, int(line_no[j]), f"column '{name}': {num[name][j]:g} is beyond ±{bound:g}{what}")
     q = np.stack((num["qw"], num["qx"], num["qy"], num["qz"]), axis=-1)
-    qn = np.linalg.norm(q, axis=-1)
+    qn = np.sqrt(num["qw"] ** 2 + num["qx"] ** 2 + num["qy"] ** 2 + num["qz"] ** 2)
     if (qn < 1e-9).any():
         j = int(np.argmax(qn < 1e-9))
         raise _fail(path, int(line_no[j]), "zero quaternion (qw, qx, qy, qz are all 0)")
