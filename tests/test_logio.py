@@ -132,15 +132,16 @@ def test_a_long_log_read_in_parallel_is_the_same_log(tmp_path, cmu_log_path, mon
     import avatargo_addon.core.logio as logio
 
     serial = read_log(cmu_log_path)
-    monkeypatch.setattr(logio, "PARALLEL_READ_ROWS", 1000)  # the real log is far below two million rows
+    monkeypatch.setattr(logio, "PARALLEL_READ_BYTES", 1000)  # the real log is far below two million rows
     rows_here = []  # the rows this process parses itself
-    real = logio._parse_part
-    monkeypatch.setattr(logio, "_parse_part", lambda *a: rows_here.append(len(a[3])) or real(*a))
+    real = logio._parse_rows
+    monkeypatch.setattr(logio, "_parse_rows", lambda *a: rows_here.append(len(a[3])) or real(*a))
     lines = open(cmu_log_path, encoding="utf-8").read().split("\n")
     body = [i for i, s in enumerate(lines) if s and not s.startswith("#")][1:]
     assert len(body) > 3000
+    rows_here.clear()
     _same_log(serial, read_log(cmu_log_path, workers=3))
-    assert 0.3 < rows_here[-1] / len(body) < 0.36  # a third here, two in spawned processes
+    assert 0.3 < sum(rows_here) / len(body) < 0.36  # a third here, two in spawned processes
     # a late device: its first row in the last third of the file
     late = lines[:]
     j = body[-10]
@@ -149,6 +150,11 @@ def test_a_long_log_read_in_parallel_is_the_same_log(tmp_path, cmu_log_path, mon
     a, b = read_log(p), read_log(p, workers=3)
     assert list(b.devices)[-1] == "LATE"
     _same_log(a, b)
+    # blank lines (skipped, the rows keeping their line numbers): read in one
+    blank = lines[:]
+    blank.insert(body[-15], "")
+    p = write(tmp_path, "\n".join(blank), "blank.csv")
+    _same_log(read_log(p), read_log(p, workers=3))
     # a bad value in the last part: the serial reader's message, line and all
     bad = lines[:]
     j = body[-20]

@@ -55,10 +55,11 @@ def write_curves(bag, frames: np.ndarray, channels: list[tuple[str, int, str, np
                  sampled: bool = False) -> None:
     """Bulk-fill F-curves: ``channels`` = [(data_path, index, group, values (F,))] at whole
     ``frames`` (F,), linear interpolation, the keys inside runs of equal values left out
-    (:func:`kept_keys`). With ``sampled``, each curve is then turned into Blender's baked form,
-    one sample point per frame (FCurve.convert_to_samples, the Graph Editor's *Keys to Samples*):
-    the same curve at every frame (samples interpolate linearly too) in a quarter of the memory
-    and a fifth of the file, one curve's keys at a time."""
+    (:func:`kept_keys`). With ``sampled``, each curve is instead keyed on every frame and turned
+    into Blender's baked form, one sample point per frame (FCurve.convert_to_samples, the Graph
+    Editor's *Keys to Samples*): the same values at every frame (samples interpolate linearly
+    between frames, as the keys do) in a quarter of the memory and a fifth of the file, one
+    curve's keys at a time."""
     groups: dict[str, object] = {}
     for path, index, group, values in channels:
         try:
@@ -68,6 +69,16 @@ def write_curves(bag, frames: np.ndarray, channels: list[tuple[str, int, str, np
             if group not in groups:
                 groups[group] = bag.groups.get(group) or bag.groups.new(group)
             fc.group = groups[group]
+        if sampled:
+            # a key on every frame, sampled at every frame: each sample is its key's value, exactly
+            # (no interpolation or handles come into it)
+            co = np.empty(2 * frames.shape[0], dtype=np.float32)
+            co[0::2] = frames
+            co[1::2] = values
+            fc.keyframe_points.add(frames.shape[0])
+            fc.keyframe_points.foreach_set("co", co)
+            fc.convert_to_samples(int(frames[0]), int(frames[-1]) + 1)
+            continue
         keep = kept_keys(values)
         n = int(keep.sum())
         co = np.empty(2 * n, dtype=np.float32)
@@ -77,8 +88,6 @@ def write_curves(bag, frames: np.ndarray, channels: list[tuple[str, int, str, np
         fc.keyframe_points.foreach_set("co", co)
         fc.keyframe_points.foreach_set("interpolation", np.full(n, LINEAR, dtype=np.int32))
         fc.update()
-        if sampled:
-            fc.convert_to_samples(int(frames[0]), int(frames[-1]) + 1)
 
 
 def bake_armature(obj: bpy.types.Object, bones: list[int], rot: np.ndarray, root: int, root_loc: np.ndarray,

@@ -21,7 +21,6 @@ from ..core.calibration import Calibration
 from ..core.devices import DEVICE_ROLES
 from ..core.errors import OutputError
 from ..core.files import tmp_beside, write_json_atomic
-from ..core.logio import TrackerLog
 from ..core.skeleton import Rig
 from ..core.solve import Pose, SolverSetup
 from . import bake, rigio, verify
@@ -66,6 +65,8 @@ def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options
     timings["import_rig_s"] = time.perf_counter() - t
     sv = solve_log(inputs, rig, opts, timings)
     F = sv.times.shape[0]
+    out_ext = inputs.out_ext
+    del inputs  # the log's samples (an hour's: a third of a gigabyte) are not needed past the solve
 
     t = time.perf_counter()
     scene = bpy.context.scene
@@ -97,14 +98,14 @@ def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options
     if warn:
         report["warnings"].append(warn)
         opts.warn(warn)
-    if inputs.out_ext is not None and out_path is not None:
+    if out_ext is not None and out_path is not None:
         t = time.perf_counter()
-        if inputs.out_ext == ".blend":
-            empties = add_device_empties(inputs.log, sv.calib, sv.times, sv.dev_p, sv.dev_q, sampled)
+        if out_ext == ".blend":
+            empties = add_device_empties(sv.calib, sv.dev_p, sv.dev_q, sampled)
             keys["device_empties"] = sum(bake.point_count(e.animation_data.action) for e in empties)
             if sv.setup.grip is not None:
                 add_held_controllers(arm, rig, sv.setup)
-        write_output(out_path, inputs.out_ext, arm, F)
+        write_output(out_path, out_ext, arm, F)
         timings["write_s"] = time.perf_counter() - t
         opts.say(f"wrote {out_path}")
     report["curves"] = "samples" if sampled else "keys"
@@ -158,8 +159,7 @@ def _tag(arm, sv: Solved, log_path: str) -> None:
         )
 
 
-def add_device_empties(log: TrackerLog, calib: Calibration, times: np.ndarray, P: np.ndarray, Q: np.ndarray,
-                       sampled: bool = False) -> list:
+def add_device_empties(calib: Calibration, P: np.ndarray, Q: np.ndarray, sampled: bool = False) -> list:
     """Six animated empties showing the devices (the paper's view of the tracking devices);
     ``sampled``: sample points instead of keys (:func:`.bake.write_curves`)."""
     coll = bpy.data.collections.new("AvatarGo Devices")

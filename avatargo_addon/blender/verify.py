@@ -72,7 +72,7 @@ def check_bake(arm, rig: Rig, pose: Pose, capture_frame: int | None) -> dict:
     F = pose.hips_pos.shape[0]
     frames = check_frames(F, capture_frame)
     bones = effector_bones(rig)
-    want = pose.pos[frames - 1][:, bones]
+    want = pose[frames - 1].heads(bones)
     got = np.empty_like(want)
     for k, f in enumerate(frames):
         scene.frame_set(int(f))
@@ -87,7 +87,7 @@ def check_now(arm, rig: Rig, pose: Pose) -> dict:
     bpy.context.view_layer.update()
     bones = effector_bones(rig)
     got = evaluated_heads(arm, bones, rig)
-    return summary(np.linalg.norm(got - pose.pos[0, bones], axis=-1)[None], np.array([0]))
+    return summary(np.linalg.norm(got - pose.heads(bones)[0], axis=-1)[None], np.array([0]))
 
 
 def warning(check: dict) -> str | None:

@@ -766,6 +766,18 @@ def point_sdf(hands: Hands, g: GripTarget, t: np.ndarray) -> np.ndarray:
     return capsule_sdf(pts, g.a[:, :, None, :], g.b[:, :, None, :], g.radius)[0]
 
 
+def distinct_rows(a: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The distinct rows of a 2-D array, in order of first appearance: (first, inverse, counts),
+    so that ``a[first][inverse]`` is ``a``. Rows are compared bit for bit, through a dict of their
+    bytes: linear time (``np.unique(axis=0)`` sorts them: seconds for an hour's grips)."""
+    a = np.ascontiguousarray(a)
+    rows = a.view(np.dtype((np.void, a.dtype.itemsize * a.shape[1]))).ravel().tolist()
+    index: dict[bytes, int] = {}
+    inv = np.fromiter((index.setdefault(r, len(index)) for r in rows), dtype=np.int64, count=len(rows))
+    first = np.unique(inv, return_index=True)[1]
+    return first, inv, np.bincount(inv, minlength=len(index))
+
+
 def metrics(hands: Hands, g: GripTarget, t: np.ndarray) -> dict[str, dict[str, float]]:
     """Per hand: mean |SDF| of the finger joints the grip moves (mm; the index points a released
     trigger holds off the handle are measured against that lift instead), the largest penetration
@@ -775,7 +787,7 @@ def metrics(hands: Hands, g: GripTarget, t: np.ndarray) -> dict[str, dict[str, f
     # and lift once, weighted by how many frames hold it
     lift = np.broadcast_to(g.lift, t.shape)
     rows = np.concatenate((t.reshape(F, -1), lift.reshape(F, -1)), axis=1)
-    _, first, counts = np.unique(rows, axis=0, return_index=True, return_counts=True)
+    first, _, counts = distinct_rows(rows)
     gu = g.take(first) if g.lift.shape[0] == F else g
     sdf = point_sdf(hands, gu, t[first])
     d = sdf - lift[first]

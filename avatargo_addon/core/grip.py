@@ -200,11 +200,9 @@ def solve_fingers(
         # a frame's grip depends on its hands' trigger values alone: each distinct pair is solved
         # once and shared (bit for bit what solving every frame gives; a take whose triggers rest
         # for minutes solves a few thousand grips, not one per frame)
-        key = np.nan_to_num(trigger[:, grip.devices], nan=-1.0)
-        _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
+        first, inv, _ = fg.distinct_rows(np.nan_to_num(trigger[:, grip.devices], nan=-1.0))
         if first.size < frames:
             t, steps, conv = solve_fingers(grip, first.size, trigger[first], iters=iters)
-            inv = inv.reshape(-1)
             return t[inv], steps[inv], conv[inv]
     g = grip.target(trigger, frames)
     if grip.opts.mode == "paper":

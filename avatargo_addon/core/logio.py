@@ -164,7 +164,7 @@ def read_log(path: str | os.PathLike, require_full_set: bool = False, workers: i
     Vectorised: the body is split once and every numeric column is converted in one C-level pass.
     Non-unit quaternions are normalised; zero quaternions, NaN/inf, time going backwards for a
     device, unknown classes or roles and missing or unknown columns are errors. With ``workers``
-    above 1, a log of more than :data:`PARALLEL_READ_ROWS` rows is parsed in that many parts at
+    above 1, a log of more than :data:`PARALLEL_READ_BYTES` is parsed in that many parts at
     once, in spawned processes (the headless command line: inside Blender's UI an add-on's
     modules cannot be imported by a fresh interpreter, so it reads in one); the result is the
     same, array for array.
@@ -177,70 +177,85 @@ def read_log(path: str | os.PathLike, require_full_set: bool = False, workers: i
         return _read_log(path, require_full_set, verify_fields=True)
 
 
-#: rows from which ``read_log(..., workers=N)`` parses in parallel (below, starting a process
-#: costs more than it saves: about 0.3 s against 3.5 us a row)
-PARALLEL_READ_ROWS = 300_000
+#: bytes of body from which ``read_log(..., workers=N)`` parses in parallel (about 300,000 rows,
+#: 9 minutes of six devices at 90 Hz; below, starting a process costs more than it saves: about
+#: 0.3 s against 3 us a row)
+PARALLEL_READ_BYTES = 32 << 20
+#: characters of body parsed at a time (about 70,000 rows: their fields are Python strings until
+#: converted, never the whole file's)
+READ_CHUNK_CHARS = 8 << 20
 
 
-def _parse_part(path: str, header: list[str], text: str | list[str], line_no: np.ndarray, verify_fields: bool,
-                dev_index: dict[str, int]) -> list[dict]:
-    """Body lines (one string; or in a one-item list, taken from it so that it is freed once split)
-    -> their chunks' columns (:func:`_parse_rows`, READ_CHUNK_ROWS at a time)."""
-    lines = (text.pop() if isinstance(text, list) else text).split("\n")
-    del text
-    return [_parse_rows(path, header, lines[a : a + READ_CHUNK_ROWS], line_no[a : a + READ_CHUNK_ROWS],
-                        verify_fields, dev_index) for a in range(0, len(lines), READ_CHUNK_ROWS)]
+class _ReadInOneError(Exception):
+    """The body cannot be read in parallel (a part has blank lines, no process can be started or
+    one died): it is read in one instead (blank lines are skipped, the rows keep their numbers)."""
 
 
-def _parse_part_apart(path: str, header: list[str], text: str, line_no: np.ndarray,
-                      verify_fields: bool) -> tuple[list[dict], list[str]]:
+def _parse_part(path: str, header: list[str], box: list[str], line_no: np.ndarray | int, verify_fields: bool,
+                dev_index: dict[str, int], no_blanks: bool = False) -> list[dict]:
+    """Body rows (one string, in a one-item list ``box``, taken from it so that it is freed as it
+    is parsed) -> their chunks' columns (:func:`_parse_rows`, READ_CHUNK_CHARS at a time).
+    ``line_no``: the file line of each row, or of the first (the rows follow one another)."""
+    text = box.pop()
+    if no_blanks and ("\n\n" in text or text.startswith("\n") or text.endswith("\n")):
+        raise _ReadInOneError
+    out, pos, row = [], 0, 0
+    while pos < len(text):
+        end = text.find("\n", pos + READ_CHUNK_CHARS)
+        end = len(text) if end < 0 else end
+        chunk = text[pos:end]
+        n = chunk.count("\n") + 1
+        lines = (np.arange(line_no + row, line_no + row + n) if isinstance(line_no, int)
+                 else line_no[row : row + n])
+        out.append(_parse_rows(path, header, chunk, lines, verify_fields, dev_index))
+        pos, row = end + 1, row + n
+    return out
+
+
+def _parse_part_apart(path: str, header: list[str], text: str, first_line: int) -> tuple[list[dict], list[str]]:
     """:func:`_parse_part` in a worker process: its chunks, and its device ids in the order its
     codes number them."""
     dev_index: dict[str, int] = {}
-    parts = _parse_part(path, header, text, line_no, verify_fields, dev_index)
+    parts = _parse_part(path, header, [text], first_line, False, dev_index, no_blanks=True)
     return parts, list(dev_index)
 
 
-def _parse_body(path: str, header: list[str], box: list[str], line_no: np.ndarray, verify_fields: bool,
-                dev_index: dict[str, int], workers: int) -> list[dict]:
-    """The body's chunks in file order, device codes through ``dev_index`` (first appearance). The
-    body's text comes in a one-item list ``box`` and is taken from it (freed as it is split)."""
-    n = line_no.shape[0]
-    workers = max(1, min(int(workers), n // max(PARALLEL_READ_ROWS // 2, 1)))
-    if workers == 1:
-        return _parse_part(path, header, box, line_no, verify_fields, dev_index)
-    body_text = box.pop()
+def _parse_parallel(path: str, header: list[str], box: list[str], start: int, end: int, first_line: int,
+                    dev_index: dict[str, int], workers: int) -> list[dict]:
+    """The body ``text[start:end]`` (the file's text, in a one-item list ``box``, taken from it)
+    parsed in ``workers`` parts at once: this process parses the first, spawned processes the
+    others. The chunks in file order, device codes through ``dev_index`` (first appearance).
+    Raises :class:`_ReadInOneError` if a part has blank lines, and LogFormatError on any bad row (the
+    caller reads again in one, for the message); the line numbers of the later parts are not
+    known here (the caller numbers the rows once all are read)."""
     import concurrent.futures as cf  # noqa: PLC0415 - only long logs on the command line get here
     import multiprocessing as mp  # noqa: PLC0415
 
-    # cut at line ends near equal shares of the text; part k starts at row starts[k]
-    cuts, starts, pos = [], [0], 0
-    for k in range(1, workers):
-        c = body_text.find("\n", max(pos, len(body_text) * k // workers))
+    text = box.pop()
+    cuts, pos = [start], start
+    for k in range(1, workers):  # at line ends near equal shares of the text
+        c = text.find("\n", max(pos, start + (end - start) * k // workers), end)
         if c < 0:
             break
-        starts.append(starts[-1] + body_text.count("\n", pos, c) + 1)
-        cuts.append(c)
+        cuts.append(c + 1)
         pos = c + 1
-    bounds = [0, *(c + 1 for c in cuts), len(body_text) + 1]
-    texts = [body_text[bounds[k] : bounds[k + 1] - 1] for k in range(len(bounds) - 1)]
-    del body_text
-    starts.append(n)
+    cuts.append(end + 1)
+    texts = [text[cuts[k] : cuts[k + 1] - 1] for k in range(len(cuts) - 1)]
+    del text
     try:
         pool = cf.ProcessPoolExecutor(max_workers=len(texts) - 1, mp_context=mp.get_context("spawn"))
     except (OSError, ValueError):
-        return _parse_part(path, header, "\n".join(texts), line_no, verify_fields, dev_index)
+        raise _ReadInOneError from None  # no processes here: read in one
     try:
-        futures = [pool.submit(_parse_part_apart, path, header, texts[k], line_no[starts[k] : starts[k + 1]],
-                               verify_fields) for k in range(1, len(texts))]
+        futures = [pool.submit(_parse_part_apart, path, header, texts[k], first_line) for k in range(1, len(texts))]
         mine = texts[:1]
         del texts[:]
-        out = _parse_part(path, header, mine, line_no[: starts[1]], verify_fields, dev_index)
+        out = _parse_part(path, header, mine, first_line, False, dev_index, no_blanks=True)
         for fut in futures:
             try:
                 chunks, ids = fut.result()
             except cf.process.BrokenProcessPool:
-                raise LogFormatError(f"{path}: a reader process died") from None
+                raise _ReadInOneError from None  # a worker died (out of memory?): read in one
             remap = np.array([dev_index.setdefault(u, len(dev_index)) for u in ids] or [0], dtype=np.int64)
             for ch in chunks:
                 ch["dev"] = remap[ch["dev"]]
@@ -250,9 +265,8 @@ def _parse_body(path: str, header: list[str], box: list[str], line_no: np.ndarra
         pool.shutdown(wait=False, cancel_futures=True)
 
 
-def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bool, workers: int = 1) -> TrackerLog:
-    """See :func:`read_log`."""
-    path = os.fspath(path)
+def _decoded(path: str) -> str:
+    """The file's text: UTF-8 (a byte-order mark dropped), its line ends made ``\\n``."""
     try:
         with open(path, "rb") as fh:
             raw = fh.read()
@@ -267,6 +281,13 @@ def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bo
         raise LogFormatError(f"{path}: empty file")
     if "\r" in text:
         text = text.replace("\r\n", "\n").replace("\r", "\n")
+    return text
+
+
+def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bool, workers: int = 1) -> TrackerLog:
+    """See :func:`read_log`."""
+    path = os.fspath(path)
+    text = _decoded(path)
     # metadata and header are at the top: split only those lines, keep the body as one string
     head_end = 0
     while True:
@@ -319,26 +340,36 @@ def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bo
         meta["cut_last_line"] = "dropped (the recording was interrupted)"
     while body_end > head_end and text[body_end - 1] == "\n":
         body_end -= 1
-    body_text = text[head_end:body_end]  # the one copy of the body (the text is freed)
-    del text
-    line_no: np.ndarray | None = None  # file line of each row, when blank lines were skipped
-    if "\n\n" in body_text or (body_text and body_text.isspace()):
-        body = body_text.split("\n")  # blank lines (rare) are skipped
-        keep = np.array([bool(x.strip()) for x in body], dtype=bool)
-        line_no = np.arange(header_line + 1, header_line + 1 + len(body))[keep]
-        body_text = "\n".join(x for x, k in zip(body, keep) if k)
-    if not body_text:
-        raise _fail(path, None, "no samples after the header")
-    if line_no is None:
-        n_all = body_text.count("\n") + 1
-        line_no = np.arange(header_line + 1, header_line + 1 + n_all)
-    # the body in chunks of READ_CHUNK_ROWS lines: the fields of a chunk at a time, never the whole
-    # file's (an hour of six devices is two million rows)
     dev_index: dict[str, int] = {}
-    box = [body_text]
-    del body_text
-    parts = _parse_body(path, header, box, line_no, verify_fields, dev_index, workers)
-    num = {k: np.concatenate([pt["num"][k] for pt in parts]) for k in parts[0]["num"]}
+    parts: list[dict] | None = None
+    if workers > 1 and not verify_fields and body_end - head_end >= PARALLEL_READ_BYTES:
+        box = [text]
+        del text
+        try:
+            parts = _parse_parallel(path, header, box, head_end, body_end, header_line + 1, dev_index, workers)
+        except _ReadInOneError:
+            dev_index.clear()
+            text = box.pop() if box else _decoded(path)
+        else:
+            line_no = np.arange(header_line + 1, header_line + 1 + sum(pt["dev"].shape[0] for pt in parts))
+    if parts is None:
+        body_text = text[head_end:body_end]  # the one copy of the body (the text is freed)
+        del text
+        if "\n\n" in body_text or (body_text and body_text.isspace()):
+            body = body_text.split("\n")  # blank lines (rare) are skipped; the rows keep their lines
+            keep = np.array([bool(x.strip()) for x in body], dtype=bool)
+            line_no = np.arange(header_line + 1, header_line + 1 + len(body))[keep]
+            body_text = "\n".join(x for x, k in zip(body, keep) if k)
+        else:
+            line_no = np.arange(header_line + 1, header_line + 2 + body_text.count("\n"))
+        if not body_text:
+            raise _fail(path, None, "no samples after the header")
+        box = [body_text]
+        del body_text
+        parts = _parse_part(path, header, box, line_no, verify_fields, dev_index)
+    t = np.concatenate([pt["t"] for pt in parts])
+    p = np.concatenate([pt["p"] for pt in parts])
+    q = np.concatenate([pt["q"] for pt in parts])
     valid = np.concatenate([pt["valid"] for pt in parts])
     analog = {k: np.concatenate([pt["analog"][k] for pt in parts]) for k in parts[0]["analog"]}
     dev_c = np.concatenate([pt["dev"] for pt in parts])
@@ -346,25 +377,6 @@ def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bo
     role_c = np.concatenate([pt["role"] for pt in parts]) if "role" in header else None
     del parts
     dev_u = list(dev_index)
-
-    for names, bound, what in ((("px", "py", "pz"), MAX_POSITION_M, "m: no tracked room is that large"),
-                               (("qw", "qx", "qy", "qz"), MAX_QUATERNION, ": not an orientation"),
-                               (("t",), MAX_TIME_S, " s: not a time in seconds")):
-        for name in names:
-            big = np.abs(num[name]) > bound
-            if big.any():
-                j = int(np.argmax(big))
-                raise _fail(path, int(line_no[j]), f"column '{name}': {num[name][j]:g} is beyond ±{bound:g}{what}")
-    q = np.stack((num["qw"], num["qx"], num["qy"], num["qz"]), axis=-1)
-    qn = np.sqrt(num["qw"] ** 2 + num["qx"] ** 2 + num["qy"] ** 2 + num["qz"] ** 2)
-    if (qn < 1e-9).any():
-        j = int(np.argmax(qn < 1e-9))
-        raise _fail(path, int(line_no[j]), "zero quaternion (qw, qx, qy, qz are all 0)")
-    off = np.abs(qn - 1.0) > 1e-6  # leave (nearly) unit quaternions bit-exact, so logs round-trip
-    q[off] = q[off] / qn[off, None]
-    p = np.stack((num["px"], num["py"], num["pz"]), axis=-1)
-    t = num["t"]
-    del num
 
     order = np.argsort(dev_c, kind="stable")
     bounds = np.searchsorted(dev_c[order], np.arange(len(dev_u) + 1))
@@ -406,21 +418,20 @@ def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bo
     return log
 
 
-#: rows parsed at a time by :func:`read_log` (their fields are Python strings until converted)
-READ_CHUNK_ROWS = 100_000
 ROLE_VALUES = (*DEVICE_ROLES, "")
 
 
-def _parse_rows(path: str, header: list[str], body: list[str], line_no: np.ndarray, verify_fields: bool,
+def _parse_rows(path: str, header: list[str], text: str, line_no: np.ndarray, verify_fields: bool,
                 dev_index: dict[str, int]) -> dict:
-    """One chunk of body lines -> its columns as arrays; device ids coded through ``dev_index``
-    (shared by the chunks, in order of first appearance), classes and roles as small codes."""
+    """One chunk of body rows (``text``, one row a line, ``line_no`` their file lines) -> its
+    columns as arrays: times, positions and (unit) quaternions checked; device ids coded through
+    ``dev_index`` (shared by the chunks, in order of first appearance), classes and roles as
+    small codes."""
     ncol = len(header)
-    n = len(body)
-    text = "\n".join(body)
+    n = line_no.shape[0]
     if '"' in text:
         # line by line: a stray quote must not join lines into one row
-        rows = [next(csv.reader([line]), []) for line in body]
+        rows = [next(csv.reader([line]), []) for line in text.split("\n")]
         lens = np.fromiter((len(r) for r in rows), dtype=np.int64, count=n)
         flat = [f for r in rows for f in r] if (lens == ncol).all() else []
     else:
@@ -464,6 +475,22 @@ def _parse_rows(path: str, header: list[str], body: list[str], line_no: np.ndarr
 
     num = {name: _parse_float_column(path, name, col[name], line_no, optional=False)
            for name in ("t", "px", "py", "pz", "qw", "qx", "qy", "qz")}
+    for names, bound, what in ((("px", "py", "pz"), MAX_POSITION_M, "m: no tracked room is that large"),
+                               (("qw", "qx", "qy", "qz"), MAX_QUATERNION, ": not an orientation"),
+                               (("t",), MAX_TIME_S, " s: not a time in seconds")):
+        for name in names:
+            big = np.abs(num[name]) > bound
+            if big.any():
+                j = int(np.argmax(big))
+                raise _fail(path, int(line_no[j]), f"column '{name}': {num[name][j]:g} is beyond ±{bound:g}{what}")
+    q = np.stack((num["qw"], num["qx"], num["qy"], num["qz"]), axis=-1)
+    qn = np.sqrt(num["qw"] ** 2 + num["qx"] ** 2 + num["qy"] ** 2 + num["qz"] ** 2)
+    if (qn < 1e-9).any():
+        j = int(np.argmax(qn < 1e-9))
+        raise _fail(path, int(line_no[j]), "zero quaternion (qw, qx, qy, qz are all 0)")
+    off = np.abs(qn - 1.0) > 1e-6  # leave (nearly) unit quaternions bit-exact, so logs round-trip
+    q[off] = q[off] / qn[off, None]
+    p = np.stack((num["px"], num["py"], num["pz"]), axis=-1)
     valid = np.ones(n, dtype=bool)
     if "valid" in col:
         vv = text_column("valid", ("1", "0", ""))
@@ -486,7 +513,7 @@ def _parse_rows(path: str, header: list[str], body: list[str], line_no: np.ndarr
     dev = np.fromiter(map(dev_index.__getitem__, devs), dtype=np.int64, count=n)
     cls = coded(text_column("class", CLASSES), CLASSES)
     role = coded(text_column("role", ROLE_VALUES), ROLE_VALUES) if "role" in col else np.zeros(0, np.int8)
-    return {"num": num, "valid": valid, "analog": analog, "dev": dev, "cls": cls, "role": role}
+    return {"t": num["t"], "p": p, "q": q, "valid": valid, "analog": analog, "dev": dev, "cls": cls, "role": role}
 
 
 def _fmt(a: np.ndarray) -> list[str]:

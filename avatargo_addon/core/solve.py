@@ -448,6 +448,19 @@ class Pose:
             self._pos = _fk_anchor(self.setup.rig, self.setup.ref_pos, self.deltas, self.setup.hips, self.hips_pos)
         return self._pos
 
+    def heads(self, bones: list[int]) -> np.ndarray:
+        """(F, len(bones), 3) the heads of ``bones`` only, world: forward kinematics along their
+        chains alone (the report's residuals and Blender's check want six joints, not every bone)."""
+        if self._pos is not None:
+            return self._pos[:, bones]
+        rig = self.setup.rig
+        need = np.zeros(len(rig.parents), dtype=bool)
+        for b in bones:
+            while b >= 0 and not need[b]:
+                need[b] = True
+                b = int(rig.parents[b])
+        return _fk_anchor(rig, self.setup.ref_pos, self.deltas, self.setup.hips, self.hips_pos, need)[:, bones]
+
     @property
     def rot(self) -> np.ndarray:
         """(F, B, 4) bone orientations, world."""
@@ -503,12 +516,19 @@ class Pose:
         )
 
 
-def _fk_anchor(rig: Rig, ref: np.ndarray, D: np.ndarray, anchor: int, anchor_pos: np.ndarray) -> np.ndarray:
+def _fk_anchor(rig: Rig, ref: np.ndarray, D: np.ndarray, anchor: int, anchor_pos: np.ndarray,
+               need: np.ndarray | None = None) -> np.ndarray:
+    """Bone heads (..., B, 3) from the deltas ``D``, the ``anchor`` bone's head at ``anchor_pos``;
+    with ``need`` (B,) only those bones (and they must include their ancestors) are placed."""
     lead = D.shape[:-2]
     pos = np.broadcast_to(ref, lead + ref.shape).copy()
     if rig.parents[anchor] < 0:
         pos[..., anchor, :] = anchor_pos
     for lvl in rig.levels:
+        if need is not None:
+            lvl = lvl[need[lvl]]
+            if not lvl.size:
+                continue
         par = rig.parents[lvl]
         pos[..., lvl, :] = pos[..., par, :] + rq.qrot(D[..., par, :], ref[lvl] - ref[par])
         if rig.depth[anchor] > 0 and anchor in lvl:
@@ -735,7 +755,13 @@ def to_basis(setup: SolverSetup, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
     # above the hips stays at rest), written on the bone Blender moves it with (setup.loc_bone)
     loc = rq.qrot(setup.loc_rot, pose.hips_pos - setup.out_loc) / setup.out_scale - setup.loc_rest
     if setup.grip is not None and pose.fingers is not None:
-        rot = np.concatenate((rot, fg.basis_quats(setup.grip.hands, pose.fingers)), axis=1)
+        fingers = pose.fingers
+        if fingers.shape[0] > 1:  # frames holding the same grip (the same trigger values) share it
+            first, inv, _ = fg.distinct_rows(fingers.reshape(fingers.shape[0], -1))
+            fq = fg.basis_quats(setup.grip.hands, fingers[first])[inv]
+        else:
+            fq = fg.basis_quats(setup.grip.hands, fingers)
+        rot = np.concatenate((rot, fq), axis=1)
     return rot, loc
 
 
@@ -751,5 +777,5 @@ def residuals(setup: SolverSetup, pose: Pose) -> dict[str, np.ndarray]:
     d = np.empty((F, len(DEVICE_ROLES)))
     for a in range(0, F, RESIDUAL_CHUNK):
         part = pose if F <= RESIDUAL_CHUNK else pose[a : a + RESIDUAL_CHUNK]
-        d[a : a + RESIDUAL_CHUNK] = np.linalg.norm(part.pos[:, joints] - part.targets, axis=-1)
+        d[a : a + RESIDUAL_CHUNK] = np.linalg.norm(part.heads(joints) - part.targets, axis=-1)
     return {role: d[:, k] for k, role in enumerate(DEVICE_ROLES)}
