@@ -132,6 +132,43 @@ def test_held_runs_bake_to_two_keys_and_blender_evaluates_every_frame_as_solved(
     bpy.data.actions.remove(action)
 
 
+def test_a_take_baked_as_samples_is_the_keyed_take_frame_for_frame(tmp_path, cmu_log_path):
+    """``--curves samples`` (the default for takes over 10 minutes) writes Blender's sampled
+    F-curves: no keys, one point a frame, and Blender evaluates every curve of every object to
+    the keyed take's values at every frame."""
+    import bpy
+
+    from avatargo_addon.blender.bake import channelbag_for
+    from avatargo_addon.core.batch import SAMPLED_AFTER_S, Options
+
+    curves = {}
+    for mode in ("keys", "samples"):
+        out, rep = tmp_path / f"{mode}.blend", tmp_path / f"{mode}.json"
+        r = run_cli("retarget", RIGS["mixamo"], cmu_log_path, "-o", str(out), "--report", str(rep), "--curves", mode)
+        assert r.returncode == 0, r.stderr
+        report = json.loads(rep.read_text())
+        assert report["curves"] == mode and report["blender_check"]["worst"]["mm"] <= 0.5
+        assert ("baking sample points" in r.stderr) == (mode == "samples")
+        bpy.ops.wm.open_mainfile(filepath=str(out))
+        frames = np.arange(1, report["frames"] + 1)
+        got = {}
+        for ob in bpy.data.objects:
+            ad = ob.animation_data
+            if ad is None or ad.action is None:
+                continue
+            for fc in channelbag_for(ad.action, ad.action_slot).fcurves:
+                if mode == "samples":
+                    assert len(fc.keyframe_points) == 0 and len(fc.sampled_points) == frames.size
+                got[ob.name, fc.data_path, fc.array_index] = np.array([fc.evaluate(f) for f in frames])
+        curves[mode] = got
+    assert curves["keys"].keys() == curves["samples"].keys() and len(curves["keys"]) > 100
+    for k, v in curves["keys"].items():
+        assert np.array_equal(v, curves["samples"][k]), k
+    limit = round(SAMPLED_AFTER_S * 30)  # frames at 30 fps
+    assert not Options().sampled(limit) and Options().sampled(limit + 1)
+    assert Options(curves="samples").sampled(2) and not Options(curves="keys").sampled(10**6)
+
+
 @pytest.fixture(scope="module")
 def figure2(tmp_path_factory, cmu_log_path, cmu_clip, performer_avatar):
     from avatargo_addon.blender import retarget

@@ -155,8 +155,8 @@ def _only_finished_files(folder, allowed: set[str]) -> None:
 
 @SLOW
 @given(flag=st.sampled_from(RETARGET_FLAGS), value=flag_values,
-       choice=st.sampled_from(["--controller", "--grip-fit", "--offsets", "--finger-descent", None]),
-       cval=st.sampled_from(["wiimote", "", "INDEX", "palm", "fixed", "paper", "nan"]))
+       choice=st.sampled_from(["--controller", "--grip-fit", "--offsets", "--finger-descent", "--curves", None]),
+       cval=st.sampled_from(["wiimote", "", "INDEX", "palm", "fixed", "paper", "nan", "samples"]))
 def test_every_retarget_flag_gives_a_result_or_one_line(tmp_path_factory, cmu_log_path, flag, value, choice, cval):
     d = tmp_path_factory.mktemp("fz")
     out = d / "out.bvh"

@@ -55,11 +55,11 @@ def write_curves(bag, frames: np.ndarray, channels: list[tuple[str, int, str, np
                  sampled: bool = False) -> None:
     """Bulk-fill F-curves: ``channels`` = [(data_path, index, group, values (F,))] at whole
     ``frames`` (F,), linear interpolation, the keys inside runs of equal values left out
-    (:func:`kept_keys`). With ``sampled``, each curve is instead keyed on every frame and turned
-    into Blender's baked form, one sample point per frame (FCurve.convert_to_samples, the Graph
-    Editor's *Keys to Samples*): the same values at every frame (samples interpolate linearly
-    between frames, as the keys do) in a quarter of the memory and a fifth of the file, one
-    curve's keys at a time."""
+    (:func:`kept_keys`). With ``sampled`` (``frames`` must then be consecutive), each curve is
+    instead Blender's baked form, one sample point per frame (as FCurve.convert_to_samples, the
+    Graph Editor's *Keys to Samples*, makes them): the same values at every frame (samples
+    interpolate linearly between frames, as the keys do) in a quarter of the memory and a fifth
+    of the file."""
     groups: dict[str, object] = {}
     for path, index, group, values in channels:
         try:
@@ -70,14 +70,16 @@ def write_curves(bag, frames: np.ndarray, channels: list[tuple[str, int, str, np
                 groups[group] = bag.groups.get(group) or bag.groups.new(group)
             fc.group = groups[group]
         if sampled:
-            # a key on every frame, sampled at every frame: each sample is its key's value, exactly
-            # (no interpolation or handles come into it)
+            # Blender makes sample points only by sampling keys: two keys sampled at every frame
+            # give the points, then one bulk write sets their values (five times faster than
+            # sampling a key on every frame)
+            fc.keyframe_points.add(2)
+            fc.keyframe_points.foreach_set("co", (float(frames[0]), 0.0, float(frames[-1]), 0.0))
+            fc.convert_to_samples(int(frames[0]), int(frames[-1]) + 1)
             co = np.empty(2 * frames.shape[0], dtype=np.float32)
             co[0::2] = frames
             co[1::2] = values
-            fc.keyframe_points.add(frames.shape[0])
-            fc.keyframe_points.foreach_set("co", co)
-            fc.convert_to_samples(int(frames[0]), int(frames[-1]) + 1)
+            fc.sampled_points.foreach_set("co", co)
             continue
         keep = kept_keys(values)
         n = int(keep.sum())
