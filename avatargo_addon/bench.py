@@ -440,20 +440,22 @@ def _long_rows(rig_path: str) -> list[tuple[str, str, str]]:
                 with open(rep, encoding="utf-8") as fh:
                     r = json.load(fh)
                 tm, keys = r["timings"], r.get("keyframes", {})
+                what = "keyframes" if r.get("curves") == "keys" else "sample points"
                 detail = ("; read {:.1f}, solve {:.1f}, bake {:.1f}, Blender's check {:.1f}, write {:.1f} s; "
-                          "{:.1f}M keyframes (armature {:.1f}M, device empties {:.1f}M)").format(
+                          "{:.1f}M {} (armature {:.1f}M, device empties {:.1f}M)").format(
                     tm["read_log_s"], tm["solve_s"], tm["bake_s"], tm["blender_check_s"], tm.get("write_s", 0.0),
-                    sum(keys.values()) / 1e6, keys.get("armature", 0) / 1e6, keys.get("device_empties", 0) / 1e6)
+                    sum(keys.values()) / 1e6, what, keys.get("armature", 0) / 1e6,
+                    keys.get("device_empties", 0) / 1e6)
             rows.append((f"retarget a {minutes}-minute log end to end (own process)", f"{dt:.1f} s",
                          f"peak {mb:,.0f} MB" + ("" if rc == 0 else f"; exit {rc}") + detail))
     rows.append(_blend_write_row())
     return rows
 
 
-def blend_write_probe(compress: bool) -> None:
-    """In a fresh process: key 5 million keyframes on an empty, save a .blend, print the resident
-    memory (MB) the keys added and how far the peak rose above that while saving
-    (see :func:`_blend_write_row`)."""
+def blend_write_probe(sampled: bool) -> None:
+    """In a fresh process: 5 million keyframes (or sample points) on an empty, saved as a .blend as
+    ``retarget`` saves it; print the resident memory (MB) they added, how far the peak rose above
+    that while saving, and the seconds the save took (see :func:`_blend_write_row`)."""
     import resource  # noqa: PLC0415
 
     def rss() -> float:
@@ -466,31 +468,33 @@ def blend_write_probe(compress: bool) -> None:
     F = 100_000
     chans = [(f'["p{c}"]', 0, "g", np.sin(np.arange(F) * 0.01 * (c + 1)).astype(np.float32)) for c in range(50)]
     a = rss()
-    bake.write_curves(bag, np.arange(1, F + 1, dtype=np.float64), chans)
+    bake.write_curves(bag, np.arange(1, F + 1, dtype=np.float64), chans, sampled)
     del chans
     b = rss()
     with tempfile.TemporaryDirectory() as d, rigio.quiet():
-        bpy.ops.wm.save_as_mainfile(filepath=os.path.join(d, "k.blend"), copy=True, compress=compress)
-    print(b - a, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0 - b)
+        t = time.perf_counter()
+        bpy.ops.wm.save_as_mainfile(filepath=os.path.join(d, "k.blend"), copy=True)
+        t = time.perf_counter() - t
+    print(b - a, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0 - b, t)
 
 
 def _blend_write_row() -> tuple[str, str, str]:
-    """What Blender's own .blend writer costs in memory, with and without compression."""
+    """What Blender's own .blend writer costs in memory, for keys and for sample points."""
     import subprocess  # noqa: PLC0415
 
     out = []
-    for compress in (False, True):
-        probe = f"from avatargo_addon.bench import blend_write_probe as f; f({compress})"
+    for sampled in (False, True):
+        probe = f"from avatargo_addon.bench import blend_write_probe as f; f({sampled})"
         p = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=False,
                            cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
         try:
-            keys_mb, save_mb = (float(v) for v in p.stdout.split()[-2:])
+            added, saving, secs = (float(v) for v in p.stdout.split()[-3:])
         except ValueError:
-            return ("Blender's .blend writer and keyframes", "not measured", p.stderr.strip()[-200:])
-        out.append((keys_mb, save_mb))
-    return ("Blender's .blend writer and keyframes", f"{out[0][0] * 1e6 / 5e6:.0f} B/key",
-            (f"5M keys take {out[0][0]:.0f} MB; saving adds {out[0][1]:.0f} MB more uncompressed, "
-             f"{out[1][1]:.0f} MB compressed (the writer holds another copy of the animation)"))
+            return ("Blender's .blend writer: keyframes and sample points", "not measured", p.stderr.strip()[-200:])
+        out.append((added, saving, secs))
+    (k, ks, kt), (s, ss, st) = out
+    return ("Blender's .blend writer: keyframes / sample points", f"{k * 1e6 / 5e6:.0f} / {s * 1e6 / 5e6:.0f} B each",
+            f"5M take {k:.0f} / {s:.0f} MB; saving adds {ks:.0f} / {ss:.0f} MB and takes {kt:.2f} / {st:.2f} s")
 
 
 def _throughput_rows(rig_path: str) -> list[tuple[str, str, str]]:
