@@ -380,7 +380,7 @@ class Session:
         for :data:`.rings.STALE_S` (switched off, out of battery) or that the source reports
         disconnected is left out: it holds its last pose."""
         devs = self.source.devices
-        gone = np.array([not devs[r].connected for r in self.rings.role_rows.tolist()])
+        gone = [not devs[r].connected for r in self.rings.role_rows.tolist()]
         t, self._stale = self.rings.solve_time(gone, self.opts.predict)
         return t
 

@@ -22,6 +22,7 @@ WINDOW = 32  # newest samples per device the general sampling looks at (held pos
 #: a role device that has sent nothing for this long (seconds of source time) is left out of the
 #: solve time and held at its last pose, while the others keep driving the avatar
 STALE_S = 0.25
+_REC = 10  # a sample's record in the rings: t, p (3), q (4), trigger, arrival
 #: with prediction, a device behind the moment solved is extrapolated at most this far (seconds)
 #: past its newest sample (about three samples at 90 Hz); further, it holds
 PREDICT_MAX_S = 0.035
@@ -33,13 +34,15 @@ class DeviceRings:
     ``count``, how many samples each device has sent in all."""
 
     def __init__(self, devices: int = 0) -> None:
-        self.t = np.full((0, RING), -np.inf)
-        self.p = np.zeros((0, RING, 3))
-        self.q = np.zeros((0, RING, 4))
+        # one record per sample: t, p (3), q (4), trigger, arrival (time.perf_counter); t, p, q,
+        # trig and arr are views of it, so that the two newest samples of the six role devices
+        # come out in one gather (the per-tick sampling works on them as Python floats)
+        self.rec = np.zeros((0, RING, _REC))
         self.v = np.zeros((0, RING), dtype=bool)
-        self.trig = np.full((0, RING), np.nan)
-        self.arr = np.zeros((0, RING))  # when each sample arrived (time.perf_counter)
         self.count = np.zeros(0, dtype=np.int64)
+        self._views()
+        self._last: tuple[list, list] | None = None  # the role devices' two newest samples (see _two)
+        self._arrivals: tuple | None = None  # what the last fast sampling found for arrivals_at
         self.grow(devices)
         self._back = np.arange(WINDOW)[None, :]
         self._r6 = np.arange(len(DEVICE_ROLES))
@@ -53,19 +56,28 @@ class DeviceRings:
     def devices(self) -> int:
         return int(self.count.shape[0])
 
+    def _views(self) -> None:
+        self.t = self.rec[..., 0]
+        self.p = self.rec[..., 1:4]
+        self.q = self.rec[..., 4:8]
+        self.trig = self.rec[..., 8]
+        self.arr = self.rec[..., 9]
+
     def grow(self, devices: int) -> None:
         """Room for ``devices`` devices (grown, never shrunk, as devices appear)."""
         D = self.devices
         if devices <= D:
             return
         n = devices - D
-        self.t = np.concatenate((self.t, np.full((n, RING), -np.inf)))
-        self.p = np.concatenate((self.p, np.zeros((n, RING, 3))))
-        self.q = np.concatenate((self.q, np.tile(rq.IDENTITY, (n, RING, 1))))
+        new = np.zeros((n, RING, _REC))
+        new[..., 0] = -np.inf
+        new[..., 4] = 1.0  # identity orientations
+        new[..., 8] = np.nan
+        self.rec = np.concatenate((self.rec, new))
+        self._views()
         self.v = np.concatenate((self.v, np.zeros((n, RING), dtype=bool)))
-        self.trig = np.concatenate((self.trig, np.full((n, RING), np.nan)))
-        self.arr = np.concatenate((self.arr, np.zeros((n, RING))))
         self.count = np.concatenate((self.count, np.zeros(n, dtype=np.int64)))
+        self._last = None
 
     def ingest(self, s: Samples) -> tuple[Samples, int]:
         """Store a batch; samples not newer than their device's last one are dropped. Returns the
@@ -81,6 +93,7 @@ class DeviceRings:
             keep &= s.t > prev_t
         dropped = int((~keep).sum())
         self.last_keep = keep  # which samples of the batch were stored
+        self._last = None
         if dropped:
             s = s.select(keep)
             dev = s.dev
@@ -128,23 +141,37 @@ class DeviceRings:
         """The device row of each of :data:`DEVICE_ROLES` (from the calibration)."""
         self.role_rows = np.asarray(role_rows, dtype=np.int64)
         self._hand_rows = self.role_rows[self._hand_roles][:, None]
+        self._last = None
 
-    def solve_time(self, gone: np.ndarray, predict: bool = False) -> tuple[float, np.ndarray]:
+    def _two(self) -> tuple[list, list]:
+        """The two newest samples of each role device, newest first, as Python floats: records
+        (6, 2, 10) (see ``rec``) and validity (6, 2); one gather, kept until the next ingest."""
+        if self._last is None:
+            rows = self.role_rows
+            c = self.count[rows]
+            idx = np.stack(((c - 1) % RING, (c - 2) % RING), axis=1)
+            self._last = (self.rec[rows[:, None], idx].tolist(), self.v[rows[:, None], idx].tolist())
+        return self._last
+
+    def solve_time(self, gone: list[bool], predict: bool = False) -> tuple[float, np.ndarray]:
         """The newest moment all six role devices have reached (with ``predict``: the newest any has
         reached), and which role devices are left out: those that have sent nothing for
         :data:`STALE_S` and those in ``gone`` (6,) (disconnected): they hold their last pose (all of
         them stale counts as none)."""
-        rows = self.role_rows
-        newest = self.t[rows, (self.count[rows] - 1) % RING]
-        stale = (newest < newest.max() - STALE_S) | gone
-        if stale.all():
-            stale[:] = False
-        return float(newest[~stale].max() if predict else newest[~stale].min()), stale
+        newest = [r[0][0] for r in self._two()[0]]  # -inf for a device that sent nothing
+        old = max(newest) - STALE_S
+        stale = [n < old or g for n, g in zip(newest, gone)]
+        if all(stale):
+            stale = [False] * len(stale)
+        kept = [n for n, s in zip(newest, stale) if not s]
+        return float(max(kept) if predict else min(kept)), np.array(stale)
 
     def arrivals_at(self, t: float) -> tuple[np.ndarray, np.ndarray, float]:
         """(6,) the newest sample at or before source time ``t`` of each role device: when it
         arrived (``time.perf_counter``) and its time; and how far (seconds) the newest sample of any
         role device is ahead of ``t`` (what solving the moment all six have reached costs)."""
+        if self._arrivals is not None and self._arrivals[0] == t and self._last is not None:
+            return self._arrivals[1]
         rows = self.role_rows
         idx = (self.count[rows][:, None] - 1 - self._back) % RING
         tt = self.t[rows[:, None], idx]
@@ -162,39 +189,40 @@ class DeviceRings:
 
     def _sample_last_two(self, t: float, predict: bool = False):
         """The common case: every device's newest sample is at ``t`` (exact) or just after it, the
-        one before at or before ``t``, and the samples used are valid and carry their triggers."""
-        rows = self.role_rows
-        c = self.count[rows]
-        i0 = (c - 1) % RING
-        i1 = (c - 2) % RING
-        t0, t1 = self.t[rows, i0], self.t[rows, i1]
-        v0, v1 = self.v[rows, i0], self.v[rows, i1]
-        exact = t0 <= t
-        interp = ~exact & v0
-        if not ((exact & v0) | (~exact & (t1 <= t) & v1)).all():
-            return None  # lost tracking at t, or a device more than one sample ahead
-        ahead = exact & (t0 < t) & v1 & (t1 < t0) if predict else np.zeros(rows.size, dtype=bool)
-        if ahead.any():  # extrapolate from the sample before the newest, past it
-            interp = interp | ahead
-        tt = np.where(ahead, np.minimum(t, t0 + PREDICT_MAX_S), t)
-        a = np.where(interp, (tt - t1) / np.where(interp, t0 - t1, 1.0), 0.0)
-        use = np.where(exact & ~ahead, i0, i1)  # the sample at or before t
-        p = self.p[rows, use]
-        q = self.q[rows, use]
-        if interp.any():
-            p = p + a[:, None] * (self.p[rows, i0] - p)
-            q = np.where(interp[:, None], rq.qslerp(q, self.q[rows, i0], a), q)
-        trig = np.full(rows.size, np.nan)
-        h = self._hand_roles
-        hr = self._hand_rows[:, 0]
-        tr_use, tr_new = self.trig[hr, use[h]], self.trig[hr, i0[h]]
-        ih = interp[h]
-        if not (np.isfinite(tr_use).all() and (np.isfinite(tr_new) | ~ih).all()):
-            return None  # a trigger missing around t: batch interpolates over the ones that exist
-        v_use = np.minimum(np.maximum(tr_use, 0.0), 1.0)  # (np.clip costs twice this on six values)
-        v_new = np.minimum(np.maximum(tr_new, 0.0), 1.0)
-        trig[h] = np.minimum(np.maximum(np.where(ih, v_use + a[h] * (v_new - v_use), v_use), 0.0), 1.0)
-        return p[None], q[None], trig[None], np.zeros(rows.size, dtype=bool)
+        one before at or before ``t``, and the samples used are valid and carry their triggers.
+        Six devices, on Python floats (a numpy call costs a microsecond whatever its size)."""
+        recs, valid = self._two()
+        P, Q, trig, arrived, used_t = [], [], [math.nan] * len(recs), [], []
+        hands = self._hand_roles
+        for k, ((r0, r1), (v0, v1)) in enumerate(zip(recs, valid)):
+            t0, t1 = r0[0], r1[0]
+            exact = t0 <= t
+            if not ((exact and v0) or (not exact and t1 <= t and v1)):
+                return None  # lost tracking at t, or a device more than one sample ahead
+            ahead = predict and exact and t0 < t and v1 and t1 < t0  # extrapolate past the newest
+            interp = (not exact and v0) or ahead
+            use = r0 if exact and not ahead else r1  # the sample at or before t
+            a = (min(t, t0 + PREDICT_MAX_S) - t1) / (t0 - t1) if interp else 0.0
+            if interp:
+                P.append([x + a * (y - x) for x, y in zip(use[1:4], r0[1:4])])
+                Q.append(rq.qslerp_py(use[4:8], r0[4:8], a))
+            else:
+                P.append(use[1:4])
+                Q.append(use[4:8])
+            if k in hands:
+                tr_use, tr_new = use[8], r0[8]
+                if not (math.isfinite(tr_use) and (math.isfinite(tr_new) or not interp)):
+                    return None  # a trigger missing around t: batch interpolates over the ones that exist
+                v_use = min(max(tr_use, 0.0), 1.0)
+                v_new = min(max(tr_new, 0.0), 1.0) if interp else v_use
+                trig[k] = min(max(v_use + a * (v_new - v_use), 0.0), 1.0) if interp else v_use
+            at = r0 if exact else r1  # the newest sample at or before t
+            arrived.append(at[9])
+            used_t.append(at[0])
+        behind = max(r[0][0] for r in recs) - t
+        self._arrivals = (t, (np.array(arrived), np.array(used_t), float(behind)))
+        n = len(recs)
+        return np.array(P)[None], np.array(Q)[None], np.array(trig)[None], np.zeros(n, dtype=bool)
 
     def _sample(self, t: float):
         """The general case: the newest WINDOW samples of each device."""

@@ -379,6 +379,23 @@ def qslerp(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
     return out / np.maximum(np.sqrt(np.einsum("...i,...i->...", out, out))[..., None], _EPS)
 
 
+def qslerp_py(a: list, b: list, t: float) -> list:
+    """:func:`qslerp` of one pair on Python floats (the live sampling of six devices: a numpy call
+    costs a microsecond whatever its size)."""
+    d = a[0] * b[0] + a[1] * b[1] + a[2] * b[2] + a[3] * b[3]
+    sgn = -1.0 if d < 0 else 1.0
+    theta = math.acos(min(d * sgn, 1.0))
+    s = math.sin(theta)
+    if s < 1e-6:
+        wa, wb = 1.0 - t, t
+    else:
+        wa, wb = math.sin((1.0 - t) * theta) / s, math.sin(t * theta) / s
+    wb *= sgn
+    out = [wa * x + wb * y for x, y in zip(a, b)]
+    n = max(math.sqrt(out[0] * out[0] + out[1] * out[1] + out[2] * out[2] + out[3] * out[3]), _EPS)
+    return [x / n for x in out]
+
+
 def qcontinuous(q: np.ndarray, axis: int = 0) -> np.ndarray:
     """Flip signs along ``axis`` so consecutive quaternions are on the same hemisphere.
 
