@@ -224,3 +224,24 @@ def test_the_forearm_shares_the_hands_twist_without_moving_the_wrist(solved):
     assert tw[hand] == pytest.approx(80.0, abs=0.5)
     assert tw[upper] < tw[fore] < tw[hand]
     assert tw[fore] - tw[upper] == pytest.approx((tw[hand] - tw[upper]) / 2, abs=1.0)
+
+
+def test_one_frame_solves_equal_the_batch_solve(solved):
+    """The live tick solves one frame at a time (its spine on Python floats): every delta equals
+    the vectorised solve of the same frames within 1e-9, upright and with the head pulled 25 cm
+    down and forward (a crouch: the spine curls)."""
+    rig, tp, log, cal = solved
+    setup = prepare(rig, tp, cal)
+    times = np.arange(9.0, 14.0, 0.1)
+    P, Q = device_poses(log, cal, times)
+    crouch = P.copy()
+    crouch[:, 0] += np.array([0.0, 0.0, -0.25]) + 0.1 * rq.qrot(Q[:, 3], np.array([0.0, 1.0, 0.0]))
+    for P_ in (P, crouch):
+        batch = solve(setup, P_, Q).driven
+        one = np.concatenate([solve(setup, P_[k : k + 1], Q[k : k + 1]).driven for k in range(len(times))])
+        assert np.abs(one - batch).max() < 1e-9
+    # the crouch curls the chain: its top bone turns well away from the hips
+    chain, hips = setup.slot[setup.chain], setup.slot[setup.hips]
+    d = solve(setup, crouch, Q).driven
+    bend = np.degrees(2 * np.arccos(np.minimum(np.abs(np.einsum("fi,fi->f", d[:, chain[-1]], d[:, hips])), 1.0)))
+    assert np.median(bend) > 10.0

@@ -45,6 +45,8 @@ class DeviceRings:
         self._arrivals: tuple | None = None  # what the last fast sampling found for arrivals_at
         self.grow(devices)
         self._back = np.arange(WINDOW)[None, :]
+        self._newest_two = np.array([[1, 2]])
+        self._role_col = np.zeros((0, 1), dtype=np.int64)
         self._r6 = np.arange(len(DEVICE_ROLES))
         self._hand_roles = list(HAND_ROWS)
         self._hk = np.arange(len(HAND_ROWS))
@@ -141,16 +143,16 @@ class DeviceRings:
         """The device row of each of :data:`DEVICE_ROLES` (from the calibration)."""
         self.role_rows = np.asarray(role_rows, dtype=np.int64)
         self._hand_rows = self.role_rows[self._hand_roles][:, None]
+        self._role_col = self.role_rows[:, None]
         self._last = None
 
     def _two(self) -> tuple[list, list]:
         """The two newest samples of each role device, newest first, as Python floats: records
         (6, 2, 10) (see ``rec``) and validity (6, 2); one gather, kept until the next ingest."""
         if self._last is None:
-            rows = self.role_rows
-            c = self.count[rows]
-            idx = np.stack(((c - 1) % RING, (c - 2) % RING), axis=1)
-            self._last = (self.rec[rows[:, None], idx].tolist(), self.v[rows[:, None], idx].tolist())
+            rows = self._role_col
+            idx = (self.count[rows] - self._newest_two) % RING
+            self._last = (self.rec[rows, idx].tolist(), self.v[rows, idx].tolist())
         return self._last
 
     def solve_time(self, gone: list[bool], predict: bool = False) -> tuple[float, np.ndarray]:

@@ -379,6 +379,33 @@ def qslerp(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
     return out / np.maximum(np.sqrt(np.einsum("...i,...i->...", out, out))[..., None], _EPS)
 
 
+def dot_py(a: list, b: list) -> float:
+    """The dot product of two 3-vectors on Python floats (the one-frame helpers below and the
+    one-frame spine: a numpy call costs a microsecond whatever its size)."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def cross_py(a: list, b: list) -> list:
+    """:func:`cross` of two 3-vectors on Python floats."""
+    return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+
+
+def qrot_py(q: list, v: list) -> list:
+    """:func:`qrot` of one vector by one unit quaternion on Python floats."""
+    w, x, y, z = q
+    vx, vy, vz = v
+    tx, ty, tz = 2.0 * (y * vz - z * vy), 2.0 * (z * vx - x * vz), 2.0 * (x * vy - y * vx)
+    return [vx + w * tx + (y * tz - z * ty), vy + w * ty + (z * tx - x * tz), vz + w * tz + (x * ty - y * tx)]
+
+
+def qmul_py(a: list, b: list) -> list:
+    """:func:`qmul` of two quaternions on Python floats."""
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return [aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw]
+
+
 def qslerp_py(a: list, b: list, t: float) -> list:
     """:func:`qslerp` of one pair on Python floats (the live sampling of six devices: a numpy call
     costs a microsecond whatever its size)."""

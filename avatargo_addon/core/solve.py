@@ -14,6 +14,7 @@ Frames: every position and orientation here is in Blender world space; a bone's 
 """
 from __future__ import annotations
 
+import cmath
 import math
 from dataclasses import dataclass, field
 
@@ -128,6 +129,9 @@ class SolverSetup:
         ref_c = np.concatenate((self.ref_rot_c[[self.hips, self.head]], L["ref_rot_end_c"]))
         self.delta_q = rq.qmul(self.offs_q[self.delta_dev], ref_c)
         self.chain_dfr2 = (self.chain_frac[:, None] - self.chain_frac[None, :]) ** 2  # the spine's curl
+        # the same constants as Python floats, for one frame's spine (:func:`_spine_swing_one`)
+        self.spine_py = (self.spine_rel.tolist(), self.chain_frac.tolist(), self.forward0.tolist(),
+                         self.chain_dfr2.tolist())
         # to_basis: the hips' world position into the armature, then into the frame of the bone that
         # carries their location, less its rest head there
         self.loc_rot = rq.qmul(self.loc_frame_c, rq.qconj(self.out_rot))
@@ -338,10 +342,10 @@ def _limb_arrays(
     chest for arms: ``ref_is_chest`` (4, 1)); ``pole_alt`` (4, 2, 3) the reference pole and the
     fallback used when the pole lies along the limb; ``twist`` (4, 1) the forearm's share of the
     hand's twist; ``ref_rot_end_c`` (4, 4) the end bones' conjugated mannequin orientations;
-    ``shrug`` the arms whose clavicle turns with the arm (their limb index, FK row, delta slot and
-    parent's delta slot); ``l2_col`` (4, 1) the lower lengths as a column, ``end_vecs`` (4, 2, 3)
-    the mannequin's pole and lower segment carried by the end's rotation, and ``is_arm`` (4, 1)
-    (the elbows' swivel from the hands)."""
+    ``shrug`` the arms whose clavicle turns with the arm (their limb index, FK row, delta slot,
+    parent's delta slot and segment lengths ``l1``, ``l2_col``); ``l2_col`` (4, 1) the lower
+    lengths as a column, ``end_vecs`` (4, 2, 3) the mannequin's pole and lower segment carried by
+    the end's rotation, and ``is_arm`` (4, 1) (the elbows' swivel from the hands)."""
     is_leg = np.array([lb.kind == "leg" for lb in limbs])
     w_end = np.where(is_leg, KNEE_POLE_WEIGHTS[0], ELBOW_POLE_WEIGHTS[0])[:, None]
     w_ref = np.where(is_leg, KNEE_POLE_WEIGHTS[1], ELBOW_POLE_WEIGHTS[1])[:, None]
@@ -349,7 +353,7 @@ def _limb_arrays(
     alt = np.where(is_leg[:, None], fwd0, -UP)
     arms = [(k, shoulder_of[lb.side]) for k, lb in enumerate(limbs) if lb.kind == "arm" and lb.side in shoulder_of]
     bones = np.array([b for _, b in arms], dtype=np.int64)
-    return {
+    out = {
         "rows": np.array([pre_row[lb.a] for lb in limbs]),
         "dev": np.array([lb.device for lb in limbs]),
         "sa": slot[[lb.a for lb in limbs]],
@@ -377,6 +381,9 @@ def _limb_arrays(
             "parent_slots": slot_pre[rig.parents[bones]],
         },
     }
+    k = out["shrug"]["limbs"]
+    out["shrug"]["l1"], out["shrug"]["l2_col"] = out["l1"][k], out["l2_col"][k]  # their segment lengths
+    return out
 
 
 def _location_bone(rig: Rig, hips: int) -> tuple[int, np.ndarray]:
@@ -549,6 +556,8 @@ def _spine_swing(setup: SolverSetup, d_hips: np.ndarray, p_hips: np.ndarray, hea
     at the target in closed form. So the head joint lands on its target unless the target is
     beyond the chain's reach (then it points at it), and a spine the person holds straight turns
     as a whole at the hips, as the mocap's do."""
+    if d_hips.shape[0] == 1:  # the live tick: one frame, on Python floats
+        return np.array(_spine_swing_one(setup, d_hips[0].tolist(), p_hips[0].tolist(), head_t[0].tolist()))[None]
     rel = setup.spine_rel
     frac = setup.chain_frac
     r = rq.qrot(d_hips[:, None, :], rel)  # (F, n + 1, 3): the segments as the hips carry them
@@ -598,6 +607,55 @@ def _spine_swing(setup: SolverSetup, d_hips: np.ndarray, p_hips: np.ndarray, hea
     half = 0.5 * (phi[:, None] + b[:, None] * frac)  # (F, n)
     steps = np.concatenate((np.cos(half)[..., None], np.sin(half)[..., None] * k[:, None, :]), axis=-1)
     return rq.qmul(steps, d_hips[:, None, :])
+
+
+def _spine_swing_one(setup: SolverSetup, dh: list, ph: list, ht: list) -> list:
+    """:func:`_spine_swing` for one frame, step for step on Python floats: about 190 numpy calls
+    become a few dozen float operations (a numpy call costs a microsecond whatever its size). The
+    same results within rounding (tested against the vectorised path on mocap frames)."""
+    rel, frac, fwd0, dfr2 = setup.spine_py
+    r = [rq.qrot_py(dh, v) for v in rel]
+    th = [ht[i] - (ph[i] + r[0][i]) for i in range(3)]
+    r = r[1:]
+    reach = [sum(seg[i] for seg in r) for i in range(3)]
+    k = rq.cross_py(reach, th)
+    kn = math.sqrt(rq.dot_py(k, k))
+    fwd = rq.qrot_py(dh, fwd0)
+    nr, nt = math.sqrt(rq.dot_py(reach, reach)), math.sqrt(rq.dot_py(th, th))
+    if kn < 1e-6 * nr * nt:  # the target along the reach: bend in the plane of the body's forward
+        k = rq.cross_py(fwd, reach)
+        kn = math.sqrt(rq.dot_py(k, k))
+    k = [c / max(kn, 1e-300) for c in k]
+    e1 = [c / max(nr, 1e-12) for c in reach]
+    e2 = rq.cross_py(k, e1)
+    z = [complex(rq.dot_py(seg, e1), rq.dot_py(seg, e2)) for seg in r]
+    aim = math.atan2(rq.dot_py(th, e2), rq.dot_py(th, e1))
+    length2 = rq.dot_py(th, th)
+    Z = sum(z)
+    need = (Z * Z.conjugate()).real - length2
+    b = 0.0
+    if need > 0:
+        x, y = [v.real for v in z], [v.imag for v in z]
+        C = sum(x[i] * dfr2[i][j] * x[j] + y[i] * dfr2[i][j] * y[j] for i in range(len(z)) for j in range(len(z)))
+        side = 1.0 if rq.dot_py(fwd, e2) >= 0.0 else -1.0
+        c = min(math.sqrt(need / max(0.5 * C, 1e-12)), SPINE_CURL_MAX)
+        ifrac = [1j * f * side for f in frac]
+        for _ in range(SPINE_NEWTON_STEPS):
+            w = [v * cmath.exp(c * fi) for v, fi in zip(z, ifrac)]
+            Zb = sum(w)
+            g = (Zb * Zb.conjugate()).real - length2
+            slope = 2.0 * (Zb.conjugate() * sum(fi * wi for fi, wi in zip(ifrac, w))).real
+            step = min(max(g / (slope if slope != 0.0 else 1.0), -SPINE_CURL_STEP), SPINE_CURL_STEP)
+            c = min(max(c - step, 0.0), SPINE_CURL_MAX)
+        b = side * c
+        Z = sum(v * cmath.exp(b * (1j * f)) for v, f in zip(z, frac))
+    phi = aim - math.atan2(Z.imag, Z.real)
+    out = []
+    for f in frac:
+        half = 0.5 * (phi + b * f)
+        sn = math.sin(half)
+        out.append(rq.qmul_py([math.cos(half), sn * k[0], sn * k[1], sn * k[2]], dh))
+    return out
 
 
 def _limb_reach(a, l1, l2, t):
@@ -677,8 +735,8 @@ def solve(
         k = sh["limbs"]
         ps = pos[:, sh["rows"]]
         v = a[:, k] - ps
-        w = t[:, k] - L["l2_col"][k] * e_both[:, k, 1] - ps
-        R = L["l1"][k]
+        w = t[:, k] - sh["l2_col"] * e_both[:, k, 1] - ps
+        R = sh["l1"]
         nv, nw = rq.norm(v), rq.norm(w)
         theta = np.arccos(np.minimum(np.maximum(rq.dot(v, w)[..., 0] / np.maximum(nv * nw, 1e-12), -1.0), 1.0))
         c = (nw * nw + nv * nv - R * R) / np.maximum(2.0 * nv * nw, 1e-12)
