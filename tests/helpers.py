@@ -50,3 +50,19 @@ def long_legged_bvh(src: str, dst: str, factor: float) -> None:
     with open(dst, "w") as fh:
         fh.writelines(out)
 
+
+def blend_fcurves(path: str) -> dict:
+    """Open a .blend; (object, data path, index) -> F-curve, for every object's active action."""
+    import bpy
+
+    from avatargo_addon.blender.bake import channelbag_for
+
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    out = {}
+    for ob in bpy.data.objects:
+        ad = ob.animation_data
+        if ad is not None and ad.action is not None:
+            for fc in channelbag_for(ad.action, ad.action_slot).fcurves:
+                out[ob.name, fc.data_path, fc.array_index] = fc
+    return out
+

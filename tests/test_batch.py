@@ -11,6 +11,7 @@ import time
 import numpy as np
 import pytest
 from conftest import RIGS, run_cli
+from helpers import blend_fcurves
 
 
 @pytest.fixture(scope="module")
@@ -35,20 +36,11 @@ def _summary(out):
 
 def _keys(path):
     """Every F-curve's keyframes of every action in a .blend, exactly as stored."""
-    import bpy
-
-    bpy.ops.wm.open_mainfile(filepath=str(path))
-    from avatargo_addon.blender.bake import channelbag_for
-
     out = {}
-    for ob in bpy.data.objects:
-        ad = ob.animation_data
-        if ad is None or ad.action is None:
-            continue
-        for fc in channelbag_for(ad.action, ad.action_slot).fcurves:
-            co = np.empty(2 * len(fc.keyframe_points), dtype=np.float32)
-            fc.keyframe_points.foreach_get("co", co)
-            out[(ob.name, fc.data_path, fc.array_index)] = co
+    for key, fc in blend_fcurves(path).items():
+        co = np.empty(2 * len(fc.keyframe_points), dtype=np.float32)
+        fc.keyframe_points.foreach_get("co", co)
+        out[key] = co
     return out
 
 

@@ -11,7 +11,7 @@ import os
 import numpy as np
 import pytest
 from conftest import CMU_CLIP, RIGS, run_cli
-from helpers import flexion_deg, long_legged_bvh, performer_knee_flexion, truth_joints
+from helpers import blend_fcurves, flexion_deg, long_legged_bvh, performer_knee_flexion, truth_joints
 
 from avatargo_addon.core.bvh import guess_unit
 from avatargo_addon.core.logio import read_log
@@ -136,9 +136,6 @@ def test_a_take_baked_as_samples_is_the_keyed_take_frame_for_frame(tmp_path, cmu
     """``--curves samples`` (the default for takes over 10 minutes) writes Blender's sampled
     F-curves: no keys, one point a frame, and Blender evaluates every curve of every object to
     the keyed take's values at every frame."""
-    import bpy
-
-    from avatargo_addon.blender.bake import channelbag_for
     from avatargo_addon.core.batch import SAMPLED_AFTER_S, Options
 
     curves = {}
@@ -149,17 +146,12 @@ def test_a_take_baked_as_samples_is_the_keyed_take_frame_for_frame(tmp_path, cmu
         report = json.loads(rep.read_text())
         assert report["curves"] == mode and report["blender_check"]["worst"]["mm"] <= 0.5
         assert ("baking sample points" in r.stderr) == (mode == "samples")
-        bpy.ops.wm.open_mainfile(filepath=str(out))
         frames = np.arange(1, report["frames"] + 1)
         got = {}
-        for ob in bpy.data.objects:
-            ad = ob.animation_data
-            if ad is None or ad.action is None:
-                continue
-            for fc in channelbag_for(ad.action, ad.action_slot).fcurves:
-                if mode == "samples":
-                    assert len(fc.keyframe_points) == 0 and len(fc.sampled_points) == frames.size
-                got[ob.name, fc.data_path, fc.array_index] = np.array([fc.evaluate(f) for f in frames])
+        for key, fc in blend_fcurves(out).items():
+            if mode == "samples":
+                assert len(fc.keyframe_points) == 0 and len(fc.sampled_points) == frames.size
+            got[key] = np.array([fc.evaluate(f) for f in frames])
         curves[mode] = got
     assert curves["keys"].keys() == curves["samples"].keys() and len(curves["keys"]) > 100
     for k, v in curves["keys"].items():
