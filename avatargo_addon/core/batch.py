@@ -199,13 +199,16 @@ def solve_log(inputs: Inputs, rig: Rig, opts: Options, timings: dict[str, float]
     trig = sample_triggers(log, calib, times) if setup.grip is not None else None
     t = time.perf_counter()
     F = times.shape[0]
-    poses = []
-    for s in range(0, F, CHUNK):
+    poses, rots, locs = [], [], []
+    for s in range(0, F, CHUNK):  # a chunk at a time, its matrix_basis too (while its arrays are in cache)
         poses.append(solve(setup, P[s : s + CHUNK], Q[s : s + CHUNK], None if trig is None else trig[s : s + CHUNK]))
+        r, lc = to_basis(setup, poses[-1])
+        rots.append(r)
+        locs.append(lc)
         if F > CHUNK:
             opts.say(f"solved {min(F, s + CHUNK)}/{F} frames")
     pose = Pose.concat(poses)
-    rot, loc = to_basis(setup, pose)
+    rot, loc = (np.concatenate(rots), np.concatenate(locs)) if len(rots) > 1 else (rots[0], locs[0])
     timings["solve_s"] = time.perf_counter() - t
     timings["solve_us_per_frame"] = timings["solve_s"] / F * 1e6
     invalid = {r: int((~log.devices[calib.roles[r]].valid).sum()) for r in DEVICE_ROLES}
