@@ -95,7 +95,7 @@ def add_retarget_options(r: argparse.ArgumentParser) -> None:
         choices=CURVE_MODES,
         default="auto",
         help="the baked F-curves: keys, or samples (one point a frame, Blender's baked curves: a "
-        f"quarter of the memory); auto (default): samples for takes over {SAMPLED_AFTER_S / 60:g} minutes",
+        f"sixth of the memory); auto (default): samples for takes over {SAMPLED_AFTER_S / 60:g} minutes",
     )
 
 

@@ -58,8 +58,8 @@ def write_curves(bag, frames: np.ndarray, channels: list[tuple[str, int, str, np
     (:func:`kept_keys`). With ``sampled`` (``frames`` must then be consecutive), each curve is
     instead Blender's baked form, one sample point per frame (as FCurve.convert_to_samples, the
     Graph Editor's *Keys to Samples*, makes them): the same values at every frame (samples
-    interpolate linearly between frames, as the keys do) in a quarter of the memory and a fifth
-    of the file."""
+    interpolate linearly between frames, as the keys do) in a sixth of the memory (11 bytes a
+    point, 70 a key) and about a quarter of the file."""
     groups: dict[str, object] = {}
     for path, index, group, values in channels:
         try:

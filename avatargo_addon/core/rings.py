@@ -95,7 +95,7 @@ class DeviceRings:
             keep &= s.t > prev_t
         dropped = int((~keep).sum())
         self.last_keep = keep  # which samples of the batch were stored
-        self._last = None
+        self._last = self._arrivals = None
         if dropped:
             s = s.select(keep)
             dev = s.dev
@@ -172,7 +172,7 @@ class DeviceRings:
         """(6,) the newest sample at or before source time ``t`` of each role device: when it
         arrived (``time.perf_counter``) and its time; and how far (seconds) the newest sample of any
         role device is ahead of ``t`` (what solving the moment all six have reached costs)."""
-        if self._arrivals is not None and self._arrivals[0] == t and self._last is not None:
+        if self._arrivals is not None and self._arrivals[0] == t:  # the fast sampling's, at this t
             return self._arrivals[1]
         rows = self.role_rows
         idx = (self.count[rows][:, None] - 1 - self._back) % RING
@@ -186,6 +186,7 @@ class DeviceRings:
         each device settle almost every tick; lost tracking and sparse triggers look further back.
         With ``predict``, a device whose newest sample is before ``t`` is extrapolated from its last
         two (lerp and slerp past the newest, at most :data:`PREDICT_MAX_S`) instead of held."""
+        self._arrivals = None
         out = self._sample_last_two(t, predict)
         return out if out is not None else self._sample(t)
 
