@@ -167,7 +167,8 @@ def read_log(path: str | os.PathLike, require_full_set: bool = False, workers: i
     above 1, a log of more than :data:`PARALLEL_READ_BYTES` is parsed in that many parts at
     once, in spawned processes (the headless command line: inside Blender's UI an add-on's
     modules cannot be imported by a fresh interpreter, so it reads in one); the result is the
-    same, array for array.
+    same, array for array. As with any spawned process, a script that asks for workers must
+    guard its entry point (``if __name__ == "__main__":``).
     """
     try:
         return _read_log(path, require_full_set, verify_fields=False, workers=workers)
@@ -247,7 +248,11 @@ def _parse_parallel(path: str, header: list[str], box: list[str], start: int, en
     except (OSError, ValueError):
         raise _ReadInOneError from None  # no processes here: read in one
     try:
-        futures = [pool.submit(_parse_part_apart, path, header, texts[k], first_line) for k in range(1, len(texts))]
+        try:
+            futures = [pool.submit(_parse_part_apart, path, header, texts[k], first_line)
+                       for k in range(1, len(texts))]
+        except (OSError, RuntimeError):  # no process could start (or not from here): read in one
+            raise _ReadInOneError from None
         mine = texts[:1]
         del texts[:]
         out = _parse_part(path, header, mine, first_line, False, dev_index, no_blanks=True)
