@@ -227,19 +227,29 @@ def test_the_forearm_shares_the_hands_twist_without_moving_the_wrist(solved):
 
 
 def test_one_frame_solves_equal_the_batch_solve(solved):
-    """The live tick solves one frame at a time (its spine on Python floats): every delta equals
-    the vectorised solve of the same frames within 1e-9, upright and with the head pulled 25 cm
-    down and forward (a crouch: the spine curls)."""
+    """The live tick solves one frame at a time (its spine and limbs on Python floats): every
+    delta and every out-of-reach flag equals the vectorised solve of the same frames within 1e-9:
+    upright; with the head pulled 25 cm down and forward (a crouch: the spine curls); with the
+    hands and feet thrown 60 cm out (out of reach); with every device turned at random."""
     rig, tp, log, cal = solved
     setup = prepare(rig, tp, cal)
     times = np.arange(9.0, 14.0, 0.1)
     P, Q = device_poses(log, cal, times)
     crouch = P.copy()
     crouch[:, 0] += np.array([0.0, 0.0, -0.25]) + 0.1 * rq.qrot(Q[:, 3], np.array([0.0, 1.0, 0.0]))
-    for P_ in (P, crouch):
-        batch = solve(setup, P_, Q).driven
-        one = np.concatenate([solve(setup, P_[k : k + 1], Q[k : k + 1]).driven for k in range(len(times))])
-        assert np.abs(one - batch).max() < 1e-9
+    rng = np.random.default_rng(7)
+    far = P.copy()
+    far[:, [1, 2, 4, 5]] += rng.normal(size=(len(times), 4, 3)) * 0.6
+    turned = rng.normal(size=Q.shape)
+    turned /= np.linalg.norm(turned, axis=-1, keepdims=True)
+    out_of_reach = 0
+    for P_, Q_ in ((P, Q), (crouch, Q), (far, Q), (P, turned)):
+        batch = solve(setup, P_, Q_)
+        ones = [solve(setup, P_[k : k + 1], Q_[k : k + 1]) for k in range(len(times))]
+        assert np.abs(np.concatenate([o.driven for o in ones]) - batch.driven).max() < 1e-9
+        assert np.array_equal(np.concatenate([o.out_of_reach for o in ones]), batch.out_of_reach)
+        out_of_reach += int(batch.out_of_reach.sum())
+    assert out_of_reach > 50
     # the crouch curls the chain: its top bone turns well away from the hips
     chain, hips = setup.slot[setup.chain], setup.slot[setup.hips]
     d = solve(setup, crouch, Q).driven

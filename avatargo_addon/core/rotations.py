@@ -7,10 +7,12 @@ is 4 for quaternions, 3 for vectors and ``(3, 3)`` for matrices. Nothing here im
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
 _EPS = 1e-12
+EPS = _EPS  # the smallest norm divided by
 #: the identity rotation (w, x, y, z); read-only, copy it to write into it
 IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
 IDENTITY.flags.writeable = False
@@ -379,18 +381,18 @@ def qslerp(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
     return out / np.maximum(np.sqrt(np.einsum("...i,...i->...", out, out))[..., None], _EPS)
 
 
-def dot_py(a: list, b: list) -> float:
+def dot_py(a: Sequence[float], b: Sequence[float]) -> float:
     """The dot product of two 3-vectors on Python floats (the one-frame helpers below and the
     one-frame spine: a numpy call costs a microsecond whatever its size)."""
     return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
-def cross_py(a: list, b: list) -> list:
+def cross_py(a: Sequence[float], b: Sequence[float]) -> list:
     """:func:`cross` of two 3-vectors on Python floats."""
     return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
 
 
-def qrot_py(q: list, v: list) -> list:
+def qrot_py(q: Sequence[float], v: Sequence[float]) -> list:
     """:func:`qrot` of one vector by one unit quaternion on Python floats."""
     w, x, y, z = q
     vx, vy, vz = v
@@ -398,7 +400,7 @@ def qrot_py(q: list, v: list) -> list:
     return [vx + w * tx + (y * tz - z * ty), vy + w * ty + (z * tx - x * tz), vz + w * tz + (x * ty - y * tx)]
 
 
-def qmul_py(a: list, b: list) -> list:
+def qmul_py(a: Sequence[float], b: Sequence[float]) -> list:
     """:func:`qmul` of two quaternions on Python floats."""
     aw, ax, ay, az = a
     bw, bx, by, bz = b
@@ -456,7 +458,7 @@ def basis_to_quat(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     y = np.asarray(y, dtype=np.float64)
     if _tiny(x, y):
         return np.array(
-            [_frame_quat_py(a, b) for a, b in zip(x.reshape(-1, 3).tolist(), y.reshape(-1, 3).tolist())]
+            [frame_quat_py(a, b) for a, b in zip(x.reshape(-1, 3).tolist(), y.reshape(-1, 3).tolist())]
         ).reshape(x.shape[:-1] + (4,))
     x = x / np.maximum(norm(x, keepdims=True), _EPS)
     y = y - dot(y, x) * x
@@ -465,7 +467,7 @@ def basis_to_quat(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     return qfrommat(np.stack((x, y, z), axis=-1), orthonormal=True)
 
 
-def _frame_quat_py(x: list, y: list) -> tuple:
+def frame_quat_py(x: list, y: list) -> tuple:
     """:func:`basis_to_quat` for one frame, on Python floats (the same Shepperd choice)."""
     x0, x1, x2 = x
     n = max(math.sqrt(x0 * x0 + x1 * x1 + x2 * x2), _EPS)

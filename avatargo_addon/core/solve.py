@@ -129,9 +129,19 @@ class SolverSetup:
         ref_c = np.concatenate((self.ref_rot_c[[self.hips, self.head]], L["ref_rot_end_c"]))
         self.delta_q = rq.qmul(self.offs_q[self.delta_dev], ref_c)
         self.chain_dfr2 = (self.chain_frac[:, None] - self.chain_frac[None, :]) ** 2  # the spine's curl
-        # the same constants as Python floats, for one frame's spine (:func:`_spine_swing_one`)
+        # the same constants as Python floats, for one frame's spine and limbs (:func:`_spine_swing_one`,
+        # :func:`_solve_limbs_one`)
         self.spine_py = (self.spine_rel.tolist(), self.chain_frac.tolist(), self.forward0.tolist(),
                          self.chain_dfr2.tolist())
+        sh = L["shrug"]
+        self.limbs_py = {name: np.asarray(v).tolist() for name, v in (
+            ("rows", L["rows"]), ("dev", L["dev"]), ("end_vecs", L["end_vecs"]), ("pole_alt", L["pole_alt"]),
+            ("ref_is_chest", L["ref_is_chest"][:, 0]), ("w_end", L["w_end"][:, 0]), ("w_ref", L["w_ref"][:, 0]),
+            ("l1", L["l1"]), ("l2", L["l2"]), ("is_arm", L["is_arm"][:, 0]), ("f0_cz", L["f0_cz"]),
+            ("twist", L["twist"][:, 0]), ("sh_limbs", sh["limbs"]), ("sh_rows", sh["rows"]),
+            ("sh_slots", sh["slots"]), ("sh_parent_slots", sh["parent_slots"]), ("sh_l1", sh["l1"]),
+            ("sh_l2", sh["l2_col"][:, 0] if len(sh["l2_col"]) else sh["l2_col"]))}
+        self.limbs_py["chest_slot"] = int(self.slot_pre[self.chest])
         # to_basis: the hips' world position into the armature, then into the frame of the bone that
         # carries their location, less its rest head there
         self.loc_rot = rq.qmul(self.loc_frame_c, rq.qconj(self.out_rot))
@@ -685,39 +695,85 @@ def _limb_bend(dhat, pole, alt_pole):
     return perp / np.maximum(pn, 1e-9)
 
 
-def solve(
-    setup: SolverSetup,
-    dev_p: np.ndarray,
-    dev_q: np.ndarray,
-    trigger: np.ndarray | None = None,
-    grip_state: GripState | None = None,
-) -> Pose:
-    """Solve F frames at once. ``dev_p`` (F, 6, 3) and ``dev_q`` (F, 6, 4): device poses in Blender
-    world space, in :data:`DEVICE_ROLES` order (head, left_hand, right_hand, waist, left_foot,
-    right_foot). ``trigger`` (F, 6) trigger values (NaN: none) for the finger grip. ``grip_state``
-    is the live case (F = 1): the grip carried between ticks, updated in place (see
-    :func:`.grip.live_fingers`). Pure numpy; nothing else is kept between calls."""
-    F = dev_p.shape[0]
-    # eq. 2-3: each device's joint, and the deltas of the joints the devices turn
-    pj = dev_p + rq.qrot(dev_q, setup.offs_o)
-    dd = rq.qmul(dev_q[:, setup.delta_dev], setup.delta_q)  # (F, 6, 4): hips, head, limb ends
-    S = setup.slot
-    K = setup.keyed.size
-    D = np.empty((F, K + 1, 4))  # deltas of the driven bones only; the last slot is the identity
-    D[:, K] = rq.IDENTITY
-    h = setup.hips
+def _solve_limbs_one(setup: SolverSetup, D: np.ndarray, pos: np.ndarray, pj: np.ndarray, dd: np.ndarray) -> np.ndarray:
+    """:func:`_solve_limbs` for one frame, step for step on Python floats: its 190-odd numpy calls on
+    four limbs become float operations (a numpy call costs a microsecond whatever its size). The
+    same results within rounding (tested against the vectorised path on mocap frames)."""
+    c = setup.limbs_py
+    P, J, Q = pos[0].tolist(), pj[0].tolist(), dd[0].tolist()
+    d_hips, d_end = Q[0], Q[2:]
+    d_chest = D[0, c["chest_slot"]].tolist()
+    a = [P[r] for r in c["rows"]]
+    t = [J[d] for d in c["dev"]]
+    e = [[rq.qrot_py(d_end[k], c["end_vecs"][k][0]), rq.qrot_py(d_end[k], c["end_vecs"][k][1])] for k in range(4)]
+    for j, k in enumerate(c["sh_limbs"]):  # the shoulder follows the arm (see _solve_limbs)
+        ps = P[c["sh_rows"][j]]
+        v = [a[k][i] - ps[i] for i in range(3)]
+        w = [t[k][i] - c["sh_l2"][j] * e[k][1][i] - ps[i] for i in range(3)]
+        R = c["sh_l1"][j]
+        nv, nw = math.sqrt(rq.dot_py(v, v)), math.sqrt(rq.dot_py(w, w))
+        theta = math.acos(min(max(rq.dot_py(v, w) / max(nv * nw, 1e-12), -1.0), 1.0))
+        cc = (nw * nw + nv * nv - R * R) / max(2.0 * nv * nw, 1e-12)
+        phi = min(max(theta - math.acos(min(max(cc, -1.0), 1.0)), -CLAVICLE_MAX_RAD), CLAVICLE_MAX_RAD)
+        ax = rq.cross_py(v, w)
+        n = max(math.sqrt(rq.dot_py(ax, ax)), rq.EPS)
+        sn = math.sin(0.5 * phi) / n
+        q_sh = [math.cos(0.5 * phi), sn * ax[0], sn * ax[1], sn * ax[2]]
+        D[0, c["sh_slots"][j]] = rq.qmul_py(q_sh, D[0, c["sh_parent_slots"][j]].tolist())
+        rv = rq.qrot_py(q_sh, v)
+        a[k] = [ps[i] + rv[i] for i in range(3)]
+    upper, mid, out = [], [], []
+    for k in range(4):
+        l1, l2 = c["l1"][k], c["l2"][k]
+        d_ref = d_chest if c["ref_is_chest"][k] else d_hips
+        r0, r1 = rq.qrot_py(d_ref, c["pole_alt"][k][0]), rq.qrot_py(d_ref, c["pole_alt"][k][1])
+        pole = [c["w_end"][k] * e[k][0][i] + c["w_ref"][k] * r0[i] for i in range(3)]
+        d = [t[k][i] - a[k][i] for i in range(3)]  # the reach (_limb_reach)
+        dist = math.sqrt(rq.dot_py(d, d))
+        dhat = [x / max(dist, 1e-9) for x in d]
+        out.append(dist > l1 + l2 + REACH_SLACK)
+        dc = min(max(dist, abs(l1 - l2) + 1e-4), (l1 + l2) * (1.0 - 1e-6))
+        cos_a = min(max((l1 * l1 + dc * dc - l2 * l2) / (2.0 * l1 * dc), -1.0), 1.0)
+        if c["is_arm"][k]:  # the elbow's swivel from the hand's axis
+            h = e[k][1]
+            hd = rq.dot_py(h, dhat)
+            sin_f = min(l1 * math.sqrt(1.0 - cos_a * cos_a) / l2, 1.0)
+            pole = [sin_f * (hd * dhat[i] - h[i]) + ELBOW_FROM_HAND_BIAS * pole[i] for i in range(3)]
+        pd = rq.dot_py(pole, dhat)  # the bend (_limb_bend)
+        perp = [pole[i] - pd * dhat[i] for i in range(3)]
+        pn = math.sqrt(rq.dot_py(perp, perp))
+        if pn <= 1e-3:
+            ad = rq.dot_py(r1, dhat)
+            perp = [r1[i] - ad * dhat[i] for i in range(3)]
+            pn = math.sqrt(rq.dot_py(perp, perp))
+        perp = [x / max(pn, 1e-9) for x in perp]
+        cos_g = min(max((dc - l1 * cos_a) / l2, -1.0), 1.0)
+        hw = (math.sqrt(0.5 * (1.0 + cos_a)), math.sqrt(0.5 * (1.0 + cos_g)))
+        hz = (math.sqrt(0.5 * (1.0 - cos_a)), -math.sqrt(0.5 * (1.0 - cos_g)))
+        B = rq.frame_quat_py(dhat, perp)
+        f0 = c["f0_cz"][k]
+        bc = [[rq.qmul_py(B, f0[sg][m]) for m in range(4)] for sg in range(2)]
+        upper.append([hw[0] * x + hz[0] * y for x, y in zip(bc[0][0], bc[0][1])])
+        d_low = [hw[1] * x + hz[1] * y for x, y in zip(bc[1][0], bc[1][1])]
+        d_low_ax = [hw[1] * x + hz[1] * y for x, y in zip(bc[1][2], bc[1][3])]
+        tw_w = sum(x * y for x, y in zip(d_low, d_end[k]))
+        tw_s = sum(x * y for x, y in zip(d_low_ax, d_end[k]))
+        sgn = -1.0 if tw_w < 0 else 1.0
+        half = math.atan2(tw_s * sgn, tw_w * sgn) * c["twist"][k]
+        ch, sh = math.cos(half), math.sin(half)
+        mid.append([ch * x + sh * y for x, y in zip(d_low, d_low_ax)])
+    L = setup.limb_arrays
+    D[0, L["sa"]] = upper
+    D[0, L["sm"]] = mid
+    D[0, L["se"]] = d_end
+    return np.array([out])
+
+
+def _solve_limbs(setup: SolverSetup, D: np.ndarray, pos: np.ndarray, pj: np.ndarray, dd: np.ndarray) -> np.ndarray:
+    """The four limbs at once (F frames): their deltas written into ``D`` (the clavicles' too),
+    from the limb roots' FK ``pos``, the device joints ``pj`` and the device-given deltas ``dd``
+    (see :func:`solve`). Returns (F, 4) out of reach."""
     d_hips = dd[:, 0]
-    D[:, S[h]] = d_hips
-    chain = setup.chain
-    cs = S[chain]
-    p_hips = pj[:, 3]
-    if chain.size:
-        D[:, cs] = _spine_swing(setup, d_hips, p_hips, pj[:, 0])
-    D[:, S[setup.head]] = dd[:, 1]
-    # place the limb roots: FK only along the paths from the hips to the shoulders and hip joints
-    seg_slots, segs, path = setup.pre_paths
-    pos = p_hips[:, None, :] + path @ rq.qrot(D[:, seg_slots], segs)
-    # the four limbs at once: analytic two-bone IK with pole directions
     L = setup.limb_arrays
     d_chest = D[:, setup.slot_pre[setup.chest]]
     a = pos[:, L["rows"]]  # (F, 4, 3)
@@ -786,6 +842,43 @@ def solve(
     half = (np.arctan2(tw_s * sg, tw_w * sg) * L["twist"][..., 0])[..., None]
     D[:, L["sm"]] = np.cos(half) * d_low + np.sin(half) * d_low_ax
     D[:, L["se"]] = d_end
+    return out
+
+
+def solve(
+    setup: SolverSetup,
+    dev_p: np.ndarray,
+    dev_q: np.ndarray,
+    trigger: np.ndarray | None = None,
+    grip_state: GripState | None = None,
+) -> Pose:
+    """Solve F frames at once. ``dev_p`` (F, 6, 3) and ``dev_q`` (F, 6, 4): device poses in Blender
+    world space, in :data:`DEVICE_ROLES` order (head, left_hand, right_hand, waist, left_foot,
+    right_foot). ``trigger`` (F, 6) trigger values (NaN: none) for the finger grip. ``grip_state``
+    is the live case (F = 1): the grip carried between ticks, updated in place (see
+    :func:`.grip.live_fingers`). Pure numpy; nothing else is kept between calls."""
+    F = dev_p.shape[0]
+    # eq. 2-3: each device's joint, and the deltas of the joints the devices turn
+    pj = dev_p + rq.qrot(dev_q, setup.offs_o)
+    dd = rq.qmul(dev_q[:, setup.delta_dev], setup.delta_q)  # (F, 6, 4): hips, head, limb ends
+    S = setup.slot
+    K = setup.keyed.size
+    D = np.empty((F, K + 1, 4))  # deltas of the driven bones only; the last slot is the identity
+    D[:, K] = rq.IDENTITY
+    h = setup.hips
+    d_hips = dd[:, 0]
+    D[:, S[h]] = d_hips
+    chain = setup.chain
+    cs = S[chain]
+    p_hips = pj[:, 3]
+    if chain.size:
+        D[:, cs] = _spine_swing(setup, d_hips, p_hips, pj[:, 0])
+    D[:, S[setup.head]] = dd[:, 1]
+    # place the limb roots: FK only along the paths from the hips to the shoulders and hip joints
+    seg_slots, segs, path = setup.pre_paths
+    pos = p_hips[:, None, :] + path @ rq.qrot(D[:, seg_slots], segs)
+    # the four limbs: analytic two-bone IK with pole directions (one frame: on Python floats)
+    out = (_solve_limbs_one if F == 1 else _solve_limbs)(setup, D, pos, pj, dd)
     pose = Pose(setup=setup, driven=D, hips_pos=p_hips, targets=pj, out_of_reach=out)
     if setup.grip is not None:
         if grip_state is not None:
