@@ -751,13 +751,13 @@ def _solve_limbs_one(setup: SolverSetup, D: np.ndarray, pos: np.ndarray, pj: np.
         hw = (math.sqrt(0.5 * (1.0 + cos_a)), math.sqrt(0.5 * (1.0 + cos_g)))
         hz = (math.sqrt(0.5 * (1.0 - cos_a)), -math.sqrt(0.5 * (1.0 - cos_g)))
         B = rq.frame_quat_py(dhat, perp)
-        f0 = c["f0_cz"][k]
-        bc = [[rq.qmul_py(B, f0[sg][m]) for m in range(4)] for sg in range(2)]
-        upper.append([hw[0] * x + hz[0] * y for x, y in zip(bc[0][0], bc[0][1])])
-        d_low = [hw[1] * x + hz[1] * y for x, y in zip(bc[1][0], bc[1][1])]
-        d_low_ax = [hw[1] * x + hz[1] * y for x, y in zip(bc[1][2], bc[1][3])]
-        tw_w = sum(x * y for x, y in zip(d_low, d_end[k]))
-        tw_s = sum(x * y for x, y in zip(d_low_ax, d_end[k]))
+        (u0, u1, _, _), (w0, w1, x0, x1) = c["f0_cz"][k]  # B (x) (hw C + hz z (x) C), the product being linear
+        upper.append(rq.qmul_py(B, [hw[0] * x + hz[0] * y for x, y in zip(u0, u1)]))
+        d_low = rq.qmul_py(B, [hw[1] * x + hz[1] * y for x, y in zip(w0, w1)])
+        d_low_ax = rq.qmul_py(B, [hw[1] * x + hz[1] * y for x, y in zip(x0, x1)])
+        de = d_end[k]
+        tw_w = d_low[0] * de[0] + d_low[1] * de[1] + d_low[2] * de[2] + d_low[3] * de[3]
+        tw_s = d_low_ax[0] * de[0] + d_low_ax[1] * de[1] + d_low_ax[2] * de[2] + d_low_ax[3] * de[3]
         sgn = -1.0 if tw_w < 0 else 1.0
         half = math.atan2(tw_s * sgn, tw_w * sgn) * c["twist"][k]
         ch, sh = math.cos(half), math.sin(half)
