@@ -156,12 +156,14 @@ def _live_rows(log, rigs: list[str], rounds: int = 6, ticks: int = 500) -> list[
                 d.tick()
                 ts.append(time.perf_counter() - t0)
     rows = []
+    medians = []
     for path, arm, _, d, ts in drivers:
         name = f"live tick, {os.path.basename(path)}"
         if d.session.phase != "ready":
             rows.append((name, "not calibrated", d.session.message))
             continue
         ts = np.array(ts) * 1e6
+        medians.append(np.median(ts))
         what = "body + fingers" if d.session.setup.grip is not None else "body (no finger bones)"
         per_round = [np.median(ts[k : k + ticks]) for k in range(0, ts.size, ticks)]
         rows.append(
@@ -180,7 +182,8 @@ def _live_rows(log, rigs: list[str], rounds: int = 6, ticks: int = 500) -> list[
             f"{np.median(ref):.2f} us",
             "a + a on 4 floats, per round: "
             + ", ".join(f"{r:.2f}" for r in ref)
-            + " (the machine's speed varies about 2x; the tick is ~2000 of these)",
+            + " (the machine's speed varies about 2x; the tick costs "
+            + (f"{np.median(medians) / np.median(ref):.0f}" if medians else "?") + " of these)",
         )
     )
     return rows
