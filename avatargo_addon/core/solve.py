@@ -705,7 +705,8 @@ def _solve_limbs_one(setup: SolverSetup, D: np.ndarray, pos: np.ndarray, pj: np.
     d_chest = D[0, c["chest_slot"]].tolist()
     a = [P[r] for r in c["rows"]]
     t = [J[d] for d in c["dev"]]
-    e = [[rq.qrot_py(d_end[k], c["end_vecs"][k][0]), rq.qrot_py(d_end[k], c["end_vecs"][k][1])] for k in range(4)]
+    n_limbs = len(c["rows"])
+    e = [[rq.qrot_py(d_end[k], c["end_vecs"][k][0]), rq.qrot_py(d_end[k], c["end_vecs"][k][1])] for k in range(n_limbs)]
     for j, k in enumerate(c["sh_limbs"]):  # the shoulder follows the arm (see _solve_limbs)
         ps = P[c["sh_rows"][j]]
         v = [a[k][i] - ps[i] for i in range(3)]
@@ -723,7 +724,7 @@ def _solve_limbs_one(setup: SolverSetup, D: np.ndarray, pos: np.ndarray, pj: np.
         rv = rq.qrot_py(q_sh, v)
         a[k] = [ps[i] + rv[i] for i in range(3)]
     upper, mid, out = [], [], []
-    for k in range(4):
+    for k in range(n_limbs):
         l1, l2 = c["l1"][k], c["l2"][k]
         d_ref = d_chest if c["ref_is_chest"][k] else d_hips
         r0, r1 = rq.qrot_py(d_ref, c["pole_alt"][k][0]), rq.qrot_py(d_ref, c["pole_alt"][k][1])
