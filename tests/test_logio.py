@@ -133,6 +133,7 @@ def test_a_long_log_read_in_parallel_is_the_same_log(tmp_path, cmu_log_path, mon
 
     serial = read_log(cmu_log_path)
     monkeypatch.setattr(logio, "PARALLEL_READ_BYTES", 1000)  # the real log is far below two million rows
+    monkeypatch.setattr(logio, "PARALLEL_HEAD_START_CHARS", 0)
     rows_here = []  # the rows this process parses itself
     real = logio._parse_rows
     monkeypatch.setattr(logio, "_parse_rows", lambda *a: rows_here.append(len(a[3])) or real(*a))

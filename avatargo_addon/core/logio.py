@@ -182,6 +182,9 @@ def read_log(path: str | os.PathLike, require_full_set: bool = False, workers: i
 #: 9 minutes of six devices at 90 Hz; below, starting a process costs more than it saves: about
 #: 0.3 s against 3 us a row)
 PARALLEL_READ_BYTES = 32 << 20
+#: characters this process parses beyond its share while a worker starts and sends its part back
+#: (about 0.4 s of parsing)
+PARALLEL_HEAD_START_CHARS = 16 << 20
 #: characters of body parsed at a time (about 70,000 rows: their fields are Python strings until
 #: converted, never the whole file's)
 READ_CHUNK_CHARS = 8 << 20
@@ -221,36 +224,59 @@ def _parse_part_apart(path: str, header: list[str], text: str, first_line: int) 
     return parts, list(dev_index)
 
 
+def _parse_file_part(path: str, header: list[str], a: int, b: int, first_line: int) -> tuple[list[dict], list[str]]:
+    """:func:`_parse_part_apart` of the file's bytes ``[a, b)`` (ASCII), read by the worker itself
+    (no copy of the text goes through a pipe)."""
+    try:
+        with open(path, "rb") as fh:
+            fh.seek(a)
+            text = fh.read(b - a).decode("ascii")
+    except (OSError, UnicodeDecodeError) as exc:  # the file changed under us: the caller reads again
+        raise LogFormatError(f"{path}: cannot read: {exc}") from None
+    return _parse_part_apart(path, header, text, first_line)
+
+
 def _parse_parallel(path: str, header: list[str], box: list[str], start: int, end: int, first_line: int,
-                    dev_index: dict[str, int], workers: int) -> list[dict]:
+                    dev_index: dict[str, int], workers: int, byte_base: int | None = None) -> list[dict]:
     """The body ``text[start:end]`` (the file's text, in a one-item list ``box``, taken from it)
     parsed in ``workers`` parts at once: this process parses the first, spawned processes the
     others. The chunks in file order, device codes through ``dev_index`` (first appearance).
     Raises :class:`_ReadInOneError` if a part has blank lines, and LogFormatError on any bad row (the
     caller reads again in one, for the message); the line numbers of the later parts are not
-    known here (the caller numbers the rows once all are read)."""
+    known here (the caller numbers the rows once all are read). With ``byte_base`` (where the
+    text starts in the file, its characters being its bytes), each worker reads its part itself.
+    This process's part is the larger by :data:`PARALLEL_HEAD_START_CHARS`, what a worker spends
+    starting and sending its result back."""
     import concurrent.futures as cf  # noqa: PLC0415 - only long logs on the command line get here
     import multiprocessing as mp  # noqa: PLC0415
 
     text = box.pop()
+    head = min(PARALLEL_HEAD_START_CHARS, (end - start) // 2)
     cuts, pos = [start], start
     for k in range(1, workers):  # at line ends near equal shares of the text
-        c = text.find("\n", max(pos, start + (end - start) * k // workers), end)
+        c = text.find("\n", max(pos, start + head + (end - start - head) * k // workers), end)
         if c < 0:
             break
         cuts.append(c + 1)
         pos = c + 1
     cuts.append(end + 1)
-    texts = [text[cuts[k] : cuts[k + 1] - 1] for k in range(len(cuts) - 1)]
+    if byte_base is None:
+        texts = [text[cuts[k] : cuts[k + 1] - 1] for k in range(len(cuts) - 1)]
+    else:
+        texts = [text[cuts[0] : cuts[1] - 1]]
     del text
     try:
-        pool = cf.ProcessPoolExecutor(max_workers=len(texts) - 1, mp_context=mp.get_context("spawn"))
+        pool = cf.ProcessPoolExecutor(max_workers=len(cuts) - 2, mp_context=mp.get_context("spawn"))
     except (OSError, ValueError):
         raise _ReadInOneError from None  # no processes here: read in one
     try:
         try:
-            futures = [pool.submit(_parse_part_apart, path, header, texts[k], first_line)
-                       for k in range(1, len(texts))]
+            if byte_base is None:
+                futures = [pool.submit(_parse_part_apart, path, header, texts[k], first_line)
+                           for k in range(1, len(texts))]
+            else:
+                futures = [pool.submit(_parse_file_part, path, header, byte_base + cuts[k],
+                                       byte_base + cuts[k + 1] - 1, first_line) for k in range(1, len(cuts) - 1)]
         except (OSError, RuntimeError):  # no process could start (or not from here): read in one
             raise _ReadInOneError from None
         mine = texts[:1]
@@ -270,8 +296,10 @@ def _parse_parallel(path: str, header: list[str], box: list[str], start: int, en
         pool.shutdown(wait=False, cancel_futures=True)
 
 
-def _decoded(path: str) -> str:
-    """The file's text: UTF-8 (a byte-order mark dropped), its line ends made ``\\n``."""
+def _decoded(path: str) -> tuple[str, int | None]:
+    """The file's text: UTF-8 (a byte-order mark dropped), its line ends made ``\\n``; and the
+    byte at which the text starts in the file, when its characters are its bytes (ASCII, line
+    ends as they were), else None."""
     try:
         with open(path, "rb") as fh:
             raw = fh.read()
@@ -281,18 +309,19 @@ def _decoded(path: str) -> str:
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
         raise LogFormatError(f"{path}: not UTF-8 text (byte {exc.start})") from None
+    bom = 3 if raw.startswith(b"\xef\xbb\xbf") else 0
     del raw
     if not text or text.isspace():
         raise LogFormatError(f"{path}: empty file")
     if "\r" in text:
-        text = text.replace("\r\n", "\n").replace("\r", "\n")
-    return text
+        return text.replace("\r\n", "\n").replace("\r", "\n"), None
+    return text, (bom if text.isascii() else None)
 
 
 def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bool, workers: int = 1) -> TrackerLog:
     """See :func:`read_log`."""
     path = os.fspath(path)
-    text = _decoded(path)
+    text, byte_base = _decoded(path)
     # metadata and header are at the top: split only those lines, keep the body as one string
     head_end = 0
     while True:
@@ -351,10 +380,11 @@ def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bo
         box = [text]
         del text
         try:
-            parts = _parse_parallel(path, header, box, head_end, body_end, header_line + 1, dev_index, workers)
+            parts = _parse_parallel(path, header, box, head_end, body_end, header_line + 1, dev_index, workers,
+                                    byte_base)
         except _ReadInOneError:
             dev_index.clear()
-            text = box.pop() if box else _decoded(path)
+            text = box.pop() if box else _decoded(path)[0]
         else:
             line_no = np.arange(header_line + 1, header_line + 1 + sum(pt["dev"].shape[0] for pt in parts))
     if parts is None:
