@@ -151,6 +151,12 @@ def test_a_long_log_read_in_parallel_is_the_same_log(tmp_path, cmu_log_path, mon
     a, b = read_log(p), read_log(p, workers=3)
     assert list(b.devices)[-1] == "LATE"
     _same_log(a, b)
+    # Windows line ends (the text is not the file's bytes: the parts are sent to the workers)
+    p = tmp_path / "crlf.csv"
+    p.write_bytes("\r\n".join(lines).encode("utf-8"))
+    rows_here.clear()
+    _same_log(serial, read_log(str(p), workers=3))
+    assert 0.3 < sum(rows_here) / len(body) < 0.36
     # blank lines (skipped, the rows keeping their line numbers): read in one
     blank = lines[:]
     blank.insert(body[-15], "")
