@@ -11,8 +11,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-_EPS = 1e-12
-EPS = _EPS  # the smallest norm divided by
+EPS = 1e-12
 #: the identity rotation (w, x, y, z); read-only, copy it to write into it
 IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
 IDENTITY.flags.writeable = False
@@ -151,9 +150,9 @@ def qnormalize(q: np.ndarray) -> np.ndarray:
     """Unit quaternions, (..., 4). Zero quaternions become identity."""
     q = np.asarray(q, dtype=np.float64)
     n = norm(q, keepdims=True)
-    out = q / np.maximum(n, _EPS)
-    if (n <= _EPS).any():
-        out = np.where(n > _EPS, out, IDENTITY)
+    out = q / np.maximum(n, EPS)
+    if (n <= EPS).any():
+        out = np.where(n > EPS, out, IDENTITY)
     return out
 
 
@@ -216,7 +215,7 @@ def qfrommat(m: np.ndarray, orthonormal: bool = False) -> np.ndarray:
     m = np.asarray(m, dtype=np.float64)
     if not orthonormal:
         scale = np.cbrt(np.linalg.det(m))[..., None, None]
-        m = m / np.where(np.abs(scale) > _EPS, scale, 1.0)
+        m = m / np.where(np.abs(scale) > EPS, scale, 1.0)
     # Shepperd's method: four candidate (unnormalised) quaternions and the diagonal terms that pick
     # the best conditioned one are all linear in the nine entries (plus 1): one matrix product.
     both = m.reshape(m.shape[:-2] + (9,)) @ _SHEPPERD[:9] + _SHEPPERD[9]
@@ -274,7 +273,7 @@ _SHEPPERD = _shepperd()
 def qfrom_axis_angle(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
     """Quaternions from axes (..., 3, need not be unit) and angles in radians (...)."""
     axis = np.asarray(axis, dtype=np.float64)
-    axis = axis / np.maximum(norm(axis, keepdims=True), _EPS)
+    axis = axis / np.maximum(norm(axis, keepdims=True), EPS)
     half = 0.5 * np.asarray(angle, dtype=np.float64)[..., None]
     return np.concatenate((np.cos(half), np.sin(half) * axis), axis=-1)
 
@@ -284,7 +283,7 @@ def _qbetween_py(u: list, v: list) -> list | None:
     vx, vy, vz = v
     nn = math.sqrt((ux * ux + uy * uy + uz * uz) * (vx * vx + vy * vy + vz * vz))
     w = nn + ux * vx + uy * vy + uz * vz
-    if w <= 1e-9 * max(nn, _EPS):
+    if w <= 1e-9 * max(nn, EPS):
         return None
     x, y, z = uy * vz - uz * vy, uz * vx - ux * vz, ux * vy - uy * vx
     n = math.sqrt(w * w + x * x + y * y + z * z)
@@ -306,10 +305,10 @@ def qbetween(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     nn = norm(u, keepdims=True) * norm(v, keepdims=True)
     w = nn + dot(u, v)
     q = np.concatenate((w, cross(u, v)), axis=-1)
-    anti = w[..., 0] <= 1e-9 * np.maximum(nn[..., 0], _EPS)
+    anti = w[..., 0] <= 1e-9 * np.maximum(nn[..., 0], EPS)
     if anti.any():  # antiparallel: any axis perpendicular to u
         alt = np.cross(u, np.array([1.0, 0.0, 0.0]))
-        small = norm(alt) < 1e-6 * np.maximum(norm(u), _EPS)
+        small = norm(alt) < 1e-6 * np.maximum(norm(u), EPS)
         alt = np.where(small[..., None], np.cross(u, np.array([0.0, 1.0, 0.0])), alt)
         q = np.where(anti[..., None], np.concatenate((np.zeros_like(w), alt), axis=-1), q)
     return qnormalize(q)
@@ -331,7 +330,7 @@ def qpow(q: np.ndarray, t: np.ndarray) -> np.ndarray:
             w, x, y, z = -w, -x, -y, -z
         s = math.sqrt(x * x + y * y + z * z)
         half = t * math.atan2(s, w)
-        k = 1.0 / max(s, _EPS)
+        k = 1.0 / max(s, EPS)
         sh = np.sin(half)[..., None]
         out = np.concatenate((np.cos(half)[..., None], sh * (k * x), sh * (k * y), sh * (k * z)), axis=-1)
         lead = q.shape[:-1]
@@ -350,14 +349,14 @@ def qpow(q: np.ndarray, t: np.ndarray) -> np.ndarray:
                 w, x, y, z = -w, -x, -y, -z
             s = math.sqrt(x * x + y * y + z * z)
             half = math.atan2(s, w) * k
-            c, f = math.cos(half), math.sin(half) / max(s, _EPS)
+            c, f = math.cos(half), math.sin(half) / max(s, EPS)
             rows.append((c, f * x, f * y, f * z))
         return np.array(rows).reshape(shape + (4,))
     q = q * np.where(q[..., :1] < 0, -1.0, 1.0)
     v = q[..., 1:]
     sn = norm(v, keepdims=True)
     hv = np.arctan2(sn, q[..., :1]) * t[..., None]
-    return np.concatenate((np.cos(hv), np.sin(hv) * (v / np.maximum(sn, _EPS))), axis=-1)
+    return np.concatenate((np.cos(hv), np.sin(hv) * (v / np.maximum(sn, EPS))), axis=-1)
 
 
 def qslerp(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -378,7 +377,7 @@ def qslerp(a: np.ndarray, b: np.ndarray, t: np.ndarray) -> np.ndarray:
         wa = np.sin((1.0 - t) * theta) / s
         wb = np.sin(t * theta) / s
     out = wa * a + (wb * sgn) * b
-    return out / np.maximum(np.sqrt(np.einsum("...i,...i->...", out, out))[..., None], _EPS)
+    return out / np.maximum(np.sqrt(np.einsum("...i,...i->...", out, out))[..., None], EPS)
 
 
 def dot_py(a: Sequence[float], b: Sequence[float]) -> float:
@@ -421,7 +420,7 @@ def qslerp_py(a: list, b: list, t: float) -> list:
         wa, wb = math.sin((1.0 - t) * theta) / s, math.sin(t * theta) / s
     wb *= sgn
     out = [wa * x + wb * y for x, y in zip(a, b)]
-    n = max(math.sqrt(out[0] * out[0] + out[1] * out[1] + out[2] * out[2] + out[3] * out[3]), _EPS)
+    n = max(math.sqrt(out[0] * out[0] + out[1] * out[1] + out[2] * out[2] + out[3] * out[3]), EPS)
     return [x / n for x in out]
 
 
@@ -460,9 +459,9 @@ def basis_to_quat(x: np.ndarray, y: np.ndarray) -> np.ndarray:
         return np.array(
             [frame_quat_py(a, b) for a, b in zip(x.reshape(-1, 3).tolist(), y.reshape(-1, 3).tolist())]
         ).reshape(x.shape[:-1] + (4,))
-    x = x / np.maximum(norm(x, keepdims=True), _EPS)
+    x = x / np.maximum(norm(x, keepdims=True), EPS)
     y = y - dot(y, x) * x
-    y = y / np.maximum(norm(y, keepdims=True), _EPS)
+    y = y / np.maximum(norm(y, keepdims=True), EPS)
     z = cross(x, y)
     return qfrommat(np.stack((x, y, z), axis=-1), orthonormal=True)
 
@@ -470,12 +469,12 @@ def basis_to_quat(x: np.ndarray, y: np.ndarray) -> np.ndarray:
 def frame_quat_py(x: list, y: list) -> tuple:
     """:func:`basis_to_quat` for one frame, on Python floats (the same Shepperd choice)."""
     x0, x1, x2 = x
-    n = max(math.sqrt(x0 * x0 + x1 * x1 + x2 * x2), _EPS)
+    n = max(math.sqrt(x0 * x0 + x1 * x1 + x2 * x2), EPS)
     x0, x1, x2 = x0 / n, x1 / n, x2 / n
     y0, y1, y2 = y
     d = y0 * x0 + y1 * x1 + y2 * x2
     y0, y1, y2 = y0 - d * x0, y1 - d * x1, y2 - d * x2
-    n = max(math.sqrt(y0 * y0 + y1 * y1 + y2 * y2), _EPS)
+    n = max(math.sqrt(y0 * y0 + y1 * y1 + y2 * y2), EPS)
     y0, y1, y2 = y0 / n, y1 / n, y2 / n
     z0, z1, z2 = x1 * y2 - x2 * y1, x2 * y0 - x0 * y2, x0 * y1 - x1 * y0
     # columns x, y, z: m[i][j] = (x, y, z)[j][i]

@@ -140,7 +140,7 @@ class SolverSetup:
             ("l1", L["l1"]), ("l2", L["l2"]), ("is_arm", L["is_arm"][:, 0]), ("f0_cz", L["f0_cz"]),
             ("twist", L["twist"][:, 0]), ("sh_limbs", sh["limbs"]), ("sh_rows", sh["rows"]),
             ("sh_slots", sh["slots"]), ("sh_parent_slots", sh["parent_slots"]), ("sh_l1", sh["l1"]),
-            ("sh_l2", sh["l2_col"][:, 0] if len(sh["l2_col"]) else sh["l2_col"]))}
+            ("sh_l2", sh["l2_col"][:, 0]))}
         self.limbs_py["chest_slot"] = int(self.slot_pre[self.chest])
         # to_basis: the hips' world position into the armature, then into the frame of the bone that
         # carries their location, less its rest head there
@@ -857,7 +857,8 @@ def solve(
     world space, in :data:`DEVICE_ROLES` order (head, left_hand, right_hand, waist, left_foot,
     right_foot). ``trigger`` (F, 6) trigger values (NaN: none) for the finger grip. ``grip_state``
     is the live case (F = 1): the grip carried between ticks, updated in place (see
-    :func:`.grip.live_fingers`). Pure numpy; nothing else is kept between calls."""
+    :func:`.grip.live_fingers`). Vectorised numpy (one frame: the spine and limbs on Python
+    floats, the same steps); nothing else is kept between calls."""
     F = dev_p.shape[0]
     # eq. 2-3: each device's joint, and the deltas of the joints the devices turn
     pj = dev_p + rq.qrot(dev_q, setup.offs_o)
