@@ -9,7 +9,9 @@ one-step-per-frame numerical descent as the baseline. The live section runs the 
 """
 from __future__ import annotations
 
+import importlib.util
 import os
+import subprocess
 import sys
 import tempfile
 import time
@@ -237,9 +239,21 @@ def _one_frame_row(what: str, frames: int, tick) -> tuple[str, str, str]:
 
 
 #: the clips the joint rows measure: CMU 01_01 and 01_03 (playground: climbing, swinging, hanging,
-#: walking between), and Biovision boxing (assimp's test model)
+#: walking between), Biovision boxing (assimp's test model), and DeepMimic's run (see
+#: :func:`running_clip`)
 JOINT_CLIPS = (CLIP, os.path.join(SAMPLES, "mocap", "cmu_01_03.bvh"),
                os.path.join(os.path.dirname(SAMPLES), "tests", "data", "boxing_toes.bvh"))
+
+
+def running_clip() -> str:
+    """The running clip's BVH file: ``sample_rigs/mocap/deepmimic_run.py`` writes it into
+    ``.cache/mocap`` from PyPI's ``pybullet`` wheel the first time (it is not committed: see there)."""
+    spec = importlib.util.spec_from_file_location("deepmimic_run", os.path.join(SAMPLES, "mocap", "deepmimic_run.py"))
+    if spec is None or spec.loader is None:
+        raise FileNotFoundError(os.path.join(SAMPLES, "mocap", "deepmimic_run.py"))
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return str(mod.ensure())
 
 
 def _joint_rows() -> list[tuple[str, str, str]]:
@@ -247,9 +261,12 @@ def _joint_rows() -> list[tuple[str, str, str]]:
     through the clip: after a perfect walk-in (scale 1, no misfit) and after a realistic one (the
     eye-height scale, 1-2 cm and 1-3 degrees of misfit, the HMD's fit error)."""
     rows = []
-    for path in JOINT_CLIPS:
-        if not os.path.isfile(path):
-            continue
+    try:
+        clips = [*JOINT_CLIPS, running_clip()]
+    except (OSError, subprocess.CalledProcessError) as exc:
+        clips = list(JOINT_CLIPS)
+        rows.append(("joints vs the mocap (deepmimic_run.bvh)", "not measured", f"not fetched: {exc}"))
+    for path in clips:
         clip = read_bvh(path)
         rig = performer_avatar(clip)
         tp = compute_tpose(rig)

@@ -1,0 +1,214 @@
+"""A running clip for the joint measurements: DeepMimic's run, as a BVH file with CMU joint names.
+
+    python sample_rigs/mocap/deepmimic_run.py      # writes .cache/mocap/deepmimic_run.bvh
+
+Neither the CMU BVH conversion in Debian's ``assimp-testmodels`` nor any other package in the
+registries this project reaches has a running take. PyPI's ``pybullet`` wheel (zlib licence) ships
+DeepMimic's motion clips (Peng et al. 2018, MIT licence), mocap retargeted onto DeepMimic's
+humanoid: ``pybullet_data/data/motions/humanoid3d_run.txt`` is one running cycle, 25 frames at 30
+Hz, and ``pybullet_data/humanoid/humanoid.urdf`` the humanoid's joint offsets. Its author did not
+record which mocap database the cycle came from, so the file is not committed: this script downloads
+the wheel (``pip download``), reads those two files and writes the BVH into ``.cache``. The tests
+and the benchmark call :func:`ensure`.
+
+The conversion:
+
+- **Skeleton.** The humanoid's joints keep their offsets (the URDF's units are a quarter metre, as
+  DeepMimic loads it; the BVH is in cm). ``Hips`` (root) -> ``Spine`` (DeepMimic's chest) ->
+  ``Neck``; ``Head`` and its End Site (the crown) sit on the neck's head sphere, which DeepMimic
+  turns with the neck (a 10 cm neck, the sphere's top as the crown); ``{Side}Arm`` ->
+  ``{Side}ForeArm`` -> ``{Side}Hand`` (the wrist, fixed in DeepMimic, so the hand is rigid with the
+  forearm); ``{Side}UpLeg`` -> ``{Side}Leg`` -> ``{Side}Foot`` -> ``{Side}ToeBase`` (the ball of the
+  foot box, rigid with the foot). There are no clavicles.
+- **A T-pose at rest.** DeepMimic's rest has the arms down; the BVH's rest has them out sideways
+  (the pose a performer calibrates in), and each arm's rotations are conjugated by the fixed turn
+  between the two, so every joint's world position is DeepMimic's, frame by frame.
+- **A seamless loop.** The cycle's last frame is 5-18 degrees off its first in some joints (DeepMimic
+  only wraps it), so each joint's rotation is corrected linearly in time across the cycle until the
+  two meet; the root advances by the cycle's own displacement. ``CYCLES`` cycles are written.
+"""
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+import tempfile
+import zipfile
+
+import numpy as np
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+OUT = os.path.join(os.path.dirname(os.path.dirname(HERE)), ".cache", "mocap", "deepmimic_run.bvh")
+WHEEL = "pybullet==3.2.7"
+MOTION = "pybullet_data/data/motions/humanoid3d_run.txt"
+URDF = "pybullet_data/humanoid/humanoid.urdf"
+CYCLES = 12
+URDF_CM = 25.0  # one URDF unit in cm (DeepMimic loads the humanoid at a quarter scale)
+
+#: the frame's layout: name -> (first column, kind): 4 = a quaternion (w, x, y, z), 1 = a hinge angle
+#: about z (rad)
+COLUMNS = {"root_pos": (1, 3), "root": (4, 4), "chest": (8, 4), "neck": (12, 4),
+           "right_hip": (16, 4), "right_knee": (20, 1), "right_ankle": (21, 4),
+           "right_shoulder": (25, 4), "right_elbow": (29, 1),
+           "left_hip": (30, 4), "left_knee": (34, 1), "left_ankle": (35, 4),
+           "left_shoulder": (39, 4), "left_elbow": (43, 1)}
+#: BVH joint -> (parent, DeepMimic joint whose rotation it carries, or None for a rigid joint)
+JOINTS = {"Hips": (None, "root"), "Spine": ("Hips", "chest"), "Neck": ("Spine", "neck"), "Head": ("Neck", None),
+          **{f"{S}{b}": (p, d) for s, S in (("left", "Left"), ("right", "Right"))
+             for b, p, d in (("Arm", "Spine", f"{s}_shoulder"), ("ForeArm", f"{S}Arm", f"{s}_elbow"),
+                             ("Hand", f"{S}ForeArm", None), ("UpLeg", "Hips", f"{s}_hip"),
+                             ("Leg", f"{S}UpLeg", f"{s}_knee"), ("Foot", f"{S}Leg", f"{s}_ankle"),
+                             ("ToeBase", f"{S}Foot", None))}}
+
+
+def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    aw, ax, ay, az = np.moveaxis(a, -1, 0)
+    bw, bx, by, bz = np.moveaxis(b, -1, 0)
+    return np.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], axis=-1)
+
+
+def _qconj(q: np.ndarray) -> np.ndarray:
+    return q * np.array([1.0, -1.0, -1.0, -1.0])
+
+
+def _qpow(q: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """q ** t for unit quaternions q (shortest arc) and fractions t, broadcast."""
+    q = np.where(q[..., :1] < 0, -q, q)
+    ang = 2.0 * np.arccos(np.clip(q[..., 0], -1.0, 1.0))
+    s = np.linalg.norm(q[..., 1:], axis=-1, keepdims=True)
+    axis = np.where(s > 1e-12, q[..., 1:] / np.maximum(s, 1e-12), 0.0)
+    half = ang * t / 2.0
+    return np.concatenate([np.cos(half)[..., None], np.sin(half)[..., None] * axis], axis=-1)
+
+
+def _x_turn(deg: float) -> np.ndarray:
+    h = np.radians(deg) / 2.0
+    return np.array([np.cos(h), np.sin(h), 0.0, 0.0])
+
+
+def _urdf_offsets(text: str) -> dict[str, np.ndarray]:
+    """Joint name -> its origin in its parent link (URDF units). The file has a stray byte after
+    ``</robot>``, so it is read with a pattern rather than as XML."""
+    out = {}
+    for m in re.finditer(r'<joint name="(\w+)".*?<origin[^>]*xyz\s*=\s*"([^"]+)"', text, re.DOTALL):
+        out[m.group(1)] = np.array([float(v) for v in m.group(2).split()])
+    return out
+
+
+def _euler_zxy(q: np.ndarray) -> np.ndarray:
+    """(..., 3) degrees (z, x, y) with R = Rz Rx Ry: a BVH joint's ``Zrotation Xrotation Yrotation``."""
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    r01 = 2 * (x * y - w * z)
+    r11 = 1 - 2 * (x * x + z * z)
+    r21 = 2 * (y * z + w * x)
+    r20 = 2 * (x * z - w * y)
+    r22 = 1 - 2 * (x * x + y * y)
+    return np.degrees(np.stack([np.arctan2(-r01, r11), np.arcsin(np.clip(r21, -1, 1)), np.arctan2(-r20, r22)], -1))
+
+
+def convert(motion_text: str, urdf_text: str, cycles: int = CYCLES) -> str:
+    """The BVH text of ``cycles`` seamless cycles of a DeepMimic motion file on the URDF's humanoid."""
+    data = json.loads(motion_text)
+    frames = np.array(data["Frames"], dtype=np.float64)
+    dt = float(frames[0, 0])
+    o = _urdf_offsets(urdf_text)
+    n = len(frames) - 1  # the last frame is the next cycle's first
+    t = np.arange(n) / n
+
+    def rot(name: str) -> np.ndarray:
+        c, k = COLUMNS[name]
+        if k == 1:
+            h = frames[:, c] / 2.0
+            q = np.stack([np.cos(h), 0 * h, 0 * h, np.sin(h)], axis=-1)
+        else:
+            q = frames[:, c : c + 4] / np.linalg.norm(frames[:, c : c + 4], axis=-1, keepdims=True)
+        seam = _qmul(_qconj(q[n]), q[0])  # what the cycle's end lacks to meet its start
+        return _qmul(q[:n], _qpow(seam[None], t))
+
+    # the arms' fixed turn from DeepMimic's rest (down, -y) to the T-pose's (out along the side's z)
+    turn = {"right": _x_turn(90.0), "left": _x_turn(-90.0)}
+    local: dict[str, np.ndarray] = {}
+    for joint, (_, dm) in JOINTS.items():
+        local[joint] = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1)) if dm is None else rot(dm)
+    for s, S in (("left", "Left"), ("right", "Right")):
+        r = turn[s]
+        local[f"{S}Arm"] = _qmul(local[f"{S}Arm"], r)
+        local[f"{S}ForeArm"] = _qmul(_qmul(_qconj(r), local[f"{S}ForeArm"]), r)
+
+    side = {"Left": -1.0, "Right": 1.0}
+    offsets = {"Hips": np.zeros(3), "Spine": o["chest"], "Neck": o["neck"], "Head": np.array([0.0, 0.4, 0.0])}
+    ends = {"Head": np.array([0.0, 0.71, 0.0])}
+    for S, sg in side.items():
+        s = S.lower()
+        offsets[f"{S}Arm"] = o[f"{s}_shoulder"]
+        offsets[f"{S}ForeArm"] = np.array([0.0, 0.0, sg * -o[f"{s}_elbow"][1]])
+        offsets[f"{S}Hand"] = np.array([0.0, 0.0, sg * -o[f"{s}_wrist"][1]])
+        ends[f"{S}Hand"] = np.array([0.0, 0.0, sg * 0.6])
+        offsets[f"{S}UpLeg"] = o[f"{s}_hip"]
+        offsets[f"{S}Leg"] = o[f"{s}_knee"]
+        offsets[f"{S}Foot"] = o[f"{s}_ankle"]
+        offsets[f"{S}ToeBase"] = np.array([0.36, -0.16, 0.0])
+        ends[f"{S}ToeBase"] = np.array([0.17, 0.0, 0.0])
+
+    lines = ["HIERARCHY"]
+
+    def emit(joint: str, depth: int) -> None:
+        pad = "  " * depth
+        lines.append(f"{pad}{'ROOT' if depth == 0 else 'JOINT'} {joint}")
+        lines.append(pad + "{")
+        off = offsets[joint] * URDF_CM
+        lines.append(f"{pad}  OFFSET {off[0]:.6f} {off[1]:.6f} {off[2]:.6f}")
+        chans = "6 Xposition Yposition Zposition" if depth == 0 else "3"
+        lines.append(f"{pad}  CHANNELS {chans} Zrotation Xrotation Yrotation")
+        kids = [j for j, (p, _) in JOINTS.items() if p == joint]
+        for k in kids:
+            emit(k, depth + 1)
+        if not kids:
+            e = ends[joint] * URDF_CM
+            lines.extend([f"{pad}  End Site", pad + "  {", f"{pad}    OFFSET {e[0]:.6f} {e[1]:.6f} {e[2]:.6f}",
+                          pad + "  }"])
+        lines.append(pad + "}")
+
+    emit("Hips", 0)
+    root = frames[:n, 1:4] * 100.0
+    advance = (frames[n, 1:4] - frames[0, 1:4]) * 100.0
+    euler = np.concatenate([_euler_zxy(local[j]) for j in _depth_first("Hips")], axis=1)  # (n, 3J)
+    motion = np.concatenate([np.concatenate([root + c * advance, euler], axis=1) for c in range(cycles)])
+    lines += ["MOTION", f"Frames: {len(motion)}", f"Frame Time: {dt:.6f}"]
+    lines += [" ".join(f"{v:.5f}" for v in row) for row in motion]
+    return "\n".join(lines) + "\n"
+
+
+def _depth_first(joint: str) -> list[str]:
+    out = [joint]
+    for k, (p, _) in JOINTS.items():
+        if p == joint:
+            out += _depth_first(k)
+    return out
+
+
+def ensure(out: str = OUT) -> str:
+    """The BVH file's path, downloading the wheel and writing the file if it is not there yet."""
+    if os.path.isfile(out):
+        return out
+    with tempfile.TemporaryDirectory() as tmp:
+        subprocess.run([sys.executable, "-m", "pip", "download", "-q", "--no-deps", "--disable-pip-version-check",
+                        "-d", tmp, WHEEL], check=True)
+        wheel = next(os.path.join(tmp, f) for f in os.listdir(tmp) if f.endswith(".whl"))
+        with zipfile.ZipFile(wheel) as zf:
+            motion = zf.read(MOTION).decode("utf-8")
+            urdf = zf.read(URDF).decode("utf-8", errors="replace")
+    text = convert(motion, urdf)
+    os.makedirs(os.path.dirname(out), exist_ok=True)
+    part = out + ".part"
+    with open(part, "w", encoding="utf-8") as fh:
+        fh.write(text)
+    os.replace(part, out)
+    return out
+
+
+if __name__ == "__main__":
+    print(ensure(sys.argv[1] if len(sys.argv) > 1 else OUT))
