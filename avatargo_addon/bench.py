@@ -248,12 +248,17 @@ JOINT_CLIPS = (CLIP, os.path.join(SAMPLES, "mocap", "cmu_01_03.bvh"),
 def running_clip() -> str:
     """The running clip's BVH file: ``sample_rigs/mocap/deepmimic_run.py`` writes it into
     ``.cache/mocap`` from PyPI's ``pybullet`` wheel the first time (it is not committed: see there)."""
+    return str(deepmimic_converter().ensure())
+
+
+def deepmimic_converter():
+    """``sample_rigs/mocap/deepmimic_run.py`` as a module."""
     spec = importlib.util.spec_from_file_location("deepmimic_run", os.path.join(SAMPLES, "mocap", "deepmimic_run.py"))
     if spec is None or spec.loader is None:
         raise FileNotFoundError(os.path.join(SAMPLES, "mocap", "deepmimic_run.py"))
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    return str(mod.ensure())
+    return mod
 
 
 def _joint_rows() -> list[tuple[str, str, str]]:

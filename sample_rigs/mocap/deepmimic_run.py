@@ -190,23 +190,36 @@ def _depth_first(joint: str) -> list[str]:
     return out
 
 
-def ensure(out: str = OUT) -> str:
-    """The BVH file's path, downloading the wheel and writing the file if it is not there yet."""
-    if os.path.isfile(out):
-        return out
-    with tempfile.TemporaryDirectory() as tmp:
-        subprocess.run([sys.executable, "-m", "pip", "download", "-q", "--no-deps", "--disable-pip-version-check",
-                        "-d", tmp, WHEEL], check=True)
-        wheel = next(os.path.join(tmp, f) for f in os.listdir(tmp) if f.endswith(".whl"))
-        with zipfile.ZipFile(wheel) as zf:
-            motion = zf.read(MOTION).decode("utf-8")
-            urdf = zf.read(URDF).decode("utf-8", errors="replace")
-    text = convert(motion, urdf)
-    os.makedirs(os.path.dirname(out), exist_ok=True)
-    part = out + ".part"
+def _write(path: str, text: str) -> None:
+    part = path + ".part"
     with open(part, "w", encoding="utf-8") as fh:
         fh.write(text)
-    os.replace(part, out)
+    os.replace(part, path)
+
+
+def sources(folder: str = os.path.dirname(OUT)) -> tuple[str, str]:
+    """The motion file's and the URDF's paths in ``folder``, taken from the wheel the first time."""
+    motion_path, urdf_path = (os.path.join(folder, os.path.basename(p)) for p in (MOTION, URDF))
+    if not (os.path.isfile(motion_path) and os.path.isfile(urdf_path)):
+        with tempfile.TemporaryDirectory() as tmp:
+            subprocess.run([sys.executable, "-m", "pip", "download", "-q", "--no-deps", "--disable-pip-version-check",
+                            "-d", tmp, WHEEL], check=True)
+            wheel = next(os.path.join(tmp, f) for f in os.listdir(tmp) if f.endswith(".whl"))
+            with zipfile.ZipFile(wheel) as zf:
+                motion = zf.read(MOTION).decode("utf-8")
+                urdf = zf.read(URDF).decode("utf-8", errors="replace")
+        os.makedirs(folder, exist_ok=True)
+        _write(motion_path, motion)
+        _write(urdf_path, urdf)
+    return motion_path, urdf_path
+
+
+def ensure(out: str = OUT) -> str:
+    """The BVH file's path, writing it (from :func:`sources`) if it is not there yet."""
+    if not os.path.isfile(out):
+        motion_path, urdf_path = sources(os.path.dirname(out))
+        with open(motion_path, encoding="utf-8") as fm, open(urdf_path, encoding="utf-8") as fu:
+            _write(out, convert(fm.read(), fu.read()))
     return out
 
 
