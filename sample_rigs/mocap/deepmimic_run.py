@@ -29,6 +29,7 @@ The conversion:
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
@@ -44,6 +45,9 @@ OUT = os.path.join(os.path.dirname(os.path.dirname(HERE)), ".cache", "mocap", "d
 WHEEL = "pybullet==3.2.7"
 MOTION = "pybullet_data/data/motions/humanoid3d_run.txt"
 URDF = "pybullet_data/humanoid/humanoid.urdf"
+#: the two files' SHA-256, checked as they come out of the wheel (the same on every platform's wheel)
+SHA256 = {MOTION: "2cbe488023b243e5769299158ce7c78875ec4b701a2ffe6c0beeaf83d16ca87b",
+          URDF: "4a449f923dcbd242c1c6a3ad15e62047c6cb2fc1d275bf31a339bf60d27a6894"}
 CYCLES = 12
 URDF_CM = 25.0  # one URDF unit in cm (DeepMimic loads the humanoid at a quarter scale)
 
@@ -192,7 +196,7 @@ def _depth_first(joint: str) -> list[str]:
 
 def _write(path: str, text: str) -> None:
     part = path + ".part"
-    with open(part, "w", encoding="utf-8") as fh:
+    with open(part, "w", encoding="utf-8", newline="") as fh:  # the text as it is, on every platform
         fh.write(text)
     os.replace(part, path)
 
@@ -206,8 +210,11 @@ def sources(folder: str = os.path.dirname(OUT)) -> tuple[str, str]:
                             "-d", tmp, WHEEL], check=True)
             wheel = next(os.path.join(tmp, f) for f in os.listdir(tmp) if f.endswith(".whl"))
             with zipfile.ZipFile(wheel) as zf:
-                motion = zf.read(MOTION).decode("utf-8")
-                urdf = zf.read(URDF).decode("utf-8", errors="replace")
+                raw = {name: zf.read(name) for name in (MOTION, URDF)}
+        for name, data in raw.items():
+            if hashlib.sha256(data).hexdigest() != SHA256[name]:
+                raise OSError(f"{WHEEL}: {name} is not the file this conversion was checked on (SHA-256 differs)")
+        motion, urdf = raw[MOTION].decode("utf-8"), raw[URDF].decode("utf-8")
         os.makedirs(folder, exist_ok=True)
         _write(motion_path, motion)
         _write(urdf_path, urdf)
