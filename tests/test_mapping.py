@@ -313,6 +313,10 @@ def test_every_convention_maps_the_humanoid(name):
             hm.fingers,
         )
         assert keys[hm.fingers[side]["thumb"][0]] == f"{side}_thumb1"
+    # a hips bone that goes by a hips name is named, not inferred (it is still the legs' and the
+    # spine's common ancestor); by another name the report says how it was found
+    # (MakeHuman's is "root", Rigify's "spine" / "DEF-spine")
+    assert ("hips" in hm.inferred) == name.startswith(("makehuman", "rigify")), hm.inferred
 
 
 def test_structure_maps_when_names_say_nothing():

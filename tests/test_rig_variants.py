@@ -250,7 +250,7 @@ def test_a_rig_with_an_unusual_core_maps_by_role_and_says_what_it_inferred(cmu_l
     bones, inferred = rep["mapping"]["bones"], rep["mapping"]["inferred"]
     assert bones["hips"] == "pelvis" and bones["head"] == "face"
     assert bones["left_upper_leg"] == "mixamorig:LeftUpLeg" and bones["right_lower_arm"] == "mixamorig:RightForeArm"
-    assert set(inferred) == {"hips", "head", "left_hand", "right_hand"}
+    assert set(inferred) == {"head", "left_hand", "right_hand"}  # "pelvis" is a hips bone's name
     assert "left_hand" not in bones  # no hand bone: the wrist is the forearm's tail
     assert "mixamorig:LeftForeArm" in inferred["left_hand"]
     assert rep["residual_cm"]["left_wrist"]["mean"] < 1.0

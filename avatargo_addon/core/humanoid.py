@@ -109,6 +109,9 @@ CONVENTIONS: dict[str, dict[str, tuple[str, ...]]] = {
     },
 }
 HEAD_NAMES = ("head",)
+#: names a hips bone goes by: the hips are always the legs' and the spine's common ancestor, and a
+#: report calls them inferred only when that bone has none of these names
+HIPS_NAMES = ("hips", "hip", "pelvis")
 EYE_NAMES = ("eye", "faceeye", "eyeball")
 FINGER_KEYS = {
     "thumb": ("thumb", "finger1", "pollex"),
@@ -440,7 +443,7 @@ def map_humanoid(info: BoneInfo, overrides: dict[str, str] | None = None, rig_na
         lca = _lca(info, [best["left_upper_leg"], best["right_upper_leg"], best["head"]])
         if lca >= 0:
             best["hips"] = lca
-            if not had_hips:
+            if not had_hips and normalise(info.names[lca]) not in [("", n) for n in HIPS_NAMES]:
                 inferred["hips"] = f"{info.names[lca]}, the common ancestor of the legs and the spine"
     chain: list[int] = []
     if "hips" in best and "head" in best:
