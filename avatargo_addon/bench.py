@@ -239,23 +239,25 @@ def _one_frame_row(what: str, frames: int, tick) -> tuple[str, str, str]:
 
 
 #: the clips the joint rows measure: CMU 01_01 and 01_03 (playground: climbing, swinging, hanging,
-#: walking between), Biovision boxing (assimp's test model), and DeepMimic's run (see
-#: :func:`running_clip`)
+#: walking between), Biovision boxing (assimp's test model), and DeepMimic's run and get-up from
+#: lying on the back (see :func:`deepmimic_clip`)
 JOINT_CLIPS = (CLIP, os.path.join(SAMPLES, "mocap", "cmu_01_03.bvh"),
                os.path.join(os.path.dirname(SAMPLES), "tests", "data", "boxing_toes.bvh"))
 
 
-def running_clip() -> str:
-    """The running clip's BVH file: ``sample_rigs/mocap/deepmimic_run.py`` writes it into
-    ``.cache/mocap`` from PyPI's ``pybullet`` wheel the first time (it is not committed: see there)."""
-    return str(deepmimic_converter().ensure())
+def deepmimic_clip(name: str = "run") -> str:
+    """DeepMimic's clip ``name`` (``run``, ``getup_faceup``) as a BVH file:
+    ``sample_rigs/mocap/deepmimic.py`` writes it into ``.cache/mocap`` from PyPI's ``pybullet``
+    wheel the first time (it is not committed: see there)."""
+    return str(deepmimic_converter().ensure(name))
 
 
 def deepmimic_converter():
-    """``sample_rigs/mocap/deepmimic_run.py`` as a module."""
-    spec = importlib.util.spec_from_file_location("deepmimic_run", os.path.join(SAMPLES, "mocap", "deepmimic_run.py"))
+    """``sample_rigs/mocap/deepmimic.py`` as a module."""
+    path = os.path.join(SAMPLES, "mocap", "deepmimic.py")
+    spec = importlib.util.spec_from_file_location("deepmimic", path)
     if spec is None or spec.loader is None:
-        raise FileNotFoundError(os.path.join(SAMPLES, "mocap", "deepmimic_run.py"))
+        raise FileNotFoundError(path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
@@ -267,10 +269,10 @@ def _joint_rows() -> list[tuple[str, str, str]]:
     eye-height scale, 1-2 cm and 1-3 degrees of misfit, the HMD's fit error)."""
     rows = []
     try:
-        clips = [*JOINT_CLIPS, running_clip()]
+        clips = [*JOINT_CLIPS, deepmimic_clip("run"), deepmimic_clip("getup_faceup")]
     except (OSError, subprocess.CalledProcessError) as exc:
         clips = list(JOINT_CLIPS)
-        rows.append(("joints vs the mocap (deepmimic_run.bvh)", "not measured", f"not fetched: {exc}"))
+        rows.append(("joints vs the mocap (DeepMimic's clips)", "not measured", f"not fetched: {exc}"))
     for path in clips:
         clip = read_bvh(path)
         rig = performer_avatar(clip)

@@ -315,30 +315,35 @@ def test_a_realistic_walk_in_lands_within_the_documented_bound(cmu_clip, realist
 
 
 #: (clip, elbows, knees, MPJPE) bounds in mm with a perfect walk-in into the performer's own body.
-#: The issue's target is 40 / 40 / 25 on each clip. Measured: MPJPE 11.4 / 12.1 / 16.0 / 5.9 mm;
-#: elbows 9.9 and 11.7 mm on the CMU walks, 27.0 on the run (the fixed pole's share, see
-#: ELBOW_FROM_HAND_BIAS: the hand's cue alone gives 5.2), and 50.5 on boxing, which misses it.
+#: The issue's target is 40 / 40 / 25 on each clip. Measured: MPJPE 11.3 / 12.1 / 16.2 / 6.7 mm;
+#: elbows 9.9 and 11.7 mm on the CMU walks, 27.1 on the run (the fixed pole's share, see
+#: ELBOW_FROM_HAND_BIAS: the hand's cue alone gives 5.2), and 50.5 on boxing, which misses it;
+#: knees 14 / 17 / 24 / 23.
 #: Boxing is the one clip whose wrists move: the CMU clips' hand joints carry no rotation and
 #: DeepMimic's wrist is fixed. The boxer's are bent by 16-21 degrees on average (12-15 of it
 #: sideways, the same way on both hands) against a straight wrist in the T-pose, which the hand's
 #: orientation cannot tell, so the least-bent-wrist swivel is off by about a forearm times that angle.
-RUN = "deepmimic_run"  # fetched, not committed: avatargo_addon.bench.running_clip
+#: Getting up from lying on the back (not one of the issue's clips: a guard on the knees, whose cue
+#: from the foot's forward alone fails there, see KNEE_FROM_LATERAL): knees 42 mm (max 167), 80
+#: (max 744) from the foot's forward alone; MPJPE 14.6.
+DEEPMIMIC = "deepmimic:"  # DeepMimic's clips, fetched, not committed: avatargo_addon.bench.deepmimic_clip
 JOINT_BOUNDS = [
     ("sample_rigs/mocap/cmu_01_01.bvh", 15.0, 40.0, 15.0),
     ("sample_rigs/mocap/cmu_01_03.bvh", 20.0, 40.0, 15.0),
     ("tests/data/boxing_toes.bvh", 65.0, 40.0, 20.0),
-    (RUN, 40.0, 40.0, 10.0),
+    (DEEPMIMIC + "run", 40.0, 40.0, 10.0),
+    (DEEPMIMIC + "getup_faceup", 45.0, 55.0, 20.0),
 ]
 
 
 @pytest.mark.parametrize(("clip_path", "elbows", "knees", "mpjpe"), JOINT_BOUNDS)
-def test_every_joint_against_the_mocap_on_four_clips(clip_path, elbows, knees, mpjpe):
-    """Walking about a playground (CMU 01_01, 01_03), boxing (Biovision names) and running
-    (DeepMimic's cycle, no clavicles): the elbows follow the controllers' orientation, the clavicles
-    the elbows, the knees the feet and the hips."""
+def test_every_joint_against_the_mocap_on_five_clips(clip_path, elbows, knees, mpjpe):
+    """Walking about a playground (CMU 01_01, 01_03), boxing (Biovision names), running and getting
+    up from the floor (DeepMimic's, no clavicles): the elbows follow the controllers' orientation,
+    the clavicles the elbows, the knees the feet and the hips."""
     from conftest import ROOT
 
-    from avatargo_addon.bench import running_clip
+    from avatargo_addon.bench import deepmimic_clip
     from avatargo_addon.core.batch import calibrate, sample_devices
     from avatargo_addon.core.bvh import read_bvh
     from avatargo_addon.core.skeleton import compute_tpose
@@ -346,7 +351,8 @@ def test_every_joint_against_the_mocap_on_four_clips(clip_path, elbows, knees, m
     from avatargo_addon.core.synth import joint_errors_mm
     from avatargo_addon.core.walkin import performer_avatar, walk_in_log
 
-    clip = read_bvh(running_clip() if clip_path == RUN else os.path.join(ROOT, clip_path))
+    dm = clip_path.startswith(DEEPMIMIC)
+    clip = read_bvh(deepmimic_clip(clip_path[len(DEEPMIMIC) :]) if dm else os.path.join(ROOT, clip_path))
     rig = performer_avatar(clip)
     tp = compute_tpose(rig)
     log = walk_in_log(clip, rig, scale=1.0, seed=3, max_seconds=20.0)

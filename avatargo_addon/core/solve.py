@@ -42,6 +42,14 @@ CLAVICLE_MAX_RAD = math.radians(CLAVICLE_MAX_DEG)
 ELBOW_POLE = (-0.5, -0.85)
 #: the pole of each limb is a blend of the end's (foot, hand) pole and the reference's (hips, chest)
 KNEE_POLE_WEIGHTS = (0.75, 0.25)  # knees: 0.75 along the foot, 0.25 along the hips
+#: the foot's cue for its knee: this share from its lateral axis (the knee bends square to it, as
+#: a hinge parallel to the ankle's), the rest from its forward. The forward alone fails when the
+#: toes point along the hip-ankle line (a pointed foot, lying on the back, crawling, kneeling), the
+#: lateral axis when the leg is splayed sideways; their sum, each weighted by how square it is to
+#: the line, holds in both. Measured (perfect walk-in, knees mean): 0 / 0.5 / 1 gives 14 / 14 / 17
+#: mm on CMU 01_01, 16 / 23 / 39 on DeepMimic's run, 80 / 42 / 43 on its get-up from lying on the
+#: back (max 744 / 167 / 129), 55 / 42 / 35 on its crawl
+KNEE_FROM_LATERAL = 0.5
 ELBOW_POLE_WEIGHTS = (0.5, 0.5)  # elbows: half the hand's, half the chest's
 #: the elbows follow the hands (see :func:`solve`): the weight of the fixed pole above against the
 #: hand's cue (at most 1). Measured with the performer walking into each sample rig (1-2 cm of
@@ -354,12 +362,15 @@ def _limb_arrays(
     hand's twist; ``ref_rot_end_c`` (4, 4) the end bones' conjugated mannequin orientations;
     ``shrug`` the arms whose clavicle turns with the arm (their limb index, FK row, delta slot,
     parent's delta slot and segment lengths ``l1``, ``l2_col``); ``l2_col`` (4, 1) the lower
-    lengths as a column, ``end_vecs`` (4, 2, 3) the mannequin's pole and lower segment carried by
-    the end's rotation, and ``is_arm`` (4, 1) (the elbows' swivel from the hands)."""
+    lengths as a column, ``end_vecs`` (4, 3, 3) the mannequin's pole, lower segment and hinge axis
+    (lower segment x pole) carried by the end's rotation, and ``is_arm`` (4, 1) (the elbows' swivel from the hands)."""
     is_leg = np.array([lb.kind == "leg" for lb in limbs])
     w_end = np.where(is_leg, KNEE_POLE_WEIGHTS[0], ELBOW_POLE_WEIGHTS[0])[:, None]
     w_ref = np.where(is_leg, KNEE_POLE_WEIGHTS[1], ELBOW_POLE_WEIGHTS[1])[:, None]
     pole0 = np.array([lb.pole0 for lb in limbs])
+    xl0 = np.array([lb.xl0 for lb in limbs])
+    lateral0 = np.cross(xl0, pole0)  # a knee's hinge in the mannequin: right for a leg straight down
+    lateral0 /= np.maximum(np.linalg.norm(lateral0, axis=-1, keepdims=True), 1e-12)
     alt = np.where(is_leg[:, None], fwd0, -UP)
     arms = [(k, shoulder_of[lb.side]) for k, lb in enumerate(limbs) if lb.kind == "arm" and lb.side in shoulder_of]
     bones = np.array([b for _, b in arms], dtype=np.int64)
@@ -375,12 +386,12 @@ def _limb_arrays(
         "f0_cz": _turned_frames(rq.qconj(np.array([[lb.f0u, lb.f0l] for lb in limbs])),
                                 np.array([lb.xl0 for lb in limbs])),
         "pole0": pole0,
-        "xl0": np.array([lb.xl0 for lb in limbs]),
+        "xl0": xl0,
         "w_end": w_end,
         "w_ref": w_ref,
         "ref_is_chest": ~is_leg[:, None],
         "pole_alt": np.stack((pole0, alt), axis=1),
-        "end_vecs": np.stack((pole0, np.array([lb.xl0 for lb in limbs])), axis=1),
+        "end_vecs": np.stack((pole0, xl0, lateral0), axis=1),
         "is_arm": ~is_leg[:, None],
         "twist": np.where(is_leg, 0.0, FOREARM_TWIST)[:, None],
         "ref_rot_end_c": rq.qconj(ref_rot[[lb.e for lb in limbs]]),
@@ -740,6 +751,10 @@ def _solve_limbs_one(setup: SolverSetup, D: np.ndarray, pos: np.ndarray, pj: np.
             hd = rq.dot_py(h, dhat)
             sin_f = min(l1 * math.sqrt(1.0 - cos_a * cos_a) / l2, 1.0)
             pole = [sin_f * (hd * dhat[i] - h[i]) + ELBOW_FROM_HAND_BIAS * pole[i] for i in range(3)]
+        else:  # the knee's from the foot's forward and lateral axis
+            x = rq.cross_py(rq.qrot_py(d_end[k], c["end_vecs"][k][2]), dhat)
+            f = [(1.0 - KNEE_FROM_LATERAL) * e[k][0][i] + KNEE_FROM_LATERAL * x[i] for i in range(3)]
+            pole = [c["w_end"][k] * f[i] + c["w_ref"][k] * r0[i] for i in range(3)]
         pd = rq.dot_py(pole, dhat)  # the bend (_limb_bend)
         perp = [pole[i] - pd * dhat[i] for i in range(3)]
         pn = math.sqrt(rq.dot_py(perp, perp))
@@ -781,7 +796,7 @@ def _solve_limbs(setup: SolverSetup, D: np.ndarray, pos: np.ndarray, pj: np.ndar
     t = pj[:, L["dev"]]
     d_end = dd[:, 2:]
     # one rotation each: the end's pole and its lower segment (the reference's below)
-    e_both = rq.qrot(d_end[:, :, None, :], L["end_vecs"])  # (F, 4, 2, 3)
+    e_both = rq.qrot(d_end[:, :, None, :], L["end_vecs"])  # (F, 4, 3, 3)
     sh = L["shrug"]
     if sh["limbs"].size:
         # the shoulder follows the arm: each clavicle turns (at most CLAVICLE_MAX_DEG either way) so
@@ -817,7 +832,10 @@ def _solve_limbs(setup: SolverSetup, D: np.ndarray, pos: np.ndarray, pj: np.ndar
     h_ax = e_both[:, :, 1]
     away = rq.dot(h_ax, dhat) * dhat - h_ax  # its length: the sine of the hand axis' angle to the line
     sin_f = np.minimum(L["l1"] * np.sqrt(1.0 - cos_a * cos_a) / L["l2"], 1.0)[..., None]
-    pole = np.where(L["is_arm"], sin_f * away + ELBOW_FROM_HAND_BIAS * pole, pole)
+    # a knee bends as the foot says: along its forward and square to its lateral axis (KNEE_FROM_LATERAL)
+    foot = (1.0 - KNEE_FROM_LATERAL) * e_both[:, :, 0] + KNEE_FROM_LATERAL * rq.cross(e_both[:, :, 2], dhat)
+    knee = L["w_end"] * foot + L["w_ref"] * r_both[:, :, 0]
+    pole = np.where(L["is_arm"], sin_f * away + ELBOW_FROM_HAND_BIAS * pole, knee)
     perp = _limb_bend(dhat, pole, r_both[:, :, 1])
     # each segment's frame is the limb plane's (x to the target, y the bend, z their normal) turned
     # about its z: the upper one by +alpha (law of cosines), the lower one by -gamma, where the

@@ -1,6 +1,6 @@
-"""The running clip the joint measurements use is DeepMimic's own motion: the converted BVH, read
-by the tool's BVH reader, puts every joint where DeepMimic's humanoid (its URDF offsets, its
-frames) puts it, and loops without a jump."""
+"""DeepMimic's clips that the joint measurements use are DeepMimic's own motion: the converted BVH,
+read by the tool's BVH reader, puts every joint where DeepMimic's humanoid (its URDF offsets, its
+frames) puts it; the run loops without a jump."""
 from __future__ import annotations
 
 import json
@@ -38,29 +38,40 @@ def _deepmimic_joints(motion_text: str, urdf_text: str, converter) -> dict[str, 
     return out
 
 
-def test_the_running_clip_is_deepmimics_motion_on_a_t_pose_skeleton():
-    from avatargo_addon.bench import deepmimic_converter, running_clip
-    from avatargo_addon.core.bvh import local_rotations, read_bvh, rest_positions
-
-    conv = deepmimic_converter()
-    clip = read_bvh(running_clip())
-    motion_path, urdf_path = conv.sources()
-    with open(motion_path, encoding="utf-8") as fm, open(urdf_path, encoding="utf-8") as fu:
-        truth = _deepmimic_joints(fm.read(), fu.read(), conv)
-    n = len(next(iter(truth.values()))) - 1  # frames in a cycle
-    assert clip.n_frames == conv.CYCLES * n and abs(clip.frame_time - 1 / 30) < 1e-4
-
-    # the clip's own forward kinematics in its file axes (DeepMimic's), metres
-    lq, rt = local_rotations(clip)
+def _clip_joints(clip) -> np.ndarray:
+    """(F, J, 3) the BVH clip's joints by its own forward kinematics in its file axes, metres."""
     from avatargo_addon.core import rotations as rq
+    from avatargo_addon.core.bvh import local_rotations
 
+    lq, rt = local_rotations(clip)
     J = len(clip.names)
     wq, wp = np.empty_like(lq), np.empty(rt.shape[:1] + (J, 3))
     for j in range(J):
         p = clip.parents[j]
         wq[:, j] = lq[:, j] if p < 0 else rq.qmul(wq[:, p], lq[:, j])
         wp[:, j] = clip.offsets[j] + rt if p < 0 else wp[:, p] + rq.qrot(wq[:, p], clip.offsets[j])
-    wp = wp * 0.01
+    return wp * 0.01
+
+
+def _clip_and_truth(name: str):
+    from avatargo_addon.bench import deepmimic_clip, deepmimic_converter
+    from avatargo_addon.core.bvh import read_bvh
+
+    conv = deepmimic_converter()
+    clip = read_bvh(deepmimic_clip(name))
+    paths, urdf_path = conv.sources()
+    with open(paths[name], encoding="utf-8") as fm, open(urdf_path, encoding="utf-8") as fu:
+        truth = _deepmimic_joints(fm.read(), fu.read(), conv)
+    return conv, clip, truth
+
+
+def test_the_running_clip_is_deepmimics_motion_on_a_t_pose_skeleton():
+    from avatargo_addon.core.bvh import rest_positions
+
+    conv, clip, truth = _clip_and_truth("run")
+    n = len(next(iter(truth.values()))) - 1  # frames in a cycle
+    assert clip.n_frames == conv.CYCLES * n and abs(clip.frame_time - 1 / 30) < 1e-4
+    wp = _clip_joints(clip)
     advance = truth["Hips"][n] - truth["Hips"][0]
     for name, x in truth.items():
         j = clip.names.index(name)
@@ -86,3 +97,13 @@ def test_the_running_clip_is_deepmimics_motion_on_a_t_pose_skeleton():
         assert abs(arm[1]) < 1e-6 and sign * arm[2] > 40.0  # cm
         leg = rest[clip.names.index(f"{S}Foot")] - rest[clip.names.index(f"{S}UpLeg")]
         assert abs(leg[0]) < 1e-6 and abs(leg[2]) < 1e-6 and leg[1] < -70.0
+
+
+def test_the_get_up_clip_is_deepmimics_motion_frame_for_frame():
+    """A clip that does not loop is written once, as it is: every joint on every frame."""
+    _, clip, truth = _clip_and_truth("getup_faceup")
+    wp = _clip_joints(clip)
+    assert clip.n_frames == len(truth["Hips"]) == 227
+    for name, x in truth.items():
+        assert np.linalg.norm(wp[:, clip.names.index(name)] - x, axis=-1).max() < 1e-5, name
+    assert truth["Hips"][0, 1] < 0.3 < truth["Hips"][-1, 1] - 0.4  # from lying on the back to standing

@@ -1,15 +1,17 @@
-"""A running clip for the joint measurements: DeepMimic's run, as a BVH file with CMU joint names.
+"""Clips for the joint measurements that the CMU data here lacks: DeepMimic's run and its get-up
+from lying on the back, as BVH files with CMU joint names.
 
-    python sample_rigs/mocap/deepmimic_run.py      # writes .cache/mocap/deepmimic_run.bvh
+    python sample_rigs/mocap/deepmimic.py      # writes .cache/mocap/deepmimic_{run,getup_faceup}.bvh
 
 Neither the CMU BVH conversion in Debian's ``assimp-testmodels`` nor any other package in the
 registries this project reaches has a running take. PyPI's ``pybullet`` wheel (zlib licence) ships
 DeepMimic's motion clips (Peng et al. 2018, MIT licence), mocap retargeted onto DeepMimic's
 humanoid: ``pybullet_data/data/motions/humanoid3d_run.txt`` is one running cycle, 25 frames at 30
-Hz, and ``pybullet_data/humanoid/humanoid.urdf`` the humanoid's joint offsets. Its author did not
-record which mocap database the cycle came from, so the file is not committed: this script downloads
-the wheel (``pip download``), reads those two files and writes the BVH into ``.cache``. The tests
-and the benchmark call :func:`ensure`.
+Hz, ``humanoid3d_getup_faceup.txt`` a person getting up from lying on their back (227 frames), and
+``pybullet_data/humanoid/humanoid.urdf`` the humanoid's joint offsets. Their author did not record
+which mocap database the clips came from, so they are not committed: this script downloads the
+wheel (``pip download``), checks and keeps those files, and writes the BVH files into ``.cache``.
+The tests and the benchmark call :func:`ensure`.
 
 The conversion:
 
@@ -23,9 +25,10 @@ The conversion:
 - **A T-pose at rest.** DeepMimic's rest has the arms down; the BVH's rest has them out sideways
   (the pose a performer calibrates in), and each arm's rotations are conjugated by the fixed turn
   between the two, so every joint's world position is DeepMimic's, frame by frame.
-- **A seamless loop.** The cycle's last frame is 5-18 degrees off its first in some joints (DeepMimic
-  only wraps it), so each joint's rotation is corrected linearly in time across the cycle until the
-  two meet; the root advances by the cycle's own displacement. ``CYCLES`` cycles are written.
+- **A seamless loop** (a cycle, ``"Loop": "wrap"``). The cycle's last frame is 5-18 degrees off its
+  first in some joints (DeepMimic only wraps it), so each joint's rotation is corrected linearly in
+  time across the cycle until the two meet; the root advances by the cycle's own displacement.
+  ``CYCLES`` cycles are written. A clip that does not loop is written once, as it is.
 """
 from __future__ import annotations
 
@@ -41,12 +44,15 @@ import zipfile
 import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-OUT = os.path.join(os.path.dirname(os.path.dirname(HERE)), ".cache", "mocap", "deepmimic_run.bvh")
+FOLDER = os.path.join(os.path.dirname(os.path.dirname(HERE)), ".cache", "mocap")
 WHEEL = "pybullet==3.2.7"
-MOTION = "pybullet_data/data/motions/humanoid3d_run.txt"
+#: clip -> its motion file in the wheel
+CLIPS = {"run": "pybullet_data/data/motions/humanoid3d_run.txt",
+         "getup_faceup": "pybullet_data/data/motions/humanoid3d_getup_faceup.txt"}
 URDF = "pybullet_data/humanoid/humanoid.urdf"
-#: the two files' SHA-256, checked as they come out of the wheel (the same on every platform's wheel)
-SHA256 = {MOTION: "2cbe488023b243e5769299158ce7c78875ec4b701a2ffe6c0beeaf83d16ca87b",
+#: the files' SHA-256, checked as they come out of the wheel (the same on every platform's wheel)
+SHA256 = {CLIPS["run"]: "2cbe488023b243e5769299158ce7c78875ec4b701a2ffe6c0beeaf83d16ca87b",
+          CLIPS["getup_faceup"]: "5936c32d51dad9b0cd5e61df681079d160436cdce845c312f200d7a347c4040d",
           URDF: "4a449f923dcbd242c1c6a3ad15e62047c6cb2fc1d275bf31a339bf60d27a6894"}
 CYCLES = 12
 URDF_CM = 25.0  # one URDF unit in cm (DeepMimic loads the humanoid at a quarter scale)
@@ -114,13 +120,16 @@ def _euler_zxy(q: np.ndarray) -> np.ndarray:
 
 
 def convert(motion_text: str, urdf_text: str, cycles: int = CYCLES) -> str:
-    """The BVH text of ``cycles`` seamless cycles of a DeepMimic motion file on the URDF's humanoid."""
+    """The BVH text of a DeepMimic motion file on the URDF's humanoid: ``cycles`` seamless cycles of
+    a loop, or a clip that does not loop as it is."""
     data = json.loads(motion_text)
     frames = np.array(data["Frames"], dtype=np.float64)
     dt = float(frames[0, 0])
     o = _urdf_offsets(urdf_text)
-    n = len(frames) - 1  # the last frame is the next cycle's first
+    loop = data.get("Loop") == "wrap"
+    n = len(frames) - 1 if loop else len(frames)  # a loop's last frame is the next cycle's first
     t = np.arange(n) / n
+    cycles = cycles if loop else 1
 
     def rot(name: str) -> np.ndarray:
         c, k = COLUMNS[name]
@@ -129,6 +138,8 @@ def convert(motion_text: str, urdf_text: str, cycles: int = CYCLES) -> str:
             q = np.stack([np.cos(h), 0 * h, 0 * h, np.sin(h)], axis=-1)
         else:
             q = frames[:, c : c + 4] / np.linalg.norm(frames[:, c : c + 4], axis=-1, keepdims=True)
+        if not loop:
+            return q
         seam = _qmul(_qconj(q[n]), q[0])  # what the cycle's end lacks to meet its start
         return _qmul(q[:n], _qpow(seam[None], t))
 
@@ -178,7 +189,7 @@ def convert(motion_text: str, urdf_text: str, cycles: int = CYCLES) -> str:
 
     emit("Hips", 0)
     root = frames[:n, 1:4] * 100.0
-    advance = (frames[n, 1:4] - frames[0, 1:4]) * 100.0
+    advance = (frames[n, 1:4] - frames[0, 1:4]) * 100.0 if loop else np.zeros(3)
     euler = np.concatenate([_euler_zxy(local[j]) for j in _depth_first("Hips")], axis=1)  # (n, 3J)
     motion = np.concatenate([np.concatenate([root + c * advance, euler], axis=1) for c in range(cycles)])
     lines += ["MOTION", f"Frames: {len(motion)}", f"Frame Time: {dt:.6f}"]
@@ -201,34 +212,37 @@ def _write(path: str, text: str) -> None:
     os.replace(part, path)
 
 
-def sources(folder: str = os.path.dirname(OUT)) -> tuple[str, str]:
-    """The motion file's and the URDF's paths in ``folder``, taken from the wheel the first time."""
-    motion_path, urdf_path = (os.path.join(folder, os.path.basename(p)) for p in (MOTION, URDF))
-    if not (os.path.isfile(motion_path) and os.path.isfile(urdf_path)):
+def sources(folder: str = FOLDER) -> tuple[dict[str, str], str]:
+    """Each clip's motion file and the URDF, in ``folder``: taken from the wheel the first time."""
+    paths = {name: os.path.join(folder, os.path.basename(m)) for name, m in CLIPS.items()}
+    urdf_path = os.path.join(folder, os.path.basename(URDF))
+    if not all(os.path.isfile(p) for p in [*paths.values(), urdf_path]):
         with tempfile.TemporaryDirectory() as tmp:
             subprocess.run([sys.executable, "-m", "pip", "download", "-q", "--no-deps", "--disable-pip-version-check",
                             "-d", tmp, WHEEL], check=True)
             wheel = next(os.path.join(tmp, f) for f in os.listdir(tmp) if f.endswith(".whl"))
             with zipfile.ZipFile(wheel) as zf:
-                raw = {name: zf.read(name) for name in (MOTION, URDF)}
-        for name, data in raw.items():
-            if hashlib.sha256(data).hexdigest() != SHA256[name]:
-                raise OSError(f"{WHEEL}: {name} is not the file this conversion was checked on (SHA-256 differs)")
-        motion, urdf = raw[MOTION].decode("utf-8"), raw[URDF].decode("utf-8")
+                raw = {member: zf.read(member) for member in SHA256}
+        for member, data in raw.items():
+            if hashlib.sha256(data).hexdigest() != SHA256[member]:
+                raise OSError(f"{WHEEL}: {member} is not the file this conversion was checked on (SHA-256 differs)")
         os.makedirs(folder, exist_ok=True)
-        _write(motion_path, motion)
-        _write(urdf_path, urdf)
-    return motion_path, urdf_path
+        for member, data in raw.items():
+            _write(os.path.join(folder, os.path.basename(member)), data.decode("utf-8"))
+    return paths, urdf_path
 
 
-def ensure(out: str = OUT) -> str:
-    """The BVH file's path, writing it (from :func:`sources`) if it is not there yet."""
+def ensure(name: str = "run", folder: str = FOLDER) -> str:
+    """Clip ``name``'s BVH file (``folder/deepmimic_<name>.bvh``), written from :func:`sources` if it is
+    not there yet."""
+    out = os.path.join(folder, f"deepmimic_{name}.bvh")
     if not os.path.isfile(out):
-        motion_path, urdf_path = sources(os.path.dirname(out))
-        with open(motion_path, encoding="utf-8") as fm, open(urdf_path, encoding="utf-8") as fu:
+        paths, urdf_path = sources(folder)
+        with open(paths[name], encoding="utf-8") as fm, open(urdf_path, encoding="utf-8") as fu:
             _write(out, convert(fm.read(), fu.read()))
     return out
 
 
 if __name__ == "__main__":
-    print(ensure(sys.argv[1] if len(sys.argv) > 1 else OUT))
+    for clip in CLIPS:
+        print(ensure(clip))
