@@ -383,8 +383,7 @@ def _limb_arrays(
         "l1": np.array([lb.l1 for lb in limbs]),
         "l2": np.array([lb.l2 for lb in limbs]),
         "l2_col": np.array([lb.l2 for lb in limbs])[:, None],
-        "f0_cz": _turned_frames(rq.qconj(np.array([[lb.f0u, lb.f0l] for lb in limbs])),
-                                np.array([lb.xl0 for lb in limbs])),
+        "f0_cz": _turned_frames(rq.qconj(np.array([[lb.f0u, lb.f0l] for lb in limbs])), xl0),
         "pole0": pole0,
         "xl0": xl0,
         "w_end": w_end,
@@ -795,7 +794,7 @@ def _solve_limbs(setup: SolverSetup, D: np.ndarray, pos: np.ndarray, pj: np.ndar
     a = pos[:, L["rows"]]  # (F, 4, 3)
     t = pj[:, L["dev"]]
     d_end = dd[:, 2:]
-    # one rotation each: the end's pole and its lower segment (the reference's below)
+    # one rotation each: the end's pole, its lower segment and its hinge axis (the reference's below)
     e_both = rq.qrot(d_end[:, :, None, :], L["end_vecs"])  # (F, 4, 3, 3)
     sh = L["shrug"]
     if sh["limbs"].size:
