@@ -148,6 +148,8 @@ class SolverSetup:
             ("l1", L["l1"]), ("l2", L["l2"]), ("is_arm", L["is_arm"][:, 0]), ("f0_cz", L["f0_cz"]),
             ("twist", L["twist"][:, 0]), ("sh_limbs", sh["limbs"]), ("sh_rows", sh["rows"]),
             ("sh_slots", sh["slots"]), ("sh_parent_slots", sh["parent_slots"]), ("sh_l1", sh["l1"]),
+            ("knee_w", np.stack((L["w_end"][:, 0] * (1.0 - KNEE_FROM_LATERAL),
+                                 L["w_end"][:, 0] * KNEE_FROM_LATERAL * L["lateral_inv"], L["w_ref"][:, 0]), axis=1)),
             ("sh_l2", sh["l2_col"][:, 0]))}
         self.limbs_py["chest_slot"] = int(self.slot_pre[self.chest])
         # to_basis: the hips' world position into the armature, then into the frame of the bone that
@@ -363,14 +365,16 @@ def _limb_arrays(
     ``shrug`` the arms whose clavicle turns with the arm (their limb index, FK row, delta slot,
     parent's delta slot and segment lengths ``l1``, ``l2_col``); ``l2_col`` (4, 1) the lower
     lengths as a column, ``end_vecs`` (4, 3, 3) the mannequin's pole, lower segment and hinge axis
-    (lower segment x pole) carried by the end's rotation, and ``is_arm`` (4, 1) (the elbows' swivel from the hands)."""
+    (lower segment x pole, made unit by ``lateral_inv`` (4,)) carried by the end's rotation, and
+    ``is_arm`` (4, 1) (the elbows' swivel from the hands)."""
     is_leg = np.array([lb.kind == "leg" for lb in limbs])
     w_end = np.where(is_leg, KNEE_POLE_WEIGHTS[0], ELBOW_POLE_WEIGHTS[0])[:, None]
     w_ref = np.where(is_leg, KNEE_POLE_WEIGHTS[1], ELBOW_POLE_WEIGHTS[1])[:, None]
     pole0 = np.array([lb.pole0 for lb in limbs])
     xl0 = np.array([lb.xl0 for lb in limbs])
     lateral0 = np.cross(xl0, pole0)  # a knee's hinge in the mannequin: right for a leg straight down
-    lateral0 /= np.maximum(np.linalg.norm(lateral0, axis=-1, keepdims=True), 1e-12)
+    lateral_inv = 1.0 / np.maximum(np.linalg.norm(lateral0, axis=-1), 1e-12)
+    lateral0 *= lateral_inv[:, None]
     alt = np.where(is_leg[:, None], fwd0, -UP)
     arms = [(k, shoulder_of[lb.side]) for k, lb in enumerate(limbs) if lb.kind == "arm" and lb.side in shoulder_of]
     bones = np.array([b for _, b in arms], dtype=np.int64)
@@ -392,6 +396,7 @@ def _limb_arrays(
         "pole_alt": np.stack((pole0, alt), axis=1),
         "end_vecs": np.stack((pole0, xl0, lateral0), axis=1),
         "is_arm": ~is_leg[:, None],
+        "lateral_inv": lateral_inv,
         "twist": np.where(is_leg, 0.0, FOREARM_TWIST)[:, None],
         "ref_rot_end_c": rq.qconj(ref_rot[[lb.e for lb in limbs]]),
         "shrug": {
@@ -750,10 +755,11 @@ def _solve_limbs_one(setup: SolverSetup, D: np.ndarray, pos: np.ndarray, pj: np.
             hd = rq.dot_py(h, dhat)
             sin_f = min(l1 * math.sqrt(1.0 - cos_a * cos_a) / l2, 1.0)
             pole = [sin_f * (hd * dhat[i] - h[i]) + ELBOW_FROM_HAND_BIAS * pole[i] for i in range(3)]
-        else:  # the knee's from the foot's forward and lateral axis
-            x = rq.cross_py(rq.qrot_py(d_end[k], c["end_vecs"][k][2]), dhat)
-            f = [(1.0 - KNEE_FROM_LATERAL) * e[k][0][i] + KNEE_FROM_LATERAL * x[i] for i in range(3)]
-            pole = [c["w_end"][k] * f[i] + c["w_ref"][k] * r0[i] for i in range(3)]
+        else:  # the knee's from the foot's forward and its lateral axis, the rotated lower segment x
+            # pole (a rotation keeps cross products), weights in knee_w
+            x = rq.cross_py(rq.cross_py(e[k][1], e[k][0]), dhat)
+            wf, wx, wr = c["knee_w"][k]
+            pole = [wf * e[k][0][i] + wx * x[i] + wr * r0[i] for i in range(3)]
         pd = rq.dot_py(pole, dhat)  # the bend (_limb_bend)
         perp = [pole[i] - pd * dhat[i] for i in range(3)]
         pn = math.sqrt(rq.dot_py(perp, perp))
