@@ -135,6 +135,31 @@ def _odd_core(arm):
     _object_mode()
 
 
+def _apply_to_data(arm, **transform) -> None:
+    """Set the armature object's ``transform`` (``scale``, ``rotation_euler``) and apply it to its
+    data (Blender's *Apply*; the children keep their world placement), leaving the object at rest."""
+    for o in bpy.context.view_layer.objects:
+        o.select_set(False)
+    arm.select_set(True)
+    bpy.context.view_layer.objects.active = arm
+    for k, v in transform.items():
+        setattr(arm, k, v)
+    bpy.ops.object.transform_apply(location=False, rotation="rotation_euler" in transform, scale="scale" in transform)
+
+
+def _centimetres(arm):
+    """Bones in centimetres under an object scale of 0.01, as FBX files from centimetre tools come in."""
+    _apply_to_data(arm, scale=(100.0, 100.0, 100.0))
+    arm.scale = (0.01, 0.01, 0.01)
+
+
+def _y_up(arm):
+    """The armature's data lying along Y (a Y-up export read without axis conversion), stood up by
+    the object's rotation of 90 degrees about X."""
+    _apply_to_data(arm, rotation_euler=(-np.pi / 2, 0.0, 0.0))
+    arm.rotation_euler = (np.pi / 2, 0.0, 0.0)
+
+
 VARIANTS = {
     "unusual core, no hands": ("mixamo", _odd_core),
     "connected hips": ("mixamo", _connected_hips),
@@ -176,6 +201,27 @@ def test_rig_variants_are_where_the_solve_puts_them_in_blender(variant, cmu_log_
     rep = _retarget(path, cmu_log_path, tmp_path, "out")
     _assert_blender_agrees(rep)
     assert rep["frames"] > 300
+
+
+@pytest.mark.parametrize("make", [_centimetres, _y_up], ids=["centimetres", "y-up"])
+def test_a_rigs_units_and_axes_change_nothing(make, cmu_log_path, tmp_path):
+    """The same avatar with its bones in centimetres under an object scale of 0.01, or lying along Y
+    and stood up by its object's rotation: the same scale, the same calibration, and Blender puts it
+    where the solve does."""
+    arm = _fresh("mixamo")
+    length = arm.data.bones["mixamorig:LeftForeArm"].length
+    make(arm)
+    if make is _centimetres:
+        assert abs(arm.data.bones["mixamorig:LeftForeArm"].length / length - 100.0) < 1e-3
+        assert abs(arm.scale[0] - 0.01) < 1e-9
+    else:
+        assert abs(arm.rotation_euler[0] - np.pi / 2) < 1e-6
+    rep = _retarget(_save(tmp_path / "variant.blend"), cmu_log_path, tmp_path, "variant")
+    base = _retarget(RIGS["mixamo"], cmu_log_path, tmp_path, "base")
+    _assert_blender_agrees(rep)
+    assert abs(rep["scale"] / base["scale"] - 1.0) < 1e-4, (rep["scale"], base["scale"])
+    for eff, r in rep["residual_cm"].items():
+        assert abs(r["mean"] - base["residual_cm"][eff]["mean"]) < 0.05, (eff, r, base["residual_cm"][eff])
 
 
 def test_a_rig_that_is_animated_already_keeps_its_animation(cmu_log_path, tmp_path):
