@@ -319,22 +319,31 @@ def _bvh_without_head_end_site(src: str, dst: str) -> None:
         fh.write("\n".join(out))
 
 
-@pytest.mark.parametrize("variant", ["as BVH", "as armature-only FBX", "BVH without a head End Site",
-                                     "long legs, as armature-only FBX"])
-def test_bare_skeletons_scale_as_their_bvh_import(variant, cmu_log_path, tmp_path):
+BARE_SKELETONS = {"CMU": "sample_rigs/mocap/cmu_01_01.bvh", "Biovision boxing": "tests/data/boxing_toes.bvh",
+                  "DeepMimic (no clavicles)": "deepmimic:run"}
+
+
+@pytest.mark.parametrize(("skeleton", "variant"), [
+    *[(sk, v) for sk in BARE_SKELETONS for v in ("as armature-only FBX", "BVH without a head End Site")],
+    ("CMU", "as BVH"), ("CMU", "long legs, as armature-only FBX")])
+def test_bare_skeletons_scale_as_their_bvh_import(skeleton, variant, cmu_log_path, tmp_path):
     """A skeleton with no mesh: the floor comes from the joints (never a leaf bone's tail, which
     Blender's FBX importer invents) and the eyes from the head and shoulder joints, so the same
     skeleton scales the same whichever way it came in (within 2 %), and the report says which rule
-    gave the floor and the eyes."""
-    from conftest import CMU_CLIP
+    gave the floor and the eyes. Three skeletons: CMU's, a Biovision one, and DeepMimic's."""
+    import os
+
+    from conftest import ROOT
     from helpers import long_legged_bvh
 
+    from avatargo_addon.bench import deepmimic_clip
     from avatargo_addon.blender import rigio
 
-    src = CMU_CLIP
+    where = BARE_SKELETONS[skeleton]
+    src = deepmimic_clip(where.split(":")[1]) if where.startswith("deepmimic:") else os.path.join(ROOT, where)
     if variant.startswith("long legs"):
         src = str(tmp_path / "long.bvh")
-        long_legged_bvh(CMU_CLIP, src, 1.3)
+        long_legged_bvh(os.path.join(ROOT, where), src, 1.3)
     base = _retarget(src, cmu_log_path, tmp_path, "base")
     path = src
     if "FBX" in variant:
