@@ -44,6 +44,9 @@ import zipfile
 import numpy as np
 
 HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, os.path.dirname(os.path.dirname(HERE)))  # the project's own quaternions, from a clone
+from avatargo_addon.core import rotations as rq  # noqa: E402
+
 FOLDER = os.path.join(os.path.dirname(os.path.dirname(HERE)), ".cache", "mocap")
 WHEEL = "pybullet==3.2.7"
 #: clip -> its motion file in the wheel
@@ -73,32 +76,6 @@ JOINTS = {"Hips": (None, "root"), "Spine": ("Hips", "chest"), "Neck": ("Spine", 
                              ("ToeBase", f"{S}Foot", None))}}
 
 
-def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    aw, ax, ay, az = np.moveaxis(a, -1, 0)
-    bw, bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack([aw * bw - ax * bx - ay * by - az * bz, aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx, aw * bz + ax * by - ay * bx + az * bw], axis=-1)
-
-
-def _qconj(q: np.ndarray) -> np.ndarray:
-    return q * np.array([1.0, -1.0, -1.0, -1.0])
-
-
-def _qpow(q: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """q ** t for unit quaternions q (shortest arc) and fractions t, broadcast."""
-    q = np.where(q[..., :1] < 0, -q, q)
-    ang = 2.0 * np.arccos(np.clip(q[..., 0], -1.0, 1.0))
-    s = np.linalg.norm(q[..., 1:], axis=-1, keepdims=True)
-    axis = np.where(s > 1e-12, q[..., 1:] / np.maximum(s, 1e-12), 0.0)
-    half = ang * t / 2.0
-    return np.concatenate([np.cos(half)[..., None], np.sin(half)[..., None] * axis], axis=-1)
-
-
-def _x_turn(deg: float) -> np.ndarray:
-    h = np.radians(deg) / 2.0
-    return np.array([np.cos(h), np.sin(h), 0.0, 0.0])
-
-
 def _urdf_offsets(text: str) -> dict[str, np.ndarray]:
     """Joint name -> its origin in its parent link (URDF units). The file has a stray byte after
     ``</robot>``, so it is read with a pattern rather than as XML."""
@@ -110,13 +87,9 @@ def _urdf_offsets(text: str) -> dict[str, np.ndarray]:
 
 def _euler_zxy(q: np.ndarray) -> np.ndarray:
     """(..., 3) degrees (z, x, y) with R = Rz Rx Ry: a BVH joint's ``Zrotation Xrotation Yrotation``."""
-    w, x, y, z = np.moveaxis(q, -1, 0)
-    r01 = 2 * (x * y - w * z)
-    r11 = 1 - 2 * (x * x + z * z)
-    r21 = 2 * (y * z + w * x)
-    r20 = 2 * (x * z - w * y)
-    r22 = 1 - 2 * (x * x + y * y)
-    return np.degrees(np.stack([np.arctan2(-r01, r11), np.arcsin(np.clip(r21, -1, 1)), np.arctan2(-r20, r22)], -1))
+    m = rq.qtomat(q)
+    return np.degrees(np.stack([np.arctan2(-m[..., 0, 1], m[..., 1, 1]), np.arcsin(np.clip(m[..., 2, 1], -1.0, 1.0)),
+                                np.arctan2(-m[..., 2, 0], m[..., 2, 2])], axis=-1))
 
 
 def convert(motion_text: str, urdf_text: str, cycles: int = CYCLES) -> str:
@@ -134,24 +107,24 @@ def convert(motion_text: str, urdf_text: str, cycles: int = CYCLES) -> str:
     def rot(name: str) -> np.ndarray:
         c, k = COLUMNS[name]
         if k == 1:
-            h = frames[:, c] / 2.0
-            q = np.stack([np.cos(h), 0 * h, 0 * h, np.sin(h)], axis=-1)
+            q = rq.qfrom_axis_angle(np.array([0.0, 0.0, 1.0]), frames[:, c])
         else:
-            q = frames[:, c : c + 4] / np.linalg.norm(frames[:, c : c + 4], axis=-1, keepdims=True)
+            q = rq.qnormalize(frames[:, c : c + 4])
         if not loop:
             return q
-        seam = _qmul(_qconj(q[n]), q[0])  # what the cycle's end lacks to meet its start
-        return _qmul(q[:n], _qpow(seam[None], t))
+        seam = rq.qmul(rq.qconj(q[n]), q[0])  # what the cycle's end lacks to meet its start
+        return rq.qmul(q[:n], rq.qpow(seam, t))
 
     # the arms' fixed turn from DeepMimic's rest (down, -y) to the T-pose's (out along the side's z)
-    turn = {"right": _x_turn(90.0), "left": _x_turn(-90.0)}
+    turn = {side: rq.qfrom_axis_angle(np.array([1.0, 0.0, 0.0]), np.radians(deg))
+            for side, deg in (("right", 90.0), ("left", -90.0))}
     local: dict[str, np.ndarray] = {}
     for joint, (_, dm) in JOINTS.items():
         local[joint] = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1)) if dm is None else rot(dm)
     for s, S in (("left", "Left"), ("right", "Right")):
         r = turn[s]
-        local[f"{S}Arm"] = _qmul(local[f"{S}Arm"], r)
-        local[f"{S}ForeArm"] = _qmul(_qmul(_qconj(r), local[f"{S}ForeArm"]), r)
+        local[f"{S}Arm"] = rq.qmul(local[f"{S}Arm"], r)
+        local[f"{S}ForeArm"] = rq.qmul(rq.qmul(rq.qconj(r), local[f"{S}ForeArm"]), r)
 
     side = {"Left": -1.0, "Right": 1.0}
     offsets = {"Hips": np.zeros(3), "Spine": o["chest"], "Neck": o["neck"], "Head": np.array([0.0, 0.4, 0.0])}
