@@ -39,18 +39,13 @@ def _deepmimic_joints(motion_text: str, urdf_text: str, converter) -> dict[str, 
 
 
 def _clip_joints(clip) -> np.ndarray:
-    """(F, J, 3) the BVH clip's joints by its own forward kinematics in its file axes, metres."""
-    from avatargo_addon.core import rotations as rq
-    from avatargo_addon.core.bvh import local_rotations
+    """(F, J, 3) the BVH clip's joints by the tool's BVH forward kinematics, metres, in the file's
+    axes (DeepMimic's: the reader's turn into Blender's axes undone)."""
+    from avatargo_addon.core.bvh import fk_world, local_rotations
+    from avatargo_addon.core.conventions import C
 
-    lq, rt = local_rotations(clip)
-    J = len(clip.names)
-    wq, wp = np.empty_like(lq), np.empty(rt.shape[:1] + (J, 3))
-    for j in range(J):
-        p = clip.parents[j]
-        wq[:, j] = lq[:, j] if p < 0 else rq.qmul(wq[:, p], lq[:, j])
-        wp[:, j] = clip.offsets[j] + rt if p < 0 else wp[:, p] + rq.qrot(wq[:, p], clip.offsets[j])
-    return wp * 0.01
+    wp, _ = fk_world(clip, *local_rotations(clip), 0.01)
+    return wp @ C  # C is a rotation: its transpose undoes it
 
 
 def _clip_and_truth(name: str):
