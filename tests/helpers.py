@@ -1,6 +1,7 @@
 """Measuring helpers: ground truth from the synthesiser's metadata, knee angles, long-legged rigs."""
 from __future__ import annotations
 
+import os
 import re
 
 import numpy as np
@@ -66,3 +67,17 @@ def blend_fcurves(path: str) -> dict:
                 out[ob.name, fc.data_path, fc.array_index] = fc
     return out
 
+
+
+#: a mocap clip the tests name: a path from the repository's root, or ``deepmimic:<name>`` for one of
+#: DeepMimic's clips (fetched into .cache on first use, not committed: see sample_rigs/mocap/deepmimic.py)
+DEEPMIMIC = "deepmimic:"
+
+
+def mocap_path(where: str) -> str:
+    """The file of the clip named ``where`` (see :data:`DEEPMIMIC`)."""
+    if where.startswith(DEEPMIMIC):
+        from avatargo_addon.bench import deepmimic_clip  # (it imports bpy)
+
+        return deepmimic_clip(where[len(DEEPMIMIC) :])
+    return os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), where)

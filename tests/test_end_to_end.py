@@ -11,7 +11,15 @@ import os
 import numpy as np
 import pytest
 from conftest import CMU_CLIP, RIGS, run_cli
-from helpers import blend_fcurves, flexion_deg, long_legged_bvh, performer_knee_flexion, truth_joints
+from helpers import (
+    DEEPMIMIC,
+    blend_fcurves,
+    flexion_deg,
+    long_legged_bvh,
+    mocap_path,
+    performer_knee_flexion,
+    truth_joints,
+)
 
 from avatargo_addon.core.bvh import guess_unit
 from avatargo_addon.core.logio import read_log
@@ -326,7 +334,6 @@ def test_a_realistic_walk_in_lands_within_the_documented_bound(cmu_clip, realist
 #: Getting up from lying on the back (not one of the issue's clips: a guard on the knees, whose cue
 #: from the foot's forward alone fails there, see KNEE_FROM_LATERAL): knees 42 mm (max 167), 80
 #: (max 744) from the foot's forward alone; MPJPE 14.6.
-DEEPMIMIC = "deepmimic:"  # DeepMimic's clips, fetched, not committed: avatargo_addon.bench.deepmimic_clip
 JOINT_BOUNDS = [
     ("sample_rigs/mocap/cmu_01_01.bvh", 15.0, 40.0, 15.0),
     ("sample_rigs/mocap/cmu_01_03.bvh", 20.0, 40.0, 15.0),
@@ -341,9 +348,6 @@ def test_every_joint_against_the_mocap_on_five_clips(clip_path, elbows, knees, m
     """Walking about a playground (CMU 01_01, 01_03), boxing (Biovision names), running and getting
     up from the floor (DeepMimic's, no clavicles): the elbows follow the controllers' orientation,
     the clavicles the elbows, the knees the feet and the hips."""
-    from conftest import ROOT
-
-    from avatargo_addon.bench import deepmimic_clip
     from avatargo_addon.core.batch import calibrate, sample_devices
     from avatargo_addon.core.bvh import read_bvh
     from avatargo_addon.core.skeleton import compute_tpose
@@ -351,8 +355,7 @@ def test_every_joint_against_the_mocap_on_five_clips(clip_path, elbows, knees, m
     from avatargo_addon.core.synth import joint_errors_mm
     from avatargo_addon.core.walkin import performer_avatar, walk_in_log
 
-    dm = clip_path.startswith(DEEPMIMIC)
-    clip = read_bvh(deepmimic_clip(clip_path[len(DEEPMIMIC) :]) if dm else os.path.join(ROOT, clip_path))
+    clip = read_bvh(mocap_path(clip_path))
     rig = performer_avatar(clip)
     tp = compute_tpose(rig)
     log = walk_in_log(clip, rig, scale=1.0, seed=3, max_seconds=20.0)

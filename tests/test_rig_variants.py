@@ -320,7 +320,7 @@ def _bvh_without_head_end_site(src: str, dst: str) -> None:
 
 
 BARE_SKELETONS = {"CMU": "sample_rigs/mocap/cmu_01_01.bvh", "Biovision boxing": "tests/data/boxing_toes.bvh",
-                  "DeepMimic (no clavicles)": "deepmimic:run"}
+                  "DeepMimic (no clavicles)": "deepmimic:run"}  # see helpers.mocap_path
 
 
 @pytest.mark.parametrize(("skeleton", "variant"), [
@@ -331,19 +331,15 @@ def test_bare_skeletons_scale_as_their_bvh_import(skeleton, variant, cmu_log_pat
     Blender's FBX importer invents) and the eyes from the head and shoulder joints, so the same
     skeleton scales the same whichever way it came in (within 2 %), and the report says which rule
     gave the floor and the eyes. Three skeletons: CMU's, a Biovision one, and DeepMimic's."""
-    import os
+    from helpers import long_legged_bvh, mocap_path
 
-    from conftest import ROOT
-    from helpers import long_legged_bvh
-
-    from avatargo_addon.bench import deepmimic_clip
     from avatargo_addon.blender import rigio
 
     where = BARE_SKELETONS[skeleton]
-    src = deepmimic_clip(where.split(":")[1]) if where.startswith("deepmimic:") else os.path.join(ROOT, where)
+    src = mocap_path(where)
     if variant.startswith("long legs"):
         src = str(tmp_path / "long.bvh")
-        long_legged_bvh(os.path.join(ROOT, where), src, 1.3)
+        long_legged_bvh(mocap_path(where), src, 1.3)
     base = _retarget(src, cmu_log_path, tmp_path, "base")
     path = src
     if "FBX" in variant:
