@@ -331,6 +331,8 @@ def test_a_realistic_walk_in_lands_within_the_documented_bound(cmu_clip, realist
 #: DeepMimic's wrist is fixed. The boxer's are bent by 16-21 degrees on average (12-15 of it
 #: sideways, the same way on both hands) against a straight wrist in the T-pose, which the hand's
 #: orientation cannot tell, so the least-bent-wrist swivel is off by about a forearm times that angle.
+#: Most of it is constant: with each wrist's mean through the take (25 and 34 degrees from the
+#: skeleton's rest, which is the synthesiser's T-pose) taken out of the clip, the elbows are 38 mm.
 #: Getting up from lying on the back (not one of the issue's clips: a guard on the knees, whose cue
 #: from the foot's forward alone fails there, see KNEE_FROM_LATERAL): knees 42 mm (max 167), 80
 #: (max 744) from the foot's forward alone; MPJPE 14.6.
