@@ -9,6 +9,7 @@ one-step-per-frame numerical descent as the baseline. The live section runs the 
 """
 from __future__ import annotations
 
+import functools
 import importlib.util
 import os
 import subprocess
@@ -252,8 +253,9 @@ def deepmimic_clip(name: str = "run") -> str:
     return str(deepmimic_converter().ensure(name))
 
 
+@functools.cache
 def deepmimic_converter():
-    """``sample_rigs/mocap/deepmimic.py`` as a module."""
+    """``sample_rigs/mocap/deepmimic.py`` as a module (loaded once)."""
     path = os.path.join(SAMPLES, "mocap", "deepmimic.py")
     spec = importlib.util.spec_from_file_location("deepmimic", path)
     if spec is None or spec.loader is None:

@@ -364,17 +364,17 @@ def _limb_arrays(
     hand's twist; ``ref_rot_end_c`` (4, 4) the end bones' conjugated mannequin orientations;
     ``shrug`` the arms whose clavicle turns with the arm (their limb index, FK row, delta slot,
     parent's delta slot and segment lengths ``l1``, ``l2_col``); ``l2_col`` (4, 1) the lower
-    lengths as a column, ``end_vecs`` (4, 3, 3) the mannequin's pole, lower segment and hinge axis
-    (lower segment x pole, made unit by ``lateral_inv`` (4,)) carried by the end's rotation, and
+    lengths as a column, ``end_vecs`` (4, 2, 3) the mannequin's pole and lower segment carried by the
+    end's rotation (their cross product, times ``lateral_inv`` (4,), is the end's hinge axis), and
     ``is_arm`` (4, 1) (the elbows' swivel from the hands)."""
     is_leg = np.array([lb.kind == "leg" for lb in limbs])
     w_end = np.where(is_leg, KNEE_POLE_WEIGHTS[0], ELBOW_POLE_WEIGHTS[0])[:, None]
     w_ref = np.where(is_leg, KNEE_POLE_WEIGHTS[1], ELBOW_POLE_WEIGHTS[1])[:, None]
     pole0 = np.array([lb.pole0 for lb in limbs])
     xl0 = np.array([lb.xl0 for lb in limbs])
-    lateral0 = np.cross(xl0, pole0)  # a knee's hinge in the mannequin: right for a leg straight down
-    lateral_inv = 1.0 / np.maximum(np.linalg.norm(lateral0, axis=-1), 1e-12)
-    lateral0 *= lateral_inv[:, None]
+    # a knee's hinge in the mannequin is lower segment x pole (right for a leg straight down); a
+    # rotation keeps cross products, so the turned hinge is the turned vectors' cross product
+    lateral_inv = 1.0 / np.maximum(np.linalg.norm(np.cross(xl0, pole0), axis=-1), 1e-12)
     alt = np.where(is_leg[:, None], fwd0, -UP)
     arms = [(k, shoulder_of[lb.side]) for k, lb in enumerate(limbs) if lb.kind == "arm" and lb.side in shoulder_of]
     bones = np.array([b for _, b in arms], dtype=np.int64)
@@ -394,7 +394,7 @@ def _limb_arrays(
         "w_ref": w_ref,
         "ref_is_chest": ~is_leg[:, None],
         "pole_alt": np.stack((pole0, alt), axis=1),
-        "end_vecs": np.stack((pole0, xl0, lateral0), axis=1),
+        "end_vecs": np.stack((pole0, xl0), axis=1),
         "is_arm": ~is_leg[:, None],
         "lateral_inv": lateral_inv,
         "twist": np.where(is_leg, 0.0, FOREARM_TWIST)[:, None],
@@ -800,8 +800,8 @@ def _solve_limbs(setup: SolverSetup, D: np.ndarray, pos: np.ndarray, pj: np.ndar
     a = pos[:, L["rows"]]  # (F, 4, 3)
     t = pj[:, L["dev"]]
     d_end = dd[:, 2:]
-    # one rotation each: the end's pole, its lower segment and its hinge axis (the reference's below)
-    e_both = rq.qrot(d_end[:, :, None, :], L["end_vecs"])  # (F, 4, 3, 3)
+    # one rotation each: the end's pole and its lower segment (the reference's below)
+    e_both = rq.qrot(d_end[:, :, None, :], L["end_vecs"])  # (F, 4, 2, 3)
     sh = L["shrug"]
     if sh["limbs"].size:
         # the shoulder follows the arm: each clavicle turns (at most CLAVICLE_MAX_DEG either way) so
@@ -838,7 +838,8 @@ def _solve_limbs(setup: SolverSetup, D: np.ndarray, pos: np.ndarray, pj: np.ndar
     away = rq.dot(h_ax, dhat) * dhat - h_ax  # its length: the sine of the hand axis' angle to the line
     sin_f = np.minimum(L["l1"] * np.sqrt(1.0 - cos_a * cos_a) / L["l2"], 1.0)[..., None]
     # a knee bends as the foot says: along its forward and square to its lateral axis (KNEE_FROM_LATERAL)
-    foot = (1.0 - KNEE_FROM_LATERAL) * e_both[:, :, 0] + KNEE_FROM_LATERAL * rq.cross(e_both[:, :, 2], dhat)
+    hinge = rq.cross(e_both[:, :, 1], e_both[:, :, 0]) * L["lateral_inv"][:, None]
+    foot = (1.0 - KNEE_FROM_LATERAL) * e_both[:, :, 0] + KNEE_FROM_LATERAL * rq.cross(hinge, dhat)
     knee = L["w_end"] * foot + L["w_ref"] * r_both[:, :, 0]
     pole = np.where(L["is_arm"], sin_f * away + ELBOW_FROM_HAND_BIAS * pole, knee)
     perp = _limb_bend(dhat, pole, r_both[:, :, 1])
