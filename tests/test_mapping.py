@@ -230,6 +230,33 @@ CONV = {
         {"left": "L", "right": "R"},
     ),
 }
+# MikuMikuDance (PMX through mmd_tools): the standard Japanese names (full-width digits, as the
+# models have them), and the English ones of its translation, where "leg" is the thigh
+CONV["mmd_ja"] = (
+    {"hips": "センター", "spine": "上半身", "chest": "上半身2", "neck": "首", "head": "頭"},
+    {"upper_leg": "{S}足", "lower_leg": "{S}ひざ", "foot": "{S}足首", "toes": "{S}つま先", "shoulder": "{S}肩",
+     "upper_arm": "{S}腕", "lower_arm": "{S}ひじ", "hand": "{S}手首", "index1": "{S}人指１", "index2": "{S}人指２",
+     "index3": "{S}人指３", "thumb1": "{S}親指０", "thumb2": "{S}親指１", "thumb3": "{S}親指２"},
+    {"left": "左", "right": "右"},
+)
+CONV["mmd_en"] = (
+    {"hips": "center", "spine": "upper body", "chest": "upper body2", "neck": "neck", "head": "head"},
+    {"upper_leg": "leg_{S}", "lower_leg": "knee_{S}", "foot": "ankle_{S}", "toes": "toe_{S}",
+     "shoulder": "shoulder_{S}",
+     "upper_arm": "arm_{S}", "lower_arm": "elbow_{S}", "hand": "wrist_{S}", "index1": "index1_{S}",
+     "index2": "index2_{S}", "index3": "index3_{S}", "thumb1": "thumb0_{S}", "thumb2": "thumb1_{S}",
+     "thumb3": "thumb2_{S}"},
+    {"left": "L", "right": "R"},
+)
+# Daz Genesis 2 (Genesis 3 and 8, with their twist bones, are tested below)
+CONV["daz_genesis2"] = (
+    {"hips": "hip", "spine": "abdomen", "chest": "chest", "neck": "neck", "head": "head"},
+    {"upper_leg": "{s}Thigh", "lower_leg": "{s}Shin", "foot": "{s}Foot", "toes": "{s}Toe", "shoulder": "{s}Collar",
+     "upper_arm": "{s}Shldr", "lower_arm": "{s}ForeArm", "hand": "{s}Hand", "index1": "{s}Index1",
+     "index2": "{s}Index2", "index3": "{s}Index3", "thumb1": "{s}Thumb1", "thumb2": "{s}Thumb2",
+     "thumb3": "{s}Thumb3"},
+    {"left": "l", "right": "r"},
+)
 for marker, sides in (
     (".{S}", ("L", "R")),
     ("_{S}", ("l", "r")),
@@ -316,7 +343,8 @@ def test_every_convention_maps_the_humanoid(name):
     # a hips bone that goes by a hips name is named, not inferred (it is still the legs' and the
     # spine's common ancestor); by another name the report says how it was found
     # (MakeHuman's is "root", Rigify's "spine" / "DEF-spine")
-    assert ("hips" in hm.inferred) == name.startswith(("makehuman", "rigify")), hm.inferred
+    # (MMD's is "center", センター)
+    assert ("hips" in hm.inferred) == name.startswith(("makehuman", "rigify", "mmd")), hm.inferred
 
 
 def test_structure_maps_when_names_say_nothing():
@@ -375,3 +403,68 @@ def test_a_non_humanoid_chain_is_refused():
     )
     with pytest.raises(MappingError, match="not a humanoid rig"):
         map_humanoid(info, rig_name="snake")
+
+
+def genesis8(names: bool = True) -> BoneInfo:
+    """A Daz Genesis 8 skeleton: each arm and thigh split into a bend and a twist bone, the legs on
+    a pelvis bone under the hip, a metatarsal between foot and toes; fingers on the hands."""
+    spine = [("hip", None, 1.0, 1.05), ("pelvis", "hip", 1.0, 0.95), ("abdomenLower", "hip", 1.05, 1.15),
+             ("abdomenUpper", "abdomenLower", 1.15, 1.25), ("chestLower", "abdomenUpper", 1.25, 1.35),
+             ("chestUpper", "chestLower", 1.35, 1.45), ("neckLower", "chestUpper", 1.5, 1.55),
+             ("neckUpper", "neckLower", 1.55, 1.6), ("head", "neckUpper", 1.6, 1.8)]
+    rows = [(n, p, (0, 0, z0), (0, 0, z1)) for n, p, z0, z1 in spine]
+    sided = [("Collar", "chestUpper", 0.03, 0.17, 1.45), ("ShldrBend", "Collar", 0.17, 0.30, 1.45),
+             ("ShldrTwist", "ShldrBend", 0.30, 0.44, 1.45), ("ForearmBend", "ShldrTwist", 0.44, 0.57, 1.45),
+             ("ForearmTwist", "ForearmBend", 0.57, 0.70, 1.45), ("Hand", "ForearmTwist", 0.70, 0.76, 1.45),
+             ("Index1", "Hand", 0.76, 0.80, 1.45), ("Index2", "Index1", 0.80, 0.83, 1.45),
+             ("Thumb1", "Hand", 0.72, 0.75, 1.43), ("Thumb2", "Thumb1", 0.75, 0.78, 1.42)]
+    for s_, sg in (("l", 1.0), ("r", -1.0)):
+        for n, p, x0, x1, z in sided:
+            rows.append((s_ + n, p if p == "chestUpper" else s_ + p, (sg * x0, 0, z), (sg * x1, 0, z)))
+        x = sg * 0.1
+        rows += [(s_ + "ThighBend", "pelvis", (x, 0, 0.95), (x, 0, 0.75)),
+                 (s_ + "ThighTwist", s_ + "ThighBend", (x, 0, 0.75), (x, 0, 0.5)),
+                 (s_ + "Shin", s_ + "ThighTwist", (x, 0, 0.5), (x, 0, 0.08)),
+                 (s_ + "Foot", s_ + "Shin", (x, 0, 0.08), (x, -0.08, 0.03)),
+                 (s_ + "Metatarsals", s_ + "Foot", (x, -0.08, 0.03), (x, -0.12, 0.02)),
+                 (s_ + "Toe", s_ + "Metatarsals", (x, -0.12, 0.02), (x, -0.2, 0.02))]
+    all_names = [r[0] for r in rows]
+    info = BoneInfo(all_names if names else [f"Bone.{i:03d}" for i in range(len(rows))],
+                    np.array([all_names.index(r[1]) if r[1] else -1 for r in rows]),
+                    np.array([r[2] for r in rows], float), np.array([r[3] for r in rows], float))
+    info.daz = all_names  # type: ignore[attr-defined]
+    return info
+
+
+@pytest.mark.parametrize("names", [True, False], ids=["daz names", "names scrambled"])
+def test_twist_bones_are_not_joints(names):
+    """Daz Genesis 8: the elbow is lForearmBend, not the twist bone after it, by name and by
+    structure alone (the bone that splits shoulder-to-hand as a person's arm is split)."""
+    info = genesis8(names)
+    hm = map_humanoid(info, rig_name="genesis8")
+    got = {r: info.daz[i] for r, i in hm.roles.items()}  # type: ignore[attr-defined]
+    for s_, side in (("l", "left"), ("r", "right")):
+        want = {"upper_arm": "ShldrBend", "lower_arm": "ForearmBend", "hand": "Hand", "upper_leg": "ThighBend",
+                "lower_leg": "Shin", "foot": "Foot", "shoulder": "Collar"}
+        for role, bone in want.items():
+            assert got[f"{side}_{role}"] == s_ + bone, (role, got)
+    assert got["hips"] == "hip" and got["head"] == "head"
+    assert [info.daz[b] for b in hm.spine_chain] == [  # type: ignore[attr-defined]
+        "abdomenLower", "abdomenUpper", "chestLower", "chestUpper", "neckLower", "neckUpper"]
+    assert hm.convention == ("daz" if names else "structure")
+
+
+@pytest.mark.parametrize("missing", ["left_upper_leg", "right_lower_leg", "left_lower_arm", "right_upper_arm",
+                                     "left_foot"])
+def test_a_limb_role_the_names_miss_is_inferred_from_its_neighbours(missing):
+    """Names that map every limb role but one: the missing one comes from the named bones beside
+    it, and the report says how. MMD's hips ("center") sit below the hip joints, which leaves the
+    whole-rig structural guess nothing to go on: the neighbours still say it."""
+    keys, info = build(CONV["mmd_en"])
+    info.heads[keys.index("hips")] = (0, 0, 0.8)
+    info.names[keys.index(missing)] = "Bone.017"
+    hm = map_humanoid(info, rig_name="mmd")
+    assert keys[hm.roles[missing]] == missing
+    assert missing in hm.inferred and "Bone.017" in hm.inferred[missing], hm.inferred
+    assert {keys[i] for r, i in hm.roles.items() if r != missing and r.startswith(("left_", "right_"))} == {
+        r for r in hm.roles if r != missing and r.startswith(("left_", "right_"))}

@@ -135,6 +135,58 @@ def _odd_core(arm):
     _object_mode()
 
 
+#: the mixamo sample rig's bones under Daz Genesis 8's names; each ``*`` bone is split in two first,
+#: its second half Genesis' twist bone
+GENESIS8 = {"Hips": "hip", "Spine": "abdomenLower", "Spine1": "chestLower", "Spine2": "chestUpper",
+            "Neck": "neckLower", "Head": "head", "{S}Shoulder": "{s}Collar",
+            "*{S}Arm": ("{s}ShldrBend", "{s}ShldrTwist"),
+            "*{S}ForeArm": ("{s}ForearmBend", "{s}ForearmTwist"), "{S}Hand": "{s}Hand",
+            "*{S}UpLeg": ("{s}ThighBend", "{s}ThighTwist"), "{S}Leg": "{s}Shin", "{S}Foot": "{s}Foot",
+            "{S}ToeBase": "{s}Toe"}
+
+
+def _genesis8(arm):
+    """Daz Genesis 8's names and its twist bones: the upper arms, forearms and thighs each split in
+    two (Blender's Subdivide), the second half a twist bone that is no joint."""
+    eb = _edit(arm)
+    for b in eb:
+        b.select = b.select_head = b.select_tail = False
+    for key in GENESIS8:
+        if key.startswith("*"):
+            for side in ("Left", "Right"):
+                b = eb[f"mixamorig:{key[1:].format(S=side)}"]
+                b.select = b.select_head = b.select_tail = True
+    bpy.ops.armature.subdivide(number_cuts=1)
+    for key, new in GENESIS8.items():
+        for side in ("Left", "Right"):
+            old = f"mixamorig:{key.lstrip('*').format(S=side)}"
+            if isinstance(new, tuple):
+                eb[old + ".001"].name = new[1].format(s=side[0].lower())
+                new_name = new[0]
+            else:
+                new_name = new
+            if old in eb:
+                eb[old].name = new_name.format(s=side[0].lower())
+    _object_mode()
+
+
+#: the mixamo sample rig's bones under MikuMikuDance's standard (Japanese) names
+MMD = {"Hips": "センター", "Spine": "上半身", "Spine1": "上半身2", "Spine2": "上半身3", "Neck": "首", "Head": "頭",
+       "{S}Shoulder": "{s}肩", "{S}Arm": "{s}腕", "{S}ForeArm": "{s}ひじ", "{S}Hand": "{s}手首", "{S}UpLeg": "{s}足",
+       "{S}Leg": "{s}ひざ", "{S}Foot": "{s}足首", "{S}ToeBase": "{s}つま先"}
+
+
+def _mmd(arm):
+    """MikuMikuDance's Japanese bone names (side first: 左 left, 右 right)."""
+    eb = _edit(arm)
+    for key, new in MMD.items():
+        for side, s_ in (("Left", "左"), ("Right", "右")):
+            old = f"mixamorig:{key.format(S=side)}"
+            if old in eb:
+                eb[old].name = new.format(s=s_)
+    _object_mode()
+
+
 def _apply_to_data(arm, **transform) -> None:
     """Set the armature object's ``transform`` (``scale``, ``rotation_euler``) and apply it to its
     data (Blender's *Apply*; the children keep their world placement), leaving the object at rest."""
@@ -162,6 +214,8 @@ def _y_up(arm):
 
 VARIANTS = {
     "unusual core, no hands": ("mixamo", _odd_core),
+    "daz genesis 8, twist bones": ("mixamo", _genesis8),
+    "mmd japanese names": ("mixamo", _mmd),
     "connected hips": ("mixamo", _connected_hips),
     "local location and inheritance off": ("mixamo", _flags),
     "own action, NLA and shape keys": ("mixamo", _animated),
@@ -300,6 +354,26 @@ def test_a_rig_with_an_unusual_core_maps_by_role_and_says_what_it_inferred(cmu_l
     assert "left_hand" not in bones  # no hand bone: the wrist is the forearm's tail
     assert "mixamorig:LeftForeArm" in inferred["left_hand"]
     assert rep["residual_cm"]["left_wrist"]["mean"] < 1.0
+
+
+@pytest.mark.parametrize(("make", "convention", "left_arm", "right_leg"), [
+    (_genesis8, "daz", ("lShldrBend", "lForearmBend", "lHand"), ("rThighBend", "rShin")),
+    (_mmd, "mmd", ("左腕", "左ひじ", "左手首"), ("右足", "右ひざ")),
+], ids=["daz genesis 8", "mmd"])
+def test_other_tools_names_map_by_name(make, convention, left_arm, right_leg, cmu_log_path, tmp_path):
+    """Daz Genesis 8 (names and twist bones) and MikuMikuDance (Japanese names): mapped by name;
+    each limb's joints are the bend bones, not the twist bones between them; the wrists and
+    ankles land on their targets."""
+    arm = _fresh("mixamo")
+    make(arm)
+    rep = _retarget(_save(tmp_path / "other.blend"), cmu_log_path, tmp_path, "other")
+    bones = rep["mapping"]["bones"]
+    assert rep["mapping"]["convention"] == convention
+    assert (bones["left_upper_arm"], bones["left_lower_arm"], bones["left_hand"]) == left_arm
+    assert (bones["right_upper_leg"], bones["right_lower_leg"]) == right_leg
+    for eff in ("left_wrist", "right_wrist", "left_ankle", "right_ankle"):
+        assert rep["residual_cm"][eff]["mean"] < 0.1, (eff, rep["residual_cm"])
+    _assert_blender_agrees(rep)
 
 
 def _bvh_without_head_end_site(src: str, dst: str) -> None:

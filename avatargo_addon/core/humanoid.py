@@ -1,7 +1,8 @@
 """Humanoid bone mapping: find the roles (hips, spine, head, limbs, fingers) in any rig (no bpy).
 
-Bone names are normalised (namespace prefixes such as ``mixamorig1:``, Rigify's ``DEF-``, VRM's
-``J_Bip_`` stripped; side markers ``Left``/``L``/``.L``/``_l``/``l_`` split off), then scored
+Bone names are normalised (Unicode NFKC, so full-width letters and digits are plain ones; namespace
+prefixes such as ``mixamorig1:``, Rigify's ``DEF-``, VRM's ``J_Bip_`` stripped; side markers
+``Left``/``L``/``.L``/``_l``/``l_``, and MMD's ``左``/``右``, split off), then scored
 against the naming conventions below; the best one is checked against the hierarchy. When no
 convention maps the limbs, the rig's structure (leaves, branch points and heights) is used. The spine
 chain is always the chain of bones between the hips and the head.
@@ -10,6 +11,7 @@ from __future__ import annotations
 
 import difflib
 import re
+import unicodedata
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -97,6 +99,32 @@ CONVENTIONS: dict[str, dict[str, tuple[str, ...]]] = {
         "lower_arm": ("elbow", "forearm"),
         "hand": ("wrist", "hand"),
     },
+    # Daz Studio's Genesis figures (Genesis 3 and 8: lShldrBend, lForearmBend, lThighBend; Genesis
+    # 1 and 2: lShldr, lForeArm, lThigh): the twist bones between them (lShldrTwist, lForearmTwist,
+    # lThighTwist) are left to follow their parents
+    "daz": {
+        "upper_leg": ("thighbend", "thigh"),
+        "lower_leg": ("shin",),
+        "foot": ("foot",),
+        "toes": ("toe",),
+        "shoulder": ("collar",),
+        "upper_arm": ("shldrbend", "shldr"),
+        "lower_arm": ("forearmbend", "forearm"),
+        "hand": ("hand",),
+    },
+    # MikuMikuDance models (PMX, as mmd_tools imports them): the standard Japanese names, and the
+    # English ones its translation gives (arm_L, elbow_L, leg_L: MMD's "leg" is the thigh)
+    "mmd": {
+        "head": ("頭", "head"),
+        "upper_leg": ("足", "leg"),
+        "lower_leg": ("ひざ", "膝", "knee"),
+        "foot": ("足首", "ankle"),
+        "toes": ("つま先", "toe"),
+        "shoulder": ("肩", "shoulder"),
+        "upper_arm": ("腕", "arm"),
+        "lower_arm": ("ひじ", "肘", "elbow"),
+        "hand": ("手首", "wrist"),
+    },
     "3dsmax": {
         "upper_leg": ("thigh",),
         "lower_leg": ("calf",),
@@ -109,16 +137,17 @@ CONVENTIONS: dict[str, dict[str, tuple[str, ...]]] = {
     },
 }
 HEAD_NAMES = ("head",)
+NECK_NAMES = ("neck", "首")  # a spine bone named so is a neck (the spine's curl, the report)
 #: names a hips bone goes by: the hips are always the legs' and the spine's common ancestor, and a
 #: report calls them inferred only when that bone has none of these names
 HIPS_NAMES = ("hips", "hip", "pelvis")
-EYE_NAMES = ("eye", "faceeye", "eyeball")
+EYE_NAMES = ("eye", "faceeye", "eyeball", "目")
 FINGER_KEYS = {
-    "thumb": ("thumb", "finger1", "pollex"),
-    "index": ("index", "pointer", "finger2", "indexfinger", "findex", "fingerbase", "handfinger"),
-    "middle": ("middle", "finger3", "fmiddle"),
-    "ring": ("ring", "finger4", "fring"),
-    "little": ("pinky", "little", "finger5", "small", "fpinky"),
+    "thumb": ("thumb", "finger1", "pollex", "親指"),
+    "index": ("index", "pointer", "finger2", "indexfinger", "findex", "fingerbase", "handfinger", "人指", "人差指"),
+    "middle": ("middle", "finger3", "fmiddle", "中指"),
+    "ring": ("ring", "finger4", "fring", "薬指"),
+    "little": ("pinky", "little", "finger5", "small", "fpinky", "小指"),
 }
 
 
@@ -173,6 +202,8 @@ class HumanoidMap:
 _SIDE_SUFFIX = re.compile(
     r"^(?P<base>.+?)[\s._\-]*(?:(?P<s>left|right)|[\s._\-](?P<c>[lLrR]))(?P<num>[\s._\-]*\d+)?$", re.IGNORECASE
 )
+#: what a normalised base keeps: ASCII letters and digits, and Japanese (kana and kanji, for MMD)
+_NOT_BASE = re.compile(r"[^0-9a-z\u3040-\u30ff\u4e00-\u9fff]+")
 _SIDE_PREFIX = re.compile(r"^(?:(?P<s>[Ll]eft|[Rr]ight|LEFT|RIGHT)|(?P<c>[lLrR])(?:[\s._\-]+|(?=[A-Z])))(?P<base>.+)$")
 
 
@@ -182,7 +213,7 @@ def normalise(name: str) -> tuple[str, str]:
     >>> normalise("mixamorig:LeftUpLeg"), normalise("thigh_l"), normalise("DEF-upper_arm.L.001")
     (('left', 'upleg'), ('left', 'thigh'), ('left', 'upperarm1'))
     """
-    n = name.strip()
+    n = unicodedata.normalize("NFKC", name).strip()
     n = re.sub(r"^.*[:|]", "", n)
     n = re.sub(r"^(?:DEF|ORG|MCH)[-_.]", "", n)
     n = re.sub(r"^(?:Bip\d*|Bone)[\s_]+(?=[LR][\s_])", "", n)
@@ -191,6 +222,9 @@ def normalise(name: str) -> tuple[str, str]:
     if m:
         side = {"C": "", "L": "left", "R": "right"}[m.group("c")]
         n = m.group("base")
+    elif n[:1] in ("左", "右") and len(n) > 1:  # MMD: 左腕, 右ひじ
+        side = "left" if n[0] == "左" else "right"
+        n = n[1:]
     else:
         m = _SIDE_PREFIX.match(n)
         if m and len(m.group("base")) >= 2:
@@ -203,9 +237,14 @@ def normalise(name: str) -> tuple[str, str]:
                 s = m.group("s") or m.group("c")
                 side = "left" if s.lower().startswith("l") else "right"
                 n = m.group("base") + (m.group("num") or "")
-    base = re.sub(r"[^0-9a-z]+", "", n.lower())
+    base = _NOT_BASE.sub("", n.lower())
     base = re.sub(r"(?<![0-9])0+(?=[0-9])", "", base)
     return side, base
+
+
+def is_neck(name: str) -> bool:
+    """Whether a spine bone's name says it is a neck (:data:`NECK_NAMES`)."""
+    return normalise(name)[1].startswith(NECK_NAMES)
 
 
 def _chain_ok(info: BoneInfo, a: int, b: int) -> bool:
@@ -332,24 +371,80 @@ def _structural(info: BoneInfo) -> dict[str, int]:
             return float(np.linalg.norm(heads[b] - base)) / stature
 
         ua = min(arm, key=lambda b: abs(dist(b) - 0.09))
-        la = min((b for b in arm if b != ua and _chain_ok(info, ua, b)), key=lambda b: abs(dist(b) - 0.27), default=-1)
-        # the hand is where the arm branches into fingers; else the bone about 42 % of stature out
-        forks = [b for b in arm if la >= 0 and len(ch[b]) >= 2 and _chain_ok(info, la, b)]
-        hd = (
-            forks[0]
-            if forks
-            else min(
-                (b for b in arm if la >= 0 and b not in (ua, la) and _chain_ok(info, la, b)),
-                key=lambda b: abs(dist(b) - 0.42),
-                default=-1,
-            )
-        )
+        # the hand is where the arm branches into fingers, else the bone about 42 % of stature out;
+        # the elbow is the bone between that splits the arm as a person's does (:data:`ELBOW_SHARE`:
+        # twist bones between them are not joints)
+        rest = arm[arm.index(ua) + 2 :]
+        forks = [b for b in rest if len(ch[b]) >= 2]
+        hd = forks[0] if forks else min(rest, key=lambda b: abs(dist(b) - 0.42), default=-1)
+        la = _split(info, ua, hd, ELBOW_SHARE) if hd >= 0 else -1
         if la < 0 or hd < 0:
             return {}
         out.update({f"{side}_upper_arm": ua, f"{side}_lower_arm": la, f"{side}_hand": hd})
         if arm.index(ua) > 0:
             out[f"{side}_shoulder"] = arm[arm.index(ua) - 1]
     return out
+
+
+#: where a limb's middle joint splits it, as a share of the root-to-end distance: the upper arm
+#: and forearm are 0.186 and 0.146 of stature, the thigh and shank 0.245 and 0.246 (Drillis &
+#: Contini, "Body segment parameters", 1966, as tabulated in Winter, "Biomechanics and Motor
+#: Control of Human Movement", ch. 4)
+ELBOW_SHARE = 0.186 / (0.186 + 0.146)
+KNEE_SHARE = 0.245 / (0.245 + 0.246)
+#: names of the helper bones a limb's segment may be split into (Daz's lShldrTwist, Unreal's
+#: upperarm_twist_01_l, MMD's 左腕捩): never one of the limb's joints
+TWIST_MARKS = ("twist", "roll", "捩")
+
+
+def _twisty(info: BoneInfo, b: int) -> bool:
+    return any(m in normalise(info.names[b])[1] for m in TWIST_MARKS)
+
+
+def _split(info: BoneInfo, top: int, end: int, share: float) -> int:
+    """The bone strictly between ``top`` and its descendant ``end`` whose head splits the distance
+    from top's head to end's nearest ``share`` (not a twist bone); -1 when there is none."""
+    between = [b for b in info.ancestors(end) if b != top and top in info.ancestors(b) and not _twisty(info, b)]
+    h = info.heads
+
+    def off(b: int) -> float:
+        up, low = float(np.linalg.norm(h[b] - h[top])), float(np.linalg.norm(h[end] - h[b]))
+        return abs(up / max(up + low, 1e-12) - share)
+
+    return min(between, key=off, default=-1)
+
+
+def _fill_gaps(info: BoneInfo, found: dict[str, int]) -> dict[str, str]:
+    """Infer, in place, a limb role the names missed from its named neighbours: the upper bone as
+    the lower one's first ancestor (not a twist bone) that is not shared with the other side; the
+    middle one as the bone between upper and end that splits the limb as a person's does
+    (:data:`ELBOW_SHARE`, :data:`KNEE_SHARE`); a foot as the lower leg's descendant one thigh's
+    length from the knee. Returns role -> how, for the report."""
+    how: dict[str, str] = {}
+    h = info.heads
+    for side, other in (("left", "right"), ("right", "left")):
+        for up, mid, end, share in (("upper_leg", "lower_leg", "foot", KNEE_SHARE),
+                                    ("upper_arm", "lower_arm", "hand", ELBOW_SHARE)):
+            U, M, E = (f"{side}_{r}" for r in (up, mid, end))
+            shared = {a for r, b in found.items() if r.startswith(other + "_") for a in [b, *info.ancestors(b)]}
+            if U not in found and M in found:
+                b = next((a for a in info.ancestors(found[M]) if not _twisty(info, a)), -1)
+                if b >= 0 and b not in shared and b not in found.values():
+                    found[U] = b
+                    how[U] = f"{info.names[b]}, the parent of {info.names[found[M]]}"
+            if M not in found and U in found and E in found and _chain_ok(info, found[U], found[E]):
+                b = _split(info, found[U], found[E], share)
+                if b >= 0:
+                    found[M] = b
+                    how[M] = f"{info.names[b]}, between {info.names[found[U]]} and {info.names[found[E]]}"
+            if up == "upper_leg" and E not in found and U in found and M in found:
+                thigh = float(np.linalg.norm(h[found[M]] - h[found[U]]))
+                below = [b for b in range(len(info.names)) if found[M] in info.ancestors(b) and not _twisty(info, b)]
+                if below:
+                    b = min(below, key=lambda b: abs(float(np.linalg.norm(h[b] - h[found[M]])) - thigh))
+                    found[E] = b
+                    how[E] = f"{info.names[b]}, a thigh's length below {info.names[found[M]]}"
+    return how
 
 
 def _fingers(info: BoneInfo, hand: int) -> dict[str, list[int]]:
@@ -417,6 +512,7 @@ def map_humanoid(info: BoneInfo, overrides: dict[str, str] | None = None, rig_na
                 if role.startswith(("left_", "right_")) and role not in best and b not in best.values():
                     best[role] = b
                     inferred[role] = f"{info.names[b]}, from the rig's structure"
+            inferred.update(_fill_gaps(info, best))
             best = _validate_limbs(info, best)
             inferred = {r: v for r, v in inferred.items() if r in best}
     if overrides:
@@ -455,7 +551,7 @@ def map_humanoid(info: BoneInfo, overrides: dict[str, str] | None = None, rig_na
         if chain:
             best["spine"] = chain[0]
             if overrides is None or "neck" not in overrides:
-                necks = [b for b in chain if normalise(info.names[b])[1].startswith("neck")]
+                necks = [b for b in chain if is_neck(info.names[b])]
                 if necks:
                     best["neck"] = necks[0]
             arms = [best.get(f"{s}_upper_arm") for s in SIDES]
