@@ -100,6 +100,20 @@ def _constrained(arm):
     ct.target = target
 
 
+def _driven_at_rest(arm):
+    """An armature left in Rest Position, with drivers on two driven bones' rotations (one of them
+    on a bone named with quotes, which a driver's data path escapes)."""
+    arm.data.pose_position = "REST"
+    arm.data.bones["mixamorig:LeftForeArm"].name = 'mixamorig:Left"Fore"Arm'
+    fore = arm.pose.bones['mixamorig:Left"Fore"Arm']
+    fore.rotation_mode = "XYZ"
+    for pb, channel, index, expr in ((fore, "rotation_euler", 0, "0.5"),
+                                     (arm.pose.bones["mixamorig:RightArm"], "rotation_quaternion", 1, "0.3")):
+        fc = pb.driver_add(channel, index)
+        fc.driver.type = "SCRIPTED"
+        fc.driver.expression = expr
+
+
 def _parented(arm):
     holder = bpy.data.objects.new("Holder", None)
     bpy.context.scene.collection.objects.link(holder)
@@ -216,6 +230,7 @@ VARIANTS = {
     "unusual core, no hands": ("mixamo", _odd_core),
     "daz genesis 8, twist bones": ("mixamo", _genesis8),
     "mmd japanese names": ("mixamo", _mmd),
+    "rest position, drivers": ("mixamo", _driven_at_rest),
     "connected hips": ("mixamo", _connected_hips),
     "local location and inheritance off": ("mixamo", _flags),
     "own action, NLA and shape keys": ("mixamo", _animated),
@@ -305,6 +320,17 @@ def test_constraints_on_driven_bones_are_muted_and_reported(cmu_log_path, tmp_pa
     assert all(m["type"] in ("IK", "COPY_ROTATION", "COPY_TRANSFORMS") for m in muted)
 
 
+def test_drivers_and_rest_position_are_switched_off_and_reported(cmu_log_path, tmp_path):
+    arm = _fresh("mixamo")
+    _driven_at_rest(arm)
+    rep = _retarget(_save(tmp_path / "driven.blend"), cmu_log_path, tmp_path, "driven")
+    ch = rep["rig_changes"]
+    assert {(d["bone"], d["channel"]) for d in ch["muted_drivers"]} == {
+        ('mixamorig:Left"Fore"Arm', "rotation_euler[0]"), ("mixamorig:RightArm", "rotation_quaternion[1]")}
+    assert ch["pose_position"] == "REST"
+    _assert_blender_agrees(rep)
+
+
 def test_fbx_exported_with_leaf_bones_retargets_and_keeps_its_scale(cmu_log_path, tmp_path):
     """Blender's FBX exporter adds a leaf ``_end`` bone at every chain's end ("add leaf bones"):
     imported again, those must not change the floor, the eye height or the mapping."""
@@ -323,13 +349,15 @@ def test_fbx_exported_with_leaf_bones_retargets_and_keeps_its_scale(cmu_log_path
 
 def test_live_driving_mutes_constraints_checks_blender_once_and_restores_them(cmu_log_path):
     """The live driver on a constrained rig: the constraints are muted while it drives, Blender's
-    evaluation of the first pose after the capture agrees with the solve, and stop unmutes them."""
+    evaluation of the first pose after the capture agrees with the solve, and stop unmutes them.
+    Drivers and Rest Position likewise."""
     from avatargo_addon.blender.live import Driver
     from avatargo_addon.core.logio import read_log
     from avatargo_addon.core.sources import ReplaySource, VirtualClock
 
     arm = _fresh("mixamo")
     _constrained(arm)
+    _driven_at_rest(arm)
     clock = VirtualClock()
     d = Driver(arm, ReplaySource(read_log(cmu_log_path), clock=clock), empties=False, period=1 / 90)
     for _ in range(900):
@@ -337,10 +365,15 @@ def test_live_driving_mutes_constraints_checks_blender_once_and_restores_them(cm
         d.tick()
     assert d.session.phase == "ready" and d.check is not None
     assert d.check["worst"]["mm"] <= TOL_MM, d.check
-    assert {m["bone"] for m in d.muted} == {"mixamorig:LeftForeArm", "mixamorig:RightHand", "mixamorig:Head"}
-    assert all(c.mute for m in d.muted for c in arm.pose.bones[m["bone"]].constraints)
+    muted = d.muted["muted_constraints"]
+    assert {m["bone"] for m in muted} == {'mixamorig:Left"Fore"Arm', "mixamorig:RightHand", "mixamorig:Head"}
+    assert all(c.mute for m in muted for c in arm.pose.bones[m["bone"]].constraints)
+    assert len(d.muted["muted_drivers"]) == 2 and all(fc.mute for fc in arm.animation_data.drivers)
+    assert arm.data.pose_position == "POSE"
+    assert any("muted while driving" in w and "driver" in w for w in d.session.warnings), d.session.warnings
     d.stop()
     assert not any(c.mute for pb in arm.pose.bones for c in pb.constraints)
+    assert not any(fc.mute for fc in arm.animation_data.drivers) and arm.data.pose_position == "REST"
 
 
 def test_a_rig_with_an_unusual_core_maps_by_role_and_says_what_it_inferred(cmu_log_path, tmp_path):

@@ -72,7 +72,7 @@ class Driver:
         self.session = Session(rig, compute_tpose(rig), source, opts, _basis_now(arm))
         if scale_note:
             self.session.warnings.append(f"{arm.name}: {scale_note}")
-        self.muted: list[dict] = []  # constraints muted while driving (restored on stop)
+        self.muted: dict = {}  # what rigio.take_over switched off while driving (restored on stop)
         self.start_matrix = arm.matrix_world.copy()
         ad = arm.animation_data
         # the armature's own animation would overwrite the live pose: set it aside while driving
@@ -124,11 +124,14 @@ class Driver:
         s.stats.add((time.perf_counter() - t0) * 1e6, t0, self.period)
         if changed and s.last_pose is not None and s.calib is not None and self._checked is not s.calib:
             if not self.muted and s.setup is not None:
-                self.muted = rigio.mute_constraints(self.arm, s.rig, s.setup.out_bones)
-                if self.muted:
-                    what = ", ".join(f"{m['bone']} {m['type']}" for m in self.muted)
-                    s.warnings.append(f"muted while driving: {what}")
-                    self.arm.update_tag()
+                self.muted = rigio.take_over(self.arm, s.rig, s.setup.out_bones)
+                what = [f"{m['bone']} {m['type']}" for m in self.muted["muted_constraints"]]
+                what += [f"{d['bone']} driver {d['channel']}" for d in self.muted["muted_drivers"]]
+                if what:
+                    s.warnings.append(f"muted while driving: {', '.join(what)}")
+                if self.muted["pose_position"]:
+                    s.warnings.append(f"{self.arm.name} showed its rest position: Pose Position while driving")
+                self.arm.update_tag()
             self.verify_pose()
         return changed
 
@@ -283,7 +286,7 @@ class Driver:
                     arm.pose.bones.foreach_set("matrix_basis", self.session.initial.ravel())
                     if not self.takes:
                         arm.matrix_world = self.start_matrix
-                rigio.unmute_constraints(arm, self.muted)
+                rigio.give_back(arm, self.muted)
                 if arm.animation_data is not None:
                     arm.animation_data.action = self.current
                     arm.animation_data.use_nla = self.use_nla

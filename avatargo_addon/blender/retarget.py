@@ -74,7 +74,7 @@ def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options
         scene.render.fps = round(opts.fps)
         scene.render.fps_base = scene.render.fps / opts.fps
         scene.frame_start, scene.frame_end = 1, F
-    changes["muted_constraints"] = rigio.mute_constraints(arm, rig, sv.setup.out_bones)
+    changes.update(rigio.take_over(arm, rig, sv.setup.out_bones))
     arm.matrix_world = Matrix.Diagonal((sv.calib.scale,) * 3 + (1.0,)) @ arm.matrix_world
     sampled = opts.sampled(F)
     if sampled:
@@ -127,6 +127,12 @@ def describe_changes(changes: dict) -> list[str]:
     if muted:
         out.append(f"muted {len(muted)} constraints that would override the pose: "
                    + ", ".join(f"{m['bone']}: {m['constraint']} ({m['type']})" for m in muted))
+    drivers = changes.get("muted_drivers") or []
+    if drivers:
+        out.append(f"muted {len(drivers)} drivers that would override the pose: "
+                   + ", ".join(f"{d['bone']} {d['channel']}" for d in drivers))
+    if changes.get("pose_position"):
+        out.append("the armature showed its rest position: set to Pose Position")
     if changes.get("kept_action"):
         out.append(f"kept its action '{changes['kept_action']}' in a muted NLA track")
     if changes.get("muted_nla_tracks"):

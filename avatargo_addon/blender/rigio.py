@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 
 import bpy
 import numpy as np
@@ -155,16 +156,63 @@ def rig_from_object(arm: bpy.types.Object, name: str | None = None) -> Rig:
 IK_TYPES = ("IK", "SPLINE_IK")
 
 
-def mute_constraints(arm: bpy.types.Object, rig: Rig, keyed: np.ndarray) -> list[dict]:
-    """Mute the bone constraints that would override the solved pose: every enabled constraint on a
-    keyed bone or on one of its ancestors (a control rig's IK, Copy Rotation, Copy Transforms...),
-    and IK constraints elsewhere whose chain reaches a keyed bone. Returns what was muted
-    (bone, constraint, type), for the report and to restore it (:func:`unmute_constraints`)."""
+def _affected(rig: Rig, keyed: np.ndarray) -> np.ndarray:
+    """(B,) bool: the keyed bones and their ancestors (what moves them)."""
     affects = np.zeros(len(rig.names), dtype=bool)
     for b in keyed.tolist():
         while b >= 0 and not affects[b]:
             affects[b] = True
             b = int(rig.parents[b])
+    return affects
+
+
+def take_over(arm: bpy.types.Object, rig: Rig, keyed: np.ndarray) -> dict:
+    """Everything of the rig's that would override the solved pose in Blender's evaluation, switched
+    off: its constraints (:func:`mute_constraints`), the drivers on the transforms of the keyed bones
+    or their ancestors (muted), and an armature left in Rest Position (set to Pose Position).
+    Returns what was done, for the report (``rig_changes``) and for :func:`give_back`."""
+    affects = _affected(rig, keyed)
+    out = {"muted_constraints": mute_constraints(arm, rig, keyed), "muted_drivers": [], "pose_position": None}
+    ad = arm.animation_data
+    index = {n: i for i, n in enumerate(rig.names)}
+    for fc in ad.drivers if ad is not None else ():
+        m = _BONE_CHANNEL.match(fc.data_path)
+        if fc.mute or m is None or m.group(2) not in TRANSFORM_CHANNELS:
+            continue
+        name = re.sub(r"\\(.)", r"\1", m.group(1))  # data paths escape quotes and backslashes
+        if name in index and affects[index[name]]:
+            fc.mute = True
+            out["muted_drivers"].append({"bone": name, "channel": f"{m.group(2)}[{fc.array_index}]",
+                                         "data_path": fc.data_path, "index": fc.array_index})
+    if arm.data.pose_position != "POSE":
+        out["pose_position"] = arm.data.pose_position
+        arm.data.pose_position = "POSE"
+    return out
+
+
+def give_back(arm: bpy.types.Object, taken: dict) -> None:
+    """Undo :func:`take_over` (the live session's stop)."""
+    unmute_constraints(arm, taken.get("muted_constraints") or [])
+    ad = arm.animation_data
+    for d in taken.get("muted_drivers") or []:
+        fc = ad.drivers.find(d["data_path"], index=d["index"]) if ad is not None else None
+        if fc is not None:
+            fc.mute = False
+    if taken.get("pose_position"):
+        arm.data.pose_position = taken["pose_position"]
+
+
+#: a pose bone's channel in a driver's data path, and the channels that place a bone
+_BONE_CHANNEL = re.compile(r'^pose\.bones\["((?:[^"\\]|\\.)*)"\]\.(\w+)$')
+TRANSFORM_CHANNELS = ("location", "rotation_quaternion", "rotation_euler", "rotation_axis_angle", "scale")
+
+
+def mute_constraints(arm: bpy.types.Object, rig: Rig, keyed: np.ndarray) -> list[dict]:
+    """Mute the bone constraints that would override the solved pose: every enabled constraint on a
+    keyed bone or on one of its ancestors (a control rig's IK, Copy Rotation, Copy Transforms...),
+    and IK constraints elsewhere whose chain reaches a keyed bone. Returns what was muted
+    (bone, constraint, type), for the report and to restore it (:func:`unmute_constraints`)."""
+    affects = _affected(rig, keyed)
     out = []
     for i, pb in enumerate(arm.pose.bones):
         for c in pb.constraints:
