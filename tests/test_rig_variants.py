@@ -272,18 +272,27 @@ def test_rig_variants_are_where_the_solve_puts_them_in_blender(variant, cmu_log_
     assert rep["frames"] > 300
 
 
-@pytest.mark.parametrize("make", [_centimetres, _y_up], ids=["centimetres", "y-up"])
+def _left_posed(arm):
+    """A rig saved in a pose (an animator's last pose): a spine bone moved up 8 cm, a forearm
+    scaled, a clavicle turned; its mesh deforms with them."""
+    pb = arm.pose.bones
+    pb["mixamorig:Spine1"].location = (0.0, 0.08, 0.0)
+    pb["mixamorig:LeftForeArm"].scale = (1.2, 1.2, 1.2)
+    pb["mixamorig:RightShoulder"].rotation_quaternion = (0.9, 0.1, 0.3, 0.0)
+
+
+@pytest.mark.parametrize("make", [_centimetres, _y_up, _left_posed], ids=["centimetres", "y-up", "left posed"])
 def test_a_rigs_units_and_axes_change_nothing(make, cmu_log_path, tmp_path):
-    """The same avatar with its bones in centimetres under an object scale of 0.01, or lying along Y
-    and stood up by its object's rotation: the same scale, the same calibration, and Blender puts it
-    where the solve does."""
+    """The same avatar with its bones in centimetres under an object scale of 0.01, lying along Y
+    and stood up by its object's rotation, or saved in a pose: the same scale (the avatar is
+    measured at rest), the same calibration, and Blender puts it where the solve does."""
     arm = _fresh("mixamo")
     length = arm.data.bones["mixamorig:LeftForeArm"].length
     make(arm)
     if make is _centimetres:
         assert abs(arm.data.bones["mixamorig:LeftForeArm"].length / length - 100.0) < 1e-3
         assert abs(arm.scale[0] - 0.01) < 1e-9
-    else:
+    elif make is _y_up:
         assert abs(arm.rotation_euler[0] - np.pi / 2) < 1e-6
     rep = _retarget(_save(tmp_path / "variant.blend"), cmu_log_path, tmp_path, "variant")
     base = _retarget(RIGS["mixamo"], cmu_log_path, tmp_path, "base")

@@ -90,21 +90,29 @@ def import_rig(path: str) -> bpy.types.Object:
 
 
 def floor_and_top(arm: bpy.types.Object) -> tuple[float | None, float | None]:
-    """z of the soles and of the top of the head from the meshes the armature deforms (None, None
-    for a bare skeleton)."""
-    zs, tops = [], []
-    for o in bpy.data.objects:
-        if o.type != "MESH":
-            continue
-        uses = o.parent == arm or any(m.type == "ARMATURE" and m.object == arm for m in o.modifiers)
-        if uses:
+    """z of the soles and of the top of the head from the meshes the armature deforms, in its rest
+    pose (a rig left posed, or one whose action moved it, measures as it stands at rest: the
+    armature is evaluated once in Rest Position and put back); (None, None) for a bare skeleton."""
+    meshes = [o for o in bpy.data.objects if o.type == "MESH" and (
+        o.parent == arm or any(m.type == "ARMATURE" and m.object == arm for m in o.modifiers))]
+    if not meshes:
+        return None, None  # a bare skeleton: its leaf tails are not evidence (see skeleton.sole_of)
+    was = arm.data.pose_position
+    if was != "REST":
+        arm.data.pose_position = "REST"
+        bpy.context.view_layer.update()
+    try:
+        zs, tops = [], []
+        for o in meshes:
             mw = np.array(o.matrix_world)
             bb = np.array([list(c) + [1.0] for c in o.bound_box]) @ mw.T
             zs.append(bb[:, 2].min())
             tops.append(bb[:, 2].max())
-    if zs:
-        return float(min(zs)), float(max(tops))
-    return None, None  # a bare skeleton: its leaf tails are not evidence (see skeleton.sole_of)
+    finally:
+        if was != "REST":
+            arm.data.pose_position = was
+            bpy.context.view_layer.update()
+    return float(min(zs)), float(max(tops))
 
 
 def load_rig(path: str) -> Rig:
