@@ -38,6 +38,30 @@ def test_plane_fit_identifies_roles_for_any_facing(yaw):
     assert ident.hmd_height == pytest.approx(1.75)
 
 
+#: devices beyond the six (Unity layout): a tracker on a desk in front, a chest tracker, a spare
+#: controller lying on the desk, knee trackers
+EXTRA = {"desk": ("tracker", (0.4, 0.75, 1.0)), "chest": ("tracker", (0, 1.35, 0.12)),
+         "spare": ("controller", (0.5, 0.8, 0.9)), "knee_l": ("tracker", (-0.13, 0.5, 0.12)),
+         "knee_r": ("tracker", (0.13, 0.5, 0.12))}
+
+
+@pytest.mark.parametrize("yaw", [0, 121, -75])
+@pytest.mark.parametrize("extra", [["desk"], ["chest"], ["spare"], ["knee_l", "knee_r"], list(EXTRA)])
+def test_devices_beyond_the_six_are_left_out_and_named(extra, yaw):
+    """A spare tracker on the desk must not tilt the body's plane (before, it turned the forward by
+    21 deg on a real log), nor a chest tracker pass for the waist's, nor a knee's for a foot's."""
+    pts = layout(yaw)
+    q = rq.qfrom_axis_angle(np.array([0, 0, 1.0]), np.radians(yaw))
+    for d in extra:
+        cls, (x, y, z) = EXTRA[d]
+        pts[d] = (cls, rq.qrot(q, np.array([x, z, y])), q)
+    ident = identify_roles(pts)
+    assert ident.roles == EXPECT
+    want = rq.qrot(q, np.array([0, 1.0, 0]))
+    assert np.degrees(np.arccos(np.clip(ident.forward @ want, -1, 1))) < 5.0
+    assert len(ident.warnings) == 1 and all(d in ident.warnings[0] for d in extra), ident.warnings
+
+
 def test_role_hints_are_cross_checked():
     ident = identify_roles(layout(20), hints={"tl": "right_foot", "cl": "left_hand"})
     assert ident.roles == EXPECT

@@ -207,3 +207,32 @@ def test_without_presses_a_still_t_pose_is_found(tmp_path, cmu_log_path):
     r = run_cli("retarget", CMU_CLIP, cmu_log_path, "-o", str(tmp_path / "p.blend"), "--report", str(rep2), "-q")
     pressed = json.load(open(rep2))
     assert data["roles"] == pressed["roles"] and abs(data["scale"] - pressed["scale"]) < 0.005
+
+
+def test_a_spare_tracker_on_the_desk_is_left_out_and_named(tmp_path, cmu_log_path):
+    """A seventh device, a tracker lying on a desk a metre in front of the user: the run names it,
+    and the roles and the forward are those of the six (before, it turned the forward by 21 deg)."""
+    lines = open(cmu_log_path).read().splitlines()
+    head = [line for line in lines if line.startswith("#")]
+    truth = {line.split()[1].removeprefix("truth.").rstrip(":"): line.split("role=")[1].split()[0]
+             for line in head if line.startswith("# truth.")}
+    waist = next(d for d, r in truth.items() if r == "waist")
+    out = head + [lines[len(head)]]
+    for line in lines[len(head) + 1:]:
+        out.append(line)
+        f = line.split(",")
+        if f[1] == waist:  # SteamVR: y up, -z forward
+            out.append(",".join(f[:1] + ["LHR-DESK", "tracker", ""] + ["0.4", "0.75", "-1.0", "1", "0", "0", "0"]
+                                + f[11:]))
+    log = tmp_path / "desk.csv"
+    log.write_text("\n".join(out) + "\n")
+    reps = []
+    for name, path in (("desk", str(log)), ("six", cmu_log_path)):
+        rep = tmp_path / f"{name}.json"
+        r = run_cli("retarget", RIGS["mixamo"], path, "-o", str(tmp_path / f"{name}.bvh"), "--report", str(rep))
+        assert r.returncode == 0, r.stderr
+        reps.append((r, json.loads(rep.read_text())))
+    (r, desk), (_, six) = reps
+    assert "1 device(s) beyond the six, not used: LHR-DESK (tracker, 0.75 m high)" in r.stderr, r.stderr
+    assert desk["roles"] == {r_: d for d, r_ in truth.items()}
+    assert abs(desk["calibration"]["yaw"] - six["calibration"]["yaw"]) < 1e-3

@@ -81,15 +81,33 @@ def identify_roles(
         )
 
 
+#: devices beyond the six (a spare tracker on the desk, a chest or knee tracker, a third controller)
+#: are left out. The hands are the two controllers nearest shoulder height (SHOULDER_SHARE); the
+#: body's plane is fitted again without the device farthest from it while that one is over
+#: PLANE_OUTLIER_M away and its class has one to spare (a body's devices are within about 0.3 m of
+#: it: feet trackers on the insteps, the waist's on the lower back); the waist is the tracker in
+#: the torso band nearest WAIST_SHARE of the HMD's height (a lower-back tracker sits a little above
+#: the hip joints, about 0.57 of the eye height: 0.53 and 0.936 of stature, Drillis and Contini
+#: 1966; a chest tracker is higher); the feet are the lowest tracker on each side (a knee's is
+#: higher). The plane and forward then come from the six alone, and the run names the others.
+PLANE_OUTLIER_M = 0.5
+WAIST_SHARE = 0.6
+#: with more than two controllers, the hands are the two nearest this share of the HMD's height
+#: (a T-pose holds them level with the shoulders: acromion 0.818 and eyes 0.936 of stature)
+SHOULDER_SHARE = 0.874
+
+
 def _identify_geometric(
     points: dict[str, tuple[str, np.ndarray, np.ndarray]], hints: dict[str, str] | None = None
 ) -> Identification:
     """Identify device roles from one T-pose sample (paper 3.2), for any facing direction.
 
     ``points``: device id -> (class, position (3,), quaternion (4,)) in Blender space.
-    A plane is fitted through all devices by SVD; its normal is oriented with the HMD's forward
+    A plane is fitted through the devices by SVD; its normal is oriented with the HMD's forward
     (|cos| < 0.5 is refused); controllers split by side; the waist is the tracker in the torso band
-    nearest the HMD's vertical; the feet are the low trackers, split by side.
+    (nearest the HMD's vertical, or with more than three trackers nearest :data:`WAIST_SHARE` of
+    its height); the feet are the low trackers, split by side. Devices beyond the six are left out
+    (:data:`PLANE_OUTLIER_M`) and named in a warning.
     """
     hints = hints or {}
     hmds = [d for d, (c, _, _) in points.items() if c == "hmd"]
@@ -99,10 +117,24 @@ def _identify_geometric(
     if have["hmd"] != 1 or any(have[c] < n for c, n in NEEDED.items()):
         raise CalibrationError(f"T-pose needs {counts_text(NEEDED)}; found {counts_text(have)}")
     hmd = hmds[0]
-    P = np.array([points[d][1] for d in points])
-    c = P.mean(axis=0)
-    _, _, vt = np.linalg.svd(P - c)
-    n = vt[-1]
+    fitted = list(points)
+    if len(ctrls) > NEEDED["controller"]:  # the hands of a T-pose are level with the shoulders
+        level = SHOULDER_SHARE * float(points[hmd][1][2])
+        ctrls = sorted(ctrls, key=lambda d: abs(float(points[d][1][2]) - level))[: NEEDED["controller"]]
+        fitted = [d for d in fitted if points[d][0] != "controller" or d in ctrls]
+    while True:
+        P = np.array([points[d][1] for d in fitted])
+        c = P.mean(axis=0)
+        _, _, vt = np.linalg.svd(P - c)
+        n = vt[-1]
+        spare = {k: sum(points[d][0] == k for d in fitted) - NEEDED[k] for k in NEEDED}
+        far = [(abs(float(np.dot(points[d][1] - c, n))), d) for d in fitted
+               if d != hmd and spare.get(points[d][0], 0) > 0]
+        if not far or max(far)[0] <= PLANE_OUTLIER_M:
+            break
+        fitted.remove(max(far)[1])
+    ctrls = [d for d in ctrls if d in fitted]
+    trks = [d for d in trks if d in fitted]
     p_h, q_h = points[hmd][1], points[hmd][2]
     look = rq.qrot(q_h, DEVICE_FORWARD)
     cos = float(np.dot(n, look))
@@ -127,9 +159,6 @@ def _identify_geometric(
     roles: dict[str, str] = {"head": hmd}
     lefts = [d for d in ctrls if u[d] < 0]
     rights = [d for d in ctrls if u[d] >= 0]
-    if len(ctrls) > 2:
-        lefts = sorted(lefts, key=lambda d: u[d])[:1]
-        rights = sorted(rights, key=lambda d: -u[d])[:1]
     if len(lefts) != 1 or len(rights) != 1:
         raise CalibrationError(
             "T-pose: both controllers are on the same side of the body; hold one in each hand, arms out"
@@ -140,16 +169,27 @@ def _identify_geometric(
     band = [d for d in trks if 0.3 * h <= zs[d] <= 0.85 * h]
     if not band:
         raise CalibrationError("T-pose: no tracker at waist height (between 30 % and 85 % of the HMD's height)")
-    waist = min(band, key=lambda d: horiz[d])
+    if len(trks) > NEEDED["tracker"]:
+        waist = min(band, key=lambda d: abs(zs[d] - WAIST_SHARE * h))
+    else:
+        waist = min(band, key=lambda d: horiz[d])
     roles["waist"] = waist
     low = [d for d in trks if d != waist and zs[d] < 0.3 * h]
     lf = [d for d in low if u[d] < 0]
     rf = [d for d in low if u[d] >= 0]
+    if len(trks) > NEEDED["tracker"]:  # a knee tracker is on its foot's side too: the foot's is lower
+        lf, rf = sorted(lf, key=lambda d: zs[d])[:1], sorted(rf, key=lambda d: zs[d])[:1]
     if len(lf) != 1 or len(rf) != 1:
         raise CalibrationError(
             f"T-pose: need one tracker on each foot; found {len(lf)} on the left and {len(rf)} on the right foot"
         )
     roles["left_foot"], roles["right_foot"] = lf[0], rf[0]
+    used = set(roles.values())
+    if len(used) < len(points):  # the body's plane and forward from the six alone
+        ident = _identify_geometric({d: points[d] for d in points if d in used}, hints)
+        unused = [f"{d} ({points[d][0]}, {float(points[d][1][2]):.2f} m high)" for d in points if d not in used]
+        ident.warnings.append(f"T-pose: {len(unused)} device(s) beyond the six, not used: {', '.join(unused)}")
+        return ident
     warnings = []
     for d, hint in hints.items():
         if not hint or d not in points:
