@@ -140,7 +140,7 @@ def run_task(task: Task) -> dict:
 
     try:
         t = time.perf_counter()
-        arm = _open_rig(task.rig, rigio)
+        arm = _open_rig(task.rig, rigio, task.options.armature)
         cached_s = time.perf_counter() - t
         opts = replace(task.options, report=task.report, quiet=True)
         res = retarget.run(None, task.log, task.out, opts, armature=arm, rig_name=os.path.basename(task.rig))
@@ -158,24 +158,25 @@ def run_task(task: Task) -> dict:
     return row
 
 
-def _open_rig(path: str, rigio):
-    """The rig's scene, opened from this worker's saved copy (imported into it the first time)."""
+def _open_rig(path: str, rigio, armature: str | None = None):
+    """The rig's armature (``armature`` by name, else the one with most bones), its scene opened from
+    this worker's saved copy (imported into it the first time)."""
     import bpy  # noqa: PLC0415
 
     cache = _WORKER["rigs"]
-    if path not in cache:
+    key = (path, armature)
+    if key not in cache:
         if _WORKER["dir"] is None:
             _WORKER["dir"] = tempfile.mkdtemp(prefix="avatargo-worker-")
         rigio.reset_scene()
-        rigio.import_rig(path)
+        rigio.import_rig(path, armature)
         saved = os.path.join(_WORKER["dir"], f"rig{len(cache)}.blend")
         with rigio.quiet():
             bpy.ops.wm.save_as_mainfile(filepath=saved, copy=True)
-        cache[path] = saved
+        cache[key] = saved
     with rigio.quiet():
-        bpy.ops.wm.open_mainfile(filepath=cache[path], load_ui=False)
-    arms = [o for o in bpy.data.objects if o.type == "ARMATURE"]
-    return max(arms, key=lambda o: len(o.data.bones))
+        bpy.ops.wm.open_mainfile(filepath=cache[key], load_ui=False)
+    return rigio.pick_armature([o for o in bpy.data.objects if o.type == "ARMATURE"], path, armature)
 
 
 # --- the pool -------------------------------------------------------------------------------------

@@ -51,6 +51,8 @@ def add_retarget_options(r: argparse.ArgumentParser) -> None:
                    help="exact: measured at the walk-in (default); fixed: the paper's constant-offset baseline")
     r.add_argument("--fps", type=float, default=30.0, help="frames per second of the baked action (default 30)")
     r.add_argument("--bone-map", metavar="MAP.json", help="JSON {role: bone} overriding the automatic mapping")
+    r.add_argument("--armature", metavar="NAME",
+                   help="the armature object to use, by name, when the rig file has several (default: most bones)")
     r.add_argument("--scale", type=float, help="avatar scale instead of eye height / avatar eye height")
     r.add_argument(
         "--tpose-at", type=float, metavar="SEC", help="time of the T-pose instead of the first trigger press"
@@ -105,6 +107,7 @@ def retarget_options(args: argparse.Namespace, **extra) -> Options:
         offsets=args.offsets,
         fps=args.fps,
         bone_map=args.bone_map,
+        armature=args.armature,
         scale=args.scale,
         tpose_at=args.tpose_at,
         capture_at=args.capture_at,
@@ -189,6 +192,8 @@ def _parser() -> argparse.ArgumentParser:
 
     lv = sub.add_parser("live", help="drive a rig live from SteamVR or a replayed log, headless (the add-on's tick)")
     lv.add_argument("rig", help="humanoid rig: .fbx, .glb/.gltf, .bvh or .blend")
+    lv.add_argument("--armature", metavar="NAME",
+                    help="the armature object to use, by name, when the rig file has several (default: most bones)")
     lv.add_argument("--replay", metavar="LOG", help="play this tracker log as the device source (default: SteamVR)")
     lv.add_argument("--ticks", type=int, help="stop after this many ticks (default: the end of the replay)")
     lv.add_argument("--record", metavar="OUT.csv", help="record the session as a tracker log (and bake the take)")
@@ -325,6 +330,7 @@ def _main(args: argparse.Namespace) -> int:
                 vmc=args.vmc,
                 vmc_host=args.vmc_host,
                 tpose_at=args.tpose_at,
+                armature=args.armature,
                 capture_at=args.capture_at,
                 vmc_out=args.vmc_out,
             )

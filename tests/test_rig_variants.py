@@ -473,3 +473,43 @@ def test_bare_skeletons_scale_as_their_bvh_import(skeleton, variant, cmu_log_pat
     assert abs(rep["scale"] - base["scale"]) / base["scale"] < 0.02, (rep["scale"], base["scale"])
     assert "joints" in rep["avatar"]["floor_rule"] and "head joint" in rep["avatar"]["eye_rule"]
     _assert_blender_agrees(rep)
+
+
+def _two_characters(path) -> tuple[str, str]:
+    """A .blend with two characters: the Mixamo-named sample rig (52 bones) and the CMU-named one (31)."""
+    from avatargo_addon.blender import rigio
+
+    rigio.reset_scene()
+    big = rigio.import_rig(RIGS["mixamo"])
+    big.name = "Hero"
+    bpy.ops.import_scene.fbx(filepath=RIGS["cmu"])
+    small = next(o for o in bpy.data.objects if o.type == "ARMATURE" and o != big)
+    small.name = "Sidekick"
+    small.location = (2.0, 0.0, 0.0)
+    _save(path)
+    return big.name, small.name
+
+
+def test_a_file_with_two_characters_says_which_and_armature_picks_one(cmu_log_path, tmp_path):
+    path = str(tmp_path / "two.blend")
+    big, small = _two_characters(path)
+    out = tmp_path / "o.bvh"
+    r = run_cli("retarget", path, cmu_log_path, "-o", str(out), "--report", str(tmp_path / "a.json"))
+    assert r.returncode == 0, r.stderr
+    assert f"2 armatures in the file: using '{big}'" in r.stderr and "--armature NAME" in r.stderr, r.stderr
+    assert json.loads((tmp_path / "a.json").read_text())["mapping"]["bones"]["left_hand"] == "mixamorig:LeftHand"
+    r = run_cli("retarget", path, cmu_log_path, "-o", str(out), "--report", str(tmp_path / "b.json"),
+                "--armature", small)
+    assert r.returncode == 0, r.stderr
+    rep = json.loads((tmp_path / "b.json").read_text())
+    assert rep["mapping"]["bones"]["left_hand"] == "LeftHand" and "armatures in the file" not in r.stderr
+    _assert_blender_agrees(rep)
+    out.unlink()
+    r = run_cli("retarget", path, cmu_log_path, "-o", str(out), "--armature", "Nobody")
+    assert r.returncode == 2 and not out.exists()
+    assert r.stderr.strip().splitlines()[-1].endswith(f"no armature named 'Nobody' (the file has '{big}', '{small}')")
+    r = run_cli("batch", path, cmu_log_path, "-o", str(tmp_path / "batch"), "--armature", small, "--workers", "1")
+    assert r.returncode == 0, r.stderr
+    rows = json.loads((tmp_path / "batch" / "batch_summary.json").read_text())
+    assert [row["status"] for row in rows] == ["ok"], rows
+    assert abs(rows[0]["scale"] - rep["scale"]) < 1e-5  # the sidekick's, not the hero's

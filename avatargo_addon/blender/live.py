@@ -327,6 +327,7 @@ def run_headless(
     tpose_at: float | None = None,
     capture_at: float | None = None,
     vmc_out: str | None = None,
+    armature: str | None = None,
 ) -> dict:
     """``avatargo live``: the modal operator's tick, headless, on a replay, a VMC sender (``vmc``: the
     UDP port) or SteamVR in real time or, with ``fast``, as fast as possible (the replay's clock moves
@@ -349,7 +350,10 @@ def run_headless(
     source = open_source(replay, speed=speed, loop=loop, clock=clock, vmc=vmc, vmc_host=vmc_host)
     try:
         rigio.reset_scene()
-        arm = rigio.import_rig(rig_path)
+        arm = rigio.import_rig(rig_path, armature)
+        note = rigio.armature_note(arm, armature)
+        if note:
+            out(f"avatargo: {note}")
     except BaseException:
         source.close()  # a VMC listener's port is free again
         raise

@@ -54,8 +54,11 @@ def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options
     if armature is None:
         assert rig_path is not None
         rigio.reset_scene()
-        arm = rigio.import_rig(rig_path)
+        arm = rigio.import_rig(rig_path, opts.armature)
         rig_name = os.path.basename(rig_path)
+        note = rigio.armature_note(arm, opts.armature)
+        if note:
+            opts.say(f"rig {rig_name}: {note}")
     else:
         arm = armature
         rig_name = rig_name or arm.name

@@ -45,8 +45,9 @@ def quiet():
         yield
 
 
-def import_rig(path: str) -> bpy.types.Object:
-    """Import ``path`` into the current scene and return its armature (the one with most bones)."""
+def import_rig(path: str, armature: str | None = None) -> bpy.types.Object:
+    """Import ``path`` into the current scene and return its armature: the one named ``armature``,
+    else the one with most bones (:func:`armature_note` says which when there are several)."""
     if not os.path.isfile(path):
         raise RigError(f"{path}: no such file")
     ext = os.path.splitext(path)[1].lower()
@@ -83,10 +84,32 @@ def import_rig(path: str) -> bpy.types.Object:
     arms = [o for o in bpy.data.objects if o.type == "ARMATURE" and o not in before]
     if not arms:
         raise RigError(f"{path}: no armature in the file (a humanoid rig is needed)")
-    arm = max(arms, key=lambda o: len(o.data.bones))
+    arm = pick_armature(arms, path, armature)
     for pb in arm.pose.bones:
         pb.matrix_basis.identity()
     return arm
+
+
+def pick_armature(arms: list, path: str, armature: str | None) -> bpy.types.Object:
+    """The armature named ``armature`` among ``arms`` (a one-line error naming them when none is),
+    else the one with most bones."""
+    if armature is None:
+        return max(arms, key=lambda o: len(o.data.bones))
+    named = [o for o in arms if o.name == armature]
+    if not named:
+        have = ", ".join(f"'{o.name}'" for o in sorted(arms, key=lambda o: o.name))
+        raise RigError(f"{path}: no armature named '{armature}' (the file has {have})")
+    return named[0]
+
+
+def armature_note(arm: bpy.types.Object, armature: str | None) -> str | None:
+    """When the scene holds other armatures and none was named: which one the run uses, and how to
+    pick another."""
+    others = [o.name for o in bpy.data.objects if o.type == "ARMATURE" and o != arm]
+    if armature is not None or not others:
+        return None
+    return (f"{len(others) + 1} armatures in the file: using '{arm.name}' ({len(arm.data.bones)} bones, the most); "
+            f"--armature NAME picks another ({', '.join(repr(n) for n in sorted(others))})")
 
 
 def floor_and_top(arm: bpy.types.Object) -> tuple[float | None, float | None]:

@@ -48,6 +48,7 @@ class Options:
     offsets: str = "exact"
     fps: float = 30.0
     bone_map: str | None = None
+    armature: str | None = None  # the armature object to retarget, by name (None: the one with most bones)
     scale: float | None = None
     tpose_at: float | None = None
     capture_at: float | None = None
