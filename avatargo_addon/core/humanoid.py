@@ -247,6 +247,11 @@ def is_neck(name: str) -> bool:
     return normalise(name)[1].startswith(NECK_NAMES)
 
 
+def _deform(name: str) -> bool:
+    """Whether a name marks a deform bone (Rigify's ``DEF-``), the copy the mesh follows."""
+    return re.match(r"^(?:.*[:|])?DEF[-_.]", name.strip()) is not None
+
+
 def _chain_ok(info: BoneInfo, a: int, b: int) -> bool:
     return a in info.ancestors(b)
 
@@ -257,7 +262,7 @@ def _by_names(info: BoneInfo, table: dict[str, tuple[str, ...]]) -> dict[str, in
     for want in table.get("head", HEAD_NAMES):
         hits = [i for i, (side, base) in enumerate(norm) if not side and base == want]
         if hits:
-            found["head"] = min(hits, key=lambda i: len(info.ancestors(i)))
+            found["head"] = min(hits, key=lambda i: (not _deform(info.names[i]), len(info.ancestors(i))))
             break
     for role, bases in table.items():
         if role == "head":
@@ -267,17 +272,20 @@ def _by_names(info: BoneInfo, table: dict[str, tuple[str, ...]]) -> dict[str, in
             for want in bases:
                 hits = [i for i, (s, b) in enumerate(norm) if s == side and b == want]
                 if hits:
-                    # the one nearest the root when a name repeats (twist copies come later)
-                    found[key] = min(hits, key=lambda i: len(info.ancestors(i)))
+                    # a deform bone (Rigify's DEF- against its ORG- and MCH- copies), then the one
+                    # nearest the root when a name repeats (twist copies come later)
+                    found[key] = min(hits, key=lambda i: (not _deform(info.names[i]), len(info.ancestors(i))))
                     break
     return found
 
 
 def _validate_limbs(info: BoneInfo, found: dict[str, int]) -> dict[str, int]:
-    """Drop roles that break the hierarchy (upper -> lower -> end)."""
+    """Drop roles that break the hierarchy (upper -> lower -> end). A shoulder that does not carry
+    its upper arm (Rigify's DEF-shoulder beside DEF-upper_arm), or toes not below their foot, are
+    dropped, not the limb."""
     out = dict(found)
     for side in SIDES:
-        for chain in (("upper_leg", "lower_leg", "foot", "toes"), ("shoulder", "upper_arm", "lower_arm", "hand")):
+        for chain in (("upper_leg", "lower_leg", "foot", "toes"), ("upper_arm", "lower_arm", "hand")):
             keys = [f"{side}_{r}" for r in chain]
             prev = None
             for k in keys:
@@ -287,6 +295,9 @@ def _validate_limbs(info: BoneInfo, found: dict[str, int]) -> dict[str, int]:
                     del out[k]
                     continue
                 prev = k
+        sh, ua = f"{side}_shoulder", f"{side}_upper_arm"
+        if sh in out and ua in out and not _chain_ok(info, out[sh], out[ua]):
+            del out[sh]
     return out
 
 
@@ -528,6 +539,8 @@ def map_humanoid(info: BoneInfo, overrides: dict[str, str] | None = None, rig_na
         if h >= 0:
             best["head"] = h
             inferred["head"] = f"{info.names[h]}, the top of the spine chain"
+    if not (overrides and ("head" in overrides or "hips" in overrides)):
+        _head_over_a_pelvis(info, best, inferred)
     had_hips = "hips" in best
     # hips = lowest common ancestor of the legs and the head (handles Root -> pelvis and Rigify)
     if (
@@ -587,6 +600,34 @@ def map_humanoid(info: BoneInfo, overrides: dict[str, str] | None = None, rig_na
     fingers = {side: _fingers(info, best[f"{side}_hand"]) for side in SIDES if f"{side}_hand" in best}
     return HumanoidMap(roles=best, spine_chain=chain, fingers=fingers, convention=best_conv, names=list(info.names),
                        inferred=inferred, wrists=wrists)
+
+
+def _head_over_a_pelvis(info: BoneInfo, found: dict[str, int], inferred: dict[str, str]) -> None:
+    """The hips are where the legs and the spine meet. When the head found shares no bone with the
+    legs short of one far below the hip joints (a generated Rigify rig: its DEF spine hangs from the
+    root at the floor, its DEF legs from the control rig's torso), another head candidate whose
+    spine meets the legs at the pelvis is taken instead (Rigify's ``head`` control, which its DEF
+    spine follows); in place, said in ``inferred``."""
+    legs = [found.get(f"{s}_upper_leg") for s in SIDES]
+    if "head" not in found or None in legs:
+        return
+    legs_ = [b for b in legs if b is not None]
+    pts = np.concatenate((info.heads, info.tails))
+    hip_z = float(np.mean(info.heads[legs_, 2]))
+    reach = hip_z - float(pts[:, 2].min())
+
+    def gap(h: int) -> float:
+        lca = _lca(info, [*legs_, h])
+        return float("inf") if lca < 0 else abs(float(info.heads[lca, 2]) - hip_z)
+
+    now = gap(found["head"])
+    if now <= 0.25 * reach:
+        return
+    cands = [i for i, (s, b) in enumerate(normalise(n) for n in info.names) if not s and b in HEAD_NAMES + ("spine6",)]
+    alt = min(cands, key=gap, default=-1)
+    if alt >= 0 and gap(alt) <= 0.25 * reach:
+        found["head"] = alt
+        inferred["head"] = f"{info.names[alt]}, the head whose spine meets the legs at the pelvis"
 
 
 def _top_of_spine(info: BoneInfo, found: dict[str, int]) -> int:
