@@ -248,6 +248,15 @@ CONV["mmd_en"] = (
      "thumb3": "thumb2_{S}"},
     {"left": "L", "right": "R"},
 )
+# Auto-Rig Pro's deform bones (centre bones end in ".x")
+CONV["autorigpro"] = (
+    {"hips": "root.x", "spine": "spine_01.x", "chest": "spine_02.x", "neck": "neck.x", "head": "head.x"},
+    {"upper_leg": "thigh_stretch.{S}", "lower_leg": "leg_stretch.{S}", "foot": "foot.{S}", "toes": "toes_01.{S}",
+     "shoulder": "shoulder.{S}", "upper_arm": "arm_stretch.{S}", "lower_arm": "forearm_stretch.{S}",
+     "hand": "hand.{S}", "index1": "index1.{S}", "index2": "index2.{S}", "index3": "index3.{S}",
+     "thumb1": "thumb1.{S}", "thumb2": "thumb2.{S}", "thumb3": "thumb3.{S}"},
+    {"left": "l", "right": "r"},
+)
 # Daz Genesis 2 (Genesis 3 and 8, with their twist bones, are tested below)
 CONV["daz_genesis2"] = (
     {"hips": "hip", "spine": "abdomen", "chest": "chest", "neck": "neck", "head": "head"},
@@ -343,8 +352,8 @@ def test_every_convention_maps_the_humanoid(name):
     # a hips bone that goes by a hips name is named, not inferred (it is still the legs' and the
     # spine's common ancestor); by another name the report says how it was found
     # (MakeHuman's is "root", Rigify's "spine" / "DEF-spine")
-    # (MMD's is "center", センター)
-    assert ("hips" in hm.inferred) == name.startswith(("makehuman", "rigify", "mmd")), hm.inferred
+    # (MMD's is "center", センター; Auto-Rig Pro's "root.x")
+    assert ("hips" in hm.inferred) == name.startswith(("makehuman", "rigify", "mmd", "autorigpro")), hm.inferred
 
 
 def test_structure_maps_when_names_say_nothing():

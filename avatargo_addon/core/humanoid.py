@@ -112,6 +112,18 @@ CONVENTIONS: dict[str, dict[str, tuple[str, ...]]] = {
         "lower_arm": ("forearmbend", "forearm"),
         "hand": ("hand",),
     },
+    # Auto-Rig Pro's deform bones (arm_stretch.l, forearm_stretch.l, thigh_stretch.l, leg_stretch.l;
+    # its centre bones end in ".x": head.x, spine_01.x)
+    "autorigpro": {
+        "upper_leg": ("thighstretch",),
+        "lower_leg": ("legstretch",),
+        "foot": ("foot",),
+        "toes": ("toes1", "toes"),
+        "shoulder": ("shoulder",),
+        "upper_arm": ("armstretch",),
+        "lower_arm": ("forearmstretch",),
+        "hand": ("hand",),
+    },
     # MikuMikuDance models (PMX, as mmd_tools imports them): the standard Japanese names, and the
     # English ones its translation gives (arm_L, elbow_L, leg_L: MMD's "leg" is the thigh)
     "mmd": {
@@ -216,6 +228,7 @@ def normalise(name: str) -> tuple[str, str]:
     n = unicodedata.normalize("NFKC", name).strip()
     n = re.sub(r"^.*[:|]", "", n)
     n = re.sub(r"^(?:DEF|ORG|MCH)[-_.]", "", n)
+    n = re.sub(r"\.x$", "", n)  # Auto-Rig Pro's centre bones: head.x, spine_01.x
     n = re.sub(r"^(?:Bip\d*|Bone)[\s_]+(?=[LR][\s_])", "", n)
     side = ""
     m = re.match(r"^J_(?:Bip|Adj|Sec|Opt)_(?P<c>[CLR])_(?P<base>.+)$", n)
