@@ -203,7 +203,7 @@ def take_over(arm: bpy.types.Object, rig: Rig, keyed: np.ndarray) -> dict:
     or their ancestors (muted), and an armature left in Rest Position (set to Pose Position).
     Returns what was done, for the report (``rig_changes``) and for :func:`give_back`."""
     affects = _affected(rig, keyed)
-    out = {"muted_constraints": mute_constraints(arm, rig, keyed), "muted_drivers": [], "pose_position": None}
+    out = {"muted_constraints": mute_constraints(arm, rig, affects), "muted_drivers": [], "pose_position": None}
     ad = arm.animation_data
     index = {n: i for i, n in enumerate(rig.names)}
     for fc in ad.drivers if ad is not None else ():
@@ -238,12 +238,11 @@ _BONE_CHANNEL = re.compile(r'^pose\.bones\["((?:[^"\\]|\\.)*)"\]\.(\w+)$')
 TRANSFORM_CHANNELS = ("location", "rotation_quaternion", "rotation_euler", "rotation_axis_angle", "scale")
 
 
-def mute_constraints(arm: bpy.types.Object, rig: Rig, keyed: np.ndarray) -> list[dict]:
+def mute_constraints(arm: bpy.types.Object, rig: Rig, affects: np.ndarray) -> list[dict]:
     """Mute the bone constraints that would override the solved pose: every enabled constraint on a
-    keyed bone or on one of its ancestors (a control rig's IK, Copy Rotation, Copy Transforms...),
-    and IK constraints elsewhere whose chain reaches a keyed bone. Returns what was muted
-    (bone, constraint, type), for the report and to restore it (:func:`unmute_constraints`)."""
-    affects = _affected(rig, keyed)
+    bone that ``affects`` (a keyed bone or one of its ancestors: a control rig's IK, Copy Rotation,
+    Copy Transforms...), and IK constraints elsewhere whose chain reaches one. Returns what was
+    muted (bone, constraint, type), for the report and to restore it (:func:`unmute_constraints`)."""
     out = []
     for i, pb in enumerate(arm.pose.bones):
         for c in pb.constraints:

@@ -272,10 +272,16 @@ def _chain_ok(info: BoneInfo, a: int, b: int) -> bool:
 def _by_names(info: BoneInfo, table: dict[str, tuple[str, ...]]) -> dict[str, int]:
     norm = [normalise(n) for n in info.names]
     found: dict[str, int] = {}
+
+    def first(i: int) -> tuple[bool, int]:
+        # when a name repeats: a deform bone (Rigify's DEF- against its ORG- and MCH- copies), then
+        # the one nearest the root (twist copies come later)
+        return not _deform(info.names[i]), len(info.ancestors(i))
+
     for want in table.get("head", HEAD_NAMES):
         hits = [i for i, (side, base) in enumerate(norm) if not side and base == want]
         if hits:
-            found["head"] = min(hits, key=lambda i: (not _deform(info.names[i]), len(info.ancestors(i))))
+            found["head"] = min(hits, key=first)
             break
     for role, bases in table.items():
         if role == "head":
@@ -285,9 +291,7 @@ def _by_names(info: BoneInfo, table: dict[str, tuple[str, ...]]) -> dict[str, in
             for want in bases:
                 hits = [i for i, (s, b) in enumerate(norm) if s == side and b == want]
                 if hits:
-                    # a deform bone (Rigify's DEF- against its ORG- and MCH- copies), then the one
-                    # nearest the root when a name repeats (twist copies come later)
-                    found[key] = min(hits, key=lambda i: (not _deform(info.names[i]), len(info.ancestors(i))))
+                    found[key] = min(hits, key=first)
                     break
     return found
 
@@ -619,18 +623,17 @@ def _head_over_a_pelvis(info: BoneInfo, found: dict[str, int], inferred: dict[st
     """The hips are where the legs and the spine meet. When the head found shares no bone with the
     legs short of one far below the hip joints (a generated Rigify rig: its DEF spine hangs from the
     root at the floor, its DEF legs from the control rig's torso), another head candidate whose
-    spine meets the legs at the pelvis is taken instead (Rigify's ``head`` control, which its DEF
-    spine follows); in place, said in ``inferred``."""
-    legs = [found.get(f"{s}_upper_leg") for s in SIDES]
-    if "head" not in found or None in legs:
+    spine meets the legs at the pelvis is taken instead (Rigify's ORG-spine.006, which its DEF
+    head copies); in place, said in ``inferred``."""
+    legs = [found[f"{s}_upper_leg"] for s in SIDES if f"{s}_upper_leg" in found]
+    if "head" not in found or len(legs) < len(SIDES):
         return
-    legs_ = [b for b in legs if b is not None]
     pts = np.concatenate((info.heads, info.tails))
-    hip_z = float(np.mean(info.heads[legs_, 2]))
+    hip_z = float(np.mean(info.heads[legs, 2]))
     reach = hip_z - float(pts[:, 2].min())
 
     def gap(h: int) -> float:
-        lca = _lca(info, [*legs_, h])
+        lca = _lca(info, [*legs, h])
         return float("inf") if lca < 0 else abs(float(info.heads[lca, 2]) - hip_z)
 
     now = gap(found["head"])
