@@ -45,14 +45,19 @@ def _avatar_rig(path: str) -> Rig:
     return rigio.load_rig(path)
 
 
+def add_armature_option(p: argparse.ArgumentParser) -> None:
+    """``--armature NAME`` (retarget's, batch's, a manifest row's and live's)."""
+    p.add_argument("--armature", metavar="NAME",
+                   help="the armature object to use, by name, when the rig file has several (default: most bones)")
+
+
 def add_retarget_options(r: argparse.ArgumentParser) -> None:
     """The options of one retarget (``retarget``'s, ``batch``'s, a manifest row's)."""
     r.add_argument("--offsets", choices=OFFSET_MODES, default="exact",
                    help="exact: measured at the walk-in (default); fixed: the paper's constant-offset baseline")
     r.add_argument("--fps", type=float, default=30.0, help="frames per second of the baked action (default 30)")
     r.add_argument("--bone-map", metavar="MAP.json", help="JSON {role: bone} overriding the automatic mapping")
-    r.add_argument("--armature", metavar="NAME",
-                   help="the armature object to use, by name, when the rig file has several (default: most bones)")
+    add_armature_option(r)
     r.add_argument("--scale", type=float, help="avatar scale instead of eye height / avatar eye height")
     r.add_argument(
         "--tpose-at", type=float, metavar="SEC", help="time of the T-pose instead of the first trigger press"
@@ -192,8 +197,7 @@ def _parser() -> argparse.ArgumentParser:
 
     lv = sub.add_parser("live", help="drive a rig live from SteamVR or a replayed log, headless (the add-on's tick)")
     lv.add_argument("rig", help="humanoid rig: .fbx, .glb/.gltf, .bvh or .blend")
-    lv.add_argument("--armature", metavar="NAME",
-                    help="the armature object to use, by name, when the rig file has several (default: most bones)")
+    add_armature_option(lv)
     lv.add_argument("--replay", metavar="LOG", help="play this tracker log as the device source (default: SteamVR)")
     lv.add_argument("--ticks", type=int, help="stop after this many ticks (default: the end of the replay)")
     lv.add_argument("--record", metavar="OUT.csv", help="record the session as a tracker log (and bake the take)")
