@@ -266,6 +266,76 @@ CONV["daz_genesis2"] = (
      "thumb3": "{s}Thumb3"},
     {"left": "l", "right": "r"},
 )
+def _conv(centre, sided, sides):
+    """A convention from its five centre names and its fourteen sided ones, in the order of ``L``."""
+    return (dict(zip(CENTRE, centre)), dict(zip(L, sided)), sides)
+
+
+# conventions met in the field, whose names (not the structure) must map them: a namespace most
+# bones share, a numbering, fingers counted from 0, a name that means two things
+NAMED = {
+    "character_creator": _conv(
+        ["CC_Base_Hip", "CC_Base_Waist", "CC_Base_Spine02", "CC_Base_NeckTwist01", "CC_Base_Head"],
+        [f"CC_Base_{{S}}_{b}" for b in ("Thigh", "Calf", "Foot", "ToeBase", "Clavicle", "Upperarm", "Forearm", "Hand",
+                                        "Index1", "Index2", "Index3", "Thumb1", "Thumb2", "Thumb3")],
+        {"left": "L", "right": "R"}),
+    "valve": _conv(
+        [f"ValveBiped.Bip01_{b}" for b in ("Pelvis", "Spine", "Spine2", "Neck1", "Head1")],
+        [f"ValveBiped.Bip01_{{S}}_{b}" for b in ("Thigh", "Calf", "Foot", "Toe0", "Clavicle", "UpperArm", "Forearm",
+                                                 "Hand", "Finger1", "Finger11", "Finger12", "Finger0", "Finger01",
+                                                 "Finger02")],
+        {"left": "L", "right": "R"}),
+    "biped_fingers": _conv(
+        [f"Bip01 {b}" for b in ("Pelvis", "Spine", "Spine1", "Neck", "Head")],
+        [f"Bip01 {{S}} {b}" for b in ("Thigh", "Calf", "Foot", "Toe0", "Clavicle", "UpperArm", "Forearm", "Hand",
+                                      "Finger1", "Finger11", "Finger12", "Finger0", "Finger01", "Finger02")],
+        {"left": "L", "right": "R"}),
+    "humanik_namespace": _conv(
+        [f"Character1_{b}" for b in ("Hips", "Spine", "Spine1", "Neck", "Head")],
+        [f"Character1_{{S}}{b}" for b in ("UpLeg", "Leg", "Foot", "ToeBase", "Shoulder", "Arm", "ForeArm", "Hand",
+                                          "HandIndex1", "HandIndex2", "HandIndex3", "HandThumb1", "HandThumb2",
+                                          "HandThumb3")],
+        {"left": "Left", "right": "Right"}),
+    "gltf_numbered": _conv(
+        [f"{b}_{i:02d}" for i, b in enumerate(("Hips", "Spine", "Spine1", "Neck", "Head"))],
+        [f"{{S}}{b}_{i + 10}" for i, b in enumerate(("UpLeg", "Leg", "Foot", "ToeBase", "Shoulder", "Arm", "ForeArm",
+                                                      "Hand", "HandIndex1", "HandIndex2", "HandIndex3",
+                                                      "HandThumb1", "HandThumb2", "HandThumb3"))],
+        {"left": "Left", "right": "Right"}),
+    "blender_copy": _conv(
+        [f"{b}.001" for b in ("Hips", "Spine", "Spine1", "Neck", "Head")],
+        [f"{{S}}{b}.001" for b in ("UpLeg", "Leg", "Foot", "ToeBase", "Shoulder", "Arm", "ForeArm", "Hand",
+                                   "HandIndex1", "HandIndex2", "HandIndex3", "HandThumb1", "HandThumb2", "HandThumb3")],
+        {"left": "Left", "right": "Right"}),
+    "rokoko": _conv(
+        ["Hips", "Spine1", "Spine4", "Neck", "Head"],
+        [f"{{S}}{b}" for b in ("Thigh", "Shin", "Foot", "Toe", "Shoulder", "Arm", "ForeArm", "Hand", "Index1",
+                               "Index2", "Index3", "Thumb1", "Thumb2", "Thumb3")],
+        {"left": "Left", "right": "Right"}),
+    "xsens": _conv(
+        ["Pelvis", "L3", "T8", "Neck", "Head"],
+        [f"{{S}}{b}" for b in ("UpperLeg", "LowerLeg", "Foot", "Toe", "Shoulder", "UpperArm", "ForeArm", "Hand",
+                               "Index1", "Index2", "Index3", "Thumb1", "Thumb2", "Thumb3")],
+        {"left": "Left", "right": "Right"}),
+    "smpl": _conv(
+        ["pelvis", "spine1", "spine3", "neck", "head"],
+        [f"{{S}}_{b}" for b in ("hip", "knee", "ankle", "foot", "collar", "shoulder", "elbow", "wrist", "index1",
+                                "index2", "index3", "thumb1", "thumb2", "thumb3")],
+        {"left": "left", "right": "right"}),
+    "asf": _conv(
+        ["root", "lowerback", "thorax", "lowerneck", "head"],
+        [f"{{s}}{b}" for b in ("femur", "tibia", "foot", "toes", "clavicle", "humerus", "radius", "wrist", "index1",
+                               "index2", "index3", "thumb1", "thumb2", "thumb3")],
+        {"left": "l", "right": "r"}),
+    "second_life": _conv(
+        ["mPelvis", "mTorso", "mChest", "mNeck", "mHead"],
+        [f"m{b}{{S}}" for b in ("Hip", "Knee", "Ankle", "Foot", "Collar", "Shoulder", "Elbow", "Wrist", "HandIndex1",
+                                "HandIndex2", "HandIndex3", "HandThumb1", "HandThumb2", "HandThumb3")],
+        {"left": "Left", "right": "Right"}),
+}
+CONV.update(NAMED)
+
+
 for marker, sides in (
     (".{S}", ("L", "R")),
     ("_{S}", ("l", "r")),
@@ -353,7 +423,9 @@ def test_every_convention_maps_the_humanoid(name):
     # spine's common ancestor); by another name the report says how it was found
     # (MakeHuman's is "root", Rigify's "spine" / "DEF-spine")
     # (MMD's is "center", センター; Auto-Rig Pro's "root.x")
-    assert ("hips" in hm.inferred) == name.startswith(("makehuman", "rigify", "mmd", "autorigpro")), hm.inferred
+    assert ("hips" in hm.inferred) == name.startswith(("makehuman", "rigify", "mmd", "autorigpro", "asf")), hm.inferred
+    if name in NAMED:  # by their names: the structure infers nothing
+        assert hm.convention != "structure" and not set(hm.inferred) - {"hips"}, (hm.convention, hm.inferred)
 
 
 def test_structure_maps_when_names_say_nothing():

@@ -201,6 +201,26 @@ def _mmd(arm):
     _object_mode()
 
 
+#: the mixamo sample rig's bones under Character Creator's names (the rest keep theirs, in its namespace)
+CHARACTER_CREATOR = {"Hips": "Hip", "Spine": "Waist", "Spine1": "Spine01", "Spine2": "Spine02",
+                     "Neck": "NeckTwist01", "Head": "Head", "{S}Shoulder": "{s}_Clavicle", "{S}Arm": "{s}_Upperarm",
+                     "{S}ForeArm": "{s}_Forearm", "{S}Hand": "{s}_Hand", "{S}UpLeg": "{s}_Thigh",
+                     "{S}Leg": "{s}_Calf", "{S}Foot": "{s}_Foot", "{S}ToeBase": "{s}_ToeBase"}
+
+
+def _character_creator(arm):
+    """Character Creator's names, all in its ``CC_Base_`` namespace (``CC_Base_L_Upperarm``),
+    numbered as a glTF export numbers its nodes (``_12``)."""
+    eb = _edit(arm)
+    renamed = {}
+    for key, new in CHARACTER_CREATOR.items():
+        for side in ("Left", "Right"):
+            renamed[f"mixamorig:{key.format(S=side)}"] = new.format(s=side[0])
+    for i, b in enumerate(eb):
+        b.name = f"CC_Base_{renamed.get(b.name, b.name.split(':')[-1])}_{i}"
+    _object_mode()
+
+
 def _apply_to_data(arm, **transform) -> None:
     """Set the armature object's ``transform`` (``scale``, ``rotation_euler``) and apply it to its
     data (Blender's *Apply*; the children keep their world placement), leaving the object at rest."""
@@ -401,18 +421,23 @@ def test_a_rig_with_an_unusual_core_maps_by_role_and_says_what_it_inferred(cmu_l
 @pytest.mark.parametrize(("make", "convention", "left_arm", "right_leg"), [
     (_genesis8, "daz", ("lShldrBend", "lForearmBend", "lHand"), ("rThighBend", "rShin")),
     (_mmd, "mmd", ("左腕", "左ひじ", "左手首"), ("右足", "右ひざ")),
-], ids=["daz genesis 8", "mmd"])
+    (_character_creator, "3dsmax", ("CC_Base_L_Upperarm_", "CC_Base_L_Forearm_", "CC_Base_L_Hand_"),
+     ("CC_Base_R_Thigh_", "CC_Base_R_Calf_")),
+], ids=["daz genesis 8", "mmd", "character creator, numbered"])
 def test_other_tools_names_map_by_name(make, convention, left_arm, right_leg, cmu_log_path, tmp_path):
-    """Daz Genesis 8 (names and twist bones) and MikuMikuDance (Japanese names): mapped by name;
-    each limb's joints are the bend bones, not the twist bones between them; the wrists and
-    ankles land on their targets."""
+    """Daz Genesis 8 (names and twist bones), MikuMikuDance (Japanese names) and Character Creator
+    (a namespace, and a glTF export's numbering): mapped by name; each limb's joints are the bend
+    bones, not the twist bones between them; the wrists and ankles land on their targets."""
     arm = _fresh("mixamo")
     make(arm)
     rep = _retarget(_save(tmp_path / "other.blend"), cmu_log_path, tmp_path, "other")
     bones = rep["mapping"]["bones"]
     assert rep["mapping"]["convention"] == convention
-    assert (bones["left_upper_arm"], bones["left_lower_arm"], bones["left_hand"]) == left_arm
-    assert (bones["right_upper_leg"], bones["right_lower_leg"]) == right_leg
+    def unnumbered(names):  # the numbering is the export's
+        return tuple(n.rstrip("0123456789") for n in names)
+
+    assert unnumbered((bones["left_upper_arm"], bones["left_lower_arm"], bones["left_hand"])) == left_arm
+    assert unnumbered((bones["right_upper_leg"], bones["right_lower_leg"])) == right_leg
     for eff in ("left_wrist", "right_wrist", "left_ankle", "right_ankle"):
         assert rep["residual_cm"][eff]["mean"] < 0.1, (eff, rep["residual_cm"])
     _assert_blender_agrees(rep)

@@ -1,8 +1,10 @@
 """Humanoid bone mapping: find the roles (hips, spine, head, limbs, fingers) in any rig (no bpy).
 
 Bone names are normalised (Unicode NFKC, so full-width letters and digits are plain ones; namespace
-prefixes such as ``mixamorig1:``, Rigify's ``DEF-``, VRM's ``J_Bip_`` stripped; side markers
-``Left``/``L``/``.L``/``_l``/``l_``, and MMD's ``左``/``右``, split off), then scored
+prefixes such as ``mixamorig1:``, Rigify's ``DEF-``, VRM's ``J_Bip_`` stripped, and so is a
+namespace or a numbering most of the rig's bones share, ``CC_Base_``, ``Bip01 ``, a glTF export's
+``_12``; side markers ``Left``/``L``/``.L``/``_l``/``l_``, a bare ``l``/``r`` before a known name
+(ASF's ``lfemur``), and MMD's ``左``/``右``, split off), then scored
 against the naming conventions below; the best one is checked against the hierarchy. When no
 convention maps the limbs, the rig's structure (leaves, branch points and heights) is used. The spine
 chain is always the chain of bones between the hips and the head.
@@ -12,7 +14,9 @@ from __future__ import annotations
 import difflib
 import re
 import unicodedata
+from collections import Counter
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 
@@ -45,7 +49,7 @@ CONVENTIONS: dict[str, dict[str, tuple[str, ...]]] = {
         "toes": ("toes", "toebase"),
         "shoulder": ("shoulder",),
         "upper_arm": ("upperarm",),
-        "lower_arm": ("lowerarm",),
+        "lower_arm": ("lowerarm", "forearm"),  # Xsens MVN's RightForeArm beside RightUpperArm
         "hand": ("hand",),
     },
     "unreal": {
@@ -89,14 +93,15 @@ CONVENTIONS: dict[str, dict[str, tuple[str, ...]]] = {
         "lower_arm": ("elbow",),
         "hand": ("wrist",),
     },
+    # anatomical names, and the CMU ASF skeleton's (lfemur, ltibia, lhumerus, lradius, lwrist)
     "anatomical": {
         "upper_leg": ("hip", "thigh", "femur"),
-        "lower_leg": ("knee", "shin"),
+        "lower_leg": ("knee", "shin", "tibia"),
         "foot": ("ankle", "foot"),
         "toes": ("toe", "toes"),
         "shoulder": ("clavicle", "collar"),
         "upper_arm": ("shoulder", "humerus"),
-        "lower_arm": ("elbow", "forearm"),
+        "lower_arm": ("elbow", "forearm", "radius"),
         "hand": ("wrist", "hand"),
     },
     # Daz Studio's Genesis figures (Genesis 3 and 8: lShldrBend, lForearmBend, lThighBend; Genesis
@@ -137,6 +142,18 @@ CONVENTIONS: dict[str, dict[str, tuple[str, ...]]] = {
         "lower_arm": ("ひじ", "肘", "elbow"),
         "hand": ("手首", "wrist"),
     },
+    # Second Life's avatar skeleton (mHipLeft, mElbowLeft, mWristLeft; mPelvis, mTorso, mHead)
+    "secondlife": {
+        "head": ("mhead",),
+        "upper_leg": ("mhip",),
+        "lower_leg": ("mknee",),
+        "foot": ("mankle",),
+        "toes": ("mfoot", "mtoe"),
+        "shoulder": ("mcollar",),
+        "upper_arm": ("mshoulder",),
+        "lower_arm": ("melbow",),
+        "hand": ("mwrist",),
+    },
     "3dsmax": {
         "upper_leg": ("thigh",),
         "lower_leg": ("calf",),
@@ -148,11 +165,11 @@ CONVENTIONS: dict[str, dict[str, tuple[str, ...]]] = {
         "hand": ("hand",),
     },
 }
-HEAD_NAMES = ("head",)
-NECK_NAMES = ("neck", "首")  # a spine bone named so is a neck (the spine's curl, the report)
+HEAD_NAMES = ("head", "head1")  # Valve's ValveBiped.Bip01_Head1
+NECK_NAMES = ("neck", "首")  # a spine bone whose name has one is a neck (the spine's curl, the report)
 #: names a hips bone goes by: the hips are always the legs' and the spine's common ancestor, and a
 #: report calls them inferred only when that bone has none of these names
-HIPS_NAMES = ("hips", "hip", "pelvis")
+HIPS_NAMES = ("hips", "hip", "pelvis", "mpelvis")
 EYE_NAMES = ("eye", "faceeye", "eyeball", "目")
 FINGER_KEYS = {
     "thumb": ("thumb", "finger1", "pollex", "親指"),
@@ -161,6 +178,11 @@ FINGER_KEYS = {
     "ring": ("ring", "finger4", "fring", "薬指"),
     "little": ("pinky", "little", "finger5", "small", "fpinky", "小指"),
 }
+#: the bases a side letter may be glued to (ASF's lfemur, CMU's lhipjoint): a sided role's names
+_SIDED_BASES = frozenset(
+    [b for t in CONVENTIONS.values() for r, bs in t.items() if r != "head" for b in bs]
+    + [k for ks in FINGER_KEYS.values() for k in ks] + list(EYE_NAMES) + ["hipjoint", "hand", "fingers"]
+)
 
 
 @dataclass
@@ -171,6 +193,12 @@ class BoneInfo:
     parents: np.ndarray
     heads: np.ndarray
     tails: np.ndarray
+
+    @cached_property
+    def norm(self) -> list[tuple[str, str]]:
+        """Each bone's (side, base) (:func:`normalise`), with the rig's shared affixes dropped."""
+        prefix, numbered = rig_affixes(self.names)
+        return [normalise(n, prefix, numbered) for n in self.names]
 
     def children(self) -> list[list[int]]:
         ch: list[list[int]] = [[] for _ in self.names]
@@ -202,6 +230,8 @@ class HumanoidMap:
     inferred: dict[str, str] = field(default_factory=dict)
     #: hand roles with no hand bone: role -> the forearm whose tail is the wrist (see :meth:`Rig.map`)
     wrists: dict[str, int] = field(default_factory=dict)
+    #: the spine chain's neck bones (:func:`is_neck`), bottom up
+    necks: list[int] = field(default_factory=list)
 
     def name(self, role: str) -> str:
         return self.names[self.roles[role]]
@@ -217,47 +247,75 @@ _SIDE_SUFFIX = re.compile(
 #: what a normalised base keeps: ASCII letters and digits, and Japanese (kana and kanji, for MMD)
 _NOT_BASE = re.compile(r"[^0-9a-z\u3040-\u30ff\u4e00-\u9fff]+")
 _SIDE_PREFIX = re.compile(r"^(?:(?P<s>[Ll]eft|[Rr]ight|LEFT|RIGHT)|(?P<c>[lLrR])(?:[\s._\-]+|(?=[A-Z])))(?P<base>.+)$")
+_VRM = re.compile(r"^J_(?:Bip|Adj|Sec|Opt)_(?P<c>[CLR])_(?P<base>.+)$")
+#: a namespace (``mixamorig_``, ``CC_Base_``, ``Character1_``, ``Bip01 ``, ``ValveBiped.Bip01_``)
+#: or a numbering (a glTF export's ``_12``, Blender's ``.001`` on a second copy of a rig) is the
+#: rig's own, and dropped, when at least this share of its bones have it
+AFFIX_SHARE = 0.75
+_NUMBERING = re.compile(r"[_.]\d+$")
 
 
-def normalise(name: str) -> tuple[str, str]:
-    """Split a bone name into (side, base): side in {'left', 'right', ''}, base lower-case alphanumerics.
+def rig_affixes(names: list[str]) -> tuple[str, bool]:
+    """The namespace prefix (ending in a separator) and whether a numbering suffix is shared by
+    :data:`AFFIX_SHARE` of ``names``: ("", False) when none is."""
+    if not names:
+        return "", False
+    counts: Counter[str] = Counter()
+    for n in names:
+        counts.update({n[: m.end()] for m in re.finditer(r"[\s._:\-]+", n) if m.end() < len(n)})
+    need = AFFIX_SHARE * len(names)
+    prefix = max((p for p, c in counts.items() if c >= need), key=len, default="")
+    return prefix, sum(_NUMBERING.search(n) is not None for n in names) >= need
 
-    >>> normalise("mixamorig:LeftUpLeg"), normalise("thigh_l"), normalise("DEF-upper_arm.L.001")
-    (('left', 'upleg'), ('left', 'thigh'), ('left', 'upperarm1'))
-    """
-    n = unicodedata.normalize("NFKC", name).strip()
+
+def _split_side(n: str, prefix: str) -> tuple[str, str]:
+    """(side, the rest) of a name: namespaces dropped, the side marker split off."""
+    m = _VRM.match(re.sub(r"^.*[:|]", "", n))
+    if m:
+        return {"C": "", "L": "left", "R": "right"}[m.group("c")], m.group("base")
+    if prefix and n.startswith(prefix) and len(n) > len(prefix):
+        n = n[len(prefix):]
     n = re.sub(r"^.*[:|]", "", n)
     n = re.sub(r"^(?:DEF|ORG|MCH)[-_.]", "", n)
     n = re.sub(r"\.x$", "", n)  # Auto-Rig Pro's centre bones: head.x, spine_01.x
     n = re.sub(r"^(?:Bip\d*|Bone)[\s_]+(?=[LR][\s_])", "", n)
-    side = ""
-    m = re.match(r"^J_(?:Bip|Adj|Sec|Opt)_(?P<c>[CLR])_(?P<base>.+)$", n)
+    if n[:1] in ("左", "右") and len(n) > 1:  # MMD: 左腕, 右ひじ
+        return ("left" if n[0] == "左" else "right"), n[1:]
+    m = _SIDE_PREFIX.match(n)
+    if m and len(m.group("base")) >= 2:
+        s = m.group("s") or m.group("c")
+        return ("left" if s.lower().startswith("l") else "right"), m.group("base")
+    m = _SIDE_SUFFIX.match(n)
     if m:
-        side = {"C": "", "L": "left", "R": "right"}[m.group("c")]
-        n = m.group("base")
-    elif n[:1] in ("左", "右") and len(n) > 1:  # MMD: 左腕, 右ひじ
-        side = "left" if n[0] == "左" else "right"
-        n = n[1:]
-    else:
-        m = _SIDE_PREFIX.match(n)
-        if m and len(m.group("base")) >= 2:
-            s = m.group("s") or m.group("c")
-            side = "left" if s.lower().startswith("l") else "right"
-            n = m.group("base")
-        else:
-            m = _SIDE_SUFFIX.match(n)
-            if m:
-                s = m.group("s") or m.group("c")
-                side = "left" if s.lower().startswith("l") else "right"
-                n = m.group("base") + (m.group("num") or "")
+        s = m.group("s") or m.group("c")
+        return ("left" if s.lower().startswith("l") else "right"), m.group("base") + (m.group("num") or "")
+    return "", n
+
+
+def normalise(name: str, prefix: str = "", numbered: bool = False) -> tuple[str, str]:
+    """Split a bone name into (side, base): side in {'left', 'right', ''}, base lower-case alphanumerics.
+    ``prefix`` and ``numbered`` are the rig's shared affixes (:func:`rig_affixes`), dropped first.
+
+    >>> normalise("mixamorig:LeftUpLeg"), normalise("thigh_l"), normalise("DEF-upper_arm.L.001")
+    (('left', 'upleg'), ('left', 'thigh'), ('left', 'upperarm1'))
+    >>> normalise("CC_Base_L_Upperarm", "CC_Base_"), normalise("LeftForeArm_22", numbered=True)
+    (('left', 'upperarm'), ('left', 'forearm'))
+    """
+    n = unicodedata.normalize("NFKC", name).strip()
+    if numbered:
+        n = _NUMBERING.sub("", n) or n
+    side, n = _split_side(n, prefix)
     base = _NOT_BASE.sub("", n.lower())
     base = re.sub(r"(?<![0-9])0+(?=[0-9])", "", base)
+    if not side and base[:1] in ("l", "r") and re.sub(r"\d+$", "", base[1:]) in _SIDED_BASES:  # ASF: lfemur, rthumb1
+        side, base = ("left" if base[0] == "l" else "right"), base[1:]
     return side, base
 
 
-def is_neck(name: str) -> bool:
-    """Whether a spine bone's name says it is a neck (:data:`NECK_NAMES`)."""
-    return normalise(name)[1].startswith(NECK_NAMES)
+def is_neck(base: str) -> bool:
+    """Whether a spine bone's normalised base says it is a neck (:data:`NECK_NAMES`: ``neck_01``,
+    ``NeckTwist01``, ASF's ``lowerneck``)."""
+    return any(k in base for k in NECK_NAMES)
 
 
 def _deform(name: str) -> bool:
@@ -270,7 +328,7 @@ def _chain_ok(info: BoneInfo, a: int, b: int) -> bool:
 
 
 def _by_names(info: BoneInfo, table: dict[str, tuple[str, ...]]) -> dict[str, int]:
-    norm = [normalise(n) for n in info.names]
+    norm = info.norm
     found: dict[str, int] = {}
 
     def first(i: int) -> tuple[bool, int]:
@@ -316,6 +374,33 @@ def _validate_limbs(info: BoneInfo, found: dict[str, int]) -> dict[str, int]:
         if sh in out and ua in out and not _chain_ok(info, out[sh], out[ua]):
             del out[sh]
     return out
+
+
+def _named_between(info: BoneInfo, found: dict[str, int]) -> None:
+    """A name that means two things, read by its place (in place): when a limb's upper bone has a
+    name other conventions give the bone above it (a shoulder's, a pelvis's) and a bone between it
+    and the middle one has an upper bone's name, that bone is the upper one. Rokoko's LeftShoulder
+    (the clavicle) above LeftArm is, by anatomical names, the upper arm. The arm's bone so
+    displaced is its shoulder."""
+    def names(role: str) -> set[str]:
+        return {b for t in CONVENTIONS.values() for b in t.get(role, ())}
+
+    above = {"upper_arm": names("shoulder"), "upper_leg": set(HIPS_NAMES)}
+    for side in SIDES:
+        for up, mid in (("upper_arm", "lower_arm"), ("upper_leg", "lower_leg")):
+            U, M = f"{side}_{up}", f"{side}_{mid}"
+            if U not in found or M not in found or not _chain_ok(info, found[U], found[M]):
+                continue
+            if info.norm[found[U]][1] not in above[up]:
+                continue
+            between = info.ancestors(found[M])
+            between = between[: between.index(found[U])]
+            hit = next((b for b in between if info.norm[b][0] == side and info.norm[b][1] in names(up)
+                        and not _twisty(info, b)), -1)
+            if hit >= 0:
+                if up == "upper_arm" and f"{side}_shoulder" not in found:
+                    found[f"{side}_shoulder"] = found[U]
+                found[U] = hit
 
 
 def _score(found: dict[str, int]) -> int:
@@ -426,7 +511,7 @@ TWIST_MARKS = ("twist", "roll", "捩")
 
 
 def _twisty(info: BoneInfo, b: int) -> bool:
-    return any(m in normalise(info.names[b])[1] for m in TWIST_MARKS)
+    return any(m in info.norm[b][1] for m in TWIST_MARKS)
 
 
 def _split(info: BoneInfo, top: int, end: int, share: float) -> int:
@@ -478,11 +563,15 @@ def _fill_gaps(info: BoneInfo, found: dict[str, int]) -> dict[str, str]:
 def _fingers(info: BoneInfo, hand: int) -> dict[str, list[int]]:
     ch = info.children()
     out: dict[str, list[int]] = {}
+    # fingers numbered from 0 (3ds Max Biped's and Valve's Finger0, the thumb, to Finger4)
+    below = [b for b in range(len(info.names)) if hand in info.ancestors(b)]
+    zero_based = any(info.norm[b][1] == "finger0" for b in below)
     stack = list(ch[hand])
     while stack:
         b = stack.pop()
-        base = normalise(info.names[b])[1]
-        kind = next(
+        base = info.norm[b][1]
+        numbered = re.fullmatch(r"finger([0-4])", base) if zero_based else None
+        kind = FINGERS[int(numbered.group(1))] if numbered else next(
             (
                 f
                 for f, keys in FINGER_KEYS.items()
@@ -501,7 +590,7 @@ def _fingers(info: BoneInfo, hand: int) -> dict[str, list[int]]:
         while len(ch[chain[-1]]) == 1:
             chain.append(ch[chain[-1]][0])
         # drop end/nub bones without deformation meaning (e.g. '..._end', '4')
-        chain = [c for c in chain if not normalise(info.names[c])[1].endswith("end")][:4]
+        chain = [c for c in chain if not info.norm[c][1].endswith("end")][:4]
         out.setdefault(kind, chain)
     return out
 
@@ -525,7 +614,8 @@ def map_humanoid(info: BoneInfo, overrides: dict[str, str] | None = None, rig_na
         found = _validate_limbs(info, _by_names(info, table))
         if _score(found) > _score(best):
             best, best_conv = found, conv
-    if best_conv == "mixamo" and any(normalise(n)[1] in ("lowerback", "hipjoint") for n in info.names):
+    _named_between(info, best)
+    if best_conv == "mixamo" and any(b in ("lowerback", "hipjoint") for _, b in info.norm):
         best_conv = "cmu"  # MotionBuilder / CMU names share Mixamo's limb names
     limb_roles = [f"{s}_{r}" for s in SIDES for r in LIMB_ROLES]
     named = sum(r in best for r in limb_roles)
@@ -569,9 +659,10 @@ def map_humanoid(info: BoneInfo, overrides: dict[str, str] | None = None, rig_na
         lca = _lca(info, [best["left_upper_leg"], best["right_upper_leg"], best["head"]])
         if lca >= 0:
             best["hips"] = lca
-            if not had_hips and normalise(info.names[lca]) not in [("", n) for n in HIPS_NAMES]:
+            if not had_hips and info.norm[lca] not in [("", n) for n in HIPS_NAMES]:
                 inferred["hips"] = f"{info.names[lca]}, the common ancestor of the legs and the spine"
     chain: list[int] = []
+    necks: list[int] = []
     if "hips" in best and "head" in best:
         chain = _spine_chain(info, best["hips"], best["head"])
         if overrides and "spine" in overrides:
@@ -580,10 +671,9 @@ def map_humanoid(info: BoneInfo, overrides: dict[str, str] | None = None, rig_na
                 chain = chain[chain.index(s) :]
         if chain:
             best["spine"] = chain[0]
-            if overrides is None or "neck" not in overrides:
-                necks = [b for b in chain if is_neck(info.names[b])]
-                if necks:
-                    best["neck"] = necks[0]
+            necks = [b for b in chain if is_neck(info.norm[b][1])]
+            if necks and (overrides is None or "neck" not in overrides):
+                best["neck"] = necks[0]
             arms = [best.get(f"{s}_upper_arm") for s in SIDES]
             if all(a is not None for a in arms):
                 c = _lca(info, arms)  # type: ignore[arg-type]
@@ -598,7 +688,7 @@ def map_humanoid(info: BoneInfo, overrides: dict[str, str] | None = None, rig_na
     missing = [r for r in REQUIRED if r not in best and r not in wrists]
     if missing:
         raise MappingError(_missing_message(info, missing, rig_name))
-    norm = [normalise(n) for n in info.names]
+    norm = info.norm
     for side in SIDES:
         # shoulders and toes when the convention did not name them: the bone between chest and upper arm
         ua = best[f"{side}_upper_arm"]
@@ -616,7 +706,7 @@ def map_humanoid(info: BoneInfo, overrides: dict[str, str] | None = None, rig_na
             best[f"{side}_eye"] = eyes[0]
     fingers = {side: _fingers(info, best[f"{side}_hand"]) for side in SIDES if f"{side}_hand" in best}
     return HumanoidMap(roles=best, spine_chain=chain, fingers=fingers, convention=best_conv, names=list(info.names),
-                       inferred=inferred, wrists=wrists)
+                       inferred=inferred, wrists=wrists, necks=necks)
 
 
 def _head_over_a_pelvis(info: BoneInfo, found: dict[str, int], inferred: dict[str, str]) -> None:
@@ -639,7 +729,7 @@ def _head_over_a_pelvis(info: BoneInfo, found: dict[str, int], inferred: dict[st
     now = gap(found["head"])
     if now <= 0.25 * reach:
         return
-    cands = [i for i, (s, b) in enumerate(normalise(n) for n in info.names) if not s and b in HEAD_NAMES + ("spine6",)]
+    cands = [i for i, (s, b) in enumerate(info.norm) if not s and b in HEAD_NAMES + ("spine6",)]
     alt = min(cands, key=gap, default=-1)
     if alt >= 0 and gap(alt) <= 0.25 * reach:
         found["head"] = alt
@@ -683,14 +773,14 @@ def _top_of_spine(info: BoneInfo, found: dict[str, int]) -> int:
         b = max(kids, key=top)
         path.append(b)
     length = np.linalg.norm(info.tails - info.heads, axis=-1) / stature
-    while path and (normalise(info.names[path[-1]])[1].endswith(("end", "nub", "top", "tip"))
+    while path and (info.norm[path[-1]][1].endswith(("end", "nub", "top", "tip"))
                     or (info.heads[path[-1]][2] - zmin) / stature > 0.97 or length[path[-1]] < 0.02):
         path.pop()  # an end nub at the top of the skull (an exporter's leaf bone)
     return path[-1] if path else -1
 
 
 def _missing_message(info: BoneInfo, missing: list[str], rig_name: str) -> str:
-    norm = {n: normalise(n)[1] for n in info.names}
+    norm = {n: b for n, (_, b) in zip(info.names, info.norm)}
     hints = []
     for role in missing[:4]:
         base = role.split("_", 1)[1] if role.startswith(("left_", "right_")) else role

@@ -25,7 +25,7 @@ from . import rotations as rq
 from .calibration import Calibration, mannequin
 from .devices import DEVICE_ROLES, JOINT_OF
 from .grip import FingerOptions, GripSetup, GripState, live_fingers, prepare_grip, solve_fingers
-from .humanoid import SIDES, is_neck
+from .humanoid import SIDES
 from .skeleton import UP, Rig, TPose
 
 FOREARM_TWIST = 0.5  # share of the hand's twist about the forearm that the forearm takes (skinning)
@@ -188,7 +188,7 @@ def prepare(rig: Rig, tpose: TPose, calib: Calibration, fingers: FingerOptions |
     hips, head = rig.idx("hips"), rig.idx("head")
     assert rig.hmap is not None, "map the rig first (Rig.map)"
     chain = np.array(rig.hmap.spine_chain, dtype=np.int64)
-    w = np.array([NECK_WEIGHT if is_neck(rig.names[b]) else 1.0 for b in chain])
+    w = np.array([NECK_WEIGHT if b in rig.hmap.necks else 1.0 for b in chain])
     frac = np.cumsum(w) / w.sum() if w.size else w
     chest = rig.idx("chest") if rig.has("chest") else (int(chain[-1]) if chain.size else hips)
     driven = np.zeros(len(rig.names), dtype=bool)

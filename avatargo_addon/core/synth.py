@@ -7,7 +7,8 @@ and the tables of device roles and controller shapes. The performer is the mocap
 - its T-pose is the BVH rest pose (CMU and Biovision clips are authored in a T-pose), standing with
   its ankles as high as they are when it stands in the clip (the clip's floor is z = 0);
 - the joints that carry the six devices come from the clip's joint names (:data:`ROLE_JOINTS`:
-  MotionBuilder/CMU and Biovision names); its right from its hips, its forward from its right;
+  MotionBuilder/CMU, Biovision, SMPL, Unreal and Bandai Namco names); its right from its hips, its
+  forward from its right;
 - its eye point from its head (:data:`EYE_ALONG`);
 - its devices are mounted with seeded, realistic offsets: the HMD at the eye point with a fit error
   (``hmd_fit_mm``), controllers held in a power grip, trackers on the lower back and the insteps.
@@ -51,14 +52,15 @@ T_PRESS1, T_WALK0, T_WALK1, T_PRESS2, T_BLEND0, T_BLEND1 = 1.5, 2.5, 5.5, 6.5, 7
 PRESS_S = 0.25  # how long the trigger stays down
 
 #: the clip joints that carry the devices, by role: the first name the clip has (MotionBuilder/CMU,
-#: then Biovision). The upper arm and thigh are the wrist's and ankle's grandparents.
+#: Biovision, SMPL's BVH exports, Unreal's, Bandai Namco's dataset). The upper arm and thigh are
+#: the wrist's and ankle's grandparents. (SMPL's L_Hand and L_Foot lie beyond the wrist and ankle.)
 ROLE_JOINTS = {
-    "head": ("Head",),
-    "waist": ("Hips",),
-    "left_hand": ("LeftHand", "LeftWrist"),
-    "right_hand": ("RightHand", "RightWrist"),
-    "left_foot": ("LeftFoot", "LeftAnkle"),
-    "right_foot": ("RightFoot", "RightAnkle"),
+    "head": ("Head", "head"),
+    "waist": ("Hips", "hips", "Pelvis", "pelvis"),
+    "left_hand": ("LeftHand", "LeftWrist", "L_Wrist", "left_wrist", "hand_l", "Hand_L"),
+    "right_hand": ("RightHand", "RightWrist", "R_Wrist", "right_wrist", "hand_r", "Hand_R"),
+    "left_foot": ("LeftFoot", "LeftAnkle", "L_Ankle", "left_ankle", "foot_l", "Foot_L"),
+    "right_foot": ("RightFoot", "RightAnkle", "R_Ankle", "right_ankle", "foot_r", "Foot_R"),
 }
 
 #: The eye point (SteamVR's head pose is the point between the eyes): level with the middle of the
