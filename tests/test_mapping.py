@@ -428,15 +428,25 @@ def test_every_convention_maps_the_humanoid(name):
         assert hm.convention != "structure" and not set(hm.inferred) - {"hips"}, (hm.convention, hm.inferred)
 
 
-def test_structure_maps_when_names_say_nothing():
+@pytest.mark.parametrize("yaw_deg", [0, 35, 90, 180, 250])
+def test_structure_maps_when_names_say_nothing(yaw_deg):
+    """Names that say nothing, the rig facing any way: its left is still its left."""
     keys, info = build(CONV["unity"])
-    info.names = [f"bone_{i:03d}" for i in range(len(info.names))]
+    a = np.radians(yaw_deg)
+    turn = np.array([[np.cos(a), -np.sin(a), 0.0], [np.sin(a), np.cos(a), 0.0], [0.0, 0.0, 1.0]])
+    info = BoneInfo([f"bone_{i:03d}" for i in range(len(info.names))], info.parents, info.heads @ turn.T,
+                    info.tails @ turn.T)
     hm = map_humanoid(info)
     assert hm.convention == "structure"
     got = {r: keys[i] for r, i in hm.roles.items()}
     for role in REQUIRED:
         if role != "spine":
             assert got[role] == role, (role, got[role])
+    # the fingers by their place: the thumb turns off the hand's axis, the index is in front
+    for side in ("left", "right"):
+        fingers = {f: [keys[b] for b in c] for f, c in hm.fingers[side].items()}
+        assert fingers == {"thumb": [f"{side}_thumb{i}" for i in (1, 2, 3)],
+                           "index": [f"{side}_index{i}" for i in (1, 2, 3)]}, fingers
 
 
 def test_structure_fills_in_roles_whose_names_are_unknown():

@@ -221,6 +221,40 @@ def _character_creator(arm):
     _object_mode()
 
 
+@pytest.mark.parametrize("turn", [0, 150])
+@pytest.mark.parametrize("rig", sorted(RIGS))
+def test_a_rig_whose_names_say_nothing_maps_as_its_names_would(rig, turn):
+    """Every bone renamed ``Bone.NNN`` (a rig in a language the names do not know), facing -Y or
+    turned by 150 deg in its own data: the structure alone finds the roles, the spine and the
+    fingers the names find on the same rig."""
+    from avatargo_addon.blender import rigio
+
+    arm = _fresh(rig)
+    if turn:
+        _apply_to_data(arm, rotation_euler=(0.0, 0.0, np.radians(turn)))
+    named = rigio.rig_from_object(arm, rig).map()
+    old = [b.name for b in arm.data.bones]
+    for i, b in enumerate(arm.data.bones):
+        b.name = f"Bone.{i:03d}"
+    hm = rigio.rig_from_object(arm, "anonymous").map()
+    assert hm.convention == "structure"
+    by_name = {r: n for r, n in named.as_names().items() if not r.endswith("_eye")}
+    got = {r: old[arm.data.bones.find(n)] for r, n in hm.as_names().items() if r in by_name}
+    # the toes of a foot that branches (MakeHuman's) are not inferred: every role found agrees
+    assert got == {r: n for r, n in by_name.items() if r in got}, (got, by_name)
+    assert set(by_name) - set(got) <= {"left_toes", "right_toes", "neck"}, set(by_name) - set(got)
+    assert [old[b] for b in hm.spine_chain] == [named.names[b] for b in named.spine_chain]
+    for side in ("left", "right"):
+        assert {f: [old[b] for b in c] for f, c in hm.fingers[side].items()} == {
+            f: [named.names[b] for b in c][-3:] for f, c in named.fingers[side].items()}
+
+
+def _anonymous(arm):
+    """Every bone named ``Bone.NNN``: the structure maps it."""
+    for i, b in enumerate(arm.data.bones):
+        b.name = f"Bone.{i:03d}"
+
+
 def _apply_to_data(arm, **transform) -> None:
     """Set the armature object's ``transform`` (``scale``, ``rotation_euler``) and apply it to its
     data (Blender's *Apply*; the children keep their world placement), leaving the object at rest."""
@@ -250,6 +284,7 @@ VARIANTS = {
     "unusual core, no hands": ("mixamo", _odd_core),
     "daz genesis 8, twist bones": ("mixamo", _genesis8),
     "mmd japanese names": ("mixamo", _mmd),
+    "names that say nothing": ("default", _anonymous),
     "rest position, drivers": ("mixamo", _driven_at_rest),
     "connected hips": ("mixamo", _connected_hips),
     "local location and inheritance off": ("mixamo", _flags),

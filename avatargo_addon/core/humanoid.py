@@ -416,8 +416,33 @@ def _lca(info: BoneInfo, bones: list[int]) -> int:
     return -1
 
 
+def _facing(info: BoneInfo) -> np.ndarray:
+    """The rig's forward (unit, horizontal) from its structure alone: square to the widest spread
+    of its bones (the arms'), towards where its two lowest leaves (the toes) point; -Y when that
+    says nothing."""
+    xy = info.heads[:, :2] - np.median(info.heads[:, :2], axis=0)
+    if len(xy) < 3:
+        return np.array([0.0, -1.0, 0.0])
+    w, v = np.linalg.eigh(xy.T @ xy)
+    fwd = np.array([-v[1, 1], v[0, 1], 0.0])  # square to the widest spread
+    ch = info.children()
+    leaves = sorted((i for i in range(len(info.names)) if not ch[i]), key=lambda i: info.tails[i][2])[:2]
+    toes = sum((info.tails[i] - info.heads[i] for i in leaves), np.zeros(3))
+    if w[1] < 1.5 * w[0] or abs(float(toes @ fwd)) < 1e-6:
+        return np.array([0.0, -1.0, 0.0])
+    return fwd if float(toes @ fwd) > 0 else -fwd
+
+
 def _structural(info: BoneInfo) -> dict[str, int]:
-    """Find the limbs from structure when names fail: leaves, heights and lateral extent."""
+    """Find the limbs from structure when names fail: leaves, heights and lateral extent. A rig that
+    faces another way than -Y (its left at +X, as Blender's characters stand) is turned to it
+    first (:func:`_facing`)."""
+    fwd = _facing(info)
+    if fwd[1] > -0.9:
+        a = np.arctan2(-fwd[0], -fwd[1])  # the turn about Z that takes fwd to -Y
+        c, s = np.cos(a), np.sin(a)
+        R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        info = BoneInfo(info.names, info.parents, info.heads @ R.T, info.tails @ R.T)
     heads = info.heads
     pts = np.concatenate((heads, info.tails))
     zmin, zmax = float(pts[:, 2].min()), float(pts[:, 2].max())
@@ -441,33 +466,21 @@ def _structural(info: BoneInfo) -> dict[str, int]:
     ]
     if not (feet_l and feet_r and tops):
         return {}
-    top = tops[0]
-    hips = _lca(info, [feet_l[0], feet_r[0], top])
+    hips = _lca(info, [feet_l[0], feet_r[0], tops[0]])
     if hips < 0:
         return {}
     out: dict[str, int] = {"hips": hips}
-    # head: the deepest real bone on the top path (not an end nub) whose head is below 94 % of stature
-    top_path = [b for b in [top] + info.ancestors(top) if b != hips and hips in info.ancestors(b)]
-    length = lambda b: float(np.linalg.norm(info.tails[b] - heads[b])) / stature  # noqa: E731
-    cands = [b for b in top_path if rel(heads[b]) < 0.94 and length(b) > 0.04]
-    if not cands:
-        return {}
-    out["head"] = cands[0]
     for side, cand in (("left", feet_l), ("right", feet_r)):
         path = [b for b in [cand[0]] + info.ancestors(cand[0]) if hips in info.ancestors(b)][::-1]
-        path = [b for b in path if rel(heads[b]) < rel(heads[hips]) - 0.02 or b == path[-1]]
-        if len(path) < 3:
+        legs = _leg(info, path, cx, zmin, stature)
+        if not legs:
             return {}
-        def pick(h: float, excl: tuple[int, ...], path: list[int] = path) -> int:
-            return min((b for b in path if b not in excl), key=lambda b: abs(rel(heads[b]) - h))
-
-        ul = pick(0.50, ())
-        ll = pick(0.28, (ul,))
-        ft = pick(0.045, (ul, ll))
-        if not (_chain_ok(info, ul, ll) and _chain_ok(info, ll, ft)):
-            return {}
-        out.update({f"{side}_upper_leg": ul, f"{side}_lower_leg": ll, f"{side}_foot": ft})
-    head_anc = set(info.ancestors(out["head"]))
+        out.update({f"{side}_{r}": b for r, b in zip(("upper_leg", "lower_leg", "foot"), legs)})
+    head = _top_of_spine(info, out)
+    if head < 0:
+        return {}
+    out["head"] = head
+    head_anc = set(info.ancestors(head))
     for side, sign in (("left", 1.0), ("right", -1.0)):
         lat = [i for i in leaves if sign * (tip[i][0] - cx) > 0.25 * stature and rel(tip[i]) > 0.4]
         if not lat:
@@ -494,9 +507,40 @@ def _structural(info: BoneInfo) -> dict[str, int]:
         if la < 0 or hd < 0:
             return {}
         out.update({f"{side}_upper_arm": ua, f"{side}_lower_arm": la, f"{side}_hand": hd})
-        if arm.index(ua) > 0:
-            out[f"{side}_shoulder"] = arm[arm.index(ua) - 1]
+        if arm.index(ua) > 0:  # the first bone off the spine: the clavicle (a scapula may follow it)
+            out[f"{side}_shoulder"] = arm[0]
     return out
+
+
+#: the hip joints' centres are 0.05 of stature either side of the midline, the ankle 0.039 of it
+#: above the floor (Drillis & Contini, as tabulated in Winter, ch. 4); a leg's upper bone is the
+#: first one on the way down whose head is at least this share of stature off the midline (a CMU
+#: LHipJoint or a MakeHuman pelvis.L, from the middle to the hip joint, is not)
+HIP_OFF_MIDLINE = 0.025
+ANKLE_HEIGHT = 0.039
+
+
+def _leg(info: BoneInfo, path: list[int], cx: float, zmin: float, stature: float) -> tuple[int, int, int] | None:
+    """A leg's (upper, lower, foot) bones on ``path``, the bones from the hips down to a foot's
+    leaf: the upper one the first off the midline (:data:`HIP_OFF_MIDLINE`); the foot the first
+    below it that runs more along the ground than up and down (ankle to ball), else the one whose
+    head is nearest ankle height; the lower one the bone between that splits the leg as a
+    person's does (:data:`KNEE_SHARE`)."""
+    h, t = info.heads, info.tails
+    lateral = [b for b in path if abs(h[b][0] - cx) > HIP_OFF_MIDLINE * stature]
+    if len(lateral) < 3:
+        return None
+    ul = lateral[0]
+    below = path[path.index(ul) + 2:]
+    flat = [b for b in below if (h[b][2] - zmin) < 0.15 * stature
+            and abs(t[b][2] - h[b][2]) < np.linalg.norm((t[b] - h[b])[:2]) and not _twisty(info, b)]
+    ft = flat[0] if flat else min(below, key=lambda b: abs((h[b][2] - zmin) / stature - ANKLE_HEIGHT), default=-1)
+    if ft < 0:
+        return None
+    ll = _split(info, ul, ft, KNEE_SHARE)
+    if ll < 0:
+        return None
+    return ul, ll, ft
 
 
 #: where a limb's middle joint splits it, as a share of the root-to-end distance: the upper arm
@@ -592,7 +636,38 @@ def _fingers(info: BoneInfo, hand: int) -> dict[str, list[int]]:
         # drop end/nub bones without deformation meaning (e.g. '..._end', '4')
         chain = [c for c in chain if not info.norm[c][1].endswith("end")][:4]
         out.setdefault(kind, chain)
-    return out
+    return out or _fingers_by_place(info, hand)
+
+
+def _fingers_by_place(info: BoneInfo, hand: int) -> dict[str, list[int]]:
+    """The fingers when no name says which is which: each of the hand's children starts a chain (a
+    line of only children; of four bones or more, the first is a metacarpal and left out). The
+    thumb is the chain that turns furthest from the hand's own axis; the others are, from the
+    front (:func:`_facing`) to the back, the index, middle, ring and little fingers. Fewer than two chains, or
+    more than five: no fingers."""
+    ch = info.children()
+    chains = []
+    for b in ch[hand]:
+        chain = [b]
+        while len(ch[chain[-1]]) == 1:
+            chain.append(ch[chain[-1]][0])
+        if len(chain) >= 4:
+            chain = chain[1:]
+        chains.append(chain[:3])
+    if not 2 <= len(chains) <= 5:
+        return {}
+    h, t = info.heads, info.tails
+    axis = t[hand] - h[hand]
+    axis = axis / max(float(np.linalg.norm(axis)), 1e-12)
+
+    def turn(c: list[int]) -> float:
+        d = t[c[-1]] - h[c[0]]
+        return -float(d @ axis) / max(float(np.linalg.norm(d)), 1e-12)
+
+    thumb = max(chains, key=turn)
+    fwd = _facing(info)
+    rest = sorted((c for c in chains if c is not thumb), key=lambda c: -float(h[c[0]] @ fwd))
+    return {"thumb": thumb, **dict(zip(FINGERS[1:], rest))}
 
 
 def _spine_chain(info: BoneInfo, hips: int, head: int) -> list[int]:
@@ -737,13 +812,15 @@ def _head_over_a_pelvis(info: BoneInfo, found: dict[str, int], inferred: dict[st
 
 
 def _top_of_spine(info: BoneInfo, found: dict[str, int]) -> int:
-    """The head when no name says which bone it is: from the bone the arms hang from (else the one
-    the legs do) up the central chain (away from the limbs, towards the highest point), its last
+    """The head when no name says which bone it is: from the bone the arms hang from (else the
+    hips, else the one the legs do) up the central chain (away from the limbs, towards the highest point), its last
     real bone: not an end nub at the top of the skull (named ..end, ..nub, ..top or ..tip, or
-    starting above 97 % of the stature, or shorter than 2 % of it)."""
+    starting above 97 % of the stature, or shorter than 2 % of it), nor a bone that hangs down
+    from the skull (MakeHuman's face bones hang from its crown)."""
     arms = [found.get(f"{s}_upper_arm") for s in SIDES]
     legs = [found.get(f"{s}_upper_leg") for s in SIDES]
-    base = next((_lca(info, [b for b in group if b is not None]) for group in (arms, legs)
+    groups = [arms, [found.get("hips")], legs]  # (the legs may hang from a pelvis below the hips)
+    base = next((_lca(info, [b for b in group if b is not None]) for group in groups
                  if all(b is not None for b in group)), -1)
     if base < 0:
         return -1
@@ -767,7 +844,8 @@ def _top_of_spine(info: BoneInfo, found: dict[str, int]) -> int:
 
     path, b = [], base
     while ch[b]:
-        kids = [k for k in ch[b] if k not in off_limb]
+        # not into a bone that hangs down from the skull (a face bone from its crown)
+        kids = [k for k in ch[b] if k not in off_limb and info.tails[k][2] >= info.heads[k][2] - 0.01 * stature]
         if not kids:
             break
         b = max(kids, key=top)
