@@ -559,3 +559,16 @@ def test_a_limb_role_the_names_miss_is_inferred_from_its_neighbours(missing):
     assert missing in hm.inferred and "Bone.017" in hm.inferred[missing], hm.inferred
     assert {keys[i] for r, i in hm.roles.items() if r != missing and r.startswith(("left_", "right_"))} == {
         r for r in hm.roles if r != missing and r.startswith(("left_", "right_"))}
+
+
+@pytest.mark.parametrize(("over", "message"), [
+    ({"left_hand": "mixamorig:Head"}, "gives bone 'mixamorig:Head' two roles, head and left_hand"),
+    ({"right_hand": "mixamorig:LeftHand"}, "gives bone 'mixamorig:LeftHand' two roles"),
+    ({"left_hand": "mixamorig:RightHandIndex1"}, ("puts left_hand ('mixamorig:RightHandIndex1') where it is not"
+                                                  " below left_lower_arm ('mixamorig:LeftForeArm')")),
+])
+def test_a_bone_map_that_breaks_the_humanoid_is_refused_with_one_line(over, message):
+    _, info = build(CONV["mixamo"])
+    with pytest.raises(MappingError) as ei:
+        map_humanoid(info, overrides=over, rig_name="rig.fbx")
+    assert message in str(ei.value) and "\n" not in str(ei.value), str(ei.value)

@@ -763,6 +763,8 @@ def map_humanoid(info: BoneInfo, overrides: dict[str, str] | None = None, rig_na
     missing = [r for r in REQUIRED if r not in best and r not in wrists]
     if missing:
         raise MappingError(_missing_message(info, missing, rig_name))
+    if overrides:
+        _check_overrides(info, best, set(overrides), rig_name)
     norm = info.norm
     for side in SIDES:
         # shoulders and toes when the convention did not name them: the bone between chest and upper arm
@@ -782,6 +784,29 @@ def map_humanoid(info: BoneInfo, overrides: dict[str, str] | None = None, rig_na
     fingers = {side: _fingers(info, best[f"{side}_hand"]) for side in SIDES if f"{side}_hand" in best}
     return HumanoidMap(roles=best, spine_chain=chain, fingers=fingers, convention=best_conv, names=list(info.names),
                        inferred=inferred, wrists=wrists, necks=necks)
+
+
+#: each role above the next in a humanoid's hierarchy: (upper, lower)
+_ABOVE = [(f"{s}_{a}", f"{s}_{b}") for s in SIDES for a, b in (
+    ("upper_leg", "lower_leg"), ("lower_leg", "foot"), ("foot", "toes"), ("shoulder", "upper_arm"),
+    ("upper_arm", "lower_arm"), ("lower_arm", "hand"))] + [("hips", f"{s}_upper_leg") for s in SIDES] + [
+    ("hips", "head"), ("spine", "head")]
+
+
+def _check_overrides(info: BoneInfo, roles: dict[str, int], given: set[str], rig_name: str) -> None:
+    """Refuse a ``--bone-map`` that breaks the humanoid it names: one bone for two roles, or a role
+    not below the one above it (a hand that is not below its forearm)."""
+    by_bone: dict[int, str] = {}
+    for role, b in roles.items():
+        if b in by_bone and (role in given or by_bone[b] in given):
+            raise MappingError(f"{rig_name}: --bone-map gives bone '{info.names[b]}' two roles, "
+                               f"{by_bone[b]} and {role}")
+        by_bone.setdefault(b, role)
+    for up, low in _ABOVE:
+        named = up in given or low in given
+        if named and up in roles and low in roles and not _chain_ok(info, roles[up], roles[low]):
+            raise MappingError(f"{rig_name}: --bone-map puts {low} ('{info.names[roles[low]]}') where it is not below "
+                               f"{up} ('{info.names[roles[up]]}'); a humanoid's {low} hangs from its {up}")
 
 
 def _head_over_a_pelvis(info: BoneInfo, found: dict[str, int], inferred: dict[str, str]) -> None:
