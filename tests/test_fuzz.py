@@ -74,6 +74,46 @@ def test_the_log_reader_never_fails_inside_on_mutated_logs(tmp_path, log_text, d
     _clean(read_log, str(p))
 
 
+@pytest.fixture(scope="module")
+def bvh_text():
+    """CMU 01_01's hierarchy and its first five frames."""
+    from conftest import CMU_CLIP
+
+    text = open(CMU_CLIP, encoding="utf-8").read()
+    head, motion = text.split("MOTION", 1)
+    frames = motion.strip().splitlines()[2:7]
+    return head + "MOTION\nFrames: 5\nFrame Time: 0.008333\n" + "\n".join(frames) + "\n"
+
+
+@FAST
+@given(data=st.data())
+def test_the_bvh_reader_never_fails_inside_on_mutated_clips(tmp_path, bvh_text, data):
+    """A real clip with bytes flipped, inserted or deleted: read as a clip (a performer for synth,
+    a skeleton for retarget) or refused in one line."""
+    from avatargo_addon.core.bvh import guess_unit, read_bvh, rig_from_bvh
+    from avatargo_addon.core.synth import Performer
+
+    raw = bytearray(bvh_text.encode())
+    for _ in range(data.draw(st.integers(1, 6))):
+        op = data.draw(st.sampled_from(["flip", "insert", "delete"]))
+        i = data.draw(st.integers(0, len(raw) - 1))
+        if op == "flip":
+            raw[i] = data.draw(st.sampled_from(list(b"0123456789.-eE{} \nxyzXYZ") + [data.draw(st.integers(0, 255))]))
+        elif op == "insert":
+            raw[i:i] = data.draw(st.sampled_from([b"nan", b"1e400", b"9" * 12, b"{", b"}", b"\n", b"JOINT X\n"]))
+        else:
+            del raw[i : i + data.draw(st.integers(1, 30))]
+    p = tmp_path / "m.bvh"
+    p.write_bytes(bytes(raw))
+
+    def use():
+        clip = read_bvh(str(p))
+        Performer.of(clip)
+        rig_from_bvh(clip, guess_unit(clip)[1]).map()
+
+    _clean(use)
+
+
 @FAST
 @given(values=st.lists(st.tuples(numbers, numbers, st.sampled_from(["0", "1", "", " 1", "2"]), numbers),
                        min_size=1, max_size=8),

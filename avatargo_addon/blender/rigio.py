@@ -55,7 +55,9 @@ def import_rig(path: str, armature: str | None = None) -> bpy.types.Object:
         raise RigError(f"{path}: unsupported rig format '{ext}' (use {', '.join(RIG_EXTENSIONS)})")
     before = set(bpy.data.objects)
     try:
-        with quiet():
+        # the importers print their own tracebacks on a damaged file (a truncated FBX): the
+        # exception's last line says what went wrong, in one line of ours
+        with quiet(), silenced("stderr"):
             if ext == ".fbx":
                 fbx_light_shim()
                 res = bpy.ops.import_scene.fbx(filepath=path, use_anim=False)
@@ -77,7 +79,10 @@ def import_rig(path: str, armature: str | None = None) -> bpy.types.Object:
                 before = set()
                 fbx_light_shim()
     except RuntimeError as exc:
-        msg = str(exc).strip().splitlines()[-1] if str(exc).strip() else "import failed"
+        lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip() and not ln.strip().startswith("Location:")]
+        msg = lines[-1] if lines else "import failed"
+        if "Traceback" in str(exc):  # an importer's own error, not a refusal it explains
+            msg = f"its importer failed ({msg}): the file is damaged or uses what the importer does not support"
         raise RigError(f"{path}: Blender could not import it: {msg}") from None
     if "FINISHED" not in res:
         raise RigError(f"{path}: Blender could not import it")

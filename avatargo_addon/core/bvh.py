@@ -6,6 +6,7 @@ BVH Y-up axes converted as ``(x, y, z) -> (x, -z, y)``, the same change of basis
 """
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass
 
@@ -18,6 +19,11 @@ from .skeleton import Rig
 
 #: metres per file unit, candidates tried in order of preference when guessing a clip's unit
 UNIT_CANDIDATES = (("m", 1.0), ("cm", 0.01), ("cmu", 0.056444), ("inch", 0.0254), ("mm", 0.001), ("dm", 0.1))
+#: the largest joint offset (a kilometre in millimetres) and motion value (a thousand kilometres in
+#: millimetres, or a million turns in degrees) a BVH file may hold: beyond them, or not finite, the
+#: file is refused with one line (Blender's importer fails on them with a traceback)
+MAX_BVH_OFFSET = 1e6
+MAX_BVH_VALUE = 1e9
 
 
 @dataclass
@@ -53,6 +59,10 @@ def read_bvh(path: str | os.PathLike) -> BvhClip:
     i = 0
     in_end = False
     pending_end: list[float] | None = None
+
+    def bad(why: str) -> RigError:
+        return RigError(f"{path}:{i}: not a readable BVH file ({why})")
+
     try:
         while i < len(tokens_lines):
             parts = tokens_lines[i].split()
@@ -61,14 +71,20 @@ def read_bvh(path: str | os.PathLike) -> BvhClip:
                 continue
             key = parts[0].upper()
             if key in ("ROOT", "JOINT"):
+                if (key == "JOINT") != bool(stack) or in_end:
+                    raise bad(f"{key} {'outside' if key == 'JOINT' else 'inside'} a joint's braces")
                 names.append(" ".join(parts[1:]))
                 parents.append(stack[-1] if stack else -1)
                 offsets.append([0.0, 0.0, 0.0])
                 channels.append([])
             elif key == "END":
+                if not stack:
+                    raise bad("an End Site outside a joint")
                 in_end = True
             elif key == "{":
                 if not in_end:
+                    if not names or (stack and stack[-1] == len(names) - 1):
+                        raise bad("a brace that opens no joint")
                     stack.append(len(names) - 1)
             elif key == "}":
                 if in_end:
@@ -76,27 +92,56 @@ def read_bvh(path: str | os.PathLike) -> BvhClip:
                     if pending_end is not None:
                         end_sites[stack[-1]] = np.array(pending_end)
                         pending_end = None
+                elif not stack:
+                    raise bad("a closing brace without its joint")
                 else:
                     stack.pop()
             elif key == "OFFSET":
-                vals = [float(x) for x in parts[1:4]]
+                vals = [float(x) for x in parts[1:]]
+                if len(vals) != 3 or not names:
+                    raise bad("an OFFSET needs three numbers, inside a joint")
                 if in_end:
                     pending_end = vals
                 else:
                     offsets[-1] = vals
             elif key == "CHANNELS":
-                channels[-1] = parts[2 : 2 + int(parts[1])]
+                chs = parts[2:]
+                if not names or len(parts) < 2 or int(parts[1]) != len(chs) or not all(
+                        c[:1].upper() in "XYZ" and c[1:].lower() in ("position", "rotation") and len(c) > 1
+                        for c in chs):
+                    raise bad("CHANNELS needs its count, then as many of X/Y/Z position/rotation")
+                channels[-1] = chs
             elif key == "MOTION":
                 break
+        if not names:
+            raise RigError(f"{path}: not a BVH file (no ROOT joint in a HIERARCHY section)")
+        if stack or in_end:
+            raise bad("a joint's braces are not closed before MOTION")
+        if i >= len(tokens_lines):
+            raise RigError(f"{path}: not a complete BVH file (no MOTION section)")
         n_frames = int(tokens_lines[i].split(":")[1])
         frame_time = float(tokens_lines[i + 1].split(":")[1])
         data = " ".join(tokens_lines[i + 2 :]).split()
         nch = sum(len(c) for c in channels)
+        if n_frames < 1:
+            raise RigError(f"{path}: no motion in the BVH file (Frames: {n_frames}; at least one frame is needed)")
+        if not (math.isfinite(frame_time) and frame_time > 0):
+            raise RigError(f"{path}: 'Frame Time: {frame_time}' is not a positive number of seconds")
+        if len(data) < n_frames * nch:
+            raise RigError(f"{path}: the MOTION section has {len(data)} values for {n_frames} frames of {nch} "
+                           f"channels (is the file cut short?)")
         motion = np.array(data[: n_frames * nch], dtype=np.float64).reshape(n_frames, nch)
     except (ValueError, IndexError) as exc:
         raise RigError(f"{path}: not a readable BVH file ({exc})") from None
-    if not names:
-        raise RigError(f"{path}: no joints in the BVH hierarchy")
+    sites = np.array(list(end_sites.values())).reshape(-1, 3)
+    checks: list[tuple[str, np.ndarray, float]] = [
+        ("a joint offset", np.array(offsets, dtype=np.float64), MAX_BVH_OFFSET),
+        ("an End Site", sites, MAX_BVH_OFFSET), ("a motion value", motion, MAX_BVH_VALUE)]
+    for what, arr, bound in checks:
+        wrong = ~np.isfinite(arr) | (np.abs(arr) > bound)
+        if wrong.any():
+            v = float(arr[wrong][0])
+            raise RigError(f"{path}: {what} is {v:g}: not finite, or beyond the {bound:g} a BVH file may hold")
     return BvhClip(names, np.array(parents), np.array(offsets), channels, end_sites, motion, frame_time, path)
 
 
