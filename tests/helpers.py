@@ -69,15 +69,37 @@ def blend_fcurves(path: str) -> dict:
 
 
 
-#: a mocap clip the tests name: a path from the repository's root, or ``deepmimic:<name>`` for one of
-#: DeepMimic's clips (fetched into .cache on first use, not committed: see sample_rigs/mocap/deepmimic.py)
+#: a mocap clip the tests name: a path from the repository's root, ``deepmimic:<name>`` for one of
+#: DeepMimic's clips (fetched into .cache on first use, not committed: see sample_rigs/mocap/deepmimic.py),
+#: or ``smpl:<path>`` for a clip under the joint names of SMPL's BVH exports (:data:`SMPL_NAMES`)
 DEEPMIMIC = "deepmimic:"
+SMPL = "smpl:"
+#: CMU / MotionBuilder joint names -> those of SMPL's BVH exports (the wrist is L_Wrist; L_Hand and
+#: L_Foot lie beyond the wrist and the ankle; L_Shoulder is the upper arm, L_Collar the clavicle)
+SMPL_NAMES = {"Hips": "Pelvis", "LowerBack": "Spine1", "Spine": "Spine2", "Spine1": "Spine3",
+              **{f"{S}{k}": f"{S[0]}_{v}" for S in ("Left", "Right") for k, v in (
+                  ("UpLeg", "Hip"), ("Leg", "Knee"), ("Foot", "Ankle"), ("ToeBase", "Foot"), ("Shoulder", "Collar"),
+                  ("Arm", "Shoulder"), ("ForeArm", "Elbow"), ("Hand", "Wrist"), ("FingerBase", "Hand"))}}
 
 
-def mocap_path(where: str) -> str:
-    """The file of the clip named ``where`` (see :data:`DEEPMIMIC`)."""
+def smpl_named(src: str, dst: str) -> str:
+    """Write the BVH clip ``src`` under SMPL's joint names to ``dst``; returns ``dst``."""
+    text = open(src, encoding="utf-8").read()
+    with open(dst, "w", encoding="utf-8") as fh:
+        fh.write(re.sub(r"\b(ROOT|JOINT) (\w+)", lambda m: f"{m.group(1)} {SMPL_NAMES.get(m.group(2), m.group(2))}",
+                        text))
+    return dst
+
+
+def mocap_path(where: str, tmp_dir: str | None = None) -> str:
+    """The file of the clip named ``where`` (see :data:`DEEPMIMIC`, :data:`SMPL`: a renamed copy
+    goes into ``tmp_dir``)."""
     if where.startswith(DEEPMIMIC):
         from avatargo_addon.bench import deepmimic_clip  # (it imports bpy)
 
         return deepmimic_clip(where[len(DEEPMIMIC) :])
+    if where.startswith(SMPL):
+        src = mocap_path(where[len(SMPL):])
+        assert tmp_dir is not None, "an SMPL-named copy needs a directory"
+        return smpl_named(src, os.path.join(tmp_dir, "smpl_" + os.path.basename(src)))
     return os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), where)

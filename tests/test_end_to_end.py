@@ -339,6 +339,7 @@ def test_a_realistic_walk_in_lands_within_the_documented_bound(cmu_clip, realist
 JOINT_BOUNDS = [
     ("sample_rigs/mocap/cmu_01_01.bvh", 15.0, 40.0, 15.0),
     ("sample_rigs/mocap/cmu_01_03.bvh", 20.0, 40.0, 15.0),
+    ("smpl:sample_rigs/mocap/cmu_01_01.bvh", 15.0, 40.0, 15.0),  # the same clip under SMPL's names
     ("tests/data/boxing_toes.bvh", 65.0, 40.0, 20.0),
     (DEEPMIMIC + "run", 40.0, 40.0, 10.0),
     (DEEPMIMIC + "getup_faceup", 45.0, 55.0, 20.0),
@@ -346,10 +347,10 @@ JOINT_BOUNDS = [
 
 
 @pytest.mark.parametrize(("clip_path", "elbows", "knees", "mpjpe"), JOINT_BOUNDS)
-def test_every_joint_against_the_mocap_on_five_clips(clip_path, elbows, knees, mpjpe):
-    """Walking about a playground (CMU 01_01, 01_03), boxing (Biovision names), running and getting
-    up from the floor (DeepMimic's, no clavicles): the elbows follow the controllers' orientation,
-    the clavicles the elbows, the knees the feet and the hips."""
+def test_every_joint_against_the_mocap_on_five_clips(clip_path, elbows, knees, mpjpe, tmp_path):
+    """Walking about a playground (CMU 01_01, 01_03, and 01_01 under SMPL's names), boxing
+    (Biovision names), running and getting up from the floor (DeepMimic's, no clavicles): the elbows
+    follow the controllers' orientation, the clavicles the elbows, the knees the feet and the hips."""
     from avatargo_addon.core.batch import calibrate, sample_devices
     from avatargo_addon.core.bvh import read_bvh
     from avatargo_addon.core.skeleton import compute_tpose
@@ -357,7 +358,7 @@ def test_every_joint_against_the_mocap_on_five_clips(clip_path, elbows, knees, m
     from avatargo_addon.core.synth import joint_errors_mm
     from avatargo_addon.core.walkin import performer_avatar, walk_in_log
 
-    clip = read_bvh(mocap_path(clip_path))
+    clip = read_bvh(mocap_path(clip_path, str(tmp_path)))
     rig = performer_avatar(clip)
     tp = compute_tpose(rig)
     log = walk_in_log(clip, rig, scale=1.0, seed=3, max_seconds=20.0)

@@ -135,24 +135,13 @@ def test_the_cli_walks_into_the_avatar_it_is_given(tmp_path):
     assert set(shown) == {"head", "left_hand", "right_hand", "waist", "left_foot", "right_foot", "forward"}
 
 
-#: CMU 01_01's joints under the names SMPL's BVH exports use (the wrist is L_Wrist; L_Hand and
-#: L_Foot lie beyond the wrist and the ankle; L_Shoulder is the upper arm, L_Collar the clavicle)
-SMPL_NAMES = {"Hips": "Pelvis", "LowerBack": "Spine1", "Spine": "Spine2", "Spine1": "Spine3",
-              **{f"{S}{k}": f"{S[0]}_{v}" for S in ("Left", "Right") for k, v in (
-                  ("UpLeg", "Hip"), ("Leg", "Knee"), ("Foot", "Ankle"), ("ToeBase", "Foot"), ("Shoulder", "Collar"),
-                  ("Arm", "Shoulder"), ("ForeArm", "Elbow"), ("Hand", "Wrist"), ("FingerBase", "Hand"))}}
-
-
 def test_a_clip_with_smpl_names_is_a_performer_and_an_avatar(tmp_path):
     """Another skeleton's names, for the synthesiser (its own table) and for the tool's mapping
     (by name, not by structure): the devices sit on the wrists and ankles, and the retarget puts
     its effectors on them."""
-    import re
+    from helpers import smpl_named
 
-    text = open(CMU_CLIP).read()
-    clip = tmp_path / "smpl_names.bvh"
-    clip.write_text(re.sub(r"\b(ROOT|JOINT) (\w+)", lambda m: f"{m.group(1)} {SMPL_NAMES.get(m.group(2), m.group(2))}",
-                           text))
+    clip = smpl_named(CMU_CLIP, str(tmp_path / "smpl_names.bvh"))
     out = tmp_path / "log.csv"
     r = run_cli("synth", str(clip), "-o", str(out), "--seconds", "2", "--misfit", "perfect", "--scale", "1")
     assert r.returncode == 0, r.stderr

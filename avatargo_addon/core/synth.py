@@ -531,14 +531,15 @@ def performer_joints(log: TrackerLog, clip: BvhClip, times: np.ndarray) -> dict[
     return {n: rq.qrot(_yaw_q(np.array(yaw)), wp[:, j]) + np.array([tx, ty, 0.0]) for j, n in enumerate(clip.names)}
 
 
-#: the mocap joints whose errors the benchmark and the tests measure (CMU / MotionBuilder names, then
-#: Biovision names)
-MEASURED_JOINTS = {"elbows": ("LeftForeArm", "RightForeArm", "LeftElbow", "RightElbow"),
-                   "knees": ("LeftLeg", "RightLeg", "LeftKnee", "RightKnee"),
-                   "shoulders": ("LeftArm", "RightArm", "LeftShoulder", "RightShoulder"), "neck": ("Neck",),
-                   "wrists": ("LeftHand", "RightHand", "LeftWrist", "RightWrist"),
-                   "ankles": ("LeftFoot", "RightFoot", "LeftAnkle", "RightAnkle"), "hips": ("Hips",),
-                   "head": ("Head",)}
+#: the mocap joints whose errors the benchmark and the tests measure (CMU / MotionBuilder names,
+#: Biovision names, then SMPL's)
+MEASURED_JOINTS = {"elbows": ("LeftForeArm", "RightForeArm", "LeftElbow", "RightElbow", "L_Elbow", "R_Elbow"),
+                   "knees": ("LeftLeg", "RightLeg", "LeftKnee", "RightKnee", "L_Knee", "R_Knee"),
+                   "shoulders": ("LeftArm", "RightArm", "LeftShoulder", "RightShoulder", "L_Shoulder", "R_Shoulder"),
+                   "neck": ("Neck",),
+                   "wrists": ("LeftHand", "RightHand", "LeftWrist", "RightWrist", "L_Wrist", "R_Wrist"),
+                   "ankles": ("LeftFoot", "RightFoot", "LeftAnkle", "RightAnkle", "L_Ankle", "R_Ankle"),
+                   "hips": ("Hips", "Pelvis"), "head": ("Head",)}
 
 
 def joint_errors_mm(log: TrackerLog, clip: BvhClip, names: list[str], pos: np.ndarray, times: np.ndarray) -> dict:
@@ -562,9 +563,10 @@ def joint_errors_mm(log: TrackerLog, clip: BvhClip, names: list[str], pos: np.nd
     return out
 
 
-#: the performer's arm joints (shoulder, elbow, wrist) per side: CMU / MotionBuilder names, then Biovision's
+#: the performer's arm joints (shoulder, elbow, wrist) per side: CMU / MotionBuilder names, Biovision's, SMPL's
 _ARM_JOINTS = ((("LeftArm", "LeftForeArm", "LeftHand"), ("RightArm", "RightForeArm", "RightHand")),
-               (("LeftShoulder", "LeftElbow", "LeftWrist"), ("RightShoulder", "RightElbow", "RightWrist")))
+               (("LeftShoulder", "LeftElbow", "LeftWrist"), ("RightShoulder", "RightElbow", "RightWrist")),
+               (("L_Shoulder", "L_Elbow", "L_Wrist"), ("R_Shoulder", "R_Elbow", "R_Wrist")))
 
 
 def _swivel(shoulder: np.ndarray, elbow: np.ndarray, wrist: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
