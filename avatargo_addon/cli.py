@@ -154,7 +154,7 @@ def _parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="cmd", required=True)
 
     r = sub.add_parser("retarget", help="retarget a recorded tracker log onto a humanoid rig")
-    r.add_argument("rig", help="humanoid rig: .fbx, .glb/.gltf, .bvh or .blend")
+    r.add_argument("rig", help="humanoid rig: .fbx, .glb/.gltf, .vrm, .bvh or .blend")
     r.add_argument("log", help="tracker log (AvatarGo CSV, version 1)")
     r.add_argument("-o", "--out", required=True, help="output: .blend, .fbx or .bvh (by extension)")
     r.add_argument("--report", metavar="REPORT.json", help="write residuals, roles, scale and timings as JSON")
@@ -196,7 +196,7 @@ def _parser() -> argparse.ArgumentParser:
     e.add_argument("-o", "--out-dir", default="dist", help="folder for the zip (default ./dist)")
 
     lv = sub.add_parser("live", help="drive a rig live from SteamVR or a replayed log, headless (the add-on's tick)")
-    lv.add_argument("rig", help="humanoid rig: .fbx, .glb/.gltf, .bvh or .blend")
+    lv.add_argument("rig", help="humanoid rig: .fbx, .glb/.gltf, .vrm, .bvh or .blend")
     add_armature_option(lv)
     lv.add_argument("--replay", metavar="LOG", help="play this tracker log as the device source (default: SteamVR)")
     lv.add_argument("--ticks", type=int, help="stop after this many ticks (default: the end of the replay)")

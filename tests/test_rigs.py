@@ -156,3 +156,85 @@ def test_our_bvh_reader_agrees_with_blenders_bvh_importer(cmu_clip):
     lq, rt = local_rotations(cmu_clip, np.array(frames) - 1)
     want, _ = fk_world(cmu_clip, lq, rt, unit)
     assert np.abs(got - want).max() < 1e-4
+
+
+def _with_vrm_humanoid(glb: str, out: str, bones: dict[str, str], version: str) -> None:
+    """Write the GLB ``glb`` to ``out`` with a VRM humanoid (``version`` "0.x" or "1.0") that names
+    ``bones`` (VRM bone -> node name), as VRoid Studio's exports carry it."""
+    import struct
+
+    data = open(glb, "rb").read()
+    n = struct.unpack("<I", data[12:16])[0]
+    doc, rest = json.loads(data[20:20 + n]), data[20 + n:]
+    node = {nd.get("name"): i for i, nd in enumerate(doc["nodes"])}
+    if version == "0.x":
+        ext = {"VRM": {"humanoid": {"humanBones": [{"bone": b, "node": node[v]} for b, v in bones.items()]}}}
+    else:
+        ext = {"VRMC_vrm": {"specVersion": "1.0", "humanoid": {"humanBones": {b: {"node": node[v]} for b, v in
+                                                                               bones.items()}}}}
+    doc.setdefault("extensions", {}).update(ext)
+    doc.setdefault("extensionsUsed", []).extend(ext)
+    js = json.dumps(doc).encode()
+    js += b" " * (-len(js) % 4)
+    body = struct.pack("<I", len(js)) + b"JSON" + js + rest
+    with open(out, "wb") as fh:
+        fh.write(b"glTF" + struct.pack("<II", 2, 12 + len(body)) + body)
+
+
+@pytest.mark.parametrize("version", ["0.x", "1.0"])
+def test_a_vrm_avatar_maps_by_the_humanoid_it_declares(tmp_path, cmu_log_path, version):
+    """A VRM file (a glTF binary whose extension names each humanoid bone's node, VRM 0.x or 1.0),
+    its bones under names no convention knows: the tool maps it by its declaration, roles the VRM
+    leaves out by the rig's structure, and bakes it where Blender puts it."""
+    import bpy
+
+    from avatargo_addon.core.vrm import VRM_ROLES
+
+    arm, rig = load(RIGS["mixamo"])
+    truth = rig.hmap.as_names()
+    for i, b in enumerate(arm.data.bones):
+        b.name = f"Knochen{i:03d}"  # (German for bone)
+    renamed = {old: b.name for old, b in zip(rig.names, arm.data.bones)}
+    glb = str(tmp_path / "avatar.glb")
+    bpy.ops.export_scene.gltf(filepath=glb, export_format="GLB")
+    vrm_name = {role: name for name, role in VRM_ROLES.items()}
+    declared = {vrm_name[r]: renamed[b] for r, b in truth.items() if r in vrm_name and not r.endswith("toes")}
+    path = str(tmp_path / "avatar.vrm")
+    _with_vrm_humanoid(glb, path, declared, version)
+    rep = tmp_path / "r.json"
+    r = run_cli("retarget", path, cmu_log_path, "-o", str(tmp_path / "out.blend"), "--report", str(rep), "-q")
+    assert r.returncode == 0, r.stderr
+    got = json.load(open(rep))
+    assert got["mapping"]["convention"] == "vrm"
+    want = {r: renamed[b] for r, b in truth.items()}
+    assert {r: b for r, b in got["mapping"]["bones"].items() if r in want} == want
+    assert max(got["blender_check"]["max_mm"].values()) <= 0.5, got["blender_check"]
+
+
+def test_a_vrm_declaration_that_cannot_be_read_is_left_aside(tmp_path):
+    """A damaged or odd declaration gives no bone map (the names and the structure then map the rig),
+    never an error of its own."""
+    import struct
+
+    from avatargo_addon.core.vrm import vrm_humanoid
+
+    def glb(doc) -> str:
+        js = json.dumps(doc).encode()
+        p = tmp_path / f"a{len(list(tmp_path.iterdir()))}.vrm"
+        p.write_bytes(b"glTF" + struct.pack("<II", 2, 20 + len(js)) + struct.pack("<I", len(js)) + b"JSON" + js)
+        return str(p)
+
+    nodes = [{"name": "Hips"}, {"name": "Head"}]
+    assert vrm_humanoid(glb({"nodes": nodes, "extensions": {"VRM": {"humanoid": {"humanBones": [
+        {"bone": "hips", "node": 0}, {"bone": "head", "node": 7}, {"bone": "tail", "node": 1},
+        {"bone": "neck", "node": True}, "x"]}}}})) == {"hips": "Hips"}
+    for odd in ({"nodes": nodes, "extensions": {"VRM": {"humanoid": {"humanBones": {"hips": 0}}}}},
+                {"nodes": {"0": "Hips"},
+                 "extensions": {"VRMC_vrm": {"humanoid": {"humanBones": {"hips": {"node": 0}}}}}},
+                {"nodes": nodes, "extensions": []}, [1, 2]):
+        assert vrm_humanoid(glb(odd)) == {}
+    for raw in (b"glTF\x02\x00\x00\x00", b"glTF" + b"\xff" * 40, b"{not json", b""):
+        p = tmp_path / "raw.vrm"
+        p.write_bytes(raw)
+        assert vrm_humanoid(str(p)) == {}
+    assert vrm_humanoid(str(tmp_path / "missing.vrm")) == {}

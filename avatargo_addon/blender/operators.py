@@ -58,13 +58,13 @@ def finger_summary(hmap) -> str:
 
 
 class AVATARGO_OT_import_avatar(bpy.types.Operator, ImportHelper):
-    """Import a humanoid rig (FBX, glTF or BVH) and map its bones"""
+    """Import a humanoid rig (FBX, glTF, VRM or BVH) and map its bones"""
 
     bl_idname = "avatargo.import_avatar"
     bl_label = "Import Avatar"
     bl_options = {"REGISTER", "UNDO"}
 
-    filter_glob: StringProperty(default="*.fbx;*.glb;*.gltf;*.bvh", options={"HIDDEN"})
+    filter_glob: StringProperty(default="*.fbx;*.glb;*.gltf;*.vrm;*.bvh", options={"HIDDEN"})
 
     @reports_errors
     def execute(self, context):

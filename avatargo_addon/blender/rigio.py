@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import re
 
@@ -12,8 +13,11 @@ from ..core.bvh import guess_unit, read_bvh
 from ..core.errors import RigError
 from ..core.silence import silenced
 from ..core.skeleton import Rig
+from ..core.vrm import vrm_humanoid
 
-RIG_EXTENSIONS = (".fbx", ".glb", ".gltf", ".bvh", ".blend")
+RIG_EXTENSIONS = (".fbx", ".glb", ".gltf", ".vrm", ".bvh", ".blend")
+#: where :func:`import_rig` keeps the humanoid a VRM file declares on its armature (JSON role -> bone)
+DECLARED_KEY = "avatargo_declared_humanoid"
 
 
 def fbx_light_shim() -> None:
@@ -61,7 +65,7 @@ def import_rig(path: str, armature: str | None = None) -> bpy.types.Object:
             if ext == ".fbx":
                 fbx_light_shim()
                 res = bpy.ops.import_scene.fbx(filepath=path, use_anim=False)
-            elif ext in (".glb", ".gltf"):
+            elif ext in (".glb", ".gltf", ".vrm"):  # a VRM is a glTF binary
                 res = bpy.ops.import_scene.gltf(filepath=path)
             elif ext == ".bvh":
                 clip = read_bvh(path)
@@ -92,6 +96,9 @@ def import_rig(path: str, armature: str | None = None) -> bpy.types.Object:
     arm = pick_armature(arms, path, armature)
     for pb in arm.pose.bones:
         pb.matrix_basis.identity()
+    declared = {r: b for r, b in vrm_humanoid(path).items() if b in arm.data.bones}
+    if declared:
+        arm[DECLARED_KEY] = json.dumps(declared)
     return arm
 
 
@@ -174,7 +181,14 @@ def rig_from_object(arm: bpy.types.Object, name: str | None = None) -> Rig:
         buf = np.empty(B, dtype=bool)
         bones.foreach_get(prop, buf)
         flags[prop] = buf
+    try:
+        declared = json.loads(arm.get(DECLARED_KEY, "{}"))
+    except (TypeError, ValueError):
+        declared = {}
+    if not isinstance(declared, dict):
+        declared = {}
     return Rig(
+        declared={r: b for r, b in declared.items() if isinstance(r, str) and b in index},
         name=name or arm.name,
         names=names,
         parents=parents,

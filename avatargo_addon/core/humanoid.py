@@ -677,8 +677,10 @@ def _spine_chain(info: BoneInfo, hips: int, head: int) -> list[int]:
     return anc[: anc.index(hips)][::-1]
 
 
-def map_humanoid(info: BoneInfo, overrides: dict[str, str] | None = None, rig_name: str = "rig") -> HumanoidMap:
-    """Map ``info`` to humanoid roles. ``overrides`` is {role: bone name} from ``--bone-map``.
+def map_humanoid(info: BoneInfo, overrides: dict[str, str] | None = None, rig_name: str = "rig",
+                 source: str = "--bone-map") -> HumanoidMap:
+    """Map ``info`` to humanoid roles. ``overrides`` is {role: bone name} from ``source`` (the
+    ``--bone-map``, the panel's table, a VRM's declared humanoid), named in its errors.
 
     Raises :class:`MappingError` naming the missing roles and the nearest candidate bones.
     """
@@ -712,7 +714,7 @@ def map_humanoid(info: BoneInfo, overrides: dict[str, str] | None = None, rig_na
         for role, bone in overrides.items():
             if bone not in name_index:
                 raise MappingError(
-                    f"{rig_name}: --bone-map names bone '{bone}' for role '{role}', but the rig has no such bone"
+                    f"{rig_name}: {source} names bone '{bone}' for role '{role}', but the rig has no such bone"
                 )
             best[role] = name_index[bone]
         best_conv = (best_conv + "+map") if best_conv else "map"
@@ -764,7 +766,7 @@ def map_humanoid(info: BoneInfo, overrides: dict[str, str] | None = None, rig_na
     if missing:
         raise MappingError(_missing_message(info, missing, rig_name))
     if overrides:
-        _check_overrides(info, best, set(overrides), rig_name)
+        _check_overrides(info, best, set(overrides), rig_name, source)
     norm = info.norm
     for side in SIDES:
         # shoulders and toes when the convention did not name them: the bone between chest and upper arm
@@ -793,19 +795,19 @@ _ABOVE = [(f"{s}_{a}", f"{s}_{b}") for s in SIDES for a, b in (
     ("hips", "head"), ("spine", "head")]
 
 
-def _check_overrides(info: BoneInfo, roles: dict[str, int], given: set[str], rig_name: str) -> None:
-    """Refuse a ``--bone-map`` that breaks the humanoid it names: one bone for two roles, or a role
+def _check_overrides(info: BoneInfo, roles: dict[str, int], given: set[str], rig_name: str, source: str) -> None:
+    """Refuse a bone map (``source``) that breaks the humanoid it names: one bone for two roles, or a role
     not below the one above it (a hand that is not below its forearm)."""
     by_bone: dict[int, str] = {}
     for role, b in roles.items():
         if b in by_bone and (role in given or by_bone[b] in given):
-            raise MappingError(f"{rig_name}: --bone-map gives bone '{info.names[b]}' two roles, "
+            raise MappingError(f"{rig_name}: {source} gives bone '{info.names[b]}' two roles, "
                                f"{by_bone[b]} and {role}")
         by_bone.setdefault(b, role)
     for up, low in _ABOVE:
         named = up in given or low in given
         if named and up in roles and low in roles and not _chain_ok(info, roles[up], roles[low]):
-            raise MappingError(f"{rig_name}: --bone-map puts {low} ('{info.names[roles[low]]}') where it is not below "
+            raise MappingError(f"{rig_name}: {source} puts {low} ('{info.names[roles[low]]}') where it is not below "
                                f"{up} ('{info.names[roles[up]]}'); a humanoid's {low} hangs from its {up}")
 
 

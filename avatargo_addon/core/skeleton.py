@@ -46,6 +46,9 @@ class Rig:
     connected: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     local_location: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     inherit_rotation: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
+    #: the humanoid the rig file itself declares (a VRM's humanBones): role -> bone name, taken as
+    #: its bone map under the user's (:meth:`map`)
+    declared: dict[str, str] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.parents = np.asarray(self.parents, dtype=np.int64)
@@ -81,11 +84,17 @@ class Rig:
         return BoneInfo(self.names, self.parents, self.rest_pos, self.rest_tails)
 
     def map(self, overrides: dict[str, str] | None = None) -> HumanoidMap:
-        """Map the bones to humanoid roles. A hand role with no hand bone becomes a *virtual* bone
+        """Map the bones to humanoid roles (``overrides``: the user's bone map, over the rig's own
+        :attr:`declared` one). A hand role with no hand bone becomes a *virtual* bone
         at its forearm's tail (the wrist), appended after the rig's own bones: the solve places it
         like any bone, nothing writes it to Blender (see :attr:`n_real`)."""
         self._drop_virtual()
-        hmap = map_humanoid(self.info, overrides, rig_name=self.name)
+        given = {**self.declared, **(overrides or {})}
+        source = "--bone-map" if not self.declared else "the rig's own humanoid (VRM)" + (
+            " and --bone-map" if overrides else "")
+        hmap = map_humanoid(self.info, given or None, rig_name=self.name, source=source)
+        if self.declared:
+            hmap.convention = "vrm" + ("+map" if overrides else "")
         for role, forearm in hmap.wrists.items():
             hmap.roles[role] = self._add_virtual(forearm, f"{self.names[forearm]} (wrist)")
         hmap.names = list(self.names)
