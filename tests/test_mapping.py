@@ -327,6 +327,12 @@ NAMED = {
         [f"{{s}}{b}" for b in ("femur", "tibia", "foot", "toes", "clavicle", "humerus", "radius", "wrist", "index1",
                                "index2", "index3", "thumb1", "thumb2", "thumb3")],
         {"left": "l", "right": "r"}),
+    "synty": _conv(
+        ["Hips", "Spine_01", "Spine_03", "Neck", "Head"],
+        [f"{b}_{{S}}" for b in ("UpperLeg", "LowerLeg", "Ankle", "Ball", "Clavicle", "Shoulder", "Elbow", "Hand",
+                                "IndexFinger_01", "IndexFinger_02", "IndexFinger_03", "Thumb_01", "Thumb_02",
+                                "Thumb_03")],
+        {"left": "L", "right": "R"}),
     "second_life": _conv(
         ["mPelvis", "mTorso", "mChest", "mNeck", "mHead"],
         [f"m{b}{{S}}" for b in ("Hip", "Knee", "Ankle", "Foot", "Collar", "Shoulder", "Elbow", "Wrist", "HandIndex1",

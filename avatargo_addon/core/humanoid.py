@@ -142,6 +142,17 @@ CONVENTIONS: dict[str, dict[str, tuple[str, ...]]] = {
         "lower_arm": ("ひじ", "肘", "elbow"),
         "hand": ("手首", "wrist"),
     },
+    # Synty's POLYGON characters (Shoulder_L is the upper arm, Elbow_L the forearm, Ankle_L the foot)
+    "synty": {
+        "upper_leg": ("upperleg",),
+        "lower_leg": ("lowerleg",),
+        "foot": ("ankle",),
+        "toes": ("ball", "toes"),
+        "shoulder": ("clavicle",),
+        "upper_arm": ("shoulder",),
+        "lower_arm": ("elbow",),
+        "hand": ("hand",),
+    },
     # Second Life's avatar skeleton (mHipLeft, mElbowLeft, mWristLeft; mPelvis, mTorso, mHead)
     "secondlife": {
         "head": ("mhead",),
