@@ -397,6 +397,7 @@ def _named_between(info: BoneInfo, found: dict[str, int]) -> None:
         return {b for t in CONVENTIONS.values() for b in t.get(role, ())}
 
     above = {"upper_arm": names("shoulder"), "upper_leg": set(HIPS_NAMES)}
+    upper = {r: names(r) for r in above}
     for side in SIDES:
         for up, mid in (("upper_arm", "lower_arm"), ("upper_leg", "lower_leg")):
             U, M = f"{side}_{up}", f"{side}_{mid}"
@@ -406,7 +407,7 @@ def _named_between(info: BoneInfo, found: dict[str, int]) -> None:
                 continue
             between = info.ancestors(found[M])
             between = between[: between.index(found[U])]
-            hit = next((b for b in between if info.norm[b][0] == side and info.norm[b][1] in names(up)
+            hit = next((b for b in between if info.norm[b][0] == side and info.norm[b][1] in upper[up]
                         and not _twisty(info, b)), -1)
             if hit >= 0:
                 if up == "upper_arm" and f"{side}_shoulder" not in found:
