@@ -336,11 +336,25 @@ def _left_posed(arm):
     pb["mixamorig:RightShoulder"].rotation_quaternion = (0.9, 0.1, 0.3, 0.0)
 
 
-@pytest.mark.parametrize("make", [_centimetres, _y_up, _left_posed], ids=["centimetres", "y-up", "left posed"])
+def _props(arm):
+    """Props parented to bones: a 30 cm hat on the head, a staff in the hand reaching below the soles."""
+    for bone, size, at in (("mixamorig:Head", (0.2, 0.2, 0.3), (0.0, 0.3, 0.0)),
+                           ("mixamorig:RightHand", (0.04, 0.04, 2.2), (0.0, 0.0, 0.0))):
+        bpy.ops.mesh.primitive_cube_add(size=1.0)
+        prop = bpy.context.active_object
+        prop.scale = size
+        prop.parent, prop.parent_type, prop.parent_bone = arm, "BONE", bone
+        prop.location = at
+    bpy.context.view_layer.objects.active = arm
+
+
+@pytest.mark.parametrize("make", [_centimetres, _y_up, _left_posed, _props],
+                         ids=["centimetres", "y-up", "left posed", "props on bones"])
 def test_a_rigs_units_and_axes_change_nothing(make, cmu_log_path, tmp_path):
     """The same avatar with its bones in centimetres under an object scale of 0.01, lying along Y
-    and stood up by its object's rotation, or saved in a pose: the same scale (the avatar is
-    measured at rest), the same calibration, and Blender puts it where the solve does."""
+    and stood up by its object's rotation, saved in a pose, or carrying props on its bones (a hat, a
+    staff): the same scale (the avatar is measured at rest, by its body), the same calibration, and
+    Blender puts it where the solve does."""
     arm = _fresh("mixamo")
     length = arm.data.bones["mixamorig:LeftForeArm"].length
     make(arm)

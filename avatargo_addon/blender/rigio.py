@@ -128,8 +128,11 @@ def floor_and_top(arm: bpy.types.Object) -> tuple[float | None, float | None]:
     """z of the soles and of the top of the head from the meshes the armature deforms, in its rest
     pose (a rig left posed, or one whose action moved it, measures as it stands at rest: the
     armature is evaluated once in Rest Position and put back); (None, None) for a bare skeleton."""
+    # the body: meshes the armature deforms or carries whole, not props and clothes that follow one
+    # bone (a hat on the head, a staff in the hand: parented to a bone) unless they deform with it
     meshes = [o for o in bpy.data.objects if o.type == "MESH" and (
-        o.parent == arm or any(m.type == "ARMATURE" and m.object == arm for m in o.modifiers))]
+        (o.parent == arm and o.parent_type != "BONE")
+        or any(m.type == "ARMATURE" and m.object == arm for m in o.modifiers))]
     if not meshes:
         return None, None  # a bare skeleton: its leaf tails are not evidence (see skeleton.sole_of)
     was = arm.data.pose_position
