@@ -17,6 +17,7 @@ import unicodedata
 from collections import Counter
 from dataclasses import dataclass, field
 from functools import cached_property
+from itertools import pairwise
 
 import numpy as np
 
@@ -25,6 +26,9 @@ from .errors import MappingError
 SIDES = ("left", "right")
 LIMB_ROLES = ("upper_leg", "lower_leg", "foot", "upper_arm", "lower_arm", "hand")
 OPTIONAL_SIDED = ("shoulder", "toes", "eye")
+#: a leg's and an arm's roles from the root down (each hangs from the one before it)
+LEG_CHAIN = ("upper_leg", "lower_leg", "foot", "toes")
+ARM_CHAIN = ("upper_arm", "lower_arm", "hand")
 FINGERS = ("thumb", "index", "middle", "ring", "little")
 REQUIRED = ("hips", "spine", "head") + tuple(f"{s}_{r}" for s in SIDES for r in LIMB_ROLES)
 #: every role a mapping may name (the panel's table, ``--bone-map``), in the table's order
@@ -371,7 +375,7 @@ def _validate_limbs(info: BoneInfo, found: dict[str, int]) -> dict[str, int]:
     dropped, not the limb."""
     out = dict(found)
     for side in SIDES:
-        for chain in (("upper_leg", "lower_leg", "foot", "toes"), ("upper_arm", "lower_arm", "hand")):
+        for chain in (LEG_CHAIN, ARM_CHAIN):
             keys = [f"{side}_{r}" for r in chain]
             prev = None
             for k in keys:
@@ -642,13 +646,19 @@ def _fingers(info: BoneInfo, hand: int) -> dict[str, list[int]]:
         if kind is None:
             stack.extend(ch[b])
             continue
-        chain = [b]
-        while len(ch[chain[-1]]) == 1:
-            chain.append(ch[chain[-1]][0])
+        chain = _only_children(ch, b)
         # drop end/nub bones without deformation meaning (e.g. '..._end', '4')
         chain = [c for c in chain if not info.norm[c][1].endswith("end")][:4]
         out.setdefault(kind, chain)
     return out or _fingers_by_place(info, hand)
+
+
+def _only_children(ch: list[list[int]], b: int) -> list[int]:
+    """``b`` and the line of only children below it (a finger's bones)."""
+    chain = [b]
+    while len(ch[chain[-1]]) == 1:
+        chain.append(ch[chain[-1]][0])
+    return chain
 
 
 def _fingers_by_place(info: BoneInfo, hand: int) -> dict[str, list[int]]:
@@ -660,9 +670,7 @@ def _fingers_by_place(info: BoneInfo, hand: int) -> dict[str, list[int]]:
     ch = info.children()
     chains = []
     for b in ch[hand]:
-        chain = [b]
-        while len(ch[chain[-1]]) == 1:
-            chain.append(ch[chain[-1]][0])
+        chain = _only_children(ch, b)
         if len(chain) >= 4:
             chain = chain[1:]
         chains.append(chain[:3])
@@ -801,9 +809,8 @@ def map_humanoid(info: BoneInfo, overrides: dict[str, str] | None = None, rig_na
 
 
 #: each role above the next in a humanoid's hierarchy: (upper, lower)
-_ABOVE = [(f"{s}_{a}", f"{s}_{b}") for s in SIDES for a, b in (
-    ("upper_leg", "lower_leg"), ("lower_leg", "foot"), ("foot", "toes"), ("shoulder", "upper_arm"),
-    ("upper_arm", "lower_arm"), ("lower_arm", "hand"))] + [("hips", f"{s}_upper_leg") for s in SIDES] + [
+_ABOVE = [(f"{s}_{a}", f"{s}_{b}") for s in SIDES for chain in (LEG_CHAIN, ("shoulder", *ARM_CHAIN))
+          for a, b in pairwise(chain)] + [("hips", f"{s}_upper_leg") for s in SIDES] + [
     ("hips", "head"), ("spine", "head")]
 
 
