@@ -551,6 +551,55 @@ def test_twist_bones_are_not_joints(names):
     assert hm.convention == ("daz" if names else "structure")
 
 
+def unreal5() -> tuple[list[str], BoneInfo]:
+    """Unreal Engine 5's mannequin (Manny, MetaHuman bodies): the UE4 names plus IK bones under the
+    root (``ik_hand_l`` where the hand is), twist and corrective bones in the limbs, and a
+    metacarpal above each finger (``index_metacarpal_l``)."""
+    keys, info = build(CONV["unreal"], extra_root=True)
+    names, par = list(info.names), list(info.parents)
+    heads, tails = [tuple(h) for h in info.heads], [tuple(t) for t in info.tails]
+
+    def add(name: str, parent: str, h, t) -> None:
+        keys.append(name)
+        names.append(name)
+        par.append(names.index(parent))
+        heads.append(tuple(h))
+        tails.append(tuple(t))
+
+    def at(n: str, f: float) -> np.ndarray:
+        i = names.index(n)
+        return np.array(heads[i]) * (1 - f) + np.array(tails[i]) * f
+
+    add("ik_foot_root", "root", (0, 0, 0), (0, 0, 0.1))
+    add("ik_hand_root", "root", (0, 0, 0), (0, 0, 0.1))
+    add("ik_hand_gun", "ik_hand_root", at("hand_r", 0), at("hand_r", 0.5))
+    add("center_of_mass", "root", (0, 0, 1.0), (0, 0, 1.1))
+    for s in "lr":
+        add(f"ik_foot_{s}", "ik_foot_root", at(f"foot_{s}", 0), at(f"foot_{s}", 1))
+        add(f"ik_hand_{s}", "ik_hand_gun", at(f"hand_{s}", 0), at(f"hand_{s}", 1))
+        for limb in ("upperarm", "lowerarm", "thigh", "calf"):
+            add(f"{limb}_twist_01_{s}", f"{limb}_{s}", at(f"{limb}_{s}", 0.5), at(f"{limb}_{s}", 1))
+        add(f"upperarm_correctiveRoot_{s}", f"upperarm_{s}", at(f"upperarm_{s}", 0), at(f"upperarm_{s}", 0.2))
+        add(f"thigh_correctiveRoot_{s}", "pelvis", at(f"thigh_{s}", 0), at(f"thigh_{s}", 0.2))
+        add(f"index_metacarpal_{s}", f"hand_{s}", at(f"hand_{s}", 0), at(f"index_01_{s}", 0))
+        par[names.index(f"index_01_{s}")] = names.index(f"index_metacarpal_{s}")
+    return keys, BoneInfo(names, np.array(par), np.array(heads, float), np.array(tails, float))
+
+
+def test_unreal5_extras_are_not_joints_and_metacarpals_not_fingers():
+    """UE5's IK, twist and corrective bones take no role, and a finger starts after its metacarpal
+    (curling the metacarpal would fold the palm and leave the fingertip straight)."""
+    keys, info = unreal5()
+    hm = map_humanoid(info, rig_name="manny")
+    got = {r: keys[i] for r, i in hm.roles.items()}
+    for role in EXPECT:
+        assert got.get(role) == role, (role, got.get(role))
+    assert hm.convention == "unreal" and not hm.inferred, (hm.convention, hm.inferred)
+    for side in ("left", "right"):
+        assert [keys[b] for b in hm.fingers[side]["index"]] == [f"{side}_index{i}" for i in (1, 2, 3)]
+        assert [keys[b] for b in hm.fingers[side]["thumb"]] == [f"{side}_thumb{i}" for i in (1, 2, 3)]
+
+
 @pytest.mark.parametrize("missing", ["left_upper_leg", "right_lower_leg", "left_lower_arm", "right_upper_arm",
                                      "left_foot"])
 def test_a_limb_role_the_names_miss_is_inferred_from_its_neighbours(missing):

@@ -641,7 +641,7 @@ def _fingers(info: BoneInfo, hand: int) -> dict[str, list[int]]:
             ),
             None,
         )
-        if base.startswith(("metacarpal", "palm", "carpal")):
+        if any(k in base for k in ("carpal", "palm")):  # a metacarpal ("index_metacarpal_l": UE5) is the hand's
             kind = None
         if kind is None:
             stack.extend(ch[b])
