@@ -127,13 +127,16 @@ def test_bad_options_exit_2(tmp_path, cmu_log_path, args, expect):
     ("rig", "out", "expect"),
     [
         ("missing.fbx", "out.blend", "no such file"),
+        ("folder.fbx", "out.blend", "is a folder, not a rig file"),
         (CMU_CLIP, "out.txt", "unsupported output format '.txt'"),
         (CMU_CLIP, "nodir/out.blend", "does not exist"),
     ],
 )
 def test_bad_paths_exit_2(tmp_path, cmu_log_path, rig, out, expect):
+    (tmp_path / "folder.fbx").mkdir()
     r = run_cli(
-        "retarget", str(tmp_path / rig) if rig == "missing.fbx" else rig, cmu_log_path, "-o", str(tmp_path / out)
+        "retarget", str(tmp_path / rig) if rig in ("missing.fbx", "folder.fbx") else rig, cmu_log_path,
+        "-o", str(tmp_path / out)
     )
     assert_clean_failure(r, tmp_path, expect)
 

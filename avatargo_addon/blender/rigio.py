@@ -52,6 +52,8 @@ def quiet():
 def import_rig(path: str, armature: str | None = None) -> bpy.types.Object:
     """Import ``path`` into the current scene and return its armature: the one named ``armature``,
     else the one with most bones (:func:`armature_note` says which when there are several)."""
+    if os.path.isdir(path):
+        raise RigError(f"{path}: is a folder, not a rig file")
     if not os.path.isfile(path):
         raise RigError(f"{path}: no such file")
     ext = os.path.splitext(path)[1].lower()
