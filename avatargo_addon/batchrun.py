@@ -85,7 +85,12 @@ def read_manifest(path: str, out_dir: str, fmt: str, default: Options, parse_opt
             text = fh.read()
     except OSError as exc:
         raise AvatarGoError(f"{path}: cannot read the manifest ({exc.strerror or exc})") from None
-    rows = list(csv.DictReader(io.StringIO(text)))
+    except UnicodeDecodeError as exc:
+        raise AvatarGoError(f"{path}: the manifest is not UTF-8 text (byte {exc.start + 1})") from None
+    try:
+        rows = list(csv.DictReader(io.StringIO(text)))
+    except csv.Error as exc:
+        raise AvatarGoError(f"{path}: not a readable CSV manifest ({exc})") from None
     base = os.path.dirname(os.path.abspath(path))
     tasks = []
     for n, row in enumerate(rows, start=2):
@@ -310,12 +315,13 @@ def run(args: argparse.Namespace, default: Options, parse_options) -> int:
     workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
     if not (1 <= workers <= 256):
         raise AvatarGoError(f"--workers {workers}: must be between 1 and 256")
+    if args.inputs and len(args.inputs) < 2:
+        raise AvatarGoError(f"{args.inputs[0]}: give at least one log after the rig" + (
+            " (a manifest's rows name their own rigs)" if args.manifest else " (or --manifest)"))
     tasks: list[Task] = []
     if args.manifest:
         tasks += read_manifest(args.manifest, out_dir, fmt, default, parse_options)
     if args.inputs:
-        if len(args.inputs) < 2:
-            raise AvatarGoError("give a rig and at least one log (or --manifest)")
         rig = os.path.abspath(args.inputs[0])
         if not os.path.isfile(rig):
             raise AvatarGoError(f"{args.inputs[0]}: no such rig")

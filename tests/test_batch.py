@@ -106,11 +106,14 @@ def test_a_manifest_mixes_rigs_and_options(tmp_path, logs):
 @pytest.mark.parametrize(("args", "expect"), [
     (["nope.fbx", "x.csv"], "nope.fbx: no such rig"),
     ([RIGS["mixamo"], "/nonexistent/*.csv"], "no tracker logs"),
-    ([RIGS["mixamo"]], "give a rig and at least one log"),
+    ([RIGS["mixamo"]], "give at least one log after the rig (or --manifest)"),
+    ([RIGS["mixamo"], "--manifest", "m.csv"], "after the rig (a manifest's rows name their own rigs)"),
+    (["--manifest", "{tmp}/latin1.csv"], "the manifest is not UTF-8 text (byte 10)"),
     (["--format", "obj", RIGS["mixamo"], "x"], "--format obj"),
 ])
 def test_bad_batch_arguments_are_one_line(tmp_path, args, expect):
-    r = run_cli("batch", *args, "-o", str(tmp_path / "o"))
+    (tmp_path / "latin1.csv").write_bytes("log,rig\nkörper.csv,rig.fbx\n".encode("latin-1"))
+    r = run_cli("batch", *[a.format(tmp=tmp_path) for a in args], "-o", str(tmp_path / "o"))
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert expect in r.stderr.strip().splitlines()[-1]
 
