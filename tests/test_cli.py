@@ -141,6 +141,33 @@ def test_bad_paths_exit_2(tmp_path, cmu_log_path, rig, out, expect):
     assert_clean_failure(r, tmp_path, expect)
 
 
+def _damaged(kind: str, tmp_path) -> str:
+    """A rig file as a user may have one: half downloaded, saved as ASCII FBX, not what it says."""
+    if kind == "truncated.fbx":
+        raw = open(RIGS["cmu"], "rb").read()
+        data = raw[: len(raw) // 2]
+    elif kind == "ascii.fbx":
+        data = b"; FBX 7.4.0 project file\nFBXHeaderExtension:  {\n}\n"
+    else:
+        data = b"hello"
+    p = tmp_path / kind
+    p.write_bytes(data)
+    return str(p)
+
+
+@pytest.mark.parametrize(("kind", "expect"), [
+    ("truncated.fbx", "Blender could not import it: Couldn't open file"),
+    ("ascii.fbx", "ASCII FBX files are not supported"),
+    ("text.blend", "Blender could not import it"),
+    ("text.glb", "Blender could not import it"),
+])
+def test_a_rig_file_blender_cannot_import_is_one_line(tmp_path, cmu_log_path, kind, expect):
+    r = run_cli("retarget", _damaged(kind, tmp_path), cmu_log_path, "-o", str(tmp_path / "out.blend"))
+    assert_clean_failure(r, tmp_path, expect)
+    if kind == "ascii.fbx":
+        assert "export it again as binary FBX" in r.stderr
+
+
 def test_bone_map_json_overrides(tmp_path, cmu_log_path):
     m = tmp_path / "map.json"
     m.write_text(json.dumps({"left_hand": "mixamorig:LeftHand", "right_hand": "mixamorig:RightHand"}))

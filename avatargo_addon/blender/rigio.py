@@ -86,9 +86,11 @@ def import_rig(path: str, armature: str | None = None) -> bpy.types.Object:
                 fbx_light_shim()
     except RuntimeError as exc:
         lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip() and not ln.strip().startswith("Location:")]
-        msg = lines[-1] if lines else "import failed"
+        msg = lines[-1].removeprefix("Error:").strip() if lines else "import failed"
         if "Traceback" in str(exc):  # an importer's own error, not a refusal it explains
             msg = f"its importer failed ({msg}): the file is damaged or uses what the importer does not support"
+        elif "ASCII FBX" in msg:
+            msg += " (Blender reads binary FBX only: export it again as binary FBX)"
         raise RigError(f"{path}: Blender could not import it: {msg}") from None
     if "FINISHED" not in res:
         raise RigError(f"{path}: Blender could not import it")
