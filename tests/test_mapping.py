@@ -627,3 +627,24 @@ def test_a_bone_map_that_breaks_the_humanoid_is_refused_with_one_line(over, mess
     with pytest.raises(MappingError) as ei:
         map_humanoid(info, overrides=over, rig_name="rig.fbx")
     assert message in str(ei.value) and "\n" not in str(ei.value), str(ei.value)
+
+
+def test_declared_fingers_are_taken_only_where_they_are_chains_below_the_hand():
+    """A VRM's finger declaration: a side's chains replace what the names found when at least two
+    of them hang below its hand, each bone below the one before; a wrong one is left aside."""
+    from conftest import CMU_CLIP
+
+    from avatargo_addon.core.bvh import read_bvh, rig_from_bvh
+
+    rig = rig_from_bvh(read_bvh(CMU_CLIP), 0.056444)
+    named = rig.map().fingers
+    rig.declared_fingers = {
+        "left": {"thumb": ["LThumb"], "index": ["LFingers"]},  # the names give LeftFingerBase, LFingers
+        "right": {"thumb": ["RThumb"], "index": ["LFingers"]},  # the other hand's finger
+    }
+    hm = rig.map()
+    assert {f: [rig.names[b] for b in c] for f, c in hm.fingers["left"].items()} == {
+        "thumb": ["LThumb"], "index": ["LFingers"]}
+    assert hm.fingers["right"] == named["right"]
+    rig.declared_fingers = {"left": {"thumb": ["LFingers", "LeftFingerBase"], "index": ["nope"]}}
+    assert rig.map().fingers["left"] == named["left"]

@@ -185,20 +185,36 @@ def _with_vrm_humanoid(glb: str, out: str, bones: dict[str, str], version: str) 
 def test_a_vrm_avatar_maps_by_the_humanoid_it_declares(tmp_path, cmu_log_path, version):
     """A VRM file (a glTF binary whose extension names each humanoid bone's node, VRM 0.x or 1.0),
     its bones under names no convention knows: the tool maps it by its declaration, roles the VRM
-    leaves out by the rig's structure, and bakes it where Blender puts it."""
+    leaves out by the rig's structure, and bakes it where Blender puts it. Its fingers too: each
+    hand also carries a prop socket, so their place alone would give none (six chains)."""
     import bpy
 
-    from avatargo_addon.core.vrm import VRM_ROLES
+    from avatargo_addon.core.vrm import FINGER_PARTS, VRM_FINGERS, VRM_ROLES
 
     arm, rig = load(RIGS["mixamo"])
     truth = rig.hmap.as_names()
+    fingers = {side: {f: [rig.names[b] for b in c] for f, c in chains.items()}
+               for side, chains in rig.hmap.fingers.items()}
+    assert all(len(fingers[side]) == 5 for side in ("left", "right"))
+    bpy.context.view_layer.objects.active = arm
+    bpy.ops.object.mode_set(mode="EDIT")
+    for side in ("left", "right"):
+        hand = arm.data.edit_bones[truth[f"{side}_hand"]]
+        socket = arm.data.edit_bones.new(f"socket_{side}")
+        socket.head, socket.tail, socket.parent = hand.head, hand.head + (hand.tail - hand.head) * 0.5, hand
+    bpy.ops.object.mode_set(mode="OBJECT")
+    old_names = [b.name for b in arm.data.bones]
     for i, b in enumerate(arm.data.bones):
         b.name = f"Knochen{i:03d}"  # (German for bone)
-    renamed = {old: b.name for old, b in zip(rig.names, arm.data.bones)}
+    renamed = {old: b.name for old, b in zip(old_names, arm.data.bones)}
     glb = str(tmp_path / "avatar.glb")
     bpy.ops.export_scene.gltf(filepath=glb, export_format="GLB")
     vrm_name = {role: name for name, role in VRM_ROLES.items()}
     declared = {vrm_name[r]: renamed[b] for r, b in truth.items() if r in vrm_name and not r.endswith("toes")}
+    for side, chains in fingers.items():
+        for f, chain in chains.items():
+            parts = FINGER_PARTS[1:] if f != "thumb" or version == "0.x" else FINGER_PARTS[:2] + FINGER_PARTS[3:]
+            declared.update({f"{side}{VRM_FINGERS[f]}{part}": renamed[b] for part, b in zip(parts, chain)})
     path = str(tmp_path / "avatar.vrm")
     _with_vrm_humanoid(glb, path, declared, version)
     rep = tmp_path / "r.json"
@@ -208,6 +224,9 @@ def test_a_vrm_avatar_maps_by_the_humanoid_it_declares(tmp_path, cmu_log_path, v
     assert got["mapping"]["convention"] == "vrm"
     want = {r: renamed[b] for r, b in truth.items()}
     assert {r: b for r, b in got["mapping"]["bones"].items() if r in want} == want
+    assert got["mapping"]["fingers"] == {side: {f: [renamed[b] for b in c] for f, c in chains.items()}
+                                         for side, chains in fingers.items()}
+    assert got["fingers"]["solved"] and got["fingers"]["joints"] == 30, got["fingers"]
     assert max(got["blender_check"]["max_mm"].values()) <= 0.5, got["blender_check"]
 
 

@@ -13,11 +13,13 @@ from ..core.bvh import guess_unit, read_bvh
 from ..core.errors import RigError
 from ..core.silence import silenced
 from ..core.skeleton import Rig
-from ..core.vrm import vrm_humanoid
+from ..core.vrm import vrm_declaration
 
 RIG_EXTENSIONS = (".fbx", ".glb", ".gltf", ".vrm", ".bvh", ".blend")
 #: where :func:`import_rig` keeps the humanoid a VRM file declares on its armature (JSON role -> bone)
 DECLARED_KEY = "avatargo_declared_humanoid"
+#: and its fingers (JSON side -> finger -> bone names from the hand out)
+DECLARED_FINGERS_KEY = "avatargo_declared_fingers"
 
 
 def fbx_light_shim() -> None:
@@ -100,9 +102,12 @@ def import_rig(path: str, armature: str | None = None) -> bpy.types.Object:
     arm = pick_armature(arms, path, armature)
     for pb in arm.pose.bones:
         pb.matrix_basis.identity()
-    declared = {r: b for r, b in vrm_humanoid(path).items() if b in arm.data.bones}
+    roles, fingers = vrm_declaration(path)
+    declared = {r: b for r, b in roles.items() if b in arm.data.bones}
     if declared:
         arm[DECLARED_KEY] = json.dumps(declared)
+    if fingers:
+        arm[DECLARED_FINGERS_KEY] = json.dumps(fingers)
     return arm
 
 
@@ -188,14 +193,11 @@ def rig_from_object(arm: bpy.types.Object, name: str | None = None) -> Rig:
         buf = np.empty(B, dtype=bool)
         bones.foreach_get(prop, buf)
         flags[prop] = buf
-    try:
-        declared = json.loads(arm.get(DECLARED_KEY, "{}"))
-    except (TypeError, ValueError):
-        declared = {}
-    if not isinstance(declared, dict):
-        declared = {}
+    declared, fingers = (_json_object(arm, key) for key in (DECLARED_KEY, DECLARED_FINGERS_KEY))
     return Rig(
         declared={r: b for r, b in declared.items() if isinstance(r, str) and b in index},
+        declared_fingers={side: {f: list(c) for f, c in chains.items() if isinstance(c, list)}
+                          for side, chains in fingers.items() if isinstance(chains, dict)},
         name=name or arm.name,
         names=names,
         parents=parents,
@@ -211,6 +213,15 @@ def rig_from_object(arm: bpy.types.Object, name: str | None = None) -> Rig:
 
 
 IK_TYPES = ("IK", "SPLINE_IK")
+
+
+def _json_object(arm: bpy.types.Object, key: str) -> dict:
+    """The JSON object kept in ``arm[key]`` ({} when there is none or it is not one)."""
+    try:
+        value = json.loads(arm.get(key, "{}"))
+    except (TypeError, ValueError):
+        return {}
+    return value if isinstance(value, dict) else {}
 
 
 def _affected(rig: Rig, keyed: np.ndarray) -> np.ndarray:

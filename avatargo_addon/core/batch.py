@@ -321,6 +321,8 @@ def make_report(solved: Solved, log_path: str, opts: Options) -> dict:
         "scale": calib.scale,
         "offsets": calib.mode,
         "mapping": {"convention": solved.hmap.convention, "bones": solved.hmap.as_names(),
+                    "fingers": {side: {f: [solved.hmap.names[b] for b in c] for f, c in chains.items()}
+                                for side, chains in solved.hmap.fingers.items() if chains},
                     "inferred": dict(solved.hmap.inferred)},
         "avatar": {"floor_rule": solved.tpose.floor_rule, "eye_rule": solved.tpose.eye_rule,
                    "eye_height_m": round(solved.tpose.eye_height, 5)},

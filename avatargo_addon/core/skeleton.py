@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import rotations as rq
-from .humanoid import BoneInfo, HumanoidMap, map_humanoid
+from .humanoid import FINGERS, SIDES, BoneInfo, HumanoidMap, map_humanoid
 
 UP = np.array([0.0, 0.0, 1.0])
 
@@ -49,6 +49,9 @@ class Rig:
     #: the humanoid the rig file itself declares (a VRM's humanBones): role -> bone name, taken as
     #: its bone map under the user's (:meth:`map`)
     declared: dict[str, str] = field(default_factory=dict)
+    #: the fingers it declares: side -> finger -> bone names from the hand out (:meth:`map` takes a
+    #: side's when at least two of them are chains below its hand)
+    declared_fingers: dict[str, dict[str, list[str]]] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         self.parents = np.asarray(self.parents, dtype=np.int64)
@@ -95,11 +98,34 @@ class Rig:
         hmap = map_humanoid(self.info, given or None, rig_name=self.name, source=source)
         if self.declared:
             hmap.convention = "vrm" + ("+map" if overrides else "")
+        for side, chains in self._declared_chains(hmap).items():
+            hmap.fingers[side] = chains
         for role, forearm in hmap.wrists.items():
             hmap.roles[role] = self._add_virtual(forearm, f"{self.names[forearm]} (wrist)")
         hmap.names = list(self.names)
         self.hmap = hmap
         return hmap
+
+    def _declared_chains(self, hmap: HumanoidMap) -> dict[str, dict[str, list[int]]]:
+        """Per side, the :attr:`declared_fingers` that are chains of this rig's bones below the
+        side's hand, each bone below the one before (sides with fewer than two are left out)."""
+        index = {n: i for i, n in enumerate(self.names)}
+        info = self.info
+        out = {}
+        for side, fingers in self.declared_fingers.items():
+            hand = hmap.roles.get(f"{side}_hand")
+            if hand is None or f"{side}_hand" in hmap.wrists or side not in SIDES:
+                continue
+            chains = {}
+            for finger, names in fingers.items():
+                bones = [index.get(n, -1) for n in names] if isinstance(names, list) else []
+                below = [hand, *bones]
+                if finger in FINGERS and bones and all(
+                        b >= 0 and below[k] in info.ancestors(b) for k, b in enumerate(bones)):
+                    chains[finger] = bones
+            if len(chains) >= 2:
+                out[side] = chains
+        return out
 
     def _add_virtual(self, parent: int, name: str) -> int:
         """A bone at ``parent``'s tail, oriented like it, a quarter of its length long."""
