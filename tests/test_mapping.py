@@ -455,6 +455,29 @@ def test_structure_maps_when_names_say_nothing(yaw_deg):
                            "index": [f"{side}_index{i}" for i in (1, 2, 3)]}, fingers
 
 
+@pytest.mark.parametrize("sockets", [1, 4])
+def test_fingers_by_place_leave_a_prop_socket_out(sockets):
+    """Names that say nothing and a hand that carries prop sockets (single bones) beside its
+    fingers: the sockets are not fingers, one of them or enough to make more than five chains."""
+    keys, info = build(CONV["unity"])
+    names, par = list(info.names), list(info.parents)
+    heads, tails = list(info.heads), list(info.tails)
+    for side in ("left", "right"):
+        hand = keys.index(f"{side}_hand")
+        for k in range(sockets):
+            keys.append(f"{side}_socket{k}")
+            names.append("")
+            par.append(hand)
+            heads.append(info.heads[hand] + (0, 0, -0.01 * (k + 1)))
+            tails.append(info.heads[hand] + (0, 0, -0.01 * (k + 1) - 0.05))
+    info = BoneInfo([f"bone_{i:03d}" for i in range(len(names))], np.array(par), np.array(heads), np.array(tails))
+    hm = map_humanoid(info)
+    for side in ("left", "right"):
+        fingers = {f: [keys[b] for b in c] for f, c in hm.fingers[side].items()}
+        assert fingers == {"thumb": [f"{side}_thumb{i}" for i in (1, 2, 3)],
+                           "index": [f"{side}_index{i}" for i in (1, 2, 3)]}, fingers
+
+
 def test_structure_fills_in_roles_whose_names_are_unknown():
     keys, info = build(CONV["unity"])
     info.names[keys.index("left_hand")] = "Pfote_L"

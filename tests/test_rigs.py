@@ -186,7 +186,8 @@ def test_a_vrm_avatar_maps_by_the_humanoid_it_declares(tmp_path, cmu_log_path, v
     """A VRM file (a glTF binary whose extension names each humanoid bone's node, VRM 0.x or 1.0),
     its bones under names no convention knows: the tool maps it by its declaration, roles the VRM
     leaves out by the rig's structure, and bakes it where Blender puts it. Its fingers too: each
-    hand also carries a prop socket, so their place alone would give none (six chains)."""
+    hand also carries a prop rigged like a finger (a sixth chain as long as the fingers), so their
+    place alone would give none."""
     import bpy
 
     from avatargo_addon.core.vrm import FINGER_PARTS, VRM_FINGERS, VRM_ROLES
@@ -199,9 +200,12 @@ def test_a_vrm_avatar_maps_by_the_humanoid_it_declares(tmp_path, cmu_log_path, v
     bpy.context.view_layer.objects.active = arm
     bpy.ops.object.mode_set(mode="EDIT")
     for side in ("left", "right"):
-        hand = arm.data.edit_bones[truth[f"{side}_hand"]]
-        socket = arm.data.edit_bones.new(f"socket_{side}")
-        socket.head, socket.tail, socket.parent = hand.head, hand.head + (hand.tail - hand.head) * 0.5, hand
+        parent = hand = arm.data.edit_bones[truth[f"{side}_hand"]]
+        step = (hand.tail - hand.head) * 0.3
+        for k in range(len(fingers[side]["index"])):  # as many bones as a finger
+            prop = arm.data.edit_bones.new(f"prop_{side}_{k}")
+            prop.head, prop.tail, prop.parent = hand.head + step * k, hand.head + step * (k + 1), parent
+            parent = prop
     bpy.ops.object.mode_set(mode="OBJECT")
     old_names = [b.name for b in arm.data.bones]
     for i, b in enumerate(arm.data.bones):

@@ -665,15 +665,17 @@ def _fingers_by_place(info: BoneInfo, hand: int) -> dict[str, list[int]]:
     """The fingers when no name says which is which: each of the hand's children starts a chain (a
     line of only children; of four bones or more, the first is a metacarpal and left out). The
     thumb is the chain that turns furthest from the hand's own axis; the others are, from the
-    front (:func:`_facing`) to the back, the index, middle, ring and little fingers. Fewer than two chains, or
-    more than five: no fingers."""
+    front (:func:`_facing`) to the back, the index, middle, ring and little fingers. A single bone
+    beside fingers of three or more (a prop socket on the hand) is not one; of more than five chains,
+    the five with most bones, when they have more than the rest. Fewer than two chains, or more than
+    five that their bones do not tell apart: no fingers."""
     ch = info.children()
-    chains = []
-    for b in ch[hand]:
-        chain = _only_children(ch, b)
-        if len(chain) >= 4:
-            chain = chain[1:]
-        chains.append(chain[:3])
+    lines = sorted((_only_children(ch, b) for b in ch[hand]), key=len, reverse=True)
+    if lines and len(lines[0]) >= 3:
+        lines = [c for c in lines if len(c) > 1]
+    if len(lines) > 5:
+        lines = lines[:5] if len(lines[4]) > len(lines[5]) else []
+    chains = [(c[1:] if len(c) >= 4 else c)[:3] for c in lines]
     if not 2 <= len(chains) <= 5:
         return {}
     h, t = info.heads, info.tails
