@@ -14,7 +14,7 @@ import warnings
 import numpy as np
 
 from .core.batch import CURVE_MODES, SAMPLED_AFTER_S, Options
-from .core.bvh import guess_unit, read_bvh, rig_from_bvh
+from .core.bvh import guess_unit, parse_unit, read_bvh, rig_from_bvh
 from .core.calibration import OFFSET_MODES
 from .core.errors import AvatarGoError
 from .core.filters import PRESETS, parse_filter
@@ -22,7 +22,7 @@ from .core.fingers import CONTROLLERS, CURL_DEG, controller_for
 from .core.live import SessionOptions
 from .core.logio import write_log
 from .core.skeleton import Rig
-from .core.synth import MISFITS
+from .core.synth import MISFITS, Performer
 from .core.vmc import VMC_PORT
 from .core.walkin import walk_in_log
 
@@ -33,6 +33,10 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message: str):  # type: ignore[override]
         where = self.prog.removeprefix("avatargo").strip()
         self.exit(2, f"avatargo: error: {where + ': ' if where else ''}{message} (see {self.prog} -h)\n")
+
+
+#: the eye heights of a person the synthesiser plays (a small child to a very tall adult), metres
+PERFORMER_EYES_M = (0.6, 2.4)
 
 
 def _avatar_rig(path: str) -> Rig:
@@ -173,6 +177,8 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--misfit", choices=sorted(MISFITS), default="realistic",
                    help="how well the performer fits the avatar at the capture (default realistic: 1-2 cm, 1-3 deg)")
     s.add_argument("--scale", type=float, help="the avatar's scale, as given to retarget (default: eye heights)")
+    s.add_argument("--unit", help="the clip's unit: m, cm, mm, dm, inch, cmu (CMU's conversion) or metres per "
+                                  "file unit (default: guessed, see the README)")
 
     b = sub.add_parser("batch", help="retarget many logs (and rigs) on worker processes or a Ray cluster")
     b.add_argument("inputs", nargs="*", metavar="RIG LOG",
@@ -292,14 +298,22 @@ def _main(args: argparse.Namespace) -> int:
                 raise AvatarGoError(f"{args.out}: the folder does not exist")
             if args.scale is not None and not (0.05 <= args.scale <= 20.0):
                 raise AvatarGoError(f"--scale {args.scale:g}: must be between 0.05 and 20")
+            unit = parse_unit(args.unit) if args.unit is not None else None
             clip = read_bvh(args.mocap)
-            avatar = _avatar_rig(args.avatar or args.mocap)
+            unit = unit or guess_unit(clip)
+            eyes = float(Performer.of(clip, unit[1]).eye[2])
+            if not (PERFORMER_EYES_M[0] <= eyes <= PERFORMER_EYES_M[1]):
+                raise AvatarGoError(f"{args.mocap}: in {unit[0]} ({unit[1]:g} m per file unit) the performer's eyes "
+                                    f"are {eyes:.2f} m high, not a person's: give the clip's --unit")
+            avatar = (_avatar_rig(args.avatar) if args.avatar
+                      else rig_from_bvh(clip, unit[1], name=os.path.basename(args.mocap)))
             log = walk_in_log(clip, avatar, scale=args.scale, misfit=MISFITS[args.misfit], seed=args.seed,
-                              noise_mm=args.noise_mm, rate=args.rate, max_seconds=args.seconds)
+                              noise_mm=args.noise_mm, rate=args.rate, max_seconds=args.seconds, unit=unit[1])
             write_log(args.out, log)
             print(
                 f"{args.out}: {log.rows} samples, {len(log.devices)} devices, {log.t1 - log.t0:.1f} s "
-                f"(presses at {log.meta['presses']} s; walked into {log.meta['walked_into']})"
+                f"(presses at {log.meta['presses']} s; walked into {log.meta['walked_into']}); the performer's "
+                f"eyes at {eyes:.2f} m ({log.meta['unit']}{'' if args.unit else ', guessed: --unit sets it'})"
             )
             return 0
         if args.cmd == "demo":

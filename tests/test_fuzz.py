@@ -185,7 +185,7 @@ def test_bone_maps_load_or_say_why(tmp_path, d):
 flag_values = st.one_of(st.sampled_from(["nan", "inf", "-inf", "0", "-1", "1e9", "abc", "", "-0.0", "2"]),
                         st.floats(allow_nan=False).map(repr), st.integers(-5, 10**6).map(str))
 RETARGET_FLAGS = ["--fps", "--scale", "--tpose-at", "--capture-at", "--finger-curl"]
-SYNTH_FLAGS = ["--seed", "--noise-mm", "--rate", "--seconds"]
+SYNTH_FLAGS = ["--seed", "--noise-mm", "--rate", "--seconds", "--unit"]
 
 
 def _only_finished_files(folder, allowed: set[str]) -> None:

@@ -159,3 +159,65 @@ def test_a_clip_with_smpl_names_is_a_performer_and_an_avatar(tmp_path):
     assert report["mapping"]["convention"] != "structure"
     for eff in ("left_wrist", "right_wrist", "left_ankle", "right_ankle"):
         assert report["residual_cm"][eff]["mean"] < 0.1, (eff, report["residual_cm"])
+
+
+def _scaled_bvh(src: str, out: str, factor: float) -> str:
+    """``src`` with every offset and the root's motion scaled by ``factor`` (a smaller or taller
+    performer in the same unit)."""
+    lines, motion = [], False
+    for ln in open(src).read().splitlines():
+        s = ln.strip()
+        if s.startswith("OFFSET"):
+            ln = ln[: ln.index("OFFSET")] + "OFFSET " + " ".join(f"{float(v) * factor:.6f}" for v in s.split()[1:])
+        elif s.startswith("Frame Time"):
+            motion = True
+        elif motion and s:
+            vals = s.split()
+            ln = " ".join([f"{float(v) * factor:.6f}" for v in vals[:3]] + vals[3:])
+        lines.append(ln)
+    open(out, "w").write("\n".join(lines) + "\n")
+    return out
+
+
+def _eyes(stdout: str) -> float:
+    return float(stdout.split("the performer's eyes at ", 1)[1].split(" m", 1)[0])
+
+
+def test_a_childs_clip_keeps_its_size_and_unit_sets_it(tmp_path):
+    """CMU's conversion in its own unit, the performer 0.7 times the size (a child, 1.1 m): its
+    unit is still CMU's (its joint names say so), not the decimetre that would make it 1.9 m tall.
+    ``--unit`` sets the unit; one that makes no person is refused with one line."""
+    child = _scaled_bvh(CMU_CLIP, str(tmp_path / "child.bvh"), 0.7)
+    runs = {}
+    for name, clip, extra in (("adult", CMU_CLIP, []), ("child", child, []), ("child, unit", child, ["--unit", "cmu"])):
+        r = run_cli("synth", clip, "-o", str(tmp_path / "log.csv"), "--seconds", "2", *extra)
+        assert r.returncode == 0, r.stderr
+        runs[name] = r.stdout
+    assert "cmu (0.056444 m per file unit), guessed" in runs["child"]
+    assert _eyes(runs["child"]) == pytest.approx(0.7 * _eyes(runs["adult"]), rel=0.02)
+    assert _eyes(runs["child, unit"]) == _eyes(runs["child"]) and "guessed" not in runs["child, unit"]
+    for unit, needle in (("cm", "the performer's eyes are 0.26 m high, not a person's"),
+                         ("parsec", "--unit parsec: give one of m, cm")):
+        r = run_cli("synth", CMU_CLIP, "-o", str(tmp_path / "bad.csv"), "--unit", unit)
+        assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and needle in r.stderr, r.stderr
+        assert not (tmp_path / "bad.csv").exists()
+
+
+def test_the_truth_is_measured_in_the_unit_the_log_was_played_in(cmu_clip):
+    """A clip played in a unit other than the guess: the joints it is measured against are those
+    the synthesiser played (the log's ``unit`` line), not the guess's."""
+    from avatargo_addon.core.synth import T_BLEND1, log_unit, performer_joints
+
+    unit = 1.1 * guess_unit(cmu_clip)[1]
+    log = synthesize(cmu_clip, unit=unit, max_seconds=2.0)
+    assert log_unit(log, cmu_clip) == pytest.approx(unit, rel=1e-5)
+    from avatargo_addon.core.conventions import vr_to_blender_pos
+
+    t = np.linspace(T_BLEND1, log.t1 - 0.1, 20)
+    hmd = next(d for d in log.devices.values() if d.cls == "hmd")
+    at_eyes = vr_to_blender_pos(hmd.p[np.searchsorted(hmd.t, t)])
+    head = performer_joints(log, cmu_clip, t)["Head"]
+    del log.meta["unit"]  # measured in the guessed unit instead
+    guessed = performer_joints(log, cmu_clip, t)["Head"]
+    d, d_guess = (np.linalg.norm(at_eyes - h, axis=-1).mean() for h in (head, guessed))
+    assert d < 0.12 and d_guess > d + 0.05, (d, d_guess)  # the HMD is at the eyes of that head

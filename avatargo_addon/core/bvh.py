@@ -14,7 +14,7 @@ import numpy as np
 
 from . import rotations as rq
 from .conventions import C
-from .errors import RigError
+from .errors import AvatarGoError, RigError
 from .skeleton import Rig
 
 #: metres per file unit, candidates tried in order of preference when guessing a clip's unit
@@ -202,14 +202,39 @@ def rest_positions(clip: BvhClip) -> tuple[np.ndarray, dict[int, np.ndarray]]:
     return p, ends
 
 
+#: joints only the CMU database's BVH conversion has (cgspeed's, in its own unit); a person is 0.8-2.3 m tall
+CMU_JOINTS = ("LHipJoint", "RHipJoint", "LowerBack", "Neck1")
+PERSON_HEIGHT_M = (0.8, 2.3)
+
+
 def guess_unit(clip: BvhClip) -> tuple[str, float]:
-    """Metres per file unit: the candidate that makes the rest skeleton closest to 1.7 m tall."""
+    """Metres per file unit: CMU's own for the CMU conversion's skeleton when it gives a person's
+    height (a child's too), else the candidate that makes the rest skeleton closest to 1.7 m tall
+    (``--unit`` says otherwise)."""
     p, ends = rest_positions(clip)
     allp = np.concatenate([p] + [e[None] for e in ends.values()]) if ends else p
     height = float(allp[:, 1].max() - allp[:, 1].min())
     if height <= 0:
         return "m", 1.0
+    cmu = dict(UNIT_CANDIDATES)["cmu"]
+    if all(n in clip.names for n in CMU_JOINTS) and PERSON_HEIGHT_M[0] <= height * cmu <= PERSON_HEIGHT_M[1]:
+        return "cmu", cmu
     return min(UNIT_CANDIDATES, key=lambda c: abs(np.log(height * c[1] / 1.7)))
+
+
+def parse_unit(text: str) -> tuple[str, float]:
+    """A ``--unit``: a unit's name (:data:`UNIT_CANDIDATES`) or metres per file unit."""
+    names = dict(UNIT_CANDIDATES)
+    if text in names:
+        return text, names[text]
+    try:
+        v = float(text)
+    except ValueError:
+        v = float("nan")
+    if not (1e-5 <= v <= 100.0):  # written so that NaN fails too
+        raise AvatarGoError(f"--unit {text}: give one of {', '.join(names)} or metres per file unit "
+                            "(between 0.00001 and 100)")
+    return "given", v
 
 
 def rig_from_bvh(clip: BvhClip, unit: float, name: str = "bvh") -> Rig:

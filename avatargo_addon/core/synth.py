@@ -33,12 +33,13 @@ placed in the world).
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 
 import numpy as np
 
 from . import rotations as rq
-from .bvh import BvhClip, fk_world, guess_unit, local_rotations, rest_positions
+from .bvh import UNIT_CANDIDATES, BvhClip, fk_world, guess_unit, local_rotations, rest_positions
 from .conventions import C, blender_to_vr_pos, blender_to_vr_quat, vr_to_blender_pos
 from .devices import CLASS_OF, DEVICE_ROLES
 from .errors import RigError
@@ -127,7 +128,8 @@ class Performer:
 
     @classmethod
     def of(cls, clip: BvhClip, unit: float | None = None) -> Performer:
-        unit_name, unit_v = guess_unit(clip) if unit is None else ("given", float(unit))
+        unit_name, unit_v = guess_unit(clip) if unit is None else (
+            next((n for n, v in UNIT_CANDIDATES if v == unit), "given"), float(unit))
         joint = {}
         for role, names in ROLE_JOINTS.items():
             found = [n for n in names if n in clip.names]
@@ -520,6 +522,16 @@ def truth_joints(log: TrackerLog, times: np.ndarray) -> dict[str, tuple[str, np.
     return out
 
 
+def log_unit(log: TrackerLog, clip: BvhClip) -> float:
+    """Metres per file unit of ``clip`` as the synthesiser played it into ``log`` (its ``unit``
+    line, "cmu (0.056444 m per file unit)"), else :func:`.bvh.guess_unit`'s."""
+    m = re.search(r"\(([0-9.eE+-]+) m per file unit\)", str(log.meta.get("unit", "")))
+    try:
+        return float(m.group(1)) if m else guess_unit(clip)[1]
+    except ValueError:
+        return guess_unit(clip)[1]
+
+
 def performer_joints(log: TrackerLog, clip: BvhClip, times: np.ndarray) -> dict[str, np.ndarray]:
     """The performer's own joints (the mocap skeleton, not the tool's) in world space at log
     ``times`` during the clip (from T_BLEND1, within the clip's length): the clip's forward
@@ -527,7 +539,7 @@ def performer_joints(log: TrackerLog, clip: BvhClip, times: np.ndarray) -> dict[
     synthesiser recorded (``truth_motion``). For measuring only."""
     yaw, tx, ty = (float(v) for v in log.meta["truth_motion"].split())
     lq, rt = _clip_frames(clip, *local_rotations(clip), times - T_BLEND1)
-    wp, _ = fk_world(clip, lq, rt, guess_unit(clip)[1])
+    wp, _ = fk_world(clip, lq, rt, log_unit(log, clip))
     return {n: rq.qrot(_yaw_q(np.array(yaw)), wp[:, j]) + np.array([tx, ty, 0.0]) for j, n in enumerate(clip.names)}
 
 
