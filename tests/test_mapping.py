@@ -671,3 +671,7 @@ def test_declared_fingers_are_taken_only_where_they_are_chains_below_the_hand():
     assert hm.fingers["right"] == named["right"]
     rig.declared_fingers = {"left": {"thumb": ["LFingers", "LeftFingerBase"], "index": ["nope"]}}
     assert rig.map().fingers["left"] == named["left"]
+    rig.declared_fingers = {"left": {"thumb": ["LThumb"], "index": ["LFingers"], "middle": ["LFingers"]}}
+    assert "middle" not in rig.map().fingers["left"]  # one bone, two fingers: the second is left aside
+    rig.declared_fingers = {"left": {"index": ["LFingers"], "middle": ["LFingers"]}}
+    assert rig.map().fingers["left"] == named["left"]

@@ -108,7 +108,8 @@ class Rig:
 
     def _declared_chains(self, hmap: HumanoidMap) -> dict[str, dict[str, list[int]]]:
         """Per side, the :attr:`declared_fingers` that are chains of this rig's bones below the
-        side's hand, each bone below the one before (sides with fewer than two are left out)."""
+        side's hand, each bone below the one before and in no other finger (sides with fewer than
+        two are left out)."""
         index = {n: i for i, n in enumerate(self.names)}
         info = self.info
         out = {}
@@ -116,11 +117,12 @@ class Rig:
             hand = hmap.roles.get(f"{side}_hand")
             if hand is None or f"{side}_hand" in hmap.wrists or side not in SIDES:
                 continue
-            chains = {}
+            chains: dict[str, list[int]] = {}
             for finger, names in fingers.items():
                 bones = [index.get(n, -1) for n in names] if isinstance(names, list) else []
                 below = [hand, *bones]
-                if finger in FINGERS and bones and all(
+                taken = {b for c in chains.values() for b in c}
+                if finger in FINGERS and bones and not taken & set(bones) and all(
                         b >= 0 and below[k] in info.ancestors(b) for k, b in enumerate(bones)):
                     chains[finger] = bones
             if len(chains) >= 2:
