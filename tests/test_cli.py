@@ -141,6 +141,24 @@ def test_bad_paths_exit_2(tmp_path, cmu_log_path, rig, out, expect):
     assert_clean_failure(r, tmp_path, expect)
 
 
+def test_a_bone_map_names_a_hands_fingers(tmp_path, cmu_log_path):
+    """Finger bones in the bone map (``left_index_1`` .. ``_3``) are the fingers the grip closes,
+    in the report's ``mapping.fingers``; a finger key the map does not know is one line."""
+    m = tmp_path / "map.json"
+    m.write_text(json.dumps({f"left_index_{k}": f"mixamorig:LeftHandMiddle{k}" for k in (1, 2, 3)}))
+    rep = tmp_path / "r.json"
+    r = run_cli("retarget", RIGS["mixamo"], cmu_log_path, "-o", str(tmp_path / "out.blend"), "--bone-map", str(m),
+                "--report", str(rep), "-q")
+    assert r.returncode == 0, r.stderr
+    got = json.load(open(rep))
+    left = got["mapping"]["fingers"]["left"]
+    assert left["index"] == [f"mixamorig:LeftHandMiddle{k}" for k in (1, 2, 3)] and "middle" not in left, left
+    assert got["mapping"]["convention"] == "mixamo+map" and got["fingers"]["joints"] == 27, got["fingers"]
+    m.write_text(json.dumps({"left_index_4": "mixamorig:LeftHandIndex3"}))
+    r = run_cli("retarget", RIGS["mixamo"], cmu_log_path, "-o", str(tmp_path / "out.blend"), "--bone-map", str(m))
+    assert_clean_failure(r, tmp_path, 'unknown role(s) "left_index_4"')
+
+
 def _damaged(kind: str, tmp_path) -> str:
     """A rig file as a user may have one: half downloaded, saved as ASCII FBX, not what it says."""
     if kind == "truncated.fbx":

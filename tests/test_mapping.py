@@ -675,3 +675,29 @@ def test_declared_fingers_are_taken_only_where_they_are_chains_below_the_hand():
     assert "middle" not in rig.map().fingers["left"]  # one bone, two fingers: the second is left aside
     rig.declared_fingers = {"left": {"index": ["LFingers"], "middle": ["LFingers"]}}
     assert rig.map().fingers["left"] == named["left"]
+
+
+def test_a_bone_map_names_fingers_and_a_wrong_one_is_one_line():
+    """``--bone-map`` may name a finger's bones (``left_index_1`` .. ``_3``): they replace what the
+    names found (another finger that had them loses them); a finger that does not hang from its
+    hand (the hand itself), or one bone for two fingers, is refused with one line."""
+    from conftest import CMU_CLIP
+
+    from avatargo_addon.core.bvh import read_bvh, rig_from_bvh
+
+    rig = rig_from_bvh(read_bvh(CMU_CLIP), 0.056444)
+    named = rig.map().fingers
+    hm = rig.map({"left_middle_1": "LFingers", "right_index_1": "RightFingerBase", "right_index_2": "RFingers"})
+    assert {f: [rig.names[b] for b in c] for f, c in hm.fingers["left"].items()} == {
+        "thumb": ["LThumb"], "middle": ["LFingers"]}  # the index (LeftFingerBase, LFingers) gave it up
+    assert hm.fingers["right"] == named["right"] and hm.convention.endswith("+map")
+    for over, message in (
+        ({"left_index_1": "RFingers"}, "puts left_index_1 ('RFingers') where it is not below left_hand ('LeftHand')"),
+        ({"left_index_1": "LFingers", "left_index_2": "LeftFingerBase"}, "puts left_index_2 ('LeftFingerBase') where"),
+        ({"left_index_1": "LFingers", "left_middle_1": "LFingers"}, "'LFingers' to left_middle_1 and to left_index_1"),
+        ({"left_thumb_1": "LeftHand"}, "puts left_thumb_1 ('LeftHand') where it is not below left_hand"),
+        ({"left_thumb_1": "Nope"}, "names bone 'Nope' for left_thumb_1, but the rig has no such bone"),
+    ):
+        with pytest.raises(MappingError) as ei:
+            rig.map(over)
+        assert message in str(ei.value) and "\n" not in str(ei.value), str(ei.value)

@@ -14,7 +14,7 @@ from typing import Any
 
 from .calibration import Calibration
 from .errors import AvatarGoError, CalibrationError, MappingError, OutputError
-from .humanoid import ALL_ROLES
+from .humanoid import ALL_ROLES, FINGER_ROLES
 
 BONE_MAP_FORMAT = "avatargo-bone-map"
 
@@ -75,16 +75,18 @@ def check_output(path: str, allowed: tuple[str, ...]) -> str:
 # --- bone maps --------------------------------------------------------------------------------------
 
 def load_bone_map(path: str) -> dict[str, str]:
-    """``{role: bone}``, or a preset saved by the panel (``{"format": "avatargo-bone-map", "bones": {...}}``)."""
+    """``{role: bone}`` (roles and finger bones, :data:`.humanoid.FINGER_ROLES`), or a preset saved
+    by the panel (``{"format": "avatargo-bone-map", "bones": {...}}``)."""
     data = read_json(path, "bone map", MappingError)
     if isinstance(data, dict) and data.get("format") == BONE_MAP_FORMAT:
         data = data.get("bones")
     if not isinstance(data, dict) or not all(isinstance(k, str) and isinstance(v, str) for k, v in data.items()):
         raise MappingError(f"{path}: the bone map must be a JSON object of role -> bone name strings")
-    bad = [k for k in data if k not in ALL_ROLES]
+    bad = [k for k in data if k not in ALL_ROLES and k not in FINGER_ROLES]
     if bad:
         names = ", ".join(map(json.dumps, bad))  # quoted: a name with a newline stays on one line
-        raise MappingError(f"{path}: unknown role(s) {names} (known: {', '.join(sorted(ALL_ROLES))})")
+        raise MappingError(f"{path}: unknown role(s) {names} (known: {', '.join(sorted(ALL_ROLES))}, and a "
+                           "finger's bones as left_index_1 .. left_index_3, thumb to little)")
     return data
 
 

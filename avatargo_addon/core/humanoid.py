@@ -33,6 +33,8 @@ FINGERS = ("thumb", "index", "middle", "ring", "little")
 REQUIRED = ("hips", "spine", "head") + tuple(f"{s}_{r}" for s in SIDES for r in LIMB_ROLES)
 #: every role a mapping may name (the panel's table, ``--bone-map``), in the table's order
 ALL_ROLES = REQUIRED + ("neck", "chest") + tuple(f"{s}_{r}" for s in SIDES for r in OPTIONAL_SIDED)
+#: a finger's bones a ``--bone-map`` may name, from the hand out (``left_index_1`` .. ``_3``)
+FINGER_ROLES = tuple(f"{s}_{f}_{k}" for s in SIDES for f in FINGERS for k in (1, 2, 3))
 
 # Per convention: role -> accepted normalised base names (sided roles). Order matters only for ties.
 CONVENTIONS: dict[str, dict[str, tuple[str, ...]]] = {

@@ -12,7 +12,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import rotations as rq
-from .humanoid import FINGERS, SIDES, BoneInfo, HumanoidMap, map_humanoid
+from .errors import MappingError
+from .humanoid import FINGER_ROLES, FINGERS, SIDES, BoneInfo, HumanoidMap, map_humanoid
 
 UP = np.array([0.0, 0.0, 1.0])
 
@@ -92,7 +93,10 @@ class Rig:
         at its forearm's tail (the wrist), appended after the rig's own bones: the solve places it
         like any bone, nothing writes it to Blender (see :attr:`n_real`)."""
         self._drop_virtual()
-        given = {**self.declared, **(overrides or {})}
+        overrides = overrides or {}
+        finger_map = {k: v for k, v in overrides.items() if k in FINGER_ROLES}
+        overrides = {k: v for k, v in overrides.items() if k not in FINGER_ROLES}
+        given = {**self.declared, **overrides}
         source = "--bone-map" if not self.declared else "the rig's own humanoid (VRM)" + (
             " and --bone-map" if overrides else "")
         hmap = map_humanoid(self.info, given or None, rig_name=self.name, source=source)
@@ -100,6 +104,7 @@ class Rig:
             hmap.convention = "vrm" + ("+map" if overrides else "")
         for side, chains in self._declared_chains(hmap).items():
             hmap.fingers[side] = chains
+        self._mapped_fingers(hmap, finger_map)
         for role, forearm in hmap.wrists.items():
             hmap.roles[role] = self._add_virtual(forearm, f"{self.names[forearm]} (wrist)")
         hmap.names = list(self.names)
@@ -128,6 +133,42 @@ class Rig:
             if len(chains) >= 2:
                 out[side] = chains
         return out
+
+    def _mapped_fingers(self, hmap: HumanoidMap, finger_map: dict[str, str]) -> None:
+        """The fingers a bone map names (``left_index_1`` .. ``_3``), in place of those found: each
+        bone below the one before, the first below its hand, none in two fingers; else one
+        :class:`MappingError` line naming the bone."""
+        index = {n: i for i, n in enumerate(self.names)}
+        given: dict[int, str] = {}  # bone -> the finger key the map gave it
+        if finger_map and not hmap.convention.endswith("+map"):
+            hmap.convention += "+map"
+        for side in SIDES:
+            for finger in FINGERS:
+                keys = [f"{side}_{finger}_{k}" for k in (1, 2, 3) if f"{side}_{finger}_{k}" in finger_map]
+                if not keys:
+                    continue
+                hand = hmap.roles.get(f"{side}_hand")
+                if hand is None or f"{side}_hand" in hmap.wrists:
+                    raise MappingError(f"{self.name}: --bone-map names {keys[0]} but the rig has no {side} hand bone")
+                chain, above = [], (f"{side}_hand", hand)
+                for key in keys:
+                    bone = finger_map[key]
+                    b = index.get(bone, -1)
+                    if b < 0:
+                        raise MappingError(f"{self.name}: --bone-map names bone '{bone}' for {key}, but the rig "
+                                           "has no such bone")
+                    if above[1] not in self.info.ancestors(b):
+                        raise MappingError(f"{self.name}: --bone-map puts {key} ('{bone}') where it is not below "
+                                           f"{above[0]} ('{self.names[above[1]]}')")
+                    if b in given:
+                        raise MappingError(f"{self.name}: --bone-map gives bone '{bone}' to {key} and to {given[b]}")
+                    given[b] = key
+                    chain.append(b)
+                    above = (key, b)
+                fingers = hmap.fingers.setdefault(side, {})
+                for other in [f for f, c in fingers.items() if f != finger and set(c) & set(chain)]:
+                    del fingers[other]  # the bones the map gives this finger are not another's
+                fingers[finger] = chain
 
     def _add_virtual(self, parent: int, name: str) -> int:
         """A bone at ``parent``'s tail, oriented like it, a quarter of its length long."""
