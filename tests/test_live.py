@@ -566,6 +566,15 @@ def test_mapping_presets_save_and_load(addon, tmp_path):
     from avatargo_addon.core.files import load_bone_map
 
     assert load_bone_map(str(preset))["right_foot"] == "foot_r"
+    # a preset written by hand with a finger's bones: the table shows the roles, the session gets both
+    from avatargo_addon.blender.live import mapping_overrides
+
+    data = json.loads(preset.read_text())
+    data["bones"]["left_index_1"] = "middle_01_l"
+    preset.write_text(json.dumps(data))
+    assert bpy.ops.avatargo.preset_load(filepath=str(preset)) == {"FINISHED"}
+    assert {it.role: it.bone for it in arm.avatargo_roles} == want
+    assert mapping_overrides(arm) == {**{r: b for r, b in want.items() if b}, "left_index_1": "middle_01_l"}
     # a preset for another rig: the bones it names that this rig lacks are reported, not applied
     bpy.ops.avatargo.import_avatar(filepath=RIGS["mixamo"])
     other = bpy.context.active_object

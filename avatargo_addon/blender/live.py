@@ -20,6 +20,7 @@ from ..core.batch import frame_times, sample_devices, sample_triggers
 from ..core.calibration import Calibration
 from ..core.errors import AvatarGoError, CalibrationError
 from ..core.files import load_calibration, save_calibration
+from ..core.humanoid import FINGER_ROLES
 from ..core.live import Session, SessionOptions, check_tick_rate
 from ..core.logio import read_log
 from ..core.recorder import check_recording_path
@@ -33,16 +34,20 @@ DEVICES_COLLECTION = "AvatarGo Live Devices"
 
 
 def mapping_overrides(arm) -> dict[str, str] | None:
-    """The bone mapping the user kept on the armature (the panel's editable table), if any."""
-    items = getattr(arm, "avatargo_roles", None)
-    if items is not None and len(items):
-        return {it.role: it.bone for it in items if it.bone}
+    """The bone mapping the user kept on the armature (the panel's editable table, and the finger
+    bones of a loaded preset, which the table does not show), if any."""
+    kept: dict[str, str] | None = None
     if "avatargo_mapping" in arm:
         try:
-            return dict(json.loads(arm["avatargo_mapping"]))
+            kept = {r: b for r, b in dict(json.loads(arm["avatargo_mapping"])).items()
+                    if isinstance(r, str) and isinstance(b, str)}
         except (TypeError, ValueError):
-            return None
-    return None
+            kept = None
+    items = getattr(arm, "avatargo_roles", None)
+    if items is not None and len(items):
+        fingers = {r: b for r, b in (kept or {}).items() if r in FINGER_ROLES}
+        return {**{it.role: it.bone for it in items if it.bone}, **fingers}
+    return kept
 
 
 def _basis_now(arm) -> np.ndarray:
