@@ -138,3 +138,28 @@ def test_an_ignored_press_before_the_capture_is_in_the_report(cmu_log_path, tmp_
     assert r.returncode == 0, r.stderr
     assert "was ignored" in r.stderr  # on stderr even with -q
     assert any("was ignored" in w for w in json.loads(rep.read_text())["warnings"])
+
+
+@pytest.mark.parametrize("kind", ["gzip", "zip", "latin-1"])
+def test_a_compressed_or_non_utf8_log_says_what_it_is(cmu_log_path, tmp_path, kind):
+    """A log kept compressed (an hour's take is large) is named as such, with what to do; text
+    in another encoding says where the first byte that is not UTF-8 is."""
+    import gzip
+    import zipfile
+
+    raw = open(cmu_log_path, "rb").read()
+    p = tmp_path / {"gzip": "take.csv.gz", "zip": "take.zip"}.get(kind, "take.csv")
+    if kind == "gzip":
+        p.write_bytes(gzip.compress(raw))
+    elif kind == "zip":
+        with zipfile.ZipFile(p, "w", zipfile.ZIP_DEFLATED) as z:
+            z.writestr("take.csv", raw)
+    else:
+        p.write_bytes(raw.replace(b"# source:", "# source: Köln".encode("latin-1"), 1))
+    r = run_cli("retarget", RIGS["cmu"], str(p), "-o", str(tmp_path / "o.bvh"), "-q")
+    want = f"a {kind} file, not a tracker log: unpack it first" if kind != "latin-1" else "not UTF-8 text (byte "
+    _one_error_line(r, want)
+    assert not (tmp_path / "o.bvh").exists()
+    if kind == "latin-1":
+        at = int(r.stderr.split("(byte ")[1].split(")")[0])
+        assert raw.replace(b"# source:", "# source: Köln".encode("latin-1"), 1)[at - 1] == 0xF6  # the ö, 1-based

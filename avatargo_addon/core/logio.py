@@ -28,6 +28,9 @@ from .errors import LogFormatError
 from .files import write_text_atomic
 from .sampling import PoseTrack
 
+#: compressed files a log may come in, by their first bytes (refused with what to do)
+PACKED = ((b"\x1f\x8b", "gzip"), (b"PK\x03\x04", "zip"), (b"BZh", "bzip2"), (b"\xfd7zXZ\x00", "xz"),
+          (b"7z\xbc\xaf\x27\x1c", "7-Zip"))
 VERSION = "1"
 REQUIRED_COLUMNS = ("t", "device", "class", "px", "py", "pz", "qw", "qx", "qy", "qz")
 #: the bounds beyond which a value is refused: positions (metres from the play area's origin), the
@@ -308,7 +311,10 @@ def _decoded(path: str) -> tuple[str, int | None]:
     try:
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError as exc:
-        raise LogFormatError(f"{path}: not UTF-8 text (byte {exc.start})") from None
+        packed = next((kind for magic, kind in PACKED if raw.startswith(magic)), None)
+        if packed:
+            raise LogFormatError(f"{path}: a {packed} file, not a tracker log: unpack it first") from None
+        raise LogFormatError(f"{path}: not UTF-8 text (byte {exc.start + 1})") from None
     bom = 3 if raw.startswith(b"\xef\xbb\xbf") else 0
     del raw
     if not text or text.isspace():
