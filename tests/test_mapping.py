@@ -692,11 +692,12 @@ def test_a_bone_map_names_fingers_and_a_wrong_one_is_one_line():
         "thumb": ["LThumb"], "middle": ["LFingers"]}  # the index (LeftFingerBase, LFingers) gave it up
     assert hm.fingers["right"] == named["right"] and hm.convention.endswith("+map")
     for over, message in (
-        ({"left_index_1": "RFingers"}, "puts left_index_1 ('RFingers') where it is not below left_hand ('LeftHand')"),
-        ({"left_index_1": "LFingers", "left_index_2": "LeftFingerBase"}, "puts left_index_2 ('LeftFingerBase') where"),
+        ({"left_index_1": "RFingers"}, "puts left_index_1 on 'RFingers', but it is not below left_hand ('LeftHand')"),
+        ({"left_index_1": "LFingers", "left_index_2": "LeftFingerBase"},
+         "puts left_index_2 on 'LeftFingerBase', but it is not below left_index_1 ('LFingers')"),
         ({"left_index_1": "LFingers", "left_middle_1": "LFingers"}, "'LFingers' to left_middle_1 and to left_index_1"),
-        ({"left_thumb_1": "LeftHand"}, "puts left_thumb_1 ('LeftHand') where it is not below left_hand"),
-        ({"left_thumb_1": "Nope"}, "names bone 'Nope' for left_thumb_1, but the rig has no such bone"),
+        ({"left_thumb_1": "LeftHand"}, "puts left_thumb_1 on 'LeftHand', but it is not below left_hand"),
+        ({"left_thumb_1": "Nope"}, "puts left_thumb_1 on 'Nope', but bone 'Nope' is not in the rig"),
     ):
         with pytest.raises(MappingError) as ei:
             rig.map(over)

@@ -102,43 +102,49 @@ class Rig:
         hmap = map_humanoid(self.info, given or None, rig_name=self.name, source=source)
         if self.declared:
             hmap.convention = "vrm" + ("+map" if overrides else "")
-        for side, chains in self._declared_chains(hmap).items():
+        index = {n: i for i, n in enumerate(self.names)}
+        for side, chains in self._declared_chains(hmap, index).items():
             hmap.fingers[side] = chains
-        self._mapped_fingers(hmap, finger_map)
+        self._mapped_fingers(hmap, finger_map, index)
         for role, forearm in hmap.wrists.items():
             hmap.roles[role] = self._add_virtual(forearm, f"{self.names[forearm]} (wrist)")
         hmap.names = list(self.names)
         self.hmap = hmap
         return hmap
 
-    def _declared_chains(self, hmap: HumanoidMap) -> dict[str, dict[str, list[int]]]:
-        """Per side, the :attr:`declared_fingers` that are chains of this rig's bones below the
-        side's hand, each bone below the one before and in no other finger (sides with fewer than
-        two are left out)."""
-        index = {n: i for i, n in enumerate(self.names)}
-        info = self.info
+    def _off_chain(self, hmap: HumanoidMap, side: str, bones: list[int]) -> int:
+        """How many of ``bones`` (-1: no such bone) make a finger of ``side``'s hand: each below the
+        one before, the first below the hand (a hand bone of the rig's own). ``len(bones)``: all."""
+        hand = hmap.roles.get(f"{side}_hand")
+        if hand is None or f"{side}_hand" in hmap.wrists:
+            return 0
+        info, above = self.info, hand
+        for k, b in enumerate(bones):
+            if b < 0 or above not in info.ancestors(b):
+                return k
+            above = b
+        return len(bones)
+
+    def _declared_chains(self, hmap: HumanoidMap, index: dict[str, int]) -> dict[str, dict[str, list[int]]]:
+        """Per side, the :attr:`declared_fingers` that are fingers of its hand (:meth:`_off_chain`)
+        and share no bone with another (sides with fewer than two are left out)."""
         out = {}
         for side, fingers in self.declared_fingers.items():
-            hand = hmap.roles.get(f"{side}_hand")
-            if hand is None or f"{side}_hand" in hmap.wrists or side not in SIDES:
-                continue
             chains: dict[str, list[int]] = {}
             for finger, names in fingers.items():
                 bones = [index.get(n, -1) for n in names] if isinstance(names, list) else []
-                below = [hand, *bones]
                 taken = {b for c in chains.values() for b in c}
-                if finger in FINGERS and bones and not taken & set(bones) and all(
-                        b >= 0 and below[k] in info.ancestors(b) for k, b in enumerate(bones)):
+                if (finger in FINGERS and side in SIDES and bones and not taken & set(bones)
+                        and self._off_chain(hmap, side, bones) == len(bones)):
                     chains[finger] = bones
             if len(chains) >= 2:
                 out[side] = chains
         return out
 
-    def _mapped_fingers(self, hmap: HumanoidMap, finger_map: dict[str, str]) -> None:
-        """The fingers a bone map names (``left_index_1`` .. ``_3``), in place of those found: each
-        bone below the one before, the first below its hand, none in two fingers; else one
-        :class:`MappingError` line naming the bone."""
-        index = {n: i for i, n in enumerate(self.names)}
+    def _mapped_fingers(self, hmap: HumanoidMap, finger_map: dict[str, str], index: dict[str, int]) -> None:
+        """The fingers a bone map names (``left_index_1`` .. ``_3``), in place of those found: each a
+        finger of its hand (:meth:`_off_chain`), no bone in two; else one :class:`MappingError`
+        line naming the bone."""
         given: dict[int, str] = {}  # bone -> the finger key the map gave it
         if finger_map and not hmap.convention.endswith("+map"):
             hmap.convention += "+map"
@@ -147,24 +153,23 @@ class Rig:
                 keys = [f"{side}_{finger}_{k}" for k in (1, 2, 3) if f"{side}_{finger}_{k}" in finger_map]
                 if not keys:
                     continue
-                hand = hmap.roles.get(f"{side}_hand")
-                if hand is None or f"{side}_hand" in hmap.wrists:
-                    raise MappingError(f"{self.name}: --bone-map names {keys[0]} but the rig has no {side} hand bone")
-                chain, above = [], (f"{side}_hand", hand)
-                for key in keys:
-                    bone = finger_map[key]
-                    b = index.get(bone, -1)
-                    if b < 0:
-                        raise MappingError(f"{self.name}: --bone-map names bone '{bone}' for {key}, but the rig "
-                                           "has no such bone")
-                    if above[1] not in self.info.ancestors(b):
-                        raise MappingError(f"{self.name}: --bone-map puts {key} ('{bone}') where it is not below "
-                                           f"{above[0]} ('{self.names[above[1]]}')")
+                chain = [index.get(finger_map[key], -1) for key in keys]
+                ok = self._off_chain(hmap, side, chain)
+                if ok < len(chain):
+                    key, bone = keys[ok], finger_map[keys[ok]]
+                    if f"{side}_hand" not in hmap.roles or f"{side}_hand" in hmap.wrists:
+                        why = f"the rig has no {side} hand bone"
+                    elif chain[ok] < 0:
+                        why = f"bone '{bone}' is not in the rig"
+                    else:
+                        up = keys[ok - 1] if ok else f"{side}_hand"
+                        why = f"it is not below {up} ('{self.names[chain[ok - 1] if ok else hmap.roles[up]]}')"
+                    raise MappingError(f"{self.name}: --bone-map puts {key} on '{bone}', but {why}")
+                for key, b in zip(keys, chain):
                     if b in given:
-                        raise MappingError(f"{self.name}: --bone-map gives bone '{bone}' to {key} and to {given[b]}")
+                        raise MappingError(f"{self.name}: --bone-map gives bone '{finger_map[key]}' to {key} and to "
+                                           f"{given[b]}")
                     given[b] = key
-                    chain.append(b)
-                    above = (key, b)
                 fingers = hmap.fingers.setdefault(side, {})
                 for other in [f for f, c in fingers.items() if f != finger and set(c) & set(chain)]:
                     del fingers[other]  # the bones the map gives this finger are not another's
