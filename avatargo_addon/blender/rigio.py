@@ -196,7 +196,8 @@ def rig_from_object(arm: bpy.types.Object, name: str | None = None) -> Rig:
     declared, fingers = (_json_object(arm, key) for key in (DECLARED_KEY, DECLARED_FINGERS_KEY))
     return Rig(
         declared={r: b for r, b in declared.items() if isinstance(r, str) and b in index},
-        declared_fingers={side: {f: list(c) for f, c in chains.items() if isinstance(c, list)}
+        declared_fingers={side: {f: c for f, c in chains.items()
+                                 if isinstance(c, list) and all(isinstance(n, str) for n in c)}
                           for side, chains in fingers.items() if isinstance(chains, dict)},
         name=name or arm.name,
         names=names,
