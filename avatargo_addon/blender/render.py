@@ -178,18 +178,28 @@ def render_hand(blend: str, frames: list[int], side: str, labels: list[str] | No
 
 
 def _clear_view(arm, hand_bone: str, dev, centre, side: str) -> np.ndarray:
-    """A camera position looking at ``centre`` from the fingers' side of the handle, on a line of
-    sight the body leaves open (a ray from the camera must first meet the scene near the hand) and as
-    far from the other bones as can be."""
+    """A camera position looking at ``centre`` from the fingers' side of the handle: of 25 views
+    around that side, the one that sees the most fingertips (a ray from the camera to a fingertip
+    first meets the scene within 2 cm of it: no body part, no handle in front), then the one whose
+    line of sight to the hand passes farthest from the other bones."""
 
     scene = bpy.context.scene
     mwn = np.array(arm.matrix_world)
-    own = {hand_bone} | {c.name for c in arm.pose.bones[hand_bone].children_recursive}
+    hand = arm.pose.bones[hand_bone]
+    own = {hand_bone} | {c.name for c in hand.children_recursive}
     others = np.array([(mwn @ np.append(np.array(pb.head), 1.0))[:3] for pb in arm.pose.bones if pb.name not in own])
+    tips = [Vector(tuple((mwn @ np.append(np.array(pb.tail), 1.0))[:3]))
+            for pb in hand.children_recursive if not pb.children]
     c = np.array(centre)
     R = np.array(dev.to_3x3())
     fingers_side = -R[:, 0] if side == "right" else R[:, 0]
     depsgraph = bpy.context.evaluated_depsgraph_get()
+
+    def seen(origin: Vector, point: Vector, near: float) -> bool:
+        ray = point - origin
+        hit, loc, *_ = scene.ray_cast(depsgraph, origin, ray.normalized(), distance=ray.length + near)
+        return not hit or (loc - point).length <= near
+
     best, best_score = None, -np.inf
     for u in np.linspace(-1.0, 1.0, 5):
         for v in np.linspace(-1.0, 1.0, 5):
@@ -198,10 +208,11 @@ def _clear_view(arm, hand_bone: str, dev, centre, side: str) -> np.ndarray:
             cam_p = c + VIEW_DISTANCE * d
             seg = cam_p - c
             a = np.clip(((others - c) @ seg) / (seg @ seg), 0.0, 1.0)
-            score = float(np.min(np.linalg.norm(others - (c + a[:, None] * seg), axis=1)))
-            score -= 0.02 * abs(u) + 0.02 * abs(v)  # prefer the straight view when it is as clear
-            hit, loc, *_ = scene.ray_cast(depsgraph, Vector(tuple(cam_p)), Vector(tuple(-d)), distance=VIEW_DISTANCE)
-            if hit and (loc - centre).length > 0.09:
+            clearance = float(np.min(np.linalg.norm(others - (c + a[:, None] * seg), axis=1)))
+            origin = Vector(tuple(cam_p))
+            score = clearance - 0.02 * abs(u) - 0.02 * abs(v)  # the straight view when it is as good
+            score += sum(seen(origin, t, 0.02) for t in tips)  # each fingertip seen outweighs clearance
+            if not seen(origin, centre, 0.09):
                 score -= 10.0  # something stands between the camera and the hand
             if score > best_score:
                 best, best_score = cam_p, score
