@@ -71,6 +71,10 @@ BAD = {
         "# avatargo-log: 1\nt,device,class,px,py,pz,qw,qx,qy,qz,speed\n",
         ":2: unknown column(s): speed",
     ),
+    # a spreadsheet saving "CSV" where the list separator is not a comma
+    "semicolons": (HEADER.replace(",", ";") + "0;A;hmd;;0;0;0;1;0;0;0;1;;\n", ":2: the columns are separated by ';'"),
+    "tabs": (HEADER.replace(",", "\t") + "0\tA\thmd\t\t0\t0\t0\t1\t0\t0\t0\t1\t\t\n",
+             ":2: the columns are separated by tabs"),
     "bad_number": (HEADER + "0,A,hmd,,0,abc,0,1,0,0,0,1,,\n", ":3: column 'py': cannot parse 'abc' as a number"),
     "nan": (
         HEADER + "0,A,hmd,,0,0,0,1,0,0,0,1,,\n0.1,A,hmd,,nan,0,0,1,0,0,0,1,,\n",

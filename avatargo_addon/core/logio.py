@@ -364,6 +364,12 @@ def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bo
     header_line = i + 1
     header = [h.strip() for h in all_lines[i].split(",")]
     unknown = [h for h in header if h not in ALL_COLUMNS]
+    if len(header) == 1 and unknown:
+        sep = next((c for c in (";", "\t", "|") if c in header[0]), None)
+        if sep is not None:  # a spreadsheet's "CSV" in a locale whose list separator is not a comma
+            shown = {"\t": "tabs"}.get(sep, f"'{sep}'")
+            raise _fail(path, header_line,
+                        f"the columns are separated by {shown}: a tracker log separates them by commas")
     if unknown:
         raise _fail(path, header_line, f"unknown column(s): {', '.join(unknown)} (known: {', '.join(ALL_COLUMNS)})")
     missing = [c for c in REQUIRED_COLUMNS if c not in header]
