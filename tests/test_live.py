@@ -772,4 +772,4 @@ def test_retarget_log_on_a_constrained_armature_in_the_scene_mutes_and_reports(a
     assert any(s.action.name == "the user's own" for t in arm.animation_data.nla_tracks for s in t.strips)
     out = capfd.readouterr()
     text = out.out + out.err
-    assert "muted 1 constraints" in text and "kept its action" in text, text[-2000:]
+    assert "muted 1 constraint that" in text and "kept its action" in text, text[-2000:]

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 
 import bpy
@@ -122,18 +123,38 @@ def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options
                   dev_q=sv.dev_q, timings=timings)
 
 
+#: muted constraints or drivers listed one by one on stderr and in the panel; more are summed up
+LISTED_CHANGES = 6
+
+
+def _some(bones: list[str]) -> str:
+    """``"N bones: A, B, C and K more (all in the report's rig_changes)"``."""
+    shown = ", ".join(bones[:LISTED_CHANGES])
+    more = len(bones) - LISTED_CHANGES
+    tail = f" and {more} more (each in the report's rig_changes)" if more > 0 else ""
+    return f"{len(bones)} bone{'s' if len(bones) > 1 else ''}: {shown}{tail}"
+
+
 def describe_changes(changes: dict) -> list[str]:
     """One line per change :func:`run` made on the rig (its report's ``rig_changes``), for stderr and
     the panel alike."""
     out = []
     muted = changes.get("muted_constraints") or []
     if muted:
-        out.append(f"muted {len(muted)} constraints that would override the pose: "
-                   + ", ".join(f"{m['bone']}: {m['constraint']} ({m['type']})" for m in muted))
+        what = f"muted {len(muted)} constraint{'s' if len(muted) > 1 else ''} that would override the pose"
+        if len(muted) <= LISTED_CHANGES:
+            out.append(f"{what}: " + ", ".join(f"{m['bone']}: {m['constraint']} ({m['type']})" for m in muted))
+        else:  # a generated control rig (Rigify: about a hundred): the kinds and the bones, the rest in the report
+            kinds = Counter(m["constraint"] for m in muted).most_common()
+            out.append(f"{what} ({', '.join(f'{n} {k}' for k, n in kinds)}) on "
+                       + _some(list(dict.fromkeys(m["bone"] for m in muted))))
     drivers = changes.get("muted_drivers") or []
     if drivers:
-        out.append(f"muted {len(drivers)} drivers that would override the pose: "
-                   + ", ".join(f"{d['bone']} {d['channel']}" for d in drivers))
+        what = f"muted {len(drivers)} driver{'s' if len(drivers) > 1 else ''} that would override the pose"
+        if len(drivers) <= LISTED_CHANGES:
+            out.append(f"{what}: " + ", ".join(f"{d['bone']} {d['channel']}" for d in drivers))
+        else:
+            out.append(f"{what}, on " + _some(list(dict.fromkeys(d["bone"] for d in drivers))))
     if changes.get("pose_position"):
         out.append("the armature showed its rest position: set to Pose Position")
     if changes.get("kept_action"):
