@@ -363,6 +363,8 @@ def test_cli_live_fast_prints_statistics_and_records_a_log_that_retargets(cmu_lo
     r = run_cli("live", RIGS["mixamo"], "--replay", cmu_log_path, "--fast", "--record", str(rec))
     assert r.returncode == 0, r.stderr
     assert "ticks (" in r.stdout and "tick median" in r.stdout and "calibrated: scale" in r.stdout
+    assert "Blender's evaluation of the pose after the capture: the solve's end effectors within 0.0" in r.stdout
+    assert "warning:" not in r.stdout, r.stdout  # a clean log on a clean rig: nothing to warn of
     assert "baked as 'AvatarGo take 1" in r.stdout
     log = read_log(str(rec), require_full_set=True)
     src = read_log(cmu_log_path)

@@ -702,3 +702,31 @@ def test_a_bone_map_names_fingers_and_a_wrong_one_is_one_line():
         with pytest.raises(MappingError) as ei:
             rig.map(over)
         assert message in str(ei.value) and "\n" not in str(ei.value), str(ei.value)
+
+
+@pytest.mark.parametrize("case", ["as named", "mirrored", "mirrored, feet that point down"])
+def test_sides_come_from_where_the_limbs_stand(case):
+    """The limbs named left standing on the character's right (a mirrored rig) swap sides, roles
+    and fingers alike; a rig whose feet give no forward keeps its names."""
+    from avatargo_addon.core.humanoid import sides_by_place
+
+    keys, info = build(CONV["unity"])
+    heads, tails = info.heads.copy(), info.tails.copy()
+    if case != "as named":
+        heads[:, 0] *= -1.0
+        tails[:, 0] *= -1.0
+    if case.endswith("point down"):  # no toes, and a foot bone's tail straight below its head
+        for side in ("left", "right"):
+            foot, toes = keys.index(f"{side}_foot"), keys.index(f"{side}_toes")
+            tails[foot] = heads[foot] - (0.0, 0.0, 0.05)
+            heads[toes] = tails[toes] = heads[foot] - (0.0, 0.0, 0.05)
+    info = BoneInfo(info.names, info.parents, heads, tails)
+    hm = map_humanoid(info)
+    swapped = sides_by_place(info, hm)
+    assert swapped == (case == "mirrored") == hm.mirrored
+    got = {r: keys[i] for r, i in hm.roles.items()}
+    mirror = {"left": "right", "right": "left"} if swapped else {"left": "left", "right": "right"}
+    for side in ("left", "right"):
+        for r in ("upper_leg", "foot", "upper_arm", "hand"):
+            assert got[f"{side}_{r}"] == f"{mirror[side]}_{r}", (side, r, got)
+        assert keys[hm.fingers[side]["index"][0]] == f"{mirror[side]}_index1"

@@ -327,6 +327,66 @@ def test_rig_variants_are_where_the_solve_puts_them_in_blender(variant, cmu_log_
     assert rep["frames"] > 300
 
 
+@pytest.mark.parametrize("mirror", [(-1.0, 1.0, 1.0), (1.0, -1.0, 1.0)], ids=["across X", "across Y"])
+def test_a_mirrored_rig_follows_the_user_side_by_side(mirror, cmu_log_path, tmp_path):
+    """A rig mirrored by a negative scale has its bones named left on its right. The user walks
+    into it and meets the hand on the avatar's left, so that hand (named RightHand) follows the
+    left controller: it stays about the walk-in's offset from it through the take (in Blender, as
+    the .blend's device empties and bones are evaluated), the tracking is as close as the rig's
+    unmirrored, and stderr and the report say so."""
+    plain = _retarget(_save_fresh("mixamo", tmp_path / "plain.blend"), cmu_log_path, tmp_path, "plain")
+    arm = _fresh("mixamo")
+    arm.scale = mirror
+    path = _save(tmp_path / "mirrored.blend")
+    out, rep_path = tmp_path / "mirrored_out.blend", tmp_path / "mirrored.json"
+    r = run_cli("retarget", path, cmu_log_path, "-o", str(out), "--report", str(rep_path))
+    assert r.returncode == 0, r.stderr
+    rep = json.loads(rep_path.read_text())
+    assert rep["mapping"]["mirrored"] and "a mirrored rig" in r.stderr
+    assert rep["mapping"]["bones"]["left_hand"] == "mixamorig:RightHand", rep["mapping"]["bones"]
+    assert not plain["mapping"]["mirrored"]
+    for eff in ("left_wrist", "right_wrist", "left_ankle", "right_ankle", "head"):
+        assert rep["residual_cm"][eff]["mean"] <= plain["residual_cm"][eff]["mean"] + 0.1, (eff, rep["residual_cm"])
+    _assert_blender_agrees(rep)
+    bpy.ops.wm.open_mainfile(filepath=str(out))
+    arm = next(o for o in bpy.data.objects if o.type == "ARMATURE")
+    empty = {side: next(o for o in bpy.data.objects if o.name.startswith(f"AG {side}_hand "))
+             for side in ("left", "right")}
+    scene = bpy.context.scene
+    gaps = {side: [] for side in empty}
+    for f in range(1, scene.frame_end + 1, 10):
+        scene.frame_set(f)
+        for side, bone in (("left", "mixamorig:RightHand"), ("right", "mixamorig:LeftHand")):
+            hand = arm.matrix_world @ arm.pose.bones[bone].head
+            gaps[side].append((hand - empty[side].matrix_world.translation).length)
+    for side, g in gaps.items():  # the exact offset, controller to wrist, is 7-16 cm: constant, whatever the pose
+        assert max(g) < 0.25 and np.ptp(g) < 0.02, (side, min(g), max(g))
+
+
+def test_live_on_a_mirrored_rig_says_so_and_keeps_saying_it_after_the_t_pose(cmu_log_path, tmp_path):
+    """``avatargo live`` prints the session's warnings as they come (what the panel lists): the
+    applied scale and the swapped sides, which stay among the warnings after the T-pose resets
+    them; and Blender's evaluation after the capture."""
+    from avatargo_addon.blender.live import run_headless
+
+    arm = _fresh("mixamo")
+    arm.scale = (-1.0, 1.0, 1.0)
+    path = _save(tmp_path / "mirrored.blend")
+    lines: list[str] = []
+    res = run_headless(path, cmu_log_path, fast=True, out=lines.append)
+    printed = "\n".join(lines)
+    assert "warning: mh_mixamo: object scale (-1.0, 1.0, 1.0) applied to the armature" in printed, printed
+    assert "warning: mh_mixamo: its bones named left stand on its right (a mirrored rig)" in printed, printed
+    s = res["driver"].session
+    assert s.calib is not None and any("a mirrored rig" in w for w in s.warnings), s.warnings
+    assert "Blender's evaluation of the pose after the capture: the solve's end effectors within 0.0" in printed
+
+
+def _save_fresh(rig: str, path) -> str:
+    _fresh(rig)
+    return _save(path)
+
+
 def _left_posed(arm):
     """A rig saved in a pose (an animator's last pose): a spine bone moved up 8 cm, a forearm
     scaled, a clavicle turned; its mesh deforms with them."""

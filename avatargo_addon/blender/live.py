@@ -70,13 +70,13 @@ class Driver:
             raise AvatarGoError(f"{arm.name}: pose bones and bones differ in order; re-import the rig")
         scale_note = rigio.apply_object_scale(arm)
         rig = rigio.rig_from_object(arm)
-        rig.map(mapping_overrides(arm))
+        mirrored = rig.map(mapping_overrides(arm)).mirrored_note()
         self.arm = arm
         self.arm_name = arm.name
         self.period = period
         self.session = Session(rig, compute_tpose(rig), source, opts, _basis_now(arm))
-        if scale_note:
-            self.session.warnings.append(f"{arm.name}: {scale_note}")
+        self.session.notes = [f"{arm.name}: {note}" for note in (scale_note, mirrored) if note]
+        self.session.warnings = list(self.session.notes)
         self.muted: dict = {}  # what rigio.take_over switched off while driving (restored on stop)
         self.start_matrix = arm.matrix_world.copy()
         ad = arm.animation_data
@@ -376,6 +376,7 @@ def run_headless(
     first_seen = None
     steps = [(k, v) for k, v in (("tpose", tpose_at), ("capture", capture_at)) if v is not None]
     status = ""
+    said: set[str] = set()  # the session's warnings printed so far (each once, as it comes)
     try:
         while ticks is None or n < ticks:
             if fast:
@@ -392,6 +393,10 @@ def run_headless(
                 first_seen = float(s.rings.newest_times().max())
                 # the steps at their times from the first sample (the presses of a sender without them)
                 s.pending.extend((k, first_seen + v) for k, v in steps)
+            for w in s.warnings:
+                if w not in said:
+                    said.add(w)
+                    out(f"t={s.now():.2f} s: warning: {w}")
             if s.phase != phase:
                 phase = s.phase
                 out(f"t={s.now():.2f} s: {s.message}")
@@ -428,6 +433,9 @@ def run_headless(
         out(f"VMC {source.host}:{source.port}: {source.datagrams} datagrams, {source.malformed} malformed, "
             f"{source.unknown} messages of other addresses; device poses "
             f"{'raw (/Local)' if source.raw and all(source.raw.get(d.serial) for d in source.devices) else 'as sent'}")
+    if driver.check is not None:
+        w = driver.check["worst"]
+        out(f"Blender's evaluation of the pose after the capture: the solve's end effectors within {w['mm']:.3f} mm")
     if s.calib is not None:
         out(
             f"calibrated: scale {s.calib.scale:.4f}, T-pose at {s.calib.t_tpose:.2f} s, "

@@ -53,7 +53,9 @@ class AVATARGO_OT_map_bones(bpy.types.Operator):
             return {"FINISHED"}
         fill_roles(arm, mapping)
         arm["avatargo_mapping"] = json.dumps(mapping)
-        self.report({"INFO"}, f"{arm.name}: mapped as {hmap.convention}")
+        note = hmap.mirrored_note()
+        self.report({"WARNING" if note else "INFO"},
+                    f"{arm.name}: mapped as {hmap.convention}" + (f"; {note}" if note else ""))
         return {"FINISHED"}
 
 

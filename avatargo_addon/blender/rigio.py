@@ -319,7 +319,9 @@ def apply_object_scale(arm: bpy.types.Object) -> str | None:
     sv = np.linalg.svd(lin, compute_uv=False)
     if np.linalg.det(lin) > 0 and sv.max() - sv.min() <= 1e-6 * sv.max():
         return None
-    what = f"object scale {tuple(round(float(x), 4) for x in arm.matrix_world.to_scale())}"
+    # its own scale as the user typed it; a parent's as the world matrix has it (a mirror shows as -1 on every axis)
+    scale = arm.scale if arm.parent is None else arm.matrix_world.to_scale()
+    what = f"object scale {tuple(round(float(x), 4) for x in scale)}"
     if arm.parent is not None:
         keep = arm.matrix_world.copy()
         arm.parent = None

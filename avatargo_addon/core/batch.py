@@ -158,6 +158,8 @@ def solve_log(inputs: Inputs, rig: Rig, opts: Options, timings: dict[str, float]
              f"eye height {tpose.eye_height:.3f} m")
     for role, how in hmap.inferred.items():
         opts.say(f"rig {rig.name}: {role} inferred: {how}")
+    if hmap.mirrored_note():
+        opts.say(f"rig {rig.name}: {hmap.mirrored_note()}")
     opts.say(f"rig {rig.name}: the floor from {tpose.floor_rule}; the eyes from {tpose.eye_rule}")
 
     t = time.perf_counter()
@@ -323,7 +325,7 @@ def make_report(solved: Solved, log_path: str, opts: Options) -> dict:
         "mapping": {"convention": solved.hmap.convention, "bones": solved.hmap.as_names(),
                     "fingers": {side: {f: [solved.hmap.names[b] for b in c] for f, c in chains.items()}
                                 for side, chains in solved.hmap.fingers.items() if chains},
-                    "inferred": dict(solved.hmap.inferred)},
+                    "inferred": dict(solved.hmap.inferred), "mirrored": solved.hmap.mirrored},
         "avatar": {"floor_rule": solved.tpose.floor_rule, "eye_rule": solved.tpose.eye_rule,
                    "eye_height_m": round(solved.tpose.eye_height, 5)},
         "residual_cm": {EFFECTOR_OF[r]: _stats_cm(res[r]) for r in DEVICE_ROLES},

@@ -249,9 +249,19 @@ class HumanoidMap:
     wrists: dict[str, int] = field(default_factory=dict)
     #: the spine chain's neck bones (:func:`is_neck`), bottom up
     necks: list[int] = field(default_factory=list)
+    #: the bones named left stand on the character's right (a mirrored rig): the sides were swapped
+    #: (:func:`sides_by_place`)
+    mirrored: bool = False
 
     def name(self, role: str) -> str:
         return self.names[self.roles[role]]
+
+    def mirrored_note(self) -> str | None:
+        """The line stderr and the panel give a rig whose sides :func:`sides_by_place` swapped."""
+        if not self.mirrored:
+            return None
+        return ("its bones named left stand on its right (a mirrored rig): they follow your right hand and foot, "
+                "and those named right your left")
 
     def as_names(self) -> dict[str, str]:
         """role -> bone name, the rig's own bones only (not the wrists a hand role stands for)."""
@@ -810,6 +820,53 @@ def map_humanoid(info: BoneInfo, overrides: dict[str, str] | None = None, rig_na
     fingers = {side: _fingers(info, best[f"{side}_hand"]) for side in SIDES if f"{side}_hand" in best}
     return HumanoidMap(roles=best, spine_chain=chain, fingers=fingers, convention=best_conv, names=list(info.names),
                        inferred=inferred, wrists=wrists, necks=necks)
+
+
+#: a side is swapped only when the limbs named left stand this share of a leg's length on the right
+MIRRORED_MIN_LEG_SHARE = 0.1
+
+
+def _other_side(key: str) -> str:
+    for a, b in (("left", "right"), ("right", "left")):
+        if key == a or key.startswith(a + "_"):
+            return b + key[len(a):]
+    return key
+
+
+def sides_by_place(info: BoneInfo, hmap: HumanoidMap) -> bool:
+    """Give the sides by where the limbs stand, not by their names: when the legs and the arms
+    named left both stand on the character's right (a rig mirrored by a negative scale, or one
+    named from the viewer's side), swap every sided role, finger and wrist, so that the user's
+    left hand drives the hand on the avatar's left, the one it meets when walking in. The
+    character's right is its forward (heel to toes: toes joints, else the feet's tails) crossed
+    with up. Returns whether it swapped; a rig whose feet give no forward is left as named."""
+    r = hmap.roles
+    ends = [(r[f"{s}_foot"], r.get(f"{s}_toes")) for s in SIDES if f"{s}_foot" in r]
+    fwd = np.zeros(3)
+    for foot, toes in ends:
+        fwd += (info.heads[toes] if toes is not None else info.tails[foot]) - info.heads[foot]
+    fwd[2] = 0.0
+    legs = [r.get(f"{s}_{b}") for s in SIDES for b in ("upper_leg", "foot")]
+    arms = [r.get(f"{s}_{b}") for s in SIDES for b in ("upper_arm", "lower_arm")]
+    if any(b is None for b in legs + arms):
+        return False
+    leg = float(np.linalg.norm(info.heads[legs[0]] - info.heads[legs[1]]))  # the left hip to its ankle
+    if leg <= 0.0 or np.linalg.norm(fwd) < MIRRORED_MIN_LEG_SHARE * leg:
+        return False
+    right = np.cross(fwd / np.linalg.norm(fwd), (0.0, 0.0, 1.0))
+
+    def left_on_right(pair: list) -> bool:  # (left upper, left lower, right upper, right lower)
+        d = info.heads[pair[0]] + info.heads[pair[1]] - info.heads[pair[2]] - info.heads[pair[3]]
+        return float(d @ right) > 2.0 * MIRRORED_MIN_LEG_SHARE * leg
+
+    if not (left_on_right(legs) and left_on_right(arms)):
+        return False
+    hmap.roles = {_other_side(k): v for k, v in hmap.roles.items()}
+    hmap.inferred = {_other_side(k): v for k, v in hmap.inferred.items()}
+    hmap.wrists = {_other_side(k): v for k, v in hmap.wrists.items()}
+    hmap.fingers = {_other_side(k): v for k, v in hmap.fingers.items()}
+    hmap.mirrored = True
+    return True
 
 
 #: each role above the next in a humanoid's hierarchy: (upper, lower)

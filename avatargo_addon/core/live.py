@@ -133,6 +133,9 @@ class Session:
         self.phase = "devices"
         self.message = "Stand in a T-pose and press a trigger (or the T-pose button)"
         self.warnings: list[str] = []
+        #: what the session says of the rig itself (a scale applied, its sides swapped): kept in the
+        #: warnings through every T-pose
+        self.notes: list[str] = []
         self.stats = Stats()
         self.rings = DeviceRings(len(source.devices))
         self.press = PressDetector()
@@ -272,7 +275,7 @@ class Session:
         self._capture = None
         self.driving = False
         self.phase = "walk_in"
-        self.warnings = list(ident.warnings) + self.press.found.messages()  # presses lost so far
+        self.warnings = [*self.notes, *ident.warnings, *self.press.found.messages()]  # presses lost so far
         self._show_mannequin()
         self.message = (f"Scale {placement.scale:.3f}: walk into the avatar, match its pose, "
                         "then press a trigger (or Capture)")

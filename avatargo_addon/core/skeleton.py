@@ -13,7 +13,7 @@ import numpy as np
 
 from . import rotations as rq
 from .errors import MappingError
-from .humanoid import FINGER_ROLES, FINGERS, SIDES, BoneInfo, HumanoidMap, map_humanoid
+from .humanoid import FINGER_ROLES, FINGERS, SIDES, BoneInfo, HumanoidMap, map_humanoid, sides_by_place
 
 UP = np.array([0.0, 0.0, 1.0])
 
@@ -106,6 +106,7 @@ class Rig:
         for side, chains in self._declared_chains(hmap, index).items():
             hmap.fingers[side] = chains
         self._mapped_fingers(hmap, finger_map, index)
+        sides_by_place(self.info, hmap)
         for role, forearm in hmap.wrists.items():
             hmap.roles[role] = self._add_virtual(forearm, f"{self.names[forearm]} (wrist)")
         hmap.names = list(self.names)
