@@ -13,9 +13,10 @@ from avatargo_addon.core.skeleton import compute_tpose
 from avatargo_addon.core.solve import _limb_bend, _limb_reach, prepare, solve
 from avatargo_addon.core.synth import T_PRESS1, T_PRESS2
 
-# The original's simulator layout (Unity: x right, y up, z forward) -> Blender (x, z, y)
+# The original's simulator layout (Unity: x right, y up, z forward) -> Blender (x, z, y), with the
+# foot trackers where a puck strapped on an instep is (10 cm up; the simulator's lie at 2 cm, on the floor)
 UNITY = {"hmd": ("hmd", (0, 1.75, 0.1)), "cl": ("controller", (-0.8, 1.5, 0)), "cr": ("controller", (0.8, 1.5, 0)),
-         "tw": ("tracker", (0, 1.0, -0.25)), "tl": ("tracker", (-0.2, 0.02, 0.3)), "tr": ("tracker", (0.2, 0.02, 0.3))}
+         "tw": ("tracker", (0, 1.0, -0.25)), "tl": ("tracker", (-0.2, 0.1, 0.3)), "tr": ("tracker", (0.2, 0.1, 0.3))}
 EXPECT = {"head": "hmd", "left_hand": "cl", "right_hand": "cr", "waist": "tw", "left_foot": "tl", "right_foot": "tr"}
 
 
@@ -60,6 +61,20 @@ def test_devices_beyond_the_six_are_left_out_and_named(extra, yaw):
     want = rq.qrot(q, np.array([0, 1.0, 0]))
     assert np.degrees(np.arccos(np.clip(ident.forward @ want, -1, 1))) < 5.0
     assert len(ident.warnings) == 1 and all(d in ident.warnings[0] for d in extra), ident.warnings
+
+
+@pytest.mark.parametrize("floor_m", [-0.3, -0.15, 0.0, 0.1, 0.4])
+def test_the_floor_comes_from_the_feet_when_the_logs_is_not_the_users(floor_m):
+    """The user's floor ``floor_m`` from the log's: believed while the foot trackers sit where
+    trackers on feet do above the log's floor (0.03-0.25 m), else found 0.1 m below them."""
+    pts = {d: (c, p + np.array([0.0, 0.0, floor_m]), q) for d, (c, p, q) in layout(30).items()}
+    ident = identify_roles(pts)
+    assert ident.roles == EXPECT
+    believed = -0.07 <= floor_m <= 0.15  # the feet 0.1 m above the user's floor
+    said = [w for w in ident.warnings if "the floor is taken 0.1 m below them" in w]
+    assert bool(said) != believed, ident.warnings
+    assert ident.floor == pytest.approx(0.0 if believed else floor_m)
+    assert ident.hmd_height == pytest.approx(1.75 + (floor_m if believed else 0.0))  # believed: a taller user
 
 
 def test_role_hints_are_cross_checked():

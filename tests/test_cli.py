@@ -284,3 +284,38 @@ def test_a_spare_tracker_on_the_desk_is_left_out_and_named(tmp_path, cmu_log_pat
     assert "1 device(s) beyond the six, not used: LHR-DESK (tracker, 0.75 m high)" in r.stderr, r.stderr
     assert desk["roles"] == {r_: d for d, r_ in truth.items()}
     assert abs(desk["calibration"]["yaw"] - six["calibration"]["yaw"]) < 1e-3
+
+
+@pytest.mark.parametrize("off_m", [-0.15, 0.05, 0.2])
+def test_a_floor_that_is_not_the_users_is_found_from_the_feet(cmu_log_path, tmp_path, off_m):
+    """SteamVR's floor off by ``off_m`` (every device that much higher: the floor measured low).
+    Within a foot tracker's height range the log's floor is kept and the scale follows it (a taller
+    or shorter user). Beyond it the floor is taken below the foot trackers, stderr and the report
+    say so, the avatar scales within 3 % of the true floor's and stands on the user's floor: its
+    ankles, where the tool shows it to be walked into, that much higher."""
+    def lift(f, cols):
+        i = cols.index("py")
+        f[i] = repr(float(f[i]) + off_m)
+        return f
+
+    shifted = tmp_path / "shifted.csv"
+    rewrite_log(cmu_log_path, shifted, lift)
+    runs = {}
+    for name, log in (("true", cmu_log_path), ("shifted", str(shifted))):
+        out, rep = tmp_path / f"{name}.blend", tmp_path / f"{name}.json"
+        r = run_cli("retarget", RIGS["mixamo"], log, "-o", str(out), "--report", str(rep))
+        assert r.returncode == 0, r.stderr
+        runs[name] = (r.stderr, json.loads(rep.read_text()))
+    (_, true), (stderr, got) = runs["true"], runs["shifted"]
+    moved = abs(off_m) > 0.12  # the synthesised performer's foot trackers sit 12-14 cm above its floor
+    said = [w for w in got["warnings"] if "the floor is taken" in w]
+    assert bool(said) == moved and ("the floor is taken" in stderr) == moved, got["warnings"]
+    assert not [w for w in true["warnings"] if "floor" in w]
+    ratio = got["scale"] / true["scale"]
+    if moved:
+        assert abs(ratio - 1.0) < 0.03, ratio  # the feet say where the floor is to a few cm
+        for foot in ("left_foot", "right_foot"):
+            lifted = got["mannequin"][foot][2] - true["mannequin"][foot][2]
+            assert abs(lifted - off_m) < 0.05, (foot, lifted)
+    else:  # the log's floor is believed: a user that much taller
+        assert abs(ratio - (1.0 + off_m / (true["scale"] * true["avatar"]["eye_height_m"]))) < 0.01, ratio

@@ -52,8 +52,10 @@ class Identification:
     roles: dict[str, str]  # role -> device id
     forward: np.ndarray  # user's forward, horizontal unit
     normal: np.ndarray  # oriented plane normal
-    hmd_height: float
+    hmd_height: float  # above the floor
     warnings: list[str] = field(default_factory=list)
+    #: the floor's height in the log's space (0: SteamVR's floor; see :func:`floor_from_feet`)
+    floor: float = 0.0
 
 
 def identify_roles(
@@ -79,6 +81,30 @@ def identify_roles(
             hmd_height=float(p_h[2]),
             warnings=[f"the T-pose geometry was not usable ({exc}); using the roles named in the log"],
         )
+
+
+#: a foot tracker (strapped on the instep or the ankle) has its centre this high above the floor,
+#: in metres: the puck's half-height over an instep (about 7 cm) or an ankle (about 8-10 cm, Drillis
+#: and Contini's 0.039 of stature for the ankle joint, plus the strap and the puck). Outside the
+#: range the floor the log gives is not the one the user stands on (SteamVR's Room Setup measured it
+#: elsewhere, or the play space moved): the floor is then taken FOOT_TRACKER_HEIGHT_M below the
+#: foot trackers, and the run says so.
+FOOT_TRACKER_RANGE_M = (0.03, 0.25)
+FOOT_TRACKER_HEIGHT_M = 0.1
+
+
+def floor_from_feet(feet_z: list[float]) -> tuple[float, str | None]:
+    """The floor's height from the foot trackers' heights at the T-pose: SteamVR's floor (0) while
+    they sit where trackers on feet sit above it (:data:`FOOT_TRACKER_RANGE_M`), else
+    :data:`FOOT_TRACKER_HEIGHT_M` below them, with the warning that says so."""
+    z = float(np.mean(feet_z))
+    lo, hi = FOOT_TRACKER_RANGE_M
+    if lo <= z <= hi:
+        return 0.0, None
+    floor = z - FOOT_TRACKER_HEIGHT_M
+    return floor, (f"T-pose: the foot trackers are {z:+.2f} m from the log's floor (trackers on the feet sit "
+                   f"{lo:g}-{hi:g} m above it): the floor is taken {FOOT_TRACKER_HEIGHT_M:g} m below them, "
+                   f"{floor:+.2f} m from the log's (recalibrate the floor in SteamVR's Room Setup)")
 
 
 #: devices beyond the six (a spare tracker on the desk, a chest or knee tracker, a third controller)
@@ -199,7 +225,13 @@ def _identify_geometric(
             warnings.append(
                 f"device {d}: the log says '{hint}', the T-pose geometry says '{got or 'unused'}'; using the geometry"
             )
-    return Identification(roles=roles, forward=fwd, normal=n, hmd_height=h, warnings=warnings)
+    floor, floor_warning = floor_from_feet([zs[roles["left_foot"]], zs[roles["right_foot"]]])
+    if floor_warning:
+        warnings.append(floor_warning)
+        if h - floor < 0.8:
+            raise CalibrationError(f"T-pose: the HMD is {h - floor:.2f} m above the foot trackers' floor; "
+                                   "stand up straight")
+    return Identification(roles=roles, forward=fwd, normal=n, hmd_height=h - floor, warnings=warnings, floor=floor)
 
 
 @dataclass
@@ -237,7 +269,7 @@ def place_avatar(
     yaw = float(np.arctan2(f0[0] * f1[1] - f0[1] * f1[0], f0[0] * f1[0] + f0[1] * f1[1]))
     anchor = np.array([tpose.eye[0], tpose.eye[1], tpose.floor])
     hp = hmd_pos if hmd_pos is not None else np.zeros(3)
-    centre = np.array([hp[0], hp[1], 0.0])
+    centre = np.array([hp[0], hp[1], ident.floor])
     return Placement(scale=s, yaw=yaw, centre=centre, anchor=anchor)
 
 
