@@ -72,6 +72,10 @@ ROLE_JOINTS = {
 #: convention, deliberately not the tool's estimate: the two differ by a few per cent, as a real
 #: skeleton and a real person's eyes do.
 EYE_ALONG, EYE_FORWARD, HEAD_TOP_M = 0.5, 0.085, 0.17
+#: a foot tracker strapped on the instep has its centre at least this high above the floor (the
+#: puck's half-height over the top of a foot); a skeleton with low ankles (DeepMimic's, 3-4 cm) has
+#: its trackers raised to it
+FOOT_TRACKER_MIN_Z = 0.05
 #: the HMD's seeded fit error on the face (mm, per axis, standard deviation)
 HMD_FIT_MM = 4.0
 
@@ -218,6 +222,7 @@ def _mounts(rng: np.random.Generator, pf: Performer, hmd_fit_mm: float,
         m[f"{side}_hand"] = (c_w - R @ c_dev, tilt(rq.qfrommat(R), 3.0))
         # foot tracker on the instep, looking along the foot
         pos = U(0.06, 0.12) * fwd + U(-0.015, 0.03) * _UP + sgn * rng.normal(0, 0.008) * right
+        pos[2] = max(pos[2], FOOT_TRACKER_MIN_Z - pf.tpose[pf.joint[f"{side}_foot"]][2])  # on the foot, not the floor
         m[f"{side}_foot"] = (pos, tilt(frame(fwd, _UP), 8.0))
     # waist tracker on the lower back, facing backwards
     pos = -U(0.10, 0.14) * fwd + U(-0.05, 0.03) * _UP + rng.normal(0, 0.008) * right
