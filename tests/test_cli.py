@@ -7,7 +7,7 @@ from conftest import CMU_CLIP, NON_HUMANOID, RIGS, run_cli
 from test_logio import BAD, HEADER
 
 from avatargo_addon.core.logio import read_log
-from avatargo_addon.core.synth import T_BLEND0, T_WALK0
+from avatargo_addon.core.synth import T_BLEND0, T_PRESS1, T_PRESS2, T_WALK0
 
 CONVENTION = {"mixamo": "mixamo", "unreal": "unreal", "cmu": "cmu", "default": "makehuman"}
 
@@ -319,3 +319,36 @@ def test_a_floor_that_is_not_the_users_is_found_from_the_feet(cmu_log_path, tmp_
             assert abs(lifted - off_m) < 0.05, (foot, lifted)
     else:  # the log's floor is believed: a user that much taller
         assert abs(ratio - (1.0 + off_m / (true["scale"] * true["avatar"]["eye_height_m"]))) < 0.01, ratio
+
+
+def test_a_log_in_unix_time_retargets_as_one_from_zero(cmu_log_path, tmp_path):
+    """A recorder of one's own that writes ``time.time()``: the same take in Unix seconds gives the
+    same calibration and residuals; ``--tpose-at`` counts from its first sample as well as in its
+    own clock; Unix milliseconds are one line."""
+    def clock(offset, scale=1.0):
+        def edit(f, cols):
+            i = cols.index("t")
+            f[i] = f"{float(f[i]) * scale + offset:.6f}"
+            return f
+        return edit
+
+    unix, ms = tmp_path / "unix.csv", tmp_path / "ms.csv"
+    rewrite_log(cmu_log_path, unix, clock(1_781_683_200.0))
+    rewrite_log(cmu_log_path, ms, clock(1_781_683_200_000.0, 1000.0))
+    reps = {}
+    for name, log, extra in (("zero", cmu_log_path, ()), ("unix", str(unix), ()),
+                             ("given", str(unix), ("--tpose-at", str(T_PRESS1), "--capture-at", str(T_PRESS2)))):
+        rep = tmp_path / f"{name}.json"
+        r = run_cli("retarget", RIGS["mixamo"], log, "-o", str(tmp_path / f"{name}.bvh"), "--report", str(rep),
+                    "--no-fingers", "-q", *extra)
+        assert r.returncode == 0, r.stderr
+        reps[name] = json.loads(rep.read_text())
+    for name in ("unix", "given"):
+        got, want = reps[name], reps["zero"]
+        assert abs(got["scale"] - want["scale"]) < 1e-3 and got["frames"] == want["frames"], name
+        assert got["calibration"]["roles"] == want["calibration"]["roles"]
+        for eff, v in want["residual_cm"].items():
+            assert abs(got["residual_cm"][eff]["mean"] - v["mean"]) < 0.05, (name, eff)
+    r = run_cli("retarget", RIGS["mixamo"], str(ms), "-o", str(tmp_path / "ms.bvh"), "-q")
+    assert r.returncode == 2 and "not a time in seconds (milliseconds?)" in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1

@@ -389,6 +389,11 @@ def calibrate(
     """Run the whole walk-in on a recorded log: presses -> roles, scale, placement -> offsets."""
     check_offsets_mode(mode)
     log.require_full_set()
+    # times given on the command line are the log's; a log whose clock did not start with the take
+    # (Unix time, a recorder's uptime) also takes them from its first sample, which its own times never are
+    span = log.t1 - log.t0
+    t_tpose, t_capture = (t + log.t0 if t is not None and log.t0 > span and 0.0 <= t <= span else t
+                          for t in (t_tpose, t_capture))
     if t_tpose is None and t_capture is None and "tpose_at" in log.meta and "capture_at" in log.meta:
         # a live recording names the moments its session calibrated at (buttons or triggers)
         try:
@@ -425,7 +430,8 @@ def calibrate(
     for name, t in (("T-pose", t_tpose), ("capture", t_capture)):
         if not (log.t0 - 1e-9 <= t <= log.t1 + 1e-9):
             raise CalibrationError(
-                f"{log.path}: the {name} time {t:g} s is outside the log ({log.t0:g} .. {log.t1:g} s)"
+                f"{log.path}: the {name} time {t:.3f} s is outside the log ({log.t0:.3f} .. {log.t1:.3f} s"
+                + (f", or 0 .. {span:.3f} s from its first sample)" if log.t0 > span else ")")
             )
     if t_capture < t_tpose:
         raise CalibrationError(f"{log.path}: capture ({t_capture:g} s) comes before the T-pose ({t_tpose:g} s)")

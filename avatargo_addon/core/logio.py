@@ -34,10 +34,12 @@ PACKED = ((b"\x1f\x8b", "gzip"), (b"PK\x03\x04", "zip"), (b"BZh", "bzip2"), (b"\
 VERSION = "1"
 REQUIRED_COLUMNS = ("t", "device", "class", "px", "py", "pz", "qw", "qx", "qy", "qz")
 #: the bounds beyond which a value is refused: positions (metres from the play area's origin), the
-#: components of a quaternion (written unit or close to it), times (seconds; about 31 years)
+#: components of a quaternion (written unit or close to it), times (seconds: a recorder's own
+#: clock, SteamVR's since boot, or Unix time, whose seconds reach 1e10 in the year 2286; its
+#: milliseconds, 1.8e12 today, are refused). float64 keeps Unix seconds to 0.24 us.
 MAX_POSITION_M = 1000.0
 MAX_QUATERNION = 1000.0
-MAX_TIME_S = 1.0e9
+MAX_TIME_S = 1.0e10
 ALL_COLUMNS = ("t", "device", "class", "role", "px", "py", "pz", "qw", "qx", "qy", "qz", "valid", "trigger", "grip")
 #: the ``source`` metadata of logs recorded by the live add-on (they are written line by line)
 LIVE_SOURCE = "avatargo live"
@@ -524,7 +526,7 @@ def _parse_rows(path: str, header: list[str], text: str, line_no: np.ndarray, ve
            for name in ("t", "px", "py", "pz", "qw", "qx", "qy", "qz")}
     for names, bound, what in ((("px", "py", "pz"), MAX_POSITION_M, "m: no tracked room is that large"),
                                (("qw", "qx", "qy", "qz"), MAX_QUATERNION, ": not an orientation"),
-                               (("t",), MAX_TIME_S, " s: not a time in seconds")):
+                               (("t",), MAX_TIME_S, " s: not a time in seconds (milliseconds?)")):
         for name in names:
             big = np.abs(num[name]) > bound
             if big.any():
