@@ -163,3 +163,19 @@ def test_a_compressed_or_non_utf8_log_says_what_it_is(cmu_log_path, tmp_path, ki
     if kind == "latin-1":
         at = int(r.stderr.split("(byte ")[1].split(")")[0])
         assert raw.replace(b"# source:", "# source: Köln".encode("latin-1"), 1)[at - 1] == 0xF6  # the ö, 1-based
+
+
+@pytest.mark.parametrize(("factor", "needle"), [(100.0, "this log's look like centimetres"),
+                                                (39.37, "this log's look like inches"),
+                                                (1000.0, "(millimetres? positions are metres)")])
+def test_a_log_in_other_units_than_metres_is_one_line(cmu_log_path, tmp_path, factor, needle):
+    """Positions written in centimetres made an avatar 87 times too big without a word."""
+    log = read_log(cmu_log_path)
+    for d in log.devices.values():
+        d.p = d.p * factor
+    p = tmp_path / "units.csv"
+    write_log(p, log)
+    out = tmp_path / "o.blend"
+    r = run_cli("retarget", RIGS["mixamo"], str(p), "-o", str(out), "-q")
+    _one_error_line(r, needle)
+    assert not out.exists()

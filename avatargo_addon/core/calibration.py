@@ -90,6 +90,8 @@ def identify_roles(
 #: elsewhere, or the play space moved): the floor is then taken FOOT_TRACKER_HEIGHT_M below the
 #: foot trackers, and the run says so.
 FOOT_TRACKER_RANGE_M = (0.03, 0.25)
+#: no standing person's eyes are higher (the tallest on record, 2.72 m, had them at about 2.55 m)
+MAX_EYE_HEIGHT_M = 2.6
 FOOT_TRACKER_HEIGHT_M = 0.1
 
 
@@ -231,6 +233,12 @@ def _identify_geometric(
         if h - floor < 0.8:
             raise CalibrationError(f"T-pose: the HMD is {h - floor:.2f} m above the foot trackers' floor; "
                                    "stand up straight")
+    if h - floor > MAX_EYE_HEIGHT_M:
+        unit = next((u for u, k in (("millimetres", 1000.0), ("centimetres", 100.0), ("inches", 39.37),
+                                    ("decimetres", 10.0)) if 0.8 <= h / k <= MAX_EYE_HEIGHT_M), None)
+        raise CalibrationError(
+            f"T-pose: the HMD is {h:.2f} m above the log's floor, higher than any person's eyes; positions are "
+            "metres" + (f" (this log's look like {unit})" if unit else ""))
     return Identification(roles=roles, forward=fwd, normal=n, hmd_height=h - floor, warnings=warnings, floor=floor)
 
 

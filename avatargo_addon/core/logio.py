@@ -524,7 +524,8 @@ def _parse_rows(path: str, header: list[str], text: str, line_no: np.ndarray, ve
 
     num = {name: _parse_float_column(path, name, col[name], line_no, optional=False)
            for name in ("t", "px", "py", "pz", "qw", "qx", "qy", "qz")}
-    for names, bound, what in ((("px", "py", "pz"), MAX_POSITION_M, "m: no tracked room is that large"),
+    for names, bound, what in ((("px", "py", "pz"), MAX_POSITION_M,
+                                " m: no tracked room is that large (millimetres? positions are metres)"),
                                (("qw", "qx", "qy", "qz"), MAX_QUATERNION, ": not an orientation"),
                                (("t",), MAX_TIME_S, " s: not a time in seconds (milliseconds?)")):
         for name in names:
