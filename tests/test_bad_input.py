@@ -179,3 +179,17 @@ def test_a_log_in_other_units_than_metres_is_one_line(cmu_log_path, tmp_path, fa
     r = run_cli("retarget", RIGS["mixamo"], str(p), "-o", str(out), "-q")
     _one_error_line(r, needle)
     assert not out.exists()
+
+
+def test_a_log_in_a_z_up_space_is_one_line(cmu_log_path, tmp_path):
+    """A recorder that writes Blender's (Z-up) coordinates: said as such, not "the head is not
+    facing the way the body faces"."""
+    log = read_log(cmu_log_path)
+    for d in log.devices.values():
+        d.p = d.p[:, [0, 2, 1]] * np.array([1.0, -1.0, 1.0])  # SteamVR (x, y, z) written as Blender's (x, -z, y)
+    p = tmp_path / "zup.csv"
+    write_log(p, log)
+    out = tmp_path / "o.blend"
+    r = run_cli("retarget", RIGS["mixamo"], str(p), "-o", str(out), "-q")
+    _one_error_line(r, "the devices stand along SteamVR's +Z, not its +Y")
+    assert not out.exists()

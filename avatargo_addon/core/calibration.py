@@ -109,6 +109,26 @@ def floor_from_feet(feet_z: list[float]) -> tuple[float, str | None]:
                    f"{floor:+.2f} m from the log's (recalibrate the floor in SteamVR's Room Setup)")
 
 
+def _check_up_axis(points: dict[str, tuple[str, np.ndarray, np.ndarray]], hmd: str, trackers: list[str]) -> None:
+    """Refuse a log written in another space than SteamVR's Y-up one (a Z-up recorder's, Blender's
+    own), which would otherwise fail later on a misleading reason: the HMD stands less than 0.5 m
+    above the lowest tracker along SteamVR's up, and a person's eye height along another axis."""
+    p_h = points[hmd][1]
+    low = np.array([points[d][1] for d in trackers])
+
+    def height(axis: int, sign: float) -> float:
+        return float(sign * p_h[axis] - (sign * low[:, axis]).min())
+
+    if height(2, 1.0) >= 0.5:
+        return
+    # Blender's axes as SteamVR names them (Blender x, y, z = SteamVR x, -z, y)
+    names = {(0, 1.0): "+X", (0, -1.0): "-X", (1, 1.0): "-Z", (1, -1.0): "+Z", (2, -1.0): "-Y"}
+    for (axis, sign), name in names.items():
+        if 0.8 <= height(axis, sign) <= MAX_EYE_HEIGHT_M:
+            raise CalibrationError(f"T-pose: the devices stand along SteamVR's {name}, not its +Y: the log's "
+                                   "positions are in another space (SteamVR's is right-handed, +Y up, -Z forward)")
+
+
 #: devices beyond the six (a spare tracker on the desk, a chest or knee tracker, a third controller)
 #: are left out. The hands are the two controllers nearest shoulder height (SHOULDER_SHARE); the
 #: body's plane is fitted again without the device farthest from it while that one is over
@@ -145,6 +165,7 @@ def _identify_geometric(
     if have["hmd"] != 1 or any(have[c] < n for c, n in NEEDED.items()):
         raise CalibrationError(f"T-pose needs {counts_text(NEEDED)}; found {counts_text(have)}")
     hmd = hmds[0]
+    _check_up_axis(points, hmd, trks)
     fitted = list(points)
     if len(ctrls) > NEEDED["controller"]:  # the hands of a T-pose are level with the shoulders
         level = SHOULDER_SHARE * float(points[hmd][1][2])
