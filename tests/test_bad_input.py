@@ -193,3 +193,19 @@ def test_a_log_in_a_z_up_space_is_one_line(cmu_log_path, tmp_path):
     r = run_cli("retarget", RIGS["mixamo"], str(p), "-o", str(out), "-q")
     _one_error_line(r, "the devices stand along SteamVR's +Z, not its +Y")
     assert not out.exists()
+
+
+def test_quaternions_written_w_last_are_one_line(cmu_log_path, tmp_path):
+    """SciPy's and Unity's (x, y, z, w) written into the qw, qx, qy, qz columns retargeted without a
+    word into twisted limbs: the HMD stands upside down at the T-pose, and the line says why. The
+    role hints do not talk it round."""
+    log = read_log(cmu_log_path)
+    for d in log.devices.values():
+        d.q = d.q[:, [1, 2, 3, 0]]
+        d.role = {"hmd": "head"}.get(d.cls, d.role)
+    p = tmp_path / "xyzw.csv"
+    write_log(p, log)
+    out = tmp_path / "o.blend"
+    r = run_cli("retarget", RIGS["mixamo"], str(p), "-o", str(out), "-q")
+    _one_error_line(r, "are the quaternions in the columns as named, qw first?")
+    assert not out.exists()

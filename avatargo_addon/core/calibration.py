@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from . import rotations as rq
-from .conventions import DEVICE_FORWARD
+from .conventions import DEVICE_FORWARD, DEVICE_UP
 from .devices import CLASS_OF, DEVICE_ROLES, JOINT_OF, NEEDED, counts_text
 from .errors import CalibrationError
 from .skeleton import UP, Rig, TPose, right_of
@@ -63,6 +63,7 @@ def identify_roles(
 ) -> Identification:
     """Identify device roles from the T-pose geometry; when the geometry cannot decide but the log's
     role hints name all six devices consistently, use the hints (with a warning)."""
+    _check_space(points)  # a log in another space is refused whatever its hints say
     try:
         return _identify_geometric(points, hints)
     except CalibrationError as exc:
@@ -90,6 +91,10 @@ def identify_roles(
 #: elsewhere, or the play space moved): the floor is then taken FOOT_TRACKER_HEIGHT_M below the
 #: foot trackers, and the run says so.
 FOOT_TRACKER_RANGE_M = (0.03, 0.25)
+#: the most the HMD's up may lean from the room's at the T-pose press (a head looking down at a
+#: controller leans 30-45 deg; a quaternion with its components out of order, w last, turns the
+#: HMD upside down)
+MAX_HMD_TILT_DEG = 80.0
 #: no standing person's eyes are higher (the tallest on record, 2.72 m, had them at about 2.55 m)
 MAX_EYE_HEIGHT_M = 2.6
 FOOT_TRACKER_HEIGHT_M = 0.1
@@ -109,24 +114,38 @@ def floor_from_feet(feet_z: list[float]) -> tuple[float, str | None]:
                    f"{floor:+.2f} m from the log's (recalibrate the floor in SteamVR's Room Setup)")
 
 
-def _check_up_axis(points: dict[str, tuple[str, np.ndarray, np.ndarray]], hmd: str, trackers: list[str]) -> None:
-    """Refuse a log written in another space than SteamVR's Y-up one (a Z-up recorder's, Blender's
-    own), which would otherwise fail later on a misleading reason: the HMD stands less than 0.5 m
-    above the lowest tracker along SteamVR's up, and a person's eye height along another axis."""
-    p_h = points[hmd][1]
+def _check_space(points: dict[str, tuple[str, np.ndarray, np.ndarray]]) -> None:
+    """Refuse, in one line that says why, a T-pose in another space than SteamVR's, which would
+    otherwise fail later on a misleading reason or not fail at all:
+
+    - positions in a Z-up space (a recorder's own, Blender's): the HMD stands less than 0.5 m above
+      the lowest tracker along SteamVR's up, and a person's eye height along another axis;
+    - quaternions with their components out of order (w last): the HMD's up leans more than
+      :data:`MAX_HMD_TILT_DEG` from the room's."""
+    hmds = [d for d, (c, _, _) in points.items() if c == "hmd"]
+    trackers = [d for d, (c, _, _) in points.items() if c == "tracker"]
+    if len(hmds) != 1 or not trackers:
+        return  # the identification says what is missing
+    p_h, q_h = points[hmds[0]][1], points[hmds[0]][2]
     low = np.array([points[d][1] for d in trackers])
 
     def height(axis: int, sign: float) -> float:
         return float(sign * p_h[axis] - (sign * low[:, axis]).min())
 
-    if height(2, 1.0) >= 0.5:
-        return
-    # Blender's axes as SteamVR names them (Blender x, y, z = SteamVR x, -z, y)
-    names = {(0, 1.0): "+X", (0, -1.0): "-X", (1, 1.0): "-Z", (1, -1.0): "+Z", (2, -1.0): "-Y"}
-    for (axis, sign), name in names.items():
-        if 0.8 <= height(axis, sign) <= MAX_EYE_HEIGHT_M:
-            raise CalibrationError(f"T-pose: the devices stand along SteamVR's {name}, not its +Y: the log's "
-                                   "positions are in another space (SteamVR's is right-handed, +Y up, -Z forward)")
+    if height(2, 1.0) < 0.5:
+        # Blender's axes as SteamVR names them (Blender x, y, z = SteamVR x, -z, y)
+        names = {(0, 1.0): "+X", (0, -1.0): "-X", (1, 1.0): "-Z", (1, -1.0): "+Z", (2, -1.0): "-Y"}
+        for (axis, sign), name in names.items():
+            if 0.8 <= height(axis, sign) <= MAX_EYE_HEIGHT_M:
+                raise CalibrationError(f"T-pose: the devices stand along SteamVR's {name}, not its +Y: the log's "
+                                       "positions are in another space (SteamVR's is right-handed, +Y up, "
+                                       "-Z forward)")
+    tilt = float(np.degrees(np.arccos(np.clip(rq.qrot(q_h, DEVICE_UP) @ UP, -1.0, 1.0))))
+    if tilt > MAX_HMD_TILT_DEG:  # a head held level, or looking down at the controller: tens of degrees
+        raise CalibrationError(
+            f"T-pose: the HMD's up is {tilt:.0f} deg from the room's (upside down or on its side): are the "
+            "quaternions in the columns as named, qw first? (SteamVR and numpy-quaternion write w first; "
+            "Unity and SciPy write it last)")
 
 
 #: devices beyond the six (a spare tracker on the desk, a chest or knee tracker, a third controller)
@@ -165,7 +184,6 @@ def _identify_geometric(
     if have["hmd"] != 1 or any(have[c] < n for c, n in NEEDED.items()):
         raise CalibrationError(f"T-pose needs {counts_text(NEEDED)}; found {counts_text(have)}")
     hmd = hmds[0]
-    _check_up_axis(points, hmd, trks)
     fitted = list(points)
     if len(ctrls) > NEEDED["controller"]:  # the hands of a T-pose are level with the shoulders
         level = SHOULDER_SHARE * float(points[hmd][1][2])

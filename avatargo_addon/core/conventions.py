@@ -15,6 +15,7 @@ C = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 
 #: In Blender device-local coordinates (after conversion) a device looks along +Y with +Z up.
 DEVICE_FORWARD = np.array([0.0, 1.0, 0.0])
+DEVICE_UP = np.array([0.0, 0.0, 1.0])
 
 
 def vr_to_blender_pos(p: np.ndarray) -> np.ndarray:
