@@ -209,3 +209,21 @@ def test_quaternions_written_w_last_are_one_line(cmu_log_path, tmp_path):
     r = run_cli("retarget", RIGS["mixamo"], str(p), "-o", str(out), "-q")
     _one_error_line(r, "are the quaternions in the columns as named, qw first?")
     assert not out.exists()
+
+
+def test_times_in_frames_are_warned_of(cmu_log_path, tmp_path):
+    """A log whose t counts frames (90 a second) is read as a take 90 times as long: it retargets,
+    and one warning (stderr and the report) asks whether t is in seconds; a log in seconds has none."""
+    log = read_log(cmu_log_path)
+    for d in log.devices.values():
+        d.t = np.round(d.t * 90.0, 4)
+    p = tmp_path / "frames.csv"
+    write_log(p, log)
+    rep = tmp_path / "r.json"
+    r = run_cli("retarget", RIGS["cmu"], str(p), "-o", str(tmp_path / "o.bvh"), "--report", str(rep), "-q",
+                "--no-fingers", "--fps", "0.5", "--tpose-at", str(T_PRESS1 * 90), "--capture-at", str(T_PRESS2 * 90))
+    assert r.returncode == 0, r.stderr
+    said = [w for w in json.loads(rep.read_text())["warnings"] if "is the log's t in seconds" in w]
+    assert len(said) == 1 and "head 1 Hz" in said[0] and r.stderr.count("is the log's t in seconds") == 1
+    r = run_cli("retarget", RIGS["cmu"], cmu_log_path, "-o", str(tmp_path / "p.bvh"), "-q", "--no-fingers")
+    assert r.returncode == 0 and "in seconds" not in r.stderr

@@ -179,6 +179,7 @@ def solve_log(inputs: Inputs, rig: Rig, opts: Options, timings: dict[str, float]
             log, rig, tpose, mode=opts.offsets, scale=opts.scale, t_tpose=opts.tpose_at, t_capture=opts.capture_at
         )
     timings["calibrate_s"] = time.perf_counter() - t
+    calib.warnings.extend(w for w in rate_warnings(log, calib) if w not in calib.warnings)
     for w in calib.warnings:
         opts.warn(w)
     opts.say(
@@ -216,6 +217,28 @@ def solve_log(inputs: Inputs, rig: Rig, opts: Options, timings: dict[str, float]
     timings["solve_us_per_frame"] = timings["solve_s"] / F * 1e6
     invalid = {r: int((~log.devices[calib.roles[r]].valid).sum()) for r in DEVICE_ROLES}
     return Solved(rig, hmap, tpose, calib, setup, times, P, Q, held, invalid, trig, pose, rot, loc, timings)
+
+
+#: a device sampled less often than this is not being tracked in real time: its log's ``t`` is
+#: likely not in seconds (frame numbers, say); SteamVR samples at 90-250 Hz
+MIN_RATE_HZ = 10.0
+
+
+def rate_warnings(log: TrackerLog, calib: Calibration) -> list[str]:
+    """One warning naming the role devices sampled less often than :data:`MIN_RATE_HZ` (median
+    interval), or none."""
+    slow = []
+    for role, dev in calib.roles.items():
+        t = log.devices[dev].t
+        if t.shape[0] >= 3:
+            dt = float(np.median(np.diff(t)))
+            if dt > 1.0 / MIN_RATE_HZ:
+                slow.append(f"{role.replace('_', ' ')} {1.0 / dt:.3g} Hz")
+    if not slow:
+        return []
+    msg = (f"devices sampled slower than any tracking (SteamVR's: 90-250 Hz): {', '.join(slow)}: is the log's t "
+           "in seconds (not frames)?")
+    return [msg]
 
 
 def finger_options(log: TrackerLog, opts: Options) -> FingerOptions | None:
