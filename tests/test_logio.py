@@ -178,3 +178,13 @@ def test_a_long_log_read_in_parallel_is_the_same_log(tmp_path, cmu_log_path, mon
     with pytest.raises(LogFormatError) as e2:
         read_log(p, workers=3)
     assert str(e1.value) == str(e2.value) and f":{j + 1}: column 'py'" in str(e2.value)
+
+
+def test_openvr_class_names_read_as_the_logs_own(tmp_path):
+    """A recorder of one's own writing OpenVR's device classes (any case, with or without the
+    ``TrackedDeviceClass_`` prefix) reads as hmd, controller and tracker."""
+    rows = [("TrackedDeviceClass_HMD", "hmd"), ("Controller", "controller"), ("GenericTracker", "tracker"),
+            ("TRACKEDDEVICECLASS_GENERICTRACKER", "tracker"), ("generic_tracker", "tracker")]
+    text = HEADER + "".join(f"0,D{k},{c},,0,1,0,1,0,0,0,1,,\n" for k, (c, _) in enumerate(rows))
+    log = read_log(write(tmp_path, text, "openvr.csv"))
+    assert [log.devices[f"D{k}"].cls for k in range(len(rows))] == [want for _, want in rows]

@@ -41,6 +41,12 @@ MAX_POSITION_M = 1000.0
 MAX_QUATERNION = 1000.0
 MAX_TIME_S = 1.0e10
 ALL_COLUMNS = ("t", "device", "class", "role", "px", "py", "pz", "qw", "qx", "qy", "qz", "valid", "trigger", "grip")
+#: the device classes a recorder of one's own may write, lower-cased: OpenVR's ETrackedDeviceClass
+#: names (``TrackedDeviceClass_GenericTracker``), with or without their prefix
+CLASS_ALIASES = {**{c: c for c in CLASSES}, **{
+    f"{pre}{name}": cls for pre in ("", "trackeddeviceclass_")
+    for name, cls in (("hmd", "hmd"), ("controller", "controller"), ("generictracker", "tracker"),
+                      ("generic_tracker", "tracker"), ("tracker", "tracker"))}}
 #: the ``source`` metadata of logs recorded by the live add-on (they are written line by line)
 LIVE_SOURCE = "avatargo live"
 #: the metadata key naming the controller model the user held (:data:`.fingers.CONTROLLERS`)
@@ -507,11 +513,14 @@ def _parse_rows(path: str, header: list[str], text: str, line_no: np.ndarray, ve
         if any(u != u.strip() for u in uniq):
             vals = col[name] = [v.strip() for v in vals]
             uniq = set(vals)
+        if name == "class" and uniq - set(CLASSES):  # OpenVR's own names, in any case
+            vals = col[name] = [CLASS_ALIASES.get(v.lower(), v) for v in vals]
+            uniq = set(vals)
         if allowed is not None:
             for u in sorted(uniq - set(allowed)):
                 j = vals.index(u)
                 what = {
-                    "class": f"unknown class '{u}' (expected hmd, controller or tracker)",
+                    "class": f"unknown class '{u}' (expected hmd, controller or tracker, or OpenVR's names)",
                     "role": f"unknown role '{u}' (expected one of {', '.join(DEVICE_ROLES)} or empty)",
                     "valid": f"column 'valid': expected 1 or 0, got '{u}'",
                 }[name]
