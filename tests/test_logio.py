@@ -188,3 +188,10 @@ def test_openvr_class_names_read_as_the_logs_own(tmp_path):
     text = HEADER + "".join(f"0,D{k},{c},,0,1,0,1,0,0,0,1,,\n" for k, (c, _) in enumerate(rows))
     log = read_log(write(tmp_path, text, "openvr.csv"))
     assert [log.devices[f"D{k}"].cls for k in range(len(rows))] == [want for _, want in rows]
+
+
+def test_valid_written_as_a_bool_reads_as_one_or_zero(tmp_path):
+    text = HEADER + "0,A,hmd,,0,1,0,1,0,0,0,True,,\n0.1,A,hmd,,0,1,0,1,0,0,0,false,,\n0.2,A,hmd,,0,1,0,1,0,0,0,1,,\n"
+    assert read_log(write(tmp_path, text, "bools.csv")).devices["A"].valid.tolist() == [True, False, True]
+    with pytest.raises(LogFormatError, match="expected 1 or 0"):
+        read_log(write(tmp_path, HEADER + "0,A,hmd,,0,1,0,1,0,0,0,maybe,,\n", "maybe.csv"))

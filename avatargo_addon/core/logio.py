@@ -516,13 +516,16 @@ def _parse_rows(path: str, header: list[str], text: str, line_no: np.ndarray, ve
         if name == "class" and uniq - set(CLASSES):  # OpenVR's own names, in any case
             vals = col[name] = [CLASS_ALIASES.get(v.lower(), v) for v in vals]
             uniq = set(vals)
+        if name == "valid" and uniq - {"1", "0", ""}:  # a bool as Python writes it (OpenVR's bPoseIsValid)
+            vals = col[name] = [{"true": "1", "false": "0"}.get(v.lower(), v) for v in vals]
+            uniq = set(vals)
         if allowed is not None:
             for u in sorted(uniq - set(allowed)):
                 j = vals.index(u)
                 what = {
                     "class": f"unknown class '{u}' (expected hmd, controller or tracker, or OpenVR's names)",
                     "role": f"unknown role '{u}' (expected one of {', '.join(DEVICE_ROLES)} or empty)",
-                    "valid": f"column 'valid': expected 1 or 0, got '{u}'",
+                    "valid": f"column 'valid': expected 1 or 0 (or true, false), got '{u}'",
                 }[name]
                 raise _fail(path, int(line_no[j]), what)
         return vals
