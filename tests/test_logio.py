@@ -87,6 +87,8 @@ BAD = {
         ":4: time goes backwards for device 'A'",
     ),
     "unknown_class": (HEADER + "0,A,phone,,0,0,0,1,0,0,0,1,,\n", ":3: unknown class 'phone'"),
+    "base_station": (HEADER + "0,A,TrackedDeviceClass_TrackingReference,,0,0,0,1,0,0,0,1,,\n",
+                     ":3: class 'TrackedDeviceClass_TrackingReference' is a base station's: leave them out"),
     "unknown_role": (HEADER + "0,A,hmd,nose,0,0,0,1,0,0,0,1,,\n", ":3: unknown role 'nose'"),
     "short_row": (HEADER + "0,A,hmd,,0,0,0,1,0\n", ":3: expected 14 fields, got 9"),
     "trigger_range": (HEADER + "0,A,controller,,0,0,0,1,0,0,0,1,1.5,\n", ":3: column 'trigger': 1.5 is outside 0..1"),

@@ -523,7 +523,9 @@ def _parse_rows(path: str, header: list[str], text: str, line_no: np.ndarray, ve
             for u in sorted(uniq - set(allowed)):
                 j = vals.index(u)
                 what = {
-                    "class": f"unknown class '{u}' (expected hmd, controller or tracker, or OpenVR's names)",
+                    "class": (f"class '{u}' is a base station's: leave them out of the log (it holds the HMD, "
+                              "the controllers and the trackers)") if "reference" in u.lower() else
+                             f"unknown class '{u}' (expected hmd, controller or tracker, or OpenVR's names)",
                     "role": f"unknown role '{u}' (expected one of {', '.join(DEVICE_ROLES)} or empty)",
                     "valid": f"column 'valid': expected 1 or 0 (or true, false), got '{u}'",
                 }[name]
