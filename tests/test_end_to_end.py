@@ -323,7 +323,7 @@ def test_a_realistic_walk_in_lands_within_the_documented_bound(cmu_clip, realist
 
 
 #: (clip, elbows, knees, MPJPE) bounds in mm with a perfect walk-in into the performer's own body.
-#: The issue's target is 40 / 40 / 25 on each clip. Measured: MPJPE 11.3 / 12.1 / 16.2 / 6.7 mm;
+#: The issue's target is 40 / 40 / 25 on each clip. Measured: MPJPE 11.3 / 12.1 / 16.2 / 6.6 mm;
 #: elbows 9.9 and 11.7 mm on the CMU walks, 27.1 on the run (the fixed pole's share, see
 #: ELBOW_FROM_HAND_BIAS: the hand's cue alone gives 5.2), and 50.5 on boxing, which misses it;
 #: knees 14 / 17 / 24 / 23.
