@@ -70,12 +70,12 @@ class Driver:
             raise AvatarGoError(f"{arm.name}: pose bones and bones differ in order; re-import the rig")
         scale_note = rigio.apply_object_scale(arm)
         rig = rigio.rig_from_object(arm)
-        mirrored = rig.map(mapping_overrides(arm)).mirrored_note()
+        mirror_note = rig.map(mapping_overrides(arm)).mirrored_note()
         self.arm = arm
         self.arm_name = arm.name
         self.period = period
         self.session = Session(rig, compute_tpose(rig), source, opts, _basis_now(arm))
-        self.session.notes = [f"{arm.name}: {note}" for note in (scale_note, mirrored) if note]
+        self.session.notes = [f"{arm.name}: {note}" for note in (scale_note, mirror_note) if note]
         self.session.warnings = list(self.session.notes)
         self.muted: dict = {}  # what rigio.take_over switched off while driving (restored on stop)
         self.start_matrix = arm.matrix_world.copy()

@@ -158,8 +158,9 @@ def solve_log(inputs: Inputs, rig: Rig, opts: Options, timings: dict[str, float]
              f"eye height {tpose.eye_height:.3f} m")
     for role, how in hmap.inferred.items():
         opts.say(f"rig {rig.name}: {role} inferred: {how}")
-    if hmap.mirrored_note():
-        opts.say(f"rig {rig.name}: {hmap.mirrored_note()}")
+    mirror_note = hmap.mirrored_note()
+    if mirror_note:
+        opts.say(f"rig {rig.name}: {mirror_note}")
     opts.say(f"rig {rig.name}: the floor from {tpose.floor_rule}; the eyes from {tpose.eye_rule}")
 
     t = time.perf_counter()
@@ -179,7 +180,7 @@ def solve_log(inputs: Inputs, rig: Rig, opts: Options, timings: dict[str, float]
             log, rig, tpose, mode=opts.offsets, scale=opts.scale, t_tpose=opts.tpose_at, t_capture=opts.capture_at
         )
     timings["calibrate_s"] = time.perf_counter() - t
-    calib.warnings.extend(w for w in rate_warnings(log, calib) if w not in calib.warnings)
+    calib.warnings.extend(rate_warnings(log, calib))
     for w in calib.warnings:
         opts.warn(w)
     opts.say(

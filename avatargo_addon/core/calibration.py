@@ -91,13 +91,14 @@ def identify_roles(
 #: elsewhere, or the play space moved): the floor is then taken FOOT_TRACKER_HEIGHT_M below the
 #: foot trackers, and the run says so.
 FOOT_TRACKER_RANGE_M = (0.03, 0.25)
+FOOT_TRACKER_HEIGHT_M = 0.1
 #: the most the HMD's up may lean from the room's at the T-pose press (a head looking down at a
 #: controller leans 30-45 deg; a quaternion with its components out of order, w last, turns the
 #: HMD upside down)
 MAX_HMD_TILT_DEG = 80.0
-#: no standing person's eyes are higher (the tallest on record, 2.72 m, had them at about 2.55 m)
-MAX_EYE_HEIGHT_M = 2.6
-FOOT_TRACKER_HEIGHT_M = 0.1
+#: the HMD's height above the floor in a standing T-pose: lower, the user is not standing up; no
+#: person's eyes are higher (the tallest on record, 2.72 m, had them at about 2.55 m)
+MIN_EYE_HEIGHT_M, MAX_EYE_HEIGHT_M = 0.8, 2.6
 
 
 def floor_from_feet(feet_z: list[float]) -> tuple[float, str | None]:
@@ -136,7 +137,7 @@ def _check_space(points: dict[str, tuple[str, np.ndarray, np.ndarray]]) -> None:
         # Blender's axes as SteamVR names them (Blender x, y, z = SteamVR x, -z, y)
         names = {(0, 1.0): "+X", (0, -1.0): "-X", (1, 1.0): "-Z", (1, -1.0): "+Z", (2, -1.0): "-Y"}
         for (axis, sign), name in names.items():
-            if 0.8 <= height(axis, sign) <= MAX_EYE_HEIGHT_M:
+            if MIN_EYE_HEIGHT_M <= height(axis, sign) <= MAX_EYE_HEIGHT_M:
                 raise CalibrationError(f"T-pose: the devices stand along SteamVR's {name}, not its +Y: the log's "
                                        "positions are in another space (SteamVR's is right-handed, +Y up, "
                                        "-Z forward)")
@@ -218,7 +219,7 @@ def _identify_geometric(
     fwd = fwd / np.linalg.norm(fwd)
     right = right_of(fwd)
     h = float(p_h[2])
-    if h < 0.8:
+    if h < MIN_EYE_HEIGHT_M:
         raise CalibrationError(
             f"T-pose: the HMD is {h:.2f} m above the floor; stand up straight (is the floor calibrated?)"
         )
@@ -269,12 +270,12 @@ def _identify_geometric(
     floor, floor_warning = floor_from_feet([zs[roles["left_foot"]], zs[roles["right_foot"]]])
     if floor_warning:
         warnings.append(floor_warning)
-        if h - floor < 0.8:
+        if h - floor < MIN_EYE_HEIGHT_M:
             raise CalibrationError(f"T-pose: the HMD is {h - floor:.2f} m above the foot trackers' floor; "
                                    "stand up straight")
     if h - floor > MAX_EYE_HEIGHT_M:
         unit = next((u for u, k in (("millimetres", 1000.0), ("centimetres", 100.0), ("inches", 39.37),
-                                    ("decimetres", 10.0)) if 0.8 <= h / k <= MAX_EYE_HEIGHT_M), None)
+                                    ("decimetres", 10.0)) if MIN_EYE_HEIGHT_M <= h / k <= MAX_EYE_HEIGHT_M), None)
         raise CalibrationError(
             f"T-pose: the HMD is {h:.2f} m above the log's floor, higher than any person's eyes; positions are "
             "metres" + (f" (this log's look like {unit})" if unit else ""))

@@ -47,6 +47,8 @@ CLASS_ALIASES = {**{c: c for c in CLASSES}, **{
     f"{pre}{name}": cls for pre in ("", "trackeddeviceclass_")
     for name, cls in (("hmd", "hmd"), ("controller", "controller"), ("generictracker", "tracker"),
                       ("generic_tracker", "tracker"), ("tracker", "tracker"))}}
+#: ``valid`` as a bool written by Python (OpenVR's ``bPoseIsValid``), in any case
+VALID_ALIASES = {"true": "1", "false": "0"}
 #: the ``source`` metadata of logs recorded by the live add-on (they are written line by line)
 LIVE_SOURCE = "avatargo live"
 #: the metadata key naming the controller model the user held (:data:`.fingers.CONTROLLERS`)
@@ -506,18 +508,16 @@ def _parse_rows(path: str, header: list[str], text: str, line_no: np.ndarray, ve
     col = {h: flat[k::ncol] for k, h in enumerate(header)}
     del flat
 
-    def text_column(name: str, allowed: tuple[str, ...] | None) -> list[str]:
-        """A text column, stripped, every value checked against ``allowed``."""
+    def text_column(name: str, allowed: tuple[str, ...] | None, aliases: dict[str, str] | None = None) -> list[str]:
+        """A text column, stripped, values other than ``allowed`` read through ``aliases`` (lower-cased
+        keys), then every value checked against ``allowed``."""
         vals = col[name]
         uniq = set(vals)
         if any(u != u.strip() for u in uniq):
             vals = col[name] = [v.strip() for v in vals]
             uniq = set(vals)
-        if name == "class" and uniq - set(CLASSES):  # OpenVR's own names, in any case
-            vals = col[name] = [CLASS_ALIASES.get(v.lower(), v) for v in vals]
-            uniq = set(vals)
-        if name == "valid" and uniq - {"1", "0", ""}:  # a bool as Python writes it (OpenVR's bPoseIsValid)
-            vals = col[name] = [{"true": "1", "false": "0"}.get(v.lower(), v) for v in vals]
+        if aliases and allowed is not None and uniq - set(allowed):
+            vals = col[name] = [aliases.get(v.lower(), v) for v in vals]
             uniq = set(vals)
         if allowed is not None:
             for u in sorted(uniq - set(allowed)):
@@ -557,7 +557,7 @@ def _parse_rows(path: str, header: list[str], text: str, line_no: np.ndarray, ve
     p = np.stack((num["px"], num["py"], num["pz"]), axis=-1)
     valid = np.ones(n, dtype=bool)
     if "valid" in col:
-        vv = text_column("valid", ("1", "0", ""))
+        vv = text_column("valid", ("1", "0", ""), VALID_ALIASES)
         if "0" in set(vv):
             valid = np.fromiter(map("0".__ne__, vv), dtype=bool, count=n)
     analog = {}
@@ -575,7 +575,7 @@ def _parse_rows(path: str, header: list[str], text: str, line_no: np.ndarray, ve
             raise _fail(path, int(line_no[devs.index("")]), "empty device id")
         dev_index.setdefault(u, len(dev_index))
     dev = np.fromiter(map(dev_index.__getitem__, devs), dtype=np.int64, count=n)
-    cls = coded(text_column("class", CLASSES), CLASSES)
+    cls = coded(text_column("class", CLASSES, CLASS_ALIASES), CLASSES)
     role = coded(text_column("role", ROLE_VALUES), ROLE_VALUES) if "role" in col else np.zeros(0, np.int8)
     return {"t": num["t"], "p": p, "q": q, "valid": valid, "analog": analog, "dev": dev, "cls": cls, "role": role}
 
