@@ -127,12 +127,19 @@ def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options
 LISTED_CHANGES = 6
 
 
-def _some(bones: list[str]) -> str:
-    """``"N bones: A, B, C and K more (all in the report's rig_changes)"``."""
-    shown = ", ".join(bones[:LISTED_CHANGES])
+def _muted_line(noun: str, items: list[dict], label, kind=None) -> str:
+    """``"muted N <noun>s that would override the pose: ..."``: each item's ``label`` when they are
+    few; else their kinds (``kind``) and the bones, the first :data:`LISTED_CHANGES` named."""
+    what = f"muted {len(items)} {noun}{'s' if len(items) > 1 else ''} that would override the pose"
+    if len(items) <= LISTED_CHANGES:
+        return f"{what}: " + ", ".join(label(i) for i in items)
+    # a generated control rig (Rigify: about a hundred): the kinds and the bones, the rest in the report
+    if kind is not None:
+        what += f" ({', '.join(f'{n} {k}' for k, n in Counter(kind(i) for i in items).most_common())})"
+    bones = list(dict.fromkeys(i["bone"] for i in items))
     more = len(bones) - LISTED_CHANGES
-    tail = f" and {more} more (each in the report's rig_changes)" if more > 0 else ""
-    return f"{len(bones)} bone{'s' if len(bones) > 1 else ''}: {shown}{tail}"
+    return (f"{what} on {len(bones)} bone{'s' if len(bones) > 1 else ''}: {', '.join(bones[:LISTED_CHANGES])}"
+            + (f" and {more} more (each in the report's rig_changes)" if more > 0 else ""))
 
 
 def describe_changes(changes: dict) -> list[str]:
@@ -141,20 +148,11 @@ def describe_changes(changes: dict) -> list[str]:
     out = []
     muted = changes.get("muted_constraints") or []
     if muted:
-        what = f"muted {len(muted)} constraint{'s' if len(muted) > 1 else ''} that would override the pose"
-        if len(muted) <= LISTED_CHANGES:
-            out.append(f"{what}: " + ", ".join(f"{m['bone']}: {m['constraint']} ({m['type']})" for m in muted))
-        else:  # a generated control rig (Rigify: about a hundred): the kinds and the bones, the rest in the report
-            kinds = Counter(m["constraint"] for m in muted).most_common()
-            out.append(f"{what} ({', '.join(f'{n} {k}' for k, n in kinds)}) on "
-                       + _some(list(dict.fromkeys(m["bone"] for m in muted))))
+        out.append(_muted_line("constraint", muted, lambda m: f"{m['bone']}: {m['constraint']} ({m['type']})",
+                               lambda m: m["constraint"]))
     drivers = changes.get("muted_drivers") or []
     if drivers:
-        what = f"muted {len(drivers)} driver{'s' if len(drivers) > 1 else ''} that would override the pose"
-        if len(drivers) <= LISTED_CHANGES:
-            out.append(f"{what}: " + ", ".join(f"{d['bone']} {d['channel']}" for d in drivers))
-        else:
-            out.append(f"{what}, on " + _some(list(dict.fromkeys(d["bone"] for d in drivers))))
+        out.append(_muted_line("driver", drivers, lambda d: f"{d['bone']} {d['channel']}"))
     if changes.get("pose_position"):
         out.append("the armature showed its rest position: set to Pose Position")
     if changes.get("kept_action"):
