@@ -83,6 +83,16 @@ def test_role_hints_are_cross_checked():
     assert len(ident.warnings) == 1 and "tl" in ident.warnings[0] and "right_foot" in ident.warnings[0]
 
 
+def test_hints_all_on_the_other_side_say_the_log_may_be_mirrored():
+    """A log in a left-handed space (Unity's positions, z not negated) is its user's mirror image:
+    the geometry cannot tell, but role hints that all sit on the other side say so, in one line."""
+    pts = {d: (c, p * np.array([-1.0, 1.0, 1.0]), q) for d, (c, p, q) in layout(0).items()}
+    ident = identify_roles(pts, hints={d: r for r, d in EXPECT.items()})
+    assert ident.roles["left_hand"] == "cr" and ident.roles["left_foot"] == "tr"  # the geometry's
+    assert len(ident.warnings) == 1 and "left-handed space" in ident.warnings[0], ident.warnings
+    assert "all 4 sided devices" in ident.warnings[0]
+
+
 def test_head_turned_away_is_refused():
     with pytest.raises(CalibrationError, match="not facing the way the body faces"):
         identify_roles(layout(0, head_yaw_deg=80))

@@ -259,10 +259,18 @@ def _identify_geometric(
         ident.warnings.append(f"T-pose: {len(unused)} device(s) beyond the six, not used: {', '.join(unused)}")
         return ident
     warnings = []
-    for d, hint in hints.items():
-        if not hint or d not in points:
-            continue
-        got = next((r for r, dd in roles.items() if dd == d), None)
+    said = {d: (hint, next((r for r, dd in roles.items() if dd == d), None))
+            for d, hint in hints.items() if hint and d in points}
+    sided = {d: hg for d, hg in said.items() if hg[0].startswith(("left_", "right_"))}
+    if len(sided) >= 2 and all(got is not None and got != hint and got.split("_", 1)[1] == hint.split("_", 1)[1]
+                               for hint, got in sided.values()):
+        # every sided hint on the other side: the log is a mirror image (a left-handed space, as Unity's
+        # positions with z not negated), or its hints are
+        warnings.append(f"the log's role hints put all {len(sided)} sided devices on the other side than the T-pose "
+                        "geometry: is the log in a left-handed space (Unity's, z not negated)? Using the geometry, "
+                        "which makes the avatar the user's mirror image if so")
+        said = {d: hg for d, hg in said.items() if d not in sided}
+    for d, (hint, got) in said.items():
         if got != hint:
             warnings.append(
                 f"device {d}: the log says '{hint}', the T-pose geometry says '{got or 'unused'}'; using the geometry"
