@@ -165,6 +165,15 @@ def test_a_compressed_or_non_utf8_log_says_what_it_is(cmu_log_path, tmp_path, ki
         assert raw.replace(b"# source:", "# source: Köln".encode("latin-1"), 1)[at - 1] == 0xF6  # the ö, 1-based
 
 
+def _refused(log, path, needle: str) -> None:
+    """``log`` written to ``path`` and retargeted: one error line holding ``needle``, exit 2, no output."""
+    write_log(path, log)
+    out = path.with_suffix(".blend")
+    r = run_cli("retarget", RIGS["mixamo"], str(path), "-o", str(out), "-q")
+    _one_error_line(r, needle)
+    assert not out.exists()
+
+
 @pytest.mark.parametrize(("factor", "needle"), [(100.0, "this log's look like centimetres"),
                                                 (39.37, "this log's look like inches"),
                                                 (1000.0, "(millimetres? positions are metres)")])
@@ -173,12 +182,7 @@ def test_a_log_in_other_units_than_metres_is_one_line(cmu_log_path, tmp_path, fa
     log = read_log(cmu_log_path)
     for d in log.devices.values():
         d.p = d.p * factor
-    p = tmp_path / "units.csv"
-    write_log(p, log)
-    out = tmp_path / "o.blend"
-    r = run_cli("retarget", RIGS["mixamo"], str(p), "-o", str(out), "-q")
-    _one_error_line(r, needle)
-    assert not out.exists()
+    _refused(log, tmp_path / "units.csv", needle)
 
 
 def test_a_log_in_a_z_up_space_is_one_line(cmu_log_path, tmp_path):
@@ -187,12 +191,7 @@ def test_a_log_in_a_z_up_space_is_one_line(cmu_log_path, tmp_path):
     log = read_log(cmu_log_path)
     for d in log.devices.values():
         d.p = d.p[:, [0, 2, 1]] * np.array([1.0, -1.0, 1.0])  # SteamVR (x, y, z) written as Blender's (x, -z, y)
-    p = tmp_path / "zup.csv"
-    write_log(p, log)
-    out = tmp_path / "o.blend"
-    r = run_cli("retarget", RIGS["mixamo"], str(p), "-o", str(out), "-q")
-    _one_error_line(r, "the devices stand along SteamVR's +Z, not its +Y")
-    assert not out.exists()
+    _refused(log, tmp_path / "zup.csv", "the devices stand along SteamVR's +Z, not its +Y")
 
 
 def test_quaternions_written_w_last_are_one_line(cmu_log_path, tmp_path):
@@ -203,12 +202,7 @@ def test_quaternions_written_w_last_are_one_line(cmu_log_path, tmp_path):
     for d in log.devices.values():
         d.q = d.q[:, [1, 2, 3, 0]]
         d.role = {"hmd": "head"}.get(d.cls, d.role)
-    p = tmp_path / "xyzw.csv"
-    write_log(p, log)
-    out = tmp_path / "o.blend"
-    r = run_cli("retarget", RIGS["mixamo"], str(p), "-o", str(out), "-q")
-    _one_error_line(r, "are the quaternions in the columns as named, qw first?")
-    assert not out.exists()
+    _refused(log, tmp_path / "xyzw.csv", "are the quaternions in the columns as named, qw first?")
 
 
 def test_times_in_frames_are_warned_of(cmu_log_path, tmp_path):
