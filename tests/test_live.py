@@ -12,7 +12,7 @@ import time
 import bpy
 import numpy as np
 import pytest
-from conftest import RIGS, ROOT, run_cli
+from conftest import NON_HUMANOID, RIGS, ROOT, run_cli
 
 import avatargo_addon
 from avatargo_addon.core.batch import calibrate
@@ -775,3 +775,57 @@ def test_retarget_log_on_a_constrained_armature_in_the_scene_mutes_and_reports(a
     out = capfd.readouterr()
     text = out.out + out.err
     assert "muted 1 constraint that" in text and "kept its action" in text, text[-2000:]
+
+
+def _as_it_stands(arm) -> tuple:
+    """What the user has on the armature: its action, NLA tracks, object scale and bones' rest."""
+    bones = arm.data.bones
+    rest = np.empty(len(bones) * 16, dtype=np.float32)
+    bones.foreach_get("matrix_local", rest)
+    ad = arm.animation_data
+    return (ad.action.name if ad and ad.action else None, [t.name for t in ad.nla_tracks] if ad else [],
+            tuple(round(x, 6) for x in arm.scale), rest)
+
+
+def test_a_log_or_a_rig_that_fails_leaves_the_users_armature_as_it_was(addon, cmu_log_path, tmp_path):
+    """The panel's Retarget Log with a log that fails calibration (centimetres), and the live
+    session on a rig that does not map, on an animated armature whose scale must be applied: both
+    refuse, and the armature keeps its action (not set aside), its scale (not applied) and its
+    bones. Before, the refusal came after the action had gone to a muted NLA track and the scale
+    had been applied."""
+    from avatargo_addon.blender import rigio
+    from avatargo_addon.blender.live import Driver, open_source
+    from avatargo_addon.core.errors import AvatarGoError
+    from avatargo_addon.core.logio import write_log
+
+    log = read_log(cmu_log_path)
+    for d in log.devices.values():
+        d.p = d.p * 100.0
+    cm = tmp_path / "centimetres.csv"
+    write_log(cm, log)
+    bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.ops.avatargo.import_avatar(filepath=RIGS["mixamo"])
+    arm = bpy.context.active_object
+    arm.animation_data_create()
+    arm.animation_data.action = bpy.data.actions.new("the user's own")
+    arm.scale = (1.0, 1.0, 1.3)
+    before = _as_it_stands(arm)
+    objects = len(bpy.data.objects)
+    with pytest.raises(RuntimeError, match="look like centimetres"):
+        bpy.ops.avatargo.retarget_log(filepath=str(cm), fingers=False)
+    after = _as_it_stands(arm)
+    assert after[:3] == before[:3] and np.array_equal(after[3], before[3]), (before[:3], after[:3])
+    assert len(bpy.data.objects) == objects  # the twin the rig was read from is gone
+    # a skeleton that is not a humanoid's, scaled unevenly: the live session refuses it
+    bpy.ops.wm.read_homefile(use_empty=True)
+    arm = rigio.import_rig(NON_HUMANOID[1])
+    arm.scale = (1.0, 1.0, 1.3)
+    before = _as_it_stands(arm)
+    source = open_source(cmu_log_path)
+    try:
+        with pytest.raises(AvatarGoError, match="humanoid"):
+            Driver(arm, source)
+    finally:
+        source.close()
+    after = _as_it_stands(arm)
+    assert after[:3] == before[:3] and np.array_equal(after[3], before[3]), (before[:3], after[:3])

@@ -68,13 +68,13 @@ class Driver:
         names = [b.name for b in arm.data.bones]
         if [p.name for p in arm.pose.bones] != names:
             raise AvatarGoError(f"{arm.name}: pose bones and bones differ in order; re-import the rig")
-        scale_note = rigio.apply_object_scale(arm)
-        rig = rigio.rig_from_object(arm)
+        rig = rigio.read_rig(arm)
         mirror_note = rig.map(mapping_overrides(arm)).mirrored_note()
         self.arm = arm
         self.arm_name = arm.name
         self.period = period
         self.session = Session(rig, compute_tpose(rig), source, opts, _basis_now(arm))
+        scale_note = rigio.apply_object_scale(arm)  # the rig maps: only now is the armature changed
         self.session.notes = [f"{arm.name}: {note}" for note in (scale_note, mirror_note) if note]
         self.session.warnings = list(self.session.notes)
         self.muted: dict = {}  # what rigio.take_over switched off while driving (restored on stop)

@@ -63,11 +63,12 @@ def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options
     else:
         arm = armature
         rig_name = rig_name or arm.name
-    changes: dict = bake.set_animation_aside(arm)
-    changes["applied_scale"] = rigio.apply_object_scale(arm)
-    rig = rigio.rig_from_object(arm, name=rig_name)
+    rig = rigio.read_rig(arm, name=rig_name)
     timings["import_rig_s"] = time.perf_counter() - t
     sv = solve_log(inputs, rig, opts, timings)
+    # solved: only now is the armature changed (a log or a mapping that fails leaves the user's rig as it was)
+    changes: dict = bake.set_animation_aside(arm)
+    changes["applied_scale"] = rigio.apply_object_scale(arm)
     F = sv.times.shape[0]
     out_ext = inputs.out_ext
     del inputs  # the log's samples (an hour's: a third of a gigabyte) are not needed past the solve

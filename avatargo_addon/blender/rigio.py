@@ -168,8 +168,10 @@ def load_rig(path: str) -> Rig:
     return rig_from_object(import_rig(path), name=os.path.basename(path))
 
 
-def rig_from_object(arm: bpy.types.Object, name: str | None = None) -> Rig:
-    """Read the armature's rest pose with bulk ``foreach_get`` calls."""
+def rig_from_object(arm: bpy.types.Object, name: str | None = None,
+                    floor_top: tuple[float | None, float | None] | None = None) -> Rig:
+    """Read the armature's rest pose with bulk ``foreach_get`` calls (``floor_top``: the meshes'
+    :func:`floor_and_top`, when they were measured on another armature object)."""
     bones = arm.data.bones
     B = len(bones)
     if B == 0:
@@ -187,7 +189,7 @@ def rig_from_object(arm: bpy.types.Object, name: str | None = None) -> Rig:
     u, _, vt = np.linalg.svd(rest[:, :3, :3])
     rest[:, :3, :3] = u @ vt
     om = np.array(arm.matrix_world, dtype=np.float64)
-    floor, top = floor_and_top(arm)
+    floor, top = floor_and_top(arm) if floor_top is None else floor_top
     flags = {}
     for prop in ("use_connect", "use_local_location", "use_inherit_rotation"):
         buf = np.empty(B, dtype=bool)
@@ -308,16 +310,41 @@ def unmute_constraints(arm: bpy.types.Object, muted: list[dict]) -> None:
             c.mute = False
 
 
+def needs_scale_applied(arm: bpy.types.Object) -> bool:
+    """Whether the armature's world matrix scales unevenly or mirrors (:func:`apply_object_scale`)."""
+    lin = np.array(arm.matrix_world, dtype=np.float64)[:3, :3]
+    sv = np.linalg.svd(lin, compute_uv=False)
+    return not (np.linalg.det(lin) > 0 and sv.max() - sv.min() <= 1e-6 * sv.max())
+
+
+def read_rig(arm: bpy.types.Object, name: str | None = None) -> Rig:
+    """The :class:`Rig` of ``arm`` as it will be once :func:`apply_object_scale` has run, changing
+    nothing: an armature whose scale must be applied is read from a twin with the scale applied,
+    removed at once. So a log or a mapping that fails leaves the user's armature as it was; apply
+    the scale only when the work it is for has succeeded."""
+    if not needs_scale_applied(arm):
+        return rig_from_object(arm, name)
+    floor_top = floor_and_top(arm)  # the meshes keep their place when the armature's scale is applied
+    twin = arm.copy()
+    twin.data = arm.data.copy()
+    twin.animation_data_clear()
+    bpy.context.scene.collection.objects.link(twin)
+    try:
+        apply_object_scale(twin)
+        return rig_from_object(twin, name or arm.name, floor_top)
+    finally:
+        data = twin.data
+        bpy.data.objects.remove(twin)
+        bpy.data.armatures.remove(data)
+
+
 def apply_object_scale(arm: bpy.types.Object) -> str | None:
     """A rig whose world matrix scales unevenly or mirrors (a non-uniform or negative scale, its own
     or a parent's) cannot be posed to world targets: its bones would shear. Such a scale is applied
     to the armature (Blender's *Apply Scale*; an armature with such a parent is first unparented,
     keeping its place), so the bones carry it and the object scales evenly. Returns what was done,
-    or None when the scale was fine."""
-    mw = np.array(arm.matrix_world, dtype=np.float64)
-    lin = mw[:3, :3]
-    sv = np.linalg.svd(lin, compute_uv=False)
-    if np.linalg.det(lin) > 0 and sv.max() - sv.min() <= 1e-6 * sv.max():
+    or None when the scale was fine. (:func:`read_rig` reads the rig as it will be, beforehand.)"""
+    if not needs_scale_applied(arm):
         return None
     # its own scale as the user typed it; a parent's as the world matrix has it (a mirror shows as -1 on every axis)
     scale = arm.scale if arm.parent is None else arm.matrix_world.to_scale()
