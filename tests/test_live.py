@@ -787,6 +787,88 @@ def _as_it_stands(arm) -> tuple:
             tuple(round(x, 6) for x in arm.scale), rest)
 
 
+def test_the_panels_retarget_solves_beside_blender_and_bakes_on_its_thread(addon, cmu_log_path):
+    """*Retarget Log* reads and solves the log on a worker thread (Blender's thread stays free, here
+    evaluating frames meanwhile) and bakes on Blender's: Blender's evaluation agrees with the solve.
+    An armature deleted, or one whose bones change, while its log is solved is baked onto not at all."""
+    from avatargo_addon.blender import retarget
+    from avatargo_addon.core.batch import Options
+    from avatargo_addon.core.errors import AvatarGoError
+
+    def job(arm):
+        return retarget.Job(arm, cmu_log_path, Options(quiet=True, own_scene=False, fingers=False)).start()
+
+    bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.ops.avatargo.import_avatar(filepath=RIGS["mixamo"])
+    arm = bpy.context.active_object
+    j = job(arm)
+    while not j.done():
+        bpy.context.scene.frame_set(1)  # Blender's thread is free while the log is solved
+    res = j.finish()
+    check = res.report["blender_check"]
+    assert check["frames"] > 100 and check["worst"]["mm"] <= 0.5, check
+    assert arm.animation_data.action.name == "AvatarGo cmu_01_01.csv"
+    arm.animation_data.action = None
+    j = job(arm)
+    arm.data.bones[0].name = "renamed while solving"
+    with pytest.raises(AvatarGoError, match="its bones changed while the log was solved; nothing was baked"):
+        j.wait().finish()
+    assert arm.animation_data.action is None
+    j = job(arm)
+    bpy.data.objects.remove(arm)
+    with pytest.raises(AvatarGoError, match="the armature was deleted or renamed while the log was solved"):
+        j.wait().finish()
+
+
+def test_the_retarget_operators_modal_steps_bake_cancel_and_give_way_to_a_file_load(addon, cmu_log_path):
+    """The operator's modal steps as Blender calls them in a window (a headless Blender has none, so
+    its methods run on a stand-in): timer events wait for the worker, then bake and report; Esc
+    ends it with nothing changed; a file loaded meanwhile (the load handler) ends it too."""
+    from types import SimpleNamespace
+
+    from avatargo_addon.blender import operators, registration, retarget
+    from avatargo_addon.blender.runtime import STATE
+    from avatargo_addon.core.batch import Options
+
+    cls = operators.AVATARGO_OT_retarget_log
+
+    class Op:  # the operator's own methods (Blender makes an operator only when it runs one)
+        _timer = None
+        _say = staticmethod(cls._say)
+        _end, _finish, modal = cls._end, cls._finish, cls.modal
+
+        def __init__(self, arm):
+            self.reports: list[tuple[str, str]] = []
+            self._job = STATE.retarget_job = retarget.Job(
+                arm, cmu_log_path, Options(quiet=True, own_scene=False, fingers=False)).start()
+
+        def report(self, kind, msg):
+            self.reports.append((next(iter(kind)), msg))
+
+    timer, esc = SimpleNamespace(type="TIMER", value="NOTHING"), SimpleNamespace(type="ESC", value="PRESS")
+    bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.ops.avatargo.import_avatar(filepath=RIGS["mixamo"])
+    arm = bpy.context.active_object
+    op = Op(arm)
+    assert not cls.poll(bpy.context)  # one at a time: the button is greyed out meanwhile
+    while (r := op.modal(bpy.context, timer)) == {"PASS_THROUGH"}:
+        time.sleep(0.05)
+    assert r == {"FINISHED"} and STATE.retarget_job is None, op.reports
+    assert op.reports[0][0] == "INFO" and op.reports[0][1].startswith("Baked "), op.reports
+    assert arm.animation_data.action.name == "AvatarGo cmu_01_01.csv"
+    arm.animation_data.action = None
+    op = Op(arm)
+    assert op.modal(bpy.context, esc) == {"CANCELLED"} and STATE.retarget_job is None
+    assert op.reports == [("WARNING", "Retarget of cmu_01_01.csv cancelled; nothing was changed")]
+    op._job.wait()
+    assert arm.animation_data.action is None and cls.poll(bpy.context)
+    op = Op(arm)
+    registration._on_load_pre()  # another file is loaded
+    assert op.modal(bpy.context, timer) == {"CANCELLED"}
+    op._job.wait()
+    assert arm.animation_data.action is None
+
+
 def test_a_log_or_a_rig_that_fails_leaves_the_users_armature_as_it_was(addon, cmu_log_path, tmp_path):
     """The panel's Retarget Log with a log that fails calibration (centimetres), and the live
     session on a rig that does not map, on an animated armature whose scale must be applied: both

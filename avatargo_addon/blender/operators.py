@@ -19,7 +19,7 @@ from ..core.fingers import CONTROLLERS
 from ..core.humanoid import ALL_ROLES, REQUIRED
 from . import retarget, rigio
 from .props import OFFSET_ITEMS
-from .runtime import active_armature
+from .runtime import STATE, active_armature, redraw
 
 
 def reports_errors(execute):
@@ -133,7 +133,10 @@ class AVATARGO_OT_retarget_log(bpy.types.Operator, ImportHelper):
 
     @classmethod
     def poll(cls, context):
-        return active_armature(context) is not None
+        return active_armature(context) is not None and STATE.retarget_job is None
+
+    _timer = None
+    _job: retarget.Job | None = None
 
     @reports_errors
     def execute(self, context):
@@ -152,7 +155,63 @@ class AVATARGO_OT_retarget_log(bpy.types.Operator, ImportHelper):
             controller=None if self.controller == "LOG" else self.controller.lower(),
             grip_fit=self.grip_fit,
         )
-        res = retarget.run(None, bpy.path.abspath(self.filepath), None, opts, armature=arm)
+        self._job = job = retarget.Job(arm, bpy.path.abspath(self.filepath), opts).start()
+        if bpy.app.background or context.window is None:  # headless (scripts, tests): wait for it here
+            job.wait()
+            return self._finish(context)
+        # the log is read and solved on a worker thread: Blender stays free, Esc cancels
+        STATE.retarget_job = job
+        wm = context.window_manager
+        self._timer = wm.event_timer_add(0.1, window=context.window)
+        wm.modal_handler_add(self)
+        self._say(context, job)
+        return {"RUNNING_MODAL"}
+
+    @staticmethod
+    def _say(context, job: retarget.Job | None) -> None:
+        """The status bar's line while the log is solved (cleared with None)."""
+        if context.workspace is not None:
+            context.workspace.status_text_set(None if job is None else f"AvatarGo: {job.progress()}; Esc cancels")
+
+    def _end(self, context) -> None:
+        if self._timer is not None:
+            context.window_manager.event_timer_remove(self._timer)
+            self._timer = None
+        if STATE.retarget_job is self._job:
+            STATE.retarget_job = None
+        self._say(context, None)
+        redraw(context)
+
+    def modal(self, context, event):
+        job = self._job
+        if job is None or STATE.retarget_job is not job:  # another file was loaded, or the add-on disabled
+            self._end(context)
+            return {"CANCELLED"}
+        if event.type == "ESC" and event.value == "PRESS":
+            self._end(context)  # the worker ends on its own; what it solved is dropped
+            self.report({"WARNING"}, f"Retarget of {os.path.basename(job.log_path)} cancelled; nothing was changed")
+            return {"CANCELLED"}
+        if event.type == "TIMER":
+            if not job.done():
+                self._say(context, job)
+                redraw(context)
+                return {"PASS_THROUGH"}
+            self._end(context)
+            return self._finish(context)
+        return {"PASS_THROUGH"}
+
+    def cancel(self, context):
+        self._end(context)
+
+    @reports_errors
+    def _finish(self, context):
+        """Bake what the worker solved (Blender's thread); a failure is one report, nothing changed."""
+        assert self._job is not None
+        d = STATE.driver
+        if d is not None and d.arm_name == self._job.arm_name:
+            raise AvatarGoError(f"{d.arm_name}: a live session drives it; stop the session, then retarget the log")
+        res = self._job.finish()
+        arm = res.armature
         rc = res.report["residual_cm"]
         fr = res.report["fingers"]
         grip = (

@@ -15,7 +15,9 @@ CLASSES = (operators.AVATARGO_OT_import_avatar, operators.AVATARGO_OT_retarget_l
 
 @persistent
 def _on_load_pre(*_args) -> None:
-    """A file is being loaded: the session's armature is about to go; stop without touching it."""
+    """A file is being loaded: the session's armature is about to go; stop without touching it. A
+    retarget being solved is dropped (its operator sees it and ends)."""
+    STATE.retarget_job = None
     if STATE.driver is not None:
         STATE.stop_requested = True
         stop_session(restore=False)
@@ -31,6 +33,7 @@ def register() -> None:
 
 def unregister() -> None:
     STATE.stop_requested = True
+    STATE.retarget_job = None
     stop_session(restore=True)  # the modal operator sees the request and ends on its next event
     for h in list(bpy.app.handlers.load_pre):
         if getattr(h, "__name__", "") == "_on_load_pre" and getattr(h, "__module__", "") == __name__:

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import threading
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -20,7 +21,7 @@ from mathutils import Matrix, Quaternion, Vector
 from ..core.batch import Options, Solved, load_inputs, make_report, solve_log
 from ..core.calibration import Calibration
 from ..core.devices import DEVICE_ROLES
-from ..core.errors import OutputError
+from ..core.errors import AvatarGoError, OutputError
 from ..core.files import tmp_beside, write_json_atomic
 from ..core.skeleton import Rig
 from ..core.solve import Pose, SolverSetup
@@ -66,13 +67,78 @@ def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options
     rig = rigio.read_rig(arm, name=rig_name)
     timings["import_rig_s"] = time.perf_counter() - t
     sv = solve_log(inputs, rig, opts, timings)
-    # solved: only now is the armature changed (a log or a mapping that fails leaves the user's rig as it was)
-    changes: dict = bake.set_animation_aside(arm)
-    changes["applied_scale"] = rigio.apply_object_scale(arm)
-    F = sv.times.shape[0]
     out_ext = inputs.out_ext
     del inputs  # the log's samples (an hour's: a third of a gigabyte) are not needed past the solve
+    return bake_solved(arm, sv, log_path, out_path, out_ext, opts, timings, t_all)
 
+
+class Job:
+    """The panel's retarget, with Blender left free: the rig is read here (nothing changes), the
+    log is read and solved on a worker thread (Blender-free code), and :meth:`finish`, on Blender's
+    thread, bakes it: the same steps as :func:`run`."""
+
+    def __init__(self, arm: bpy.types.Object, log_path: str, opts: Options):
+        self.arm_name = arm.name
+        self.log_path = log_path
+        self.opts = opts
+        self.timings: dict[str, float] = {}
+        self.t_all = time.perf_counter()
+        self.rig = rigio.read_rig(arm)
+        self.timings["import_rig_s"] = time.perf_counter() - self.t_all
+        self.stage = "reading the log"
+        self._solved: tuple[Solved, str | None] | None = None
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._work, name="AvatarGo retarget", daemon=True)
+
+    def start(self) -> Job:
+        self._thread.start()
+        return self
+
+    def _work(self) -> None:
+        try:
+            inputs = load_inputs(self.log_path, None, self.opts, self.timings)
+            self.stage = f"solving {inputs.log.t1 - inputs.log.t0:.0f} s of tracking"
+            sv = solve_log(inputs, self.rig, self.opts, self.timings)
+            self._solved = (sv, inputs.out_ext)
+        except BaseException as exc:  # noqa: BLE001 - handed to Blender's thread by finish()
+            self._error = exc
+
+    def done(self) -> bool:
+        return not self._thread.is_alive()
+
+    def progress(self) -> str:
+        """What the job is doing, for the status bar and the panel."""
+        return f"{self.stage} ({os.path.basename(self.log_path)}), {time.perf_counter() - self.t_all:.0f} s"
+
+    def wait(self) -> Job:
+        self._thread.join()
+        return self
+
+    def finish(self) -> Result:
+        """Bake the solved log onto the armature (on Blender's thread, once :meth:`done`). Raises what
+        the worker raised, or when the armature was deleted or its bones changed meanwhile; the
+        armature is then left as it was."""
+        if self._error is not None:
+            raise self._error
+        assert self._solved is not None, "finish() before the job is done"
+        arm = bpy.data.objects.get(self.arm_name)
+        if arm is None or arm.type != "ARMATURE":
+            raise AvatarGoError(f"{self.arm_name}: the armature was deleted or renamed while the log was solved; "
+                                "nothing was baked")
+        if [b.name for b in arm.data.bones] != self.rig.names:
+            raise AvatarGoError(f"{self.arm_name}: its bones changed while the log was solved; nothing was baked")
+        sv, out_ext = self._solved
+        return bake_solved(arm, sv, self.log_path, None, out_ext, self.opts, self.timings, self.t_all)
+
+
+def bake_solved(arm, sv: Solved, log_path: str, out_path: str | None, out_ext: str | None, opts: Options,
+                timings: dict[str, float], t_all: float) -> Result:
+    """:func:`run`'s Blender half: the solve is done, and only now is the armature changed (a log or a
+    mapping that fails leaves the user's rig as it was). Bakes, checks in Blender, writes OUT."""
+    rig, rig_name = sv.rig, sv.rig.name
+    F = sv.times.shape[0]
+    changes: dict = bake.set_animation_aside(arm)
+    changes["applied_scale"] = rigio.apply_object_scale(arm)
     t = time.perf_counter()
     scene = bpy.context.scene
     if opts.own_scene:

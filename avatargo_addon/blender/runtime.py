@@ -13,6 +13,7 @@ import bpy
 
 if TYPE_CHECKING:  # the driver imports the solve; the state only holds one
     from .live import Driver
+    from .retarget import Job
 
 ROOT_PACKAGE = __package__.rsplit(".", 1)[0]  # bl_ext.<repo>.avatargo once installed
 #: how often the panel's live figures are redrawn while a session runs (Hz)
@@ -26,6 +27,7 @@ class State:
     stop_requested = False
     message = ""  # the last plain message for the panel (e.g. SteamVR is not running)
     last_stats: dict | None = None  # the statistics of the last session, shown after it ended
+    retarget_job: Job | None = None  # the panel's Retarget Log while its log is read and solved
 
 
 STATE = State()

@@ -267,6 +267,9 @@ class AVATARGO_PT_batch(_Sub, bpy.types.Panel):
 
     def draw(self, context):
         self.layout.operator("avatargo.retarget_log", icon="ACTION")
+        job = STATE.retarget_job
+        if job is not None:
+            self.layout.label(text=f"{job.progress()}; Esc cancels", icon="TIME")
 
 
 PANELS = (
