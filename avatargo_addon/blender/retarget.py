@@ -86,7 +86,7 @@ class Job:
         self.rig = rigio.read_rig(arm)
         self.timings["import_rig_s"] = time.perf_counter() - self.t_all
         self.stage = "reading the log"
-        self._solved: tuple[Solved, str | None] | None = None
+        self._solved: tuple[Solved, str | None, dict] | None = None
         self._error: BaseException | None = None
         self._thread = threading.Thread(target=self._work, name="AvatarGo retarget", daemon=True)
 
@@ -99,7 +99,8 @@ class Job:
             inputs = load_inputs(self.log_path, None, self.opts, self.timings)
             self.stage = f"solving {inputs.log.t1 - inputs.log.t0:.0f} s of tracking"
             sv = solve_log(inputs, self.rig, self.opts, self.timings)
-            self._solved = (sv, inputs.out_ext)
+            self.stage = "measuring the solve"
+            self._solved = (sv, inputs.out_ext, make_report(sv, self.log_path, self.opts))
         except BaseException as exc:  # noqa: BLE001 - handed to Blender's thread by finish()
             self._error = exc
 
@@ -127,14 +128,15 @@ class Job:
                                 "nothing was baked")
         if [b.name for b in arm.data.bones] != self.rig.names:
             raise AvatarGoError(f"{self.arm_name}: its bones changed while the log was solved; nothing was baked")
-        sv, out_ext = self._solved
-        return bake_solved(arm, sv, self.log_path, None, out_ext, self.opts, self.timings, self.t_all)
+        sv, out_ext, report = self._solved
+        return bake_solved(arm, sv, self.log_path, None, out_ext, self.opts, self.timings, self.t_all, report)
 
 
 def bake_solved(arm, sv: Solved, log_path: str, out_path: str | None, out_ext: str | None, opts: Options,
-                timings: dict[str, float], t_all: float) -> Result:
+                timings: dict[str, float], t_all: float, report: dict | None = None) -> Result:
     """:func:`run`'s Blender half: the solve is done, and only now is the armature changed (a log or a
-    mapping that fails leaves the user's rig as it was). Bakes, checks in Blender, writes OUT."""
+    mapping that fails leaves the user's rig as it was). Bakes, checks in Blender, writes OUT.
+    ``report``: the solve's :func:`make_report`, when it was made already (off Blender's thread)."""
     rig, rig_name = sv.rig, sv.rig.name
     F = sv.times.shape[0]
     changes: dict = bake.set_animation_aside(arm)
@@ -157,7 +159,7 @@ def bake_solved(arm, sv: Solved, log_path: str, out_path: str | None, out_ext: s
     timings["bake_s"] = time.perf_counter() - t
     timings["bake_frames_per_s"] = F / max(timings["bake_s"], 1e-9)
 
-    report = make_report(sv, log_path, opts)
+    report = make_report(sv, log_path, opts) if report is None else report
     report["rig_changes"] = changes
     for line in describe_changes(changes):
         opts.say(f"rig {rig_name}: {line}")
