@@ -557,6 +557,29 @@ def _throughput_rows(rig_path: str) -> list[tuple[str, str, str]]:
     return rows
 
 
+def _panel_retarget_row(rig_path: str) -> tuple[str, str, str]:
+    """The panel's *Retarget Log* on a 10-minute log (:class:`.retarget.Job`): how late Blender's own
+    thread wakes from 10 ms sleeps while the worker reads and solves, and the bake after it."""
+    from .blender import retarget as rt  # noqa: PLC0415
+
+    rigio.reset_scene()
+    arm = rigio.import_rig(rig_path)
+    t = time.perf_counter()
+    job = rt.Job(arm, _long_log(10), Options(quiet=True, own_scene=False)).start()
+    late = []
+    while not job.done():
+        a = time.perf_counter()
+        time.sleep(0.01)
+        late.append((time.perf_counter() - a - 0.01) * 1e3)
+    solved = time.perf_counter() - t
+    t = time.perf_counter()
+    job.finish()
+    lm = np.array(late)
+    detail = (f"p99 {np.percentile(lm, 99):.0f} ms, max {lm.max():.0f} ms over the {solved:.1f} s solve (worker "
+              f"thread); then the bake and Blender's check on Blender's thread, {time.perf_counter() - t:.1f} s")
+    return "panel Retarget Log, 10-minute log: Blender's thread waits", f"{np.median(lm):.1f} ms median", detail
+
+
 def _t(fn, repeat: int = 1):
     best = float("inf")
     out = None
@@ -673,6 +696,7 @@ def run_bench(rig: str | None = None, seconds: float = 60.0) -> int:
         rows.extend(_vmc_latency_rows(rig))
         rows.extend(_throughput_rows(rig))
         rows.extend(_long_rows(rig))
+        rows.append(_panel_retarget_row(rig))
         rows.append(
             (
                 "solve + bake vs naive solve + bake",
