@@ -15,7 +15,7 @@ import numpy as np
 
 from .core.batch import CURVE_MODES, SAMPLED_AFTER_S, Options
 from .core.bvh import guess_unit, parse_unit, read_bvh, rig_from_bvh
-from .core.calibration import OFFSET_MODES
+from .core.calibration import MAX_EYE_HEIGHT_M, MIN_EYE_HEIGHT_M, OFFSET_MODES
 from .core.errors import AvatarGoError
 from .core.filters import PRESETS, parse_filter
 from .core.fingers import CONTROLLERS, CURL_DEG, controller_for
@@ -33,10 +33,6 @@ class _Parser(argparse.ArgumentParser):
     def error(self, message: str):  # type: ignore[override]
         where = self.prog.removeprefix("avatargo").strip()
         self.exit(2, f"avatargo: error: {where + ': ' if where else ''}{message} (see {self.prog} -h)\n")
-
-
-#: the eye heights of a person the synthesiser plays (a small child to a very tall adult), metres
-PERFORMER_EYES_M = (0.6, 2.4)
 
 
 def _avatar_rig(path: str) -> Rig:
@@ -302,9 +298,10 @@ def _main(args: argparse.Namespace) -> int:
             clip = read_bvh(args.mocap)
             unit = unit or guess_unit(clip)
             eyes = float(Performer.of(clip, unit[1]).eye[2])
-            if not (PERFORMER_EYES_M[0] <= eyes <= PERFORMER_EYES_M[1]):
+            if not (MIN_EYE_HEIGHT_M <= eyes <= MAX_EYE_HEIGHT_M):  # the T-pose's bounds: a log the tool takes
                 raise AvatarGoError(f"{args.mocap}: in {unit[0]} ({unit[1]:g} m per file unit) the performer's eyes "
-                                    f"are {eyes:.2f} m high, not a person's: give the clip's --unit")
+                                    f"are {eyes:.2f} m high, not a standing person's ({MIN_EYE_HEIGHT_M:g}-"
+                                    f"{MAX_EYE_HEIGHT_M:g} m): give the clip's --unit")
             avatar = (_avatar_rig(args.avatar) if args.avatar
                       else rig_from_bvh(clip, unit[1], name=os.path.basename(args.mocap)))
             log = walk_in_log(clip, avatar, scale=args.scale, misfit=MISFITS[args.misfit], seed=args.seed,

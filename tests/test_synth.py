@@ -196,9 +196,14 @@ def test_a_childs_clip_keeps_its_size_and_unit_sets_it(tmp_path):
     assert "cmu (0.056444 m per file unit), guessed" in runs["child"]
     assert _eyes(runs["child"]) == pytest.approx(0.7 * _eyes(runs["adult"]), rel=0.02)
     assert _eyes(runs["child, unit"]) == _eyes(runs["child"]) and "guessed" not in runs["child, unit"]
-    for unit, needle in (("cm", "the performer's eyes are 0.26 m high, not a person's"),
-                         ("parsec", "--unit parsec: give one of m, cm")):
-        r = run_cli("synth", CMU_CLIP, "-o", str(tmp_path / "bad.csv"), "--unit", unit)
+    # a performer whose eyes the T-pose would refuse (a toddler's, 0.7 m) is refused here, not in a log
+    # the tool then cannot take
+    toddler = _scaled_bvh(CMU_CLIP, str(tmp_path / "toddler.bvh"), 0.5)
+    cm = "the performer's eyes are 0.26 m high, not a standing person's (0.8-2.6 m)"
+    for clip, unit, needle in ((CMU_CLIP, "cm", cm),
+                               (toddler, "cmu", "the performer's eyes are 0.7"),
+                               (CMU_CLIP, "parsec", "--unit parsec: give one of m, cm")):
+        r = run_cli("synth", clip, "-o", str(tmp_path / "bad.csv"), "--unit", unit)
         assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and needle in r.stderr, r.stderr
         assert not (tmp_path / "bad.csv").exists()
 
