@@ -869,6 +869,49 @@ def test_the_retarget_operators_modal_steps_bake_cancel_and_give_way_to_a_file_l
     assert arm.animation_data.action is None
 
 
+def test_retarget_and_live_from_pose_mode_and_edit_mode(addon, cmu_log_path):
+    """Animators work in Pose Mode and rigs are fixed in Edit Mode. The panel's Retarget Log on a
+    rig whose scale is applied ended in a traceback in either (Blender applies a scale only in
+    Object Mode), and from Edit Mode Blender's check of the bake was metres off (it evaluates no
+    pose there). Now both bake, the user's mode comes back, a bone moved in Edit Mode is the rig
+    retargeted, and Blender agrees with the solve. A live session leaves Edit Mode and says so."""
+    from avatargo_addon.blender import retarget
+    from avatargo_addon.blender.live import Driver, open_source
+    from avatargo_addon.core.batch import Options
+
+    def scaled_rig(mode):
+        bpy.ops.wm.read_homefile(use_empty=True)
+        bpy.ops.avatargo.import_avatar(filepath=RIGS["mixamo"])
+        arm = bpy.context.active_object
+        arm.scale = (1.0, 1.0, 1.3)
+        bpy.ops.object.mode_set(mode=mode)
+        return arm
+
+    arm = scaled_rig("POSE")
+    assert bpy.ops.avatargo.retarget_log(filepath=cmu_log_path, fingers=False) == {"FINISHED"}
+    assert arm.mode == "POSE" and arm.animation_data.action.name.startswith("AvatarGo")
+    arm = scaled_rig("EDIT")
+    forearm = arm.data.edit_bones["mixamorig:LeftForeArm"]
+    for b in [forearm, *forearm.children_recursive]:  # a longer upper arm, edited and not yet left
+        b.head.x += 0.05
+        b.tail.x += 0.05
+    res = retarget.Job(arm, cmu_log_path, Options(quiet=True, own_scene=False, fingers=False)).start().wait().finish()
+    assert arm.mode == "EDIT", arm.mode
+    k = res.rig.names.index("mixamorig:LeftForeArm")
+    assert res.rig.rest_local[k, 0, 3] == pytest.approx(arm.data.bones[k].head_local.x, abs=1e-6)
+    assert res.rig.rest_local[k, 0, 3] > 0.35  # the edit (0.31 m before it)
+    check = res.report["blender_check"]
+    assert check["worst"]["mm"] <= 0.5, check
+    arm = scaled_rig("EDIT")
+    source = open_source(cmu_log_path)
+    d = Driver(arm, source)
+    try:
+        assert arm.mode == "OBJECT"
+        assert "mh_mixamo: left Edit Mode (Blender shows no pose in it); the edits are kept" in d.session.notes
+    finally:
+        d.stop()
+
+
 def test_a_log_or_a_rig_that_fails_leaves_the_users_armature_as_it_was(addon, cmu_log_path, tmp_path):
     """The panel's Retarget Log with a log that fails calibration (centimetres), and the live
     session on a rig that does not map, on an animated armature whose scale must be applied: both

@@ -70,12 +70,13 @@ class Driver:
             raise AvatarGoError(f"{arm.name}: pose bones and bones differ in order; re-import the rig")
         rig = rigio.read_rig(arm)
         mirror_note = rig.map(mapping_overrides(arm)).mirrored_note()
+        mode_note = rigio.leave_edit_mode(arm)
         self.arm = arm
         self.arm_name = arm.name
         self.period = period
         self.session = Session(rig, compute_tpose(rig), source, opts, _basis_now(arm))
         scale_note = rigio.apply_object_scale(arm)  # the rig maps: only now is the armature changed
-        self.session.notes = [f"{arm.name}: {note}" for note in (scale_note, mirror_note) if note]
+        self.session.notes = [f"{arm.name}: {note}" for note in (mode_note, scale_note, mirror_note) if note]
         self.session.warnings = list(self.session.notes)
         self.muted: dict = {}  # what rigio.take_over switched off while driving (restored on stop)
         self.start_matrix = arm.matrix_world.copy()

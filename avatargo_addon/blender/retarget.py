@@ -136,7 +136,14 @@ def bake_solved(arm, sv: Solved, log_path: str, out_path: str | None, out_ext: s
                 timings: dict[str, float], t_all: float, report: dict | None = None) -> Result:
     """:func:`run`'s Blender half: the solve is done, and only now is the armature changed (a log or a
     mapping that fails leaves the user's rig as it was). Bakes, checks in Blender, writes OUT.
-    ``report``: the solve's :func:`make_report`, when it was made already (off Blender's thread)."""
+    ``report``: the solve's :func:`make_report`, when it was made already (off Blender's thread).
+    All in Object Mode (Blender evaluates no pose in Edit Mode); the user's mode comes back after."""
+    with rigio.object_mode():
+        return _bake_solved(arm, sv, log_path, out_path, out_ext, opts, timings, t_all, report)
+
+
+def _bake_solved(arm, sv: Solved, log_path: str, out_path: str | None, out_ext: str | None, opts: Options,
+                 timings: dict[str, float], t_all: float, report: dict | None) -> Result:
     rig, rig_name = sv.rig, sv.rig.name
     F = sv.times.shape[0]
     changes: dict = bake.set_animation_aside(arm)

@@ -310,6 +310,44 @@ def unmute_constraints(arm: bpy.types.Object, muted: list[dict]) -> None:
             c.mute = False
 
 
+@contextlib.contextmanager
+def object_mode():
+    """Blender's Object Mode for what needs it (*Apply Scale*; an armature's bones as last edited,
+    which Edit Mode keeps to itself), and the user's mode (Pose, Edit...) back afterwards."""
+    view = bpy.context.view_layer
+    active = view.objects.active
+    mode = active.mode if active is not None else "OBJECT"
+    if mode != "OBJECT":
+        try:
+            bpy.ops.object.mode_set(mode="OBJECT")
+        except RuntimeError:  # a hidden or disabled active object: Blender cannot leave its mode
+            raise RigError(f"{active.name} is in {mode.replace('_', ' ').title()} Mode and Blender cannot take it "
+                           "out of it here: switch to Object Mode, then try again") from None
+    try:
+        yield
+    finally:
+        if mode != "OBJECT" and view.objects.active is active and active.name in view.objects:
+            bpy.ops.object.mode_set(mode=mode)
+
+
+def leave_edit_mode(arm: bpy.types.Object) -> str | None:
+    """An armature in Edit Mode shows no pose: for a live session it goes to Object Mode (its edits
+    written to the bones). Returns what was done, or None."""
+    if arm.mode != "EDIT":
+        return None
+    view = bpy.context.view_layer
+    keep = view.objects.active
+    view.objects.active = arm
+    try:
+        bpy.ops.object.mode_set(mode="OBJECT")
+    except RuntimeError:
+        raise RigError(f"{arm.name} is in Edit Mode and Blender cannot take it out of it here: switch to "
+                       "Object Mode, then try again") from None
+    finally:
+        view.objects.active = keep
+    return "left Edit Mode (Blender shows no pose in it); the edits are kept"
+
+
 def needs_scale_applied(arm: bpy.types.Object) -> bool:
     """Whether the armature's world matrix scales unevenly or mirrors (:func:`apply_object_scale`)."""
     lin = np.array(arm.matrix_world, dtype=np.float64)[:3, :3]
@@ -322,20 +360,21 @@ def read_rig(arm: bpy.types.Object, name: str | None = None) -> Rig:
     nothing: an armature whose scale must be applied is read from a twin with the scale applied,
     removed at once. So a log or a mapping that fails leaves the user's armature as it was; apply
     the scale only when the work it is for has succeeded."""
-    if not needs_scale_applied(arm):
-        return rig_from_object(arm, name)
-    floor_top = floor_and_top(arm)  # the meshes keep their place when the armature's scale is applied
-    twin = arm.copy()
-    twin.data = arm.data.copy()
-    twin.animation_data_clear()
-    bpy.context.scene.collection.objects.link(twin)
-    try:
-        apply_object_scale(twin)
-        return rig_from_object(twin, name or arm.name, floor_top)
-    finally:
-        data = twin.data
-        bpy.data.objects.remove(twin)
-        bpy.data.armatures.remove(data)
+    with object_mode():
+        if not needs_scale_applied(arm):
+            return rig_from_object(arm, name)
+        floor_top = floor_and_top(arm)  # the meshes keep their place when the armature's scale is applied
+        twin = arm.copy()
+        twin.data = arm.data.copy()
+        twin.animation_data_clear()
+        bpy.context.scene.collection.objects.link(twin)
+        try:
+            apply_object_scale(twin)
+            return rig_from_object(twin, name or arm.name, floor_top)
+        finally:
+            data = twin.data
+            bpy.data.objects.remove(twin)
+            bpy.data.armatures.remove(data)
 
 
 def apply_object_scale(arm: bpy.types.Object) -> str | None:
@@ -355,16 +394,17 @@ def apply_object_scale(arm: bpy.types.Object) -> str | None:
         arm.matrix_world = keep
         what += " (from its parent; unparented, kept in place)"
     view = bpy.context.view_layer
-    selected = [o for o in view.objects if o.select_get()]
-    active = view.objects.active
-    for o in selected:
-        o.select_set(False)
-    arm.select_set(True)
-    view.objects.active = arm
-    with quiet():
-        bpy.ops.object.transform_apply(location=False, rotation=False, scale=True)
-    arm.select_set(False)
-    for o in selected:
-        o.select_set(True)
-    view.objects.active = active
+    with object_mode():
+        selected = [o for o in view.objects if o.select_get()]
+        active = view.objects.active
+        for o in selected:
+            o.select_set(False)
+        arm.select_set(True)
+        view.objects.active = arm
+        with quiet():
+            bpy.ops.object.transform_apply(location=False, rotation=False, scale=True)
+        arm.select_set(False)
+        for o in selected:
+            o.select_set(True)
+        view.objects.active = active
     return f"{what} applied to the armature"
