@@ -43,7 +43,7 @@ class AVATARGO_OT_map_bones(bpy.types.Operator):
     @reports_errors
     def execute(self, context):
         arm = active_armature(context)
-        rig = rigio.rig_from_object(arm)
+        rig = rigio.read_rig(arm)  # as retarget and the live session will read it
         try:
             hmap = rig.map()
             mapping = hmap.as_names()

@@ -78,7 +78,7 @@ class AVATARGO_OT_import_avatar(bpy.types.Operator, ImportHelper):
         arm.select_set(True)
         context.view_layer.objects.active = arm
         try:
-            rig = rigio.rig_from_object(arm, name=os.path.basename(path))
+            rig = rigio.read_rig(arm, name=os.path.basename(path))
             hmap = rig.map()
         except AvatarGoError as exc:  # imported, but not usable as it is: say why, keep the import
             self.report({"WARNING"}, str(exc))
