@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -910,6 +911,75 @@ def test_retarget_and_live_from_pose_mode_and_edit_mode(addon, cmu_log_path):
         assert "mh_mixamo: left Edit Mode (Blender shows no pose in it); the edits are kept" in d.session.notes
     finally:
         d.stop()
+
+
+def test_a_linked_character_is_refused_and_its_library_override_is_baked_and_saved(addon, cmu_log_path, tmp_path):
+    """A studio links its characters from a library file. Baking onto a linked armature "worked" and
+    was gone on reopening the file (linked data is not saved); now it is refused, naming the file
+    and the fix, and so is an override whose uneven scale would have to be applied to the linked
+    bones. A library override is baked, Blender agrees with the solve, and the take is there after
+    saving and reopening."""
+    from avatargo_addon.blender.live import Driver, open_source
+    from avatargo_addon.core.errors import AvatarGoError
+
+    bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.ops.avatargo.import_avatar(filepath=RIGS["mixamo"])
+    coll = bpy.data.collections.new("Character")
+    bpy.context.scene.collection.children.link(coll)
+    for o in list(bpy.context.scene.collection.objects):
+        bpy.context.scene.collection.objects.unlink(o)
+        coll.objects.link(o)
+    library = str(tmp_path / "characters.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=library)
+
+    def linked():
+        bpy.ops.wm.read_homefile(use_empty=True)
+        with bpy.data.libraries.load(library, link=True) as (_, dst):
+            dst.collections = ["Character"]
+        inst = bpy.data.objects.new("Character", None)
+        inst.instance_type, inst.instance_collection = "COLLECTION", dst.collections[0]
+        bpy.context.scene.collection.objects.link(inst)
+        return dst.collections[0], inst
+
+    coll, inst = linked()
+    arm = next(o for o in coll.objects if o.type == "ARMATURE")
+    bpy.context.scene.collection.objects.link(arm)
+    bpy.context.view_layer.objects.active = arm
+    with pytest.raises(RuntimeError, match=re.escape("mh_mixamo is linked from characters.blend: nothing baked or "
+                                                     "recorded on it would be saved; make it a library override")):
+        bpy.ops.avatargo.retarget_log(filepath=cmu_log_path, fingers=False)
+    assert arm.animation_data is None
+    source = open_source(cmu_log_path)
+    try:
+        with pytest.raises(AvatarGoError, match=re.escape("is linked from characters.blend")):
+            Driver(arm, source)
+    finally:
+        source.close()
+
+    coll, inst = linked()
+    over = coll.override_hierarchy_create(bpy.context.scene, bpy.context.view_layer, reference=inst)
+    bpy.data.objects.remove(inst)
+    arm = next(o for o in over.objects if o.type == "ARMATURE")
+    bpy.context.view_layer.objects.active = arm
+    arm.scale = (1.0, 1.0, 1.3)
+    with pytest.raises(RuntimeError, match=re.escape("its object scale (1.0, 1.0, 1.3) must be applied to its bones, "
+                                                     "which are linked from characters.blend")):
+        bpy.ops.avatargo.retarget_log(filepath=cmu_log_path, fingers=False)
+    arm.scale = (1.0, 1.0, 1.0)
+    assert bpy.ops.avatargo.retarget_log(filepath=cmu_log_path, fingers=False) == {"FINISHED"}
+    hand = "mixamorig:LeftHand"
+    bpy.context.scene.frame_set(200)
+    before = np.array(arm.matrix_world @ arm.pose.bones[hand].head)
+    shot = str(tmp_path / "shot.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=shot)
+    bpy.ops.wm.open_mainfile(filepath=shot)
+    arm = next(o for o in bpy.data.objects if o.type == "ARMATURE" and o.override_library is not None)
+    assert arm.animation_data.action.name == "AvatarGo cmu_01_01.csv"
+    bpy.context.scene.frame_set(200)
+    after = np.array(arm.matrix_world @ arm.pose.bones[hand].head)
+    assert np.linalg.norm(after - before) < 1e-6  # the take, as baked
+    rest = np.array(arm.matrix_world @ arm.data.bones[hand].head_local)
+    assert np.linalg.norm(before - rest) > 0.1  # and not the rest pose
 
 
 def test_a_log_or_a_rig_that_fails_leaves_the_users_armature_as_it_was(addon, cmu_log_path, tmp_path):

@@ -68,6 +68,7 @@ class Driver:
         names = [b.name for b in arm.data.bones]
         if [p.name for p in arm.pose.bones] != names:
             raise AvatarGoError(f"{arm.name}: pose bones and bones differ in order; re-import the rig")
+        rigio.check_editable(arm)
         rig = rigio.read_rig(arm)
         mirror_note = rig.map(mapping_overrides(arm)).mirrored_note()
         mode_note = rigio.leave_edit_mode(arm)

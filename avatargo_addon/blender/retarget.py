@@ -64,6 +64,7 @@ def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options
     else:
         arm = armature
         rig_name = rig_name or arm.name
+        rigio.check_editable(arm)
     rig = rigio.read_rig(arm, name=rig_name)
     timings["import_rig_s"] = time.perf_counter() - t
     sv = solve_log(inputs, rig, opts, timings)
@@ -83,6 +84,7 @@ class Job:
         self.opts = opts
         self.timings: dict[str, float] = {}
         self.t_all = time.perf_counter()
+        rigio.check_editable(arm)
         self.rig = rigio.read_rig(arm)
         self.timings["import_rig_s"] = time.perf_counter() - self.t_all
         self.stage = "reading the log"

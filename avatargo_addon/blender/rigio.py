@@ -355,6 +355,22 @@ def needs_scale_applied(arm: bpy.types.Object) -> bool:
     return not (np.linalg.det(lin) > 0 and sv.max() - sv.min() <= 1e-6 * sv.max())
 
 
+def check_editable(arm: bpy.types.Object) -> None:
+    """Refuse, before anything runs, an armature whose changes would be lost or cannot be made: one
+    linked from another file (a bake or a take on it would not be saved), or one whose scale must be
+    applied to bones that are linked (a library override's armature data)."""
+    lib = arm.library or (arm.override_library.reference.library
+                          if arm.override_library is not None and arm.override_library.reference else None)
+    where = f" from {os.path.basename(lib.filepath)}" if lib is not None else ""
+    if not arm.is_editable:
+        raise RigError(f"{arm.name} is linked{where}: nothing baked or recorded on it would be saved; make it a "
+                       "library override (Object > Library Override > Make) or append it, then try again")
+    if needs_scale_applied(arm) and not arm.data.is_editable:
+        raise RigError(f"{arm.name}: its object scale {tuple(round(float(x), 4) for x in arm.matrix_world.to_scale())}"
+                       f" must be applied to its bones, which are linked{where}; give it an even, positive scale "
+                       "(or apply the scale in the library file), then try again")
+
+
 def read_rig(arm: bpy.types.Object, name: str | None = None) -> Rig:
     """The :class:`Rig` of ``arm`` as it will be once :func:`apply_object_scale` has run, changing
     nothing: an armature whose scale must be applied is read from a twin with the scale applied,
