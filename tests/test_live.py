@@ -809,6 +809,13 @@ def test_the_panels_retarget_solves_beside_blender_and_bakes_on_its_thread(addon
     check = res.report["blender_check"]
     assert check["frames"] > 100 and check["worst"]["mm"] <= 0.5, check
     assert arm.animation_data.action.name == "AvatarGo cmu_01_01.csv"
+    assert arm.animation_data.action.frame_range[0] == 1 == res.report["first_frame"]
+    # a scene that starts at frame 1001 (a film's convention) gets the take from there, as live takes
+    bpy.context.scene.frame_start = 1001
+    res = job(arm).wait().finish()
+    check = res.report["blender_check"]
+    assert arm.animation_data.action.frame_range[0] == 1001 == res.report["first_frame"]
+    assert check["worst"]["mm"] <= 0.5 and check["worst"]["frame"] >= 1001, check
     arm.animation_data.action = None
     j = job(arm)
     arm.data.bones[0].name = "renamed while solving"

@@ -221,7 +221,8 @@ class AVATARGO_OT_retarget_log(bpy.types.Operator, ImportHelper):
         )
         self.report(
             {"INFO"},
-            f"Baked {res.report['frames']} frames onto {arm.name} (scale {res.report['scale']:.3f}); "
+            f"Baked {res.report['frames']} frames onto {arm.name} from frame {res.report['first_frame']} "
+            f"(scale {res.report['scale']:.3f}); "
             f"mean residual wrists {rc['left_wrist']['mean']:.1f}/{rc['right_wrist']['mean']:.1f} cm{grip}",
         )
         # what the CLI says on stderr, the user sees too

@@ -161,20 +161,22 @@ def _bake_solved(arm, sv: Solved, log_path: str, out_path: str | None, out_ext: 
     sampled = opts.sampled(F)
     if sampled:
         opts.say(f"baking sample points, not keys ({F / opts.fps / 60:.0f}-minute take; --curves keys for keys)")
+    start = 1 if opts.own_scene else scene.frame_start  # the user's scene: from its start, as the live takes
     action = bake.bake_armature(arm, list(sv.setup.out_bones), sv.rot, sv.setup.loc_bone, sv.loc,
-                                name=f"AvatarGo {os.path.basename(log_path)}", sampled=sampled)
+                                name=f"AvatarGo {os.path.basename(log_path)}", start=start, sampled=sampled)
     keys = {"armature": bake.point_count(action)}
     _tag(arm, sv, log_path)
     timings["bake_s"] = time.perf_counter() - t
     timings["bake_frames_per_s"] = F / max(timings["bake_s"], 1e-9)
 
     report = make_report(sv, log_path, opts) if report is None else report
+    report["first_frame"] = start
     report["rig_changes"] = changes
     for line in describe_changes(changes):
         opts.say(f"rig {rig_name}: {line}")
     t = time.perf_counter()
     capture_frame = round((sv.calib.t_capture - float(sv.times[0])) * opts.fps) + 1
-    report["blender_check"] = check = verify.check_bake(arm, rig, sv.pose, capture_frame)
+    report["blender_check"] = check = verify.check_bake(arm, rig, sv.pose, capture_frame, start)
     timings["blender_check_s"] = time.perf_counter() - t
     warn = verify.warning(check)
     if warn:

@@ -64,9 +64,10 @@ def summary(errors_m: np.ndarray, frames: np.ndarray) -> dict:
             "worst": {"effector": names[k[1]], "frame": int(frames[k[0]]), "mm": round(float(mm[k]), 4)}}
 
 
-def check_bake(arm, rig: Rig, pose: Pose, capture_frame: int | None) -> dict:
-    """Evaluate the action baked on ``arm`` (frame 1 = the pose's first frame) with ``frame_set``
-    on :func:`check_frames` and compare with the solve. Leaves the scene at its current frame."""
+def check_bake(arm, rig: Rig, pose: Pose, capture_frame: int | None, start: int = 1) -> dict:
+    """Evaluate the action baked on ``arm`` (scene frame ``start`` = the pose's first frame;
+    ``capture_frame`` counts from 1 there) with ``frame_set`` on :func:`check_frames` and compare
+    with the solve; the frames reported are the scene's. Leaves the scene at its current frame."""
     scene = bpy.context.scene
     keep = scene.frame_current
     F = pose.hips_pos.shape[0]
@@ -75,10 +76,10 @@ def check_bake(arm, rig: Rig, pose: Pose, capture_frame: int | None) -> dict:
     want = pose[frames - 1].heads(bones)
     got = np.empty_like(want)
     for k, f in enumerate(frames):
-        scene.frame_set(int(f))
+        scene.frame_set(int(f) + start - 1)
         got[k] = evaluated_heads(arm, bones, rig)
     scene.frame_set(keep)
-    return summary(np.linalg.norm(got - want, axis=-1), frames)
+    return summary(np.linalg.norm(got - want, axis=-1), frames + start - 1)
 
 
 def check_now(arm, rig: Rig, pose: Pose) -> dict:
