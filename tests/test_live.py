@@ -989,6 +989,24 @@ def test_a_linked_character_is_refused_and_its_library_override_is_baked_and_sav
     assert np.linalg.norm(before - rest) > 0.1  # and not the rest pose
 
 
+def test_a_bug_in_an_operator_is_one_report_not_a_traceback(addon, cmu_log_path, monkeypatch, capfd):
+    """Blender shows an operator's uncaught exception as a traceback popup. A bug (not bad input) is
+    one report naming it, with the traceback on the console for the bug report."""
+    from avatargo_addon.blender import retarget
+
+    def broken(self):
+        raise TypeError("a bug")
+
+    monkeypatch.setattr(retarget.Job, "finish", broken)
+    bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.ops.avatargo.import_avatar(filepath=RIGS["mixamo"])
+    with pytest.raises(RuntimeError) as err:
+        bpy.ops.avatargo.retarget_log(filepath=cmu_log_path, fingers=False)
+    assert str(err.value).strip() == ("Error: AvatarGo internal error: TypeError: a bug (the traceback is on the "
+                                      "console; please report it)"), str(err.value)
+    assert "Traceback" in capfd.readouterr().err
+
+
 def test_a_log_or_a_rig_that_fails_leaves_the_users_armature_as_it_was(addon, cmu_log_path, tmp_path):
     """The panel's Retarget Log with a log that fails calibration (centimetres), and the live
     session on a rig that does not map, on an animated armature whose scale must be applied: both

@@ -8,6 +8,7 @@ from __future__ import annotations
 import functools
 import json
 import os
+import traceback
 
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, StringProperty
@@ -24,7 +25,8 @@ from .runtime import STATE, active_armature, redraw
 
 def reports_errors(execute):
     """Wrap an operator's ``execute``: an :class:`AvatarGoError` or an ``OSError`` is reported (and
-    kept for the panel) and the operator returns CANCELLED."""
+    kept for the panel) and the operator returns CANCELLED. Any other exception is a bug: one
+    report too (its traceback on the console), never Blender's traceback popup."""
 
     @functools.wraps(execute)
     def wrapper(self, context):
@@ -33,6 +35,11 @@ def reports_errors(execute):
         except (AvatarGoError, OSError) as exc:
             msg = str(exc) if isinstance(exc, AvatarGoError) else f"{exc.filename or ''}: {exc.strerror or exc}"
             self.report({"ERROR"}, msg)
+            return {"CANCELLED"}
+        except Exception as exc:  # noqa: BLE001 - a bug: say so in one line, keep Blender going
+            traceback.print_exc()
+            self.report({"ERROR"}, f"AvatarGo internal error: {type(exc).__name__}: {exc} (the traceback is on the "
+                                   "console; please report it)")
             return {"CANCELLED"}
 
     return wrapper
