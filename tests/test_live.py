@@ -989,6 +989,26 @@ def test_a_linked_character_is_refused_and_its_library_override_is_baked_and_sav
     assert np.linalg.norm(before - rest) > 0.1  # and not the rest pose
 
 
+def test_retarget_log_refuses_the_armature_a_live_session_drives(addon, cmu_log_path):
+    """A bake onto the armature a live session is driving would be overwritten by the next tick and
+    its action taken back on stop: refused with one line, the session untouched."""
+    from avatargo_addon.blender.live import Driver, open_source
+    from avatargo_addon.blender.runtime import STATE, stop_session
+
+    bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.ops.avatargo.import_avatar(filepath=RIGS["mixamo"])
+    arm = bpy.context.active_object
+    STATE.driver = Driver(arm, open_source(cmu_log_path))
+    try:
+        with pytest.raises(RuntimeError, match="mh_mixamo: a live session drives it; stop the session, then "
+                                               "retarget the log"):
+            bpy.ops.avatargo.retarget_log(filepath=cmu_log_path, fingers=False)
+        assert STATE.driver is not None and STATE.driver.alive
+    finally:
+        stop_session()
+    assert arm.animation_data is None or arm.animation_data.action is None
+
+
 def test_a_bug_in_an_operator_is_one_report_not_a_traceback(addon, cmu_log_path, monkeypatch, capfd):
     """Blender shows an operator's uncaught exception as a traceback popup. A bug (not bad input) is
     one report naming it, with the traceback on the console for the bug report."""

@@ -98,6 +98,13 @@ class AVATARGO_OT_import_avatar(bpy.types.Operator, ImportHelper):
         return {"FINISHED"}
 
 
+def _not_driven(name: str) -> None:
+    """Refuse to bake onto the armature a live session drives (checked before and after the solve)."""
+    d = STATE.driver
+    if d is not None and d.arm_name == name:
+        raise AvatarGoError(f"{name}: a live session drives it; stop the session, then retarget the log")
+
+
 class AVATARGO_OT_retarget_log(bpy.types.Operator, ImportHelper):
     """Calibrate from a recorded tracker log and bake its motion onto the selected armature"""
 
@@ -162,6 +169,7 @@ class AVATARGO_OT_retarget_log(bpy.types.Operator, ImportHelper):
             controller=None if self.controller == "LOG" else self.controller.lower(),
             grip_fit=self.grip_fit,
         )
+        _not_driven(arm.name)
         self._job = job = retarget.Job(arm, bpy.path.abspath(self.filepath), opts).start()
         if bpy.app.background or context.window is None:  # headless (scripts, tests): wait for it here
             job.wait()
@@ -214,9 +222,7 @@ class AVATARGO_OT_retarget_log(bpy.types.Operator, ImportHelper):
     def _finish(self, context):
         """Bake what the worker solved (Blender's thread); a failure is one report, nothing changed."""
         assert self._job is not None
-        d = STATE.driver
-        if d is not None and d.arm_name == self._job.arm_name:
-            raise AvatarGoError(f"{d.arm_name}: a live session drives it; stop the session, then retarget the log")
+        _not_driven(self._job.arm_name)
         res = self._job.finish()
         arm = res.armature
         rc = res.report["residual_cm"]
