@@ -1009,6 +1009,56 @@ def test_retarget_log_refuses_the_armature_a_live_session_drives(addon, cmu_log_
     assert arm.animation_data is None or arm.animation_data.action is None
 
 
+@pytest.mark.parametrize("how", ["scaled by a script", "evenly scaled by a script", "hidden", "hidden in viewports",
+                                 "unselectable", "in a hidden collection", "in an excluded collection"])
+def test_retarget_onto_an_armature_as_a_scene_holds_it(addon, cmu_log_path, how):
+    """The armature as users' scenes and scripts leave it. A scale set by a script just before
+    (Blender's matrix_world still stale) was taken for no scale: the bake was 0.4-1.2 m off what
+    Blender showed. A hidden or unselectable armature kept its uneven scale (Blender's Apply Scale
+    skips such objects without a word) and was baked sheared. Now each is baked and Blender agrees
+    with the solve, its flags and collections as they were; one in an excluded collection (Blender
+    evaluates no pose for it) is refused with one line, unchanged."""
+    from avatargo_addon.blender import retarget
+    from avatargo_addon.core.batch import Options
+    from avatargo_addon.core.errors import RigError
+
+    bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.ops.avatargo.import_avatar(filepath=RIGS["mixamo"])
+    arm = bpy.context.active_object
+    arm.scale = (1.3, 1.3, 1.3) if how == "evenly scaled by a script" else (1.0, 1.0, 1.3)
+    if how == "hidden":
+        arm.hide_set(True)
+    elif how == "hidden in viewports":
+        arm.hide_viewport = True
+    elif how == "unselectable":
+        arm.hide_select = True
+    elif how.endswith("collection"):
+        coll = bpy.data.collections.new("Characters")
+        bpy.context.scene.collection.children.link(coll)
+        bpy.context.scene.collection.objects.unlink(arm)
+        coll.objects.link(arm)
+        layer = bpy.context.view_layer.layer_collection.children["Characters"]
+        if how == "in an excluded collection":
+            layer.exclude = True
+        else:
+            layer.hide_viewport = True
+    flags = (arm.hide_viewport, arm.hide_select, [c.name for c in arm.users_collection])
+    opts = Options(quiet=True, own_scene=False, fingers=False)
+    if how == "in an excluded collection":
+        with pytest.raises(RigError, match=re.escape("mh_mixamo is not in the view layer (its collection is "
+                                                     "excluded): Blender evaluates no pose for it")):
+            retarget.run(None, cmu_log_path, None, opts, armature=arm)
+        assert tuple(arm.scale) == pytest.approx((1.0, 1.0, 1.3)) and arm.animation_data is None
+        return
+    res = retarget.run(None, cmu_log_path, None, opts, armature=arm)
+    assert res.report["blender_check"]["worst"]["mm"] <= 0.5, res.report["blender_check"]
+    s = np.array(arm.scale)
+    kept = 1.3 if how == "evenly scaled by a script" else 1.0  # an even scale is kept, an uneven one applied
+    assert np.ptp(s) < 1e-6 and s[0] == pytest.approx(kept * res.report["scale"], rel=1e-6)  # times eye height's
+    assert (arm.hide_viewport, arm.hide_select, [c.name for c in arm.users_collection]) == flags
+    assert arm.hide_get() == (how == "hidden")
+
+
 def test_a_bug_in_an_operator_is_one_report_not_a_traceback(addon, cmu_log_path, monkeypatch, capfd):
     """Blender shows an operator's uncaught exception as a traceback popup. A bug (not bad input) is
     one report naming it, with the traceback on the console for the bug report."""

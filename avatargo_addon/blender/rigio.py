@@ -349,19 +349,27 @@ def leave_edit_mode(arm: bpy.types.Object) -> str | None:
 
 
 def needs_scale_applied(arm: bpy.types.Object) -> bool:
-    """Whether the armature's world matrix scales unevenly or mirrors (:func:`apply_object_scale`)."""
+    """Whether the armature's world matrix scales unevenly or mirrors (:func:`apply_object_scale`).
+    The view layer is updated first: a script that has just set the object's scale or parent sees
+    a stale ``matrix_world`` until then."""
+    bpy.context.view_layer.update()
     lin = np.array(arm.matrix_world, dtype=np.float64)[:3, :3]
     sv = np.linalg.svd(lin, compute_uv=False)
     return not (np.linalg.det(lin) > 0 and sv.max() - sv.min() <= 1e-6 * sv.max())
 
 
 def check_editable(arm: bpy.types.Object) -> None:
-    """Refuse, before anything runs, an armature whose changes would be lost or cannot be made: one
-    linked from another file (a bake or a take on it would not be saved), or one whose scale must be
-    applied to bones that are linked (a library override's armature data)."""
+    """Refuse, before anything runs, an armature whose changes would be lost or cannot be made or
+    seen: one outside the view layer (Blender evaluates no pose for it), one linked from another
+    file (a bake or a take on it would not be saved), or one whose scale must be applied to bones
+    that are linked (a library override's armature data)."""
     lib = arm.library or (arm.override_library.reference.library
                           if arm.override_library is not None and arm.override_library.reference else None)
     where = f" from {os.path.basename(lib.filepath)}" if lib is not None else ""
+    bpy.context.view_layer.update()  # a collection just excluded by a script shows only then
+    if arm.name not in bpy.context.view_layer.objects:
+        raise RigError(f"{arm.name} is not in the view layer (its collection is excluded): Blender evaluates no "
+                       "pose for it; include its collection (the checkbox in the Outliner), then try again")
     if not arm.is_editable:
         raise RigError(f"{arm.name} is linked{where}: nothing baked or recorded on it would be saved; make it a "
                        "library override (Object > Library Override > Make) or append it, then try again")
@@ -410,7 +418,7 @@ def apply_object_scale(arm: bpy.types.Object) -> str | None:
         arm.matrix_world = keep
         what += " (from its parent; unparented, kept in place)"
     view = bpy.context.view_layer
-    with object_mode():
+    with object_mode(), selectable(arm):
         selected = [o for o in view.objects if o.select_get()]
         active = view.objects.active
         for o in selected:
@@ -423,4 +431,29 @@ def apply_object_scale(arm: bpy.types.Object) -> str | None:
         for o in selected:
             o.select_set(True)
         view.objects.active = active
+    if needs_scale_applied(arm):  # Blender applied nothing (and said so only on its console)
+        raise RigError(f"{arm.name}: Blender could not apply its {what}; apply it (Object > Apply > Scale), "
+                       "then try again")
     return f"{what} applied to the armature"
+
+
+@contextlib.contextmanager
+def selectable(ob: bpy.types.Object):
+    """``ob`` visible and selectable in the view layer for an operator (Blender's operators skip hidden
+    objects without a word): unhidden, and linked to the scene's own collection too (its own may be
+    hidden); all put back afterwards."""
+    scene = bpy.context.scene
+    added = ob.name not in scene.collection.objects
+    if added:
+        scene.collection.objects.link(ob)
+    flags = (ob.hide_get(), ob.hide_viewport, ob.hide_select)
+    ob.hide_set(False)
+    ob.hide_viewport = False
+    ob.hide_select = False
+    try:
+        yield
+    finally:
+        ob.hide_viewport, ob.hide_select = flags[1], flags[2]
+        ob.hide_set(flags[0])
+        if added:
+            scene.collection.objects.unlink(ob)
