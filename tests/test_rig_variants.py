@@ -772,3 +772,23 @@ def test_a_generated_rigify_rig_drives_its_deform_bones(cmu_log_path, tmp_path):
         assert (pb["DEF-spine.006"].head - pb["ORG-spine.006"].head).length * arm.scale[0] < 5e-4
         for b, r in rest.items():
             assert (pb["DEF-spine"].matrix.inverted() @ pb[b].head - r).length * arm.scale[0] < 5e-4
+
+
+LYING = "the rig lies down (its head is 90 deg from straight above its hips; Blender's +Z is up)"
+UPSIDE_DOWN = "the rig stands on its head (its head is 180 deg"
+
+
+@pytest.mark.parametrize(("turn_deg", "needle"), [(90.0, LYING), (180.0, UPSIDE_DOWN)])
+def test_a_rig_lying_down_or_upside_down_is_one_line(cmu_log_path, tmp_path, turn_deg, needle):
+    """A character imported with the wrong axes (Y up read as Z up) or rotated onto its back was
+    measured along the wrong axis: scaled 3.7 times too big, its wrists 3 cm off, without a word."""
+    import math
+
+    arm = _fresh("mixamo")
+    arm.rotation_euler = (math.radians(turn_deg), 0.0, 0.0)
+    path = _save(tmp_path / "lying.blend")
+    out = tmp_path / "out.blend"
+    r = run_cli("retarget", path, cmu_log_path, "-o", str(out), "-q")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert r.stderr.startswith("avatargo: error: lying.blend: ") and needle in r.stderr, r.stderr
+    assert not out.exists()

@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import rotations as rq
-from .errors import MappingError
+from .errors import MappingError, RigError
 from .humanoid import FINGER_ROLES, FINGERS, SIDES, BoneInfo, HumanoidMap, map_humanoid, sides_by_place
 
 UP = np.array([0.0, 0.0, 1.0])
@@ -280,6 +280,26 @@ class TPose:
         return float(self.eye[2] - self.floor)
 
 
+#: the most the rig's spine (hips to head, in the world) may lean from Blender's +Z at rest
+MAX_REST_LEAN_DEG = 45.0
+
+
+def check_upright(rig: Rig) -> None:
+    """Refuse a rig that lies down or stands on its head in the world (an FBX imported with the
+    wrong axes, a character rotated on its back): its height, feet and facing would be measured
+    along the wrong axis and the avatar scaled several times too big."""
+    spine = rig.rest_pos[rig.idx("head")] - rig.rest_pos[rig.idx("hips")]
+    n = float(np.linalg.norm(spine))
+    if n < 1e-9:
+        return
+    lean = float(np.degrees(np.arccos(np.clip(spine[2] / n, -1.0, 1.0))))
+    if lean > MAX_REST_LEAN_DEG:
+        how = "stands on its head" if lean > 135.0 else "lies down"
+        raise RigError(f"{rig.name}: the rig {how} (its head is {lean:.0f} deg from straight above its hips; "
+                       "Blender's +Z is up): rotate it upright (the importer's Forward/Up axes, or the object's "
+                       "rotation), then try again")
+
+
 def compute_tpose(rig: Rig) -> TPose:
     """Bring arms horizontal and sideways, legs vertical, keeping hands with the forearms and feet flat.
 
@@ -287,6 +307,7 @@ def compute_tpose(rig: Rig) -> TPose:
     are used, so the same skeleton gives the same T-pose whatever its bone rolls.
     """
     B = len(rig.names)
+    check_upright(rig)
     fwd = forward_of(rig)
     right = right_of(fwd)
     D = np.tile(rq.IDENTITY, (B, 1))
