@@ -570,7 +570,7 @@ def test_mapping_presets_save_and_load(addon, tmp_path):
 
     assert load_bone_map(str(preset))["right_foot"] == "foot_r"
     # a preset written by hand with a finger's bones: the table shows the roles, the session gets both
-    from avatargo_addon.blender.live import mapping_overrides
+    from avatargo_addon.blender.rigio import mapping_overrides
 
     data = json.loads(preset.read_text())
     data["bones"]["left_index_1"] = "middle_01_l"
@@ -987,6 +987,20 @@ def test_a_linked_character_is_refused_and_its_library_override_is_baked_and_sav
     assert np.linalg.norm(after - before) < 1e-6  # the take, as baked
     rest = np.array(arm.matrix_world @ arm.data.bones[hand].head_local)
     assert np.linalg.norm(before - rest) > 0.1  # and not the rest pose
+
+
+def test_retarget_log_uses_the_bones_picked_in_the_panels_table(addon, cmu_log_path):
+    """The panel's role table is where a user picks bones by hand (the live session drives them).
+    *Retarget Log* ignored it and mapped the rig afresh; it now bakes the bones picked."""
+    bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.ops.avatargo.import_avatar(filepath=RIGS["mixamo"])
+    arm = bpy.context.active_object
+    picked = {"spine": "mixamorig:Spine1", "chest": "mixamorig:Spine2"}
+    for it in arm.avatargo_roles:
+        it.bone = picked.get(it.role, it.bone)
+    assert bpy.ops.avatargo.retarget_log(filepath=cmu_log_path, fingers=False) == {"FINISHED"}
+    baked = json.loads(arm["avatargo_mapping"])  # the mapping the bake used
+    assert {r: baked[r] for r in picked} == picked, baked
 
 
 def test_retarget_log_refuses_the_armature_a_live_session_drives(addon, cmu_log_path):

@@ -8,7 +8,6 @@ call it headless. Nothing here runs the solve: that is :mod:`avatargo_addon.core
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import time
 
@@ -20,7 +19,6 @@ from ..core.batch import frame_times, sample_devices, sample_triggers
 from ..core.calibration import Calibration
 from ..core.errors import AvatarGoError, CalibrationError
 from ..core.files import load_calibration, save_calibration
-from ..core.humanoid import FINGER_ROLES
 from ..core.live import Session, SessionOptions, check_tick_rate
 from ..core.logio import read_log
 from ..core.recorder import check_recording_path
@@ -31,23 +29,6 @@ from ..core.vmc import VMCSender, VMCSource
 from . import bake, rigio, verify
 
 DEVICES_COLLECTION = "AvatarGo Live Devices"
-
-
-def mapping_overrides(arm) -> dict[str, str] | None:
-    """The bone mapping the user kept on the armature (the panel's editable table, and the finger
-    bones of a loaded preset, which the table does not show), if any."""
-    kept: dict[str, str] | None = None
-    if "avatargo_mapping" in arm:
-        try:
-            kept = {r: b for r, b in dict(json.loads(arm["avatargo_mapping"])).items()
-                    if isinstance(r, str) and isinstance(b, str)}
-        except (TypeError, ValueError):
-            kept = None
-    items = getattr(arm, "avatargo_roles", None)
-    if items is not None and len(items):
-        fingers = {r: b for r, b in (kept or {}).items() if r in FINGER_ROLES}
-        return {**{it.role: it.bone for it in items if it.bone}, **fingers}
-    return kept
 
 
 def _basis_now(arm) -> np.ndarray:
@@ -70,7 +51,7 @@ class Driver:
             raise AvatarGoError(f"{arm.name}: pose bones and bones differ in order; re-import the rig")
         rigio.check_editable(arm)
         rig = rigio.read_rig(arm)
-        mirror_note = rig.map(mapping_overrides(arm)).mirrored_note()
+        mirror_note = rig.map(rigio.mapping_overrides(arm)).mirrored_note()
         mode_note = rigio.leave_edit_mode(arm)
         self.arm = arm
         self.arm_name = arm.name

@@ -86,6 +86,7 @@ class Job:
         self.t_all = time.perf_counter()
         rigio.check_editable(arm)
         self.rig = rigio.read_rig(arm)
+        self.overrides = rigio.mapping_overrides(arm)  # the panel's bone table, as the live session uses it
         self.timings["import_rig_s"] = time.perf_counter() - self.t_all
         self.stage = "reading the log"
         self._solved: tuple[Solved, str | None, dict] | None = None
@@ -99,6 +100,8 @@ class Job:
     def _work(self) -> None:
         try:
             inputs = load_inputs(self.log_path, None, self.opts, self.timings)
+            if inputs.overrides is None:
+                inputs.overrides = self.overrides
             self.stage = f"solving {inputs.log.t1 - inputs.log.t0:.0f} s of tracking"
             sv = solve_log(inputs, self.rig, self.opts, self.timings)
             self.stage = "measuring the solve"

@@ -11,6 +11,7 @@ import numpy as np
 
 from ..core.bvh import guess_unit, read_bvh
 from ..core.errors import RigError
+from ..core.humanoid import FINGER_ROLES
 from ..core.silence import silenced
 from ..core.skeleton import Rig
 from ..core.vrm import vrm_declaration
@@ -213,6 +214,23 @@ def rig_from_object(arm: bpy.types.Object, name: str | None = None,
         local_location=flags["use_local_location"],
         inherit_rotation=flags["use_inherit_rotation"],
     )
+
+
+def mapping_overrides(arm) -> dict[str, str] | None:
+    """The bone mapping the user kept on the armature (the panel's editable table, and the finger
+    bones of a loaded preset, which the table does not show), if any."""
+    kept: dict[str, str] | None = None
+    if "avatargo_mapping" in arm:
+        try:
+            kept = {r: b for r, b in dict(json.loads(arm["avatargo_mapping"])).items()
+                    if isinstance(r, str) and isinstance(b, str)}
+        except (TypeError, ValueError):
+            kept = None
+    items = getattr(arm, "avatargo_roles", None)
+    if items is not None and len(items):
+        fingers = {r: b for r, b in (kept or {}).items() if r in FINGER_ROLES}
+        return {**{it.role: it.bone for it in items if it.bone}, **fingers}
+    return kept
 
 
 IK_TYPES = ("IK", "SPLINE_IK")
