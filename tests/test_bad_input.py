@@ -221,3 +221,23 @@ def test_times_in_frames_are_warned_of(cmu_log_path, tmp_path):
     assert len(said) == 1 and "head 1 Hz" in said[0] and r.stderr.count("is the log's t in seconds") == 1
     r = run_cli("retarget", RIGS["cmu"], cmu_log_path, "-o", str(tmp_path / "p.bvh"), "-q", "--no-fingers")
     assert r.returncode == 0 and "in seconds" not in r.stderr
+
+
+def test_a_log_with_a_recorders_own_columns_is_retargeted_and_says_what_it_read_past(cmu_log_path, tmp_path):
+    """A recorder's own extra columns were refused ("unknown column(s)"): they are read past, and
+    stderr and the report's warnings name them; the retarget is the same as without them."""
+    lines = open(cmu_log_path, encoding="utf-8").read().splitlines()
+    k = next(i for i, line in enumerate(lines) if line.startswith("t,"))
+    extra = lines[:k] + [lines[k] + ",vx,frame"] + [line + ",0.0,1" for line in lines[k + 1:]]
+    path = tmp_path / "extra.csv"
+    path.write_text("\n".join(extra) + "\n", encoding="utf-8")
+    reports = {}
+    for name, log in (("plain", cmu_log_path), ("extra", str(path))):
+        rep = tmp_path / f"{name}.json"
+        r = run_cli("retarget", RIGS["cmu"], log, "-o", str(tmp_path / f"{name}.bvh"), "-q", "--report", str(rep))
+        assert r.returncode == 0, r.stderr
+        reports[name] = (json.loads(rep.read_text()), r.stderr)
+    (plain, _), (ext, err) = reports["plain"], reports["extra"]
+    assert "avatargo: warning: extra.csv: columns read past (not a tracker log's): vx, frame" in err, err
+    assert any("columns read past" in w for w in ext["warnings"])
+    assert ext["residual_cm"] == plain["residual_cm"] and ext["scale"] == plain["scale"]

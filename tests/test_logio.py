@@ -67,10 +67,11 @@ BAD = {
         "# avatargo-log: 1\nt,device,class,px,py,pz,qw,qx,qy\n0,A,hmd,0,0,0,1,0,0\n",
         ":2: missing column(s): qz",
     ),
-    "unknown_column": (
-        "# avatargo-log: 1\nt,device,class,px,py,pz,qw,qx,qy,qz,speed\n",
-        ":2: unknown column(s): speed",
+    "typo_column": (
+        "# avatargo-log: 1\nt,device,class,px,py,pz,qw,qx,qy,qZ\n",
+        ":2: missing column(s): qz (and unknown ones: qZ)",
     ),
+    "no_version_partial_header": ("t,device,class,px\n0,A,hmd,0\n", "first line must be '# avatargo-log: 1'"),
     # a spreadsheet saving "CSV" where the list separator is not a comma
     "semicolons": (HEADER.replace(",", ";") + "0;A;hmd;;0;0;0;1;0;0;0;1;;\n", ":2: the columns are separated by ';'"),
     "tabs": (HEADER.replace(",", "\t") + "0\tA\thmd\t\t0\t0\t0\t1\t0\t0\t0\t1\t\t\n",
@@ -111,6 +112,41 @@ def test_bad_input_is_named_with_file_and_line(tmp_path, case):
     assert msg.startswith(path), msg
     assert expect in msg, msg
     assert "\n" not in msg
+
+
+ROWS = ["0.0,A,hmd,,0,1.6,0,1,0,0,0,1,,", "0.1,A,hmd,,0.5,1.6,0,0.7071068,0,0.7071068,0,0,,",
+        "0.0,C,controller,left_hand,0.3,1.2,0,1,0,0,0,1,0.25,1"]
+
+
+@pytest.mark.parametrize("how", ["extra columns", "pandas' index", "quoted", "no version line"])
+def test_logs_a_recorder_of_ones_own_writes_are_read_the_same(tmp_path, how):
+    """What other recorders write around the same samples: their own extra columns (velocities) and
+    pandas' unnamed index are read past and named (a warning in retarget); quoted fields and names
+    (pandas' QUOTE_ALL) are CSV; a header row without the version line is version 1's."""
+    names = HEADER.splitlines()[1].split(",")
+    if how == "extra columns":
+        text = HEADER.replace(",grip", ",grip,vx,frame") + "".join(r + ",0.1,7\n" for r in ROWS)
+        ignored = ["vx", "frame"]
+    elif how == "pandas' index":
+        text = HEADER.replace("\nt,", "\n,t,") + "".join(f"{k},{r}\n" for k, r in enumerate(ROWS))
+        ignored = ["an unnamed one (pandas' index? write with index=False)"]
+    elif how == "quoted":
+        text = HEADER.splitlines()[0] + "\n" + ",".join(f'"{n}"' for n in names) + "\n" + "".join(
+            ",".join(f'"{f}"' for f in r.split(",")) + "\n" for r in ROWS)
+        ignored = []
+    else:
+        text = "".join(line + "\n" for line in HEADER.splitlines()[1:] + ROWS)
+        ignored = []
+    want = read_log(write(tmp_path, HEADER + "".join(r + "\n" for r in ROWS), "plain.csv"))
+    got = read_log(write(tmp_path, text))
+    assert got.ignored_columns == ignored and want.ignored_columns == []
+    assert list(got.devices) == list(want.devices) == ["A", "C"]
+    for k, d in want.devices.items():
+        g = got.devices[k]
+        assert (g.cls, g.role) == (d.cls, d.role)
+        for a in ("t", "p", "q", "valid", "trigger", "grip"):
+            x, y = getattr(g, a), getattr(d, a)
+            assert (x is None and y is None) or np.array_equal(x, y, equal_nan=x.dtype.kind == "f"), (k, a)
 
 
 def test_too_few_devices(tmp_path):

@@ -181,6 +181,9 @@ def solve_log(inputs: Inputs, rig: Rig, opts: Options, timings: dict[str, float]
         )
     timings["calibrate_s"] = time.perf_counter() - t
     calib.warnings.extend(rate_warnings(log, calib))
+    if log.ignored_columns:
+        calib.warnings.append(f"{os.path.basename(log.path)}: columns read past (not a tracker log's): "
+                              f"{', '.join(log.ignored_columns)}")
     for w in calib.warnings:
         opts.warn(w)
     opts.say(

@@ -1,7 +1,9 @@
 """Tracker log format, version 1: a reader and a writer (no bpy).
 
 A log is UTF-8 CSV. Leading ``# key: value`` lines are metadata, the first being
-``# avatargo-log: 1``. Then one header row and one row per device per sample::
+``# avatargo-log: 1`` (a log without it whose first row is a full header is version 1). Then one
+header row and one row per device per sample (other columns are read past and named in
+:attr:`TrackerLog.ignored_columns`)::
 
     t,device,class,role,px,py,pz,qw,qx,qy,qz,valid,trigger,grip
 
@@ -93,6 +95,8 @@ class TrackerLog:
     meta: dict[str, str]
     devices: dict[str, DeviceTrack]
     path: str = "<memory>"
+    #: columns the reader read past (a recorder's own extras: not a tracker log's; not written back)
+    ignored_columns: list[str] = field(default_factory=list)
 
     @property
     def rows(self) -> int:
@@ -116,6 +120,11 @@ class TrackerLog:
             raise LogFormatError(
                 f"{self.path}: too few devices: needs {counts_text(NEEDED)}; found {counts_text(have)}"
             )
+
+
+def _column_names(names: list[str]) -> list[str]:
+    """Column names as a message shows them (an unnamed one is most often pandas' index)."""
+    return [n or "an unnamed one (pandas' index? write with index=False)" for n in dict.fromkeys(names)]
 
 
 def _fail(path: str, line: int | None, msg: str) -> LogFormatError:
@@ -363,16 +372,20 @@ def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bo
             elif entry:
                 raise _fail(path, i + 1, f"metadata line is not '# key: value': {s!r}")
         i += 1
+    header_line = i + 1
+    # the header's names as CSV has them (a writer may quote them, pandas' to_csv with QUOTE_ALL)
+    header = [h.strip() for h in next(csv.reader([all_lines[i]]), [])] if i < len(all_lines) else []
     if meta.get("avatargo-log") is None:
-        raise _fail(path, 1, "not an avatargo tracker log (the first line must be '# avatargo-log: 1')")
+        # a recorder of one's own that wrote no version line: its header row says what it is
+        if not header or any(c not in header for c in REQUIRED_COLUMNS):
+            raise _fail(path, 1, "not an avatargo tracker log (the first line must be '# avatargo-log: 1')")
+        meta = {"avatargo-log": VERSION, **meta}
     if meta["avatargo-log"] != VERSION:
         raise _fail(path, 1, f"unsupported log version '{meta['avatargo-log']}' (this reader knows version {VERSION})")
     if next(iter(meta)) != "avatargo-log":
         raise _fail(path, 1, "'# avatargo-log: 1' must be the first metadata line")
     if i >= len(all_lines):
         raise _fail(path, None, "no header row and no samples")
-    header_line = i + 1
-    header = [h.strip() for h in all_lines[i].split(",")]
     unknown = [h for h in header if h not in ALL_COLUMNS]
     if len(header) == 1 and unknown:
         sep = next((c for c in (";", "\t", "|") if c in header[0]), None)
@@ -380,14 +393,14 @@ def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bo
             shown = {"\t": "tabs"}.get(sep, f"'{sep}'")
             raise _fail(path, header_line,
                         f"the columns are separated by {shown}: a tracker log separates them by commas")
-    if unknown:
-        raise _fail(path, header_line, f"unknown column(s): {', '.join(unknown)} (known: {', '.join(ALL_COLUMNS)})")
     missing = [c for c in REQUIRED_COLUMNS if c not in header]
     if missing:
-        raise _fail(path, header_line, f"missing column(s): {', '.join(missing)}")
-    dup = sorted({h for h in header if header.count(h) > 1})
+        raise _fail(path, header_line, f"missing column(s): {', '.join(missing)}" + (
+            f" (and unknown ones: {', '.join(_column_names(unknown))})" if unknown else ""))
+    dup = sorted({h for h in header if h in ALL_COLUMNS and header.count(h) > 1})
     if dup:
         raise _fail(path, header_line, f"duplicated column(s): {', '.join(dup)}")
+    ignored = _column_names(unknown)  # a recorder's own extras (velocities, a frame number, pandas' index)
 
     if not text.endswith("\n") and meta.get("source", "").startswith(LIVE_SOURCE):
         # a live recording ends every row with a newline: a last line without one was cut off
@@ -469,7 +482,7 @@ def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bo
             grip=analog["grip"][sel] if "grip" in analog else None,
             lines=line_no[sel],
         )
-    log = TrackerLog(meta=meta, devices=devices, path=path)
+    log = TrackerLog(meta=meta, devices=devices, path=path, ignored_columns=ignored)
     if require_full_set:
         log.require_full_set()
     return log
