@@ -822,6 +822,15 @@ def test_the_panels_retarget_solves_beside_blender_and_bakes_on_its_thread(addon
     with pytest.raises(AvatarGoError, match="its bones changed while the log was solved; nothing was baked"):
         j.wait().finish()
     assert arm.animation_data.action is None
+    with pytest.raises(AvatarGoError, match="the panel's bone table names bone 'mixamorig:Hips' for role 'hips', "
+                                            "but the rig has no such bone"):
+        job(arm).wait().finish()  # the table still names the bone as it was
+    arm.data.bones[0].name = "mixamorig:Hips"
+    j = job(arm)
+    arm.location.x += 0.5
+    with pytest.raises(AvatarGoError, match="it was moved, turned or scaled while the log was solved"):
+        j.wait().finish()
+    assert arm.animation_data.action is None
     j = job(arm)
     bpy.data.objects.remove(arm)
     with pytest.raises(AvatarGoError, match="the armature was deleted or renamed while the log was solved"):

@@ -51,7 +51,7 @@ class Driver:
             raise AvatarGoError(f"{arm.name}: pose bones and bones differ in order; re-import the rig")
         rigio.check_editable(arm)
         rig = rigio.read_rig(arm)
-        mirror_note = rig.map(rigio.mapping_overrides(arm)).mirrored_note()
+        mirror_note = rig.map(rigio.mapping_overrides(arm), rigio.TABLE).mirrored_note()
         mode_note = rigio.leave_edit_mode(arm)
         self.arm = arm
         self.arm_name = arm.name

@@ -65,6 +65,8 @@ def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options
         arm = armature
         rig_name = rig_name or arm.name
         rigio.check_editable(arm)
+        if inputs.overrides is None:  # the panel's bone table, as the live session and the panel's Job use it
+            inputs.overrides, inputs.overrides_from = rigio.mapping_overrides(arm), rigio.TABLE
     rig = rigio.read_rig(arm, name=rig_name)
     timings["import_rig_s"] = time.perf_counter() - t
     sv = solve_log(inputs, rig, opts, timings)
@@ -86,6 +88,7 @@ class Job:
         self.t_all = time.perf_counter()
         rigio.check_editable(arm)
         self.rig = rigio.read_rig(arm)
+        self.placed = np.array(arm.matrix_world)  # the solve is for the armature where it stands
         self.overrides = rigio.mapping_overrides(arm)  # the panel's bone table, as the live session uses it
         self.timings["import_rig_s"] = time.perf_counter() - self.t_all
         self.stage = "reading the log"
@@ -101,7 +104,7 @@ class Job:
         try:
             inputs = load_inputs(self.log_path, None, self.opts, self.timings)
             if inputs.overrides is None:
-                inputs.overrides = self.overrides
+                inputs.overrides, inputs.overrides_from = self.overrides, rigio.TABLE
             self.stage = f"solving {inputs.log.t1 - inputs.log.t0:.0f} s of tracking"
             sv = solve_log(inputs, self.rig, self.opts, self.timings)
             self.stage = "measuring the solve"
@@ -133,6 +136,10 @@ class Job:
                                 "nothing was baked")
         if [b.name for b in arm.data.bones] != self.rig.names:
             raise AvatarGoError(f"{self.arm_name}: its bones changed while the log was solved; nothing was baked")
+        bpy.context.view_layer.update()
+        if not np.allclose(np.array(arm.matrix_world), self.placed, atol=1e-6):
+            raise AvatarGoError(f"{self.arm_name}: it was moved, turned or scaled while the log was solved; nothing "
+                                "was baked (retarget it again where it stands)")
         sv, out_ext, report = self._solved
         return bake_solved(arm, sv, self.log_path, None, out_ext, self.opts, self.timings, self.t_all, report)
 

@@ -216,6 +216,10 @@ def rig_from_object(arm: bpy.types.Object, name: str | None = None,
     )
 
 
+#: how messages name the mapping :func:`mapping_overrides` reads
+TABLE = "the panel's bone table"
+
+
 def mapping_overrides(arm) -> dict[str, str] | None:
     """The bone mapping the user kept on the armature (the panel's editable table, and the finger
     bones of a loaded preset, which the table does not show), if any."""

@@ -103,6 +103,7 @@ class Inputs:
     overrides: dict[str, str] | None
     calibration: Calibration | None
     out_ext: str | None
+    overrides_from: str = "--bone-map"  # what ``overrides`` came from, for messages
 
 
 def load_inputs(log_path: str, out_path: str | None, opts: Options, timings: dict[str, float]) -> Inputs:
@@ -151,7 +152,7 @@ def solve_log(inputs: Inputs, rig: Rig, opts: Options, timings: dict[str, float]
     """Map the rig, calibrate from the log (or reuse the calibration), prepare and solve every frame."""
     log = inputs.log
     t = time.perf_counter()
-    hmap = rig.map(inputs.overrides)
+    hmap = rig.map(inputs.overrides, inputs.overrides_from)
     tpose = compute_tpose(rig)
     timings["map_rig_s"] = time.perf_counter() - t
     opts.say(f"rig {rig.name}: {rig.n_real} bones, mapped as {hmap.convention}, "

@@ -87,9 +87,9 @@ class Rig:
     def info(self) -> BoneInfo:
         return BoneInfo(self.names, self.parents, self.rest_pos, self.rest_tails)
 
-    def map(self, overrides: dict[str, str] | None = None) -> HumanoidMap:
+    def map(self, overrides: dict[str, str] | None = None, given_by: str = "--bone-map") -> HumanoidMap:
         """Map the bones to humanoid roles (``overrides``: the user's bone map, over the rig's own
-        :attr:`declared` one). A hand role with no hand bone becomes a *virtual* bone
+        :attr:`declared` one; ``given_by`` names it in messages). A hand role with no hand bone becomes a *virtual* bone
         at its forearm's tail (the wrist), appended after the rig's own bones: the solve places it
         like any bone, nothing writes it to Blender (see :attr:`n_real`)."""
         self._drop_virtual()
@@ -97,8 +97,8 @@ class Rig:
         finger_map = {k: v for k, v in overrides.items() if k in FINGER_ROLES}
         overrides = {k: v for k, v in overrides.items() if k not in FINGER_ROLES}
         given = {**self.declared, **overrides}
-        source = "--bone-map" if not self.declared else "the rig's own humanoid (VRM)" + (
-            " and --bone-map" if overrides else "")
+        source = given_by if not self.declared else "the rig's own humanoid (VRM)" + (
+            f" and {given_by}" if overrides else "")
         hmap = map_humanoid(self.info, given or None, rig_name=self.name, source=source)
         if self.declared:
             hmap.convention = "vrm" + ("+map" if overrides else "")
