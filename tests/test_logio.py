@@ -149,6 +149,23 @@ def test_logs_a_recorder_of_ones_own_writes_are_read_the_same(tmp_path, how):
             assert (x is None and y is None) or np.array_equal(x, y, equal_nan=x.dtype.kind == "f"), (k, a)
 
 
+def test_a_utf16_log_is_read_and_a_binary_file_is_named(tmp_path):
+    """Windows PowerShell's Out-File writes UTF-16 with a byte-order mark and CRLF: read as the UTF-8
+    log. A binary file given as a log (a rig, say) is named as one, not "not UTF-8 text (byte 24)"."""
+    text = HEADER + "".join(r + "\n" for r in ROWS)
+    want = read_log(write(tmp_path, text, "plain.csv"))
+    u16 = tmp_path / "u16.csv"
+    u16.write_bytes(text.replace("\n", "\r\n").encode("utf-16"))
+    got = read_log(str(u16))
+    assert list(got.devices) == list(want.devices)
+    for k, d in want.devices.items():
+        assert np.array_equal(got.devices[k].p, d.p) and np.array_equal(got.devices[k].q, d.q)
+    binary = tmp_path / "rig.fbx"
+    binary.write_bytes(b"Kaydara FBX Binary  \x00\x1a\x00\xe8\x1c\x00\x00" + bytes(range(256)))
+    with pytest.raises(LogFormatError, match=r"rig\.fbx: a binary file, not a tracker log"):
+        read_log(str(binary))
+
+
 def test_too_few_devices(tmp_path):
     text = HEADER + "0,H,hmd,,0,1.6,0,1,0,0,0,1,,\n0,C1,controller,,0,1,0,1,0,0,0,1,0,0\n"
     with pytest.raises(

@@ -170,7 +170,10 @@ class AVATARGO_OT_retarget_log(bpy.types.Operator, ImportHelper):
             grip_fit=self.grip_fit,
         )
         _not_driven(arm.name)
-        self._job = job = retarget.Job(arm, bpy.path.abspath(self.filepath), opts).start()
+        path = bpy.path.abspath(self.filepath)
+        if not self.filepath or os.path.isdir(path):
+            raise AvatarGoError("choose a tracker log (.csv) to retarget")
+        self._job = job = retarget.Job(arm, path, opts).start()
         if bpy.app.background or context.window is None:  # headless (scripts, tests): wait for it here
             job.wait()
             return self._finish(context)
