@@ -355,7 +355,7 @@ def write_output(path: str, ext: str, arm, frames: int) -> None:
                         bake_anim_simplify_factor=0.0,
                     )
                 else:
-                    res = bpy.ops.export_anim.bvh(filepath=tmp, frame_start=1, frame_end=frames, rotate_mode="NATIVE")
+                    res = export_bvh(arm, tmp, frames)
                 if "FINISHED" not in res:
                     raise OutputError(f"{path}: Blender's exporter failed")
         if not os.path.isfile(tmp):
@@ -365,6 +365,40 @@ def write_output(path: str, ext: str, arm, frames: int) -> None:
         for leftover in (tmp, tmp + "1"):
             if os.path.exists(leftover):
                 os.unlink(leftover)
+
+
+def export_bvh(arm, path: str, frames: int) -> set:
+    """Blender's BVH exporter on ``arm``, as the world shows it. The exporter writes the armature's
+    own space (Blender's, Z up) and drops the object's transform, but a BVH file is Y up: Blender's
+    importer and other tools read it so (CMU's and Biovision's are), and the take came back lying on
+    its back. So a copy is exported, turned by the object's rotation and Blender's importer's axis
+    conversion (its defaults, inverted: forward -Z, up Y) with *Apply Rotation*, at the object's
+    (even) scale; the rest pose and the keys are shared, and the copy is removed."""
+    from bpy_extras.io_utils import axis_conversion  # noqa: PLC0415 - Blender's own, loaded with bpy
+
+    to_file = axis_conversion(from_forward="-Z", from_up="Y").to_4x4().inverted()
+    _, rot, scale = arm.matrix_world.decompose()
+    twin = arm.copy()
+    twin.data = arm.data.copy()
+    twin.parent = None
+    bpy.context.scene.collection.objects.link(twin)
+    view = bpy.context.view_layer
+    active = view.objects.active
+    try:
+        twin.matrix_world = to_file @ rot.to_matrix().to_4x4()
+        view.update()
+        for o in view.objects:
+            o.select_set(False)
+        twin.select_set(True)
+        view.objects.active = twin
+        bpy.ops.object.transform_apply(location=False, rotation=True, scale=False)
+        return bpy.ops.export_anim.bvh(filepath=path, frame_start=1, frame_end=frames, rotate_mode="NATIVE",
+                                       global_scale=float(scale[0]))
+    finally:
+        data = twin.data
+        bpy.data.objects.remove(twin)
+        bpy.data.armatures.remove(data)
+        view.objects.active = active
 
 
 def joint_world_positions(arm, bone_names: list[str], frames: list[int]) -> np.ndarray:
