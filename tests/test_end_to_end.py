@@ -269,31 +269,39 @@ def test_cli_retargets_to_fbx_and_bvh_and_reuses_a_calibration(tmp_path, cmu_log
     assert [f for f in os.listdir(tmp_path) if f.startswith(".avatargo")] == []
 
 
-@pytest.mark.parametrize("rig", ["cmu", "mocap"])
-def test_a_bvh_take_opens_in_blender_as_the_blend_shows_it(tmp_path, cmu_log_path, rig):
-    """Blender's BVH exporter writes its armature's own space (Z up), dropping the object's scale,
-    and a BVH file is read Y up, by Blender's importer and by other tools: the take came back lying on
-    its back, at the rig's size rather than the user's. Now the .bvh, opened with Blender's importer
-    at its defaults, stands where the .blend of the same run stands: every joint within 1 mm."""
+@pytest.mark.parametrize(("rig", "ext"), [("cmu", "bvh"), ("mocap", "bvh"), ("mixamo", "fbx"), ("mocap", "fbx")])
+def test_a_bvh_or_fbx_take_opens_in_blender_as_the_blend_shows_it(tmp_path, cmu_log_path, rig, ext):
+    """What a user opens elsewhere is what the .blend shows. Blender's BVH exporter writes its
+    armature's own space (Z up), dropping the object's scale, and a BVH file is read Y up, by
+    Blender's importer and by other tools: the take came back lying on its back (5.4 m off), at the
+    rig's size rather than the user's. Blender's FBX exporter writes frame 1 at 1/fps and its
+    importer reads FBX time 0 as frame 1: the take came back a frame late (5.6 cm off). Now either
+    file, opened with Blender's importer at its defaults, stands where the .blend of the same run
+    stands: every joint within 1 mm, frame for frame."""
     import bpy
 
     from avatargo_addon.blender.retarget import joint_world_positions
 
-    rig_path = RIGS["cmu"] if rig == "cmu" else CMU_CLIP
-    for ext in ("blend", "bvh"):
-        r = run_cli("retarget", rig_path, cmu_log_path, "-o", str(tmp_path / f"take.{ext}"), "-q", "--no-fingers")
+    rig_path = CMU_CLIP if rig == "mocap" else RIGS[rig]
+    for out in ("blend", ext):
+        r = run_cli("retarget", rig_path, cmu_log_path, "-o", str(tmp_path / f"take.{out}"), "-q", "--no-fingers")
         assert r.returncode == 0, r.stderr
-    frames = [1, 120, 260, 400, 500]
+    frames = [1, 2, 120, 260, 400, 500]
     bpy.ops.wm.open_mainfile(filepath=str(tmp_path / "take.blend"))
     arm = next(o for o in bpy.data.objects if o.type == "ARMATURE")
     names = [b.name for b in arm.data.bones]
     want = joint_world_positions(arm, names, frames)
     bpy.ops.wm.read_homefile(use_empty=True)
-    assert bpy.ops.import_anim.bvh(filepath=str(tmp_path / "take.bvh"), use_fps_scale=False) == {"FINISHED"}
-    got = joint_world_positions(bpy.context.active_object, names, frames)
+    if ext == "bvh":
+        assert bpy.ops.import_anim.bvh(filepath=str(tmp_path / "take.bvh"), use_fps_scale=False) == {"FINISHED"}
+    else:
+        assert bpy.ops.import_scene.fbx(filepath=str(tmp_path / "take.fbx")) == {"FINISHED"}
+    opened = next(o for o in bpy.data.objects if o.type == "ARMATURE")
+    assert [b.name for b in opened.data.bones] == names
+    got = joint_world_positions(opened, names, frames)
     err = np.linalg.norm(got - want, axis=-1)
     assert err.max() < 1e-3, (err.max(), names[int(np.argmax(err.max(axis=0)))])
-    head, hips = names.index("Head"), names.index("Hips")
+    head, hips = (next(i for i, n in enumerate(names) if n.endswith(end)) for end in ("Head", "Hips"))
     assert (got[:, head, 2] - got[:, hips, 2]).min() > 0.3  # standing, not lying on its back
 
 

@@ -1,6 +1,8 @@
 """Baking: bulk F-curve writes into layered (slotted) actions, Blender 4.4+ and 5.x."""
 from __future__ import annotations
 
+import contextlib
+
 import bpy
 import numpy as np
 from bpy_extras import anim_utils
@@ -49,6 +51,31 @@ def point_count(action: bpy.types.Action) -> int:
     """How many keyframes or samples ``action`` holds, over all its layers, strips and channel bags."""
     return sum(len(fc.keyframe_points) + len(fc.sampled_points) for layer in action.layers
                for strip in layer.strips for bag in strip.channelbags for fc in bag.fcurves)
+
+
+@contextlib.contextmanager
+def shifted(action: bpy.types.Action, frames: float):
+    """Every key and sample point of ``action`` moved by ``frames`` (bulk writes), and back after."""
+    def move(d: float) -> None:
+        for layer in action.layers:
+            for strip in layer.strips:
+                for bag in strip.channelbags:
+                    for fc in bag.fcurves:
+                        for points, props in ((fc.keyframe_points, ("co", "handle_left", "handle_right")),
+                                              (fc.sampled_points, ("co",))):
+                            if len(points):
+                                for prop in props:
+                                    buf = np.empty(2 * len(points), dtype=np.float32)
+                                    points.foreach_get(prop, buf)
+                                    buf[0::2] += d
+                                    points.foreach_set(prop, buf)
+                        fc.update()
+
+    move(frames)
+    try:
+        yield
+    finally:
+        move(-frames)
 
 
 def write_curves(bag, frames: np.ndarray, channels: list[tuple[str, int, str, np.ndarray]],

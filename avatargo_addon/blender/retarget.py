@@ -342,20 +342,7 @@ def write_output(path: str, ext: str, arm, frames: int) -> None:
                     ):
                         o.select_set(True)
                 bpy.context.view_layer.objects.active = arm
-                if ext == ".fbx":
-                    res = bpy.ops.export_scene.fbx(
-                        filepath=tmp,
-                        use_selection=True,
-                        object_types={"ARMATURE", "MESH"},
-                        add_leaf_bones=False,
-                        bake_anim=True,
-                        bake_anim_use_all_actions=False,
-                        bake_anim_use_nla_strips=False,
-                        bake_anim_force_startend_keying=True,
-                        bake_anim_simplify_factor=0.0,
-                    )
-                else:
-                    res = export_bvh(arm, tmp, frames)
+                res = export_fbx(arm, tmp, frames) if ext == ".fbx" else export_bvh(arm, tmp, frames)
                 if "FINISHED" not in res:
                     raise OutputError(f"{path}: Blender's exporter failed")
         if not os.path.isfile(tmp):
@@ -365,6 +352,32 @@ def write_output(path: str, ext: str, arm, frames: int) -> None:
         for leftover in (tmp, tmp + "1"):
             if os.path.exists(leftover):
                 os.unlink(leftover)
+
+
+def export_fbx(arm, path: str, frames: int) -> set:
+    """Blender's FBX exporter on the selected armature and its meshes, the take starting at FBX time
+    0 as FBX takes do. Blender's exporter writes a scene frame ``f`` at ``f / fps`` and its importer
+    (like other tools') reads time 0 as the first frame, so frame 1 came back as frame 2: the keys
+    are moved back by the scene's first frame while it writes (and put back)."""
+    scene = bpy.context.scene
+    first = scene.frame_start
+    keep = (scene.frame_start, scene.frame_end)
+    with bake.shifted(arm.animation_data.action, -first):
+        scene.frame_start, scene.frame_end = 0, frames - 1
+        try:
+            return bpy.ops.export_scene.fbx(
+                filepath=path,
+                use_selection=True,
+                object_types={"ARMATURE", "MESH"},
+                add_leaf_bones=False,
+                bake_anim=True,
+                bake_anim_use_all_actions=False,
+                bake_anim_use_nla_strips=False,
+                bake_anim_force_startend_keying=True,
+                bake_anim_simplify_factor=0.0,
+            )
+        finally:
+            scene.frame_start, scene.frame_end = keep
 
 
 def export_bvh(arm, path: str, frames: int) -> set:
