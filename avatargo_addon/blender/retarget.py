@@ -384,13 +384,14 @@ def export_bvh(arm, path: str, frames: int) -> set:
     """Blender's BVH exporter on ``arm``, as the world shows it. The exporter writes the armature's
     own space (Blender's, Z up) and drops the object's transform, but a BVH file is Y up: Blender's
     importer and other tools read it so (CMU's and Biovision's are), and the take came back lying on
-    its back. So a copy is exported, turned by the object's rotation and Blender's importer's axis
-    conversion (its defaults, inverted: forward -Z, up Y) with *Apply Rotation*, at the object's
-    (even) scale; the rest pose and the keys are shared, and the copy is removed."""
+    its back, at the rig's size and at the origin. So a copy is exported, placed and turned as the
+    object stands in the world (a parent's transform too) and by Blender's importer's axis
+    conversion (its defaults, inverted: forward -Z, up Y) with *Apply Location and Rotation*, at the
+    object's (even) scale; the rest pose and the keys are shared, and the copy is removed."""
     from bpy_extras.io_utils import axis_conversion  # noqa: PLC0415 - Blender's own, loaded with bpy
 
     to_file = axis_conversion(from_forward="-Z", from_up="Y").to_4x4().inverted()
-    _, rot, scale = arm.matrix_world.decompose()
+    loc, rot, scale = arm.matrix_world.decompose()  # the world's, with a parent's
     twin = arm.copy()
     twin.data = arm.data.copy()
     twin.parent = None
@@ -398,13 +399,14 @@ def export_bvh(arm, path: str, frames: int) -> set:
     view = bpy.context.view_layer
     active = view.objects.active
     try:
-        twin.matrix_world = to_file @ rot.to_matrix().to_4x4()
+        # the exporter scales what it writes by global_scale: the place goes in before that scale
+        twin.matrix_world = to_file @ Matrix.Translation(loc / scale[0]) @ rot.to_matrix().to_4x4()
         view.update()
         for o in view.objects:
             o.select_set(False)
         twin.select_set(True)
         view.objects.active = twin
-        bpy.ops.object.transform_apply(location=False, rotation=True, scale=False)
+        bpy.ops.object.transform_apply(location=True, rotation=True, scale=False)
         return bpy.ops.export_anim.bvh(filepath=path, frame_start=1, frame_end=frames, rotate_mode="NATIVE",
                                        global_scale=float(scale[0]))
     finally:
