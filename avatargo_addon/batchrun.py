@@ -332,6 +332,13 @@ def run(args: argparse.Namespace, default: Options, parse_options) -> int:
     dup = sorted({o for o in outs if outs.count(o) > 1})
     if dup:
         raise AvatarGoError(f"two tasks would write {os.path.basename(dup[0])}: give them different outputs")
+    read = {os.path.normcase(os.path.realpath(p)): f"the {what} {os.path.basename(p)}"
+            for t in tasks for what, p in (("rig", t.rig), ("log", t.log))}
+    for t in tasks:  # an output in the rigs' or the logs' folder must not be one of them
+        hit = read.get(os.path.normcase(os.path.realpath(t.out)))
+        if hit:
+            raise AvatarGoError(f"{t.out}: an output would overwrite {hit}; write the outputs to another folder "
+                                "(-o) or give the row another output")
     bad = [t for t in tasks if t.error]
     skipped = [t for t in tasks if not t.error and args.resume and complete(t)]
     todo = [t for t in tasks if t not in skipped and not t.error]

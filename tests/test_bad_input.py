@@ -241,3 +241,37 @@ def test_a_log_with_a_recorders_own_columns_is_retargeted_and_says_what_it_read_
     assert "avatargo: warning: extra.csv: columns read past (not a tracker log's): vx, frame" in err, err
     assert any("columns read past" in w for w in ext["warnings"])
     assert ext["residual_cm"] == plain["residual_cm"] and ext["scale"] == plain["scale"]
+
+
+@pytest.mark.parametrize("case", ["-o is the rig", "-o is the rig by another path", "--report is the bone map",
+                                  "batch: an output is a rig"])
+def test_an_output_that_would_overwrite_an_input_is_refused(cmu_log_path, tmp_path, case):
+    """``retarget hero.fbx take.csv -o hero.fbx`` replaced the user's rig with the baked take, without
+    a word (and a .blend character, with everything else in that file). Every output that is one of
+    the run's inputs is refused before anything runs: the input is left byte for byte."""
+    import hashlib
+    import shutil
+
+    rig = tmp_path / "hero.fbx"
+    shutil.copy(RIGS["mixamo"], rig)
+    bone_map = tmp_path / "bones.json"
+    bone_map.write_text("{}")
+    before = {p: hashlib.sha256(p.read_bytes()).hexdigest() for p in (rig, bone_map)}
+    if case == "-o is the rig":
+        r = run_cli("retarget", str(rig), cmu_log_path, "-o", str(rig), "-q")
+        needle = "hero.fbx: the output (-o) would overwrite the rig; write it to another file"
+    elif case == "-o is the rig by another path":
+        r = run_cli("retarget", str(rig), cmu_log_path, "-o", "./hero.fbx", "-q", cwd=str(tmp_path))
+        needle = "./hero.fbx: the output (-o) would overwrite the rig"
+    elif case == "--report is the bone map":
+        r = run_cli("retarget", str(rig), cmu_log_path, "-o", str(tmp_path / "o.bvh"), "--bone-map", str(bone_map),
+                    "--report", str(bone_map), "-q")
+        needle = "bones.json: the report would overwrite the bone map"
+    else:
+        log = tmp_path / "hero.csv"
+        shutil.copy(cmu_log_path, log)
+        r = run_cli("batch", str(rig), str(log), "-o", str(tmp_path), "--format", "fbx", "-q")
+        needle = "hero.fbx: an output would overwrite the rig hero.fbx"
+    _one_error_line(r, needle)
+    assert {p: hashlib.sha256(p.read_bytes()).hexdigest() for p in (rig, bone_map)} == before
+    assert not (tmp_path / "o.bvh").exists()

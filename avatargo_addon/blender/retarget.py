@@ -22,7 +22,7 @@ from ..core.batch import Options, Solved, load_inputs, make_report, solve_log
 from ..core.calibration import Calibration
 from ..core.devices import DEVICE_ROLES
 from ..core.errors import AvatarGoError, OutputError
-from ..core.files import tmp_beside, write_json_atomic
+from ..core.files import check_not_overwriting, tmp_beside, write_json_atomic
 from ..core.skeleton import Rig
 from ..core.solve import Pose, SolverSetup
 from . import bake, rigio, verify
@@ -51,6 +51,9 @@ def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options
     importing ``rig_path`` into an empty scene."""
     timings: dict[str, float] = {}
     t_all = time.perf_counter()
+    # (a report may replace the one whose calibration it reuses: that file is read first, whole)
+    check_not_overwriting({"the output (-o)": out_path, "the report": opts.report},
+                          {"the rig": rig_path, "the log": log_path, "the bone map": opts.bone_map})
     inputs = load_inputs(log_path, out_path, opts, timings)
     t = time.perf_counter()
     if armature is None:

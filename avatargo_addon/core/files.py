@@ -72,6 +72,22 @@ def check_output(path: str, allowed: tuple[str, ...]) -> str:
     return ext
 
 
+def check_not_overwriting(outputs: dict[str, str | None], inputs: dict[str, str | None]) -> None:
+    """Refuse an output path that is one of the run's inputs, or another of its outputs: writing it
+    would destroy what the run reads (``-o`` naming the rig file itself replaced the user's rig)."""
+    def same(a: str, b: str) -> bool:
+        try:
+            return os.path.samefile(a, b)
+        except OSError:  # one does not exist yet
+            return os.path.normcase(os.path.realpath(a)) == os.path.normcase(os.path.realpath(b))
+
+    named = [(n, p) for n, p in outputs.items() if p]
+    for k, (name, path) in enumerate(named):
+        for other, ipath in [*((n, p) for n, p in inputs.items() if p), *named[:k]]:
+            if same(path, ipath):
+                raise OutputError(f"{path}: {name} would overwrite {other}; write it to another file")
+
+
 # --- bone maps --------------------------------------------------------------------------------------
 
 def load_bone_map(path: str) -> dict[str, str]:
