@@ -998,18 +998,28 @@ def test_a_linked_character_is_refused_and_its_library_override_is_baked_and_sav
     assert np.linalg.norm(before - rest) > 0.1  # and not the rest pose
 
 
-def test_retarget_log_uses_the_bones_picked_in_the_panels_table(addon, cmu_log_path):
+def test_retarget_log_uses_the_bones_picked_in_the_panels_table(addon, cmu_log_path, tmp_path):
     """The panel's role table is where a user picks bones by hand (the live session drives them).
-    *Retarget Log* ignored it and mapped the rig afresh; it now bakes the bones picked."""
+    *Retarget Log* ignored it and mapped the rig afresh; it now bakes the bones picked, and so does
+    ``retarget`` on the .blend saved from the panel."""
     bpy.ops.wm.read_homefile(use_empty=True)
     bpy.ops.avatargo.import_avatar(filepath=RIGS["mixamo"])
     arm = bpy.context.active_object
     picked = {"spine": "mixamorig:Spine1", "chest": "mixamorig:Spine2"}
     for it in arm.avatargo_roles:
         it.bone = picked.get(it.role, it.bone)
+    saved = str(tmp_path / "picked.blend")
+    bpy.ops.wm.save_as_mainfile(filepath=saved, copy=True)
     assert bpy.ops.avatargo.retarget_log(filepath=cmu_log_path, fingers=False) == {"FINISHED"}
     baked = json.loads(arm["avatargo_mapping"])  # the mapping the bake used
     assert {r: baked[r] for r in picked} == picked, baked
+    # the .blend saved from the panel, retargeted headless (as batch's workers do): the same bones
+    rep = tmp_path / "r.json"
+    r = run_cli("retarget", saved, cmu_log_path, "-o", str(tmp_path / "o.bvh"), "--report", str(rep), "-q",
+                "--no-fingers")
+    assert r.returncode == 0, r.stderr
+    bones = json.loads(rep.read_text())["mapping"]["bones"]
+    assert {k: bones[k] for k in picked} == picked, bones
 
 
 def test_retarget_log_refuses_the_armature_a_live_session_drives(addon, cmu_log_path):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import json
 
 import bpy
 from bpy.props import (
@@ -18,6 +19,7 @@ from bpy.props import (
 from ..core.fingers import CONTROLLERS
 from ..core.live import TICK_RATE_RANGE
 from ..core.vmc import VMC_PORT
+from . import rigio
 from .runtime import STATE, apply_overlay
 
 
@@ -52,9 +54,19 @@ OFFSET_ITEMS = (
 )
 
 
+def _update_bone(self, context):
+    """A bone picked in the table is kept in the armature's ``avatargo_mapping`` too, a plain custom
+    property: a Blender without the add-on (``retarget`` on the saved .blend, batch's workers)
+    reads the bones picked from it (:func:`.rigio.mapping_overrides`)."""
+    ob = self.id_data
+    with contextlib.suppress(TypeError, ValueError):
+        ob["avatargo_mapping"] = json.dumps(rigio.mapping_overrides(ob) or {})
+
+
 class AvatarGoRole(bpy.types.PropertyGroup):
     role: StringProperty(name="Role")
-    bone: StringProperty(name="Bone", description="The armature's bone for this role (empty: missing)")
+    bone: StringProperty(name="Bone", description="The armature's bone for this role (empty: missing)",
+                         update=_update_bone)
     required: BoolProperty(default=False)
 
 

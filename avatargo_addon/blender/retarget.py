@@ -67,9 +67,10 @@ def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options
     else:
         arm = armature
         rig_name = rig_name or arm.name
-        rigio.check_editable(arm)
-        if inputs.overrides is None:  # the panel's bone table, as the live session and the panel's Job use it
-            inputs.overrides, inputs.overrides_from = rigio.mapping_overrides(arm), rigio.TABLE
+    rigio.check_editable(arm)
+    kept = rigio.mapping_overrides(arm)
+    if inputs.overrides is None and kept:  # the panel's bone table (a .blend saved from the panel), as the live
+        inputs.overrides, inputs.overrides_from = kept, rigio.TABLE  # session and the panel's Job use it
     rig = rigio.read_rig(arm, name=rig_name)
     timings["import_rig_s"] = time.perf_counter() - t
     sv = solve_log(inputs, rig, opts, timings)
