@@ -396,28 +396,23 @@ def export_bvh(arm, path: str, frames: int) -> set:
 
     to_file = axis_conversion(from_forward="-Z", from_up="Y").to_4x4().inverted()
     loc, rot, scale = arm.matrix_world.decompose()  # the world's, with a parent's
-    twin = arm.copy()
-    twin.data = arm.data.copy()
-    twin.parent = None
-    bpy.context.scene.collection.objects.link(twin)
     view = bpy.context.view_layer
     active = view.objects.active
-    try:
-        # the exporter scales what it writes by global_scale: the place goes in before that scale
-        twin.matrix_world = to_file @ Matrix.Translation(loc / scale[0]) @ rot.to_matrix().to_4x4()
-        view.update()
-        for o in view.objects:
-            o.select_set(False)
-        twin.select_set(True)
-        view.objects.active = twin
-        bpy.ops.object.transform_apply(location=True, rotation=True, scale=False)
-        return bpy.ops.export_anim.bvh(filepath=path, frame_start=1, frame_end=frames, rotate_mode="NATIVE",
-                                       global_scale=float(scale[0]))
-    finally:
-        data = twin.data
-        bpy.data.objects.remove(twin)
-        bpy.data.armatures.remove(data)
-        view.objects.active = active
+    with rigio.twin_of(arm) as twin:
+        try:
+            twin.parent = None
+            # the exporter scales what it writes by global_scale: the place goes in before that scale
+            twin.matrix_world = to_file @ Matrix.Translation(loc / scale[0]) @ rot.to_matrix().to_4x4()
+            view.update()
+            for o in view.objects:
+                o.select_set(False)
+            twin.select_set(True)
+            view.objects.active = twin
+            bpy.ops.object.transform_apply(location=True, rotation=True, scale=False)
+            return bpy.ops.export_anim.bvh(filepath=path, frame_start=1, frame_end=frames, rotate_mode="NATIVE",
+                                           global_scale=float(scale[0]))
+        finally:
+            view.objects.active = active
 
 
 def joint_world_positions(arm, bone_names: list[str], frames: list[int]) -> np.ndarray:

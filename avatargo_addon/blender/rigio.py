@@ -410,17 +410,26 @@ def read_rig(arm: bpy.types.Object, name: str | None = None) -> Rig:
         if not needs_scale_applied(arm):
             return rig_from_object(arm, name)
         floor_top = floor_and_top(arm)  # the meshes keep their place when the armature's scale is applied
-        twin = arm.copy()
-        twin.data = arm.data.copy()
-        twin.animation_data_clear()
-        bpy.context.scene.collection.objects.link(twin)
-        try:
+        with twin_of(arm, animated=False) as twin:
             apply_object_scale(twin)
             return rig_from_object(twin, name or arm.name, floor_top)
-        finally:
-            data = twin.data
-            bpy.data.objects.remove(twin)
-            bpy.data.armatures.remove(data)
+
+
+@contextlib.contextmanager
+def twin_of(arm: bpy.types.Object, animated: bool = True):
+    """A copy of the armature (object and armature data; its action shared when ``animated``) in the
+    scene's own collection, to apply a transform to without touching the user's; removed after."""
+    twin = arm.copy()
+    twin.data = arm.data.copy()
+    if not animated:
+        twin.animation_data_clear()
+    bpy.context.scene.collection.objects.link(twin)
+    try:
+        yield twin
+    finally:
+        data = twin.data
+        bpy.data.objects.remove(twin)
+        bpy.data.armatures.remove(data)
 
 
 def apply_object_scale(arm: bpy.types.Object) -> str | None:
