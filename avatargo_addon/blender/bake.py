@@ -47,29 +47,29 @@ def kept_keys(values: np.ndarray) -> np.ndarray:
     return keep
 
 
+def fcurves(action: bpy.types.Action):
+    """Every F-curve of ``action``, over all its layers, strips and channel bags."""
+    return (fc for layer in action.layers for strip in layer.strips for bag in strip.channelbags for fc in bag.fcurves)
+
+
 def point_count(action: bpy.types.Action) -> int:
-    """How many keyframes or samples ``action`` holds, over all its layers, strips and channel bags."""
-    return sum(len(fc.keyframe_points) + len(fc.sampled_points) for layer in action.layers
-               for strip in layer.strips for bag in strip.channelbags for fc in bag.fcurves)
+    """How many keyframes or samples ``action`` holds."""
+    return sum(len(fc.keyframe_points) + len(fc.sampled_points) for fc in fcurves(action))
 
 
 @contextlib.contextmanager
 def shifted(action: bpy.types.Action, frames: float):
     """Every key and sample point of ``action`` moved by ``frames`` (bulk writes), and back after."""
     def move(d: float) -> None:
-        for layer in action.layers:
-            for strip in layer.strips:
-                for bag in strip.channelbags:
-                    for fc in bag.fcurves:
-                        for points, props in ((fc.keyframe_points, ("co", "handle_left", "handle_right")),
-                                              (fc.sampled_points, ("co",))):
-                            if len(points):
-                                for prop in props:
-                                    buf = np.empty(2 * len(points), dtype=np.float32)
-                                    points.foreach_get(prop, buf)
-                                    buf[0::2] += d
-                                    points.foreach_set(prop, buf)
-                        fc.update()
+        for fc in fcurves(action):
+            for points, props in ((fc.keyframe_points, ("co", "handle_left", "handle_right")),
+                                  (fc.sampled_points, ("co",))):
+                for prop in props if len(points) else ():
+                    buf = np.empty(2 * len(points), dtype=np.float32)
+                    points.foreach_get(prop, buf)
+                    buf[0::2] += d
+                    points.foreach_set(prop, buf)
+            fc.update()
 
     move(frames)
     try:

@@ -327,31 +327,29 @@ def _decoded(path: str) -> tuple[str, int | None]:
             raw = fh.read()
     except OSError as exc:
         raise LogFormatError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    bom: int | None = None  # where the text starts in the file, when its characters are its bytes
     if raw.startswith((b"\xff\xfe", b"\xfe\xff")):  # UTF-16 with its mark (Windows PowerShell's Out-File)
         try:
             text = raw.decode("utf-16")
         except UnicodeDecodeError:
             raise LogFormatError(f"{path}: not UTF-16 text, though it starts as such") from None
-        del raw
-        if not text or text.isspace():
-            raise LogFormatError(f"{path}: empty file")
-        return text.replace("\r\n", "\n").replace("\r", "\n"), None
-    try:
-        text = raw.decode("utf-8-sig")
-    except UnicodeDecodeError as exc:
-        packed = next((kind for magic, kind in PACKED if raw.startswith(magic)), None)
-        if packed:
-            raise LogFormatError(f"{path}: a {packed} file, not a tracker log: unpack it first") from None
-        if b"\x00" in raw[:4096]:  # text has no NUL bytes: a rig, an image, a recording of another tool's
-            raise LogFormatError(f"{path}: a binary file, not a tracker log (a text CSV)") from None
-        raise LogFormatError(f"{path}: not UTF-8 text (byte {exc.start + 1})") from None
-    bom = 3 if raw.startswith(b"\xef\xbb\xbf") else 0
+    else:
+        try:
+            text = raw.decode("utf-8-sig")
+        except UnicodeDecodeError as exc:
+            packed = next((kind for magic, kind in PACKED if raw.startswith(magic)), None)
+            if packed:
+                raise LogFormatError(f"{path}: a {packed} file, not a tracker log: unpack it first") from None
+            if b"\x00" in raw[:4096]:  # text has no NUL bytes: a rig, an image, a recording of another tool's
+                raise LogFormatError(f"{path}: a binary file, not a tracker log (a text CSV)") from None
+            raise LogFormatError(f"{path}: not UTF-8 text (byte {exc.start + 1})") from None
+        bom = 3 if raw.startswith(b"\xef\xbb\xbf") else 0
     del raw
     if not text or text.isspace():
         raise LogFormatError(f"{path}: empty file")
     if "\r" in text:
         return text.replace("\r\n", "\n").replace("\r", "\n"), None
-    return text, (bom if text.isascii() else None)
+    return text, (bom if bom is not None and text.isascii() else None)
 
 
 def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bool, workers: int = 1) -> TrackerLog:
