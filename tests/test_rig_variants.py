@@ -297,7 +297,7 @@ VARIANTS = {
 
 
 def _retarget(rig_path: str, log: str, tmp_path, name: str) -> dict:
-    out = tmp_path / f"{name}.blend"
+    out = tmp_path / f"{name}_take.blend"  # beside the rig, never onto it
     rep = tmp_path / f"{name}.json"
     r = run_cli("retarget", rig_path, log, "-o", str(out), "--report", str(rep), "-q")
     assert r.returncode == 0, r.stderr
@@ -761,7 +761,7 @@ def test_a_generated_rigify_rig_drives_its_deform_bones(cmu_log_path, tmp_path):
             f"DEF-{b}.{side}" for b in ("upper_arm", "forearm", "hand", "thigh", "shin", "foot")]
     assert (bones["head"], bones["hips"]) == ("ORG-spine.006", "torso"), bones
     _assert_blender_agrees(rep)
-    bpy.ops.wm.open_mainfile(filepath=str(tmp_path / "rigify.blend"))
+    bpy.ops.wm.open_mainfile(filepath=str(tmp_path / "rigify_take.blend"))
     arm = next(o for o in bpy.data.objects if o.type == "ARMATURE")
     scene = bpy.context.scene
     rest = {b: arm.data.bones["DEF-spine"].matrix_local.inverted() @ arm.data.bones[b].head_local
