@@ -185,7 +185,8 @@ def read_log(path: str | os.PathLike, require_full_set: bool = False, workers: i
 
     Vectorised: the body is split once and every numeric column is converted in one C-level pass.
     Non-unit quaternions are normalised; zero quaternions, NaN/inf, time going backwards for a
-    device, unknown classes or roles and missing or unknown columns are errors. With ``workers``
+    device, unknown classes or roles and missing columns are errors (columns the format does not
+    know are read past: :attr:`TrackerLog.ignored_columns`). With ``workers``
     above 1, a log of more than :data:`PARALLEL_READ_BYTES` is parsed in that many parts at
     once, in spawned processes (the headless command line: inside Blender's UI an add-on's
     modules cannot be imported by a fresh interpreter, so it reads in one); the result is the
