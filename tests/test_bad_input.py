@@ -240,6 +240,8 @@ def test_a_log_with_a_recorders_own_columns_is_retargeted_and_says_what_it_read_
     (plain, _), (ext, err) = reports["plain"], reports["extra"]
     assert "avatargo: warning: extra.csv: columns read past (not a tracker log's): vx, frame" in err, err
     assert any("columns read past" in w for w in ext["warnings"])
+    # a warning about this log, not about the calibration another log may reuse
+    assert not any("columns read past" in w for w in ext["calibration"]["warnings"]), ext["calibration"]["warnings"]
     assert ext["residual_cm"] == plain["residual_cm"] and ext["scale"] == plain["scale"]
 
 

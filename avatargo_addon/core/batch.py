@@ -146,6 +146,9 @@ class Solved:
     rot: np.ndarray  # (F, K, 4) in setup.out_bones order
     loc: np.ndarray  # (F, 3) the hips' location
     timings: dict[str, float] = field(default_factory=dict)
+    #: this run's warnings: the calibration's own, then the log's and the run's (kept out of the
+    #: calibration, which a later run may reuse on another log)
+    warnings: list[str] = field(default_factory=list)
 
 
 def solve_log(inputs: Inputs, rig: Rig, opts: Options, timings: dict[str, float]) -> Solved:
@@ -166,6 +169,7 @@ def solve_log(inputs: Inputs, rig: Rig, opts: Options, timings: dict[str, float]
 
     t = time.perf_counter()
     calib = inputs.calibration
+    run_warnings = []
     if calib is not None:
         if opts.scale is not None and abs(opts.scale - calib.scale) > 1e-9:
             calib = calib.rescaled(opts.scale)
@@ -174,18 +178,19 @@ def solve_log(inputs: Inputs, rig: Rig, opts: Options, timings: dict[str, float]
                 f"the calibration was measured on {calib.rig_name}, not {rig.name}: its offsets point at that rig's "
                 "joints; calibrate again for this avatar"
             )
-            calib.warnings.append(msg)
+            run_warnings.append(msg)
             opts.say(f"warning: {msg}")
     else:
         calib = calibrate(
             log, rig, tpose, mode=opts.offsets, scale=opts.scale, t_tpose=opts.tpose_at, t_capture=opts.capture_at
         )
     timings["calibrate_s"] = time.perf_counter() - t
-    calib.warnings.extend(rate_warnings(log, calib))
+    run_warnings += rate_warnings(log, calib)
     if log.ignored_columns:
-        calib.warnings.append(f"{os.path.basename(log.path)}: columns read past (not a tracker log's): "
-                              f"{', '.join(log.ignored_columns)}")
-    for w in calib.warnings:
+        run_warnings.append(f"{os.path.basename(log.path)}: columns read past (not a tracker log's): "
+                            f"{', '.join(log.ignored_columns)}")
+    warnings = [*calib.warnings, *run_warnings]
+    for w in warnings:
         opts.warn(w)
     opts.say(
         f"calibrated ({calib.mode} offsets): scale {calib.scale:.4f}, T-pose at {calib.t_tpose:.2f} s, "
@@ -221,7 +226,7 @@ def solve_log(inputs: Inputs, rig: Rig, opts: Options, timings: dict[str, float]
     timings["solve_s"] = time.perf_counter() - t
     timings["solve_us_per_frame"] = timings["solve_s"] / F * 1e6
     invalid = {r: int((~log.devices[calib.roles[r]].valid).sum()) for r in DEVICE_ROLES}
-    return Solved(rig, hmap, tpose, calib, setup, times, P, Q, held, invalid, trig, pose, rot, loc, timings)
+    return Solved(rig, hmap, tpose, calib, setup, times, P, Q, held, invalid, trig, pose, rot, loc, timings, warnings)
 
 
 #: a device sampled less often than this is not being tracked in real time: its log's ``t`` is
@@ -364,7 +369,7 @@ def make_report(solved: Solved, log_path: str, opts: Options) -> dict:
         # where the avatar stood to be walked into: its joints by role, world metres
         "mannequin": {r: [round(float(v), 6) for v in p]
                       for r, p in shown_joints(solved.rig, solved.tpose, calib.placement).items()},
-        "warnings": list(calib.warnings),
+        "warnings": list(solved.warnings),
         "fingers": finger_report(setup, pose, solved.trigger, opts),
     }
 
