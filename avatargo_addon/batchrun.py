@@ -34,6 +34,7 @@ from dataclasses import dataclass, field, replace
 from .core.batch import Options
 from .core.errors import AvatarGoError
 from .core.files import write_text_atomic
+from .core.silence import silenced
 
 #: the summary's columns
 COLUMNS = ("log", "rig", "output", "status", "error", "frames", "scale", "residual_cm_max", "blender_check_mm",
@@ -248,6 +249,11 @@ def run_pool(tasks: list[Task], workers: int, progress: Progress) -> list[dict]:
     return [rows[i] for i in range(len(tasks))]
 
 
+def _count(n: int, noun: str, plural: str = "s") -> str:
+    """``1 log``, ``2 logs``."""
+    return f"{n} {noun}{'' if n == 1 else plural}"
+
+
 def run_ray(tasks: list[Task], address: str, progress: Progress) -> list[dict]:
     """Every task as a Ray task on the cluster at ``address`` ("local": start one here)."""
     try:
@@ -260,10 +266,11 @@ def run_ray(tasks: list[Task], address: str, progress: Progress) -> list[dict]:
     if not ray.is_initialized():
         try:
             quiet = {"runtime_env": env, "log_to_driver": False, "logging_level": "warning"}
-            if address == "local":
-                ray.init(include_dashboard=False, **quiet)
-            else:
-                ray.init(address=address, **quiet)
+            with silenced("stderr"):  # Ray's C++ client logs a refused connection before raising it
+                if address == "local":
+                    ray.init(include_dashboard=False, **quiet)
+                else:
+                    ray.init(address=address, **quiet)
         except (ConnectionError, ValueError, RuntimeError) as exc:
             raise AvatarGoError(f"--cluster {address}: cannot connect to Ray ({exc})") from None
         started = True
@@ -344,9 +351,11 @@ def run(args: argparse.Namespace, default: Options, parse_options) -> int:
     todo = [t for t in tasks if t not in skipped and not t.error]
     progress = Progress(len(todo), quiet=args.quiet)
     if not args.quiet:
-        print(f"avatargo batch: {len(todo)} logs to retarget" + (f" ({len(skipped)} complete, skipped)" if skipped
-              else "") + (f" on Ray ({args.cluster})" if args.cluster else f" on {min(workers, max(len(todo), 1))} "
-              "worker processes"), file=sys.stderr, flush=True)
+        n_workers = min(workers, max(len(todo), 1))
+        print(f"avatargo batch: {_count(len(todo), 'log')} to retarget"
+              + (f" ({len(skipped)} complete, skipped)" if skipped else "")
+              + (f" on Ray ({args.cluster})" if args.cluster else f" on {_count(n_workers, 'worker process', 'es')}"),
+              file=sys.stderr, flush=True)
     t0 = time.perf_counter()
     if not todo:
         rows: list[dict] = []

@@ -2,6 +2,7 @@
 import csv
 import json
 import os
+import secrets
 import shutil
 import signal
 import subprocess
@@ -120,18 +121,23 @@ def test_bad_batch_arguments_are_one_line(tmp_path, args, expect):
 
 @pytest.fixture(scope="module")
 def ray_cluster(tmp_path_factory):
-    """A local Ray cluster of two worker slots, started the way the README says."""
+    """A local Ray cluster of two worker slots, started the way the README says, with the token Ray
+    2.61 needs to start one: here a fresh one in ``RAY_AUTH_TOKEN`` (the cluster's and every run's
+    environment), not the user's ``~/.ray/auth_token``."""
     ray_bin = os.path.join(os.path.dirname(sys.executable), "ray")
     from test_vmc import free_port
 
     port = free_port()
     tmp = tmp_path_factory.mktemp("ray")
-    env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0"}
-    subprocess.run([ray_bin, "start", "--head", "--num-cpus=2", f"--port={port}", "--include-dashboard=false",
-                    f"--temp-dir={tmp}", "--disable-usage-stats"], check=True, capture_output=True, env=env,
-                   timeout=120)
-    yield f"127.0.0.1:{port}"
-    subprocess.run([ray_bin, "stop", "--force"], capture_output=True, env=env, timeout=120, check=False)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("RAY_USAGE_STATS_ENABLED", "0")
+        mp.setenv("RAY_AUTH_TOKEN", secrets.token_hex(32))
+        r = subprocess.run([ray_bin, "start", "--head", "--num-cpus=2", f"--port={port}", "--include-dashboard=false",
+                            f"--temp-dir={tmp}", "--disable-usage-stats"], capture_output=True, text=True,
+                           timeout=120, check=False)
+        assert r.returncode == 0, f"ray start: {r.stderr[-2000:]}"
+        yield f"127.0.0.1:{port}"
+        subprocess.run([ray_bin, "stop", "--force"], capture_output=True, timeout=120, check=False)
 
 
 def test_ray_runs_the_same_tasks_to_the_same_keys(tmp_path, logs, pool_run, ray_cluster):
@@ -145,6 +151,35 @@ def test_ray_runs_the_same_tasks_to_the_same_keys(tmp_path, logs, pool_run, ray_
         a, b = _keys(pool_out / f"take{i}.blend"), _keys(out / f"take{i}.blend")
         assert a.keys() == b.keys() and len(a) > 50
         assert all(np.array_equal(a[k], b[k]) for k in a), i  # bit for bit
+
+
+def test_a_cluster_refusing_the_token_is_one_line(tmp_path, logs, ray_cluster):
+    """A machine without the cluster's token (Ray 2.61 requires one) gets one line and exit 2, and
+    nothing is written."""
+    out = tmp_path / "refused"
+    env = {**os.environ, "RAY_AUTH_TOKEN": secrets.token_hex(32)}
+    r = subprocess.run([sys.executable, "-m", "avatargo_addon", "batch", RIGS["mixamo"], str(logs / "take0.csv"),
+                        "-o", str(out), "--cluster", ray_cluster], capture_output=True, text=True, env=env,
+                       timeout=300, check=False)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2, r.stderr
+    assert lines[0] == f"avatargo batch: 1 log to retarget on Ray ({ray_cluster})" and len(lines) == 2, r.stderr
+    assert lines[1].startswith(f"avatargo: error: --cluster {ray_cluster}: cannot connect to Ray")
+    assert "token" in lines[1]
+    assert not out.exists() or not any(out.iterdir())
+
+
+def test_a_private_cluster_for_the_run(tmp_path, logs):
+    """``--cluster local``: Ray starts a cluster for the run (and its token: here in a home of the
+    test's own) and stops it after; the take is the pool's."""
+    out = tmp_path / "local"
+    env = {**os.environ, "HOME": str(tmp_path), "RAY_USAGE_STATS_ENABLED": "0"}
+    env.pop("RAY_AUTH_TOKEN", None)
+    r = subprocess.run([sys.executable, "-m", "avatargo_addon", "batch", RIGS["mixamo"], str(logs / "take0.csv"),
+                        "-o", str(out), "--cluster", "local"], capture_output=True, text=True, env=env,
+                       timeout=600, check=False)
+    assert r.returncode == 0, r.stderr
+    assert _summary(out)["take0.csv"]["status"] == "ok" and (out / "take0.blend").is_file()
 
 
 def _ray_workers() -> list[str]:
