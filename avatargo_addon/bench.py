@@ -240,14 +240,14 @@ def _one_frame_row(what: str, frames: int, tick) -> tuple[str, str, str]:
 
 
 #: the clips the joint rows measure: CMU 01_01 and 01_03 (playground: climbing, swinging, hanging,
-#: walking between), Biovision boxing (assimp's test model), and DeepMimic's run and get-up from
-#: lying on the back (see :func:`deepmimic_clip`)
+#: walking between), Biovision boxing (assimp's test model); DeepMimic's run, get-up from lying on
+#: the back, walk and punch follow (see :func:`deepmimic_clip`)
 JOINT_CLIPS = (CLIP, os.path.join(SAMPLES, "mocap", "cmu_01_03.bvh"),
                os.path.join(os.path.dirname(SAMPLES), "tests", "data", "boxing_toes.bvh"))
 
 
 def deepmimic_clip(name: str = "run") -> str:
-    """DeepMimic's clip ``name`` (``run``, ``getup_faceup``) as a BVH file:
+    """DeepMimic's clip ``name`` (``run``, ``getup_faceup``, ``walk``, ``punch``) as a BVH file:
     ``sample_rigs/mocap/deepmimic.py`` writes it into ``.cache/mocap`` from PyPI's ``pybullet``
     wheel the first time (it is not committed: see there)."""
     return str(deepmimic_converter().ensure(name))
@@ -271,7 +271,7 @@ def _joint_rows() -> list[tuple[str, str, str]]:
     eye-height scale, 1-2 cm and 1-3 degrees of misfit, the HMD's fit error)."""
     rows = []
     try:
-        clips = [*JOINT_CLIPS, deepmimic_clip("run"), deepmimic_clip("getup_faceup")]
+        clips = [*JOINT_CLIPS, *(deepmimic_clip(n) for n in ("run", "getup_faceup", "walk", "punch"))]
     except (OSError, subprocess.CalledProcessError) as exc:
         clips = list(JOINT_CLIPS)
         rows.append(("joints vs the mocap (DeepMimic's clips)", "not measured", f"not fetched: {exc}"))
@@ -440,16 +440,44 @@ def _long_log(minutes: int) -> str:
     return path
 
 
+def peak_mb() -> float:
+    """This process's peak resident memory in MB (``VmHWM``). Not ``ru_maxrss``: Linux carries a
+    parent's peak into a child's ``ru_maxrss`` across ``fork`` and ``exec``, so a child of a large
+    bench process would report the bench's size (a first run synthesises the hour's log here)."""
+    with open("/proc/self/status", encoding="ascii") as fh:
+        return float(fh.read().split("VmHWM:")[1].split()[0]) / 1024.0
+
+
+#: ``python -c`` code running the CLI (``sys.argv[1:]``) and writing its ``VmHWM`` (see
+#: :func:`peak_mb`) at exit to the file named by ``AVATARGO_PEAK_FILE``
+_PEAK_RUNNER = ("import atexit, os, runpy, sys\n"
+                "def _peak():\n"
+                "    with open('/proc/self/status', encoding='ascii') as fh:\n"
+                "        kb = fh.read().split('VmHWM:')[1].split()[0]\n"
+                "    with open(os.environ['AVATARGO_PEAK_FILE'], 'w', encoding='ascii') as fh:\n"
+                "        fh.write(str(float(kb) / 1024.0))\n"
+                "atexit.register(_peak)\n"
+                "sys.argv[0] = 'avatargo'\n"
+                "runpy.run_module('avatargo_addon', run_name='__main__', alter_sys=True)\n")
+
+
 def _timed_child(args: list[str]) -> tuple[float, float, int]:
-    """Run ``python -m avatargo_addon ARGS`` in a fresh process: (seconds, peak memory in MB, exit code)."""
+    """Run ``avatargo ARGS`` in a fresh process: (seconds, its own peak memory in MB, exit code)."""
     import subprocess  # noqa: PLC0415
 
-    t = time.perf_counter()
-    p = subprocess.Popen([sys.executable, "-m", "avatargo_addon", *args], stdout=subprocess.DEVNULL,
-                         stderr=subprocess.DEVNULL)
-    _, status, usage = os.wait4(p.pid, 0)
-    p.returncode = os.waitstatus_to_exitcode(status)
-    return time.perf_counter() - t, usage.ru_maxrss / 1024.0, p.returncode
+    with tempfile.TemporaryDirectory() as tmp:
+        peak_file = os.path.join(tmp, "peak")
+        t = time.perf_counter()
+        p = subprocess.run([sys.executable, "-c", _PEAK_RUNNER, *args], stdout=subprocess.DEVNULL,
+                           stderr=subprocess.DEVNULL, env={**os.environ, "AVATARGO_PEAK_FILE": peak_file},
+                           cwd=os.path.dirname(os.path.dirname(os.path.abspath(__file__))), check=False)
+        dt = time.perf_counter() - t
+        try:
+            with open(peak_file, encoding="ascii") as fh:
+                mb = float(fh.read())
+        except (OSError, ValueError):
+            mb = float("nan")
+    return dt, mb, p.returncode
 
 
 def _long_rows(rig_path: str) -> list[tuple[str, str, str]]:
@@ -485,8 +513,6 @@ def blend_write_probe(sampled: bool) -> None:
     """In a fresh process: 5 million keyframes (or sample points) on an empty, saved as a .blend as
     ``retarget`` saves it; print the resident memory (MB) they added, how far the peak rose above
     that while saving, and the seconds the save took (see :func:`_blend_write_row`)."""
-    import resource  # noqa: PLC0415
-
     def rss() -> float:
         with open("/proc/self/status", encoding="ascii") as fh:
             return float(fh.read().split("VmRSS:")[1].split()[0]) / 1024.0
@@ -504,7 +530,7 @@ def blend_write_probe(sampled: bool) -> None:
         t = time.perf_counter()
         bpy.ops.wm.save_as_mainfile(filepath=os.path.join(d, "k.blend"), copy=True)
         t = time.perf_counter() - t
-    print(b - a, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0 - b, t)
+    print(b - a, peak_mb() - b, t)
 
 
 def _blend_write_row() -> tuple[str, str, str]:

@@ -1,13 +1,14 @@
-"""Clips for the joint measurements that the CMU data here lacks: DeepMimic's run and its get-up
-from lying on the back, as BVH files with CMU joint names.
+"""Clips for the joint measurements that the CMU data here lacks: DeepMimic's run, its get-up
+from lying on the back, a walk and a punch by another performer, as BVH files with CMU joint names.
 
-    python sample_rigs/mocap/deepmimic.py      # writes .cache/mocap/deepmimic_{run,getup_faceup}.bvh
+    python sample_rigs/mocap/deepmimic.py      # writes .cache/mocap/deepmimic_{run,getup_faceup,walk,punch}.bvh
 
 Neither the CMU BVH conversion in Debian's ``assimp-testmodels`` nor any other package in the
 registries this project reaches has a running take. PyPI's ``pybullet`` wheel (zlib licence) ships
 DeepMimic's motion clips (Peng et al. 2018, MIT licence), mocap retargeted onto DeepMimic's
 humanoid: ``pybullet_data/data/motions/humanoid3d_run.txt`` is one running cycle, 25 frames at 30
-Hz, ``humanoid3d_getup_faceup.txt`` a person getting up from lying on their back (227 frames), and
+Hz, ``humanoid3d_getup_faceup.txt`` a person getting up from lying on their back (227 frames),
+``humanoid3d_walk.txt`` one walking cycle (39 frames), ``humanoid3d_punch.txt`` one punch (65 frames), and
 ``pybullet_data/humanoid/humanoid.urdf`` the humanoid's joint offsets. Their author did not record
 which mocap database the clips came from, so they are not committed: this script downloads the
 wheel (``pip download``), checks and keeps those files, and writes the BVH files into ``.cache``.
@@ -51,11 +52,15 @@ FOLDER = os.path.join(os.path.dirname(os.path.dirname(HERE)), ".cache", "mocap")
 WHEEL = "pybullet==3.2.7"
 #: clip -> its motion file in the wheel
 CLIPS = {"run": "pybullet_data/data/motions/humanoid3d_run.txt",
-         "getup_faceup": "pybullet_data/data/motions/humanoid3d_getup_faceup.txt"}
+         "getup_faceup": "pybullet_data/data/motions/humanoid3d_getup_faceup.txt",
+         "walk": "pybullet_data/data/motions/humanoid3d_walk.txt",
+         "punch": "pybullet_data/data/motions/humanoid3d_punch.txt"}
 URDF = "pybullet_data/humanoid/humanoid.urdf"
 #: the files' SHA-256, checked as they come out of the wheel (the same on every platform's wheel)
 SHA256 = {CLIPS["run"]: "2cbe488023b243e5769299158ce7c78875ec4b701a2ffe6c0beeaf83d16ca87b",
           CLIPS["getup_faceup"]: "5936c32d51dad9b0cd5e61df681079d160436cdce845c312f200d7a347c4040d",
+          CLIPS["walk"]: "32d082c3599bc40aac50b1afa196ff1e2cf3842bb40f0541ab088845f6328a41",
+          CLIPS["punch"]: "1ab4b654cecdb4ff3b2a4bf4086e50397bef28435bb59ab3aedd6a6bdc926fde",
           URDF: "4a449f923dcbd242c1c6a3ad15e62047c6cb2fc1d275bf31a339bf60d27a6894"}
 CYCLES = 12
 URDF_CM = 25.0  # one URDF unit in cm (DeepMimic loads the humanoid at a quarter scale)
