@@ -208,9 +208,12 @@ PARALLEL_READ_BYTES = 32 << 20
 #: characters this process parses beyond its share while a worker starts and sends its part back
 #: (about 0.4 s of parsing)
 PARALLEL_HEAD_START_CHARS = 16 << 20
-#: characters of body parsed at a time (about 70,000 rows: their fields are Python strings until
-#: converted, never the whole file's)
-READ_CHUNK_CHARS = 8 << 20
+#: characters of body parsed at a time (about 1,100 rows). Their fields are Python strings until
+#: converted; in chunks this small they stay in the CPU's caches: a 10-minute log (324,000 rows)
+#: read in 1.8 s against 3.2 s in 8 MB chunks (the fastest of 64 KB to 8 MB, measured). It also
+#: bounds how long one C-level call holds the GIL, which Blender's own thread waits for while the
+#: panel's Retarget Log reads on a worker thread
+READ_CHUNK_CHARS = 128 << 10
 
 
 class _ReadInOneError(Exception):
