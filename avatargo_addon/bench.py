@@ -440,22 +440,22 @@ def _long_log(minutes: int) -> str:
     return path
 
 
-def peak_mb() -> float:
-    """This process's peak resident memory in MB (``VmHWM``). Not ``ru_maxrss``: Linux carries a
-    parent's peak into a child's ``ru_maxrss`` across ``fork`` and ``exec``, so a child of a large
-    bench process would report the bench's size (a first run synthesises the hour's log here)."""
+def memory_mb(peak: bool = False) -> float:
+    """This process's resident memory in MB now (``VmRSS``), or its peak (``VmHWM``). Not
+    ``ru_maxrss``: Linux carries a parent's peak into a child's ``ru_maxrss`` across ``fork`` and
+    ``exec``, so a child of a large bench process would report the bench's size (a first run
+    synthesises the hour's log here)."""
     with open("/proc/self/status", encoding="ascii") as fh:
-        return float(fh.read().split("VmHWM:")[1].split()[0]) / 1024.0
+        return float(fh.read().split("VmHWM:" if peak else "VmRSS:")[1].split()[0]) / 1024.0
 
 
-#: ``python -c`` code running the CLI (``sys.argv[1:]``) and writing its ``VmHWM`` (see
-#: :func:`peak_mb`) at exit to the file named by ``AVATARGO_PEAK_FILE``
+#: ``python -c`` code running the CLI (``sys.argv[1:]``) and writing its peak memory
+#: (:func:`memory_mb`) at exit to the file named by ``AVATARGO_PEAK_FILE``
 _PEAK_RUNNER = ("import atexit, os, runpy, sys\n"
                 "def _peak():\n"
-                "    with open('/proc/self/status', encoding='ascii') as fh:\n"
-                "        kb = fh.read().split('VmHWM:')[1].split()[0]\n"
+                "    from avatargo_addon.bench import memory_mb\n"
                 "    with open(os.environ['AVATARGO_PEAK_FILE'], 'w', encoding='ascii') as fh:\n"
-                "        fh.write(str(float(kb) / 1024.0))\n"
+                "        fh.write(str(memory_mb(peak=True)))\n"
                 "atexit.register(_peak)\n"
                 "sys.argv[0] = 'avatargo'\n"
                 "runpy.run_module('avatargo_addon', run_name='__main__', alter_sys=True)\n")
@@ -513,24 +513,20 @@ def blend_write_probe(sampled: bool) -> None:
     """In a fresh process: 5 million keyframes (or sample points) on an empty, saved as a .blend as
     ``retarget`` saves it; print the resident memory (MB) they added, how far the peak rose above
     that while saving, and the seconds the save took (see :func:`_blend_write_row`)."""
-    def rss() -> float:
-        with open("/proc/self/status", encoding="ascii") as fh:
-            return float(fh.read().split("VmRSS:")[1].split()[0]) / 1024.0
-
     ob = bpy.data.objects.new("probe", None)
     bpy.context.scene.collection.objects.link(ob)
     _, bag = bake.new_action(ob, "probe")
     F = 100_000
     chans = [(f'["p{c}"]', 0, "g", np.sin(np.arange(F) * 0.01 * (c + 1)).astype(np.float32)) for c in range(50)]
-    a = rss()
+    a = memory_mb()
     bake.write_curves(bag, np.arange(1, F + 1, dtype=np.float64), chans, sampled)
     del chans
-    b = rss()
+    b = memory_mb()
     with tempfile.TemporaryDirectory() as d, rigio.quiet():
         t = time.perf_counter()
         bpy.ops.wm.save_as_mainfile(filepath=os.path.join(d, "k.blend"), copy=True)
         t = time.perf_counter() - t
-    print(b - a, peak_mb() - b, t)
+    print(b - a, memory_mb(peak=True) - b, t)
 
 
 def _blend_write_row() -> tuple[str, str, str]:
