@@ -169,9 +169,10 @@ def test_a_cluster_refusing_the_token_is_one_line(tmp_path, logs, ray_cluster):
     assert not out.exists() or not any(out.iterdir())
 
 
-def test_a_private_cluster_for_the_run(tmp_path, logs):
+def test_a_private_cluster_for_the_run(tmp_path, logs, pool_run):
     """``--cluster local``: Ray starts a cluster for the run (and its token: here in a home of the
-    test's own) and stops it after; the take is the pool's."""
+    test's own) and stops it after; the take is the pool's, bit for bit."""
+    _, pool_out = pool_run
     out = tmp_path / "local"
     env = {**os.environ, "HOME": str(tmp_path), "RAY_USAGE_STATS_ENABLED": "0"}
     env.pop("RAY_AUTH_TOKEN", None)
@@ -179,7 +180,10 @@ def test_a_private_cluster_for_the_run(tmp_path, logs):
                         "-o", str(out), "--cluster", "local"], capture_output=True, text=True, env=env,
                        timeout=600, check=False)
     assert r.returncode == 0, r.stderr
-    assert _summary(out)["take0.csv"]["status"] == "ok" and (out / "take0.blend").is_file()
+    assert _summary(out)["take0.csv"]["status"] == "ok"
+    a, b = _keys(pool_out / "take0.blend"), _keys(out / "take0.blend")
+    assert a.keys() == b.keys() and len(a) > 50
+    assert all(np.array_equal(a[k], b[k]) for k in a)
 
 
 def _ray_workers() -> list[str]:
