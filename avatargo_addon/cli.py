@@ -13,7 +13,7 @@ import warnings
 
 import numpy as np
 
-from .core.batch import CURVE_MODES, SAMPLED_AFTER_S, Options
+from .core.batch import CURVE_MODES, SAMPLED_AFTER_FRAMES, Options
 from .core.bvh import guess_unit, parse_unit, read_bvh, rig_from_bvh
 from .core.calibration import MAX_EYE_HEIGHT_M, MIN_EYE_HEIGHT_M, OFFSET_MODES
 from .core.errors import AvatarGoError
@@ -102,7 +102,8 @@ def add_retarget_options(r: argparse.ArgumentParser) -> None:
         choices=CURVE_MODES,
         default="auto",
         help="the baked F-curves: keys, or samples (one point a frame, Blender's baked curves: a "
-        f"sixth of the memory); auto (default): samples for takes over {SAMPLED_AFTER_S / 60:g} minutes",
+        f"sixth of the memory); auto (default): samples for takes over {SAMPLED_AFTER_FRAMES:,} frames "
+        "(10 minutes at 30 fps)",
     )
 
 

@@ -165,6 +165,14 @@ def test_a_compressed_or_non_utf8_log_says_what_it_is(cmu_log_path, tmp_path, ki
         assert raw.replace(b"# source:", "# source: Köln".encode("latin-1"), 1)[at - 1] == 0xF6  # the ö, 1-based
 
 
+def test_a_rig_and_a_log_given_the_other_way_round_say_so(cmu_log_path, tmp_path):
+    """``retarget LOG RIG`` names the order, not the rig's bytes ("a binary file, not a tracker log")."""
+    out = tmp_path / "o.blend"
+    r = run_cli("retarget", cmu_log_path, RIGS["mixamo"], "-o", str(out), "-q")
+    _one_error_line(r, "the rig comes first, then the log")
+    assert not out.exists()
+
+
 def _refused(log, path, needle: str) -> None:
     """``log`` written to ``path`` and retargeted: one error line holding ``needle``, exit 2, no output."""
     write_log(path, log)

@@ -141,10 +141,10 @@ def test_held_runs_bake_to_two_keys_and_blender_evaluates_every_frame_as_solved(
 
 
 def test_a_take_baked_as_samples_is_the_keyed_take_frame_for_frame(tmp_path, cmu_log_path):
-    """``--curves samples`` (the default for takes over 10 minutes) writes Blender's sampled
+    """``--curves samples`` (the default for takes over 18,000 frames) writes Blender's sampled
     F-curves: no keys, one point a frame, and Blender evaluates every curve of every object to
     the keyed take's values at every frame."""
-    from avatargo_addon.core.batch import SAMPLED_AFTER_S, Options
+    from avatargo_addon.core.batch import SAMPLED_AFTER_FRAMES, Options
 
     curves = {}
     for mode in ("keys", "samples"):
@@ -164,8 +164,9 @@ def test_a_take_baked_as_samples_is_the_keyed_take_frame_for_frame(tmp_path, cmu
     assert curves["keys"].keys() == curves["samples"].keys() and len(curves["keys"]) > 100
     for k, v in curves["keys"].items():
         assert np.array_equal(v, curves["samples"][k]), k
-    limit = round(SAMPLED_AFTER_S * 30)  # frames at 30 fps
+    limit = SAMPLED_AFTER_FRAMES  # ten minutes at 30 fps; the frames count, not the minutes
     assert not Options().sampled(limit) and Options().sampled(limit + 1)
+    assert Options(fps=120.0).sampled(limit + 1) and not Options(fps=0.01).sampled(1)
     assert Options(curves="samples").sampled(2) and not Options(curves="keys").sampled(10**6)
 
 

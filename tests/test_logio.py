@@ -250,3 +250,50 @@ def test_valid_written_as_a_bool_reads_as_one_or_zero(tmp_path):
     assert read_log(write(tmp_path, text, "bools.csv")).devices["A"].valid.tolist() == [True, False, True]
     with pytest.raises(LogFormatError, match="expected 1 or 0"):
         read_log(write(tmp_path, HEADER + "0,A,hmd,,0,1,0,1,0,0,0,maybe,,\n", "maybe.csv"))
+
+
+def _through_a_pipe(text: str, fn):
+    """``fn(path)`` on a pipe that a writer thread fills with ``text``, as a shell's
+    ``<(zcat take.csv.gz)`` hands the tool (a path that can be read only once)."""
+    import contextlib
+    import os
+    import threading
+
+    r, w = os.pipe()
+
+    def feed():
+        with contextlib.suppress(BrokenPipeError), os.fdopen(w, "wb") as fh:  # the reader may stop early
+            fh.write(text.encode("utf-8"))
+
+    th = threading.Thread(target=feed)
+    th.start()
+    try:
+        return fn(f"/dev/fd/{r}")
+    finally:
+        th.join()
+        os.close(r)
+
+
+def test_a_log_through_a_pipe_reads_as_the_file_and_its_errors_name_the_line(tmp_path, cmu_log_path, monkeypatch):
+    """A pipe is read once: the second pass over a bad log (for its line's message) uses the text
+    already read, not an empty re-read ("empty file"); a long one parsed in parallel likewise."""
+    import avatargo_addon.core.logio as logio
+
+    text = open(cmu_log_path, encoding="utf-8").read()
+    _same_log(read_log(cmu_log_path), _through_a_pipe(text, read_log))
+    cut = text[: len(text) // 3]
+    cut = cut[: cut.rfind(",")]  # cut off in the middle of a row
+    line = cut.count("\n") + 1
+    p = write(tmp_path, cut, "cut.csv")
+    with pytest.raises(LogFormatError) as from_file:
+        read_log(p)
+    with pytest.raises(LogFormatError) as from_pipe:
+        _through_a_pipe(cut, read_log)
+    assert f":{line}: expected 14 fields" in str(from_pipe.value)
+    assert str(from_pipe.value).split(":", 1)[1] == str(from_file.value).split(":", 1)[1]
+    monkeypatch.setattr(logio, "PARALLEL_READ_BYTES", 1000)
+    monkeypatch.setattr(logio, "PARALLEL_HEAD_START_CHARS", 0)
+    _same_log(read_log(cmu_log_path), _through_a_pipe(text, lambda path: read_log(path, workers=3)))
+    with pytest.raises(LogFormatError) as parallel:
+        _through_a_pipe(cut, lambda path: read_log(path, workers=3))
+    assert f":{line}: expected 14 fields" in str(parallel.value)

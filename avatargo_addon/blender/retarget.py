@@ -54,6 +54,10 @@ def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options
     # (a report may replace the one whose calibration it reuses: that file is read first, whole)
     check_not_overwriting({"the output (-o)": out_path, "the report": opts.report},
                           {"the rig": rig_path, "the log": log_path, "the bone map": opts.bone_map})
+    if (armature is None and rig_path is not None and log_path.lower().endswith(rigio.RIG_EXTENSIONS)
+            and not rig_path.lower().endswith(rigio.RIG_EXTENSIONS)):
+        raise AvatarGoError(f"{log_path}: a rig where the log goes: the rig comes first, then the log "
+                            f"(avatargo retarget RIG LOG -o OUT)")
     inputs = load_inputs(log_path, out_path, opts, timings)
     t = time.perf_counter()
     if armature is None:
@@ -174,7 +178,7 @@ def _bake_solved(arm, sv: Solved, log_path: str, out_path: str | None, out_ext: 
     arm.matrix_world = Matrix.Diagonal((sv.calib.scale,) * 3 + (1.0,)) @ arm.matrix_world
     sampled = opts.sampled(F)
     if sampled:
-        opts.say(f"baking sample points, not keys ({F / opts.fps / 60:.0f}-minute take; --curves keys for keys)")
+        opts.say(f"baking sample points, not keys ({F:,} frames; --curves keys for keys)")
     start = 1 if opts.own_scene else scene.frame_start  # the user's scene: from its start, as the live takes
     action = bake.bake_armature(arm, list(sv.setup.out_bones), sv.rot, sv.setup.loc_bone, sv.loc,
                                 name=f"AvatarGo {os.path.basename(log_path)}", start=start, sampled=sampled)

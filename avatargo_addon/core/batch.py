@@ -36,9 +36,11 @@ CHUNK = 4096  # frames per solve call, for progress on long logs
 
 #: ``--curves``: how the baked F-curves hold the take
 CURVE_MODES = ("auto", "keys", "samples")
-#: with ``--curves auto``, takes longer than this (seconds) are baked as sample points: an hour's
-#: take holds 13.8 million keys at 70 bytes each, and Blender holds them twice while saving
-SAMPLED_AFTER_S = 600.0
+#: with ``--curves auto``, takes of more frames than this (ten minutes at the default 30 fps) are
+#: baked as sample points: an hour's take holds 13.8 million keys at 70 bytes each, and Blender
+#: holds them twice while saving. The memory goes with the frames, not the minutes: a take at 120
+#: fps holds four times the keys of the same minutes at 30
+SAMPLED_AFTER_FRAMES = 18_000
 
 
 @dataclass
@@ -80,10 +82,10 @@ class Options:
 
     def sampled(self, frames: int) -> bool:
         """Whether a take of ``frames`` frames is baked as sample points rather than keys: with
-        ``--curves auto``, takes longer than :data:`SAMPLED_AFTER_S` (their keys would hold
+        ``--curves auto``, takes of more than :data:`SAMPLED_AFTER_FRAMES` frames (their keys would hold
         gigabytes while Blender edits and saves them; an animator turns samples back into keys
         with the Graph Editor's *Channel > Samples to Keys*)."""
-        return self.curves == "samples" or (self.curves == "auto" and frames / self.fps > SAMPLED_AFTER_S)
+        return self.curves == "samples" or (self.curves == "auto" and frames > SAMPLED_AFTER_FRAMES)
 
     def say(self, msg: str) -> None:
         """Progress on stderr, unless quiet."""

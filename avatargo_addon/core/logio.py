@@ -20,6 +20,7 @@ from __future__ import annotations
 import csv
 import io
 import os
+import stat
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -193,12 +194,24 @@ def read_log(path: str | os.PathLike, require_full_set: bool = False, workers: i
     same, array for array. As with any spawned process, a script that asks for workers must
     guard its entry point (``if __name__ == "__main__":``).
     """
+    path = os.fspath(path)
+    # a pipe (a shell's ``<(zcat take.csv.gz)``) can be read only once: its text is kept for a
+    # second pass; a file is read again from disk instead (no second copy of its text held)
+    once = None if _rereadable(path) else _decoded(path, seekable=False)
     try:
-        return _read_log(path, require_full_set, verify_fields=False, workers=workers)
+        return _read_log(path, require_full_set, verify_fields=False, workers=workers, decoded=once)
     except LogFormatError:
         # the fast path counts fields per line only when the total is off; a bad line can hide
         # behind another one, so on any error read again, checking every line, for the right message
-        return _read_log(path, require_full_set, verify_fields=True)
+        return _read_log(path, require_full_set, verify_fields=True, decoded=once)
+
+
+def _rereadable(path: str) -> bool:
+    """Whether ``path`` can be read again (a regular file; a missing one fails when it is opened)."""
+    try:
+        return stat.S_ISREG(os.stat(path).st_mode)
+    except OSError:
+        return True
 
 
 #: bytes of body from which ``read_log(..., workers=N)`` parses in parallel (about 300,000 rows,
@@ -322,10 +335,10 @@ def _parse_parallel(path: str, header: list[str], box: list[str], start: int, en
         pool.shutdown(wait=False, cancel_futures=True)
 
 
-def _decoded(path: str) -> tuple[str, int | None]:
+def _decoded(path: str, seekable: bool = True) -> tuple[str, int | None]:
     """The file's text: UTF-8 (a byte-order mark dropped) or UTF-16 with its mark, its line ends made ``\\n``; and the
     byte at which the text starts in the file, when its characters are its bytes (ASCII, line
-    ends as they were), else None."""
+    ends as they were) and the file ``seekable`` (its parts can be read by offset), else None."""
     try:
         with open(path, "rb") as fh:
             raw = fh.read()
@@ -353,13 +366,13 @@ def _decoded(path: str) -> tuple[str, int | None]:
         raise LogFormatError(f"{path}: empty file")
     if "\r" in text:
         return text.replace("\r\n", "\n").replace("\r", "\n"), None
-    return text, (bom if bom is not None and text.isascii() else None)
+    return text, (bom if seekable and bom is not None and text.isascii() else None)
 
 
-def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bool, workers: int = 1) -> TrackerLog:
-    """See :func:`read_log`."""
-    path = os.fspath(path)
-    text, byte_base = _decoded(path)
+def _read_log(path: str, require_full_set: bool, verify_fields: bool, workers: int = 1,
+              decoded: tuple[str, int | None] | None = None) -> TrackerLog:
+    """See :func:`read_log`; ``decoded``: the text of a file that cannot be read again."""
+    text, byte_base = _decoded(path) if decoded is None else decoded
     # metadata and header are at the top: split only those lines, keep the body as one string
     head_end = 0
     while True:
@@ -432,7 +445,7 @@ def _read_log(path: str | os.PathLike, require_full_set: bool, verify_fields: bo
                                     byte_base)
         except _ReadInOneError:
             dev_index.clear()
-            text = box.pop() if box else _decoded(path)[0]
+            text = box.pop() if box else (_decoded(path) if decoded is None else decoded)[0]
         else:
             line_no = np.arange(header_line + 1, header_line + 1 + sum(pt["dev"].shape[0] for pt in parts))
     if parts is None:
