@@ -57,7 +57,10 @@ def test_every_sample_rig_retargets(tmp_path, cmu_log_path, name):
 @pytest.mark.parametrize("rig", NON_HUMANOID, ids=os.path.basename)
 def test_non_humanoid_rigs_are_refused(tmp_path, cmu_log_path, rig):
     r = run_cli("retarget", rig, cmu_log_path, "-o", str(tmp_path / "out.blend"))
-    assert_clean_failure(r, tmp_path, "not a humanoid rig this tool can map; missing roles: hips")
+    assert_clean_failure(r, tmp_path, "not a humanoid rig")
+    # too few bones to be one, said with the count; else the roles missing and their nearest bones
+    assert ("and a humanoid has at least 13 (hips, spine, head" in r.stderr
+            or "not a humanoid rig this tool can map; missing roles: hips (nearest: " in r.stderr), r.stderr
     assert not (tmp_path / "out.blend").exists()
 
 

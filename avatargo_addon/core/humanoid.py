@@ -964,7 +964,17 @@ def _top_of_spine(info: BoneInfo, found: dict[str, int]) -> int:
     return path[-1] if path else -1
 
 
+#: the fewest bones a humanoid can be mapped from: hips, spine, head, each leg's thigh, shin and
+#: foot, each arm's upper arm and forearm (a missing hand's wrist is the forearm's tail)
+MIN_HUMANOID_BONES = 13
+
+
 def _missing_message(info: BoneInfo, missing: list[str], rig_name: str) -> str:
+    if len(info.names) < MIN_HUMANOID_BONES:  # nothing to suggest: a prop's, a camera rig's, one bone's
+        shown = ", ".join(info.names[:5]) + (" ..." if len(info.names) > 5 else "")
+        return (f"{rig_name}: not a humanoid rig: it has {len(info.names)} bone{'s' * (len(info.names) != 1)} "
+                f"({shown}), and a humanoid has at least {MIN_HUMANOID_BONES} (hips, spine, head, each leg's "
+                "thigh, shin and foot, each arm's upper arm and forearm)")
     norm = {n: b for n, (_, b) in zip(info.names, info.norm)}
     hints = []
     for role in missing[:4]:
