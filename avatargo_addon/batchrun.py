@@ -33,7 +33,7 @@ from dataclasses import dataclass, field, replace
 
 from .core.batch import Options
 from .core.errors import AvatarGoError
-from .core.files import write_text_atomic
+from .core.files import check_rig_first, write_text_atomic
 from .core.silence import silenced
 
 #: the summary's columns
@@ -329,6 +329,7 @@ def run(args: argparse.Namespace, default: Options, parse_options) -> int:
     if args.manifest:
         tasks += read_manifest(args.manifest, out_dir, fmt, default, parse_options)
     if args.inputs:
+        check_rig_first(args.inputs[0], args.inputs[1:], "avatargo batch -o OUT_DIR RIG LOG ...")
         rig = os.path.abspath(args.inputs[0])
         if not os.path.isfile(rig):
             raise AvatarGoError(f"{args.inputs[0]}: no such rig")

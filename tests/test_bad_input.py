@@ -169,7 +169,7 @@ def test_a_rig_and_a_log_given_the_other_way_round_say_so(cmu_log_path, tmp_path
     """``retarget LOG RIG`` names the order, not the rig's bytes ("a binary file, not a tracker log")."""
     out = tmp_path / "o.blend"
     r = run_cli("retarget", cmu_log_path, RIGS["mixamo"], "-o", str(out), "-q")
-    _one_error_line(r, "the rig comes first, then the log")
+    _one_error_line(r, "a log where the rig goes: the rig comes first, then the log (avatargo retarget RIG LOG")
     assert not out.exists()
 
 

@@ -22,7 +22,7 @@ from ..core.batch import Options, Solved, load_inputs, make_report, solve_log
 from ..core.calibration import Calibration
 from ..core.devices import DEVICE_ROLES
 from ..core.errors import AvatarGoError, OutputError
-from ..core.files import check_not_overwriting, tmp_beside, write_json_atomic
+from ..core.files import check_not_overwriting, check_rig_first, tmp_beside, write_json_atomic
 from ..core.skeleton import Rig
 from ..core.solve import Pose, SolverSetup
 from . import bake, rigio, verify
@@ -54,10 +54,8 @@ def run(rig_path: str | None, log_path: str, out_path: str | None, opts: Options
     # (a report may replace the one whose calibration it reuses: that file is read first, whole)
     check_not_overwriting({"the output (-o)": out_path, "the report": opts.report},
                           {"the rig": rig_path, "the log": log_path, "the bone map": opts.bone_map})
-    if (armature is None and rig_path is not None and log_path.lower().endswith(rigio.RIG_EXTENSIONS)
-            and not rig_path.lower().endswith(rigio.RIG_EXTENSIONS)):
-        raise AvatarGoError(f"{log_path}: a rig where the log goes: the rig comes first, then the log "
-                            f"(avatargo retarget RIG LOG -o OUT)")
+    if armature is None and rig_path is not None:
+        check_rig_first(rig_path, [log_path], "avatargo retarget RIG LOG -o OUT")
     inputs = load_inputs(log_path, out_path, opts, timings)
     t = time.perf_counter()
     if armature is None:

@@ -11,12 +11,12 @@ import numpy as np
 
 from ..core.bvh import guess_unit, read_bvh
 from ..core.errors import RigError
+from ..core.files import RIG_EXTENSIONS
 from ..core.humanoid import FINGER_ROLES
 from ..core.silence import silenced
 from ..core.skeleton import Rig
 from ..core.vrm import vrm_declaration
 
-RIG_EXTENSIONS = (".fbx", ".glb", ".gltf", ".vrm", ".bvh", ".blend")
 #: where :func:`import_rig` keeps the humanoid a VRM file declares on its armature (JSON role -> bone)
 DECLARED_KEY = "avatargo_declared_humanoid"
 #: and its fingers (JSON side -> finger -> bone names from the hand out)

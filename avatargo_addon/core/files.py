@@ -17,6 +17,16 @@ from .errors import AvatarGoError, CalibrationError, MappingError, OutputError
 from .humanoid import ALL_ROLES, FINGER_ROLES
 
 BONE_MAP_FORMAT = "avatargo-bone-map"
+#: the rig files the tool imports (through Blender's importers)
+RIG_EXTENSIONS = (".fbx", ".glb", ".gltf", ".vrm", ".bvh", ".blend")
+
+
+def check_rig_first(rig: str, logs: list[str], usage: str) -> None:
+    """A one-line error when the command line names a log where its rig goes and a rig among
+    its logs (``retarget LOG RIG``): the order, said with the command's ``usage``."""
+    is_rig = [p.lower().endswith(RIG_EXTENSIONS) for p in (rig, *logs)]
+    if not is_rig[0] and any(is_rig[1:]):
+        raise AvatarGoError(f"{rig}: a log where the rig goes: the rig comes first, then the log ({usage})")
 
 
 def tmp_beside(path: str, suffix: str) -> str:
