@@ -32,7 +32,7 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field, replace
 
 from .core.batch import Options
-from .core.errors import AvatarGoError
+from .core.errors import AvatarGoError, counted
 from .core.files import check_rig_first, write_text_atomic
 from .core.silence import silenced
 
@@ -249,11 +249,6 @@ def run_pool(tasks: list[Task], workers: int, progress: Progress) -> list[dict]:
     return [rows[i] for i in range(len(tasks))]
 
 
-def _count(n: int, noun: str, plural: str = "s") -> str:
-    """``1 log``, ``2 logs``."""
-    return f"{n} {noun}{'' if n == 1 else plural}"
-
-
 def run_ray(tasks: list[Task], address: str, progress: Progress) -> list[dict]:
     """Every task as a Ray task on the cluster at ``address`` ("local": start one here)."""
     try:
@@ -319,7 +314,7 @@ def run(args: argparse.Namespace, default: Options, parse_options) -> int:
     fmt = "." + args.format.lstrip(".")
     if fmt not in OUTPUT_FORMATS:
         raise AvatarGoError(f"--format {args.format}: use blend, fbx or bvh")
-    workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
+    workers = args.workers if args.workers is not None else (os.cpucounted() or 1)
     if not (1 <= workers <= 256):
         raise AvatarGoError(f"--workers {workers}: must be between 1 and 256")
     if args.inputs and len(args.inputs) < 2:
@@ -353,9 +348,9 @@ def run(args: argparse.Namespace, default: Options, parse_options) -> int:
     progress = Progress(len(todo), quiet=args.quiet)
     if not args.quiet:
         n_workers = min(workers, max(len(todo), 1))
-        print(f"avatargo batch: {_count(len(todo), 'log')} to retarget"
+        print(f"avatargo batch: {counted(len(todo), 'log')} to retarget"
               + (f" ({len(skipped)} complete, skipped)" if skipped else "")
-              + (f" on Ray ({args.cluster})" if args.cluster else f" on {_count(n_workers, 'worker process', 'es')}"),
+              + (f" on Ray ({args.cluster})" if args.cluster else f" on {counted(n_workers, 'worker process', 'es')}"),
               file=sys.stderr, flush=True)
     t0 = time.perf_counter()
     if not todo:

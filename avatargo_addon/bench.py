@@ -26,6 +26,7 @@ from .blender import bake, live, retarget, rigio
 from .core import fingers as fg
 from .core.batch import Options, calibrate, sample_devices, sample_triggers
 from .core.bvh import read_bvh
+from .core.errors import counted
 from .core.filters import PRESETS, filter_track, parse_filter
 from .core.grip import live_fingers, solve_fingers
 from .core.logio import read_log, write_log
@@ -571,7 +572,7 @@ def _throughput_rows(rig_path: str) -> list[tuple[str, str, str]]:
                 summary = list(csv.DictReader(fh))
             total = sum(float(r["total_s"]) for r in summary)
             start = sum(float(r["startup_s"]) + float(r["import_rig_s"]) for r in summary)
-            rows.append((f"batch, 20 one-minute logs, {workers} worker{'s' if workers > 1 else ''}",
+            rows.append((f"batch, 20 one-minute logs, {counted(workers, 'worker')}",
                          f"{20 / dt * 60:.1f} logs/min",
                          f"{dt:.1f} s wall; bpy start-up and rig import {start / total * 100:.0f} % of the logs' "
                          f"time (each worker imports the rig once, then opens its saved scene)"

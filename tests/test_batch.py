@@ -111,7 +111,7 @@ def test_a_manifest_mixes_rigs_and_options(tmp_path, logs):
     ([RIGS["mixamo"], "--manifest", "m.csv"], "after the rig (a manifest's rows name their own rigs)"),
     (["--manifest", "{tmp}/latin1.csv"], "the manifest is not UTF-8 text (byte 10)"),
     (["--format", "obj", RIGS["mixamo"], "x"], "--format obj"),
-    (["{tmp}/latin1.csv", RIGS["mixamo"]], "a log where the rig goes: the rig comes first, then the log (avatargo batch"),
+    (["{tmp}/latin1.csv", RIGS["mixamo"]], "a log where the rig goes: the rig comes first, then the log"),
 ])
 def test_bad_batch_arguments_are_one_line(tmp_path, args, expect):
     (tmp_path / "latin1.csv").write_bytes("log,rig\nkörper.csv,rig.fbx\n".encode("latin-1"))

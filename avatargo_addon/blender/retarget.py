@@ -21,7 +21,7 @@ from mathutils import Matrix, Quaternion, Vector
 from ..core.batch import Options, Solved, load_inputs, make_report, solve_log
 from ..core.calibration import Calibration
 from ..core.devices import DEVICE_ROLES
-from ..core.errors import AvatarGoError, OutputError
+from ..core.errors import AvatarGoError, OutputError, counted
 from ..core.files import check_not_overwriting, check_rig_first, tmp_beside, write_json_atomic
 from ..core.skeleton import Rig
 from ..core.solve import Pose, SolverSetup
@@ -226,7 +226,7 @@ LISTED_CHANGES = 6
 def _muted_line(noun: str, items: list[dict], label, kind=None) -> str:
     """``"muted N <noun>s that would override the pose: ..."``: each item's ``label`` when they are
     few; else their kinds (``kind``) and the bones, the first :data:`LISTED_CHANGES` named."""
-    what = f"muted {len(items)} {noun}{'s' if len(items) > 1 else ''} that would override the pose"
+    what = f"muted {counted(len(items), noun)} that would override the pose"
     if len(items) <= LISTED_CHANGES:
         return f"{what}: " + ", ".join(label(i) for i in items)
     # a generated control rig (Rigify: about a hundred): the kinds and the bones, the rest in the report
@@ -234,7 +234,7 @@ def _muted_line(noun: str, items: list[dict], label, kind=None) -> str:
         what += f" ({', '.join(f'{n} {k}' for k, n in Counter(kind(i) for i in items).most_common())})"
     bones = list(dict.fromkeys(i["bone"] for i in items))
     more = len(bones) - LISTED_CHANGES
-    return (f"{what} on {len(bones)} bone{'s' if len(bones) > 1 else ''}: {', '.join(bones[:LISTED_CHANGES])}"
+    return (f"{what} on {counted(len(bones), 'bone')}: {', '.join(bones[:LISTED_CHANGES])}"
             + (f" and {more} more (each in the report's rig_changes)" if more > 0 else ""))
 
 

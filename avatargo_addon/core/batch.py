@@ -18,7 +18,7 @@ import numpy as np
 from . import fingers as fg
 from .calibration import Calibration, capture_step, check_offsets_mode, shown_joints, tpose_step
 from .devices import DEVICE_ROLES, EFFECTOR_OF
-from .errors import AvatarGoError, CalibrationError
+from .errors import AvatarGoError, CalibrationError, counted
 from .files import check_output, load_bone_map, load_calibration
 from .filters import OneEuro, filter_track
 from .grip import FingerOptions
@@ -449,7 +449,7 @@ def calibrate(
             t_tpose = earlier[0] if earlier else t_capture
         else:
             n = len(presses)
-            what = f"found {n} trigger press{'es' if n != 1 else ''} (needs 2: T-pose, then capture)"
+            what = f"found {counted(n, 'trigger press', 'es')} (needs 2: T-pose, then capture)"
             if presses or found.ignored:  # the user pressed: never guess around their presses
                 ignored = "".join(f"; {m}" for m in found.messages()[:2])
                 raise CalibrationError(f"{log.path}: {what}{ignored}; pass --tpose-at SEC and --capture-at SEC "

@@ -5,6 +5,8 @@ rings' role rows) follows :data:`DEVICE_ROLES`.
 """
 from __future__ import annotations
 
+from .errors import counted
+
 #: the device roles, in the order of every per-role array
 DEVICE_ROLES = ("head", "left_hand", "right_hand", "waist", "left_foot", "right_foot")
 #: SteamVR device classes a log may name
@@ -28,7 +30,7 @@ def needs_message(have: dict[str, int]) -> str:
     """What is missing of :data:`NEEDED` for the counts ``have`` (class -> devices), e.g.
     ``"1 controller, 2 trackers"``; empty when the set is complete."""
     short = [(c, NEEDED[c] - have.get(c, 0)) for c in CLASSES if have.get(c, 0) < NEEDED[c]]
-    return ", ".join(f"{n} {c}{'s' if n > 1 else ''}" for c, n in short)
+    return ", ".join(counted(n, c) for c, n in short)
 
 
 def counts_text(have: dict[str, int]) -> str:

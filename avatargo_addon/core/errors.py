@@ -3,6 +3,11 @@ line and exits 2, the add-on reports them in the UI."""
 from __future__ import annotations
 
 
+def counted(n: int, noun: str, plural: str = "s") -> str:
+    """A count in a message: ``1 log``, ``2 logs``, ``0 bones``; ``plural`` the ending of more than one."""
+    return f"{n} {noun}{'' if n == 1 else plural}"
+
+
 class AvatarGoError(Exception):
     """Base of every error the user can cause and fix."""
 

@@ -21,7 +21,7 @@ from itertools import pairwise
 
 import numpy as np
 
-from .errors import MappingError
+from .errors import MappingError, counted
 
 SIDES = ("left", "right")
 LIMB_ROLES = ("upper_leg", "lower_leg", "foot", "upper_arm", "lower_arm", "hand")
@@ -972,7 +972,7 @@ MIN_HUMANOID_BONES = 13
 def _missing_message(info: BoneInfo, missing: list[str], rig_name: str) -> str:
     if len(info.names) < MIN_HUMANOID_BONES:  # nothing to suggest: a prop's, a camera rig's, one bone's
         shown = ", ".join(info.names[:5]) + (" ..." if len(info.names) > 5 else "")
-        return (f"{rig_name}: not a humanoid rig: it has {len(info.names)} bone{'s' * (len(info.names) != 1)} "
+        return (f"{rig_name}: not a humanoid rig: it has {counted(len(info.names), 'bone')} "
                 f"({shown}), and a humanoid has at least {MIN_HUMANOID_BONES} (hips, spine, head, each leg's "
                 "thigh, shin and foot, each arm's upper arm and forearm)")
     norm = {n: b for n, (_, b) in zip(info.names, info.norm)}
