@@ -314,7 +314,7 @@ def run(args: argparse.Namespace, default: Options, parse_options) -> int:
     fmt = "." + args.format.lstrip(".")
     if fmt not in OUTPUT_FORMATS:
         raise AvatarGoError(f"--format {args.format}: use blend, fbx or bvh")
-    workers = args.workers if args.workers is not None else (os.cpucounted() or 1)
+    workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
     if not (1 <= workers <= 256):
         raise AvatarGoError(f"--workers {workers}: must be between 1 and 256")
     if args.inputs and len(args.inputs) < 2:
