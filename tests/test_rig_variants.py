@@ -792,3 +792,69 @@ def test_a_rig_lying_down_or_upside_down_is_one_line(cmu_log_path, tmp_path, tur
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert r.stderr.startswith("avatargo: error: lying.blend: ") and needle in r.stderr, r.stderr
     assert not out.exists()
+
+
+def _skinned_to(arm, name: str, verts, faces, bone: str):
+    """A mesh of its own (``name``) that ``arm`` deforms, every vertex on ``bone``."""
+    me = bpy.data.meshes.new(name)
+    me.from_pydata([tuple(v) for v in verts], [], faces)
+    ob = bpy.data.objects.new(name, me)
+    bpy.context.scene.collection.objects.link(ob)
+    vg = ob.vertex_groups.new(name=bone)
+    vg.add(list(range(len(verts))), 1.0, "REPLACE")
+    ob.modifiers.new("Armature", "ARMATURE").object = arm
+    return ob
+
+
+def _body_mesh(arm):
+    return max((o for o in bpy.data.objects if o.type == "MESH"), key=lambda o: len(o.data.vertices))
+
+
+def _world_z(ob) -> np.ndarray:
+    co = np.empty(len(ob.data.vertices) * 3)
+    ob.data.vertices.foreach_get("co", co)
+    return (np.c_[co.reshape(-1, 3), np.ones(len(co) // 3)] @ np.array(ob.matrix_world).T)[:, 2]
+
+
+def _cut_at(ob, z: float, keep_above: bool) -> None:
+    """Delete ``ob``'s vertices below (or above) world height ``z``."""
+    import bmesh
+
+    bm = bmesh.new()
+    bm.from_mesh(ob.data)
+    mw = np.array(ob.matrix_world)
+    gone = [v for v in bm.verts if ((mw @ np.r_[v.co[:], 1.0])[2] < z) == keep_above]
+    bmesh.ops.delete(bm, geom=gone, context="VERTS")
+    bm.to_mesh(ob.data)
+    bm.free()
+
+
+@pytest.mark.parametrize("extra", ["a top hat", "a hair bun", "the head a mesh of its own"])
+def test_a_hat_or_hair_of_its_own_does_not_make_the_avatar_smaller(cmu_log_path, tmp_path, extra):
+    """The eyes come from the body's height: a hat (20 cm) or a bun of hair (8 cm) kept as a mesh of
+    its own, skinned to the head, does not count for the top of the head (it used to scale the avatar
+    down by the hat's height); a body whose head is a mesh of its own is measured to that head's top."""
+    base = _retarget(_save_fresh("mixamo", tmp_path / "plain.blend"), cmu_log_path, tmp_path, "plain")
+    arm = _fresh("mixamo")
+    body = _body_mesh(arm)
+    z = _world_z(body)
+    top, head_z = float(z.max()), float((arm.matrix_world @ arm.data.bones["mixamorig:Head"].head_local)[2])
+    if extra == "the head a mesh of its own":
+        head = body.copy()
+        head.data = body.data.copy()
+        bpy.context.scene.collection.objects.link(head)
+        _cut_at(body, head_z - 0.02, keep_above=False)  # the body ends at the neck
+        _cut_at(head, head_z - 0.02, keep_above=True)
+        assert _world_z(body).max() < head_z and abs(_world_z(head).max() - top) < 1e-6
+    else:
+        r, h = (0.11, 0.20) if extra == "a top hat" else (0.05, 0.08)
+        ring = [(r * np.cos(a), r * np.sin(a)) for a in np.linspace(0, 2 * np.pi, 12, endpoint=False)]
+        x0, y0 = (float(c) for c in np.mean([body.matrix_world @ v.co for v in body.data.vertices
+                                             if (body.matrix_world @ v.co)[2] > top - 0.05], axis=0)[:2])
+        verts = [(x0 + x, y0 + y, top - 0.03) for x, y in ring] + [(x0 + x, y0 + y, top - 0.03 + h) for x, y in ring]
+        faces = [(k, (k + 1) % 12, 12 + (k + 1) % 12, 12 + k) for k in range(12)] + [tuple(range(12, 24))]
+        _skinned_to(arm, extra, verts, faces, "mixamorig:Head")
+    rep = _retarget(_save(tmp_path / "variant.blend"), cmu_log_path, tmp_path, "variant")
+    _assert_blender_agrees(rep)
+    assert abs(rep["scale"] / base["scale"] - 1.0) < 0.002, (rep["scale"], base["scale"], rep["avatar"]["eye_rule"])
+    assert ("left out" in rep["avatar"]["eye_rule"]) == (extra != "the head a mesh of its own"), rep["avatar"]

@@ -134,17 +134,24 @@ def armature_note(arm: bpy.types.Object, armature: str | None) -> str | None:
             f"--armature NAME picks another ({', '.join(repr(n) for n in sorted(others))})")
 
 
-def floor_and_top(arm: bpy.types.Object) -> tuple[float | None, float | None]:
-    """z of the soles and of the top of the head from the meshes the armature deforms, in its rest
-    pose (a rig left posed, or one whose action moved it, measures as it stands at rest: the
-    armature is evaluated once in Rest Position and put back); (None, None) for a bare skeleton."""
+#: a mesh whose bottom is within this fraction of the character's height of the floor reaches the
+#: feet: a body's (see :func:`floor_and_top`)
+BODY_REACH_OF_HEIGHT = 0.1
+
+
+def floor_and_top(arm: bpy.types.Object) -> tuple[float | None, float | None, float | None]:
+    """z of the soles, of the top of the head and of the top of the body's meshes (those that reach
+    the feet: a hat, hair or a helmet kept as a mesh of its own does not) from the meshes the
+    armature deforms, in its rest pose (a rig left posed, or one whose action moved it, measures as
+    it stands at rest: the armature is evaluated once in Rest Position and put back); all None for a
+    bare skeleton."""
     # the body: meshes the armature deforms or carries whole, not props and clothes that follow one
     # bone (a hat on the head, a staff in the hand: parented to a bone) unless they deform with it
     meshes = [o for o in bpy.data.objects if o.type == "MESH" and (
         (o.parent == arm and o.parent_type != "BONE")
         or any(m.type == "ARMATURE" and m.object == arm for m in o.modifiers))]
     if not meshes:
-        return None, None  # a bare skeleton: its leaf tails are not evidence (see skeleton.sole_of)
+        return None, None, None  # a bare skeleton: its leaf tails are not evidence (see skeleton.sole_of)
     was = arm.data.pose_position
     if was != "REST":
         arm.data.pose_position = "REST"
@@ -160,7 +167,9 @@ def floor_and_top(arm: bpy.types.Object) -> tuple[float | None, float | None]:
         if was != "REST":
             arm.data.pose_position = was
             bpy.context.view_layer.update()
-    return float(min(zs)), float(max(tops))
+    floor, top = float(min(zs)), float(max(tops))
+    body = [t for z, t in zip(zs, tops) if z - floor <= BODY_REACH_OF_HEIGHT * (top - floor)]
+    return floor, top, float(max(body))
 
 
 def load_rig(path: str) -> Rig:
@@ -170,7 +179,7 @@ def load_rig(path: str) -> Rig:
 
 
 def rig_from_object(arm: bpy.types.Object, name: str | None = None,
-                    floor_top: tuple[float | None, float | None] | None = None) -> Rig:
+                    floor_top: tuple[float | None, float | None, float | None] | None = None) -> Rig:
     """Read the armature's rest pose with bulk ``foreach_get`` calls (``floor_top``: the meshes'
     :func:`floor_and_top`, when they were measured on another armature object)."""
     bones = arm.data.bones
@@ -190,7 +199,7 @@ def rig_from_object(arm: bpy.types.Object, name: str | None = None,
     u, _, vt = np.linalg.svd(rest[:, :3, :3])
     rest[:, :3, :3] = u @ vt
     om = np.array(arm.matrix_world, dtype=np.float64)
-    floor, top = floor_and_top(arm) if floor_top is None else floor_top
+    floor, top, body_top = floor_and_top(arm) if floor_top is None else floor_top
     flags = {}
     for prop in ("use_connect", "use_local_location", "use_inherit_rotation"):
         buf = np.empty(B, dtype=bool)
@@ -210,6 +219,7 @@ def rig_from_object(arm: bpy.types.Object, name: str | None = None,
         object_matrix=om,
         floor=floor,
         top=top,
+        body_top=body_top,
         connected=flags["use_connect"],
         local_location=flags["use_local_location"],
         inherit_rotation=flags["use_inherit_rotation"],

@@ -37,6 +37,9 @@ class Rig:
     object_matrix: np.ndarray
     floor: float | None  # z of the soles (the mesh's bottom); None: a bare skeleton
     top: float | None = None  # z of the top of the head (the mesh's top); None: a bare skeleton
+    #: z of the top of the meshes that reach the feet (the body's; a hat or hair kept as a mesh of
+    #: its own is above it); None: as ``top``
+    body_top: float | None = None
     hmap: HumanoidMap | None = None
     levels: list[np.ndarray] = field(default_factory=list)
     #: Blender's per-bone flags (B,): ``use_connect`` (the head is glued to the parent's tail: a
@@ -378,18 +381,29 @@ EYE_OVER_HEAD_OF_NECK = 0.55
 #: of its height above the floor
 EYE_ABOVE_HEAD_JOINT = (0.01, 0.12)
 EYE_FORWARD_FRACTION = 0.045
+#: the body's meshes (those that reach the feet) give the height when they cover the head: their top
+#: is at least this fraction of the head joint's height above it (the crown is 0.09-0.14 above it
+#: on the sample rigs; a body whose head is a mesh of its own ends at the neck, below the joint)
+BODY_TOP_OVER_HEAD_JOINT = 0.04
 
 
 def eye_point(rig: Rig, pos: np.ndarray, forward: np.ndarray, floor: float) -> tuple[np.ndarray, str]:
     """The point between the eyes for bone heads ``pos`` standing on ``floor``, and the rule that
     gave it: the eye bones' midpoint if the rig has both, else :data:`EYE_HEIGHT_FRACTION` of the
-    mesh's height, else (a bare skeleton) :data:`EYE_OVER_HEAD_OF_NECK` (documented in the README)."""
+    mesh's height (the body's meshes', when they cover the head and something of its own rises above
+    them), else (a bare skeleton) :data:`EYE_OVER_HEAD_OF_NECK` (documented in the README)."""
     if rig.has("left_eye") and rig.has("right_eye"):
         return 0.5 * (pos[rig.idx("left_eye")] + pos[rig.idx("right_eye")]), "the eye bones"
     h = pos[rig.idx("head")]
     lo, hi = EYE_ABOVE_HEAD_JOINT
     if rig.top is not None:
-        z, rule = floor + EYE_HEIGHT_FRACTION * (rig.top - floor), "0.935 of the mesh's height"
+        top, rule = rig.top, "0.935 of the mesh's height"
+        body = rig.body_top
+        if body is not None and body < top - 1e-4 and body - h[2] >= BODY_TOP_OVER_HEAD_JOINT * (h[2] - floor):
+            # a hat, hair or a helmet of its own above the body's head: the person is the body
+            top, rule = body, (f"0.935 of the body mesh's height (meshes of their own {100 * (rig.top - body):.0f} cm "
+                               "above its head, a hat or hair, left out)")
+        z = floor + EYE_HEIGHT_FRACTION * (top - floor)
     else:
         shoulders = 0.5 * (pos[rig.idx("left_upper_arm")][2] + pos[rig.idx("right_upper_arm")][2])
         z = h[2] + EYE_OVER_HEAD_OF_NECK * max(float(h[2] - shoulders), 0.0)
