@@ -30,6 +30,7 @@ import time
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 from .core.batch import Options
 from .core.errors import AvatarGoError, counted
@@ -260,7 +261,7 @@ def run_ray(tasks: list[Task], address: str, progress: Progress) -> list[dict]:
     started = False
     if not ray.is_initialized():
         try:
-            quiet = {"runtime_env": env, "log_to_driver": False, "logging_level": "warning"}
+            quiet: dict[str, Any] = {"runtime_env": env, "log_to_driver": False, "logging_level": "warning"}
             with silenced("stderr"):  # Ray's C++ client logs a refused connection before raising it
                 if address == "local":
                     ray.init(include_dashboard=False, **quiet)

@@ -10,6 +10,7 @@ import argparse
 import os
 import sys
 import warnings
+from typing import NoReturn
 
 import numpy as np
 
@@ -30,7 +31,7 @@ from .core.walkin import walk_in_log
 class _Parser(argparse.ArgumentParser):
     """argparse, with its errors as one line like every other error (``-h`` prints the usage)."""
 
-    def error(self, message: str):  # type: ignore[override]
+    def error(self, message: str) -> NoReturn:
         where = self.prog.removeprefix("avatargo").strip()
         self.exit(2, f"avatargo: error: {where + ': ' if where else ''}{message} (see {self.prog} -h)\n")
 
@@ -134,7 +135,7 @@ class _RowParser(argparse.ArgumentParser):
 
     where = ""
 
-    def error(self, message: str):  # type: ignore[override]
+    def error(self, message: str) -> NoReturn:
         raise AvatarGoError(f"{self.where}: options: {message}")
 
 
@@ -331,8 +332,8 @@ def _main(args: argparse.Namespace) -> int:
 
             if args.controller is not None:
                 controller_for(args.controller, "--controller")
-            opts = SessionOptions(offsets=args.offsets, fingers=not args.no_fingers, controller=args.controller,
-                                  filter=parse_filter(args.filter), predict=args.predict)
+            session = SessionOptions(offsets=args.offsets, fingers=not args.no_fingers, controller=args.controller,
+                                     filter=parse_filter(args.filter), predict=args.predict)
             run_headless(
                 args.rig,
                 args.replay,
@@ -342,7 +343,7 @@ def _main(args: argparse.Namespace) -> int:
                 rate=args.rate,
                 speed=args.speed,
                 loop=args.loop,
-                opts=opts,
+                opts=session,
                 vmc=args.vmc,
                 vmc_host=args.vmc_host,
                 tpose_at=args.tpose_at,
