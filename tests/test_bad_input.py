@@ -165,6 +165,15 @@ def test_a_compressed_or_non_utf8_log_says_what_it_is(cmu_log_path, tmp_path, ki
         assert raw.replace(b"# source:", "# source: Köln".encode("latin-1"), 1)[at - 1] == 0xF6  # the ö, 1-based
 
 
+def test_a_mocap_clip_given_as_the_log_says_how_to_make_one(tmp_path):
+    """A new user's first try, ``retarget rig.fbx clip.bvh``: the clip is named as such, with the
+    command that turns it into a tracker log."""
+    out = tmp_path / "o.blend"
+    r = run_cli("retarget", RIGS["mixamo"], CMU_CLIP, "-o", str(out), "-q")
+    _one_error_line(r, "cmu_01_01.bvh:1: a BVH motion clip, not a tracker log: `avatargo synth CLIP.bvh -o LOG.csv`")
+    assert not out.exists()
+
+
 def test_a_rig_and_a_log_given_the_other_way_round_say_so(cmu_log_path, tmp_path):
     """``retarget LOG RIG`` names the order, not the rig's bytes ("a binary file, not a tracker log")."""
     out = tmp_path / "o.blend"

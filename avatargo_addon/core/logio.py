@@ -404,6 +404,9 @@ def _read_log(path: str, require_full_set: bool, verify_fields: bool, workers: i
     if meta.get("avatargo-log") is None:
         # a recorder of one's own that wrote no version line: its header row says what it is
         if not header or any(c not in header for c in REQUIRED_COLUMNS):
+            if text[:256].lstrip().startswith("HIERARCHY"):  # a mocap clip: the tool makes a log from one
+                raise _fail(path, 1, "a BVH motion clip, not a tracker log: `avatargo synth CLIP.bvh -o LOG.csv` "
+                                     "makes one from it")
             raise _fail(path, 1, "not an avatargo tracker log (the first line must be '# avatargo-log: 1')")
         meta = {"avatargo-log": VERSION, **meta}
     if meta["avatargo-log"] != VERSION:
