@@ -18,6 +18,7 @@ from .core.batch import CURVE_MODES, SAMPLED_AFTER_FRAMES, Options
 from .core.bvh import guess_unit, parse_unit, read_bvh, rig_from_bvh
 from .core.calibration import MAX_EYE_HEIGHT_M, MIN_EYE_HEIGHT_M, OFFSET_MODES
 from .core.errors import AvatarGoError
+from .core.files import check_not_overwriting
 from .core.filters import PRESETS, parse_filter
 from .core.fingers import CONTROLLERS, CURL_DEG, controller_for
 from .core.live import SessionOptions
@@ -294,6 +295,7 @@ def _main(args: argparse.Namespace) -> int:
                 raise AvatarGoError(f"--rate {args.rate:g}: must be between 1 and 2000 Hz")
             if not os.path.isdir(os.path.dirname(os.path.abspath(args.out))):
                 raise AvatarGoError(f"{args.out}: the folder does not exist")
+            check_not_overwriting({"the log (-o)": args.out}, {"the clip": args.mocap, "the avatar": args.avatar})
             if args.scale is not None and not (0.05 <= args.scale <= 20.0):
                 raise AvatarGoError(f"--scale {args.scale:g}: must be between 0.05 and 20")
             unit = parse_unit(args.unit) if args.unit is not None else None

@@ -263,7 +263,7 @@ def test_a_log_with_a_recorders_own_columns_is_retargeted_and_says_what_it_read_
 
 
 @pytest.mark.parametrize("case", ["-o is the rig", "-o is the rig by another path", "--report is the bone map",
-                                  "batch: an output is a rig"])
+                                  "batch: an output is a rig", "synth: -o is the clip", "synth: -o is the avatar"])
 def test_an_output_that_would_overwrite_an_input_is_refused(cmu_log_path, tmp_path, case):
     """``retarget hero.fbx take.csv -o hero.fbx`` replaced the user's rig with the baked take, without
     a word (and a .blend character, with everything else in that file). Every output that is one of
@@ -275,7 +275,9 @@ def test_an_output_that_would_overwrite_an_input_is_refused(cmu_log_path, tmp_pa
     shutil.copy(RIGS["mixamo"], rig)
     bone_map = tmp_path / "bones.json"
     bone_map.write_text("{}")
-    before = {p: hashlib.sha256(p.read_bytes()).hexdigest() for p in (rig, bone_map)}
+    clip = tmp_path / "clip.bvh"
+    shutil.copy(CMU_CLIP, clip)
+    before = {p: hashlib.sha256(p.read_bytes()).hexdigest() for p in (rig, bone_map, clip)}
     if case == "-o is the rig":
         r = run_cli("retarget", str(rig), cmu_log_path, "-o", str(rig), "-q")
         needle = "hero.fbx: the output (-o) would overwrite the rig; write it to another file"
@@ -286,11 +288,17 @@ def test_an_output_that_would_overwrite_an_input_is_refused(cmu_log_path, tmp_pa
         r = run_cli("retarget", str(rig), cmu_log_path, "-o", str(tmp_path / "o.bvh"), "--bone-map", str(bone_map),
                     "--report", str(bone_map), "-q")
         needle = "bones.json: the report would overwrite the bone map"
+    elif case == "synth: -o is the clip":  # (it replaced the mocap clip with the log made from it)
+        r = run_cli("synth", str(clip), "-o", str(clip), "--seconds", "2")
+        needle = "clip.bvh: the log (-o) would overwrite the clip; write it to another file"
+    elif case == "synth: -o is the avatar":
+        r = run_cli("synth", str(clip), "--avatar", str(rig), "-o", str(rig), "--seconds", "2")
+        needle = "hero.fbx: the log (-o) would overwrite the avatar"
     else:
         log = tmp_path / "hero.csv"
         shutil.copy(cmu_log_path, log)
         r = run_cli("batch", str(rig), str(log), "-o", str(tmp_path), "--format", "fbx", "-q")
         needle = "hero.fbx: an output would overwrite the rig hero.fbx"
     _one_error_line(r, needle)
-    assert {p: hashlib.sha256(p.read_bytes()).hexdigest() for p in (rig, bone_map)} == before
+    assert {p: hashlib.sha256(p.read_bytes()).hexdigest() for p in (rig, bone_map, clip)} == before
     assert not (tmp_path / "o.bvh").exists()
