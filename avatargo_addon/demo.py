@@ -41,7 +41,12 @@ def run_demo(out_dir: str, rig: str | None = None, render: bool = True) -> int:
     for need in (CLIP, rig):
         if not os.path.isfile(need):
             raise AvatarGoError(f"{need}: missing (run the demo from a clone of the repository)")
-    os.makedirs(out_dir, exist_ok=True)
+    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
+        raise AvatarGoError(f"{out_dir}: a file, not a folder (-o names the folder the demo writes into)")
+    try:
+        os.makedirs(out_dir, exist_ok=True)
+    except OSError as exc:
+        raise AvatarGoError(f"{out_dir}: cannot make the folder ({exc.strerror or exc})") from None
     log_path = os.path.join(out_dir, "cmu_01_01.csv")
     clip = read_bvh(CLIP)
     _say(f"synthesising a tracker log from {os.path.relpath(CLIP)} (CMU mocap 01_01): a performer walking into "

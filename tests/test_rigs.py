@@ -105,6 +105,16 @@ def test_demo_runs_without_rendering(tmp_path):
         assert (tmp_path / f).stat().st_size > 1000, f
 
 
+def test_the_demo_into_a_file_is_one_line(tmp_path):
+    """``demo -o take.fbx`` (a file where the folder goes) ended in an internal error."""
+    f = tmp_path / "hero.fbx"
+    f.write_bytes(b"mine")
+    r = run_cli("demo", "-o", str(f), "--no-render")
+    assert r.returncode == 2 and r.stderr.strip().splitlines() == [
+        f"avatargo: error: {f}: a file, not a folder (-o names the folder the demo writes into)"], r.stderr
+    assert f.read_bytes() == b"mine"
+
+
 def test_an_armature_object_with_rotation_and_centimetre_scale_gives_the_same_motion(tmp_path, cmu_log_path):
     """Like an FBX from a Y-up, centimetre tool: the object is rotated 90 degrees and scaled 0.01."""
     import bpy
