@@ -34,7 +34,7 @@ from typing import Any
 
 from .core.batch import Options
 from .core.errors import AvatarGoError, counted
-from .core.files import check_rig_first, write_text_atomic
+from .core.files import check_rig_first, make_folder, write_text_atomic
 from .core.silence import silenced
 
 #: the summary's columns
@@ -311,7 +311,7 @@ def run(args: argparse.Namespace, default: Options, parse_options) -> int:
     out_dir = os.path.abspath(args.out_dir)
     if not os.path.isdir(os.path.dirname(out_dir)):
         raise AvatarGoError(f"{args.out_dir}: its folder does not exist")
-    os.makedirs(out_dir, exist_ok=True)
+    make_folder(out_dir)
     fmt = "." + args.format.lstrip(".")
     if fmt not in OUTPUT_FORMATS:
         raise AvatarGoError(f"--format {args.format}: use blend, fbx or bvh")

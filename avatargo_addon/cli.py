@@ -357,6 +357,8 @@ def _main(args: argparse.Namespace) -> int:
         if args.cmd == "bench":
             from .bench import run_bench  # noqa: PLC0415
 
+            if not (1.0 <= args.seconds <= 3600.0):  # written so that NaN fails too
+                raise AvatarGoError(f"--seconds {args.seconds:g}: must be between 1 and 3600")
             return run_bench(rig=args.rig, seconds=args.seconds)
     except AvatarGoError as exc:
         print(f"avatargo: error: {exc}", file=sys.stderr)

@@ -16,6 +16,7 @@ from .core.batch import Options, sample_triggers
 from .core.bvh import guess_unit, read_bvh, rig_from_bvh
 from .core.calibration import OFFSET_MODES
 from .core.errors import AvatarGoError
+from .core.files import make_folder
 from .core.logio import read_log, write_log
 from .core.recorder import calibration_path
 from .core.solve import residuals
@@ -41,12 +42,7 @@ def run_demo(out_dir: str, rig: str | None = None, render: bool = True) -> int:
     for need in (CLIP, rig):
         if not os.path.isfile(need):
             raise AvatarGoError(f"{need}: missing (run the demo from a clone of the repository)")
-    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
-        raise AvatarGoError(f"{out_dir}: a file, not a folder (-o names the folder the demo writes into)")
-    try:
-        os.makedirs(out_dir, exist_ok=True)
-    except OSError as exc:
-        raise AvatarGoError(f"{out_dir}: cannot make the folder ({exc.strerror or exc})") from None
+    make_folder(out_dir)
     log_path = os.path.join(out_dir, "cmu_01_01.csv")
     clip = read_bvh(CLIP)
     _say(f"synthesising a tracker log from {os.path.relpath(CLIP)} (CMU mocap 01_01): a performer walking into "

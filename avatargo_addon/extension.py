@@ -20,6 +20,7 @@ import sys
 import tempfile
 
 from .core.errors import AvatarGoError
+from .core.files import make_folder
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 REPO = os.path.dirname(HERE)
@@ -106,7 +107,7 @@ def validate(source: str) -> subprocess.CompletedProcess:
 
 def build(out_dir: str, manifest: str | None = None) -> str:
     """Validate and build the extension zip into ``out_dir``; returns the zip's path."""
-    os.makedirs(out_dir, exist_ok=True)
+    make_folder(out_dir)
     with tempfile.TemporaryDirectory() as tmp:
         src = stage(tmp, manifest)
         v = validate(src)

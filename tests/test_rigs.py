@@ -105,14 +105,22 @@ def test_demo_runs_without_rendering(tmp_path):
         assert (tmp_path / f).stat().st_size > 1000, f
 
 
-def test_the_demo_into_a_file_is_one_line(tmp_path):
-    """``demo -o take.fbx`` (a file where the folder goes) ended in an internal error."""
+@pytest.mark.parametrize("cmd", [["demo", "--no-render"], ["batch", RIGS["mixamo"], "take.csv"], ["build-extension"]])
+def test_an_output_folder_that_is_a_file_is_one_line(tmp_path, cmd):
+    """``demo -o hero.fbx`` (a file where the folder goes), and the same for batch and
+    build-extension, ended in an internal error; the file is left as it was."""
     f = tmp_path / "hero.fbx"
     f.write_bytes(b"mine")
-    r = run_cli("demo", "-o", str(f), "--no-render")
-    assert r.returncode == 2 and r.stderr.strip().splitlines() == [
-        f"avatargo: error: {f}: a file, not a folder (-o names the folder the demo writes into)"], r.stderr
+    (tmp_path / "take.csv").write_text("")
+    r = run_cli(*cmd, "-o", str(f), cwd=str(tmp_path))
+    assert r.returncode == 2 and r.stderr.strip().splitlines()[-1] == (
+        f"avatargo: error: {f}: a file, not a folder (-o names the folder to write into)"), r.stderr
     assert f.read_bytes() == b"mine"
+
+
+def test_bench_seconds_out_of_range_is_one_line():
+    r = run_cli("bench", "--seconds", "-5")
+    assert r.returncode == 2 and "--seconds -5: must be between 1 and 3600" in r.stderr, r.stderr
 
 
 def test_an_armature_object_with_rotation_and_centimetre_scale_gives_the_same_motion(tmp_path, cmu_log_path):

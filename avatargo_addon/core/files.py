@@ -21,6 +21,17 @@ BONE_MAP_FORMAT = "avatargo-bone-map"
 RIG_EXTENSIONS = (".fbx", ".glb", ".gltf", ".vrm", ".bvh", ".blend")
 
 
+def make_folder(path: str) -> None:
+    """Make the output folder ``path`` (``-o``) and its parents; one line when a file is there or
+    it cannot be made."""
+    if os.path.exists(path) and not os.path.isdir(path):
+        raise OutputError(f"{path}: a file, not a folder (-o names the folder to write into)")
+    try:
+        os.makedirs(path, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(f"{path}: cannot make the folder ({exc.strerror or exc})") from None
+
+
 def check_rig_first(rig: str, logs: list[str], usage: str) -> None:
     """A one-line error when the command line names a log where its rig goes and a rig among
     its logs (``retarget LOG RIG``): the order, said with the command's ``usage``."""
