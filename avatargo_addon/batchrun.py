@@ -81,18 +81,30 @@ def output_for(log: str, out_dir: str, fmt: str) -> str:
 
 def read_manifest(path: str, out_dir: str, fmt: str, default: Options, parse_options) -> list[Task]:
     """A manifest CSV: a header with ``log``, ``rig`` and optionally ``output`` and ``options`` (the
-    retarget flags of that row, e.g. ``--fps 24 --offsets fixed``); paths relative to the manifest."""
+    retarget flags of that row, e.g. ``--fps 24 --offsets fixed``); paths relative to the manifest.
+    As a spreadsheet saves it: a byte-order mark (Excel's "CSV UTF-8") is dropped, and the column
+    names are read whatever their case and spaces."""
     try:
-        with open(path, encoding="utf-8") as fh:
+        with open(path, encoding="utf-8-sig") as fh:
             text = fh.read()
     except OSError as exc:
         raise AvatarGoError(f"{path}: cannot read the manifest ({exc.strerror or exc})") from None
     except UnicodeDecodeError as exc:
         raise AvatarGoError(f"{path}: the manifest is not UTF-8 text (byte {exc.start + 1})") from None
     try:
-        rows = list(csv.DictReader(io.StringIO(text)))
+        reader = csv.DictReader(io.StringIO(text))
+        names = reader.fieldnames or []
+        reader.fieldnames = [str(c).strip().lower() for c in names]
+        rows = list(reader)
     except csv.Error as exc:
         raise AvatarGoError(f"{path}: not a readable CSV manifest ({exc})") from None
+    if names and not {"log", "rig"} <= set(reader.fieldnames):
+        sep = next((c for c in (";", "\t", "|") if len(names) == 1 and c in names[0]), None)
+        if sep is not None:  # a spreadsheet's "CSV" in a locale whose list separator is not a comma
+            raise AvatarGoError(f"{path}:1: the columns are separated by {'tabs' if sep == chr(9) else repr(sep)}: "
+                                "a manifest separates them by commas")
+        raise AvatarGoError(f"{path}:1: the manifest's header must name the columns log and rig (and optionally "
+                            f"output, options); it has: {', '.join(reader.fieldnames)}")
     base = os.path.dirname(os.path.abspath(path))
     tasks = []
     for n, row in enumerate(rows, start=2):

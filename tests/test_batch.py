@@ -104,6 +104,16 @@ def test_a_manifest_mixes_rigs_and_options(tmp_path, logs):
     assert rows["take2.csv"]["status"] == "failed" and "m.csv:4: options: --fps nan" in rows["take2.csv"]["error"]
 
 
+def test_a_manifest_saved_by_a_spreadsheet_is_read(tmp_path, logs):
+    """Excel's "CSV UTF-8" starts with a byte-order mark, and a user types "Log" or " rig": read
+    (it said "a manifest row needs 'log' and 'rig'" of a row that has both)."""
+    m = tmp_path / "m.csv"
+    m.write_bytes(b"\xef\xbb\xbf" + f"Log, RIG ,Output\r\n{logs / 'take0.csv'},{RIGS['cmu']},t0.bvh\r\n".encode())
+    r = run_cli("batch", "--manifest", str(m), "-o", str(tmp_path / "out"), "--workers", "1", "-q")
+    assert r.returncode == 0, r.stderr
+    assert _summary(tmp_path / "out")["take0.csv"]["status"] == "ok" and (tmp_path / "out" / "t0.bvh").is_file()
+
+
 @pytest.mark.parametrize(("args", "expect"), [
     (["nope.fbx", "x.csv"], "nope.fbx: no such rig"),
     ([RIGS["mixamo"], "/nonexistent/*.csv"], "no tracker logs"),
@@ -112,9 +122,13 @@ def test_a_manifest_mixes_rigs_and_options(tmp_path, logs):
     (["--manifest", "{tmp}/latin1.csv"], "the manifest is not UTF-8 text (byte 10)"),
     (["--format", "obj", RIGS["mixamo"], "x"], "--format obj"),
     (["{tmp}/latin1.csv", RIGS["mixamo"]], "a log where the rig goes: the rig comes first, then the log"),
+    (["--manifest", "{tmp}/semicolons.csv"], "semicolons.csv:1: the columns are separated by ';': a manifest"),
+    (["--manifest", "{tmp}/other.csv"], "other.csv:1: the manifest's header must name the columns log and rig"),
 ])
 def test_bad_batch_arguments_are_one_line(tmp_path, args, expect):
     (tmp_path / "latin1.csv").write_bytes("log,rig\nkörper.csv,rig.fbx\n".encode("latin-1"))
+    (tmp_path / "semicolons.csv").write_text("log;rig\ntake.csv;rig.fbx\n")  # a locale whose list separator is ;
+    (tmp_path / "other.csv").write_text("file,avatar\ntake.csv,rig.fbx\n")
     r = run_cli("batch", *[a.format(tmp=tmp_path) for a in args], "-o", str(tmp_path / "o"))
     assert r.returncode == 2 and "Traceback" not in r.stderr
     assert expect in r.stderr.strip().splitlines()[-1]
