@@ -302,3 +302,17 @@ def test_an_output_that_would_overwrite_an_input_is_refused(cmu_log_path, tmp_pa
     _one_error_line(r, needle)
     assert {p: hashlib.sha256(p.read_bytes()).hexdigest() for p in (rig, bone_map, clip)} == before
     assert not (tmp_path / "o.bvh").exists()
+
+
+def test_json_files_saved_with_a_byte_order_mark_are_read_and_a_rig_given_as_one_is_named(cmu_log_path, tmp_path):
+    """An editor's UTF-8 with a byte-order mark was "not valid JSON: Unexpected UTF-8 BOM"; a rig
+    given as the calibration said "'utf-8' codec can't decode byte 0xe8 in position 23"."""
+    from avatargo_addon.core.files import load_bone_map
+
+    p = tmp_path / "bones.json"
+    p.write_bytes(b"\xef\xbb\xbf" + json.dumps({"left_hand": "mixamorig:LeftHand"}).encode())
+    assert load_bone_map(str(p)) == {"left_hand": "mixamorig:LeftHand"}
+    r = run_cli("retarget", RIGS["mixamo"], cmu_log_path, "-o", str(tmp_path / "o.bvh"), "--calibration",
+                RIGS["mixamo"], "-q")
+    _one_error_line(r, "mh_mixamo.fbx: not a calibration (JSON text): byte ")
+    assert not (tmp_path / "o.bvh").exists()

@@ -68,13 +68,16 @@ def write_json_atomic(path: str, data: Any) -> None:
 
 def read_json(path: str, what: str, error: type[AvatarGoError] = AvatarGoError) -> Any:
     """The JSON in ``path``; a file that cannot be read or parsed raises ``error`` in one line
-    naming the file (and the line, for a syntax error)."""
+    naming the file (and the line, for a syntax error). A byte-order mark (an editor's UTF-8) is
+    read past."""
     try:
-        with open(path, encoding="utf-8") as fh:
+        with open(path, encoding="utf-8-sig") as fh:
             return json.load(fh)
     except OSError as exc:
         raise error(f"{path}: cannot read the {what}: {exc.strerror or exc}") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+    except UnicodeDecodeError as exc:  # a rig or another binary file given as the JSON
+        raise error(f"{path}: not a {what} (JSON text): byte {exc.start + 1} is not UTF-8") from None
+    except json.JSONDecodeError as exc:
         line = getattr(exc, "lineno", None)
         raise error(f"{path}{f':{line}' if line else ''}: not valid JSON: {getattr(exc, 'msg', exc)}") from None
 
