@@ -316,3 +316,25 @@ def test_json_files_saved_with_a_byte_order_mark_are_read_and_a_rig_given_as_one
                 RIGS["mixamo"], "-q")
     _one_error_line(r, "mh_mixamo.fbx: not a calibration (JSON text): byte ")
     assert not (tmp_path / "o.bvh").exists()
+
+
+def test_a_capture_at_the_wrong_moment_is_warned_of(cmu_log_path, tmp_path):
+    """``--capture-at`` in the middle of the motion: the offsets are taken with the person not in
+    the avatar, so the wrists stay tens of centimetres from their controllers. That ran without a
+    word; now a warning names the effectors and how far they are, on stderr and in the report. The
+    log's own presses give no such warning."""
+    reports = {}
+    for name, extra in (("wrong", ["--tpose-at", f"{T_PRESS1}", "--capture-at", f"{T_PRESS2 + 5.5}"]), ("right", [])):
+        rep = tmp_path / f"{name}.json"
+        r = run_cli("retarget", RIGS["mixamo"], cmu_log_path, "-o", str(tmp_path / f"{name}.bvh"), "--report", str(rep),
+                    "-q", *extra)
+        assert r.returncode == 0, r.stderr
+        reports[name] = (json.loads(rep.read_text()), r.stderr)
+    wrong, err = reports["wrong"]
+    far = [w for w in wrong["warnings"] if w.startswith("the avatar does not follow its devices (")]
+    assert len(far) == 1 and "the T-pose or the capture was taken at the wrong moment" in far[0], wrong["warnings"]
+    assert far[0] in err
+    worst = max(wrong["residual_cm"][k]["mean"] for k in ("left_wrist", "right_wrist"))
+    assert worst > 5.0 and f"{worst:.0f} cm" in far[0], (worst, far[0])
+    right, err = reports["right"]
+    assert not any("does not follow" in w for w in right["warnings"]) and "does not follow" not in err

@@ -151,6 +151,8 @@ class Solved:
     #: this run's warnings: the calibration's own, then the log's and the run's (kept out of the
     #: calibration, which a later run may reuse on another log)
     warnings: list[str] = field(default_factory=list)
+    #: each role's end effector's distance from its device per frame (m; :func:`.solve.residuals`)
+    residuals: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 def solve_log(inputs: Inputs, rig: Rig, opts: Options, timings: dict[str, float]) -> Solved:
@@ -228,7 +230,30 @@ def solve_log(inputs: Inputs, rig: Rig, opts: Options, timings: dict[str, float]
     timings["solve_s"] = time.perf_counter() - t
     timings["solve_us_per_frame"] = timings["solve_s"] / F * 1e6
     invalid = {r: int((~log.devices[calib.roles[r]].valid).sum()) for r in DEVICE_ROLES}
-    return Solved(rig, hmap, tpose, calib, setup, times, P, Q, held, invalid, trig, pose, rot, loc, timings, warnings)
+    res = residuals(setup, pose)
+    for w in far_warnings(res):
+        warnings.append(w)
+        opts.warn(w)
+    return Solved(rig, hmap, tpose, calib, setup, times, P, Q, held, invalid, trig, pose, rot, loc, timings, warnings,
+                  res)
+
+
+#: an end effector farther than this from its device on average (cm): the avatar is not following
+#: the person (on a good walk-in they are 0-2 cm apart: only a limb out of reach leaves a gap)
+FAR_RESIDUAL_CM = 5.0
+
+
+def far_warnings(res: dict[str, np.ndarray]) -> list[str]:
+    """One warning naming the end effectors more than :data:`FAR_RESIDUAL_CM` from their devices
+    on average, or none."""
+    far = [(EFFECTOR_OF[r], 100.0 * float(np.mean(res[r]))) for r in DEVICE_ROLES if res[r].size]
+    far = [(name, cm) for name, cm in far if cm > FAR_RESIDUAL_CM]
+    if not far:
+        return []
+    names = ", ".join(f"{n.replace('_', ' ')} {cm:.0f} cm" for n, cm in far)
+    return [(f"the avatar does not follow its devices ({names} from them on average): the T-pose or the capture "
+             "was taken at the wrong moment (--tpose-at, --capture-at), the bone map names the wrong bones, or the "
+             "avatar's limbs are too short for the person's reach")]
 
 
 #: a device sampled less often than this is not being tracked in real time: its log's ``t`` is
@@ -346,7 +371,7 @@ def _stats_cm(x: np.ndarray) -> dict:
 def make_report(solved: Solved, log_path: str, opts: Options) -> dict:
     """The report of a solved log (the timings are added by the caller once everything is written)."""
     calib, setup, pose = solved.calib, solved.setup, solved.pose
-    res = residuals(setup, pose)
+    res = solved.residuals or residuals(setup, pose)
     limb_names = [f"{lb.side}_{lb.kind}" for lb in setup.limbs]
     return {
         "rig": solved.rig.name,
@@ -438,6 +463,7 @@ def calibrate(
     found = find_presses(log)
     presses = found.used
     notes: list[str] = []
+    timed = t_tpose is not None and t_capture is not None  # both moments given: the presses are not used
     if t_tpose is None or t_capture is None:
         if t_tpose is None and t_capture is None and len(presses) >= 2:
             t_tpose, t_capture = presses[0], presses[1]
@@ -477,5 +503,5 @@ def calibrate(
     calib = capture_step(rig, tpose, ident, placement, pts, capture, mode, float(t_tpose), float(t_capture))
     # the presses the debounce ignored up to the capture (the ones the walk-in may have lost)
     calib.warnings.extend(notes + [m for (t, _), m in zip(found.ignored, found.messages())
-                                   if t <= t_capture + PRESS_DEBOUNCE_S])
+                                   if t <= t_capture + PRESS_DEBOUNCE_S and not timed])
     return calib
