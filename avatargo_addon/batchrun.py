@@ -320,6 +320,7 @@ def write_summary(rows: list[dict], out_dir: str) -> tuple[str, str]:
 def run(args: argparse.Namespace, default: Options, parse_options) -> int:
     """The command: plan the tasks, skip the complete ones (``--resume``), run, summarise. Exit 0
     when every task succeeded, 1 when some failed (each says why in the summary and on stderr)."""
+    default.validate()  # a bad retarget flag is one line before anything runs, not a failure per task
     out_dir = os.path.abspath(args.out_dir)
     if not os.path.isdir(os.path.dirname(out_dir)):
         raise AvatarGoError(f"{args.out_dir}: its folder does not exist")

@@ -122,6 +122,7 @@ def test_a_manifest_saved_by_a_spreadsheet_is_read(tmp_path, logs):
     (["--manifest", "{tmp}/latin1.csv"], "the manifest is not UTF-8 text (byte 10)"),
     (["--format", "obj", RIGS["mixamo"], "x"], "--format obj"),
     (["{tmp}/latin1.csv", RIGS["mixamo"]], "a log where the rig goes: the rig comes first, then the log"),
+    ([RIGS["mixamo"], "x.csv", "--fps", "nan"], "--fps nan: must be between 0 and 1000"),
     (["--manifest", "{tmp}/semicolons.csv"], "semicolons.csv:1: the columns are separated by ';': a manifest"),
     (["--manifest", "{tmp}/other.csv"], "other.csv:1: the manifest's header must name the columns log and rig"),
 ])

@@ -230,6 +230,51 @@ def test_every_synth_flag_gives_a_log_or_one_line(tmp_path_factory, flag, value)
     _only_finished_files(d, {"s.csv"})
 
 
+LIVE_FLAGS = ["--ticks", "--rate", "--speed", "--tpose-at", "--capture-at", "--vmc-out", "--filter"]
+BATCH_FLAGS = ["--workers", "--format", "--fps", "--scale", "--finger-curl"]
+
+
+def _one_line_or_success(r, ok: tuple[int, ...] = (0,)) -> None:
+    assert r.returncode in (*ok, 2), r.stderr
+    assert "Traceback" not in r.stderr and "internal error" not in r.stderr and "Warning" not in r.stderr, r.stderr
+    if r.returncode == 2:
+        assert len([x for x in r.stderr.strip().splitlines() if "error" in x]) == 1, r.stderr
+
+
+@SLOW
+@given(flag=st.sampled_from(LIVE_FLAGS), value=flag_values)
+def test_every_live_flag_drives_or_is_one_line(tmp_path_factory, cmu_log_path, flag, value):
+    """``avatargo live`` on a replayed log (the add-on's tick, headless), one flag fuzzed."""
+    d = tmp_path_factory.mktemp("fl")
+    ticks = [] if flag == "--ticks" else ["--ticks", "60"]
+    r = run_cli("live", RIGS["cmu"], "--replay", cmu_log_path, "--fast", "--no-fingers", flag, value, *ticks,
+                "--record", str(d / "take.csv"))
+    _one_line_or_success(r)
+    if r.returncode == 2:
+        assert not (d / "take.csv").exists()
+    _only_finished_files(d, {"take.csv", "take.calibration.json"})
+
+
+@SLOW
+@given(flag=st.sampled_from(BATCH_FLAGS), value=flag_values,
+       out=st.sampled_from(["new", "a file", "no parent", "the logs' folder"]))
+def test_every_batch_flag_and_output_folder_runs_or_is_one_line(tmp_path_factory, cmu_log_path, flag, value, out):
+    """``avatargo batch`` with one flag fuzzed and ``-o`` a new folder, a file, a folder whose parent is
+    missing, or the logs' own folder: the tasks run (exit 0, or 1 naming each failed task) or one line."""
+    import shutil
+
+    d = tmp_path_factory.mktemp("fb")
+    shutil.copy(cmu_log_path, d / "take.csv")
+    (d / "a file").write_bytes(b"mine")
+    o = {"new": d / "out", "a file": d / "a file", "no parent": d / "nope" / "out", "the logs' folder": d}[out]
+    r = run_cli("batch", RIGS["cmu"], str(d / "take.csv"), "-o", str(o), "--no-fingers", "-q", "--workers", "1",
+                flag, value)
+    _one_line_or_success(r, ok=(0, 1))
+    assert (d / "a file").read_bytes() == b"mine" and (d / "take.csv").read_bytes() == open(cmu_log_path, "rb").read()
+    if r.returncode == 1:  # each failed task named on stderr, the count on stdout
+        assert "avatargo: error: take.csv: " in r.stderr and " 1 failed" in r.stdout, (r.stdout, r.stderr)
+
+
 @pytest.fixture(scope="module")
 def vmc_source():
     from test_vmc import free_port
