@@ -13,12 +13,13 @@ import warnings
 import numpy as np
 import pytest
 from conftest import RIGS, run_cli
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from avatargo_addon.core.errors import AvatarGoError
 from avatargo_addon.core.files import load_bone_map, load_calibration
 from avatargo_addon.core.logio import read_log
+from avatargo_addon.core.synth import T_PRESS2
 
 SCALE = int(os.environ.get("AVATARGO_FUZZ", "1"))
 FAST = settings(max_examples=300 * SCALE, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
@@ -243,6 +244,7 @@ def _one_line_or_success(r, ok: tuple[int, ...] = (0,)) -> None:
 
 @SLOW
 @given(flag=st.sampled_from(LIVE_FLAGS), value=flag_values)
+@example(flag="--ticks", value=str(int(T_PRESS2 * 90) + 2))  # found on CI: stopped just after the capture
 def test_every_live_flag_drives_or_is_one_line(tmp_path_factory, cmu_log_path, flag, value):
     """``avatargo live`` on a replayed log (the add-on's tick, headless), one flag fuzzed."""
     d = tmp_path_factory.mktemp("fl")
@@ -250,8 +252,9 @@ def test_every_live_flag_drives_or_is_one_line(tmp_path_factory, cmu_log_path, f
     r = run_cli("live", RIGS["cmu"], "--replay", cmu_log_path, "--fast", "--no-fingers", flag, value, *ticks,
                 "--record", str(d / "take.csv"))
     _one_line_or_success(r)
-    if r.returncode == 2:
-        assert not (d / "take.csv").exists()
+    if (d / "take.csv").exists():  # a recording is kept whole, even when its take is too short to bake
+        assert read_log(str(d / "take.csv")).rows > 0
+        assert r.returncode == 0 or "nothing was baked (the recording is kept: " in r.stderr, r.stderr
     _only_finished_files(d, {"take.csv", "take.calibration.json"})
 
 

@@ -213,7 +213,8 @@ class Driver:
         start = s.calib.t_capture if t_from is None else max(t_from, s.calib.t_capture)
         times = times[(times >= start) & (times <= (t_to if t_to is not None else log.t1))]
         if times.size < 2:
-            raise AvatarGoError("the take is shorter than two frames; nothing was baked")
+            raise AvatarGoError(f"the take after the capture is shorter than two frames: nothing was baked "
+                                f"(the recording is kept: {path})")
         P, Q, _ = sample_devices(log, s.calib, times)
         st = s.setup if (s.opts.fingers and s.setup.grip is not None) else s.body_setup
         trig = sample_triggers(log, s.calib, times) if st.grip is not None else None
