@@ -34,7 +34,7 @@ from typing import Any
 
 from .core.batch import Options
 from .core.errors import AvatarGoError, counted
-from .core.files import check_rig_first, make_folder, write_text_atomic
+from .core.files import check_rig_first, make_folder, other_separator, write_text_atomic
 from .core.silence import silenced
 
 #: the summary's columns
@@ -99,10 +99,9 @@ def read_manifest(path: str, out_dir: str, fmt: str, default: Options, parse_opt
     except csv.Error as exc:
         raise AvatarGoError(f"{path}: not a readable CSV manifest ({exc})") from None
     if names and not {"log", "rig"} <= set(reader.fieldnames):
-        sep = next((c for c in (";", "\t", "|") if len(names) == 1 and c in names[0]), None)
-        if sep is not None:  # a spreadsheet's "CSV" in a locale whose list separator is not a comma
-            raise AvatarGoError(f"{path}:1: the columns are separated by {'tabs' if sep == chr(9) else repr(sep)}: "
-                                "a manifest separates them by commas")
+        shown = other_separator(names)
+        if shown is not None:
+            raise AvatarGoError(f"{path}:1: the columns are separated by {shown}: a manifest separates them by commas")
         raise AvatarGoError(f"{path}:1: the manifest's header must name the columns log and rig (and optionally "
                             f"output, options); it has: {', '.join(reader.fieldnames)}")
     base = os.path.dirname(os.path.abspath(path))

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+from collections.abc import Sequence
 from typing import Any
 
 from .calibration import Calibration
@@ -19,6 +20,14 @@ from .humanoid import ALL_ROLES, FINGER_ROLES
 BONE_MAP_FORMAT = "avatargo-bone-map"
 #: the rig files the tool imports (through Blender's importers)
 RIG_EXTENSIONS = (".fbx", ".glb", ".gltf", ".vrm", ".bvh", ".blend")
+
+
+def other_separator(header: Sequence[str]) -> str | None:
+    """How a CSV header read as one column is separated instead of by commas, as a message names it
+    (``"';'"``, ``"tabs"``): a spreadsheet's "CSV" in a locale whose list separator is not a comma.
+    None when it is not."""
+    sep = next((c for c in (";", "\t", "|") if len(header) == 1 and c in header[0]), None)
+    return None if sep is None else {"\t": "tabs"}.get(sep, f"'{sep}'")
 
 
 def make_folder(path: str) -> None:

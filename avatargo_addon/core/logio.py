@@ -28,7 +28,7 @@ import numpy as np
 from .conventions import vr_to_blender_pos, vr_to_blender_quat
 from .devices import CLASSES, DEVICE_ROLES, NEEDED, counts_text
 from .errors import LogFormatError
-from .files import write_text_atomic
+from .files import other_separator, write_text_atomic
 from .sampling import PoseTrack
 
 #: compressed files a log may come in, by their first bytes (refused with what to do)
@@ -417,9 +417,8 @@ def _read_log(path: str, require_full_set: bool, verify_fields: bool, workers: i
         raise _fail(path, None, "no header row and no samples")
     unknown = [h for h in header if h not in ALL_COLUMNS]
     if len(header) == 1 and unknown:
-        sep = next((c for c in (";", "\t", "|") if c in header[0]), None)
-        if sep is not None:  # a spreadsheet's "CSV" in a locale whose list separator is not a comma
-            shown = {"\t": "tabs"}.get(sep, f"'{sep}'")
+        shown = other_separator(header)
+        if shown is not None:
             raise _fail(path, header_line,
                         f"the columns are separated by {shown}: a tracker log separates them by commas")
     missing = [c for c in REQUIRED_COLUMNS if c not in header]
