@@ -147,12 +147,12 @@ class Solved:
     pose: Pose
     rot: np.ndarray  # (F, K, 4) in setup.out_bones order
     loc: np.ndarray  # (F, 3) the hips' location
+    #: each role's end effector's distance from its device per frame (m; :func:`.solve.residuals`)
+    residuals: dict[str, np.ndarray]
     timings: dict[str, float] = field(default_factory=dict)
     #: this run's warnings: the calibration's own, then the log's and the run's (kept out of the
     #: calibration, which a later run may reuse on another log)
     warnings: list[str] = field(default_factory=list)
-    #: each role's end effector's distance from its device per frame (m; :func:`.solve.residuals`)
-    residuals: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 def solve_log(inputs: Inputs, rig: Rig, opts: Options, timings: dict[str, float]) -> Solved:
@@ -234,8 +234,8 @@ def solve_log(inputs: Inputs, rig: Rig, opts: Options, timings: dict[str, float]
     for w in far_warnings(res):
         warnings.append(w)
         opts.warn(w)
-    return Solved(rig, hmap, tpose, calib, setup, times, P, Q, held, invalid, trig, pose, rot, loc, timings, warnings,
-                  res)
+    return Solved(rig, hmap, tpose, calib, setup, times, P, Q, held, invalid, trig, pose, rot, loc, res, timings,
+                  warnings)
 
 
 #: an end effector farther than this from its device on average (cm): the avatar is not following
@@ -371,7 +371,7 @@ def _stats_cm(x: np.ndarray) -> dict:
 def make_report(solved: Solved, log_path: str, opts: Options) -> dict:
     """The report of a solved log (the timings are added by the caller once everything is written)."""
     calib, setup, pose = solved.calib, solved.setup, solved.pose
-    res = solved.residuals or residuals(setup, pose)
+    res = solved.residuals
     limb_names = [f"{lb.side}_{lb.kind}" for lb in setup.limbs]
     return {
         "rig": solved.rig.name,
