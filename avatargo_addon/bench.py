@@ -46,6 +46,8 @@ def _finger_rows(setup, log, cal, times90, P, Q) -> list[tuple[str, str, str]]:
     rows = []
     F = len(times90)
     trig = sample_triggers(log, cal, times90)
+    if trig is None:
+        return [("fingers", "skipped", "the log has no trigger values")]
     t_batch, (_, its, _) = _t(lambda: solve_fingers(grip, F, trig), 3)
     rows.append(("fingers, batch (both hands)", f"{2 * F / t_batch:,.0f} hand-frames/s",
                  f"{F} frames, {its.mean():.2f} steps/frame, trigger from the log"))
@@ -55,14 +57,15 @@ def _finger_rows(setup, log, cal, times90, P, Q) -> list[tuple[str, str, str]]:
     for label, mode in (("table", "table"), ("descent", "descent")):
         g_live = replace(grip, opts=replace(grip.opts, live=mode))
         state = g_live.initial_state()
-        ticks, moved = [], []
-        for k in range(min(F, 3000)):
+        n = min(F, 3000)
+        ticks = np.empty(n)
+        for k in range(n):
             t0 = time.perf_counter()
             live_fingers(g_live, trig[k : k + 1], state)
-            ticks.append(time.perf_counter() - t0)
-            moved.append(k > 0 and abs(trig[k, 1:3] - trig[k - 1, 1:3]).max() > 1e-6)
-        ticks = np.array(ticks) * 1e6
-        moved = np.array(moved)
+            ticks[k] = time.perf_counter() - t0
+        ticks *= 1e6
+        moved = np.zeros(n, dtype=bool)  # the ticks whose trigger moved since the one before
+        moved[1:] = np.abs(np.diff(trig[:n, 1:3], axis=0)).max(axis=1) > 1e-6
         rows.append(
             (
                 f"fingers, one warm tick (live, {label})",
@@ -119,7 +122,7 @@ def _finger_rows(setup, log, cal, times90, P, Q) -> list[tuple[str, str, str]]:
     return rows
 
 
-def _ready_driver(log, rig_path: str):
+def _ready_driver(log, rig_path: str) -> tuple[bpy.types.Object, VirtualClock, live.Driver]:
     """The rig imported into the current scene and the add-on's driver on a replay of ``log``
     (a virtual clock, 1/90 s a tick), ticked through the walk-in until it is calibrated (or the
     replay ends): (armature, clock, driver)."""
@@ -138,7 +141,7 @@ def _live_rows(log, rigs: list[str], rounds: int = 6, ticks: int = 500) -> list[
     take turns, ``rounds`` x ``ticks`` each, so a slow spell of the machine falls on all of them; the
     cost of one small numpy call is measured in every round alongside."""
     rigio.reset_scene()
-    drivers = []
+    drivers: list[tuple[str, bpy.types.Object, VirtualClock, live.Driver, list[float]]] = []
     for path in rigs:
         arm, clock, d = _ready_driver(log, path)
         for _ in range(50):  # warm up
@@ -149,7 +152,7 @@ def _live_rows(log, rigs: list[str], rounds: int = 6, ticks: int = 500) -> list[
     ref = []
     for _ in range(rounds):
         ref.append(min(timeit.repeat(lambda: one + one, number=5000, repeat=3)) / 5000 * 1e6)
-        for _, _, clock, d, ts in drivers:
+        for _, _, clock, d, tick_s in drivers:
             if d.session.phase != "ready":
                 continue
             for _ in range(ticks):
@@ -158,15 +161,15 @@ def _live_rows(log, rigs: list[str], rounds: int = 6, ticks: int = 500) -> list[
                 clock.advance(1.0 / 90.0)
                 t0 = time.perf_counter()
                 d.tick()
-                ts.append(time.perf_counter() - t0)
+                tick_s.append(time.perf_counter() - t0)
     rows = []
     medians = []
-    for path, arm, _, d, ts in drivers:
+    for path, arm, _, d, tick_s in drivers:
         name = f"live tick, {os.path.basename(path)}"
-        if d.session.phase != "ready":
+        if d.session.phase != "ready" or d.session.setup is None:
             rows.append((name, "not calibrated", d.session.message))
             continue
-        ts = np.array(ts) * 1e6
+        ts = np.array(tick_s) * 1e6
         medians.append(np.median(ts))
         what = "body + fingers" if d.session.setup.grip is not None else "body (no finger bones)"
         per_round = [np.median(ts[k : k + ticks]) for k in range(0, ts.size, ticks)]
@@ -403,8 +406,8 @@ def _vmc_latency_rows(rig_path: str) -> list[tuple[str, str, str]]:
             what = "with prediction" if predict else "newest moment all six reached (batch's pose)"
             what += ", woken by each datagram (avatargo live)" if wake else ", on a timer (the panel)"
             extra = f"the moment solved {st['behind_ms_median']:.1f} ms behind the newest sample (median)"
-            if predict and errs and driver.session.calib is not None:
-                s = driver.session
+            s = driver.session
+            if predict and errs and s.calib is not None and s.body_setup is not None and src._offset is not None:
                 times = np.array([t for t, _ in errs]) + log.t0 - src._offset
                 P, Q, _ = sample_devices(log, s.calib, times)
                 ref = solve(s.body_setup, P, Q).pos

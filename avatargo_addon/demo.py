@@ -120,7 +120,7 @@ def run_demo(out_dir: str, rig: str | None = None, render: bool = True) -> int:
     for old in (take, calibration_path(take)):
         if os.path.exists(old):
             os.unlink(old)
-    lines = []
+    lines: list[str] = []
     lv = run_headless(rig, log_path, record=take, fast=True, out=lines.append)
     outputs["live take (replayed, recorded)"] = take
     print("AvatarGo demo: CMU 01_01 -> synthesised HMD + 2 controllers + 3 trackers -> " + os.path.basename(rig))
