@@ -2,7 +2,10 @@
 files, bone maps and the command line's flags. Whatever comes in, the outcome is a result or one
 clear error (exit 2), never an internal error, a traceback, a numpy warning or a partial file.
 
-The budgets are bounded so the suite stays quick; ``AVATARGO_FUZZ=N`` multiplies them.
+The budgets are bounded so the suite stays quick; ``AVATARGO_FUZZ=N`` multiplies them. The suite's
+run is derandomized (the same examples on every machine, so CI does not fail by chance on an input
+no one has seen, and a failure it shows is the one you get locally); a run with ``AVATARGO_FUZZ``
+set explores new random examples each time, which is how new faults are looked for.
 """
 from __future__ import annotations
 
@@ -21,9 +24,12 @@ from avatargo_addon.core.files import load_bone_map, load_calibration
 from avatargo_addon.core.logio import read_log
 from avatargo_addon.core.synth import T_PRESS2
 
+EXPLORE = "AVATARGO_FUZZ" in os.environ
 SCALE = int(os.environ.get("AVATARGO_FUZZ", "1"))
-FAST = settings(max_examples=300 * SCALE, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-SLOW = settings(max_examples=12 * SCALE, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+_COMMON = settings(deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture],
+                   **({} if EXPLORE else {"derandomize": True, "database": None}))
+FAST = settings(_COMMON, max_examples=300 * SCALE)
+SLOW = settings(_COMMON, max_examples=12 * SCALE)
 
 HEADER = "# avatargo-log: 1\nt,device,class,role,px,py,pz,qw,qx,qy,qz,valid,trigger,grip\n"
 ROW = "{t},{d},{c},,{x},1.5,0.2,1,0,0,0,{v},{tr},\n"
