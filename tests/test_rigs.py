@@ -157,22 +157,36 @@ def test_an_armature_object_with_rotation_and_centimetre_scale_gives_the_same_mo
     assert np.abs(runs["cm"][1] - runs["plain"][1]).max() < 1e-3
 
 
-def test_our_bvh_reader_agrees_with_blenders_bvh_importer(cmu_clip):
-    """The synthesiser's forward kinematics and Blender's importer put every joint at the same place."""
+@pytest.mark.parametrize("root_offset", [None, "12.5 20.0 -7.25"], ids=["as CMU ships it", "root OFFSET not zero"])
+def test_our_bvh_reader_agrees_with_blenders_bvh_importer(cmu_clip, root_offset, tmp_path):
+    """The synthesiser's forward kinematics and Blender's importer put every joint at the same place,
+    also when the root's OFFSET is not zero (its position channels then still give its place: a
+    reader adding the two puts the performer a metre up in the air)."""
     import bpy
 
     from avatargo_addon.blender import rigio
     from avatargo_addon.blender.retarget import joint_world_positions
-    from avatargo_addon.core.bvh import fk_world, guess_unit, local_rotations
+    from avatargo_addon.core.bvh import fk_world, guess_unit, local_rotations, read_bvh
 
+    path = CMU_CLIP
+    clip = cmu_clip
+    if root_offset is not None:
+        text = open(CMU_CLIP).read()
+        first = text.index("OFFSET")
+        end = text.index("\n", first)
+        path = str(tmp_path / "shifted_root.bvh")
+        with open(path, "w") as fh:
+            fh.write(text[:first] + "OFFSET " + root_offset + text[end:])
+        clip = read_bvh(path)
+        assert np.allclose(clip.offsets[0], [float(x) for x in root_offset.split()])
     rigio.reset_scene()
     unit = guess_unit(cmu_clip)[1]
-    bpy.ops.import_anim.bvh(filepath=CMU_CLIP, global_scale=unit, rotate_mode="NATIVE", use_fps_scale=False)
+    bpy.ops.import_anim.bvh(filepath=path, global_scale=unit, rotate_mode="NATIVE", use_fps_scale=False)
     arm = next(o for o in bpy.data.objects if o.type == "ARMATURE")
     frames = [1, 500, 1400, 2700]
-    got = joint_world_positions(arm, cmu_clip.names, frames)
-    lq, rt = local_rotations(cmu_clip, np.array(frames) - 1)
-    want, _ = fk_world(cmu_clip, lq, rt, unit)
+    got = joint_world_positions(arm, clip.names, frames)
+    lq, rt = local_rotations(clip, np.array(frames) - 1)
+    want, _ = fk_world(clip, lq, rt, unit)
     assert np.abs(got - want).max() < 1e-4
 
 

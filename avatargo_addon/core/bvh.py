@@ -151,7 +151,11 @@ def _axis_quat(axis: str, ang: np.ndarray) -> np.ndarray:
 
 
 def local_rotations(clip: BvhClip, frames: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Per-joint local rotations (F, J, 4) in file axes, and root translation (F, 3) in file units."""
+    """Per-joint local rotations (F, J, 4) in file axes, and the root's translation (F, 3) from its
+    OFFSET, in file units. A position channel gives the root's place itself, not a shift from its
+    OFFSET, as Blender's importer reads it (and most readers do): the OFFSET counts only on an axis
+    the root has no position channel for. (Position channels on other joints are not read: their
+    OFFSET is used.)"""
     m = clip.motion if frames is None else clip.motion[frames]
     F = m.shape[0]
     J = len(clip.names)
@@ -168,7 +172,8 @@ def local_rotations(clip: BvhClip, frames: np.ndarray | None = None) -> tuple[np
             if kind == "rotation":
                 r = rq.qmul(r, _axis_quat(ch[0].upper(), np.radians(v)))
             elif kind == "position" and j == 0:
-                root_t[:, "XYZ".index(ch[0].upper())] = v
+                axis = "XYZ".index(ch[0].upper())
+                root_t[:, axis] = v - clip.offsets[0][axis]
         q[:, j] = r
     return q, root_t
 
