@@ -338,3 +338,19 @@ def test_a_capture_at_the_wrong_moment_is_warned_of(cmu_log_path, tmp_path):
     assert worst > 5.0 and f"{worst:.0f} cm" in far[0], (worst, far[0])
     right, err = reports["right"]
     assert not any("does not follow" in w for w in right["warnings"]) and "does not follow" not in err
+
+
+def test_fixed_offsets_gap_is_blamed_on_the_fixed_offsets(cmu_log_path, tmp_path):
+    """``--offsets fixed`` is the paper's baseline: its offsets are a generic body's, so the avatar's
+    wrists and ankles end centimetres from their devices on a good log. The warning then says that
+    (the demo runs it), not that the T-pose or the capture was taken at the wrong moment."""
+    rep = tmp_path / "fixed.json"
+    r = run_cli("retarget", RIGS["mixamo"], cmu_log_path, "-o", str(tmp_path / "fixed.bvh"), "--report", str(rep),
+                "-q", "--offsets", "fixed")
+    assert r.returncode == 0, r.stderr
+    report = json.loads(rep.read_text())
+    worst = max(report["residual_cm"][k]["mean"] for k in ("left_wrist", "right_wrist", "left_ankle", "right_ankle"))
+    far = [w for w in report["warnings"] if w.startswith("the avatar does not follow its devices (")]
+    assert worst > 5.0 and len(far) == 1, (worst, report["warnings"])
+    assert "--offsets fixed (the paper's baseline)" in far[0] and "wrong moment" not in far[0], far[0]
+    assert far[0] in r.stderr

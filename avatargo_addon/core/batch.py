@@ -231,7 +231,7 @@ def solve_log(inputs: Inputs, rig: Rig, opts: Options, timings: dict[str, float]
     timings["solve_us_per_frame"] = timings["solve_s"] / F * 1e6
     invalid = {r: int((~log.devices[calib.roles[r]].valid).sum()) for r in DEVICE_ROLES}
     res = residuals(setup, pose)
-    for w in far_warnings(res):
+    for w in far_warnings(res, calib.mode):
         warnings.append(w)
         opts.warn(w)
     return Solved(rig, hmap, tpose, calib, setup, times, P, Q, held, invalid, trig, pose, rot, loc, res, timings,
@@ -243,14 +243,19 @@ def solve_log(inputs: Inputs, rig: Rig, opts: Options, timings: dict[str, float]
 FAR_RESIDUAL_CM = 5.0
 
 
-def far_warnings(res: dict[str, np.ndarray]) -> list[str]:
+def far_warnings(res: dict[str, np.ndarray], mode: str = "exact") -> list[str]:
     """One warning naming the end effectors more than :data:`FAR_RESIDUAL_CM` from their devices
-    on average, or none."""
+    on average, or none. With ``mode`` "fixed" (the paper's baseline) the cause it names is the
+    fixed offsets themselves: they are a generic body's, so a gap is what that baseline gives."""
     far = [(EFFECTOR_OF[r], 100.0 * float(np.mean(res[r]))) for r in DEVICE_ROLES if res[r].size]
     far = [(name, cm) for name, cm in far if cm > FAR_RESIDUAL_CM]
     if not far:
         return []
     names = ", ".join(f"{n.replace('_', ' ')} {cm:.0f} cm" for n, cm in far)
+    if mode == "fixed":
+        return [(f"the avatar does not follow its devices ({names} from them on average): --offsets fixed (the "
+                 "paper's baseline) puts each joint where a generic body's would be, not where this person's is; "
+                 "--offsets exact captures the person's")]
     return [(f"the avatar does not follow its devices ({names} from them on average): the T-pose or the capture "
              "was taken at the wrong moment (--tpose-at, --capture-at), the bone map names the wrong bones, or the "
              "avatar's limbs are too short for the person's reach")]
