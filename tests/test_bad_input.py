@@ -88,6 +88,31 @@ def test_synth_flags_out_of_range_are_refused(tmp_path, args, needle):
     assert not out.exists()
 
 
+def _clip_with_frames(path, edit) -> None:
+    """CMU 01_01's hierarchy with its first 40 frames, frame 11 (line 198) passed through ``edit``."""
+    head, motion = open(CMU_CLIP, encoding="utf-8").read().split("MOTION", 1)
+    frames = motion.strip().splitlines()[2:42]
+    frames[10] = edit(frames[10])
+    path.write_text(head + "MOTION\nFrames: 40\nFrame Time: 0.008333\n" + "\n".join(frames) + "\n")
+
+
+@pytest.mark.parametrize(("edit", "needle"), [
+    (lambda ln: ln.replace(".", ","), ":198: frame 11: '9,3594' is not a number (commas?"),
+    (lambda ln: "x " + ln.split(" ", 1)[1], ":198: frame 11: 'x' is not a number"),
+    (lambda ln: " ".join(ln.split()[:50]), ":198: frame 11 has 50 values, the hierarchy's channels need 96"),
+], ids=["decimal commas", "a word", "a short frame line"])
+def test_a_bvh_frame_that_is_not_numbers_names_its_line(tmp_path, cmu_log_path, edit, needle):
+    """A clip whose motion has a frame that is not its channels' numbers (a locale's decimal commas,
+    a stray word, a line cut short) says which line and why, for synth and as a rig."""
+    clip = tmp_path / "odd.bvh"
+    _clip_with_frames(clip, edit)
+    out = tmp_path / "s.csv"
+    _one_error_line(run_cli("synth", str(clip), "-o", str(out), "--seconds", "2"), "odd.bvh" + needle)
+    take = tmp_path / "take.blend"
+    _one_error_line(run_cli("retarget", str(clip), cmu_log_path, "-o", str(take), "-q"), "odd.bvh" + needle)
+    assert not out.exists() and not take.exists()
+
+
 @pytest.mark.parametrize(("content", "needle"), [
     ("[1, 2, 3]", "a JSON object is needed"), ('{"format": "avatargo-calibration"}', "no 'scale'"),
     (None, "'scale' must be positive")])

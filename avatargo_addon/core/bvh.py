@@ -128,9 +128,14 @@ def read_bvh(path: str | os.PathLike) -> BvhClip:
         if not (math.isfinite(frame_time) and frame_time > 0):
             raise RigError(f"{path}: 'Frame Time: {frame_time}' is not a positive number of seconds")
         if len(data) < n_frames * nch:
-            raise RigError(f"{path}: the MOTION section has {len(data)} values for {n_frames} frames of {nch} "
-                           f"channels (is the file cut short?)")
-        motion = np.array(data[: n_frames * nch], dtype=np.float64).reshape(n_frames, nch)
+            raise _frame_error(path, tokens_lines, i + 2, n_frames, nch) or RigError(
+                f"{path}: the MOTION section has {len(data)} values for {n_frames} frames of {nch} channels (is the "
+                "file cut short?)")
+        try:
+            motion = np.array(data[: n_frames * nch], dtype=np.float64).reshape(n_frames, nch)
+        except ValueError:
+            raise _frame_error(path, tokens_lines, i + 2, n_frames, nch) or RigError(
+                f"{path}: a motion value is not a number") from None
     except (ValueError, IndexError) as exc:
         raise RigError(f"{path}: not a readable BVH file ({exc})") from None
     sites = np.array(list(end_sites.values())).reshape(-1, 3)
@@ -143,6 +148,37 @@ def read_bvh(path: str | os.PathLike) -> BvhClip:
             v = float(arr[wrong][0])
             raise RigError(f"{path}: {what} is {v:g}: not finite, or beyond the {bound:g} a BVH file may hold")
     return BvhClip(names, np.array(parents), np.array(offsets), channels, end_sites, motion, frame_time, path)
+
+
+def _frame_error(path: str, lines: list[str], first: int, n_frames: int, nch: int) -> RigError | None:
+    """The first frame line (one frame a line, as BVH files are written) that is not ``nch`` numbers,
+    as a one-line error naming its line and what is wrong; None when every line is well formed."""
+    frame = 0
+    for k in range(first, len(lines)):
+        vals = lines[k].split()
+        if not vals:
+            continue
+        frame += 1
+        if frame > n_frames:
+            return None
+        bad = next((v for v in vals if not _is_number(v)), None)
+        if bad is not None:
+            hint = ""
+            if "," in bad:
+                hint = " (commas? BVH numbers are separated by spaces and written with a decimal point)"
+            return RigError(f"{path}:{k + 1}: frame {frame}: {bad!r} is not a number{hint}")
+        if len(vals) != nch:
+            return RigError(f"{path}:{k + 1}: frame {frame} has {len(vals)} values, the hierarchy's channels need "
+                            f"{nch}")
+    return None
+
+
+def _is_number(v: str) -> bool:
+    try:
+        float(v)
+    except ValueError:
+        return False
+    return True
 
 
 def _axis_quat(axis: str, ang: np.ndarray) -> np.ndarray:
