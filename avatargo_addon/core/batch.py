@@ -252,13 +252,14 @@ def far_warnings(res: dict[str, np.ndarray], mode: str = "exact") -> list[str]:
     if not far:
         return []
     names = ", ".join(f"{n.replace('_', ' ')} {cm:.0f} cm" for n, cm in far)
-    if mode == "fixed":
-        return [(f"the avatar does not follow its devices ({names} from them on average): --offsets fixed (the "
-                 "paper's baseline) puts each joint where a generic body's would be, not where this person's is; "
-                 "--offsets exact captures the person's")]
-    return [(f"the avatar does not follow its devices ({names} from them on average): the T-pose or the capture "
-             "was taken at the wrong moment (--tpose-at, --capture-at), the bone map names the wrong bones, or the "
-             "avatar's limbs are too short for the person's reach")]
+    cause = (
+        "--offsets fixed (the paper's baseline) puts each joint where a generic body's would be, not where this "
+        "person's is; --offsets exact captures the person's"
+        if mode == "fixed"
+        else "the T-pose or the capture was taken at the wrong moment (--tpose-at, --capture-at), the bone map names "
+        "the wrong bones, or the avatar's limbs are too short for the person's reach"
+    )
+    return [f"the avatar does not follow its devices ({names} from them on average): {cause}"]
 
 
 #: a device sampled less often than this is not being tracked in real time: its log's ``t`` is
