@@ -17,6 +17,7 @@ if its worker dies; logs, rigs and outputs must be on a path every node sees.
 from __future__ import annotations
 
 import argparse
+import atexit
 import csv
 import glob
 import io
@@ -24,6 +25,7 @@ import json
 import multiprocessing as mp
 import os
 import shlex
+import shutil
 import sys
 import tempfile
 import time
@@ -141,7 +143,13 @@ def complete(task: Task) -> bool:
 
 # --- in a worker ---------------------------------------------------------------------------------
 
-_WORKER: dict = {"startup_s": None, "rigs": {}, "dir": None}
+_WORKER: dict = {"startup_s": None, "rigs": {}, "dir": None, "scratch": None}
+
+
+def _init_worker(scratch: str | None) -> None:
+    """A pool worker keeps its rig cache under the run's ``scratch`` folder (removed by the parent
+    when the pool is done, even when a worker was killed)."""
+    _WORKER["scratch"] = scratch
 
 
 def run_task(task: Task) -> dict:
@@ -176,6 +184,37 @@ def run_task(task: Task) -> dict:
     return row
 
 
+def _worker_dir(scratch: str | None) -> str:
+    """This worker's folder for its rig cache: in the pool's ``scratch`` folder (the parent removes
+    it), else (a Ray worker) in the temporary folder, named by its pid. It is removed when the
+    process exits, and a folder left by a worker that was killed (Ray ends its workers so) is
+    removed by the next worker that starts there."""
+    prefix = f"avatargo-worker-{os.getpid()}-"
+    path = tempfile.mkdtemp(prefix=prefix, dir=scratch)
+    atexit.register(shutil.rmtree, path, True)
+    if scratch is None:
+        base = os.path.dirname(path)
+        for old in glob.glob(os.path.join(glob.escape(base), "avatargo-worker-*-*")):
+            pid = os.path.basename(old).split("-")[2]
+            if pid.isdigit() and not _alive(int(pid)):
+                shutil.rmtree(old, ignore_errors=True)
+    return path
+
+
+def _alive(pid: int) -> bool:
+    """Whether a process ``pid`` exists (one of another user's counts; on Windows, where
+    ``os.kill`` would end it, every one does)."""
+    if os.name == "nt":
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OSError):
+        return True
+    return True
+
+
 def _open_rig(path: str, rigio, armature: str | None = None):
     """The rig's armature (``armature`` by name, else the one with most bones), its scene opened from
     this worker's saved copy (imported into it the first time)."""
@@ -185,7 +224,7 @@ def _open_rig(path: str, rigio, armature: str | None = None):
     key = (path, armature)
     if key not in cache:
         if _WORKER["dir"] is None:
-            _WORKER["dir"] = tempfile.mkdtemp(prefix="avatargo-worker-")
+            _WORKER["dir"] = _worker_dir(_WORKER["scratch"])
         rigio.reset_scene()
         rigio.import_rig(path, armature)
         saved = os.path.join(_WORKER["dir"], f"rig{len(cache)}.blend")
@@ -234,31 +273,36 @@ def run_pool(tasks: list[Task], workers: int, progress: Progress) -> list[dict]:
     tries = dict.fromkeys(range(len(tasks)), 0)
     pending = list(range(len(tasks)))
     ctx = mp.get_context("spawn")
-    while pending:
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-            futures = {pool.submit(run_task, tasks[i]): i for i in pending}
-            pending = []
-            broken = False
-            todo = set(futures)
-            while todo:
-                done, todo = wait(todo, return_when=FIRST_COMPLETED)
-                for f in done:
-                    i = futures[f]
-                    try:
-                        rows[i] = f.result()
-                        progress.update(rows[i])
-                    except BrokenProcessPool:
-                        broken = True
-                        tries[i] += 1
-                        if tries[i] <= 1:
-                            pending.append(i)
-                        else:
-                            rows[i] = {"log": tasks[i].log, "rig": tasks[i].rig, "output": tasks[i].out,
-                                       "status": "failed", "error": "its worker process died twice"}
-                            progress.update(rows[i])
-            if broken:
-                continue
+    with tempfile.TemporaryDirectory(prefix="avatargo-batch-", ignore_cleanup_errors=True) as scratch:
+        while pending:
+            pending = _pool_round(tasks, pending, workers, ctx, scratch, rows, tries, progress)
     return [rows[i] for i in range(len(tasks))]
+
+
+def _pool_round(tasks: list[Task], pending: list[int], workers: int, ctx, scratch: str, rows: dict[int, dict],
+                tries: dict[int, int], progress: Progress) -> list[int]:
+    """One pool over the ``pending`` tasks, their rows into ``rows``: the tasks to run again on a
+    new pool (those whose worker died, once), or none."""
+    again: list[int] = []
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_init_worker,
+                             initargs=(scratch,)) as pool:
+        futures = {pool.submit(run_task, tasks[i]): i for i in pending}
+        todo = set(futures)
+        while todo:
+            done, todo = wait(todo, return_when=FIRST_COMPLETED)
+            for f in done:
+                i = futures[f]
+                try:
+                    rows[i] = f.result()
+                except BrokenProcessPool:
+                    tries[i] += 1
+                    if tries[i] <= 1:
+                        again.append(i)
+                        continue
+                    rows[i] = {"log": tasks[i].log, "rig": tasks[i].rig, "output": tasks[i].out,
+                               "status": "failed", "error": "its worker process died twice"}
+                progress.update(rows[i])
+    return again
 
 
 def run_ray(tasks: list[Task], address: str, progress: Progress) -> list[dict]:

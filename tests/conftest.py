@@ -15,10 +15,11 @@ RIGS = {name: os.path.join(SAMPLE_RIGS, f"mh_{name}.fbx") for name in ("mixamo",
 NON_HUMANOID = [os.path.join(DATA, "animation_with_skeleton.fbx"), os.path.join(DATA, "huesitos.fbx")]
 
 
-def run_cli(*args: str, cwd: str | None = None) -> subprocess.CompletedProcess:
-    """Run ``python -m avatargo_addon ARGS`` as a user would; capture output."""
+def run_cli(*args: str, cwd: str | None = None, env: dict | None = None) -> subprocess.CompletedProcess:
+    """Run ``python -m avatargo_addon ARGS`` as a user would (``env``: variables set on top of
+    this process'); capture output."""
     return subprocess.run([sys.executable, "-m", "avatargo_addon", *args], capture_output=True, text=True,
-                          cwd=cwd or ROOT, timeout=600, check=False)
+                          cwd=cwd or ROOT, timeout=600, check=False, env={**os.environ, **(env or {})})
 
 
 @pytest.fixture(scope="session")

@@ -48,12 +48,13 @@ def _keys(path):
 @pytest.fixture(scope="module")
 def pool_run(tmp_path_factory, logs):
     out = tmp_path_factory.mktemp("batch_pool")
-    r = run_cli("batch", RIGS["mixamo"], str(logs), "-o", str(out), "--workers", "2")
-    return r, out
+    scratch = tmp_path_factory.mktemp("batch_tmp")  # the run's temporary folder, to see what it leaves
+    r = run_cli("batch", RIGS["mixamo"], str(logs), "-o", str(out), "--workers", "2", env={"TMPDIR": str(scratch)})
+    return r, out, scratch
 
 
 def test_a_folder_of_logs_on_two_workers_one_broken(pool_run):
-    r, out = pool_run
+    r, out, scratch = pool_run
     assert r.returncode == 1, r.stderr  # some failed: the others are done
     rows = _summary(out)
     assert {k: v["status"] for k, v in rows.items()} == {"broken.csv": "failed", **{f"take{i}.csv": "ok"
@@ -69,10 +70,11 @@ def test_a_folder_of_logs_on_two_workers_one_broken(pool_run):
     assert "done," in r.stderr and "logs/min" in r.stderr  # the progress line
     data = json.load(open(out / "batch_summary.json"))
     assert len(data) == 5 and all("total_s" in row for row in data)
+    assert os.listdir(scratch) == []  # the workers' rig caches are gone with the run
 
 
 def test_resume_skips_what_is_complete_and_redoes_what_is_not(tmp_path, logs, pool_run):
-    _, first = pool_run
+    _, first, _ = pool_run
     out = tmp_path / "out"
     shutil.copytree(first, out)
     os.unlink(out / "take2.report.json")  # an interrupted task: its output without its report
@@ -157,7 +159,7 @@ def ray_cluster(tmp_path_factory):
 
 
 def test_ray_runs_the_same_tasks_to_the_same_keys(tmp_path, logs, pool_run, ray_cluster):
-    _, pool_out = pool_run
+    _, pool_out, _ = pool_run
     out = tmp_path / "ray"
     r = run_cli("batch", RIGS["mixamo"], str(logs), "-o", str(out), "--cluster", ray_cluster)
     assert r.returncode == 1, r.stderr
@@ -188,7 +190,7 @@ def test_a_cluster_refusing_the_token_is_one_line(tmp_path, logs, ray_cluster):
 def test_a_private_cluster_for_the_run(tmp_path, logs, pool_run):
     """``--cluster local``: Ray starts a cluster for the run (and its token: here in a home of the
     test's own) and stops it after; the take is the pool's, bit for bit."""
-    _, pool_out = pool_run
+    _, pool_out, _ = pool_run
     out = tmp_path / "local"
     env = {**os.environ, "HOME": str(tmp_path), "RAY_USAGE_STATS_ENABLED": "0"}
     env.pop("RAY_AUTH_TOKEN", None)
@@ -230,3 +232,22 @@ def test_a_ray_worker_killed_mid_run_is_retried(tmp_path, logs, ray_cluster):
     rows = _summary(out)
     assert all(r["status"] == "ok" for r in rows.values()) and len(rows) == 10
     assert "10 retargeted, 0 failed" in stdout
+
+
+def test_a_killed_workers_rig_cache_is_removed_by_the_next(tmp_path, monkeypatch):
+    """Ray ends its workers without running their exit handlers: the folder a killed worker leaves
+    is removed by the next worker that starts, and a live worker's is kept."""
+    import tempfile
+
+    from avatargo_addon import batchrun
+
+    done = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True,
+                          check=True)
+    dead = tmp_path / f"avatargo-worker-{done.stdout.strip()}-x1"
+    live = tmp_path / f"avatargo-worker-{os.getppid()}-x2"
+    for d in (dead, live):
+        d.mkdir()
+        (d / "rig0.blend").write_bytes(b"BLENDER")
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    mine = batchrun._worker_dir(None)
+    assert sorted(os.listdir(tmp_path)) == sorted([live.name, os.path.basename(mine)])
