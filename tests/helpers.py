@@ -103,3 +103,38 @@ def mocap_path(where: str, tmp_dir: str | None = None) -> str:
         assert tmp_dir is not None, "an SMPL-named copy needs a directory"
         return smpl_named(src, os.path.join(tmp_dir, "smpl_" + os.path.basename(src)))
     return os.path.join(os.path.dirname(os.path.dirname(os.path.abspath(__file__))), where)
+
+
+def z_up_bvh(src: str, dst: str) -> None:
+    """``src`` (a BVH clip written Y up) written Z up, as some exporters write them: every offset
+    and position turned by (x, y, z) -> (x, -z, y), and each joint's turns about Z renamed turns
+    about -Y, about Y turns about Z (the same motion). For rotation channels and a root with
+    its three position channels in X Y Z order."""
+    out, chans, motion = [], [], False
+    for ln in open(src).read().splitlines():
+        s = ln.strip()
+        if motion and s and not s.startswith(("Frames", "Frame Time")):
+            v, res, k = [float(x) for x in s.split()], [], 0
+            while k < len(chans):
+                if chans[k] == "Xposition":
+                    res += [v[k], -v[k + 2], v[k + 1]]
+                    k += 3
+                    continue
+                res.append(-v[k] if chans[k] == "Zrotation" else v[k])
+                k += 1
+            out.append(" ".join(f"{x:.6f}" for x in res))
+            continue
+        if s.startswith("OFFSET"):
+            x, y, z = map(float, s.split()[1:])
+            ln = ln[:ln.index("OFFSET")] + f"OFFSET {x:.6f} {-z:.6f} {y:.6f}"
+        elif s.startswith("CHANNELS"):
+            parts = s.split()
+            chans += parts[2:]
+            renamed = [{"Zrotation": "Yrotation", "Yrotation": "Zrotation"}.get(c, c) for c in parts[2:]]
+            ln = ln[:ln.index("CHANNELS")] + " ".join(["CHANNELS", parts[1], *renamed])
+        elif s == "MOTION":
+            motion = True
+        out.append(ln)
+    with open(dst, "w") as fh:
+        fh.write("\n".join(out) + "\n")
+

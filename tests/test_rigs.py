@@ -1,9 +1,11 @@
 """Rig import through Blender's importers (FBX, glTF, BVH, .blend) and the computed T-pose."""
 import json
+import os
 
 import numpy as np
 import pytest
 from conftest import CMU_CLIP, RIGS, run_cli
+from helpers import z_up_bvh
 
 
 def load(path):
@@ -293,3 +295,32 @@ def test_a_vrm_declaration_that_cannot_be_read_is_left_aside(tmp_path):
         p.write_bytes(raw)
         assert vrm_humanoid(str(p)) == {}
     assert vrm_humanoid(str(tmp_path / "missing.vrm")) == {}
+
+
+def test_a_clip_written_z_up_is_read_standing(tmp_path):
+    """A BVH clip written Z up (as some exporters write it) is the same clip: the synthesiser makes
+    the same log from it as from the Y-up original, and as a rig Blender's importer is told so,
+    putting every joint where the Y-up import does; a Y-up clip is not taken for one."""
+    from avatargo_addon.blender import rigio
+    from avatargo_addon.blender.retarget import joint_world_positions
+    from avatargo_addon.core.bvh import read_bvh
+
+    (tmp_path / "z").mkdir()
+    z_up = str(tmp_path / "z" / os.path.basename(CMU_CLIP))  # the same name: the logs name their clip
+    z_up_bvh(CMU_CLIP, z_up)
+    assert read_bvh(z_up).up == "Z" and read_bvh(CMU_CLIP).up == "Y"
+    logs = []
+    for k, clip in enumerate((CMU_CLIP, z_up)):
+        out = tmp_path / f"{k}.csv"
+        r = run_cli("synth", clip, "-o", str(out), "--seconds", "4")
+        assert r.returncode == 0, r.stderr
+        logs.append(out.read_text())
+    assert logs[0] == logs[1]
+    frames = [1, 500, 1400]
+    got = []
+    for clip in (CMU_CLIP, z_up):
+        rigio.reset_scene()
+        arm = rigio.import_rig(clip)
+        got.append(joint_world_positions(arm, [b.name for b in arm.data.bones], frames))
+    assert np.abs(got[0] - got[1]).max() < 1e-4
+    assert 1.4 < got[1][0, :, 2].max() < 1.9  # standing: the head a person's height above the floor

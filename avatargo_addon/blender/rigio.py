@@ -82,6 +82,8 @@ def import_rig(path: str, armature: str | None = None) -> bpy.types.Object:
                     use_fps_scale=False,
                     update_scene_fps=False,
                     update_scene_duration=False,
+                    # a clip written Z up (read_bvh tells) is already in Blender's axes
+                    **({"axis_forward": "Y", "axis_up": "Z"} if clip.up == "Z" else {}),
                 )
             else:
                 res = bpy.ops.wm.open_mainfile(filepath=path, load_ui=False)

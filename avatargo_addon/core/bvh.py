@@ -3,6 +3,8 @@
 Used by the synthesiser to turn mocap into device trajectories; Blender's own BVH importer is used
 for rigs. Both give the same joint positions (a test checks it). Output is in Blender space (the
 BVH Y-up axes converted as ``(x, y, z) -> (x, -z, y)``, the same change of basis as SteamVR's).
+A clip written Z up (its rest skeleton and its motion both stand along the file's Z) is read as
+the same clip written Y up (:func:`_z_up_to_y_up`), so everything after reading sees Y up.
 """
 from __future__ import annotations
 
@@ -36,6 +38,7 @@ class BvhClip:
     motion: np.ndarray  # (F, C)
     frame_time: float
     path: str = ""
+    up: str = "Y"  # the file's up axis: "Z" for a clip written Z up (read as Y up: see read_bvh)
 
     @property
     def n_frames(self) -> int:
@@ -147,7 +150,55 @@ def read_bvh(path: str | os.PathLike) -> BvhClip:
         if wrong.any():
             v = float(arr[wrong][0])
             raise RigError(f"{path}: {what} is {v:g}: not finite, or beyond the {bound:g} a BVH file may hold")
-    return BvhClip(names, np.array(parents), np.array(offsets), channels, end_sites, motion, frame_time, path)
+    clip = BvhClip(names, np.array(parents), np.array(offsets), channels, end_sites, motion, frame_time, path)
+    return _z_up_to_y_up(clip) if _stands_along_z(clip) else clip
+
+
+#: how much of the root-to-head direction (averaged over the rest and over the frames) must lie along
+#: the file's Z, against less along its Y, for a clip to count as written Z up
+Z_UP_SHARE = 0.5
+
+
+def _stands_along_z(clip: BvhClip) -> bool:
+    """Whether the clip was written Z up: the root-to-head direction (the first joint named like a
+    head) lies mostly along the file's +Z both at rest and on average over its frames (up to 200 of
+    them). Both are asked, so that a Y-up clip of someone lying down is kept as it is, and so is a
+    Z-up rest whose motion turns the body Y up (some exporters do)."""
+    head = next((j for j, n in enumerate(clip.names) if "head" in n.lower()), None)
+    if head is None or head == 0:
+        return False
+    rest, _ = rest_positions(clip)
+    d_rest = rest[head] - rest[0]
+    n = float(np.linalg.norm(d_rest))
+    if n <= 0 or d_rest[2] / n <= Z_UP_SHARE or d_rest[2] <= abs(d_rest[1]):
+        return False
+    frames = np.unique(np.linspace(0, clip.n_frames - 1, min(clip.n_frames, 200)).astype(np.int64))
+    lq, rt = local_rotations(clip, frames)
+    wp, _ = _fk_file(clip, lq, rt)
+    d = wp[:, head] - wp[:, 0]
+    d = (d / np.maximum(np.linalg.norm(d, axis=-1, keepdims=True), 1e-12)).mean(axis=0)
+    return bool(d[2] > Z_UP_SHARE and d[2] > abs(d[1]))
+
+
+#: a Z-up file's axes as Y-up ones, (x, y, z) -> (x, z, -y); its channels: a turn about Z is one
+#: about Y, one about Y is one about -Z, a Y position is a -Z one and a Z position a Y one
+_Z_TO_Y_AXES = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+_Z_TO_Y_CHANNEL = {"x": ("X", 1.0), "y": ("Z", -1.0), "z": ("Y", 1.0)}
+
+
+def _z_up_to_y_up(clip: BvhClip) -> BvhClip:
+    """The Z-up clip written Y up: the same motion, every offset and channel in the turned axes."""
+    chans, sign = [], []
+    for chs in clip.channels:
+        row = []
+        for ch in chs:
+            axis, sg = _Z_TO_Y_CHANNEL[ch[0].lower()]
+            row.append(axis + ch[1:].lower())
+            sign.append(sg)
+        chans.append(row)
+    return BvhClip(clip.names, clip.parents, clip.offsets @ _Z_TO_Y_AXES.T, chans,
+                   {j: e @ _Z_TO_Y_AXES.T for j, e in clip.end_sites.items()}, clip.motion * np.array(sign),
+                   clip.frame_time, clip.path, up="Z")
 
 
 def _frame_error(path: str, lines: list[str], first: int, n_frames: int, nch: int) -> RigError | None:
@@ -216,6 +267,13 @@ def local_rotations(clip: BvhClip, frames: np.ndarray | None = None) -> tuple[np
 
 def fk_world(clip: BvhClip, local_q: np.ndarray, root_t: np.ndarray, unit: float) -> tuple[np.ndarray, np.ndarray]:
     """World joint positions (F, J, 3) metres and orientations (F, J, 4), in Blender space."""
+    wp, wq = _fk_file(clip, local_q, root_t)
+    cq = rq.qfrommat(C)
+    return (wp @ C.T) * unit, rq.qmul(rq.qmul(cq, wq), rq.qconj(cq))
+
+
+def _fk_file(clip: BvhClip, local_q: np.ndarray, root_t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World joint positions (F, J, 3) and orientations (F, J, 4) in file units and file axes."""
     F, J = local_q.shape[:2]
     wq = np.empty_like(local_q)
     wp = np.empty((F, J, 3))
@@ -228,8 +286,7 @@ def fk_world(clip: BvhClip, local_q: np.ndarray, root_t: np.ndarray, unit: float
         else:
             wq[:, j] = rq.qmul(wq[:, p], local_q[:, j])
             wp[:, j] = wp[:, p] + rq.qrot(wq[:, p], off)
-    cq = rq.qfrommat(C)
-    return (wp @ C.T) * unit, rq.qmul(rq.qmul(cq, wq), rq.qconj(cq))
+    return wp, wq
 
 
 def rest_positions(clip: BvhClip) -> tuple[np.ndarray, dict[int, np.ndarray]]:
