@@ -386,15 +386,16 @@ def test_a_realistic_walk_in_lands_within_the_documented_bound(cmu_clip, realist
 #: Most of it is constant: with each wrist's mean through the take (25 and 34 degrees from the
 #: skeleton's rest, which is the synthesiser's T-pose) taken out of the clip, the elbows are 38 mm.
 #: Getting up from lying on the back (not one of the issue's clips: a guard on the knees, whose cue
-#: from the foot's forward alone fails there, see KNEE_FROM_LATERAL): knees 42 mm (max 167), 80
-#: (max 744) from the foot's forward alone; MPJPE 14.6.
+#: from the foot's forward alone fails there, see KNEE_FROM_LATERAL): knees 38.6 mm (max 127), 42
+#: (max 167) with the hips' forward projected square to the leg instead of swung with it, 80 (max
+#: 744) from the foot's forward alone; MPJPE 14.2.
 JOINT_BOUNDS = [
     ("sample_rigs/mocap/cmu_01_01.bvh", 15.0, 40.0, 15.0),
     ("sample_rigs/mocap/cmu_01_03.bvh", 20.0, 40.0, 15.0),
     ("smpl:sample_rigs/mocap/cmu_01_01.bvh", 15.0, 40.0, 15.0),  # the same clip under SMPL's names
     ("tests/data/boxing_toes.bvh", 65.0, 40.0, 20.0),
     (DEEPMIMIC + "run", 40.0, 40.0, 10.0),
-    (DEEPMIMIC + "getup_faceup", 45.0, 55.0, 20.0),
+    (DEEPMIMIC + "getup_faceup", 45.0, 40.0, 20.0),
 ]
 
 

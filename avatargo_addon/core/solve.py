@@ -41,7 +41,11 @@ CLAVICLE_MAX_RAD = math.radians(CLAVICLE_MAX_DEG)
 #: the elbows' bend direction in the mannequin's body frame: (forward, up) components, normalised
 ELBOW_POLE = (-0.5, -0.85)
 #: the pole of each limb is a blend of the end's (foot, hand) pole and the reference's (hips, chest)
-KNEE_POLE_WEIGHTS = (0.75, 0.25)  # knees: 0.75 along the foot, 0.25 along the hips
+#: knees: 0.75 along the foot, 0.25 along the hips' forward swung with the leg (:func:`_swung`;
+#: measured, perfect walk-in, knees mean over eighteen clips (CMU's two, boxing, DeepMimic's
+#: fifteen): 25.5 mm projecting the forward square to the line, 24.6 swinging it; 25.0 / 25.3 at
+#: 0.65 / 0.85 along the foot (their worst clip 50 / 45 mm, against 44)
+KNEE_POLE_WEIGHTS = (0.75, 0.25)
 #: the foot's cue for its knee: this share from its lateral axis (the knee bends square to it, as
 #: a hinge parallel to the ankle's), the rest from its forward. The forward alone fails when the
 #: toes point along the hip-ankle line (a pointed foot, lying on the back, crawling, kneeling), the
@@ -76,6 +80,7 @@ class Limb:
     l2: float
     device: int
     xl0: np.ndarray  # (3,) unit lower segment direction (m to e)
+    d0: np.ndarray  # (3,) unit direction from a to e
     f0u: np.ndarray  # (4,) the upper segment's IK frame (x along it, y the bend) in the mannequin
     f0l: np.ndarray  # (4,) the lower segment's IK frame
     pole0: np.ndarray  # (3,) unit bend direction in the mannequin
@@ -304,6 +309,7 @@ def _limbs(rig: Rig, ref_pos: np.ndarray, fwd0: np.ndarray) -> list[Limb]:
                 pole0 /= np.linalg.norm(pole0)
             xu = ref_pos[m] - ref_pos[a]
             xl = ref_pos[e] - ref_pos[m]
+            d0 = (xu + xl) / max(float(np.linalg.norm(xu + xl)), 1e-12)
             fu = rq.basis_to_quat(xu, pole0)
             nz = rq.qrot(fu, np.array([0.0, 0.0, 1.0]))
             fl = rq.basis_to_quat(xl, rq.cross(nz, xl / np.linalg.norm(xl)))
@@ -318,6 +324,7 @@ def _limbs(rig: Rig, ref_pos: np.ndarray, fwd0: np.ndarray) -> list[Limb]:
                     float(np.linalg.norm(xl)),
                     DEVICE_ROLES.index(dev),
                     xl / np.linalg.norm(xl),
+                    d0,
                     fu,
                     fl,
                     pole0,
@@ -359,9 +366,10 @@ def _limb_arrays(
     upper and lower segments in the mannequin with their turned and twist twins (:func:`_turned_frames`);
     ``pole0`` the mannequin's bend directions and ``xl0`` its unit lower segments (4, 3);
     ``w_end``, ``w_ref`` (4, 1) the pole's blend of the end's and the reference's (hips for legs,
-    chest for arms: ``ref_is_chest`` (4, 1)); ``pole_alt`` (4, 2, 3) the reference pole and the
-    fallback used when the pole lies along the limb; ``twist`` (4, 1) the forearm's share of the
-    hand's twist; ``ref_rot_end_c`` (4, 4) the end bones' conjugated mannequin orientations;
+    chest for arms: ``ref_is_chest`` (4, 1)); ``pole_alt`` (4, 3, 3) the reference pole, the
+    fallback used when the pole lies along the limb and the limb's own direction (root to end);
+    ``twist`` (4, 1) the forearm's share of the hand's twist; ``ref_rot_end_c`` (4, 4) the end
+    bones' conjugated mannequin orientations;
     ``shrug`` the arms whose clavicle turns with the arm (their limb index, FK row, delta slot,
     parent's delta slot and segment lengths ``l1``, ``l2_col``); ``l2_col`` (4, 1) the lower
     lengths as a column, ``end_vecs`` (4, 2, 3) the mannequin's pole and lower segment carried by the
@@ -393,7 +401,7 @@ def _limb_arrays(
         "w_end": w_end,
         "w_ref": w_ref,
         "ref_is_chest": ~is_leg[:, None],
-        "pole_alt": np.stack((pole0, alt), axis=1),
+        "pole_alt": np.stack((pole0, alt, np.array([lb.d0 for lb in limbs])), axis=1),
         "end_vecs": np.stack((pole0, xl0), axis=1),
         "is_arm": ~is_leg[:, None],
         "lateral_inv": lateral_inv,
@@ -698,6 +706,17 @@ def _limb_reach(a, l1, l2, t):
     return dhat, dc, cos_a, out
 
 
+def _swung(p, u, v):
+    """``p`` turned by the shortest turn from the unit ``u`` to the unit ``v`` (..., 3): a knee's
+    neutral bend, the hips' forward carried by the leg's swing from its rest direction ``u`` (as
+    the hips carry it) to the hip-ankle line ``v``. Projecting the forward square to the line
+    instead tilts the bend as the thigh rises (a high step, a squat, lying with the knees up).
+    Bounded where ``v`` is opposite ``u`` (a leg straight up), where the turn is not defined."""
+    w = rq.cross(u, v)
+    wp = rq.cross(w, p)
+    return p + wp + rq.cross(w, wp) / np.maximum(1.0 + rq.dot(u, v), 1e-3)
+
+
 def _limb_bend(dhat, pole, alt_pole):
     """The unit bend direction square to ``dhat``: ``pole``'s part square to it, or ``alt_pole``'s
     where the pole lies along the limb."""
@@ -756,10 +775,16 @@ def _solve_limbs_one(setup: SolverSetup, D: np.ndarray, pos: np.ndarray, pj: np.
             sin_f = min(l1 * math.sqrt(1.0 - cos_a * cos_a) / l2, 1.0)
             pole = [sin_f * (hd * dhat[i] - h[i]) + ELBOW_FROM_HAND_BIAS * pole[i] for i in range(3)]
         else:  # the knee's from the foot's forward and its lateral axis, the rotated lower segment x
-            # pole (a rotation keeps cross products), weights in knee_w
+            # pole (a rotation keeps cross products), and the hips' forward swung with the leg
+            # (_swung), weights in knee_w
             x = rq.cross_py(rq.cross_py(e[k][1], e[k][0]), dhat)
+            u = rq.qrot_py(d_ref, c["pole_alt"][k][2])
+            w = rq.cross_py(u, dhat)
+            wp = rq.cross_py(w, r0)
+            wwp = rq.cross_py(w, wp)
+            inv = 1.0 / max(1.0 + rq.dot_py(u, dhat), 1e-3)
             wf, wx, wr = c["knee_w"][k]
-            pole = [wf * e[k][0][i] + wx * x[i] + wr * r0[i] for i in range(3)]
+            pole = [wf * e[k][0][i] + wx * x[i] + wr * (r0[i] + wp[i] + inv * wwp[i]) for i in range(3)]
         pd = rq.dot_py(pole, dhat)  # the bend (_limb_bend)
         perp = [pole[i] - pd * dhat[i] for i in range(3)]
         pn = math.sqrt(rq.dot_py(perp, perp))
@@ -824,7 +849,7 @@ def _solve_limbs(setup: SolverSetup, D: np.ndarray, pos: np.ndarray, pj: np.ndar
         a = a.copy()
         a[:, k] = ps + rq.qrot(q_sh, v)
     d_ref = np.where(L["ref_is_chest"], d_chest[:, None, :], d_hips[:, None, :])  # (F, 4, 4)
-    r_both = rq.qrot(d_ref[:, :, None, :], L["pole_alt"])  # (F, 4, 2, 3)
+    r_both = rq.qrot(d_ref[:, :, None, :], L["pole_alt"])  # (F, 4, 3, 3)
     pole = L["w_end"] * e_both[:, :, 0] + L["w_ref"] * r_both[:, :, 0]
     # an elbow's swivel is the one that bends the wrist least: of the elbows on the circle the
     # shoulder, the wrist target and the arm's lengths allow, the one whose forearm is closest to the
@@ -840,7 +865,7 @@ def _solve_limbs(setup: SolverSetup, D: np.ndarray, pos: np.ndarray, pj: np.ndar
     # a knee bends as the foot says: along its forward and square to its lateral axis (KNEE_FROM_LATERAL)
     hinge = rq.cross(e_both[:, :, 1], e_both[:, :, 0]) * L["lateral_inv"][:, None]
     foot = (1.0 - KNEE_FROM_LATERAL) * e_both[:, :, 0] + KNEE_FROM_LATERAL * rq.cross(hinge, dhat)
-    knee = L["w_end"] * foot + L["w_ref"] * r_both[:, :, 0]
+    knee = L["w_end"] * foot + L["w_ref"] * _swung(r_both[:, :, 0], r_both[:, :, 2], dhat)
     pole = np.where(L["is_arm"], sin_f * away + ELBOW_FROM_HAND_BIAS * pole, knee)
     perp = _limb_bend(dhat, pole, r_both[:, :, 1])
     # each segment's frame is the limb plane's (x to the target, y the bend, z their normal) turned
