@@ -5,6 +5,7 @@ into, the way a user sees it (the report's ``mannequin``)."""
 import ast
 import json
 import os
+import re
 
 import numpy as np
 import pytest
@@ -159,6 +160,28 @@ def test_a_clip_with_smpl_names_is_a_performer_and_an_avatar(tmp_path):
     assert report["mapping"]["convention"] != "structure"
     for eff in ("left_wrist", "right_wrist", "left_ankle", "right_ankle"):
         assert report["residual_cm"][eff]["mean"] < 0.1, (eff, report["residual_cm"])
+
+
+@pytest.mark.parametrize("prefix", ["mixamorig:", "Skeleton1_"], ids=["a namespace", "a prefix every joint shares"])
+def test_a_clip_whose_names_carry_a_namespace_or_a_prefix_is_the_same_performer(tmp_path, prefix):
+    """Exporters put a namespace (Mixamo's) or a skeleton's name (a capture system's) before every
+    joint's: the synthesiser finds its six joints under them and writes the same log, sample for
+    sample, with the devices' truth naming the prefixed joints."""
+    text = open(CMU_CLIP).read()
+    (tmp_path / "p").mkdir()
+    named = tmp_path / "p" / os.path.basename(CMU_CLIP)  # the same name: the log names its clip
+    named.write_text(re.sub(r"\b(ROOT|JOINT) (\S+)", lambda m: f"{m.group(1)} {prefix}{m.group(2)}", text))
+    logs = []
+    for k, clip in enumerate((CMU_CLIP, str(named))):
+        out = tmp_path / f"{k}.csv"
+        r = run_cli("synth", clip, "-o", str(out), "--seconds", "3")
+        assert r.returncode == 0, r.stderr
+        logs.append(read_log(out))
+    assert list(logs[0].devices) == list(logs[1].devices)
+    for a, b in zip(logs[0].devices.values(), logs[1].devices.values()):
+        assert a.role == b.role and np.array_equal(a.t, b.t) and np.array_equal(a.p, b.p) and np.array_equal(a.q, b.q)
+    joints = sorted(joint for _, joint, _, _ in truth_offsets(logs[1]).values())
+    assert joints == sorted(prefix + j for j in ("Head", "Hips", "LeftFoot", "LeftHand", "RightFoot", "RightHand"))
 
 
 def _scaled_bvh(src: str, out: str, factor: float) -> str:

@@ -53,16 +53,37 @@ T_PRESS1, T_WALK0, T_WALK1, T_PRESS2, T_BLEND0, T_BLEND1 = 1.5, 2.5, 5.5, 6.5, 7
 PRESS_S = 0.25  # how long the trigger stays down
 
 #: the clip joints that carry the devices, by role: the first name the clip has (MotionBuilder/CMU,
-#: Biovision, SMPL's BVH exports, Unreal's, Bandai Namco's dataset). The upper arm and thigh are
-#: the wrist's and ankle's grandparents. (SMPL's L_Hand and L_Foot lie beyond the wrist and ankle.)
+#: Biovision, SMPL's BVH exports, Unreal's, Bandai Namco's dataset, 3ds Max Biped's, Daz's, ASF/AMC
+#: conversions'), as written or without a namespace or a prefix every joint shares
+#: (:func:`_role_names`). The upper arm and thigh are the wrist's and ankle's grandparents. (SMPL's
+#: L_Hand and L_Foot lie beyond the wrist and ankle; ASF's lhand likewise, its lwrist is the wrist.)
 ROLE_JOINTS = {
     "head": ("Head", "head"),
-    "waist": ("Hips", "hips", "Pelvis", "pelvis"),
-    "left_hand": ("LeftHand", "LeftWrist", "L_Wrist", "left_wrist", "hand_l", "Hand_L"),
-    "right_hand": ("RightHand", "RightWrist", "R_Wrist", "right_wrist", "hand_r", "Hand_R"),
-    "left_foot": ("LeftFoot", "LeftAnkle", "L_Ankle", "left_ankle", "foot_l", "Foot_L"),
-    "right_foot": ("RightFoot", "RightAnkle", "R_Ankle", "right_ankle", "foot_r", "Foot_R"),
+    "waist": ("Hips", "hips", "Pelvis", "pelvis", "hip", "root"),
+    "left_hand": ("LeftHand", "LeftWrist", "L_Wrist", "left_wrist", "hand_l", "Hand_L", "L Hand", "lHand", "lwrist"),
+    "right_hand": ("RightHand", "RightWrist", "R_Wrist", "right_wrist", "hand_r", "Hand_R", "R Hand", "rHand",
+                   "rwrist"),
+    "left_foot": ("LeftFoot", "LeftAnkle", "L_Ankle", "left_ankle", "foot_l", "Foot_L", "L Foot", "lFoot", "lfoot"),
+    "right_foot": ("RightFoot", "RightAnkle", "R_Ankle", "right_ankle", "foot_r", "Foot_R", "R Foot", "rFoot",
+                   "rfoot"),
 }
+#: what may end a prefix every joint's name shares (``Bip01 ``, ``Character1_``, ``Skeleton.``)
+_PREFIX_ENDS = ("_", " ", ".", "|")
+
+
+def _role_names(names: list[str]) -> list[list[str]]:
+    """The clip's joint names as :data:`ROLE_JOINTS` may know them, in order of trust: as written;
+    without a namespace (``mixamorig:Hips``); and without, besides, a prefix every joint but the
+    root shares, cut at a separator (``Bip01 L Hand`` under a root ``Bip01``)."""
+    bare = [n.rsplit(":", 1)[-1] for n in names]
+    rest = bare[1:] or bare
+    common = min(rest, key=len)
+    for n in rest:  # the characters every name begins with
+        while not n.startswith(common):
+            common = common[:-1]
+    cut = max((common.rfind(c) for c in _PREFIX_ENDS), default=-1) + 1
+    short = [n[cut:] if n.startswith(common[:cut]) else n for n in bare] if cut else bare
+    return [list(names), bare, short]
 
 #: The eye point (SteamVR's head pose is the point between the eyes): level with the middle of the
 #: head segment, from the head joint (the top of the neck, near the ear canal) to the crown (the
@@ -134,12 +155,18 @@ class Performer:
     def of(cls, clip: BvhClip, unit: float | None = None) -> Performer:
         unit_name, unit_v = guess_unit(clip) if unit is None else (
             next((n for n, v in UNIT_CANDIDATES if v == unit), "given"), float(unit))
-        joint = {}
-        for role, names in ROLE_JOINTS.items():
-            found = [n for n in names if n in clip.names]
-            if not found:
+        joint: dict[str, int] = {}
+        for known in _role_names(clip.names):  # the first reading that names every role
+            found = {role: next((known.index(n) for n in names if n in known), -1)
+                     for role, names in ROLE_JOINTS.items()}
+            if not joint or sum(v >= 0 for v in found.values()) > sum(v >= 0 for v in joint.values()):
+                joint = found
+            if min(found.values()) >= 0:
+                break
+        for role, j in joint.items():
+            if j < 0:
+                names = ROLE_JOINTS[role]
                 raise RigError(f"{clip.path or 'clip'}: no joint named {' or '.join(names)} (the {role}'s)")
-            joint[role] = clip.names.index(found[0])
         par = clip.parents
 
         def grand(j: int) -> int:
