@@ -407,8 +407,8 @@ def _vmc_latency_rows(rig_path: str) -> list[tuple[str, str, str]]:
             what += ", woken by each datagram (avatargo live)" if wake else ", on a timer (the panel)"
             extra = f"the moment solved {st['behind_ms_median']:.1f} ms behind the newest sample (median)"
             s = driver.session
-            if predict and errs and s.calib is not None and s.body_setup is not None and src._offset is not None:
-                times = np.array([t for t, _ in errs]) + log.t0 - src._offset
+            if predict and errs and s.calib is not None and s.body_setup is not None and src.clock_offset is not None:
+                times = np.array([t for t, _ in errs]) + log.t0 - src.clock_offset
                 P, Q, _ = sample_devices(log, s.calib, times)
                 ref = solve(s.body_setup, P, Q).pos
                 idx = [s.rig.idx(b) for b in ("hips", "head", "left_hand", "right_hand", "left_foot", "right_foot")]

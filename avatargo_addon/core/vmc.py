@@ -246,6 +246,11 @@ class VMCSource(Source):
         v = [x for x in self.trigger.values() if not math.isnan(x)]
         return max(v) if v else math.nan
 
+    @property
+    def clock_offset(self) -> float | None:
+        """Source time less the sender's time (seconds): None before the first timed message."""
+        return self._offset
+
     def _sender_time(self, ts: float, t_arr: float) -> float:
         """A sender time on this source's clock (shifted at the first one and at a restart)."""
         if self._offset is None or ts < self._last_sender_t - RESTART_S or abs(ts + self._offset - t_arr) > 5.0:
