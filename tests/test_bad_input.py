@@ -165,6 +165,60 @@ def test_an_ignored_press_before_the_capture_is_in_the_report(cmu_log_path, tmp_
     assert any("was ignored" in w for w in json.loads(rep.read_text())["warnings"])
 
 
+def test_a_finger_resting_on_the_trigger_about_the_threshold_is_one_press(cmu_log_path, tmp_path):
+    """The T-pose press made as a slow squeeze held about the threshold for 1.2 s (the value crossing
+    0.5 every 80 ms, by a finger or the trigger's noise): one press, not a new one each time it
+    rises again after the debounce; the capture is the second press, as without the wobble."""
+    rep = {}
+    for name, wobble in (("plain", False), ("wobble", True)):
+        log = read_log(cmu_log_path)
+        right = next(x for x in log.devices.values() if x.role == "right_hand")
+        trig = right.trigger.copy()
+        if wobble:
+            held = (right.t >= T_PRESS1) & (right.t < T_PRESS1 + 1.2)
+            trig[held] = 0.5 + 0.08 * np.cos(2 * np.pi * 6.0 * (right.t[held] - T_PRESS1))
+        right.trigger = trig
+        p = tmp_path / f"{name}.csv"
+        write_log(p, log)
+        out = tmp_path / f"{name}.json"
+        r = run_cli("retarget", RIGS["cmu"], str(p), "-o", str(tmp_path / f"{name}.bvh"), "--report", str(out), "-q",
+                    "--no-fingers")
+        assert r.returncode == 0, r.stderr
+        assert "ignored" not in r.stderr
+        rep[name] = json.loads(out.read_text())["calibration"]
+    assert rep["wobble"]["t_tpose"] == rep["plain"]["t_tpose"]
+    assert rep["wobble"]["t_capture"] == rep["plain"]["t_capture"]
+    assert abs(rep["wobble"]["t_capture"] - T_PRESS2) < 0.05
+
+
+def test_the_live_press_rule_is_the_logs_on_a_wobbling_trigger(cmu_log_path):
+    """The live session's detector, fed the samples as they arrive (a few at a time), finds the
+    presses the log's reader finds, on a trigger held about the threshold and one bouncing."""
+    from avatargo_addon.core.presses import PressDetector, find_presses
+
+    log = read_log(cmu_log_path)
+    ctrls = log.by_class("controller")
+    rng = np.random.default_rng(5)
+    for c in ctrls:
+        trig = c.trigger.copy()
+        held = (c.t >= T_PRESS1) & (c.t < T_PRESS1 + 1.2)
+        trig[held] = 0.5 + 0.08 * np.cos(2 * np.pi * 6.0 * (c.t[held] - T_PRESS1))
+        late = c.t > T_PRESS2 + 2.0  # a bouncing trigger: presses at random, some too close to count
+        trig[late] = (rng.random(late.sum()) < 0.02).astype(float)
+        c.trigger = trig
+    want = find_presses(log)
+    assert len(want.used) > 3 and want.ignored
+    t = np.concatenate([c.t for c in ctrls])
+    dev = np.concatenate([np.full(c.t.size, k) for k, c in enumerate(ctrls)])
+    trig = np.concatenate([c.trigger for c in ctrls])
+    order = np.argsort(t, kind="stable")
+    det = PressDetector()
+    for k in range(0, order.size, 7):
+        sel = order[k:k + 7]
+        det.feed(t[sel], dev[sel], trig[sel], np.ones(len(ctrls), dtype=bool))
+    assert det.found.used == want.used and det.found.ignored == want.ignored
+
+
 @pytest.mark.parametrize("kind", ["gzip", "zip", "latin-1"])
 def test_a_compressed_or_non_utf8_log_says_what_it_is(cmu_log_path, tmp_path, kind):
     """A log kept compressed (an hour's take is large) is named as such, with what to do; text

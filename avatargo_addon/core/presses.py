@@ -1,7 +1,9 @@
 """Trigger presses, the Walk-In-Avatar's two signals (no bpy): one rule for logs and live sessions.
 
 A press is a controller's trigger rising through :data:`PRESS_THRESHOLD` (a sample without a
-trigger value is not pressed). A press less than :data:`PRESS_DEBOUNCE_S` after the last one that
+trigger value is not pressed); it is let go when the trigger falls below :data:`RELEASE_THRESHOLD`,
+so a finger resting on the trigger about the threshold, or its noise there, is one press however
+long it lasts, not one per crossing. A press less than :data:`PRESS_DEBOUNCE_S` after the last one that
 counted, on any controller, is ignored: a double click, a trigger that bounces about the threshold,
 or both triggers pulled together for one step. The debounce is the shortest that rejects a double
 click: desktop systems take two clicks up to 500 ms apart as one double click (Windows' default
@@ -19,6 +21,9 @@ import numpy as np
 from .logio import TrackerLog
 
 PRESS_THRESHOLD = 0.5
+#: the trigger must fall below this before it can press again (hysteresis: a real trigger's value
+#: jitters by a few hundredths at rest and wherever a finger holds it)
+RELEASE_THRESHOLD = 0.35
 PRESS_DEBOUNCE_S = 0.5
 #: presses this close to the counted one are the same press (both triggers pulled at once): not reported
 SIMULTANEOUS_S = 0.05
@@ -52,12 +57,18 @@ class Presses:
 def find_presses(log: TrackerLog, threshold: float = PRESS_THRESHOLD) -> Presses:
     """The presses in a recorded log (see the module docstring)."""
     times: list[float] = []
+    release = min(RELEASE_THRESHOLD, threshold)
     for d in log.by_class("controller"):
-        if d.trigger is None:
+        if d.trigger is None or d.trigger.size == 0:
             continue
-        tr = np.nan_to_num(d.trigger, nan=0.0) >= threshold
-        prev = np.concatenate(([False], tr[:-1]))
-        times.extend(float(x) for x in d.t[tr & ~prev])
+        v = np.nan_to_num(d.trigger, nan=0.0)
+        # down from a sample at the threshold until one below the release; between them as before
+        state = np.where(v >= threshold, 1, np.where(v < release, 0, -1))
+        last = np.where(state >= 0, np.arange(v.size), -1)
+        np.maximum.accumulate(last, out=last)
+        down = (last >= 0) & (state[np.maximum(last, 0)] == 1)
+        prev = np.concatenate(([False], down[:-1]))
+        times.extend(float(x) for x in d.t[down & ~prev])
     out = Presses()
     for t in sorted(times):
         out.add(t)
@@ -82,14 +93,15 @@ class PressDetector:
             more = is_controller.shape[0] - self._down.shape[0]
             self._down = np.concatenate((self._down, np.zeros(more, dtype=bool)))
         ctrl = is_controller[dev]
-        down = ctrl & (trigger >= PRESS_THRESHOLD)  # NaN (no trigger) is not pressed
-        if not down.any() and not self._down.any():
-            return []
+        if not (ctrl & (trigger >= PRESS_THRESHOLD)).any() and not self._down.any():
+            return []  # nothing down and nothing pressing: nothing can change
         new = []
         for k in np.nonzero(ctrl)[0]:
             d = int(dev[k])
-            if down[k] and not self._down[d] and self.found.add(float(t[k])):
+            v = float(trigger[k])  # NaN (no trigger) is not pressed, and lets go
+            down = v >= PRESS_THRESHOLD or (bool(self._down[d]) and v >= RELEASE_THRESHOLD)
+            if down and not self._down[d] and self.found.add(float(t[k])):
                 new.append(float(t[k]))
-            self._down[d] = bool(down[k])
+            self._down[d] = down
         return new
 
