@@ -138,3 +138,24 @@ def z_up_bvh(src: str, dst: str) -> None:
     with open(dst, "w") as fh:
         fh.write("\n".join(out) + "\n")
 
+
+def under_reference_root(src: str, dst: str) -> None:
+    """``src`` (a BVH clip) with a still ``Reference`` root above its own, as MotionBuilder's
+    exports have it: the clip's root becomes a joint, its position channels moving it under the
+    still root (three rotation channels, all zero)."""
+    out, motion = [], False
+    for ln in open(src).read().splitlines():
+        s = ln.strip()
+        if s.startswith("ROOT"):
+            out += ["ROOT Reference", "{", "\tOFFSET 0.000000 0.000000 0.000000",
+                    "\tCHANNELS 3 Zrotation Xrotation Yrotation", ln.replace("ROOT", "JOINT", 1)]
+            continue
+        if s == "MOTION":
+            out.append("}")
+            motion = True
+        elif motion and s and not s.startswith(("Frames", "Frame Time")):
+            ln = "0.000000 0.000000 0.000000 " + s
+        out.append(ln)
+    with open(dst, "w") as fh:
+        fh.write("\n".join(out) + "\n")
+

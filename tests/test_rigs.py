@@ -5,7 +5,7 @@ import os
 import numpy as np
 import pytest
 from conftest import CMU_CLIP, RIGS, run_cli
-from helpers import z_up_bvh
+from helpers import under_reference_root, z_up_bvh
 
 
 def load(path):
@@ -159,11 +159,13 @@ def test_an_armature_object_with_rotation_and_centimetre_scale_gives_the_same_mo
     assert np.abs(runs["cm"][1] - runs["plain"][1]).max() < 1e-3
 
 
-@pytest.mark.parametrize("root_offset", [None, "12.5 20.0 -7.25"], ids=["as CMU ships it", "root OFFSET not zero"])
-def test_our_bvh_reader_agrees_with_blenders_bvh_importer(cmu_clip, root_offset, tmp_path):
+@pytest.mark.parametrize(("root_offset", "reference"), [(None, False), ("12.5 20.0 -7.25", False), (None, True)],
+                         ids=["as CMU ships it", "root OFFSET not zero", "hips under a still Reference root"])
+def test_our_bvh_reader_agrees_with_blenders_bvh_importer(cmu_clip, root_offset, reference, tmp_path):
     """The synthesiser's forward kinematics and Blender's importer put every joint at the same place,
     also when the root's OFFSET is not zero (its position channels then still give its place: a
-    reader adding the two puts the performer a metre up in the air)."""
+    reader adding the two puts the performer a metre up in the air), and when the hips, with their
+    position channels, hang under a still root (a reader moving the root alone never moves them)."""
     import bpy
 
     from avatargo_addon.blender import rigio
@@ -181,6 +183,11 @@ def test_our_bvh_reader_agrees_with_blenders_bvh_importer(cmu_clip, root_offset,
             fh.write(text[:first] + "OFFSET " + root_offset + text[end:])
         clip = read_bvh(path)
         assert np.allclose(clip.offsets[0], [float(x) for x in root_offset.split()])
+    if reference:
+        path = str(tmp_path / "reference_root.bvh")
+        under_reference_root(CMU_CLIP, path)
+        clip = read_bvh(path)
+        assert clip.names[:2] == ["Reference", "Hips"] and clip.movers == [0, 1]
     rigio.reset_scene()
     unit = guess_unit(cmu_clip)[1]
     bpy.ops.import_anim.bvh(filepath=path, global_scale=unit, rotate_mode="NATIVE", use_fps_scale=False)
@@ -297,30 +304,32 @@ def test_a_vrm_declaration_that_cannot_be_read_is_left_aside(tmp_path):
     assert vrm_humanoid(str(tmp_path / "missing.vrm")) == {}
 
 
-def test_a_clip_written_z_up_is_read_standing(tmp_path):
-    """A BVH clip written Z up (as some exporters write it) is the same clip: the synthesiser makes
-    the same log from it as from the Y-up original, and as a rig Blender's importer is told so,
-    putting every joint where the Y-up import does; a Y-up clip is not taken for one."""
+@pytest.mark.parametrize("layout", ["z_up", "reference_root"])
+def test_a_clip_as_other_exporters_write_it_is_the_same_clip(tmp_path, layout):
+    """A BVH clip written Z up, or with its hips under a still ``Reference`` root (as some exporters
+    write them) is the same clip: the synthesiser makes the same log from it as from the original,
+    byte for byte, and as a rig Blender's importer (told Z up for the first) puts every joint where
+    it puts the original's; the original is not taken for a Z-up clip."""
     from avatargo_addon.blender import rigio
     from avatargo_addon.blender.retarget import joint_world_positions
     from avatargo_addon.core.bvh import read_bvh
 
-    (tmp_path / "z").mkdir()
-    z_up = str(tmp_path / "z" / os.path.basename(CMU_CLIP))  # the same name: the logs name their clip
-    z_up_bvh(CMU_CLIP, z_up)
-    assert read_bvh(z_up).up == "Z" and read_bvh(CMU_CLIP).up == "Y"
+    (tmp_path / "v").mkdir()
+    other = str(tmp_path / "v" / os.path.basename(CMU_CLIP))  # the same name: the logs name their clip
+    (z_up_bvh if layout == "z_up" else under_reference_root)(CMU_CLIP, other)
+    assert read_bvh(other).up == ("Z" if layout == "z_up" else "Y") and read_bvh(CMU_CLIP).up == "Y"
     logs = []
-    for k, clip in enumerate((CMU_CLIP, z_up)):
+    for k, clip in enumerate((CMU_CLIP, other)):
         out = tmp_path / f"{k}.csv"
         r = run_cli("synth", clip, "-o", str(out), "--seconds", "4")
         assert r.returncode == 0, r.stderr
         logs.append(out.read_text())
     assert logs[0] == logs[1]
     frames = [1, 500, 1400]
+    bones = read_bvh(CMU_CLIP).names
     got = []
-    for clip in (CMU_CLIP, z_up):
+    for clip in (CMU_CLIP, other):
         rigio.reset_scene()
-        arm = rigio.import_rig(clip)
-        got.append(joint_world_positions(arm, [b.name for b in arm.data.bones], frames))
+        got.append(joint_world_positions(rigio.import_rig(clip), bones, frames))
     assert np.abs(got[0] - got[1]).max() < 1e-4
     assert 1.4 < got[1][0, :, 2].max() < 1.9  # standing: the head a person's height above the floor

@@ -44,6 +44,14 @@ class BvhClip:
     def n_frames(self) -> int:
         return int(self.motion.shape[0])
 
+    @property
+    def movers(self) -> list[int]:
+        """The joints whose place the motion gives: the root, then every joint with a position
+        channel (the hips under a still ``Reference`` root, as MotionBuilder exports them; every
+        joint, in some exports). Their translations are :func:`local_rotations`' second array."""
+        return [0] + [j for j, chs in enumerate(self.channels)
+                      if j > 0 and any(c[1:].lower() == "position" for c in chs)]
+
 
 def read_bvh(path: str | os.PathLike) -> BvhClip:
     path = os.fspath(path)
@@ -238,17 +246,18 @@ def _axis_quat(axis: str, ang: np.ndarray) -> np.ndarray:
 
 
 def local_rotations(clip: BvhClip, frames: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Per-joint local rotations (F, J, 4) in file axes, and the root's translation (F, 3) from its
-    OFFSET, in file units. A position channel gives the root's place itself, not a shift from its
-    OFFSET, as Blender's importer reads it (and most readers do): the OFFSET counts only on an axis
-    the root has no position channel for. (Position channels on other joints are not read: their
-    OFFSET is used.)"""
+    """Per-joint local rotations (F, J, 4) in file axes, and the translations (F, M, 3) from their
+    OFFSETs of the :attr:`BvhClip.movers` (the root first), in file units. A position channel gives
+    its joint's place in its parent's frame itself, not a shift from its OFFSET, as Blender's
+    importer reads it (and most readers do): the OFFSET counts only on an axis the joint has no
+    position channel for."""
     m = clip.motion if frames is None else clip.motion[frames]
     F = m.shape[0]
     J = len(clip.names)
     q = np.zeros((F, J, 4))
     q[..., 0] = 1.0
-    root_t = np.zeros((F, 3))
+    slot = {j: k for k, j in enumerate(clip.movers)}
+    root_t = np.zeros((F, len(slot), 3))
     col = 0
     for j, chs in enumerate(clip.channels):
         r = np.tile(np.array([1.0, 0, 0, 0]), (F, 1))
@@ -258,9 +267,9 @@ def local_rotations(clip: BvhClip, frames: np.ndarray | None = None) -> tuple[np
             kind = ch[1:].lower()
             if kind == "rotation":
                 r = rq.qmul(r, _axis_quat(ch[0].upper(), np.radians(v)))
-            elif kind == "position" and j == 0:
+            elif kind == "position":
                 axis = "XYZ".index(ch[0].upper())
-                root_t[:, axis] = v - clip.offsets[0][axis]
+                root_t[:, slot[j], axis] = v - clip.offsets[j][axis]
         q[:, j] = r
     return q, root_t
 
@@ -273,16 +282,18 @@ def fk_world(clip: BvhClip, local_q: np.ndarray, root_t: np.ndarray, unit: float
 
 
 def _fk_file(clip: BvhClip, local_q: np.ndarray, root_t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """World joint positions (F, J, 3) and orientations (F, J, 4) in file units and file axes."""
+    """World joint positions (F, J, 3) and orientations (F, J, 4) in file units and file axes, from
+    :func:`local_rotations`' two arrays."""
     F, J = local_q.shape[:2]
     wq = np.empty_like(local_q)
     wp = np.empty((F, J, 3))
+    slot = {j: k for k, j in enumerate(clip.movers)}
     for j in range(J):
         p = clip.parents[j]
-        off = clip.offsets[j]
+        off = clip.offsets[j] + root_t[:, slot[j]] if j in slot else clip.offsets[j]
         if p < 0:
             wq[:, j] = local_q[:, j]
-            wp[:, j] = off + root_t
+            wp[:, j] = off
         else:
             wq[:, j] = rq.qmul(wq[:, p], local_q[:, j])
             wp[:, j] = wp[:, p] + rq.qrot(wq[:, p], off)

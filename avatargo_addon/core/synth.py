@@ -145,7 +145,7 @@ class Performer:
     unit: float
     unit_name: str
     joint: dict[str, int]  # role -> clip joint
-    rt_tpose: np.ndarray  # root translation of the standing T-pose (file units)
+    rt_tpose: np.ndarray  # (M, 3) the movers' translations in the standing T-pose (file units; see local_rotations)
     tpose: np.ndarray  # (J, 3) T-pose joint positions, Blender space, metres
     forward: np.ndarray
     right: np.ndarray
@@ -192,8 +192,8 @@ class Performer:
         feet = [joint["left_foot"], joint["right_foot"]]
         ankle_h = float(np.percentile(wp[:, feet, 2].min(axis=1), 10))
         lift = ankle_h - rest[feet, 2].min()
-        rt_tpose = np.zeros(3)
-        rt_tpose[1] = lift / unit_v  # file axes: Y up
+        rt_tpose = np.zeros((len(clip.movers), 3))
+        rt_tpose[0, 1] = lift / unit_v  # the root's, file axes: Y up
         tpose = rest + np.array([0.0, 0.0, lift])
         h = joint["head"]
         top = (ends[h] @ C.T) * unit_v + np.array([0.0, 0.0, lift]) if h in ends else tpose[h] + HEAD_TOP_M * _UP
@@ -339,7 +339,7 @@ def _clip_frames(clip: BvhClip, lq: np.ndarray, rt: np.ndarray, tc: np.ndarray) 
     i0 = np.clip(np.floor(fidx).astype(int), 0, clip.n_frames - 1)
     i1 = np.clip(i0 + 1, 0, clip.n_frames - 1)
     a = np.clip(fidx - i0, 0.0, 1.0)[:, None]
-    return rq.qslerp(lq[i0], lq[i1], np.broadcast_to(a, lq[i0].shape[:2])), rt[i0] + a * (rt[i1] - rt[i0])
+    return rq.qslerp(lq[i0], lq[i1], np.broadcast_to(a, lq[i0].shape[:2])), rt[i0] + a[..., None] * (rt[i1] - rt[i0])
 
 
 def synthesize(
@@ -400,7 +400,7 @@ def synthesize(
     def timeline(times: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         n = times.size
         lq = np.broadcast_to(ident, (n, J, 4)).copy()
-        rt = np.broadcast_to(pf.rt_tpose, (n, 3)).copy()
+        rt = np.broadcast_to(pf.rt_tpose, (n, *pf.rt_tpose.shape)).copy()
         yaw = np.zeros(n)
         spot = np.broadcast_to(hips_t, (n, 2)).copy()  # where the hips are (world xy)
         dz = np.zeros(n)
@@ -432,7 +432,7 @@ def synthesize(
             bb = b[:, None]
             lq_from = np.broadcast_to(lq_fit, lqc.shape)
             lq[post] = rq.qslerp(lq_from, lqc, np.broadcast_to(bb, lqc.shape[:2]))
-            rt[post] = pf.rt_tpose + bb * (rtc - pf.rt_tpose)
+            rt[post] = pf.rt_tpose + bb[..., None] * (rtc - pf.rt_tpose)
             dyaw = np.angle(np.exp(1j * (yaw_m - fit.yaw)))
             yaw[post] = fit.yaw + b * dyaw
             spot[post] = np.nan  # placed by the translation below
