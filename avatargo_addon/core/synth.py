@@ -7,8 +7,8 @@ and the tables of device roles and controller shapes. The performer is the mocap
 - its T-pose is the BVH rest pose (CMU and Biovision clips are authored in a T-pose), standing with
   its ankles as high as they are when it stands in the clip (the clip's floor is z = 0);
 - the joints that carry the six devices come from the clip's joint names (:data:`ROLE_JOINTS`:
-  MotionBuilder/CMU, Biovision, SMPL, Unreal and Bandai Namco names); its right from its hips, its
-  forward from its right;
+  MotionBuilder/CMU, Biovision, SMPL, Unreal, Bandai Namco, Biped, Daz and ASF names, also under a
+  namespace or a prefix every joint shares); its right from its hips, its forward from its right;
 - its eye point from its head (:data:`EYE_ALONG`);
 - its devices are mounted with seeded, realistic offsets: the HMD at the eye point with a fit error
   (``hmd_fit_mm``), controllers held in a power grip, trackers on the lower back and the insteps.
