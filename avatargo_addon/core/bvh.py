@@ -52,6 +52,11 @@ class BvhClip:
         return [0] + [j for j, chs in enumerate(self.channels)
                       if j > 0 and any(c[1:].lower() == "position" for c in chs)]
 
+    @property
+    def mover_slots(self) -> dict[int, int]:
+        """Each of the :attr:`movers`' row in their translations."""
+        return {j: k for k, j in enumerate(self.movers)}
+
 
 def read_bvh(path: str | os.PathLike) -> BvhClip:
     path = os.fspath(path)
@@ -256,8 +261,8 @@ def local_rotations(clip: BvhClip, frames: np.ndarray | None = None) -> tuple[np
     J = len(clip.names)
     q = np.zeros((F, J, 4))
     q[..., 0] = 1.0
-    slot = {j: k for k, j in enumerate(clip.movers)}
-    root_t = np.zeros((F, len(slot), 3))
+    slot = clip.mover_slots
+    move_t = np.zeros((F, len(slot), 3))
     col = 0
     for j, chs in enumerate(clip.channels):
         r = np.tile(np.array([1.0, 0, 0, 0]), (F, 1))
@@ -269,28 +274,29 @@ def local_rotations(clip: BvhClip, frames: np.ndarray | None = None) -> tuple[np
                 r = rq.qmul(r, _axis_quat(ch[0].upper(), np.radians(v)))
             elif kind == "position":
                 axis = "XYZ".index(ch[0].upper())
-                root_t[:, slot[j], axis] = v - clip.offsets[j][axis]
+                move_t[:, slot[j], axis] = v - clip.offsets[j][axis]
         q[:, j] = r
-    return q, root_t
+    return q, move_t
 
 
-def fk_world(clip: BvhClip, local_q: np.ndarray, root_t: np.ndarray, unit: float) -> tuple[np.ndarray, np.ndarray]:
-    """World joint positions (F, J, 3) metres and orientations (F, J, 4), in Blender space."""
-    wp, wq = _fk_file(clip, local_q, root_t)
+def fk_world(clip: BvhClip, local_q: np.ndarray, move_t: np.ndarray, unit: float) -> tuple[np.ndarray, np.ndarray]:
+    """World joint positions (F, J, 3) metres and orientations (F, J, 4), in Blender space, from
+    :func:`local_rotations`' two arrays."""
+    wp, wq = _fk_file(clip, local_q, move_t)
     cq = rq.qfrommat(C)
     return (wp @ C.T) * unit, rq.qmul(rq.qmul(cq, wq), rq.qconj(cq))
 
 
-def _fk_file(clip: BvhClip, local_q: np.ndarray, root_t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _fk_file(clip: BvhClip, local_q: np.ndarray, move_t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """World joint positions (F, J, 3) and orientations (F, J, 4) in file units and file axes, from
     :func:`local_rotations`' two arrays."""
     F, J = local_q.shape[:2]
     wq = np.empty_like(local_q)
     wp = np.empty((F, J, 3))
-    slot = {j: k for k, j in enumerate(clip.movers)}
+    slot = clip.mover_slots
     for j in range(J):
         p = clip.parents[j]
-        off = clip.offsets[j] + root_t[:, slot[j]] if j in slot else clip.offsets[j]
+        off = clip.offsets[j] + move_t[:, slot[j]] if j in slot else clip.offsets[j]
         if p < 0:
             wq[:, j] = local_q[:, j]
             wp[:, j] = off
