@@ -155,14 +155,10 @@ class Performer:
     def of(cls, clip: BvhClip, unit: float | None = None) -> Performer:
         unit_name, unit_v = guess_unit(clip) if unit is None else (
             next((n for n, v in UNIT_CANDIDATES if v == unit), "given"), float(unit))
-        joint: dict[str, int] = {}
-        for known in _role_names(clip.names):  # the first reading that names every role
-            found = {role: next((known.index(n) for n in names if n in known), -1)
-                     for role, names in ROLE_JOINTS.items()}
-            if not joint or sum(v >= 0 for v in found.values()) > sum(v >= 0 for v in joint.values()):
-                joint = found
-            if min(found.values()) >= 0:
-                break
+        readings = [{role: next((known.index(n) for n in names if n in known), -1)
+                     for role, names in ROLE_JOINTS.items()} for known in _role_names(clip.names)]
+        # the first reading that names the most roles (every one, when any does)
+        joint = max(readings, key=lambda found: sum(j >= 0 for j in found.values()))
         for role, j in joint.items():
             if j < 0:
                 names = ROLE_JOINTS[role]
