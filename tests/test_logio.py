@@ -92,6 +92,9 @@ BAD = {
                      ":3: class 'TrackedDeviceClass_TrackingReference' is a base station's: leave them out"),
     "unknown_role": (HEADER + "0,A,hmd,nose,0,0,0,1,0,0,0,1,,\n", ":3: unknown role 'nose'"),
     "short_row": (HEADER + "0,A,hmd,,0,0,0,1,0\n", ":3: expected 14 fields, got 9"),
+    # a copy or a recording that stopped part way through its last row
+    "cut_short": (HEADER + "0,A,hmd,,0,0,0,1,0,0,0,1,,\n0.1,A,hmd,,0,0.0",
+                  ":4: expected 14 fields, got 6 (the file's last line, which ends part way: is the file cut short?)"),
     "trigger_range": (HEADER + "0,A,controller,,0,0,0,1,0,0,0,1,1.5,\n", ":3: column 'trigger': 1.5 is outside 0..1"),
     "header_only": (HEADER, "no samples after the header"),
     # one row too long and the next too short: the totals agree, the lines do not
@@ -112,6 +115,8 @@ def test_bad_input_is_named_with_file_and_line(tmp_path, case):
     assert msg.startswith(path), msg
     assert expect in msg, msg
     assert "\n" not in msg
+    if case != "cut_short":
+        assert "cut short" not in msg, msg
 
 
 ROWS = ["0.0,A,hmd,,0,1.6,0,1,0,0,0,1,,", "0.1,A,hmd,,0.5,1.6,0,0.7071068,0,0.7071068,0,0,,",

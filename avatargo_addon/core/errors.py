@@ -17,6 +17,8 @@ class AvatarGoError(Exception):
 class LogFormatError(AvatarGoError):
     """A tracker log that cannot be read: the message names the file and line."""
 
+    line: int | None = None  #: the file line the message names, where it names one
+
 
 class CalibrationError(AvatarGoError):
     """Roles, scale or offsets cannot be determined from the log."""

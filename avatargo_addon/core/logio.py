@@ -130,7 +130,31 @@ def _column_names(names: list[str]) -> list[str]:
 
 def _fail(path: str, line: int | None, msg: str) -> LogFormatError:
     where = f"{path}:{line}" if line else path
-    return LogFormatError(f"{where}: {msg}")
+    err = LogFormatError(f"{where}: {msg}")
+    err.line = line
+    return err
+
+
+def _cut_short(path: str, exc: LogFormatError, text: str | None) -> LogFormatError:
+    """``exc``, saying so when its line is the file's last and the file ends inside it (no line
+    end): a copy or a recording that stopped part way."""
+    line = exc.line
+    if not line:
+        return exc
+    if text is None:
+        try:
+            with open(path, "rb") as fh:
+                raw = fh.read()
+        except OSError:
+            return exc
+        ends_mid_row, lines = not raw.endswith((b"\n", b"\r")), raw.count(b"\n") + 1
+    else:
+        ends_mid_row, lines = not text.endswith("\n"), text.count("\n") + 1
+    if not (ends_mid_row and line == lines):
+        return exc
+    err = LogFormatError(f"{exc} (the file's last line, which ends part way: is the file cut short?)")
+    err.line = line
+    return err
 
 
 def _parse_float_column(path: str, name: str, col: list[str], lines: np.ndarray, optional: bool) -> np.ndarray:
@@ -201,9 +225,13 @@ def read_log(path: str | os.PathLike, require_full_set: bool = False, workers: i
     try:
         return _read_log(path, require_full_set, verify_fields=False, workers=workers, decoded=once)
     except LogFormatError:
-        # the fast path counts fields per line only when the total is off; a bad line can hide
-        # behind another one, so on any error read again, checking every line, for the right message
+        pass
+    # the fast path counts fields per line only when the total is off; a bad line can hide
+    # behind another one, so on any error read again, checking every line, for the right message
+    try:
         return _read_log(path, require_full_set, verify_fields=True, decoded=once)
+    except LogFormatError as exc:
+        raise _cut_short(path, exc, None if once is None else once[0]) from None
 
 
 def _rereadable(path: str) -> bool:
