@@ -163,12 +163,14 @@ def test_a_bone_map_names_a_hands_fingers(tmp_path, cmu_log_path):
 
 
 def _damaged(kind: str, tmp_path) -> str:
-    """A rig file as a user may have one: half downloaded, saved as ASCII FBX, not what it says."""
+    """A rig file as a user may have one: half downloaded, saved as ASCII FBX, not what it says, empty."""
     if kind == "truncated.fbx":
         raw = open(RIGS["cmu"], "rb").read()
         data = raw[: len(raw) // 2]
     elif kind == "ascii.fbx":
         data = b"; FBX 7.4.0 project file\nFBXHeaderExtension:  {\n}\n"
+    elif kind.startswith("empty"):
+        data = b""
     else:
         data = b"hello"
     p = tmp_path / kind
@@ -181,6 +183,8 @@ def _damaged(kind: str, tmp_path) -> str:
     ("ascii.fbx", "ASCII FBX files are not supported"),
     ("text.blend", "Blender could not import it"),
     ("text.glb", "Blender could not import it"),
+    ("empty.fbx", "empty.fbx: the file is empty"),
+    ("empty.blend", "empty.blend: the file is empty"),
 ])
 def test_a_rig_file_blender_cannot_import_is_one_line(tmp_path, cmu_log_path, kind, expect):
     r = run_cli("retarget", _damaged(kind, tmp_path), cmu_log_path, "-o", str(tmp_path / "out.blend"))

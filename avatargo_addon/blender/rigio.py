@@ -62,6 +62,8 @@ def import_rig(path: str, armature: str | None = None) -> bpy.types.Object:
     ext = os.path.splitext(path)[1].lower()
     if ext not in RIG_EXTENSIONS:
         raise RigError(f"{path}: unsupported rig format '{ext}' (use {', '.join(RIG_EXTENSIONS)})")
+    if os.path.getsize(path) == 0:  # the FBX importer takes an empty file for ASCII FBX
+        raise RigError(f"{path}: the file is empty")
     before = set(bpy.data.objects)
     try:
         # the importers print their own tracebacks on a damaged file (a truncated FBX): the
