@@ -485,6 +485,28 @@ def test_fbx_exported_with_leaf_bones_retargets_and_keeps_its_scale(cmu_log_path
     assert np.isclose(leafy["residual_cm"]["root"]["mean"], base["residual_cm"]["root"]["mean"], atol=0.05)
 
 
+@pytest.mark.parametrize(("primary", "secondary", "leaves"), [("X", "-Y", False), ("-Z", "X", True)])
+def test_fbx_written_with_other_bone_axes_grips_as_the_rig_does(cmu_log_path, tmp_path, primary, secondary, leaves):
+    """An FBX written with X- or Z-along bones (Maya's, Unreal's conventions) and read back as
+    Blender reads by default: every bone points off its child, the fingertips sideways. The body
+    and the grip must be the rig's own: before the tips followed the finger's line, the hands
+    closed 3-4 mm further off the controller and a fingertip sank 19 mm into it."""
+    _fresh("unreal")
+    fbx = tmp_path / "axes.fbx"
+    for o in bpy.context.view_layer.objects:
+        o.select_set(True)
+    bpy.ops.export_scene.fbx(filepath=str(fbx), use_selection=True, primary_bone_axis=primary,
+                             secondary_bone_axis=secondary, add_leaf_bones=leaves, bake_anim=False)
+    base = _retarget(RIGS["unreal"], cmu_log_path, tmp_path, "base")
+    turned = _retarget(str(fbx), cmu_log_path, tmp_path, "turned")
+    _assert_blender_agrees(turned)
+    assert abs(turned["scale"] - base["scale"]) / base["scale"] < 0.005
+    for side in ("left", "right"):
+        got, want = turned["fingers"]["hands"][side], base["fingers"]["hands"][side]
+        assert got["mean_abs_sdf_mm"] <= want["mean_abs_sdf_mm"] + 0.3, (side, got, want)
+        assert got["max_penetration_mm"] <= want["max_penetration_mm"] + 0.5, (side, got, want)
+
+
 def test_live_driving_mutes_constraints_checks_blender_once_and_restores_them(cmu_log_path):
     """The live driver on a constrained rig: the constraints are muted while it drives, Blender's
     evaluation of the first pose after the capture agrees with the solve, and stop unmutes them.

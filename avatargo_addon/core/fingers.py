@@ -28,6 +28,7 @@ Two descents minimise it, both vectorised over frames, hands and fingers:
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -213,6 +214,20 @@ def _unit(v: np.ndarray) -> np.ndarray:
     return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
 
 
+#: the most a fingertip bone may point away from the finger's line before its own direction is
+#: not believed: the open hand's fingers are nearly straight, so a distal bone pointing sideways
+#: is a bone axis the importer got wrong (an FBX written with X- or Z-along bones read as Y-along)
+TIP_MAX_DEG = 45.0
+
+
+def _tip_direction(own: np.ndarray, along: np.ndarray) -> np.ndarray:
+    """The fingertip bone's direction (unit, hand frame): its own ``own``, or the finger's line
+    ``along`` (the previous segment, or the hand to the knuckle) when ``own`` turns more than
+    :data:`TIP_MAX_DEG` away from it."""
+    a = _unit(along)
+    return own if float(own @ a) >= math.cos(math.radians(TIP_MAX_DEG)) else a
+
+
 def build_hands(
     rig,
     ref_pos: np.ndarray,
@@ -279,7 +294,8 @@ def build_hands(
                 ch = chains[f]
                 heads = np.array([to_h(ref_pos[b]) for b in ch])
                 last = ch[-1]
-                tip_dir = rq.qrot(rq.qconj(qh), rq.qrot(ref_rot[last], np.array([0.0, 1.0, 0.0])))
+                tip_dir = _tip_direction(rq.qrot(rq.qconj(qh), rq.qrot(ref_rot[last], np.array([0.0, 1.0, 0.0]))),
+                                         heads[-1] - (heads[-2] if len(heads) > 1 else np.zeros(3)))
                 pts = np.vstack((heads, heads[-1] + TIP_FRACTION * length[last] * tip_dir))  # joints, tip
                 k = len(ch)
                 d = _unit(pts[1] - pts[0])
