@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import rotations as rq
-from .conventions import C
+from .conventions import C_Q, C
 from .errors import AvatarGoError, RigError
 from .skeleton import Rig
 
@@ -283,8 +283,7 @@ def fk_world(clip: BvhClip, local_q: np.ndarray, move_t: np.ndarray, unit: float
     """World joint positions (F, J, 3) metres and orientations (F, J, 4), in Blender space, from
     :func:`local_rotations`' two arrays."""
     wp, wq = _fk_file(clip, local_q, move_t)
-    cq = rq.qfrommat(C)
-    return (wp @ C.T) * unit, rq.qmul(rq.qmul(cq, wq), rq.qconj(cq))
+    return (wp @ C.T) * unit, rq.qmul(rq.qmul(C_Q, wq), rq.qconj(C_Q))
 
 
 def _fk_file(clip: BvhClip, local_q: np.ndarray, move_t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

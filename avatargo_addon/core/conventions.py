@@ -12,6 +12,8 @@ from __future__ import annotations
 import numpy as np
 
 C = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+#: ``C`` as a quaternion (w, x, y, z): a quarter turn about +X
+C_Q = np.array([np.sqrt(0.5), np.sqrt(0.5), 0.0, 0.0])
 
 #: In Blender device-local coordinates (after conversion) a device looks along +Y with +Z up.
 DEVICE_FORWARD = np.array([0.0, 1.0, 0.0])

@@ -40,7 +40,7 @@ import numpy as np
 
 from . import rotations as rq
 from .bvh import UNIT_CANDIDATES, BvhClip, fk_world, guess_unit, local_rotations, rest_positions
-from .conventions import C, blender_to_vr_pos, blender_to_vr_quat, vr_to_blender_pos
+from .conventions import C_Q, C, blender_to_vr_pos, blender_to_vr_quat, vr_to_blender_pos
 from .devices import CLASS_OF, DEVICE_ROLES
 from .errors import RigError
 from .fingers import CONTROLLERS, DEFAULT_CONTROLLER, ControllerModel
@@ -116,7 +116,6 @@ PERFECT = Misfit()
 REALISTIC = Misfit((0.01, 0.02), (1.0, 3.0))
 MISFITS = {"perfect": PERFECT, "realistic": REALISTIC}
 
-_CQ = rq.qfrommat(C)
 _UP = np.array([0.0, 0.0, 1.0])
 
 
@@ -126,7 +125,7 @@ def _unit(v: np.ndarray) -> np.ndarray:
 
 def _to_file(q: np.ndarray) -> np.ndarray:
     """A rotation in Blender axes -> the same rotation in the clip's file axes (for local rotations)."""
-    return rq.qmul(rq.qmul(rq.qconj(_CQ), q), _CQ)
+    return rq.qmul(rq.qmul(rq.qconj(C_Q), q), C_Q)
 
 
 def _yaw_q(a: np.ndarray) -> np.ndarray:
