@@ -143,14 +143,10 @@ def _cut_short(path: str, exc: LogFormatError, text: str | None) -> LogFormatErr
         return exc
     if text is None:
         try:
-            with open(path, "rb") as fh:
-                raw = fh.read()
-        except OSError:
+            text = _decoded(path)[0]  # its line ends made \n, whatever the encoding
+        except LogFormatError:
             return exc
-        ends_mid_row, lines = not raw.endswith((b"\n", b"\r")), raw.count(b"\n") + 1
-    else:
-        ends_mid_row, lines = not text.endswith("\n"), text.count("\n") + 1
-    if not (ends_mid_row and line == lines):
+    if text.endswith("\n") or line != text.count("\n") + 1:
         return exc
     err = LogFormatError(f"{exc} (the file's last line, which ends part way: is the file cut short?)")
     err.line = line
