@@ -119,6 +119,18 @@ def test_bad_input_is_named_with_file_and_line(tmp_path, case):
         assert "cut short" not in msg, msg
 
 
+@pytest.mark.parametrize("encoding", ["utf-8", "utf-16"])
+@pytest.mark.parametrize("ends", ["part way", "with a line end"])
+def test_a_short_last_row_is_called_cut_short_only_when_the_file_ends_inside_it(tmp_path, encoding, ends):
+    text = HEADER + "0,A,hmd,,0,0,0,1,0,0,0,1,,\n0.1,A,hmd,,0,0.0" + ("\n" if ends == "with a line end" else "")
+    p = tmp_path / "take.csv"
+    p.write_text(text, encoding=encoding)
+    with pytest.raises(LogFormatError) as ei:
+        read_log(str(p))
+    assert ":4: expected 14 fields, got 6" in str(ei.value)
+    assert ("is the file cut short?" in str(ei.value)) == (ends == "part way"), str(ei.value)
+
+
 ROWS = ["0.0,A,hmd,,0,1.6,0,1,0,0,0,1,,", "0.1,A,hmd,,0.5,1.6,0,0.7071068,0,0.7071068,0,0,,",
         "0.0,C,controller,left_hand,0.3,1.2,0,1,0,0,0,1,0.25,1"]
 
