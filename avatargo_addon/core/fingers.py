@@ -295,7 +295,7 @@ def build_hands(
                 heads = np.array([to_h(ref_pos[b]) for b in ch])
                 last = ch[-1]
                 tip_dir = _tip_direction(rq.qrot(rq.qconj(qh), rq.qrot(ref_rot[last], np.array([0.0, 1.0, 0.0]))),
-                                         heads[-1] - (heads[-2] if len(heads) > 1 else np.zeros(3)))
+                                         heads[-1] - heads[-2] if len(heads) > 1 else heads[-1])
                 pts = np.vstack((heads, heads[-1] + TIP_FRACTION * length[last] * tip_dir))  # joints, tip
                 k = len(ch)
                 d = _unit(pts[1] - pts[0])
