@@ -14,7 +14,7 @@ from typing import NoReturn
 
 import numpy as np
 
-from .core.batch import CURVE_MODES, SAMPLED_AFTER_FRAMES, Options
+from .core.batch import CURVE_MODES, MIN_RATE_HZ, SAMPLED_AFTER_FRAMES, Options
 from .core.bvh import guess_unit, parse_unit, read_bvh, rig_from_bvh
 from .core.calibration import MAX_EYE_HEIGHT_M, MIN_EYE_HEIGHT_M, OFFSET_MODES
 from .core.errors import AvatarGoError
@@ -291,8 +291,8 @@ def _main(args: argparse.Namespace) -> int:
                 raise AvatarGoError(f"--seed {args.seed}: must be 0 or more")
             if args.seconds is not None and not (0 < args.seconds <= 86400):
                 raise AvatarGoError(f"--seconds {args.seconds:g}: must be more than 0 (and at most a day)")
-            if not (1.0 <= args.rate <= 2000.0):
-                raise AvatarGoError(f"--rate {args.rate:g}: must be between 1 and 2000 Hz")
+            if not (MIN_RATE_HZ <= args.rate <= 2000.0):  # a log sampled slower is not tracking: retarget warns
+                raise AvatarGoError(f"--rate {args.rate:g}: must be between {MIN_RATE_HZ:g} and 2000 Hz")
             if not os.path.isdir(os.path.dirname(os.path.abspath(args.out))):
                 raise AvatarGoError(f"{args.out}: the folder does not exist")
             check_not_overwriting({"the log (-o)": args.out}, {"the clip": args.mocap, "the avatar": args.avatar})

@@ -301,20 +301,32 @@ def test_quaternions_written_w_last_are_one_line(cmu_log_path, tmp_path):
     _refused(log, tmp_path / "xyzw.csv", "are the quaternions in the columns as named, qw first?")
 
 
-def test_times_in_frames_are_warned_of(cmu_log_path, tmp_path):
-    """A log whose t counts frames (90 a second) is read as a take 90 times as long: it retargets,
-    and one warning (stderr and the report) asks whether t is in seconds; a log in seconds has none."""
+@pytest.mark.parametrize(("factor", "needle"), [(90.0, "1 apart (median), as frame numbers are"),
+                                                (1000.0, "11.11 apart (median), 90 Hz if t is in milliseconds")])
+def test_times_in_frames_or_milliseconds_are_one_line(cmu_log_path, tmp_path, factor, needle):
+    """A log whose t counts frames (or milliseconds) was read as a take 90 (1000) times as long, a
+    17 s log baked into 510,000 frames with one warning: it is refused, and the line says which."""
     log = read_log(cmu_log_path)
     for d in log.devices.values():
-        d.t = np.round(d.t * 90.0, 4)
-    p = tmp_path / "frames.csv"
+        d.t = np.round(d.t * factor, 4 if factor == 1000.0 else 0)
+    _refused(log, tmp_path / "frames.csv", f"t is not in seconds: the devices' samples are {needle}")
+
+
+def test_devices_sampled_slower_than_tracking_are_warned_of(cmu_log_path, tmp_path):
+    """A log whose devices are sampled at 9 Hz (a clock in tenths of seconds, or a recorder that
+    drops samples) retargets, and one warning (stderr and the report) asks whether t is in
+    seconds; a log in seconds has none."""
+    log = read_log(cmu_log_path)
+    for d in log.devices.values():
+        d.t = np.round(d.t * 10.0, 6)
+    p = tmp_path / "slow.csv"
     write_log(p, log)
     rep = tmp_path / "r.json"
     r = run_cli("retarget", RIGS["cmu"], str(p), "-o", str(tmp_path / "o.bvh"), "--report", str(rep), "-q",
-                "--no-fingers", "--fps", "0.5", "--tpose-at", str(T_PRESS1 * 90), "--capture-at", str(T_PRESS2 * 90))
+                "--no-fingers", "--fps", "3", "--tpose-at", str(T_PRESS1 * 10), "--capture-at", str(T_PRESS2 * 10))
     assert r.returncode == 0, r.stderr
     said = [w for w in json.loads(rep.read_text())["warnings"] if "is the log's t in seconds" in w]
-    assert len(said) == 1 and "head 1 Hz" in said[0] and r.stderr.count("is the log's t in seconds") == 1
+    assert len(said) == 1 and "head 9 Hz" in said[0] and r.stderr.count("is the log's t in seconds") == 1
     assert "not tracked for" not in r.stderr, r.stderr  # its every interval is not a device lost
     r = run_cli("retarget", RIGS["cmu"], cmu_log_path, "-o", str(tmp_path / "p.bvh"), "-q", "--no-fingers")
     assert r.returncode == 0 and "in seconds" not in r.stderr

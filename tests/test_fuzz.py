@@ -138,12 +138,13 @@ def test_the_log_reader_never_fails_inside_on_odd_values(tmp_path, values, cls):
 @FAST
 @given(values=st.lists(st.tuples(numbers, numbers, st.sampled_from(["0", "1", "", " 1", "2"]), numbers),
                        min_size=1, max_size=8),
-       stations=st.lists(st.tuples(st.integers(0, 8), numbers, st.sampled_from(
+       stations=st.lists(st.tuples(st.integers(0, 8), numbers.filter(lambda v: "," not in str(v)), st.sampled_from(
            ["TrackedDeviceClass_TrackingReference", "trackingreference", " TrackingReference", "base_station"])),
            max_size=6))
 def test_base_stations_rows_never_change_what_is_read(tmp_path, values, stations):
     """Base stations' rows, whatever their values, anywhere among the rows: the reader never fails
-    inside, and reads (or refuses) what it reads (or refuses) without them."""
+    inside, and reads (or refuses) what it reads (or refuses) without them. (A value with a comma
+    in it is two fields: a row with too many is refused whatever its class, as CSV is read first.)"""
     rows = [ROW.format(t=t, d="D1", c="tracker", x=x, v=v, tr=tr) for t, x, v, tr in values]
     mixed = rows[:]
     for at, x, cls in sorted(stations, key=lambda s: s[0], reverse=True):

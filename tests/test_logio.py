@@ -1,4 +1,6 @@
 """Tracker log format v1: exact round trip, holding invalid samples, every bad input named."""
+import re
+
 import numpy as np
 import pytest
 
@@ -367,3 +369,39 @@ def test_a_log_through_a_pipe_reads_as_the_file_and_its_errors_name_the_line(tmp
     with pytest.raises(LogFormatError) as parallel:
         _through_a_pipe(cut, lambda path: read_log(path, workers=3))
     assert f":{line}: expected 14 fields" in str(parallel.value)
+
+
+def test_two_logs_joined_into_one_are_named_as_such_serial_and_parallel(tmp_path, cmu_log_path, monkeypatch):
+    """``cat a.csv b.csv > c.csv`` gave "expected 14 fields, got 1" at the second log's first line
+    (or "cannot parse 't' as a number" at a header row alone): the line now says what it is."""
+    from avatargo_addon.core import logio
+
+    lines = open(cmu_log_path, encoding="utf-8").read().splitlines()
+    k = next(i for i, line in enumerate(lines) if line.startswith("t,"))
+    monkeypatch.setattr(logio, "PARALLEL_READ_BYTES", 1000)
+    for name, second, at in (("cat", lines, len(lines) + 1), ("header", lines[k:], len(lines) + 1)):
+        p = write(tmp_path, "\n".join(lines + second) + "\n", f"{name}.csv")
+        what = "a metadata line among the rows" if name == "cat" else "the header row again"
+        for workers in (1, 3):
+            with pytest.raises(LogFormatError, match=rf"{name}\.csv:{at}: {what}: two logs joined into one"):
+                read_log(p, workers=workers)
+
+
+@pytest.mark.parametrize(("factor", "needle"), [(1000.0, "11.11 apart (median), 90 Hz if t is in milliseconds"),
+                                                (90.0, "1 apart (median), as frame numbers are"),
+                                                (1e6, "apart (median); t must be seconds")])
+def test_a_log_whose_t_is_not_seconds_is_refused(tmp_path, factor, needle):
+    """A recorder that wrote milliseconds made a take 1000 times as long (a 17 s log baked 510,000
+    frames into a 285 MB .blend, with only a warning): every device sampled a second apart or more
+    is no tracking, and the line says which unit t looks like."""
+    t = np.arange(40) / 90.0 * factor
+
+    def rows(times):
+        return "".join(f"{float(x)!r},{d},tracker,,0,1,0,1,0,0,0,1,,\n" for x in times for d in ("A", "B"))
+
+    with pytest.raises(LogFormatError, match=r"log\.csv: t is not in seconds: .*" + re.escape(needle)):
+        read_log(write(tmp_path, HEADER + rows(np.round(t) if factor == 90.0 else t)))
+    # the same at 2 Hz is read (the run warns: see test_bad_input), and so is a device with two samples
+    assert read_log(write(tmp_path, HEADER + rows(t / factor * 45.0), "slow.csv")).devices["A"].t.size == 40
+    two = "0,A,tracker,,0,1,0,1,0,0,0,1,,\n5,A,tracker,,0,1,0,1,0,0,0,1,,\n"
+    assert read_log(write(tmp_path, HEADER + two, "two.csv")).devices["A"].t.size == 2

@@ -267,7 +267,8 @@ def far_warnings(res: dict[str, np.ndarray], mode: str = "exact") -> list[str]:
 
 
 #: a device sampled less often than this is not being tracked in real time: its log's ``t`` is
-#: likely not in seconds (frame numbers, say); SteamVR samples at 90-250 Hz
+#: likely not in seconds; SteamVR samples at 90-250 Hz (a log whose every device is a second apart
+#: or more is refused by the reader: :data:`.logio.MAX_SAMPLE_INTERVAL_S`)
 MIN_RATE_HZ = 10.0
 
 
@@ -287,7 +288,7 @@ def rate_warnings(log: TrackerLog, calib: Calibration) -> list[str]:
     if not slow:
         return []
     msg = (f"devices sampled slower than any tracking (SteamVR's: 90-250 Hz): {', '.join(slow)}: is the log's t "
-           "in seconds (not frames)?")
+           "in seconds?")
     return [msg]
 
 

@@ -193,6 +193,8 @@ def _parse_float_column(path: str, name: str, col: list[str], lines: np.ndarray,
             try:
                 vals[i] = float(x)
             except ValueError:
+                if x.strip().strip('"') == name:
+                    raise _fail(path, int(lines[i]), f"the header row again: {JOINED}") from None
                 raise _fail(path, int(lines[i]), f"column '{name}': cannot parse '{x.strip()}' as a number") from None
     bad = ~np.isfinite(vals)
     if optional and bad.any():
@@ -551,6 +553,7 @@ def _read_log(path: str, require_full_set: bool, verify_fields: bool, workers: i
             grip=analog["grip"][sel] if "grip" in analog else None,
             lines=line_no[sel],
         )
+    _check_seconds(path, devices)
     log = TrackerLog(meta=meta, devices=devices, path=path, ignored_columns=ignored, skipped_devices=skipped)
     if require_full_set:
         log.require_full_set()
@@ -558,6 +561,31 @@ def _read_log(path: str, require_full_set: bool, verify_fields: bool, workers: i
 
 
 ROLE_VALUES = (*DEVICE_ROLES, "")
+
+#: what a second log's metadata or header among a log's rows means
+JOINED = "two logs joined into one (cat a.csv b.csv)? Retarget each log on its own"
+#: the longest median interval (s) between a device's samples that can be tracking (SteamVR samples
+#: at 90-250 Hz): when every device's samples are this far apart or more, t is in another unit
+#: than seconds (milliseconds; frame numbers, 1 apart whatever the rate). A role's device sampled
+#: slower than :data:`.batch.MIN_RATE_HZ` but faster than this gets a warning
+MAX_SAMPLE_INTERVAL_S = 1.0
+
+
+def _check_seconds(path: str, devices: dict[str, DeviceTrack]) -> None:
+    """Refuse a log whose ``t`` is not in seconds: every device's median interval between samples
+    (of those with three or more) :data:`MAX_SAMPLE_INTERVAL_S` or more."""
+    gaps = [float(np.median(np.diff(d.t))) for d in devices.values() if d.t.size >= 3]
+    if not gaps or min(gaps) < MAX_SAMPLE_INTERVAL_S:
+        return
+    dt = min(gaps)
+    if all(np.array_equal(d.t, np.round(d.t)) for d in devices.values()):
+        unit = ", as frame numbers are"
+    elif dt <= 100.0:
+        unit = f", {1000.0 / dt:.3g} Hz if t is in milliseconds"
+    else:
+        unit = ""
+    raise _fail(path, None, f"t is not in seconds: the devices' samples are {dt:.4g} apart (median){unit}; "
+                            "t must be seconds (trackers sample 90-250 times a second)")
 
 
 def _parse_rows(path: str, header: list[str], text: str, line_no: np.ndarray, verify_fields: bool,
@@ -583,10 +611,12 @@ def _parse_rows(path: str, header: list[str], text: str, line_no: np.ndarray, ve
             del codes
         else:
             lens = np.full(n, ncol)
-    del text
     if (lens != ncol).any():
         j = int(np.argmax(lens != ncol))
+        if text.split("\n", j + 1)[j].startswith("#"):
+            raise _fail(path, int(line_no[j]), f"a metadata line among the rows: {JOINED}")
         raise _fail(path, int(line_no[j]), f"expected {ncol} fields, got {int(lens[j])}")
+    del text
     col = {h: flat[k::ncol] for k, h in enumerate(header)}
     del flat
     n_raw, kept = n, None
