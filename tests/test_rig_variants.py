@@ -304,9 +304,9 @@ def _retarget(rig_path: str, log: str, tmp_path, name: str) -> dict:
     return json.loads(rep.read_text())
 
 
-def _assert_blender_agrees(report: dict) -> None:
+def _assert_blender_agrees(report: dict, moves: bool = False) -> None:
     bc = report["blender_check"]
-    assert bc["frames"] >= 100
+    assert bc["frames"] >= 100 and ("armature_moves" in bc) == moves
     for eff, mm in bc["max_mm"].items():
         assert mm <= TOL_MM, (eff, bc)
 
@@ -447,6 +447,48 @@ def test_a_rig_that_is_animated_already_keeps_its_animation(cmu_log_path, tmp_pa
     assert all(t.mute for t in ad.nla_tracks)  # muted: they would move the avatar's bones too
     mesh = next(o for o in bpy.data.objects if o.type == "MESH" and o.data.shape_keys)
     assert mesh.data.shape_keys.animation_data.action is not None  # the face keeps its animation
+
+
+def _hips_in_blender(path, frames) -> tuple[np.ndarray, np.ndarray | None]:
+    """Blender's evaluation of a take's .blend: the hips' world position at ``frames``, and its
+    armature's parent's world location there (None without one)."""
+    bpy.ops.wm.open_mainfile(filepath=str(path))
+    arm = next(o for o in bpy.data.objects if o.type == "ARMATURE")
+    hips, parent = [], []
+    for f in frames:
+        bpy.context.scene.frame_set(f)
+        hips.append(np.array(arm.matrix_world @ arm.pose.bones["mixamorig:Hips"].head))
+        if arm.parent is not None:
+            parent.append(np.array(arm.parent.matrix_world.translation))
+    return np.array(hips), (np.array(parent) if parent else None)
+
+
+def test_a_rig_on_a_moving_parent_carries_the_take_and_says_so(cmu_log_path, tmp_path):
+    """An armature parented to an animated empty (3 m along X over 300 frames) was reported as
+    "Blender's evaluation differs from the solve by 3000.0 mm ... something this tool does not
+    handle": the take rides on the parent, as if the room moved with it. Blender's check judges
+    the bones on the armature (within 0.5 mm), the report says how far the armature moves and
+    which parent moves it, and one warning says how to keep the avatar where the person is. In
+    Blender, the take's hips are the plain rig's carried by the parent, frame for frame."""
+    arm = _fresh("mixamo")
+    mover = bpy.data.objects.new("Mover", None)
+    bpy.context.scene.collection.objects.link(mover)
+    arm.parent = mover
+    mover.keyframe_insert("location", frame=1)
+    mover.location = (3.0, 0.0, 0.0)
+    mover.keyframe_insert("location", frame=300)
+    rep = _retarget(_save(tmp_path / "moving.blend"), cmu_log_path, tmp_path, "moving")
+    _assert_blender_agrees(rep, moves=True)
+    moves = rep["blender_check"]["armature_moves"]
+    assert moves["parent"] == "Mover" and abs(moves["mm"] - 3000.0) <= 1.0, moves
+    said = [w for w in rep["warnings"] if "the armature moves over the take" in w]
+    assert len(said) == 1 and "Keep Transform" in said[0] and "does not handle" not in said[0], rep["warnings"]
+    _assert_blender_agrees(_retarget(RIGS["mixamo"], cmu_log_path, tmp_path, "plain"))
+    frames = [1, 120, 250, 300, 400]
+    on_parent, parent = _hips_in_blender(tmp_path / "moving_take.blend", frames)
+    alone, _ = _hips_in_blender(tmp_path / "plain_take.blend", frames)
+    assert parent is not None and parent[-1, 0] == pytest.approx(3.0)
+    assert np.abs(on_parent - (alone + parent)).max() * 1000.0 <= TOL_MM
 
 
 def test_constraints_on_driven_bones_are_muted_and_reported(cmu_log_path, tmp_path):

@@ -11,6 +11,7 @@ from __future__ import annotations
 import bpy
 import numpy as np
 
+from ..core import rotations as rq
 from ..core.devices import DEVICE_ROLES, EFFECTOR_OF, JOINT_OF
 from ..core.skeleton import Rig
 from ..core.solve import Pose
@@ -42,6 +43,12 @@ def effector_bones(rig: Rig) -> list[int]:
 def evaluated_heads(arm, bones: list[int], rig: Rig) -> np.ndarray:
     """World positions (len(bones), 3) of the bone heads in Blender's current evaluation of ``arm``
     (a virtual wrist's head is its forearm's tail)."""
+    mw = np.array(arm.matrix_world, dtype=np.float64)
+    return armature_heads(arm, bones, rig) @ mw[:3, :3].T + mw[:3, 3]
+
+
+def armature_heads(arm, bones: list[int], rig: Rig) -> np.ndarray:
+    """:func:`evaluated_heads` in the armature's own space."""
     pb = arm.pose.bones
     buf = np.empty(len(pb) * 3, dtype=np.float32)
     pb.foreach_get("head", buf)
@@ -50,8 +57,7 @@ def evaluated_heads(arm, bones: list[int], rig: Rig) -> np.ndarray:
         tails = np.empty(len(pb) * 3, dtype=np.float32)
         pb.foreach_get("tail", tails)
         pts = np.concatenate((pts, tails.reshape(-1, 3)[rig.parents[rig.n_real:]]))
-    mw = np.array(arm.matrix_world, dtype=np.float64)
-    return pts[bones] @ mw[:3, :3].T + mw[:3, 3]
+    return pts[bones]
 
 
 def summary(errors_m: np.ndarray, frames: np.ndarray) -> dict:
@@ -74,11 +80,27 @@ def check_bake(arm, rig: Rig, pose: Pose, capture_frame: int | None, start: int 
     frames = check_frames(F, capture_frame)
     bones = effector_bones(rig)
     want = pose[frames - 1].heads(bones)
-    got = np.empty_like(want)
+    local = np.empty_like(want)
+    mw = np.empty((frames.size, 4, 4))
     for k, f in enumerate(frames):
         scene.frame_set(int(f) + start - 1)
-        got[k] = evaluated_heads(arm, bones, rig)
+        local[k] = armature_heads(arm, bones, rig)
+        mw[k] = np.array(arm.matrix_world, dtype=np.float64)
     scene.frame_set(keep)
+    got = np.einsum("fij,fbj->fbi", mw[:, :3, :3], local) + mw[:, None, :3, 3]
+    if not np.allclose(mw, mw[0], rtol=0.0, atol=1e-6):
+        # the armature itself moves over the take (an animated parent, its own constraints or
+        # drivers): its bones are judged where they are on it, against the solve's world carried
+        # by the armature where the solve had it; how far it moves is said apart
+        st = pose.setup
+        lin = st.out_scale * rq.qtomat(st.out_rot)
+        on_it = local @ lin.T + st.out_loc
+        out = summary(np.linalg.norm(on_it - want, axis=-1), frames + start - 1)
+        moved = np.linalg.norm(got - on_it, axis=-1).max(axis=1)
+        k = int(np.argmax(moved))
+        out["armature_moves"] = {"mm": round(float(moved[k] * 1000.0), 1), "frame": int(frames[k] + start - 1),
+                                 "parent": arm.parent.name if arm.parent is not None else None}
+        return out
     return summary(np.linalg.norm(got - want, axis=-1), frames + start - 1)
 
 
@@ -92,10 +114,17 @@ def check_now(arm, rig: Rig, pose: Pose) -> dict:
 
 
 def warning(check: dict) -> str | None:
-    """A one-line warning when Blender's evaluation differs by more than :data:`WARN_MM`, else None."""
-    w = check["worst"]
-    if w["mm"] <= WARN_MM:
-        return None
-    return (f"Blender's evaluation differs from the solve by {w['mm']:.1f} mm at the {w['effector'].replace('_', ' ')}"
-            f" (frame {w['frame']}): the rig has something this tool does not handle (constraints, drivers, "
-            "a parent that moves)")
+    """A one-line warning when Blender's evaluation differs by more than :data:`WARN_MM`, or the
+    armature itself moves over the take, else None."""
+    w, m = check["worst"], check.get("armature_moves")
+    lines = []
+    if m is not None:
+        what = f"its parent {m['parent']} moves, or its own" if m["parent"] else "its own"
+        lines.append(f"the armature moves over the take (up to {m['mm']:.0f} mm, at frame {m['frame']}: {what} "
+                     "constraints or drivers move it): the take rides on it, as if the room moved with it; clear its "
+                     "parent (Alt+P, Keep Transform) or its animation to keep the avatar where the person is")
+    if w["mm"] > WARN_MM:
+        lines.append(f"Blender's evaluation differs from the solve by {w['mm']:.1f} mm at the "
+                     f"{w['effector'].replace('_', ' ')} (frame {w['frame']}): the rig has something this tool does "
+                     "not handle (constraints or drivers)")
+    return "; ".join(lines) or None
