@@ -404,7 +404,10 @@ def _limb_arrays(
         "pole_alt": np.stack((pole0, alt, np.array([lb.d0 for lb in limbs])), axis=1),
         "end_vecs": np.stack((pole0, xl0), axis=1),
         "is_arm": ~is_leg[:, None],
+        "arms": np.flatnonzero(~is_leg),
+        "legs": np.flatnonzero(is_leg),
         "lateral_inv": lateral_inv,
+        "lateral_inv_legs": lateral_inv[is_leg][:, None],
         "twist": np.where(is_leg, 0.0, FOREARM_TWIST)[:, None],
         "ref_rot_end_c": rq.qconj(ref_rot[[lb.e for lb in limbs]]),
         "shrug": {
@@ -850,7 +853,7 @@ def _solve_limbs(setup: SolverSetup, D: np.ndarray, pos: np.ndarray, pj: np.ndar
         a[:, k] = ps + rq.qrot(q_sh, v)
     d_ref = np.where(L["ref_is_chest"], d_chest[:, None, :], d_hips[:, None, :])  # (F, 4, 4)
     r_both = rq.qrot(d_ref[:, :, None, :], L["pole_alt"])  # (F, 4, 3, 3)
-    pole = L["w_end"] * e_both[:, :, 0] + L["w_ref"] * r_both[:, :, 0]
+    arms, legs = L["arms"], L["legs"]
     # an elbow's swivel is the one that bends the wrist least: of the elbows on the circle the
     # shoulder, the wrist target and the arm's lengths allow, the one whose forearm is closest to the
     # hand's own axis (the mannequin's forearm carried by the hand's rotation), that is the circle's
@@ -859,14 +862,19 @@ def _solve_limbs(setup: SolverSetup, D: np.ndarray, pos: np.ndarray, pj: np.ndar
     # cue against the fixed pole's (ELBOW_FROM_HAND_BIAS), so a hand along the line or a nearly
     # straight arm (an avatar whose arm is longer than the person's) bends down and back
     dhat, dc, cos_a, out = _limb_reach(a, L["l1"], L["l2"], t)
-    h_ax = e_both[:, :, 1]
-    away = rq.dot(h_ax, dhat) * dhat - h_ax  # its length: the sine of the hand axis' angle to the line
-    sin_f = np.minimum(L["l1"] * np.sqrt(1.0 - cos_a * cos_a) / L["l2"], 1.0)[..., None]
+    pole = np.empty_like(dhat)
+    ea, ra, da = e_both[:, arms], r_both[:, arms], dhat[:, arms]
+    h_ax = ea[:, :, 1]
+    away = rq.dot(h_ax, da) * da - h_ax  # its length: the sine of the hand axis' angle to the line
+    ca = cos_a[:, arms]
+    sin_f = np.minimum(L["l1"][arms] * np.sqrt(1.0 - ca * ca) / L["l2"][arms], 1.0)[..., None]
+    fixed = L["w_end"][arms] * ea[:, :, 0] + L["w_ref"][arms] * ra[:, :, 0]
+    pole[:, arms] = sin_f * away + ELBOW_FROM_HAND_BIAS * fixed
     # a knee bends as the foot says: along its forward and square to its lateral axis (KNEE_FROM_LATERAL)
-    hinge = rq.cross(e_both[:, :, 1], e_both[:, :, 0]) * L["lateral_inv"][:, None]
-    foot = (1.0 - KNEE_FROM_LATERAL) * e_both[:, :, 0] + KNEE_FROM_LATERAL * rq.cross(hinge, dhat)
-    knee = L["w_end"] * foot + L["w_ref"] * _swung(r_both[:, :, 0], r_both[:, :, 2], dhat)
-    pole = np.where(L["is_arm"], sin_f * away + ELBOW_FROM_HAND_BIAS * pole, knee)
+    el, rl, dl = e_both[:, legs], r_both[:, legs], dhat[:, legs]
+    hinge = rq.cross(el[:, :, 1], el[:, :, 0]) * L["lateral_inv_legs"]
+    foot = (1.0 - KNEE_FROM_LATERAL) * el[:, :, 0] + KNEE_FROM_LATERAL * rq.cross(hinge, dl)
+    pole[:, legs] = L["w_end"][legs] * foot + L["w_ref"][legs] * _swung(rl[:, :, 0], rl[:, :, 2], dl)
     perp = _limb_bend(dhat, pole, r_both[:, :, 1])
     # each segment's frame is the limb plane's (x to the target, y the bend, z their normal) turned
     # about its z: the upper one by +alpha (law of cosines), the lower one by -gamma, where the
