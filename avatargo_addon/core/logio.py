@@ -563,7 +563,7 @@ def _read_log(path: str, require_full_set: bool, verify_fields: bool, workers: i
 ROLE_VALUES = (*DEVICE_ROLES, "")
 
 #: what a second log's metadata or header among a log's rows means
-JOINED = "two logs joined into one (cat a.csv b.csv)? Retarget each log on its own"
+JOINED = "two logs joined into one (cat a.csv b.csv)? Keep each log in a file of its own"
 #: the longest median interval (s) between a device's samples that can be tracking (SteamVR samples
 #: at 90-250 Hz): when every device's samples are this far apart or more, t is in another unit
 #: than seconds (milliseconds; frame numbers, 1 apart whatever the rate). A role's device sampled
