@@ -922,3 +922,26 @@ def test_a_hat_or_hair_of_its_own_does_not_make_the_avatar_smaller(cmu_log_path,
     _assert_blender_agrees(rep)
     assert abs(rep["scale"] / base["scale"] - 1.0) < 0.002, (rep["scale"], base["scale"], rep["avatar"]["eye_rule"])
     assert ("left out" in rep["avatar"]["eye_rule"]) == (extra != "the head a mesh of its own"), rep["avatar"]
+
+
+@pytest.mark.parametrize("where", ["at the floor", "30 cm in front"])
+def test_eye_bones_where_no_eyes_are_are_left_out(cmu_log_path, tmp_path, where):
+    """Eye bones an export left at the origin made the eye height 0 and the run stop ("the avatar's
+    eye height is -0.000 m"); eye bones a face rig put 30 cm out (its aim controls) made the avatar
+    look from there. They are left out, said so, and the eyes come from the mesh: the scale within
+    1 % of the rig with its eye bones in place."""
+    base = _retarget(_save_fresh("default", tmp_path / "plain.blend"), cmu_log_path, tmp_path, "plain")
+    assert base["avatar"]["eye_rule"] == "the eye bones"
+    arm = _fresh("default")
+    eb = _edit(arm)
+    for name in ("eye.L", "eye.R"):
+        b = eb[name]
+        shift = (0.0, 0.0, -b.head[2]) if where == "at the floor" else (0.0, -0.3, 0.0)
+        for end in (b.head, b.tail):
+            end += type(b.head)(shift)
+    _object_mode()
+    rep = _retarget(_save(tmp_path / "variant.blend"), cmu_log_path, tmp_path, "variant")
+    _assert_blender_agrees(rep)
+    rule = rep["avatar"]["eye_rule"]
+    assert rule.startswith("0.935 of the mesh's height (the eye bones, ") and rule.endswith("left out)"), rule
+    assert abs(rep["scale"] / base["scale"] - 1.0) < 0.01, (rep["scale"], base["scale"])

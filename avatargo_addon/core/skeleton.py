@@ -387,13 +387,48 @@ EYE_FORWARD_FRACTION = 0.045
 BODY_TOP_OVER_HEAD_JOINT = 0.04
 
 
+#: eye bones are where eyes are when their midpoint is within these fractions of the head joint's
+#: height above the floor: below or above the head joint (-, +), in front of or beside it, and the
+#: two apart (the MakeHuman rig's: 0.02 above, 0.07 in front, 0.04 apart); elsewhere (an export
+#: that left them at the origin, a face rig's controls) they are left out and said so
+EYE_BONES_PLAUSIBLE = {"below": 0.05, "above": 0.2, "aside": 0.15, "apart": 0.1}
+
+
+def _eye_bones_misplaced(rig: Rig, pos: np.ndarray, floor: float) -> str | None:
+    """Why the eye bones cannot be the eyes (:data:`EYE_BONES_PLAUSIBLE`), or None."""
+    h = pos[rig.idx("head")]
+    left, right = pos[rig.idx("left_eye")], pos[rig.idx("right_eye")]
+    size = max(float(h[2] - floor), 1e-9)
+    m = 0.5 * (left + right)
+    lim = EYE_BONES_PLAUSIBLE
+    dz, aside, apart = float(m[2] - h[2]), float(np.linalg.norm((m - h)[:2])), float(np.linalg.norm(left - right))
+    if dz < -lim["below"] * size or dz > lim["above"] * size:
+        return f"{abs(dz) * 100:.0f} cm {'below' if dz < 0 else 'above'} the head joint"
+    if aside > lim["aside"] * size:
+        return f"{aside * 100:.0f} cm beside the head joint"
+    if apart > lim["apart"] * size:
+        return f"{apart * 100:.0f} cm apart"
+    return None
+
+
 def eye_point(rig: Rig, pos: np.ndarray, forward: np.ndarray, floor: float) -> tuple[np.ndarray, str]:
     """The point between the eyes for bone heads ``pos`` standing on ``floor``, and the rule that
-    gave it: the eye bones' midpoint if the rig has both, else :data:`EYE_HEIGHT_FRACTION` of the
-    mesh's height (the body's meshes', when they cover the head and something of its own rises above
-    them), else (a bare skeleton) :data:`EYE_OVER_HEAD_OF_NECK` (documented in the README)."""
+    gave it: the eye bones' midpoint if the rig has both where eyes can be (:func:`_eye_bones_misplaced`),
+    else :data:`EYE_HEIGHT_FRACTION` of the mesh's height (the body's meshes', when they cover the
+    head and something of its own rises above them), else (a bare skeleton)
+    :data:`EYE_OVER_HEAD_OF_NECK` (documented in the README)."""
+    left_out = ""
     if rig.has("left_eye") and rig.has("right_eye"):
-        return 0.5 * (pos[rig.idx("left_eye")] + pos[rig.idx("right_eye")]), "the eye bones"
+        why = _eye_bones_misplaced(rig, pos, floor)
+        if why is None:
+            return 0.5 * (pos[rig.idx("left_eye")] + pos[rig.idx("right_eye")]), "the eye bones"
+        left_out = f" (the eye bones, {why}, left out)"
+    e, rule = _eye_without_eye_bones(rig, pos, forward, floor)
+    return e, rule + left_out
+
+
+def _eye_without_eye_bones(rig: Rig, pos: np.ndarray, forward: np.ndarray, floor: float) -> tuple[np.ndarray, str]:
+    """:func:`eye_point` from the mesh's height or the skeleton's proportions."""
     h = pos[rig.idx("head")]
     lo, hi = EYE_ABOVE_HEAD_JOINT
     if rig.top is not None:
