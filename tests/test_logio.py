@@ -389,7 +389,8 @@ def test_two_logs_joined_into_one_are_named_as_such_serial_and_parallel(tmp_path
 
 @pytest.mark.parametrize(("factor", "needle"), [(1000.0, "11.11 apart (median), 90 Hz if t is in milliseconds"),
                                                 (90.0, "1 apart (median), as frame numbers are"),
-                                                (1e6, "apart (median); t must be seconds")])
+                                                (1e6, "11,111 apart (median), 90 Hz if t is in microseconds"),
+                                                (3e4, "333.3 apart (median); t must be seconds")])
 def test_a_log_whose_t_is_not_seconds_is_refused(tmp_path, factor, needle):
     """A recorder that wrote milliseconds made a take 1000 times as long (a 17 s log baked 510,000
     frames into a 285 MB .blend, with only a warning): every device sampled a second apart or more

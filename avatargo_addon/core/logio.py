@@ -578,13 +578,16 @@ def _check_seconds(path: str, devices: dict[str, DeviceTrack]) -> None:
     if not gaps or min(gaps) < MAX_SAMPLE_INTERVAL_S:
         return
     dt = min(gaps)
-    if all(np.array_equal(d.t, np.round(d.t)) for d in devices.values()):
+    per_s = [(name, k / dt) for name, k in (("milliseconds", 1e3), ("microseconds", 1e6), ("nanoseconds", 1e9))
+             if 10.0 <= k / dt <= 2000.0]  # a rate trackers have, in that unit
+    if all(np.array_equal(d.t, np.round(d.t)) for d in devices.values()) and dt < 10.0:
         unit = ", as frame numbers are"
-    elif dt <= 100.0:
-        unit = f", {1000.0 / dt:.3g} Hz if t is in milliseconds"
+    elif per_s:
+        unit = f", {per_s[0][1]:.3g} Hz if t is in {per_s[0][0]}"
     else:
         unit = ""
-    raise _fail(path, None, f"t is not in seconds: the devices' samples are {dt:.4g} apart (median){unit}; "
+    apart = f"{dt:.4g}" if dt < 1000.0 else f"{dt:,.0f}"
+    raise _fail(path, None, f"t is not in seconds: the devices' samples are {apart} apart (median){unit}; "
                             "t must be seconds (trackers sample 90-250 times a second)")
 
 
