@@ -23,7 +23,7 @@ from .files import check_output, load_bone_map, load_calibration
 from .filters import OneEuro, filter_track
 from .grip import FingerOptions
 from .humanoid import HumanoidMap
-from .logio import CONTROLLER_KEY, TrackerLog, read_log
+from .logio import CONTROLLER_KEY, TrackerLog, median_interval, read_log
 from .presses import PRESS_DEBOUNCE_S, find_presses
 from .sampling import mean_pose, sample_track, sample_trigger
 from .skeleton import Rig, TPose, compute_tpose
@@ -272,17 +272,12 @@ def far_warnings(res: dict[str, np.ndarray], mode: str = "exact") -> list[str]:
 MIN_RATE_HZ = 10.0
 
 
-def _median_interval(t: np.ndarray) -> float | None:
-    """The median time between a device's samples ``t`` (None with fewer than three)."""
-    return float(np.median(np.diff(t))) if t.shape[0] >= 3 else None
-
-
 def rate_warnings(log: TrackerLog, calib: Calibration) -> list[str]:
     """One warning naming the role devices sampled less often than :data:`MIN_RATE_HZ` (median
     interval), or none."""
     slow = []
     for role, dev in calib.roles.items():
-        dt = _median_interval(log.devices[dev].t)
+        dt = median_interval(log.devices[dev].t)
         if dt is not None and dt > 1.0 / MIN_RATE_HZ:
             slow.append(f"{role.replace('_', ' ')} {1.0 / dt:.3g} Hz")
     if not slow:
@@ -309,7 +304,7 @@ def lost_tracking_warnings(log: TrackerLog, calib: Calibration) -> list[str]:
     for role, dev in calib.roles.items():
         d = log.devices[dev]
         tv = d.t[d.valid]
-        dt = _median_interval(d.t)
+        dt = median_interval(d.t)
         if not tv.size or (dt is not None and dt > 1.0 / MIN_RATE_HZ):
             continue
         starts = np.concatenate(([t0], tv))

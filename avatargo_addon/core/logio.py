@@ -571,10 +571,15 @@ JOINED = "two logs joined into one (cat a.csv b.csv)? Keep each log in a file of
 MAX_SAMPLE_INTERVAL_S = 1.0
 
 
+def median_interval(t: np.ndarray) -> float | None:
+    """The median time between a device's samples ``t`` (None with fewer than three)."""
+    return float(np.median(np.diff(t))) if t.shape[0] >= 3 else None
+
+
 def _check_seconds(path: str, devices: dict[str, DeviceTrack]) -> None:
-    """Refuse a log whose ``t`` is not in seconds: every device's median interval between samples
-    (of those with three or more) :data:`MAX_SAMPLE_INTERVAL_S` or more."""
-    gaps = [float(np.median(np.diff(d.t))) for d in devices.values() if d.t.size >= 3]
+    """Refuse a log whose ``t`` is not in seconds: every device's :func:`median_interval` (of
+    those with one) :data:`MAX_SAMPLE_INTERVAL_S` or more."""
+    gaps = [g for g in (median_interval(d.t) for d in devices.values()) if g is not None]
     if not gaps or min(gaps) < MAX_SAMPLE_INTERVAL_S:
         return
     dt = min(gaps)
