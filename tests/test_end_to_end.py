@@ -271,14 +271,15 @@ def test_cli_retargets_to_fbx_and_bvh_and_reuses_a_calibration(tmp_path, cmu_log
 
 
 @pytest.mark.parametrize(("rig", "ext"), [("cmu", "bvh"), ("mocap", "bvh"), ("parented", "bvh"), ("mixamo", "fbx"),
-                                         ("mocap", "fbx"), ("parented", "fbx")])
+                                         ("mocap", "fbx"), ("parented", "fbx"), ("moving stage", "fbx")])
 def test_a_bvh_or_fbx_take_opens_in_blender_as_the_blend_shows_it(tmp_path, cmu_log_path, rig, ext):
     """What a user opens elsewhere is what the .blend shows. Blender's BVH exporter writes its
     armature's own space (Z up), dropping the object's scale, and a BVH file is read Y up, by
     Blender's importer and by other tools: the take came back lying on its back (5.4 m off), at the
     rig's size rather than the user's. Blender's FBX exporter writes frame 1 at 1/fps and its
     importer reads FBX time 0 as frame 1: the take came back a frame late (5.6 cm off). A BVH also
-    lost the place of a rig parented to a stage (3 m off). Now either
+    lost the place of a rig parented to a stage (3 m off), and an FBX of a rig on a moving stage
+    came back a frame late on the stage's motion (15 mm off). Now either
     file, opened with Blender's importer at its defaults, stands where the .blend of the same run
     stands: every joint within 1 mm, frame for frame."""
     import bpy
@@ -286,7 +287,7 @@ def test_a_bvh_or_fbx_take_opens_in_blender_as_the_blend_shows_it(tmp_path, cmu_
     from avatargo_addon.blender.retarget import joint_world_positions
 
     rig_path = CMU_CLIP if rig == "mocap" else RIGS.get(rig, "")
-    if rig == "parented":  # a rig on a stage: parented to an empty moved and turned in the room
+    if rig in ("parented", "moving stage"):  # a rig on a stage: parented to an empty moved and turned in the room
         import math
 
         from avatargo_addon.blender import rigio
@@ -296,12 +297,19 @@ def test_a_bvh_or_fbx_take_opens_in_blender_as_the_blend_shows_it(tmp_path, cmu_
         stage = bpy.data.objects.new("Stage", None)
         bpy.context.scene.collection.objects.link(stage)
         stage.location, stage.rotation_euler = (3.0, 1.0, 0.5), (0.0, 0.0, math.radians(30.0))
+        if rig == "moving stage":  # it travels 3 m and turns 90 deg over the take
+            stage.keyframe_insert("location", frame=1)
+            stage.keyframe_insert("rotation_euler", frame=1)
+            stage.location, stage.rotation_euler = (6.0, 1.0, 0.5), (0.0, 0.0, math.radians(120.0))
+            stage.keyframe_insert("location", frame=300)
+            stage.keyframe_insert("rotation_euler", frame=300)
         arm.parent = stage
         rig_path = str(tmp_path / "on_a_stage.blend")
         bpy.ops.wm.save_as_mainfile(filepath=rig_path)
     for out in ("blend", ext):
         r = run_cli("retarget", rig_path, cmu_log_path, "-o", str(tmp_path / f"take.{out}"), "-q", "--no-fingers")
         assert r.returncode == 0, r.stderr
+        assert ("the armature moves over the take" in r.stderr) == (rig == "moving stage"), r.stderr
     frames = [1, 2, 120, 260, 400, 500]
     bpy.ops.wm.open_mainfile(filepath=str(tmp_path / "take.blend"))
     arm = next(o for o in bpy.data.objects if o.type == "ARMATURE")

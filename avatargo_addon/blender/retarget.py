@@ -7,6 +7,7 @@ vectorised over all frames.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import threading
@@ -198,6 +199,11 @@ def _bake_solved(arm, sv: Solved, log_path: str, out_path: str | None, out_ext: 
     if warn:
         report["warnings"].append(warn)
         opts.warn(warn)
+    if out_ext == ".bvh" and out_path is not None and "armature_moves" in check:
+        warn = (f"{os.path.basename(out_path)}: a BVH file keeps no moving parent: the take is written where the "
+                "armature stands at its first frame")
+        report["warnings"].append(warn)
+        opts.warn(warn)
     if out_ext is not None and out_path is not None:
         t = time.perf_counter()
         if out_ext == ".blend":
@@ -364,11 +370,21 @@ def export_fbx(arm, path: str, frames: int) -> set:
     """Blender's FBX exporter on the selected armature and its meshes, the take starting at FBX time
     0 as FBX takes do. Blender's exporter writes a scene frame ``f`` at ``f / fps`` and its importer
     (like other tools') reads time 0 as the first frame, so frame 1 came back as frame 2: the keys
-    are moved back by the scene's first frame while it writes (and put back)."""
+    are moved back by the scene's first frame while it writes (and put back), and so are the actions
+    of the objects it hangs from (a parent that moves the armature: the file carries that motion)."""
     scene = bpy.context.scene
     first = scene.frame_start
     keep = (scene.frame_start, scene.frame_end)
-    with bake.shifted(arm.animation_data.action, -first):
+    actions = [arm.animation_data.action]
+    o = arm.parent
+    while o is not None:
+        act = o.animation_data.action if o.animation_data is not None else None
+        if act is not None and act not in actions:
+            actions.append(act)
+        o = o.parent
+    with contextlib.ExitStack() as stack:
+        for act in actions:
+            stack.enter_context(bake.shifted(act, -first))
         scene.frame_start, scene.frame_end = 0, frames - 1
         try:
             return bpy.ops.export_scene.fbx(
@@ -397,7 +413,11 @@ def export_bvh(arm, path: str, frames: int) -> set:
     from bpy_extras.io_utils import axis_conversion  # noqa: PLC0415 - Blender's own, loaded with bpy
 
     to_file = axis_conversion(from_forward="-Z", from_up="Y").to_4x4().inverted()
+    scene = bpy.context.scene
+    keep = scene.frame_current
+    scene.frame_set(scene.frame_start)  # an armature a parent moves: where it stands as the take starts
     loc, rot, scale = arm.matrix_world.decompose()  # the world's, with a parent's
+    scene.frame_set(keep)
     view = bpy.context.view_layer
     active = view.objects.active
     with rigio.twin_of(arm) as twin:
