@@ -450,17 +450,20 @@ def test_a_rig_that_is_animated_already_keeps_its_animation(cmu_log_path, tmp_pa
 
 
 def _hips_in_blender(path, frames) -> tuple[np.ndarray, np.ndarray | None]:
-    """Blender's evaluation of a take's .blend: the hips' world position at ``frames``, and its
-    armature's parent's world location there (None without one)."""
+    """Blender's evaluation of a take's .blend: the hips' and the waist tracker's (its device
+    empty's) world positions at ``frames`` (2, F, 3), and its armature's parent's world location
+    there (None without one)."""
     bpy.ops.wm.open_mainfile(filepath=str(path))
     arm = next(o for o in bpy.data.objects if o.type == "ARMATURE")
+    waist = next(o for o in bpy.data.objects if o.get("avatargo_role") == "waist")
     hips, parent = [], []
     for f in frames:
         bpy.context.scene.frame_set(f)
-        hips.append(np.array(arm.matrix_world @ arm.pose.bones["mixamorig:Hips"].head))
+        hips.append([np.array(arm.matrix_world @ arm.pose.bones["mixamorig:Hips"].head),
+                     np.array(waist.matrix_world.translation)])
         if arm.parent is not None:
             parent.append(np.array(arm.parent.matrix_world.translation))
-    return np.array(hips), (np.array(parent) if parent else None)
+    return np.array(hips).transpose(1, 0, 2), (np.array(parent) if parent else None)
 
 
 def test_a_rig_on_a_moving_parent_carries_the_take_and_says_so(cmu_log_path, tmp_path):
@@ -469,8 +472,9 @@ def test_a_rig_on_a_moving_parent_carries_the_take_and_says_so(cmu_log_path, tmp
     handle": the take rides on the parent, as if the room moved with it. Blender's check judges
     the bones on the armature (within 0.5 mm), the report says how far the armature moves and
     which parent moves it, and one warning says how to keep the avatar where the person is. In
-    Blender, the take's hips are the plain rig's carried by the parent, frame for frame (an FBX
-    carries the motion too: test_end_to_end; a BVH cannot, and says so)."""
+    Blender, the take's hips and the .blend's device empties are the plain rig's carried by the
+    parent, frame for frame (an FBX carries the motion too: test_end_to_end; a BVH cannot, and
+    says so)."""
     arm = _fresh("mixamo")
     mover = bpy.data.objects.new("Mover", None)
     bpy.context.scene.collection.objects.link(mover)
@@ -489,7 +493,7 @@ def test_a_rig_on_a_moving_parent_carries_the_take_and_says_so(cmu_log_path, tmp
     on_parent, parent = _hips_in_blender(tmp_path / "moving_take.blend", frames)
     alone, _ = _hips_in_blender(tmp_path / "plain_take.blend", frames)
     assert parent is not None and parent[-1, 0] == pytest.approx(3.0)
-    assert np.abs(on_parent - (alone + parent)).max() * 1000.0 <= TOL_MM
+    assert np.abs(on_parent - (alone + parent)).max() * 1000.0 <= TOL_MM  # the hips, and the waist tracker with them
     # a BVH file has no parent to carry the take: written where the armature stands as it starts, and said so
     r = run_cli("retarget", str(tmp_path / "moving.blend"), cmu_log_path, "-o", str(tmp_path / "moving.bvh"), "-q")
     assert r.returncode == 0 and "moving.bvh: a BVH file keeps no moving parent" in r.stderr, r.stderr
