@@ -70,8 +70,8 @@ BAD = {
         ":2: missing column(s): qz",
     ),
     "typo_column": (
-        "# avatargo-log: 1\nt,device,class,px,py,pz,qw,qx,qy,qZ\n",
-        ":2: missing column(s): qz (and unknown ones: qZ)",
+        "# avatargo-log: 1\nt,device,class,px,py,pz,qw,qx,qy,q_z\n",
+        ":2: missing column(s): qz (and unknown ones: q_z)",
     ),
     "no_version_partial_header": ("t,device,class,px\n0,A,hmd,0\n", "first line must be '# avatargo-log: 1'"),
     # a spreadsheet saving "CSV" where the list separator is not a comma
@@ -137,11 +137,12 @@ ROWS = ["0.0,A,hmd,,0,1.6,0,1,0,0,0,1,,", "0.1,A,hmd,,0.5,1.6,0,0.7071068,0,0.70
         "0.0,C,controller,left_hand,0.3,1.2,0,1,0,0,0,1,0.25,1"]
 
 
-@pytest.mark.parametrize("how", ["extra columns", "pandas' index", "quoted", "no version line"])
+@pytest.mark.parametrize("how", ["extra columns", "pandas' index", "quoted", "no version line", "capitals"])
 def test_logs_a_recorder_of_ones_own_writes_are_read_the_same(tmp_path, how):
     """What other recorders write around the same samples: their own extra columns (velocities) and
     pandas' unnamed index are read past and named (a warning in retarget); quoted fields and names
-    (pandas' QUOTE_ALL) are CSV; a header row without the version line is version 1's."""
+    (pandas' QUOTE_ALL) are CSV; a header row without the version line is version 1's; the
+    table's names in capitals (``T,Device,PX``, refused as ten missing columns) are its names."""
     names = HEADER.splitlines()[1].split(",")
     if how == "extra columns":
         text = HEADER.replace(",grip", ",grip,vx,frame") + "".join(r + ",0.1,7\n" for r in ROWS)
@@ -152,6 +153,10 @@ def test_logs_a_recorder_of_ones_own_writes_are_read_the_same(tmp_path, how):
     elif how == "quoted":
         text = HEADER.splitlines()[0] + "\n" + ",".join(f'"{n}"' for n in names) + "\n" + "".join(
             ",".join(f'"{f}"' for f in r.split(",")) + "\n" for r in ROWS)
+        ignored = []
+    elif how == "capitals":
+        text = HEADER.replace(",".join(names), ",".join(n.title() if k % 2 else n.upper() for k, n in enumerate(names)))
+        text += "".join(r + "\n" for r in ROWS)
         ignored = []
     else:
         text = "".join(line + "\n" for line in HEADER.splitlines()[1:] + ROWS)

@@ -433,7 +433,9 @@ def _read_log(path: str, require_full_set: bool, verify_fields: bool, workers: i
         i += 1
     header_line = i + 1
     # the header's names as CSV has them (a writer may quote them, pandas' to_csv with QUOTE_ALL)
+    # the table's names in any case (a recorder's ``T,Device,PX``), a recorder's own columns as written
     header = [h.strip() for h in next(csv.reader([all_lines[i]]), [])] if i < len(all_lines) else []
+    header = [h.lower() if h.lower() in ALL_COLUMNS else h for h in header]
     if meta.get("avatargo-log") is None:
         # a recorder of one's own that wrote no version line: its header row says what it is
         if not header or any(c not in header for c in REQUIRED_COLUMNS):
