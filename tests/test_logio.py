@@ -100,6 +100,9 @@ BAD = {
     "trigger_range": (HEADER + "0,A,controller,,0,0,0,1,0,0,0,1,1.5,\n", ":3: column 'trigger': 1.5 is outside 0..1"),
     "header_only": (HEADER, "no samples after the header"),
     # one row too long and the next too short: the totals agree, the lines do not
+    # rows that end in a comma, one of them with a value there: nothing is read past unsaid
+    "a_field_past_the_end": (HEADER + "0,A,hmd,,0,0,0,1,0,0,0,1,,,\n0.1,A,hmd,,0,0,0,1,0,0,0,1,,,7\n",
+                             ":3: expected 14 fields, got 15"),
     "hidden_misalignment": (
         HEADER + "0,A,hmd,,0,0,0,1,0,0,0,1,,,\n0.1,A,hmd,0,0,0,1,0,0,0,1,,\n",
         ":3: expected 14 fields, got 15",
@@ -137,12 +140,15 @@ ROWS = ["0.0,A,hmd,,0,1.6,0,1,0,0,0,1,,", "0.1,A,hmd,,0.5,1.6,0,0.7071068,0,0.70
         "0.0,C,controller,left_hand,0.3,1.2,0,1,0,0,0,1,0.25,1"]
 
 
-@pytest.mark.parametrize("how", ["extra columns", "pandas' index", "quoted", "no version line", "capitals"])
+@pytest.mark.parametrize("how", ["extra columns", "pandas' index", "quoted", "no version line", "capitals",
+                                 "a comma ending every line", "a comma ending every row", "quoted, commas ending rows"])
 def test_logs_a_recorder_of_ones_own_writes_are_read_the_same(tmp_path, how):
     """What other recorders write around the same samples: their own extra columns (velocities) and
     pandas' unnamed index are read past and named (a warning in retarget); quoted fields and names
     (pandas' QUOTE_ALL) are CSV; a header row without the version line is version 1's; the
-    table's names in capitals (``T,Device,PX``, refused as ten missing columns) are its names."""
+    table's names in capitals (``T,Device,PX``, refused as ten missing columns) are its names; a
+    writer that ends every line (or every row) with a comma adds no column (its empty last field
+    was "expected 14 fields, got 15", or in the header "an unnamed one (pandas' index?)")."""
     names = HEADER.splitlines()[1].split(",")
     if how == "extra columns":
         text = HEADER.replace(",grip", ",grip,vx,frame") + "".join(r + ",0.1,7\n" for r in ROWS)
@@ -153,6 +159,13 @@ def test_logs_a_recorder_of_ones_own_writes_are_read_the_same(tmp_path, how):
     elif how == "quoted":
         text = HEADER.splitlines()[0] + "\n" + ",".join(f'"{n}"' for n in names) + "\n" + "".join(
             ",".join(f'"{f}"' for f in r.split(",")) + "\n" for r in ROWS)
+        ignored = []
+    elif how.startswith("a comma ending"):
+        head = HEADER.replace(",grip", ",grip,") if how.endswith("line") else HEADER
+        text = head + "".join(r + ",\n" for r in ROWS)
+        ignored = []
+    elif how == "quoted, commas ending rows":
+        text = HEADER + "".join(",".join(f'"{f}"' for f in r.split(",")) + ",\n" for r in ROWS)
         ignored = []
     elif how == "capitals":
         text = HEADER.replace(",".join(names), ",".join(n.title() if k % 2 else n.upper() for k, n in enumerate(names)))

@@ -436,6 +436,8 @@ def _read_log(path: str, require_full_set: bool, verify_fields: bool, workers: i
     # the table's names in any case (a recorder's ``T,Device,PX``), a recorder's own columns as written
     header = [h.strip() for h in next(csv.reader([all_lines[i]]), [])] if i < len(all_lines) else []
     header = [h.lower() if h.lower() in ALL_COLUMNS else h for h in header]
+    if len(header) > 1 and not header[-1]:  # a comma at the end of the line (a writer's own), no column
+        header.pop()
     if meta.get("avatargo-log") is None:
         # a recorder of one's own that wrote no version line: its header row says what it is
         if not header or any(c not in header for c in REQUIRED_COLUMNS):
@@ -606,6 +608,7 @@ def _parse_rows(path: str, header: list[str], text: str, line_no: np.ndarray, ve
     small codes."""
     ncol = len(header)
     n = line_no.shape[0]
+    rows: list[list[str]] | None = None
     if '"' in text:
         # line by line: a stray quote must not join lines into one row
         rows = [next(csv.reader([line]), []) for line in text.split("\n")]
@@ -621,13 +624,20 @@ def _parse_rows(path: str, header: list[str], text: str, line_no: np.ndarray, ve
             del codes
         else:
             lens = np.full(n, ncol)
-    if (lens != ncol).any():
+    stride = ncol
+    if (lens == ncol + 1).all():  # a comma at the end of every row (a writer's own): an empty last field
+        last = [r[-1] for r in rows] if rows is not None else flat[ncol :: ncol + 1]
+        if not any(x.strip() for x in last):
+            stride = ncol + 1
+            if rows is not None:
+                flat = [f for r in rows for f in r]
+    if stride == ncol and (lens != ncol).any():
         j = int(np.argmax(lens != ncol))
         if text.split("\n", j + 1)[j].startswith("#"):
             raise _fail(path, int(line_no[j]), f"a metadata line among the rows: {JOINED}")
         raise _fail(path, int(line_no[j]), f"expected {ncol} fields, got {int(lens[j])}")
     del text
-    col = {h: flat[k::ncol] for k, h in enumerate(header)}
+    col = {h: flat[k::stride] for k, h in enumerate(header)}
     del flat
     n_raw, kept = n, None
     skipped: dict[str, int] = {}
