@@ -209,9 +209,7 @@ def _bake_solved(arm, sv: Solved, log_path: str, out_path: str | None, out_ext: 
         if out_ext == ".blend":
             empties = add_device_empties(sv.calib, sv.dev_p, sv.dev_q, sampled)
             if "armature_moves" in check:  # the room rides with the armature: so do its devices
-                st = sv.setup
-                room = Matrix.LocRotScale(Vector(st.out_loc.tolist()), Quaternion(st.out_rot.tolist()),
-                                          Vector((st.out_scale,) * 3)).inverted()
+                room = Matrix(sv.setup.out_matrix.tolist()).inverted()
                 for e in empties:
                     e.parent, e.matrix_parent_inverse = arm, room
             keys["device_empties"] = sum(bake.point_count(e.animation_data.action) for e in empties)

@@ -11,7 +11,6 @@ from __future__ import annotations
 import bpy
 import numpy as np
 
-from ..core import rotations as rq
 from ..core.devices import DEVICE_ROLES, EFFECTOR_OF, JOINT_OF
 from ..core.skeleton import Rig
 from ..core.solve import Pose
@@ -92,9 +91,8 @@ def check_bake(arm, rig: Rig, pose: Pose, capture_frame: int | None, start: int 
         # the armature itself moves over the take (an animated parent, its own constraints or
         # drivers): its bones are judged where they are on it, against the solve's world carried
         # by the armature where the solve had it; how far it moves is said apart
-        st = pose.setup
-        lin = st.out_scale * rq.qtomat(st.out_rot)
-        on_it = local @ lin.T + st.out_loc
+        m0 = pose.setup.out_matrix
+        on_it = local @ m0[:3, :3].T + m0[:3, 3]
         out = summary(np.linalg.norm(on_it - want, axis=-1), frames + start - 1)
         moved = np.linalg.norm(got - on_it, axis=-1).max(axis=1)
         k = int(np.argmax(moved))

@@ -163,6 +163,15 @@ class SolverSetup:
         self.loc_rest = rq.qrot(self.loc_frame_c, self.rest_local_pos[self.hips])
 
     @property
+    def out_matrix(self) -> np.ndarray:
+        """(4, 4) the armature object's world matrix as the solve has it (rotation, the calibrated
+        scale, location): where its bones' armature space is in the world."""
+        m = np.eye(4)
+        m[:3, :3] = self.out_scale * rq.qtomat(self.out_rot)
+        m[:3, 3] = self.out_loc
+        return m
+
+    @property
     def out_bones(self) -> np.ndarray:
         """Bones :func:`to_basis` returns rotations for: the keyed body bones that Blender has (not
         a virtual wrist), then the fingers."""
