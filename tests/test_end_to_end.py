@@ -270,8 +270,11 @@ def test_cli_retargets_to_fbx_and_bvh_and_reuses_a_calibration(tmp_path, cmu_log
     assert [f for f in os.listdir(tmp_path) if f.startswith(".avatargo")] == []
 
 
-@pytest.mark.parametrize(("rig", "ext"), [("cmu", "bvh"), ("mocap", "bvh"), ("parented", "bvh"), ("mixamo", "fbx"),
-                                         ("mocap", "fbx"), ("parented", "fbx"), ("moving stage", "fbx")])
+@pytest.mark.parametrize(("rig", "ext"), [("cmu", "bvh"), ("mocap", "bvh"), ("parented", "bvh"),
+                                         ("moving stage", "bvh"), ("bone flags", "bvh"),
+                                         ("bone flags, moving stage", "bvh"),
+                                         ("mixamo", "fbx"), ("mocap", "fbx"), ("parented", "fbx"),
+                                         ("moving stage", "fbx")])
 def test_a_bvh_or_fbx_take_opens_in_blender_as_the_blend_shows_it(tmp_path, cmu_log_path, rig, ext):
     """What a user opens elsewhere is what the .blend shows. Blender's BVH exporter writes its
     armature's own space (Z up), dropping the object's scale, and a BVH file is read Y up, by
@@ -279,7 +282,10 @@ def test_a_bvh_or_fbx_take_opens_in_blender_as_the_blend_shows_it(tmp_path, cmu_
     rig's size rather than the user's. Blender's FBX exporter writes frame 1 at 1/fps and its
     importer reads FBX time 0 as frame 1: the take came back a frame late (5.6 cm off). A BVH also
     lost the place of a rig parented to a stage (3 m off), and an FBX of a rig on a moving stage
-    came back a frame late on the stage's motion (15 mm off). Now either
+    came back a frame late on the stage's motion (15 mm off). A BVH of a rig whose hips' location
+    is not local (in the armature's axes, which the file's turn changes) came back up to 1.1 m off,
+    and a BVH file has no parent: a moving stage (and the bones that inherit no rotation from it)
+    is folded into the keys. Now either
     file, opened with Blender's importer at its defaults, stands where the .blend of the same run
     stands: every joint within 1 mm, frame for frame."""
     import bpy
@@ -287,17 +293,22 @@ def test_a_bvh_or_fbx_take_opens_in_blender_as_the_blend_shows_it(tmp_path, cmu_
     from avatargo_addon.blender.retarget import joint_world_positions
 
     rig_path = CMU_CLIP if rig == "mocap" else RIGS.get(rig, "")
-    if rig in ("parented", "moving stage"):  # a rig on a stage: parented to an empty moved and turned in the room
+    moving = rig.endswith("moving stage")
+    if rig not in ("cmu", "mocap", "mixamo"):  # the Mixamo rig on a stage (an empty moved and turned in the room)
         import math
 
         from avatargo_addon.blender import rigio
 
         rigio.reset_scene()
         arm = rigio.import_rig(RIGS["mixamo"])
+        if rig.startswith("bone flags"):  # the hips' location in the armature's axes; bones that inherit no rotation
+            bones = arm.data.bones
+            bones["mixamorig:Hips"].use_local_location = False
+            bones["mixamorig:Spine1"].use_inherit_rotation = bones["mixamorig:LeftHand"].use_inherit_rotation = False
         stage = bpy.data.objects.new("Stage", None)
         bpy.context.scene.collection.objects.link(stage)
         stage.location, stage.rotation_euler = (3.0, 1.0, 0.5), (0.0, 0.0, math.radians(30.0))
-        if rig == "moving stage":  # it travels 3 m and turns 90 deg over the take
+        if moving:  # it travels 3 m and turns 90 deg over the take
             stage.keyframe_insert("location", frame=1)
             stage.keyframe_insert("rotation_euler", frame=1)
             stage.location, stage.rotation_euler = (6.0, 1.0, 0.5), (0.0, 0.0, math.radians(120.0))
@@ -309,7 +320,7 @@ def test_a_bvh_or_fbx_take_opens_in_blender_as_the_blend_shows_it(tmp_path, cmu_
     for out in ("blend", ext):
         r = run_cli("retarget", rig_path, cmu_log_path, "-o", str(tmp_path / f"take.{out}"), "-q", "--no-fingers")
         assert r.returncode == 0, r.stderr
-        assert ("the armature moves over the take" in r.stderr) == (rig == "moving stage"), r.stderr
+        assert ("the armature moves over the take" in r.stderr) == moving, r.stderr
     frames = [1, 2, 120, 260, 400, 500]
     bpy.ops.wm.open_mainfile(filepath=str(tmp_path / "take.blend"))
     arm = next(o for o in bpy.data.objects if o.type == "ARMATURE")

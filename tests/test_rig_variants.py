@@ -473,8 +473,8 @@ def test_a_rig_on_a_moving_parent_carries_the_take_and_says_so(cmu_log_path, tmp
     the bones on the armature (within 0.5 mm), the report says how far the armature moves and
     which parent moves it, and one warning says how to keep the avatar where the person is. In
     Blender, the take's hips and the .blend's device empties are the plain rig's carried by the
-    parent, frame for frame (an FBX carries the motion too: test_end_to_end; a BVH cannot, and
-    says so)."""
+    parent, frame for frame (an FBX or a BVH carries the motion too, the BVH in its keys:
+    test_end_to_end)."""
     arm = _fresh("mixamo")
     mover = bpy.data.objects.new("Mover", None)
     bpy.context.scene.collection.objects.link(mover)
@@ -494,9 +494,6 @@ def test_a_rig_on_a_moving_parent_carries_the_take_and_says_so(cmu_log_path, tmp
     alone, _ = _hips_in_blender(tmp_path / "plain_take.blend", frames)
     assert parent is not None and parent[-1, 0] == pytest.approx(3.0)
     assert np.abs(on_parent - (alone + parent)).max() * 1000.0 <= TOL_MM  # the hips, and the waist tracker with them
-    # a BVH file has no parent to carry the take: written where the armature stands as it starts, and said so
-    r = run_cli("retarget", str(tmp_path / "moving.blend"), cmu_log_path, "-o", str(tmp_path / "moving.bvh"), "-q")
-    assert r.returncode == 0 and "moving.bvh: a BVH file keeps no moving parent" in r.stderr, r.stderr
 
 
 def test_constraints_on_driven_bones_are_muted_and_reported(cmu_log_path, tmp_path):

@@ -199,11 +199,6 @@ def _bake_solved(arm, sv: Solved, log_path: str, out_path: str | None, out_ext: 
     if warn:
         report["warnings"].append(warn)
         opts.warn(warn)
-    if out_ext == ".bvh" and out_path is not None and "armature_moves" in check:
-        warn = (f"{os.path.basename(out_path)}: a BVH file keeps no moving parent: the take is written where the "
-                "armature stands at its first frame")
-        report["warnings"].append(warn)
-        opts.warn(warn)
     if out_ext is not None and out_path is not None:
         t = time.perf_counter()
         if out_ext == ".blend":
@@ -413,7 +408,9 @@ def export_bvh(arm, path: str, frames: int) -> set:
     its back, at the rig's size and at the origin. So a copy is exported, placed and turned as the
     object stands in the world (a parent's transform too) and by Blender's importer's axis
     conversion (its defaults, inverted: forward -Z, up Y) with *Apply Location and Rotation*, at the
-    object's (even) scale; the rest pose and the keys are shared, and the copy is removed."""
+    object's (even) scale; the rest pose and the keys are shared, and the copy is removed. A file
+    has no parent: what moves the armature over the take (a moving parent, an object constraint) is
+    folded into the copy's keys (:func:`_world_in_the_keys`)."""
     from bpy_extras.io_utils import axis_conversion  # noqa: PLC0415 - Blender's own, loaded with bpy
 
     to_file = axis_conversion(from_forward="-Z", from_up="Y").to_4x4().inverted()
@@ -421,24 +418,119 @@ def export_bvh(arm, path: str, frames: int) -> set:
     keep = scene.frame_current
     scene.frame_set(scene.frame_start)  # an armature a parent moves: where it stands as the take starts
     loc, rot, scale = arm.matrix_world.decompose()  # the world's, with a parent's
+    world = _world_over_the_take(arm, frames)
     scene.frame_set(keep)
     view = bpy.context.view_layer
     active = view.objects.active
-    with rigio.twin_of(arm) as twin:
+    with rigio.twin_of(arm) as twin, _own_action(twin) if world is not None else contextlib.nullcontext():
         try:
             twin.parent = None
+            twin.constraints.clear()
             # the exporter scales what it writes by global_scale: the place goes in before that scale
-            twin.matrix_world = to_file @ Matrix.Translation(loc / scale[0]) @ rot.to_matrix().to_4x4()
+            placed = to_file @ Matrix.Translation(loc / scale[0]) @ rot.to_matrix().to_4x4()
+            twin.matrix_world = placed
             view.update()
             for o in view.objects:
                 o.select_set(False)
             twin.select_set(True)
             view.objects.active = twin
             bpy.ops.object.transform_apply(location=True, rotation=True, scale=False)
+            if world is not None:
+                _world_in_the_keys(arm, twin, placed, *world)
             return bpy.ops.export_anim.bvh(filepath=path, frame_start=1, frame_end=frames, rotate_mode="NATIVE",
                                            global_scale=float(scale[0]))
         finally:
             view.objects.active = active
+
+
+def _may_move(arm) -> bool:
+    """Whether something may move ``arm`` in the world over the take: an animated or constrained
+    parent, an object constraint, its own object channels or drivers (not its bones')."""
+    o = arm.parent
+    while o is not None:
+        if o.animation_data is not None or len(o.constraints):
+            return True
+        o = o.parent
+    ad = arm.animation_data
+    if len(arm.constraints) or ad is None:
+        return bool(len(arm.constraints))
+    own = [fc for fc in ad.drivers if not fc.mute and not fc.data_path.startswith("pose.")]
+    if ad.action is not None:
+        own += [fc for fc in bake.fcurves(ad.action) if not fc.data_path.startswith("pose.")]
+    return bool(own)
+
+
+def _world_over_the_take(arm, frames: int) -> tuple[list, list[str], list, list] | None:
+    """What a BVH copy of ``arm`` must carry in its keys, evaluated at frames 1..``frames``: the
+    armature's world matrix, and the pose (armature space) and basis of the bones it does not carry
+    there by itself: its root bones (a root whose location is not local moves in the armature's
+    axes, which the copy's turn changes) and, when the armature moves, the bones that inherit no
+    rotation. None when there are none (the common case: nothing is evaluated)."""
+    bones = arm.data.bones
+    moving = _may_move(arm)
+    roots = [b.name for b in bones if b.parent is None]
+    if not moving and all(bones[n].use_local_location for n in roots):
+        return None
+    names = roots + ([b.name for b in bones if b.parent is not None and not b.use_inherit_rotation] if moving else [])
+    pbs = [arm.pose.bones[n] for n in names]
+    scene = bpy.context.scene
+    worlds, poses, bases = [], [], []
+    for f in range(1, frames + 1):
+        scene.frame_set(f)
+        worlds.append(arm.matrix_world.copy())
+        poses.append([pb.matrix.copy() for pb in pbs])
+        bases.append([pb.matrix_basis.copy() for pb in pbs])
+    return worlds, names, poses, bases
+
+
+@contextlib.contextmanager
+def _own_action(obj):
+    """``obj`` (a copy sharing its original's action) keys a copy of that action, removed after."""
+    ad = obj.animation_data
+    shared, slot = ad.action, ad.action_slot
+    own = shared.copy()
+    ad.action = own
+    if ad.action_slot is None and len(own.slots):
+        ad.action_slot = own.slots.get(slot.identifier) if slot is not None else None
+        if ad.action_slot is None:
+            ad.action_slot = own.slots[0]
+    try:
+        yield own
+    finally:
+        ad.action = shared
+        bpy.data.actions.remove(own)
+
+
+def _world_in_the_keys(arm, twin, placed: Matrix, worlds: list, names: list[str], poses: list, bases: list) -> None:
+    """Key into ``twin`` (``arm``'s copy, ``placed`` where the file has it and applied) what the
+    world did to ``arm`` over the take (:func:`_world_over_the_take`), so that it stands in the
+    file's space as ``arm`` stood in the world at every frame. The armature's motion since the
+    take's start is ``start^-1 world(f)`` (the scale it had at the start left out: a BVH file scales
+    nothing); a root bone's pose in the copy is then ``placed motion(f) pose(f)``, made a basis by
+    Blender (``convert_space``, which knows the bone's flags); a bone that inherits no rotation
+    turns by the motion's rotation in its own rest frame."""
+    start_inv = worlds[0].inverted()
+    motions = []
+    for w in worlds:
+        t, r, _ = (start_inv @ w).decompose()
+        motions.append(Matrix.Translation(t) @ r.to_matrix().to_4x4())
+    frames = np.arange(1, len(worlds) + 1, dtype=np.float64)
+    loc = np.empty((len(worlds), len(names), 3))
+    quat = np.empty((len(worlds), len(names), 4))
+    tpbs = [twin.pose.bones[n] for n in names]
+    rests = [arm.data.bones[n].matrix_local.to_quaternion() for n in names]
+    for f, m in enumerate(motions):
+        turn = m.to_quaternion()
+        for k, tpb in enumerate(tpbs):
+            if tpb.parent is None:
+                basis = twin.convert_space(pose_bone=tpb, matrix=placed @ m @ poses[f][k], from_space="POSE",
+                                           to_space="LOCAL")
+            else:
+                conj = (rests[k].inverted() @ turn @ rests[k]).to_matrix().to_4x4()
+                basis = conj @ bases[f][k]
+            t, q, _ = basis.decompose()
+            loc[f, k], quat[f, k] = t, q
+    bake.rekey_bones(twin, names, frames, loc, quat)
 
 
 def joint_world_positions(arm, bone_names: list[str], frames: list[int]) -> np.ndarray:
