@@ -272,9 +272,9 @@ def test_cli_retargets_to_fbx_and_bvh_and_reuses_a_calibration(tmp_path, cmu_log
 
 @pytest.mark.parametrize(("rig", "ext"), [("cmu", "bvh"), ("mocap", "bvh"), ("parented", "bvh"),
                                          ("moving stage", "bvh"), ("bone flags", "bvh"),
-                                         ("bone flags, moving stage", "bvh"),
+                                         ("bone flags, moving stage", "bvh"), ("held to a moving stage", "bvh"),
                                          ("mixamo", "fbx"), ("mocap", "fbx"), ("parented", "fbx"),
-                                         ("moving stage", "fbx")])
+                                         ("moving stage", "fbx"), ("held to a moving stage", "fbx")])
 def test_a_bvh_or_fbx_take_opens_in_blender_as_the_blend_shows_it(tmp_path, cmu_log_path, rig, ext):
     """What a user opens elsewhere is what the .blend shows. Blender's BVH exporter writes its
     armature's own space (Z up), dropping the object's scale, and a BVH file is read Y up, by
@@ -282,7 +282,8 @@ def test_a_bvh_or_fbx_take_opens_in_blender_as_the_blend_shows_it(tmp_path, cmu_
     rig's size rather than the user's. Blender's FBX exporter writes frame 1 at 1/fps and its
     importer reads FBX time 0 as frame 1: the take came back a frame late (5.6 cm off). A BVH also
     lost the place of a rig parented to a stage (3 m off), and an FBX of a rig on a moving stage
-    came back a frame late on the stage's motion (15 mm off). A BVH of a rig whose hips' location
+    came back a frame late on the stage's motion (15 mm off; 19 mm when a Child Of constraint,
+    not a parent, holds it to the stage). A BVH of a rig whose hips' location
     is not local (in the armature's axes, which the file's turn changes) came back up to 1.1 m off,
     and a BVH file has no parent: a moving stage (and the bones that inherit no rotation from it)
     is folded into the keys. Now either
@@ -293,7 +294,7 @@ def test_a_bvh_or_fbx_take_opens_in_blender_as_the_blend_shows_it(tmp_path, cmu_
     from avatargo_addon.blender.retarget import joint_world_positions
 
     rig_path = CMU_CLIP if rig == "mocap" else RIGS.get(rig, "")
-    moving = rig.endswith("moving stage")
+    moving = rig.endswith("moving stage")  # parented to it, or held to it by a Child Of constraint
     if rig not in ("cmu", "mocap", "mixamo"):  # the Mixamo rig on a stage (an empty moved and turned in the room)
         import math
 
@@ -314,7 +315,12 @@ def test_a_bvh_or_fbx_take_opens_in_blender_as_the_blend_shows_it(tmp_path, cmu_
             stage.location, stage.rotation_euler = (6.0, 1.0, 0.5), (0.0, 0.0, math.radians(120.0))
             stage.keyframe_insert("location", frame=300)
             stage.keyframe_insert("rotation_euler", frame=300)
-        arm.parent = stage
+        if rig.startswith("held"):
+            held = arm.constraints.new("CHILD_OF")
+            held.target, held.set_inverse_pending = stage, False
+            held.inverse_matrix.identity()
+        else:
+            arm.parent = stage
         rig_path = str(tmp_path / "on_a_stage.blend")
         bpy.ops.wm.save_as_mainfile(filepath=rig_path)
     for out in ("blend", ext):

@@ -370,17 +370,15 @@ def export_fbx(arm, path: str, frames: int) -> set:
     0 as FBX takes do. Blender's exporter writes a scene frame ``f`` at ``f / fps`` and its importer
     (like other tools') reads time 0 as the first frame, so frame 1 came back as frame 2: the keys
     are moved back by the scene's first frame while it writes (and put back), and so are the actions
-    of the objects it hangs from (a parent that moves the armature: the file carries that motion)."""
+    of the objects that move it (:func:`_movers`: the file carries that motion)."""
     scene = bpy.context.scene
     first = scene.frame_start
     keep = (scene.frame_start, scene.frame_end)
     actions = [arm.animation_data.action]
-    o = arm.parent
-    while o is not None:
+    for o in _movers(arm):
         act = o.animation_data.action if o.animation_data is not None else None
         if act is not None and act not in actions:
             actions.append(act)
-        o = o.parent
     with contextlib.ExitStack() as stack:
         for act in actions:
             stack.enter_context(bake.shifted(act, -first))
@@ -399,6 +397,22 @@ def export_fbx(arm, path: str, frames: int) -> set:
             )
         finally:
             scene.frame_start, scene.frame_end = keep
+
+
+def _movers(arm) -> list:
+    """The objects whose animation can move ``arm`` in the world: its parents, the targets of its
+    and their object constraints, and theirs in turn."""
+    seen: list = []
+    todo = [arm]
+    while todo:
+        o = todo.pop()
+        near = [o.parent] + [getattr(c, "target", None) for c in o.constraints]
+        near += [t.target for c in o.constraints for t in getattr(c, "targets", ())]
+        for n in near:
+            if n is not None and n is not arm and n not in seen:
+                seen.append(n)
+                todo.append(n)
+    return seen
 
 
 def export_bvh(arm, path: str, frames: int) -> set:
@@ -445,12 +459,10 @@ def export_bvh(arm, path: str, frames: int) -> set:
 
 def _may_move(arm) -> bool:
     """Whether something may move ``arm`` in the world over the take: an animated or constrained
-    parent, an object constraint, its own object channels or drivers (not its bones')."""
-    o = arm.parent
-    while o is not None:
-        if o.animation_data is not None or len(o.constraints):
-            return True
-        o = o.parent
+    parent or constraint target (:func:`_movers`), an object constraint, its own object channels or
+    drivers (not its bones')."""
+    if any(o.animation_data is not None or len(o.constraints) for o in _movers(arm)):
+        return True
     ad = arm.animation_data
     if len(arm.constraints) or ad is None:
         return bool(len(arm.constraints))
