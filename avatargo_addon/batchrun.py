@@ -34,7 +34,7 @@ from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field, replace
 from typing import Any
 
-from .core.batch import Options
+from .core.batch import OUT_EXTENSIONS, Options
 from .core.errors import AvatarGoError, counted
 from .core.files import check_rig_first, make_folder, other_separator, write_text_atomic
 from .core.silence import silenced
@@ -42,7 +42,6 @@ from .core.silence import silenced
 #: the summary's columns
 COLUMNS = ("log", "rig", "output", "status", "error", "frames", "scale", "residual_cm_max", "blender_check_mm",
            "total_s", "startup_s", "import_rig_s", "solve_s", "bake_s", "worker")
-OUTPUT_FORMATS = (".blend", ".fbx", ".bvh")
 
 
 @dataclass
@@ -369,8 +368,8 @@ def run(args: argparse.Namespace, default: Options, parse_options) -> int:
         raise AvatarGoError(f"{args.out_dir}: its folder does not exist")
     make_folder(out_dir)
     fmt = "." + args.format.lstrip(".")
-    if fmt not in OUTPUT_FORMATS:
-        raise AvatarGoError(f"--format {args.format}: use blend, fbx or bvh")
+    if fmt not in OUT_EXTENSIONS:
+        raise AvatarGoError(f"--format {args.format}: use " + ", ".join(e[1:] for e in OUT_EXTENSIONS))
     workers = args.workers if args.workers is not None else (os.cpu_count() or 1)
     if not (1 <= workers <= 256):
         raise AvatarGoError(f"--workers {workers}: must be between 1 and 256")

@@ -159,7 +159,7 @@ def _parser() -> argparse.ArgumentParser:
     r = sub.add_parser("retarget", help="retarget a recorded tracker log onto a humanoid rig")
     r.add_argument("rig", help="humanoid rig: .fbx, .glb/.gltf, .vrm, .bvh or .blend")
     r.add_argument("log", help="tracker log (AvatarGo CSV, version 1)")
-    r.add_argument("-o", "--out", required=True, help="output: .blend, .fbx or .bvh (by extension)")
+    r.add_argument("-o", "--out", required=True, help="output: .blend, .fbx, .bvh or .glb (by extension)")
     r.add_argument("--report", metavar="REPORT.json", help="write residuals, roles, scale and timings as JSON")
     add_retarget_options(r)
     r.add_argument("-q", "--quiet", action="store_true", help="no progress on stderr")
@@ -184,7 +184,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="a rig, then logs: files, folders (their *.csv) or globs")
     b.add_argument("-o", "--out-dir", required=True, help="folder for the outputs, their reports and the summary")
     b.add_argument("--manifest", metavar="M.csv", help="a CSV of tasks: log, rig[, output][, options]")
-    b.add_argument("--format", default="blend", help="output format: blend (default), fbx or bvh")
+    b.add_argument("--format", default="blend", help="output format: blend (default), fbx, bvh or glb")
     b.add_argument("--workers", type=int, help="worker processes (default: one per core)")
     b.add_argument("--cluster", metavar="ADDRESS",
                    help="run the tasks on Ray at ADDRESS (ray start's address, or 'local' to start one here)")

@@ -132,6 +132,7 @@ def test_bad_options_exit_2(tmp_path, cmu_log_path, args, expect):
         ("missing.fbx", "out.blend", "no such file"),
         ("folder.fbx", "out.blend", "is a folder, not a rig file"),
         (CMU_CLIP, "out.txt", "unsupported output format '.txt'"),
+        (CMU_CLIP, "out.gltf", "a .gltf file keeps its data in other files beside it: write a .glb"),
         (CMU_CLIP, "nodir/out.blend", "does not exist"),
     ],
 )

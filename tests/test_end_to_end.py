@@ -274,8 +274,10 @@ def test_cli_retargets_to_fbx_and_bvh_and_reuses_a_calibration(tmp_path, cmu_log
                                          ("moving stage", "bvh"), ("bone flags", "bvh"),
                                          ("bone flags, moving stage", "bvh"), ("held to a moving stage", "bvh"),
                                          ("mixamo", "fbx"), ("mocap", "fbx"), ("parented", "fbx"),
-                                         ("moving stage", "fbx"), ("held to a moving stage", "fbx")])
-def test_a_bvh_or_fbx_take_opens_in_blender_as_the_blend_shows_it(tmp_path, cmu_log_path, rig, ext):
+                                         ("moving stage", "fbx"), ("held to a moving stage", "fbx"),
+                                         ("mixamo", "glb"), ("mocap", "glb"), ("bone flags, moving stage", "glb"),
+                                         ("held to a moving stage", "glb")])
+def test_a_bvh_fbx_or_glb_take_opens_in_blender_as_the_blend_shows_it(tmp_path, cmu_log_path, rig, ext):
     """What a user opens elsewhere is what the .blend shows. Blender's BVH exporter writes its
     armature's own space (Z up), dropping the object's scale, and a BVH file is read Y up, by
     Blender's importer and by other tools: the take came back lying on its back (5.4 m off), at the
@@ -286,9 +288,11 @@ def test_a_bvh_or_fbx_take_opens_in_blender_as_the_blend_shows_it(tmp_path, cmu_
     not a parent, holds it to the stage). A BVH of a rig whose hips' location
     is not local (in the armature's axes, which the file's turn changes) came back up to 1.1 m off,
     and a BVH file has no parent: a moving stage (and the bones that inherit no rotation from it)
-    is folded into the keys. Now either
-    file, opened with Blender's importer at its defaults, stands where the .blend of the same run
-    stands: every joint within 1 mm, frame for frame."""
+    is folded into the keys. A glTF binary (.glb) is the scene as Blender evaluates it, sampled at
+    every frame, the take at glTF time 0 (the exporter wrote frame 1 at 1/fps). Now each file,
+    opened with Blender's importer at its defaults, stands where the .blend of the same run stands:
+    every joint within 1 mm, frame for frame (Blender's glTF importer reads seconds at the scene's
+    frame rate, time 0 as frame 0)."""
     import bpy
 
     from avatargo_addon.blender.retarget import joint_world_positions
@@ -332,14 +336,20 @@ def test_a_bvh_or_fbx_take_opens_in_blender_as_the_blend_shows_it(tmp_path, cmu_
     arm = next(o for o in bpy.data.objects if o.type == "ARMATURE")
     names = [b.name for b in arm.data.bones]
     want = joint_world_positions(arm, names, frames)
+    fps = bpy.context.scene.render.fps / bpy.context.scene.render.fps_base
     bpy.ops.wm.read_homefile(use_empty=True)
+    first = 1
     if ext == "bvh":
         assert bpy.ops.import_anim.bvh(filepath=str(tmp_path / "take.bvh"), use_fps_scale=False) == {"FINISHED"}
-    else:
+    elif ext == "fbx":
         assert bpy.ops.import_scene.fbx(filepath=str(tmp_path / "take.fbx")) == {"FINISHED"}
+    else:
+        bpy.context.scene.render.fps, bpy.context.scene.render.fps_base = round(fps), round(fps) / fps
+        assert bpy.ops.import_scene.gltf(filepath=str(tmp_path / "take.glb")) == {"FINISHED"}
+        first = 0
     opened = next(o for o in bpy.data.objects if o.type == "ARMATURE")
-    assert [b.name for b in opened.data.bones] == names
-    got = joint_world_positions(opened, names, frames)
+    assert sorted(b.name for b in opened.data.bones) == sorted(names)
+    got = joint_world_positions(opened, names, [f - 1 + first for f in frames])
     err = np.linalg.norm(got - want, axis=-1)
     assert err.max() < 1e-3, (err.max(), names[int(np.argmax(err.max(axis=0)))])
     head, hips = (next(i for i, n in enumerate(names) if n.endswith(end)) for end in ("Head", "Hips"))

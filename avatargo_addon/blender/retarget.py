@@ -353,7 +353,7 @@ def write_output(path: str, ext: str, arm, frames: int) -> None:
                     ):
                         o.select_set(True)
                 bpy.context.view_layer.objects.active = arm
-                res = export_fbx(arm, tmp, frames) if ext == ".fbx" else export_bvh(arm, tmp, frames)
+                res = {".fbx": export_fbx, ".bvh": export_bvh, ".glb": export_glb}[ext](arm, tmp, frames)
                 if "FINISHED" not in res:
                     raise OutputError(f"{path}: Blender's exporter failed")
         if not os.path.isfile(tmp):
@@ -397,6 +397,31 @@ def export_fbx(arm, path: str, frames: int) -> set:
             )
         finally:
             scene.frame_start, scene.frame_end = keep
+
+
+def export_glb(arm, path: str, frames: int) -> set:
+    """Blender's glTF exporter on the selected armature and its meshes, one binary file (``.glb``):
+    the scene as Blender evaluates it over the take, sampled at every frame (a parent's or a
+    constraint's motion of the armature baked in), the take starting at glTF time 0 (the exporter
+    writes a frame ``f`` at ``f / fps``: frame 1 came at one frame's time)."""
+    scene = bpy.context.scene
+    keep = (scene.frame_start, scene.frame_end)
+    scene.frame_start, scene.frame_end = 1, frames
+    try:
+        return bpy.ops.export_scene.gltf(
+            filepath=path,
+            export_format="GLB",
+            use_selection=True,
+            export_animations=True,
+            export_animation_mode="SCENE",
+            export_bake_animation=True,
+            export_frame_range=True,
+            export_force_sampling=True,
+            export_anim_slide_to_zero=True,
+            export_apply=False,
+        )
+    finally:
+        scene.frame_start, scene.frame_end = keep
 
 
 def _movers(arm) -> list:
