@@ -456,7 +456,8 @@ def export_bvh(arm, path: str, frames: int) -> set:
     scene = bpy.context.scene
     keep = scene.frame_current
     scene.frame_set(scene.frame_start)  # an armature a parent moves: where it stands as the take starts
-    loc, rot, scale = arm.matrix_world.decompose()  # the world's, with a parent's
+    start = arm.matrix_world.copy()
+    loc, rot, scale = start.decompose()  # the world's, with a parent's
     world = _world_over_the_take(arm, frames)
     scene.frame_set(keep)
     view = bpy.context.view_layer
@@ -475,7 +476,7 @@ def export_bvh(arm, path: str, frames: int) -> set:
             view.objects.active = twin
             bpy.ops.object.transform_apply(location=True, rotation=True, scale=False)
             if world is not None:
-                _world_in_the_keys(arm, twin, placed, *world)
+                _world_in_the_keys(arm, twin, placed, start, *world)
             return bpy.ops.export_anim.bvh(filepath=path, frame_start=1, frame_end=frames, rotate_mode="NATIVE",
                                            global_scale=float(scale[0]))
         finally:
@@ -538,15 +539,17 @@ def _own_action(obj):
         bpy.data.actions.remove(own)
 
 
-def _world_in_the_keys(arm, twin, placed: Matrix, worlds: list, names: list[str], poses: list, bases: list) -> None:
+def _world_in_the_keys(arm, twin, placed: Matrix, start: Matrix, worlds: list, names: list[str], poses: list,
+                       bases: list) -> None:
     """Key into ``twin`` (``arm``'s copy, ``placed`` where the file has it and applied) what the
     world did to ``arm`` over the take (:func:`_world_over_the_take`), so that it stands in the
     file's space as ``arm`` stood in the world at every frame. The armature's motion since the
-    take's start is ``start^-1 world(f)`` (the scale it had at the start left out: a BVH file scales
-    nothing); a root bone's pose in the copy is then ``placed motion(f) pose(f)``, made a basis by
+    take's start (its world matrix ``start`` there) is ``start^-1 world(f)`` (the scale it had at
+    the start left out: a BVH file scales nothing); a root bone's pose in the copy is then
+    ``placed motion(f) pose(f)``, made a basis by
     Blender (``convert_space``, which knows the bone's flags); a bone that inherits no rotation
     turns by the motion's rotation in its own rest frame."""
-    start_inv = worlds[0].inverted()
+    start_inv = start.inverted()
     motions = []
     for w in worlds:
         t, r, _ = (start_inv @ w).decompose()
