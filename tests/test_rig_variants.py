@@ -431,6 +431,38 @@ def test_a_rigs_units_and_axes_change_nothing(make, cmu_log_path, tmp_path):
         assert abs(r["mean"] - base["residual_cm"][eff]["mean"]) < 0.05, (eff, r, base["residual_cm"][eff])
 
 
+def test_a_take_retargeted_again_shows_the_new_takes_devices_only(cmu_log_path, tmp_path):
+    """A .blend this tool wrote, used as the rig of another run (a second take on the same
+    character): its device empties stood beside the new ones (as "AG head (...).001") and its
+    held controllers rode on the new take's hands, two on each, and went into an FBX of it. They
+    are set aside: hidden, renamed '... (earlier take)', kept, and said so; an FBX or glTF of the
+    new take holds the rig's own meshes only."""
+    first = tmp_path / "first.blend"
+    assert run_cli("retarget", RIGS["mixamo"], cmu_log_path, "-o", str(first), "-q").returncode == 0
+    out = tmp_path / "second.blend"
+    rep = tmp_path / "second.json"
+    r = run_cli("retarget", str(first), cmu_log_path, "-o", str(out), "--report", str(rep))
+    assert r.returncode == 0 and "set aside an earlier take's 8 device empties and held controllers" in r.stderr, (
+        r.stderr)
+    assert len(json.loads(rep.read_text())["rig_changes"]["earlier_take"]) == 8
+    bpy.ops.wm.open_mainfile(filepath=str(out))
+    tool = [o for o in bpy.data.objects if o.get("avatargo_device") is not None or o.get("avatargo_held")]
+    shown = [o for o in tool if not o.hide_viewport]
+    assert len(tool) == 16 and len(shown) == 8, sorted(o.name for o in tool)
+    assert all(o.name.endswith("(earlier take)") for o in tool if o not in shown)
+    assert not any(o.name.endswith(".001") or "earlier" in o.name for o in shown), sorted(o.name for o in shown)
+    assert sorted(o["avatargo_held"] for o in shown if o.get("avatargo_held")) == ["left", "right"]
+    for ext in ("fbx", "glb"):
+        assert run_cli("retarget", str(first), cmu_log_path, "-o", str(tmp_path / f"second.{ext}"), "-q").returncode == 0
+    bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.ops.import_scene.fbx(filepath=str(tmp_path / "second.fbx"))
+    assert sorted(o.name for o in bpy.data.objects if o.type == "MESH") == ["mh_mixamo_body"]
+    bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.ops.import_scene.gltf(filepath=str(tmp_path / "second.glb"))
+    # (Blender's glTF importer adds an Icosphere of its own, the bones' display shape)
+    assert sorted(o.name for o in bpy.data.objects if o.type == "MESH") == ["Icosphere", "mh_mixamo_body"]
+
+
 def test_a_rig_that_is_animated_already_keeps_its_animation(cmu_log_path, tmp_path):
     arm = _fresh("mixamo")
     _animated(arm)

@@ -202,6 +202,9 @@ def _bake_solved(arm, sv: Solved, log_path: str, out_path: str | None, out_ext: 
     if out_ext is not None and out_path is not None:
         t = time.perf_counter()
         if out_ext == ".blend":
+            report["rig_changes"]["earlier_take"] = aside = set_earlier_take_aside(arm)
+            if aside:
+                opts.say(f"rig {rig_name}: {_earlier_take_line(aside)}")
             empties = add_device_empties(sv.calib, sv.dev_p, sv.dev_q, sampled)
             if "armature_moves" in check:  # the room rides with the armature: so do its devices
                 room = Matrix(sv.setup.out_matrix.tolist()).inverted()
@@ -262,6 +265,8 @@ def describe_changes(changes: dict) -> list[str]:
         out.append(f"muted its NLA tracks {', '.join(changes['muted_nla_tracks'])} (kept)")
     if changes.get("applied_scale"):
         out.append(changes["applied_scale"])
+    if changes.get("earlier_take"):
+        out.append(_earlier_take_line(changes["earlier_take"]))
     return out
 
 
@@ -286,6 +291,41 @@ def _tag(arm, sv: Solved, log_path: str) -> None:
                 },
             }
         )
+
+
+#: what an earlier take's objects are renamed with when they are set aside
+EARLIER = " (earlier take)"
+
+
+def _tool_objects(arm) -> list:
+    """What this tool added to a scene that is not the rig: device empties (a take's or a live
+    session's) and the controllers held on ``arm``'s hands."""
+    return [o for o in bpy.data.objects if o.get("avatargo_device") is not None
+            or (o.get("avatargo_held") and o.parent == arm)]
+
+
+def set_earlier_take_aside(arm) -> list[str]:
+    """A rig file that is a take this tool wrote (or a saved live session) already holds device
+    empties and controllers on the hands: they would stand beside the new take's, the old
+    controllers riding on the new hands. They are hidden (viewport and render) and renamed
+    ``... (earlier take)``, with their collections, not deleted. Returns their names as they were."""
+    found = _tool_objects(arm)
+    names = []
+    for o in found:
+        names.append(o.name)
+        o.hide_viewport = o.hide_render = True
+        if not o.name.endswith(EARLIER):
+            o.name = o.name[: 63 - len(EARLIER)] + EARLIER
+        for c in o.users_collection:
+            if c.name.startswith("AvatarGo") and not c.name.endswith(EARLIER):
+                c.name = c.name[: 63 - len(EARLIER)] + EARLIER
+                c.hide_viewport = c.hide_render = True
+    return names
+
+
+def _earlier_take_line(names: list[str]) -> str:
+    return (f"set aside an earlier take's {len(names)} device empties and held controllers (hidden, renamed "
+            f"'...{EARLIER}', kept)")
 
 
 def add_device_empties(calib: Calibration, P: np.ndarray, Q: np.ndarray, sampled: bool = False) -> list:
@@ -347,8 +387,9 @@ def write_output(path: str, ext: str, arm, frames: int) -> None:
                 for o in bpy.context.view_layer.objects:
                     o.select_set(False)
                 arm.select_set(True)
+                tools = _tool_objects(arm)  # an earlier take's held controllers are not the rig's
                 for o in bpy.data.objects:
-                    if o.type == "MESH" and (
+                    if o.type == "MESH" and o not in tools and (
                         o.parent == arm or any(m.type == "ARMATURE" and m.object == arm for m in o.modifiers)
                     ):
                         o.select_set(True)
