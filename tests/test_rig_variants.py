@@ -453,7 +453,8 @@ def test_a_take_retargeted_again_shows_the_new_takes_devices_only(cmu_log_path, 
     assert not any(o.name.endswith(".001") or "earlier" in o.name for o in shown), sorted(o.name for o in shown)
     assert sorted(o["avatargo_held"] for o in shown if o.get("avatargo_held")) == ["left", "right"]
     for ext in ("fbx", "glb"):
-        assert run_cli("retarget", str(first), cmu_log_path, "-o", str(tmp_path / f"second.{ext}"), "-q").returncode == 0
+        r = run_cli("retarget", str(first), cmu_log_path, "-o", str(tmp_path / f"second.{ext}"), "-q")
+        assert r.returncode == 0, r.stderr
     bpy.ops.wm.read_homefile(use_empty=True)
     bpy.ops.import_scene.fbx(filepath=str(tmp_path / "second.fbx"))
     assert sorted(o.name for o in bpy.data.objects if o.type == "MESH") == ["mh_mixamo_body"]
