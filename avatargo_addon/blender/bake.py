@@ -166,15 +166,13 @@ def rekey_bones(obj: bpy.types.Object, bones: list[str], frames: np.ndarray, loc
     (F,), made sign-continuous; the bones' rotation mode becomes quaternions."""
     ad = obj.animation_data
     bag = channelbag_for(ad.action, ad.action_slot)
-    for name in bones:
+    chans = []
+    for k, name in enumerate(bones):
         stem = f'pose.bones["{_esc(name)}"].'
         for fc in [fc for fc in bag.fcurves if fc.data_path.startswith(stem) and fc.data_path[len(stem):] in
                    ("location", "rotation_quaternion", "rotation_euler", "rotation_axis_angle")]:
             bag.fcurves.remove(fc)
         obj.pose.bones[name].rotation_mode = "QUATERNION"
-    chans = []
-    for k, name in enumerate(bones):
-        stem = f'pose.bones["{_esc(name)}"].'
         q = rq.qcontinuous(quat[:, k], axis=0)
         chans += [(stem + "location", i, name, loc[:, k, i]) for i in range(3)]
         chans += [(stem + "rotation_quaternion", i, name, q[:, i]) for i in range(4)]

@@ -167,6 +167,8 @@ def _bake_solved(arm, sv: Solved, log_path: str, out_path: str | None, out_ext: 
     F = sv.times.shape[0]
     changes: dict = bake.set_animation_aside(arm)
     changes["applied_scale"] = rigio.apply_object_scale(arm)
+    if out_ext == ".blend" and out_path is not None:
+        changes["earlier_take"] = set_earlier_take_aside(arm)
     t = time.perf_counter()
     scene = bpy.context.scene
     if opts.own_scene:
@@ -202,9 +204,6 @@ def _bake_solved(arm, sv: Solved, log_path: str, out_path: str | None, out_ext: 
     if out_ext is not None and out_path is not None:
         t = time.perf_counter()
         if out_ext == ".blend":
-            report["rig_changes"]["earlier_take"] = aside = set_earlier_take_aside(arm)
-            if aside:
-                opts.say(f"rig {rig_name}: {_earlier_take_line(aside)}")
             empties = add_device_empties(sv.calib, sv.dev_p, sv.dev_q, sampled)
             if "armature_moves" in check:  # the room rides with the armature: so do its devices
                 room = Matrix(sv.setup.out_matrix.tolist()).inverted()
@@ -266,7 +265,8 @@ def describe_changes(changes: dict) -> list[str]:
     if changes.get("applied_scale"):
         out.append(changes["applied_scale"])
     if changes.get("earlier_take"):
-        out.append(_earlier_take_line(changes["earlier_take"]))
+        out.append(f"set aside an earlier take's {len(changes['earlier_take'])} device empties and held controllers "
+                   f"(hidden, renamed '...{EARLIER}', kept)")
     return out
 
 
@@ -309,23 +309,14 @@ def set_earlier_take_aside(arm) -> list[str]:
     empties and controllers on the hands: they would stand beside the new take's, the old
     controllers riding on the new hands. They are hidden (viewport and render) and renamed
     ``... (earlier take)``, with their collections, not deleted. Returns their names as they were."""
-    found = _tool_objects(arm)
     names = []
-    for o in found:
+    for o in _tool_objects(arm):
         names.append(o.name)
-        o.hide_viewport = o.hide_render = True
-        if not o.name.endswith(EARLIER):
-            o.name = o.name[: 63 - len(EARLIER)] + EARLIER
-        for c in o.users_collection:
-            if c.name.startswith("AvatarGo") and not c.name.endswith(EARLIER):
-                c.name = c.name[: 63 - len(EARLIER)] + EARLIER
-                c.hide_viewport = c.hide_render = True
+        for it in [o] + [c for c in o.users_collection if c.name.startswith("AvatarGo")]:
+            it.hide_viewport = it.hide_render = True
+            if not it.name.endswith(EARLIER):  # names are at most 63 characters
+                it.name = it.name[: 63 - len(EARLIER)] + EARLIER
     return names
-
-
-def _earlier_take_line(names: list[str]) -> str:
-    return (f"set aside an earlier take's {len(names)} device empties and held controllers (hidden, renamed "
-            f"'...{EARLIER}', kept)")
 
 
 def add_device_empties(calib: Calibration, P: np.ndarray, Q: np.ndarray, sampled: bool = False) -> list:

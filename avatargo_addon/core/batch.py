@@ -18,7 +18,7 @@ import numpy as np
 from . import fingers as fg
 from .calibration import Calibration, capture_step, check_offsets_mode, shown_joints, tpose_step
 from .devices import DEVICE_ROLES, EFFECTOR_OF
-from .errors import AvatarGoError, CalibrationError, OutputError, counted
+from .errors import AvatarGoError, CalibrationError, counted
 from .files import check_output, load_bone_map, load_calibration
 from .filters import OneEuro, filter_track
 from .grip import FingerOptions
@@ -31,6 +31,8 @@ from .solve import Pose, SolverSetup, prepare, residuals, solve, to_basis
 
 #: what ``avatargo retarget`` writes, by extension
 OUT_EXTENSIONS = (".blend", ".fbx", ".bvh", ".glb")
+#: and why it writes no other file of these kinds
+OUT_REFUSED = {".gltf": "a .gltf file keeps its data in other files beside it: write a .glb (one file)"}
 CHUNK = 4096  # frames per solve call, for progress on long logs
 
 
@@ -110,9 +112,7 @@ class Inputs:
 
 def load_inputs(log_path: str, out_path: str | None, opts: Options, timings: dict[str, float]) -> Inputs:
     """Check the options and the output paths, read the log, the bone map and the calibration."""
-    if out_path and out_path.lower().endswith(".gltf"):  # its buffers would be files of their own beside it
-        raise OutputError(f"{out_path}: a .gltf file keeps its data in other files beside it: write a .glb (one file)")
-    ext = check_output(out_path, OUT_EXTENSIONS) if out_path else None
+    ext = check_output(out_path, OUT_EXTENSIONS, OUT_REFUSED) if out_path else None
     if opts.report:
         check_output(opts.report, (".json",))
     opts.validate()

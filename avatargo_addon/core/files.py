@@ -91,10 +91,12 @@ def read_json(path: str, what: str, error: type[AvatarGoError] = AvatarGoError) 
         raise error(f"{path}{f':{line}' if line else ''}: not valid JSON: {getattr(exc, 'msg', exc)}") from None
 
 
-def check_output(path: str, allowed: tuple[str, ...]) -> str:
+def check_output(path: str, allowed: tuple[str, ...], refused: dict[str, str] | None = None) -> str:
     """The extension of an output path, or a one-line error: a known extension, in a folder that
-    exists and can be written."""
+    exists and can be written; ``refused`` says why an extension that looks right is not one."""
     ext = os.path.splitext(path)[1].lower()
+    if refused and ext in refused:
+        raise OutputError(f"{path}: {refused[ext]}")
     if ext not in allowed:
         raise OutputError(f"{path}: unsupported output format '{ext or '(none)'}' (use {', '.join(allowed)})")
     d = os.path.dirname(os.path.abspath(path))
