@@ -159,3 +159,28 @@ def under_reference_root(src: str, dst: str) -> None:
     with open(dst, "w") as fh:
         fh.write("\n".join(out) + "\n")
 
+
+
+def device_lost(src: str, dst: str, t0: float, t1: float, invalid: bool = False, device: str | None = None) -> str:
+    """The tracker log ``src`` written to ``dst`` with one device lost from ``t0`` to ``t1`` (s):
+    its rows left out, or with ``invalid`` kept and marked valid=0. The device is ``device``, else
+    the lowest tracker at the start (a foot's). Returns the device's id."""
+    from avatargo_addon.core.logio import read_log
+
+    if device is None:
+        trackers = [d for d in read_log(src).devices.values() if d.cls == "tracker"]
+        device = min(trackers, key=lambda d: d.p[0, 1]).id
+    lines = open(src, encoding="utf-8").read().splitlines()
+    k = next(i for i, line in enumerate(lines) if line.startswith("t,"))
+    valid = lines[k].split(",").index("valid")
+    out = lines[:k + 1]
+    for line in lines[k + 1:]:
+        f = line.split(",")
+        if f[1] == device and t0 <= float(f[0]) < t1:
+            if not invalid:
+                continue
+            f[valid] = "0"
+        out.append(",".join(f))
+    with open(dst, "w", encoding="utf-8") as fh:
+        fh.write("\n".join(out) + "\n")
+    return device

@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 from conftest import CMU_CLIP, RIGS, run_cli
+from helpers import device_lost
 
 from avatargo_addon.core.errors import LogFormatError
 from avatargo_addon.core.logio import read_log, write_log
@@ -365,22 +366,8 @@ def test_a_device_lost_for_seconds_is_named_once(cmu_log_path, tmp_path):
     """A foot tracker occluded for 3 s (its rows missing) or marked lost (valid=0) for 2 s: the run
     went on without a word; it still goes on, and one warning names the role, the device and the
     stretch, on stderr and in the report; the log as recorded gets none."""
-    lines = open(cmu_log_path, encoding="utf-8").read().splitlines()
-    k = next(i for i, line in enumerate(lines) if line.startswith("t,"))
-    cols = lines[k].split(",")
-    low = min((d for d in read_log(cmu_log_path).devices.values() if d.cls == "tracker"), key=lambda d: d.p[0, 1])
-    dev = low.id  # a foot's tracker
-    gap, lost = lines[:k + 1], lines[:k + 1]
-    for line in lines[k + 1:]:
-        f = line.split(",")
-        t = float(f[0])
-        if f[1] == dev and 10.0 <= t < 13.0:
-            f[cols.index("valid")] = "0"
-        else:
-            gap.append(line)
-        lost.append(",".join(f) if f[1] == dev and 10.0 <= t < 12.0 else line)
-    for name, text in (("gap", gap), ("lost", lost)):
-        (tmp_path / f"{name}.csv").write_text("\n".join(text) + "\n", encoding="utf-8")
+    dev = device_lost(cmu_log_path, str(tmp_path / "gap.csv"), 10.0, 13.0)  # a foot's tracker
+    device_lost(cmu_log_path, str(tmp_path / "lost.csv"), 10.0, 12.0, invalid=True, device=dev)
     logs = {"plain": cmu_log_path, "gap": str(tmp_path / "gap.csv"), "lost": str(tmp_path / "lost.csv")}
     said = {name: ([w for w in rep["warnings"] if "not tracked for" in w], err.count("not tracked for"))
             for name, (rep, err) in _retargeted(tmp_path, logs, "--no-fingers", "--fps", "10").items()}
@@ -391,6 +378,42 @@ def test_a_device_lost_for_seconds_is_named_once(cmu_log_path, tmp_path):
         assert f"device {dev} not tracked for " in ws[0] and "1 stretch over 0.5 s" in ws[0], ws[0]
         got = float(ws[0].split("not tracked for ")[1].split(" s")[0])
         assert abs(got - seconds) < 0.05, ws[0]
+
+
+@pytest.mark.parametrize(("step", "lost", "invalid"), [
+    ("capture", (T_PRESS2 - 1.5, T_PRESS2 + 0.5), False), ("capture", (T_PRESS2 - 1.5, T_PRESS2 + 0.5), True),
+    ("T-pose", (0.0, T_PRESS1 + 0.6), False)])
+def test_a_device_lost_at_a_press_is_refused_and_the_run_says_what_to_do(cmu_log_path, tmp_path, step, lost,
+                                                                         invalid):
+    """A foot tracker lost at the capture (occluded, its rows missing, or marked valid=0) had its
+    offset measured from a pose held or interpolated from seconds away: its foot then stood 10 cm
+    off through the whole take, with a warning about lost tracking only. A tracker switched on
+    after the T-pose press was identified from where it was seconds later. Each is one line naming
+    the device and the flag to pass, exit 2, nothing written."""
+    path = str(tmp_path / "lost.csv")
+    dev = device_lost(cmu_log_path, path, *lost, invalid=invalid)
+    out = tmp_path / "o.bvh"
+    r = run_cli("retarget", RIGS["cmu"], path, "-o", str(out), "-q", "--no-fingers")
+    _one_error_line(r, f"{dev} (no valid sample ")
+    line = r.stderr.strip()
+    assert f"was not tracked at the {step} (" in line, line
+    assert ("--capture-at SEC" if step == "capture" else "--tpose-at SEC") in line, line
+    if step == "capture":
+        assert "foot device" in line, line  # by role: the T-pose has identified it
+    assert not out.exists()
+
+
+def test_a_hiccup_at_the_capture_is_interpolated_over(cmu_log_path, tmp_path):
+    """SteamVR's own hiccups are shorter than half a second: a foot tracker missing for 0.3 s at
+    the capture is interpolated over, and its offset is the one the uninterrupted log gives, within
+    a millimetre."""
+    path = str(tmp_path / "hiccup.csv")
+    device_lost(cmu_log_path, path, T_PRESS2 - 0.25, T_PRESS2 + 0.05)
+    reports = _retargeted(tmp_path, {"plain": cmu_log_path, "hiccup": path}, "--no-fingers", "--fps", "10")
+    plain, hiccup = (reports[k][0]["calibration"]["offsets"] for k in ("plain", "hiccup"))
+    for role in plain:
+        d = np.subtract(plain[role]["position"], hiccup[role]["position"])
+        assert np.linalg.norm(d) < 1e-3, (role, d)
 
 
 def test_a_log_with_base_stations_is_retargeted_and_says_which_it_read_past(cmu_log_path, tmp_path):

@@ -313,6 +313,28 @@ def _calibrated_replay(cmu_log_path):
     return d, sc
 
 
+def test_a_capture_with_a_device_lost_is_refused_in_the_panel(addon, cmu_log_path, tmp_path):
+    """The live capture with a foot tracker lost (no samples for seconds): the offsets are batch's
+    refusal, said in the panel, and the session stays in the walk-in, ready to capture again."""
+    from helpers import device_lost
+
+    from avatargo_addon.core.synth import T_PRESS2
+
+    path = str(tmp_path / "lost.csv")
+    dev = device_lost(cmu_log_path, path, T_PRESS2 - 1.5, T_PRESS2 + 0.5)
+    bpy.ops.wm.read_homefile(use_empty=True)
+    bpy.ops.avatargo.import_avatar(filepath=RIGS["mixamo"])
+    sc = bpy.context.scene.avatargo
+    sc.source, sc.replay_path = "REPLAY", path
+    d = _drive(700)
+    s = d.session
+    assert s.phase == "walk_in" and s.calib is None, s.phase
+    assert f"foot device {dev} (no valid sample " in s.message and "not tracked at the capture" in s.message, s.message
+    assert "capture again" in s.message
+    assert any(s.message in line for line in _draw_all(bpy.context)), s.message
+    bpy.ops.avatargo.session_stop()
+
+
 def test_stop_restores_the_pose_and_keeps_the_take_as_the_action(addon, cmu_log_path, tmp_path):
     from avatargo_addon.blender.runtime import STATE
 

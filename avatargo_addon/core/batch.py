@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import fingers as fg
-from .calibration import Calibration, capture_step, check_offsets_mode, shown_joints, tpose_step
+from .calibration import Calibration, capture_step, check_offsets_mode, lost_text, poses_at, shown_joints, tpose_step
 from .devices import DEVICE_ROLES, EFFECTOR_OF
 from .errors import AvatarGoError, CalibrationError, counted
 from .files import check_output, load_bone_map, load_calibration
@@ -25,7 +25,7 @@ from .grip import FingerOptions
 from .humanoid import HumanoidMap
 from .logio import CONTROLLER_KEY, TrackerLog, median_interval, read_log
 from .presses import PRESS_DEBOUNCE_S, find_presses
-from .sampling import mean_pose, sample_track, sample_trigger
+from .sampling import LOST_S, sample_track, sample_trigger
 from .skeleton import Rig, TPose, compute_tpose
 from .solve import Pose, SolverSetup, prepare, residuals, solve, to_basis
 
@@ -289,13 +289,8 @@ def rate_warnings(log: TrackerLog, calib: Calibration) -> list[str]:
     return [msg]
 
 
-#: a role's device not tracked for longer than this (s: no rows, or rows marked valid=0) is
-#: named in a warning; SteamVR's own occlusion hiccups are shorter
-LOST_WARN_S = 0.5
-
-
 def lost_tracking_warnings(log: TrackerLog, calib: Calibration) -> list[str]:
-    """One warning per role device with stretches longer than :data:`LOST_WARN_S` between its
+    """One warning per role device with stretches longer than :data:`LOST_S` between its
     valid samples within the log's span (from its first sample to its last, any device's):
     the longest, how many and how long in all. Across a stretch without rows the device's pose is
     interpolated between the samples either side; where rows say valid=0 it is held. A device
@@ -311,12 +306,12 @@ def lost_tracking_warnings(log: TrackerLog, calib: Calibration) -> list[str]:
             continue
         starts = np.concatenate(([t0], tv))
         lengths = np.concatenate((tv, [t1])) - starts
-        long = lengths > LOST_WARN_S
+        long = lengths > LOST_S
         if not long.any():
             continue
-        k = int(np.argmax(lengths))  # the longest, over LOST_WARN_S as some is
+        k = int(np.argmax(lengths))  # the longest, over LOST_S as some is
         out.append(f"{role.replace('_', ' ')} device {dev} not tracked for {lengths[k]:.1f} s from "
-                   f"{starts[k]:.2f} s ({counted(int(long.sum()), 'stretch', 'es')} over {LOST_WARN_S:g} s, "
+                   f"{starts[k]:.2f} s ({counted(int(long.sum()), 'stretch', 'es')} over {LOST_S:g} s, "
                    f"{lengths[long].sum():.1f} s in all): its pose is interpolated across missing rows and held "
                    "where valid=0")
     return out
@@ -540,11 +535,26 @@ def calibrate(
             )
     if t_capture < t_tpose:
         raise CalibrationError(f"{log.path}: capture ({t_capture:g} s) comes before the T-pose ({t_tpose:g} s)")
-    # devices that never tracked (valid=0 throughout) have no pose: the T-pose names what is missing
-    pts = {d.id: (d.cls,) + mean_pose(d.in_blender(), t_tpose) for d in log.devices.values() if d.valid.any()}
-    ident, placement = tpose_step(pts, tpose, {d.id: d.role for d in log.devices.values() if d.role}, scale)
-    capture = {dev: mean_pose(log.devices[dev].in_blender(), t_capture) for dev in ident.roles.values()}
-    calib = capture_step(rig, tpose, ident, placement, pts, capture, mode, float(t_tpose), float(t_capture))
+    # devices that never tracked (valid=0 throughout) have no pose, and a device lost at the T-pose
+    # has none that counts: the T-pose names what is missing, and why
+    tracks = {d.id: (d.cls, d.in_blender()) for d in log.devices.values() if d.valid.any()}
+    pts, lost = poses_at(tracks, t_tpose)
+    try:
+        ident, placement = tpose_step(pts, tpose, {d.id: d.role for d in log.devices.values() if d.role}, scale)
+    except CalibrationError as exc:
+        if not lost:
+            raise
+        raise CalibrationError(f"{log.path}: {exc}: {lost_text('T-pose', t_tpose, lost)}; pass --tpose-at SEC "
+                               "with a time of the T-pose when every device is tracked") from None
+    if lost:  # devices beyond the six
+        notes.append(f"{lost_text('T-pose', t_tpose, lost)}: left out")
+    capture, lost = poses_at({dev: tracks[dev] for dev in ident.roles.values()}, t_capture)
+    if lost:
+        raise CalibrationError(f"{log.path}: {lost_text('capture', t_capture, lost, ident.roles)}: its offset "
+                               "cannot be measured; pass --capture-at SEC with a moment after the walk-in when "
+                               "every device is tracked")
+    calib = capture_step(rig, tpose, ident, placement, pts, {dev: (p, q) for dev, (_, p, q) in capture.items()},
+                         mode, float(t_tpose), float(t_capture))
     # the presses the debounce ignored up to the capture (the ones the walk-in may have lost)
     calib.warnings.extend(notes + [m for (t, _), m in zip(found.ignored, found.messages())
                                    if t <= t_capture + PRESS_DEBOUNCE_S and not timed])

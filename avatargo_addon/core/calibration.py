@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import copy
 import json
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -19,6 +20,7 @@ from . import rotations as rq
 from .conventions import DEVICE_FORWARD, DEVICE_UP
 from .devices import CLASS_OF, DEVICE_ROLES, JOINT_OF, NEEDED, counts_text
 from .errors import CalibrationError, counted
+from .sampling import PoseTrack, mean_pose, untracked_at
 from .skeleton import UP, Rig, TPose, right_of
 
 #: how the offsets are found: "exact", measured at the walk-in (the paper's method), or "fixed",
@@ -474,6 +476,40 @@ class Calibration:
 
     def dumps(self) -> str:
         return json.dumps(self.to_json(), indent=1)
+
+
+def poses_at(tracks: dict[str, tuple[str, PoseTrack]], t: float) -> tuple[
+        dict[str, tuple[str, np.ndarray, np.ndarray]], dict[str, tuple[str, float, float]]]:
+    """The devices' poses at a press (T-pose or capture), batch's and live's: device id ->
+    (class, position, quaternion), each averaged over the moment before ``t``
+    (:func:`.sampling.mean_pose`), of the devices tracked then; and, of those that were not
+    (lost: :func:`.sampling.untracked_at`), the class and the stretch without a valid sample around ``t``. A
+    lost device's pose would be a guess (held from seconds away, or interpolated across the gap):
+    it is never used for a T-pose or a capture."""
+    pts, lost = {}, {}
+    for dev, (cls, track) in tracks.items():
+        gap = untracked_at(track, t)
+        if gap is None:
+            pts[dev] = (cls,) + mean_pose(track, t)
+        else:
+            lost[dev] = (cls,) + gap
+    return pts, lost
+
+
+def lost_text(step: str, t: float, lost: dict[str, tuple[str, float, float]],
+              roles: dict[str, str] | None = None) -> str:
+    """One clause naming the devices lost at a press (:func:`poses_at`), by role when known:
+    "the left foot device LHR-1 (no valid sample from 5.00 to 7.00 s) was not tracked at the
+    capture (6.51 s)"."""
+    role_of = {dev: r for r, dev in (roles or {}).items()}
+    parts = []
+    for dev, (cls, a, b) in lost.items():
+        name = f"the {role_of[dev].replace('_', ' ')} device {dev}" if dev in role_of else f"the {cls} {dev}"
+        span = (f"from {a:.2f} to {b:.2f} s" if math.isfinite(a) and math.isfinite(b)
+                else f"after {a:.2f} s" if math.isfinite(a) else f"before {b:.2f} s" if math.isfinite(b) else "at all")
+        parts.append(f"{name} (no valid sample {span})")
+    verb = "was" if len(parts) == 1 else "were"
+    return f"{' and '.join(parts)} {verb} not tracked at the {step} ({t:.2f} s)"
 
 
 def tpose_step(

@@ -7,6 +7,7 @@ the same way from the same numbers.
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -15,6 +16,10 @@ from . import rotations as rq
 
 #: a press is one instant; its pose is the mean over the still moment before it (seconds)
 MEAN_WINDOW_S = 0.2
+#: a device without a valid sample for longer than this (seconds: no rows, or rows marked valid=0)
+#: was lost; SteamVR's own occlusion hiccups are shorter. The log's warnings name such stretches,
+#: and a T-pose or a capture is never taken from a device lost at that moment (:func:`untracked_at`)
+LOST_S = 0.5
 
 
 @dataclass
@@ -89,6 +94,22 @@ def mean_pose(track: PoseTrack, t: float, window: float = MEAN_WINDOW_S) -> tupl
         return track.p[sel].mean(axis=0), rq.qaverage(track.q[sel])
     p, q, _ = sample_track(track, np.array([t]))
     return p[0], q[0]
+
+
+def untracked_at(track: PoseTrack, t: float, window: float = MEAN_WINDOW_S) -> tuple[float, float] | None:
+    """None when ``track`` was tracked at ``t``: two valid samples in the moment before it (what
+    :func:`mean_pose` averages), or valid samples either side of it no further apart than
+    :data:`LOST_S` (or 2.5 of the device's own interval, for a device sampled slowly), a hiccup
+    interpolated over. Else the stretch around ``t`` without a valid sample: the last valid
+    sample's time before it and the first after (-inf, inf where there is none)."""
+    tv = track.t[track.valid]
+    if np.count_nonzero((tv >= t - window) & (tv <= t)) >= 2:
+        return None
+    i = int(np.searchsorted(tv, t, side="right"))
+    before = float(tv[i - 1]) if i > 0 else -math.inf
+    after = float(tv[i]) if i < tv.size else math.inf
+    longest = max(LOST_S, 2.5 * float(np.median(np.diff(tv)))) if tv.size > 1 else LOST_S
+    return None if after - before <= longest else (before, after)
 
 
 def sample_trigger(track: PoseTrack, times: np.ndarray) -> np.ndarray:
