@@ -261,7 +261,7 @@ def test_every_panel_state_draws(addon, cmu_log_path, tmp_path):
                 assert any(t.startswith("Tick ") for t in texts)
                 sc.record_dir = str(tmp_path)
                 assert bpy.ops.avatargo.record() == {"FINISHED"}
-                assert any(" samples to " in t for t in _draw_all(ctx))
+                assert " samples to " in " ".join(_draw_all(ctx))
                 recorded = True
     assert seen == {"devices", "walk_in", "ready"}
     # the device empties, labelled with their roles once the T-pose has named them
@@ -276,13 +276,13 @@ def test_every_panel_state_draws(addon, cmu_log_path, tmp_path):
     s.rings.v[0, (s.rings.count[0] - 1) % 512] = False
     s.source.status = "SteamVR stopped answering"
     texts = _draw_all(ctx)
-    assert any("lost (holding)" in t for t in texts) and any("SteamVR stopped answering" in t for t in texts)
+    assert any("lost (holding)" in t for t in texts) and "SteamVR stopped answering" in " ".join(texts)
     assert bpy.ops.avatargo.record() == {"FINISHED"}  # stop recording: the take is baked
     assert d.takes and arm.animation_data is not None
     assert any(t.startswith("Takes: ") for t in _draw_all(ctx))
     bpy.ops.avatargo.session_stop()
     STATE.message = "SteamVR is not running: start SteamVR, then press Connect"
-    assert any("SteamVR is not running" in t for t in _draw_all(ctx))
+    assert STATE.message in " ".join(_draw_all(ctx))
     STATE.message = ""
 
 
@@ -331,7 +331,12 @@ def test_a_capture_with_a_device_lost_is_refused_in_the_panel(addon, cmu_log_pat
     assert s.phase == "walk_in" and s.calib is None, s.phase
     assert f"foot device {dev} (no valid sample " in s.message and "not tracked at the capture" in s.message, s.message
     assert "capture again" in s.message
-    assert any(s.message in line for line in _draw_all(bpy.context)), s.message
+    # a sentence this long is cut at the sidebar's width as one label: it is drawn as several
+    from avatargo_addon.blender import ui
+
+    lines = [t for t in _draw_all(bpy.context) if t and t in s.message]
+    width = int((ui.SIDEBAR_PX - 40) / ui.CHAR_PX)
+    assert len(lines) >= 3 and max(map(len, lines)) <= width and s.message in " ".join(lines), lines
     bpy.ops.avatargo.session_stop()
 
 

@@ -5,6 +5,8 @@ retargeting of recorded logs. Every step says what state it is in and what to do
 """
 from __future__ import annotations
 
+import textwrap
+
 import bpy
 
 from ..core.devices import DEVICE_ROLES
@@ -13,6 +15,24 @@ from .runtime import STATE, active_armature, session
 
 STEP_ICON = {True: "CHECKMARK", False: "RADIOBUT_OFF"}
 STATE_ICON = {"tracking": "CHECKMARK", "lost (holding)": "ERROR", "disconnected": "CANCEL"}
+
+
+#: the sidebar's width (pixels at a UI scale of 1) when Blender gives no region (drawing headless);
+#: and the width of a character of its text, on average
+SIDEBAR_PX = 300
+CHAR_PX = 6.5
+
+
+def wrapped(layout, context, text: str, icon: str = "NONE") -> None:
+    """``text`` as labels as wide as the sidebar: a label is cut at its width, and the messages
+    and warnings here are sentences (what went wrong and what to do). The first line carries
+    ``icon``, the others are indented under it."""
+    region = getattr(context, "region", None)
+    scale = context.preferences.system.ui_scale if getattr(context, "preferences", None) else 1.0
+    px = (region.width if region is not None and region.width > 1 else SIDEBAR_PX * scale) / max(scale, 0.1)
+    width = max(20, int((px - 40) / CHAR_PX))
+    for k, line in enumerate(textwrap.wrap(text, width) or [""]):
+        layout.label(text=line, icon=icon if k == 0 else ("NONE" if icon == "NONE" else "BLANK1"))
 
 
 class _Sub:
@@ -33,13 +53,13 @@ class AVATARGO_PT_main(bpy.types.Panel):
         layout = self.layout
         s = session()
         if STATE.message:
-            layout.label(text=STATE.message, icon="ERROR")
+            wrapped(layout, context, STATE.message, "ERROR")
         if s is None:
             arm = active_armature(context)
             nxt = "Import or select an avatar" if arm is None else "Choose a source and press Connect"
             layout.label(text=f"Next: {nxt}", icon="INFO")
         else:
-            layout.label(text=s.message, icon="INFO")
+            wrapped(layout, context, s.message, "INFO")
 
 
 class AVATARGO_PT_avatar(_Sub, bpy.types.Panel):
@@ -66,7 +86,7 @@ class AVATARGO_PT_avatar(_Sub, bpy.types.Panel):
             missing = [it.role for it in roles if it.required and not it.bone]
             box = layout.box()
             if missing:
-                box.label(text=f"Missing: {', '.join(missing)}", icon="ERROR")
+                wrapped(box, context, f"Missing: {', '.join(missing)}", "ERROR")
             else:
                 box.label(text="Every required role is mapped", icon="CHECKMARK")
             grid = box.column(align=True)
@@ -134,7 +154,7 @@ class AVATARGO_PT_devices(_Sub, bpy.types.Panel):
         if need:
             layout.label(text=f"Waiting for devices ({need})", icon="ERROR")
         if s.source.status:
-            layout.label(text=s.source.status, icon="ERROR")
+            wrapped(layout, context, s.source.status, "ERROR")
         box = layout.box()
         rows = s.device_rows()
         if not rows:
@@ -170,9 +190,9 @@ class AVATARGO_PT_walkin(_Sub, bpy.types.Panel):
             col.label(text=f"Next step in {left:.1f} s: hold still", icon="TIME")
         if s.ident is not None:
             roles = ", ".join(f"{r}" for r in s.ident.roles)
-            col.label(text=f"Roles found: {roles}")
+            wrapped(col, context, f"Roles found: {roles}")
         for w in s.warnings:
-            col.label(text=w, icon="ERROR")
+            wrapped(col, context, w, "ERROR")
         col = layout.column(align=True)
         col.label(text="Walk in, then capture the offsets", icon=STEP_ICON[done_c])
         if s.phase == "walk_in" and s.distances:
@@ -208,8 +228,8 @@ class AVATARGO_PT_drive(_Sub, bpy.types.Panel):
         box.label(text=f"Rate {st['rate_hz']:.0f} Hz, {st['solved']} poses, {st['late']} late ticks")
         box.label(text=f"Samples {st['samples']}: {st['invalid']} invalid, {st['dropped']} dropped")
         if st["latency_ms_median"] == st["latency_ms_median"]:  # not NaN
-            box.label(text=f"Added latency {st['latency_ms_median']:.1f} ms median, {st['latency_ms_p99']:.1f} ms p99 "
-                      f"({s.source.kind})")
+            wrapped(box, context, f"Added latency {st['latency_ms_median']:.1f} ms median, "
+                    f"{st['latency_ms_p99']:.1f} ms p99 ({s.source.kind})")
         d = STATE.driver
         if d is not None and d.check is not None:
             w = d.check["worst"]
@@ -217,9 +237,8 @@ class AVATARGO_PT_drive(_Sub, bpy.types.Panel):
                       icon="ERROR" if w["mm"] > verify.WARN_MM else "CHECKMARK")
         held = s.held
         if held.any():
-            box.label(
-                text="Holding (tracking lost): " + ", ".join(r for r, h in zip(DEVICE_ROLES, held) if h), icon="ERROR"
-            )
+            wrapped(box, context, "Holding (tracking lost): " + ", ".join(r for r, h in zip(DEVICE_ROLES, held) if h),
+                    "ERROR")
 
 
 class AVATARGO_PT_record(_Sub, bpy.types.Panel):
@@ -239,10 +258,10 @@ class AVATARGO_PT_record(_Sub, bpy.types.Panel):
             layout.operator("avatargo.record", text="Record", icon="REC")
         else:
             layout.operator("avatargo.record", text="Stop Recording", icon="SNAP_FACE")
-            layout.label(text=f"{rec.rows} samples to {bpy.path.basename(rec.path)}", icon="FILE")
+            wrapped(layout, context, f"{rec.rows} samples to {bpy.path.basename(rec.path)}", "FILE")
         d = STATE.driver
         if d is not None and d.takes:
-            layout.label(text=f"Takes: {', '.join(d.takes)}", icon="ACTION")
+            wrapped(layout, context, f"Takes: {', '.join(d.takes)}", "ACTION")
 
 
 class AVATARGO_PT_calibration(_Sub, bpy.types.Panel):
