@@ -459,6 +459,43 @@ def test_every_joint_against_the_mocap_on_five_clips(clip_path, elbows, knees, m
     assert err["hips"]["mean"] <= 5.0 and err["ankles"]["mean"] <= 5.0 and err["wrists"]["mean"] <= 5.0, err
 
 
+#: the spine's joints that the clips share with their performer's skeleton (Biovision, CMU, DeepMimic)
+SPINE_JOINTS = ("Ab", "Chest", "Neck", "Spine", "Spine1", "LowerBack", "Neck1", "LeftCollar", "RightCollar")
+
+
+@pytest.mark.parametrize("clip_path", ["tests/data/boxing_toes.bvh", "sample_rigs/mocap/cmu_01_03.bvh",
+                                       DEEPMIMIC + "getup_faceup"])
+def test_the_spine_moves_as_the_performers_does_never_jumping(clip_path, tmp_path):
+    """Solved at 90 Hz with a perfect walk-in, no spine joint moves more in a frame than the
+    performer's by over 2 cm. The curl used to be taken in the plane of the spine's reach and the
+    head's target, and flipped from one side to the other as a target beside the body crossed the
+    reach: boxing's chest jumped 134.5 mm in a frame where the performer's moved 2.7 (DeepMimic's
+    crawl 62 against 3, its cartwheel 55 against 8). Measured: at most 4.4 / 8.1 / 1.3 mm more."""
+    from avatargo_addon.core.batch import calibrate, sample_devices
+    from avatargo_addon.core.bvh import read_bvh
+    from avatargo_addon.core.skeleton import compute_tpose
+    from avatargo_addon.core.solve import prepare, solve
+    from avatargo_addon.core.synth import performer_joints
+    from avatargo_addon.core.walkin import performer_avatar, walk_in_log
+
+    clip = read_bvh(mocap_path(clip_path, str(tmp_path)))
+    rig = performer_avatar(clip)
+    tp = compute_tpose(rig)
+    log = walk_in_log(clip, rig, scale=1.0, seed=3, max_seconds=20.0)
+    cal = calibrate(log, rig, tp, scale=1.0)
+    times = np.arange(T_BLEND1 + 0.05, log.t1 - 0.1, 1 / 90)
+    P, Q, _ = sample_devices(log, cal, times)
+    pos = solve(prepare(rig, tp, cal), P, Q).pos
+    truth = performer_joints(log, clip, times)
+    joints = [n for n in SPINE_JOINTS if n in rig.names and n in truth]
+    assert len(joints) >= 2, rig.names
+    for n in joints:
+        step = np.linalg.norm(np.diff(pos[:, rig.names.index(n)], axis=0), axis=-1)
+        theirs = np.linalg.norm(np.diff(truth[n], axis=0), axis=-1)
+        worst = int(np.argmax(step - theirs))
+        assert step[worst] - theirs[worst] <= 0.02, (n, times[worst], step[worst], theirs[worst])
+
+
 @pytest.mark.parametrize("rig_name", ["mixamo", "unreal", "default", "cmu"])
 def test_the_elbows_are_on_the_performers_side_on_every_sample_rig(rig_name, cmu_clip):
     """The performer walks into a rig of other proportions (1-2 cm of misfit): the avatar's elbow

@@ -314,6 +314,12 @@ def qbetween(u: np.ndarray, v: np.ndarray) -> np.ndarray:
     return qnormalize(q)
 
 
+def qbetween_py(u: Sequence[float], v: Sequence[float]) -> list:
+    """:func:`qbetween` for one pair of directions, on Python floats."""
+    q = _qbetween_py(list(u), list(v))
+    return q if q is not None else qbetween(np.array(u, dtype=np.float64), np.array(v, dtype=np.float64)).tolist()
+
+
 def qangle(q: np.ndarray) -> np.ndarray:
     """Rotation angle in radians, in [0, pi], (..., 4) -> (...)."""
     q = np.asarray(q, dtype=np.float64)

@@ -3,7 +3,7 @@
 ``solve(setup, dev_p, dev_q)`` takes device poses for F frames (F may be 1) and returns every bone's
 world delta, head position and the ``matrix_basis`` rotations Blender needs. Root and feet follow
 their trackers through the calibrated offsets (eq. 2-3); the spine bends so the head joint lands
-on its HMD target (eq. 4: a tilt at its base and a curl to the target's distance, in one plane,
+on its HMD target (eq. 4: a curl forwards to the target's distance, then a swing at its base,
 :func:`_spine_swing`); the head turns with the HMD; each clavicle turns so its
 shoulder is an upper arm's length from the elbow the hand's orientation gives; arms and legs use
 analytic two-bone IK, the elbows' swivel from the hands and the knees' from the feet and the hips.
@@ -60,7 +60,7 @@ ELBOW_POLE_WEIGHTS = (0.5, 0.5)  # elbows: half the hand's, half the chest's
 #: misfit, three clips): 0.1 puts the elbow on the performer's side within 8.7 deg on average and
 #: lets it pop up in 6 % of the frames where the performer's arm is straight and the avatar's bent
 #: (0.05, before the spine's curl: 8.2 deg, 17 %); into the performer's own body, elbows 10 / 12 /
-#: 51 mm on CMU 01_01 / 01_03 / boxing
+#: 50 mm on CMU 01_01 / 01_03 / boxing
 ELBOW_FROM_HAND_BIAS = 0.1
 
 
@@ -592,37 +592,33 @@ def _spine_swing(setup: SolverSetup, d_hips: np.ndarray, p_hips: np.ndarray, hea
     """The spine chain's deltas (F, n, 4) that bend it (eq. 4) so the head joint lands on its
     target ``head_t`` (F, 3), from the chain's first joint (which hangs off the hips, fixed here).
 
-    The chain turns in one plane (its reach, first joint to head as the hips carry it, and the
-    target's direction), about that plane's normal: every bone by a tilt ``phi`` at the base, and
-    by a curl ``b`` times its cumulative share ``chain_frac``. The curl sets the reach's length: a
-    target nearer than the chain reaches curls it forwards (a slouch, a crouch: flexion, the
-    side the hips face), found by Newton's method on the squared length from its quadratic
-    estimate; a target as far or farther leaves it as the hips carry it. The tilt then points it
-    at the target in closed form. So the head joint lands on its target unless the target is
-    beyond the chain's reach (then it points at it), and a spine the person holds straight turns
-    as a whole at the hips, as the mocap's do."""
+    Two turns. A curl forwards, in the body's own sagittal plane (the chain's reach, first joint to
+    head as the hips carry it, and the hips' forward square to it): every bone by ``b`` times its
+    cumulative share ``chain_frac``, about the hips' lateral axis. It sets the reach's length: a
+    target nearer than the chain reaches curls it (a slouch, a crouch: flexion), found by
+    Newton's method on the squared length from its quadratic estimate; a target as far or farther
+    leaves it as the hips carry it. Then a swing at the base, the shortest turn from the curled
+    reach onto the target. So the head joint lands on its target unless the target is beyond the
+    chain's reach (then it points at it), and a spine the person holds straight turns as a whole
+    at the hips, as the mocap's do. Both turns change smoothly with the target: curling in the
+    plane of the reach and the target instead flips the curl from one side to the other as a
+    target beside the body (a lean to the side) crosses the reach (the chest jumped 13 cm in a
+    frame on boxing)."""
     if d_hips.shape[0] == 1:  # the live tick: one frame, on Python floats
         return np.array(_spine_swing_one(setup, d_hips[0].tolist(), p_hips[0].tolist(), head_t[0].tolist()))[None]
-    rel = setup.spine_rel
     frac = setup.chain_frac
-    r = rq.qrot(d_hips[:, None, :], rel)  # (F, n + 1, 3): the segments as the hips carry them
+    r = rq.qrot(d_hips[:, None, :], setup.spine_rel)  # (F, n + 1, 3): the segments as the hips carry them
     to_head = head_t - (p_hips + r[:, 0])
     r = r[:, 1:]
     reach = r.sum(axis=1)
-    k = rq.cross(reach, to_head)
-    kn = rq.norm(k, keepdims=True)
-    fwd = rq.qrot(d_hips, setup.forward0)  # the body's forward
-    along = kn < 1e-6 * rq.norm(reach, keepdims=True) * rq.norm(to_head, keepdims=True)
-    if along.any():  # the target along the reach: bend (curl) in the plane of the body's forward
-        k = np.where(along, rq.cross(fwd, reach), k)
-        kn = rq.norm(k, keepdims=True)
-    k = k / np.maximum(kn, 1e-300)
     e1 = reach / np.maximum(rq.norm(reach, keepdims=True), 1e-12)
-    e2 = rq.cross(k, e1)
-    # each segment in the bending plane as a complex number (real along the reach, imaginary towards
-    # the target); turning segment i by a_i multiplies it by exp(i a_i)
+    fwd = rq.qrot(d_hips, setup.forward0)  # the body's forward, square to its spine at rest
+    f = fwd - rq.dot(fwd, e1) * e1
+    e2 = f / np.maximum(rq.norm(f, keepdims=True), 1e-12)
+    k = rq.cross(e1, e2)  # a turn about k by +b takes the reach towards the front
+    # each segment in the sagittal plane as a complex number (real along the reach, imaginary
+    # forwards); turning segment i by a_i multiplies it by exp(i a_i)
     z = (r @ e1[:, :, None])[..., 0] + 1j * (r @ e2[:, :, None])[..., 0]  # (F, n)
-    aim = np.arctan2(rq.dot(to_head, e2)[:, 0], rq.dot(to_head, e1)[:, 0])  # the target's angle
     length2 = np.einsum("fc,fc->f", to_head, to_head)
     Z = z.sum(axis=1)
     need = (Z * np.conj(Z)).real - length2  # how much shorter the reach must get (squared)
@@ -630,15 +626,14 @@ def _spine_swing(setup: SolverSetup, d_hips: np.ndarray, p_hips: np.ndarray, hea
     curl = need > 0
     if curl.any():
         # |Z(b)|^2 = sum_ij z_i conj(z_j) exp(i b (f_i - f_j)) ~ |Z|^2 - C b^2 / 2 near b = 0, with
-        # C = sum_ij Re(z_i conj(z_j)) (f_i - f_j)^2: the start; the side is the body's front
+        # C = sum_ij Re(z_i conj(z_j)) (f_i - f_j)^2: the start
         x, y = z.real, z.imag
         C = np.einsum("fi,fi->f", x @ setup.chain_dfr2, x) + np.einsum("fi,fi->f", y @ setup.chain_dfr2, y)
-        side = np.where(rq.dot(fwd, e2)[:, 0] >= 0.0, 1.0, -1.0)
         on = curl.astype(np.float64)  # frames whose reach is as long as the target's stay uncurled
-        # the curl's magnitude c = side * b, kept in [0, SPINE_CURL_MAX] and moving at most
-        # SPINE_CURL_STEP a step (the length is not monotonic far from the start)
+        # the curl b kept in [0, SPINE_CURL_MAX] and moving at most SPINE_CURL_STEP a step (the
+        # length is not monotonic far from the start)
         c = np.minimum(np.sqrt(np.maximum(need, 0.0) / np.maximum(0.5 * C, 1e-12)), SPINE_CURL_MAX)
-        ifrac = 1j * frac * side[:, None]
+        ifrac = 1j * frac
         for _ in range(SPINE_NEWTON_STEPS):
             w = z * np.exp(c[:, None] * ifrac)
             Zb = w.sum(axis=1)
@@ -646,12 +641,12 @@ def _spine_swing(setup: SolverSetup, d_hips: np.ndarray, p_hips: np.ndarray, hea
             slope = 2.0 * (np.conj(Zb) * (ifrac * w).sum(axis=1)).real
             step = np.minimum(np.maximum(g / (slope + (slope == 0.0)), -SPINE_CURL_STEP), SPINE_CURL_STEP)
             c = np.minimum(np.maximum(c - on * step, 0.0), SPINE_CURL_MAX)
-        b = on * side * c
-        Z = (z * np.exp(b[:, None] * (1j * frac))).sum(axis=1)
-    phi = aim - np.arctan2(Z.imag, Z.real)
-    half = 0.5 * (phi[:, None] + b[:, None] * frac)  # (F, n)
-    steps = np.concatenate((np.cos(half)[..., None], np.sin(half)[..., None] * k[:, None, :]), axis=-1)
-    return rq.qmul(steps, d_hips[:, None, :])
+        b = on * c
+        Z = (z * np.exp(b[:, None] * ifrac)).sum(axis=1)
+    swing = rq.qbetween(Z.real[:, None] * e1 + Z.imag[:, None] * e2, to_head)  # (F, 4)
+    half = 0.5 * b[:, None] * frac  # (F, n)
+    curls = np.concatenate((np.cos(half)[..., None], np.sin(half)[..., None] * k[:, None, :]), axis=-1)
+    return rq.qmul(swing[:, None, :], rq.qmul(curls, d_hips[:, None, :]))
 
 
 def _spine_swing_one(setup: SolverSetup, dh: list, ph: list, ht: list) -> list:
@@ -663,18 +658,15 @@ def _spine_swing_one(setup: SolverSetup, dh: list, ph: list, ht: list) -> list:
     th = [ht[i] - (ph[i] + r[0][i]) for i in range(3)]
     r = r[1:]
     reach = [sum(seg[i] for seg in r) for i in range(3)]
-    k = rq.cross_py(reach, th)
-    kn = math.sqrt(rq.dot_py(k, k))
+    nr = max(math.sqrt(rq.dot_py(reach, reach)), 1e-12)
+    e1 = [c / nr for c in reach]
     fwd = rq.qrot_py(dh, fwd0)
-    nr, nt = math.sqrt(rq.dot_py(reach, reach)), math.sqrt(rq.dot_py(th, th))
-    if kn < 1e-6 * nr * nt:  # the target along the reach: bend in the plane of the body's forward
-        k = rq.cross_py(fwd, reach)
-        kn = math.sqrt(rq.dot_py(k, k))
-    k = [c / max(kn, 1e-300) for c in k]
-    e1 = [c / max(nr, 1e-12) for c in reach]
-    e2 = rq.cross_py(k, e1)
+    fe = rq.dot_py(fwd, e1)
+    f = [fwd[i] - fe * e1[i] for i in range(3)]
+    nf = max(math.sqrt(rq.dot_py(f, f)), 1e-12)
+    e2 = [c / nf for c in f]
+    k = rq.cross_py(e1, e2)
     z = [complex(rq.dot_py(seg, e1), rq.dot_py(seg, e2)) for seg in r]
-    aim = math.atan2(rq.dot_py(th, e2), rq.dot_py(th, e1))
     length2 = rq.dot_py(th, th)
     Z = sum(z)
     need = (Z * Z.conjugate()).real - length2
@@ -682,9 +674,8 @@ def _spine_swing_one(setup: SolverSetup, dh: list, ph: list, ht: list) -> list:
     if need > 0:
         x, y = [v.real for v in z], [v.imag for v in z]
         C = sum(x[i] * dfr2[i][j] * x[j] + y[i] * dfr2[i][j] * y[j] for i in range(len(z)) for j in range(len(z)))
-        side = 1.0 if rq.dot_py(fwd, e2) >= 0.0 else -1.0
         c = min(math.sqrt(need / max(0.5 * C, 1e-12)), SPINE_CURL_MAX)
-        ifrac = [1j * f * side for f in frac]
+        ifrac = [1j * fr for fr in frac]
         for _ in range(SPINE_NEWTON_STEPS):
             w = [v * cmath.exp(c * fi) for v, fi in zip(z, ifrac)]
             Zb = sum(w)
@@ -692,14 +683,14 @@ def _spine_swing_one(setup: SolverSetup, dh: list, ph: list, ht: list) -> list:
             slope = 2.0 * (Zb.conjugate() * sum(fi * wi for fi, wi in zip(ifrac, w))).real
             step = min(max(g / (slope if slope != 0.0 else 1.0), -SPINE_CURL_STEP), SPINE_CURL_STEP)
             c = min(max(c - step, 0.0), SPINE_CURL_MAX)
-        b = side * c
-        Z = sum(v * cmath.exp(b * (1j * f)) for v, f in zip(z, frac))
-    phi = aim - math.atan2(Z.imag, Z.real)
+        b = c
+        Z = sum(v * cmath.exp(b * fi) for v, fi in zip(z, ifrac))
+    swing = rq.qbetween_py([Z.real * e1[i] + Z.imag * e2[i] for i in range(3)], th)
     out = []
-    for f in frac:
-        half = 0.5 * (phi + b * f)
+    for fr in frac:
+        half = 0.5 * b * fr
         sn = math.sin(half)
-        out.append(rq.qmul_py([math.cos(half), sn * k[0], sn * k[1], sn * k[2]], dh))
+        out.append(rq.qmul_py(swing, rq.qmul_py([math.cos(half), sn * k[0], sn * k[1], sn * k[2]], dh)))
     return out
 
 
