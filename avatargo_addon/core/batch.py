@@ -16,7 +16,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from . import fingers as fg
-from .calibration import Calibration, capture_step, check_offsets_mode, lost_text, poses_at, shown_joints, tpose_step
+from .calibration import Calibration, capture_poses, capture_step, check_offsets_mode, shown_joints, tpose_from
 from .devices import DEVICE_ROLES, EFFECTOR_OF
 from .errors import AvatarGoError, CalibrationError, counted
 from .files import check_output, load_bone_map, load_calibration
@@ -535,26 +535,16 @@ def calibrate(
             )
     if t_capture < t_tpose:
         raise CalibrationError(f"{log.path}: capture ({t_capture:g} s) comes before the T-pose ({t_tpose:g} s)")
-    # devices that never tracked (valid=0 throughout) have no pose, and a device lost at the T-pose
-    # has none that counts: the T-pose names what is missing, and why
+    # devices that never tracked (valid=0 throughout) have no pose, and one lost at a press has none
+    # that counts there: the T-pose names what is missing, and why
     tracks = {d.id: (d.cls, d.in_blender()) for d in log.devices.values() if d.valid.any()}
-    pts, lost = poses_at(tracks, t_tpose)
-    try:
-        ident, placement = tpose_step(pts, tpose, {d.id: d.role for d in log.devices.values() if d.role}, scale)
-    except CalibrationError as exc:
-        if not lost:
-            raise
-        raise CalibrationError(f"{log.path}: {exc}: {lost_text('T-pose', t_tpose, lost)}; pass --tpose-at SEC "
-                               "with a time of the T-pose when every device is tracked") from None
-    if lost:  # devices beyond the six
-        notes.append(f"{lost_text('T-pose', t_tpose, lost)}: left out")
-    capture, lost = poses_at({dev: tracks[dev] for dev in ident.roles.values()}, t_capture)
-    if lost:
-        raise CalibrationError(f"{log.path}: {lost_text('capture', t_capture, lost, ident.roles)}: its offset "
-                               "cannot be measured; pass --capture-at SEC with a moment after the walk-in when "
-                               "every device is tracked")
-    calib = capture_step(rig, tpose, ident, placement, pts, {dev: (p, q) for dev, (_, p, q) in capture.items()},
-                         mode, float(t_tpose), float(t_capture))
+    ident, placement, pts, left_out = tpose_from(
+        tracks, t_tpose, tpose, {d.id: d.role for d in log.devices.values() if d.role}, scale,
+        "pass --tpose-at SEC with a time of the T-pose when every device is tracked")
+    capture = capture_poses(tracks, ident.roles, t_capture, "its offset cannot be measured; pass --capture-at SEC "
+                            "with a moment after the walk-in when every device is tracked")
+    calib = capture_step(rig, tpose, ident, placement, pts, capture, mode, float(t_tpose), float(t_capture))
+    notes += left_out
     # the presses the debounce ignored up to the capture (the ones the walk-in may have lost)
     calib.warnings.extend(notes + [m for (t, _), m in zip(found.ignored, found.messages())
                                    if t <= t_capture + PRESS_DEBOUNCE_S and not timed])

@@ -512,6 +512,35 @@ def lost_text(step: str, t: float, lost: dict[str, tuple[str, float, float]],
     return f"{' and '.join(parts)} {verb} not tracked at the {step} ({t:.2f} s)"
 
 
+def tpose_from(tracks: dict[str, tuple[str, PoseTrack]], t: float, tpose: TPose, hints: dict[str, str] | None,
+               scale: float | None, again: str) -> tuple[Identification, Placement,
+                                                         dict[str, tuple[str, np.ndarray, np.ndarray]], list[str]]:
+    """The T-pose press from the devices' samples (batch's and live's): :func:`tpose_step` on
+    their poses at ``t`` (:func:`poses_at`). A device lost then is left out: when a role is then
+    missing the error names it and ``again`` (what to do), else a warning says so (a device beyond
+    the six). Returns the identification, the placement, the poses and the warnings."""
+    pts, lost = poses_at(tracks, t)
+    try:
+        ident, placement = tpose_step(pts, tpose, hints, scale)
+    except CalibrationError as exc:
+        if not lost:
+            raise
+        raise CalibrationError(f"{exc}: {lost_text('T-pose', t, lost)}; {again}") from None
+    return ident, placement, pts, [f"{lost_text('T-pose', t, lost)}: left out"] if lost else []
+
+
+def capture_poses(tracks: dict[str, tuple[str, PoseTrack]], roles: dict[str, str], t: float,
+                  again: str) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """The role devices' poses at the capture press (batch's and live's), for :func:`capture_step`.
+    A role device lost then, or never tracked, has no offset to measure: the error names it and
+    ``again`` (what to do)."""
+    poses, lost = poses_at({dev: tracks[dev] for dev in roles.values() if dev in tracks}, t)
+    lost.update({dev: ("device", math.inf, math.inf) for dev in roles.values() if dev not in tracks})
+    if lost:
+        raise CalibrationError(f"{lost_text('capture', t, lost, roles)}: {again}")
+    return {dev: (p, q) for dev, (_, p, q) in poses.items()}
+
+
 def tpose_step(
     pts: dict[str, tuple[str, np.ndarray, np.ndarray]],
     tpose: TPose,

@@ -21,14 +21,13 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from . import fingers as fg
 from . import rotations as rq
-from .calibration import Calibration, Identification, Placement, capture_step, lost_text, poses_at, tpose_step
+from .calibration import Calibration, Identification, Placement, capture_poses, capture_step, tpose_from
 from .devices import CLASSES, DEVICE_ROLES, needs_message
 from .errors import AvatarGoError, CalibrationError, OutputError
 from .filters import OneEuro, filter_samples
@@ -258,24 +257,17 @@ class Session:
             except AvatarGoError as exc:
                 self.message = str(exc)
 
-    def _tracks(self, serials: Iterable[str] | None = None) -> dict[str, tuple[str, PoseTrack]]:
-        """The samples kept of the devices that have tracked (of ``serials``, default all), for
-        :func:`.calibration.poses_at`."""
-        want = None if serials is None else set(serials)
+    def _tracks(self) -> dict[str, tuple[str, PoseTrack]]:
+        """The samples kept of the devices that have tracked, by serial, for a press
+        (:func:`.calibration.tpose_from`, :func:`.calibration.capture_poses`)."""
         return {d.serial: (d.cls, self.track(r)) for r, d in enumerate(self.source.devices)
-                if self.rings.count[r] and self.rings.v[r].any() and (want is None or d.serial in want)}
+                if self.rings.count[r] and self.rings.v[r].any()}
 
     def do_tpose(self, t: float) -> None:
         """The T-pose at source time ``t``: roles from the geometry, the avatar scaled and placed."""
-        pts, lost = poses_at(self._tracks(), t)
         hints = {d.serial: d.hint for d in self.source.devices if d.hint}
-        try:
-            ident, placement = tpose_step(pts, self.tpose, hints, self.opts.scale)
-        except CalibrationError as exc:
-            if not lost:
-                raise
-            raise CalibrationError(f"{exc}: {lost_text('T-pose', t, lost)}; do the T-pose again when every "
-                                   "device is tracked") from None
+        ident, placement, pts, left_out = tpose_from(self._tracks(), t, self.tpose, hints, self.opts.scale,
+                                                     "do the T-pose again when every device is tracked")
         self.ident, self.placement, self.tpose_pts, self.t_tpose = ident, placement, pts, t
         self.source.roles_known(dict(ident.roles))
         self.calib = self.setup = self.body_setup = self.grip_state = None
@@ -283,8 +275,7 @@ class Session:
         self.driving = False
         self.phase = "walk_in"
         self.warnings = [*self.notes, *ident.warnings, *self.press.found.messages()]  # presses lost so far
-        if lost:  # devices beyond the six
-            self.warnings.append(f"{lost_text('T-pose', t, lost)}: left out")
+        self.warnings += left_out  # devices beyond the six, lost at the T-pose
         self._show_mannequin()
         self.message = (f"Scale {placement.scale:.3f}: walk into the avatar, match its pose, "
                         "then press a trigger (or Capture)")
@@ -314,13 +305,7 @@ class Session:
         if self.ident is None or self.placement is None or self.tpose_pts is None or self.t_tpose is None:
             raise CalibrationError("capture before the T-pose: press T-pose first")
         roles = self.ident.roles
-        tracks = self._tracks(roles.values())
-        poses, lost = poses_at(tracks, t)
-        lost.update({s: ("device", math.inf, math.inf) for s in roles.values() if s not in tracks and s not in lost})
-        if lost:
-            raise CalibrationError(f"{lost_text('capture', t, lost, roles)}: capture again when every device "
-                                   "is tracked")
-        capture = {dev: (p, q) for dev, (_, p, q) in poses.items()}
+        capture = capture_poses(self._tracks(), roles, t, "capture again when every device is tracked")
         calib = capture_step(
             self.rig,
             self.tpose,
