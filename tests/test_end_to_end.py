@@ -434,16 +434,13 @@ JOINT_BOUNDS = [
 ]
 
 
-@pytest.mark.parametrize(("clip_path", "elbows", "knees", "mpjpe"), JOINT_BOUNDS)
-def test_every_joint_against_the_mocap_on_five_clips(clip_path, elbows, knees, mpjpe, tmp_path):
-    """Walking about a playground (CMU 01_01, 01_03, and 01_01 under SMPL's names), boxing
-    (Biovision names), running and getting up from the floor (DeepMimic's, no clavicles): the elbows
-    follow the controllers' orientation, the clavicles the elbows, the knees the feet and the hips."""
+def _walked_into_own_skeleton(clip_path: str, tmp_path, fps: float):
+    """The clip's performer walks perfectly into its own skeleton (scale 1, seed 3, 20 s); the tool
+    calibrates and solves the motion at ``fps``: (clip, rig, log, times, solved joints)."""
     from avatargo_addon.core.batch import calibrate, sample_devices
     from avatargo_addon.core.bvh import read_bvh
     from avatargo_addon.core.skeleton import compute_tpose
     from avatargo_addon.core.solve import prepare, solve
-    from avatargo_addon.core.synth import joint_errors_mm
     from avatargo_addon.core.walkin import performer_avatar, walk_in_log
 
     clip = read_bvh(mocap_path(clip_path, str(tmp_path)))
@@ -451,9 +448,20 @@ def test_every_joint_against_the_mocap_on_five_clips(clip_path, elbows, knees, m
     tp = compute_tpose(rig)
     log = walk_in_log(clip, rig, scale=1.0, seed=3, max_seconds=20.0)
     cal = calibrate(log, rig, tp, scale=1.0)
-    times = np.arange(T_BLEND1 + 0.05, log.t1 - 0.1, 1 / 30)
+    times = np.arange(T_BLEND1 + 0.05, log.t1 - 0.1, 1 / fps)
     P, Q, _ = sample_devices(log, cal, times)
-    err = joint_errors_mm(log, clip, rig.names, solve(prepare(rig, tp, cal), P, Q).pos, times)
+    return clip, rig, log, times, solve(prepare(rig, tp, cal), P, Q).pos
+
+
+@pytest.mark.parametrize(("clip_path", "elbows", "knees", "mpjpe"), JOINT_BOUNDS)
+def test_every_joint_against_the_mocap_on_five_clips(clip_path, elbows, knees, mpjpe, tmp_path):
+    """Walking about a playground (CMU 01_01, 01_03, and 01_01 under SMPL's names), boxing
+    (Biovision names), running and getting up from the floor (DeepMimic's, no clavicles): the elbows
+    follow the controllers' orientation, the clavicles the elbows, the knees the feet and the hips."""
+    from avatargo_addon.core.synth import joint_errors_mm
+
+    clip, rig, log, times, pos = _walked_into_own_skeleton(clip_path, tmp_path, 30.0)
+    err = joint_errors_mm(log, clip, rig.names, pos, times)
     assert err["elbows"]["mean"] <= elbows and err["knees"]["mean"] <= knees, err
     assert err["mpjpe"] <= mpjpe, err
     assert err["hips"]["mean"] <= 5.0 and err["ankles"]["mean"] <= 5.0 and err["wrists"]["mean"] <= 5.0, err
@@ -471,21 +479,9 @@ def test_the_spine_moves_as_the_performers_does_never_jumping(clip_path, tmp_pat
     head's target, and flipped from one side to the other as a target beside the body crossed the
     reach: boxing's chest jumped 134.5 mm in a frame where the performer's moved 2.7 (DeepMimic's
     crawl 62 against 3, its cartwheel 55 against 8). Measured: at most 4.4 / 8.1 / 1.3 mm more."""
-    from avatargo_addon.core.batch import calibrate, sample_devices
-    from avatargo_addon.core.bvh import read_bvh
-    from avatargo_addon.core.skeleton import compute_tpose
-    from avatargo_addon.core.solve import prepare, solve
     from avatargo_addon.core.synth import performer_joints
-    from avatargo_addon.core.walkin import performer_avatar, walk_in_log
 
-    clip = read_bvh(mocap_path(clip_path, str(tmp_path)))
-    rig = performer_avatar(clip)
-    tp = compute_tpose(rig)
-    log = walk_in_log(clip, rig, scale=1.0, seed=3, max_seconds=20.0)
-    cal = calibrate(log, rig, tp, scale=1.0)
-    times = np.arange(T_BLEND1 + 0.05, log.t1 - 0.1, 1 / 90)
-    P, Q, _ = sample_devices(log, cal, times)
-    pos = solve(prepare(rig, tp, cal), P, Q).pos
+    clip, rig, log, times, pos = _walked_into_own_skeleton(clip_path, tmp_path, 90.0)
     truth = performer_joints(log, clip, times)
     joints = [n for n in SPINE_JOINTS if n in rig.names and n in truth]
     assert len(joints) >= 2, rig.names
