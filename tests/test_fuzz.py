@@ -16,7 +16,7 @@ import warnings
 import numpy as np
 import pytest
 from conftest import RIGS, run_cli
-from hypothesis import HealthCheck, example, given, settings
+from hypothesis import HealthCheck, assume, example, given, settings
 from hypothesis import strategies as st
 
 from avatargo_addon.core.errors import AvatarGoError
@@ -144,7 +144,11 @@ def test_the_log_reader_never_fails_inside_on_odd_values(tmp_path, values, cls):
 def test_base_stations_rows_never_change_what_is_read(tmp_path, values, stations):
     """Base stations' rows, whatever their values, anywhere among the rows: the reader never fails
     inside, and reads (or refuses) what it reads (or refuses) without them. (A value with a comma
-    in it is two fields: a row with too many is refused whatever its class, as CSV is read first.)"""
+    in it is two fields: a row with too many is refused whatever its class, as CSV is read first.
+    The one exception, left out: a comma inside a value in every row, where it cannot be told from
+    a writer's comma ending every row, which the reader accepts as an empty last field; a station's
+    row without it then ends that rule and the log is refused; see the README's log format.)"""
+    assume(not all("," in str(x) for _, x, _, _ in values))
     rows = [ROW.format(t=t, d="D1", c="tracker", x=x, v=v, tr=tr) for t, x, v, tr in values]
     mixed = rows[:]
     for at, x, cls in sorted(stations, key=lambda s: s[0], reverse=True):

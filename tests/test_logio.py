@@ -103,6 +103,10 @@ BAD = {
     # rows that end in a comma, one of them with a value there: nothing is read past unsaid
     "a_field_past_the_end": (HEADER + "0,A,hmd,,0,0,0,1,0,0,0,1,,,\n0.1,A,hmd,,0,0,0,1,0,0,0,1,,,7\n",
                              ":3: expected 14 fields, got 15"),
+    # a writer in a locale whose decimal mark is a comma: the hint says so
+    "decimal_comma": (HEADER + "0,5,A,hmd,,0,0,0,1,0,0,0,1,,\n",
+                      (":3: expected 14 fields, got 15 ('0,5' in column 't': numbers written with a decimal comma? "
+                       "a tracker log writes 0.5)")),
     "hidden_misalignment": (
         HEADER + "0,A,hmd,,0,0,0,1,0,0,0,1,,,\n0.1,A,hmd,0,0,0,1,0,0,0,1,,\n",
         ":3: expected 14 fields, got 15",

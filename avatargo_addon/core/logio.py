@@ -600,6 +600,26 @@ def _check_seconds(path: str, devices: dict[str, DeviceTrack]) -> None:
                             "t must be seconds (trackers sample 90-250 times a second)")
 
 
+def _split_number(a: str, b: str) -> bool:
+    """Whether two neighbouring fields are one number split at its decimal comma (``-0``, ``5``)."""
+    return a.strip().lstrip("-").isdigit() and b.strip().isdigit()
+
+
+def _decimal_comma_hint(header: list[str], row: str, too_many: bool) -> str:
+    """For a row with too many fields: a hint when its time looks written with a decimal comma
+    (``0,0047`` read as the fields ``0`` and ``0047``, as a writer in a locale whose decimal mark is
+    a comma writes it), else nothing."""
+    if not too_many or "t" not in header:
+        return ""
+    k = header.index("t")
+    fields = row.split(",")
+    if len(fields) > k + 1 and _split_number(fields[k], fields[k + 1]):
+        t = f"{fields[k].strip()},{fields[k + 1].strip()}"
+        return (f" ('{t}' in column 't': numbers written with a decimal comma? "
+                f"a tracker log writes {t.replace(',', '.')})")
+    return ""
+
+
 def _parse_rows(path: str, header: list[str], text: str, line_no: np.ndarray, verify_fields: bool,
                 dev_index: dict[str, int]) -> dict:
     """One chunk of body rows (``text``, one row a line, ``line_no`` their file lines) -> its
@@ -627,6 +647,13 @@ def _parse_rows(path: str, header: list[str], text: str, line_no: np.ndarray, ve
     stride = ncol
     if (lens == ncol + 1).all():  # a comma at the end of every row (a writer's own): an empty last field
         last = [r[-1] for r in rows] if rows is not None else flat[ncol :: ncol + 1]
+        hint = _decimal_comma_hint(header, text.split("\n", 1)[0], True)
+        if hint and "t" in header:  # unless every row's time is two whole numbers: a decimal comma
+            k = header.index("t")
+            pairs = ((r[k], r[k + 1]) for r in rows) if rows is not None else zip(flat[k :: ncol + 1],
+                                                                                  flat[k + 1 :: ncol + 1])
+            if all(_split_number(a, b) for a, b in pairs):
+                raise _fail(path, int(line_no[0]), f"expected {ncol} fields, got {ncol + 1}{hint}")
         if not any(x.strip() for x in last):
             stride = ncol + 1
             if rows is not None:
@@ -635,7 +662,8 @@ def _parse_rows(path: str, header: list[str], text: str, line_no: np.ndarray, ve
         j = int(np.argmax(lens != ncol))
         if text.split("\n", j + 1)[j].startswith("#"):
             raise _fail(path, int(line_no[j]), f"a metadata line among the rows: {JOINED}")
-        raise _fail(path, int(line_no[j]), f"expected {ncol} fields, got {int(lens[j])}")
+        raise _fail(path, int(line_no[j]), f"expected {ncol} fields, got {int(lens[j])}"
+                    + _decimal_comma_hint(header, text.split("\n", j + 1)[j], int(lens[j]) > ncol))
     del text
     col = {h: flat[k::stride] for k, h in enumerate(header)}
     del flat
