@@ -107,6 +107,8 @@ BAD = {
     "decimal_comma": (HEADER + "0,5,A,hmd,,0,0,0,1,0,0,0,1,,\n",
                       (":3: expected 14 fields, got 15 ('0,5' in column 't': numbers written with a decimal comma? "
                        "a tracker log writes 0.5)")),
+    "decimal_commas": (HEADER + "0,5,A,hmd,,0,1,1,5,0,2,1,0,0,0,1,,\n",
+                       ":3: expected 14 fields, got 18 ('0,5' in column 't'"),
     "hidden_misalignment": (
         HEADER + "0,A,hmd,,0,0,0,1,0,0,0,1,,,\n0.1,A,hmd,0,0,0,1,0,0,0,1,,\n",
         ":3: expected 14 fields, got 15",
