@@ -648,7 +648,7 @@ def _parse_rows(path: str, header: list[str], text: str, line_no: np.ndarray, ve
     if (lens == ncol + 1).all():  # a comma at the end of every row (a writer's own): an empty last field
         last = [r[-1] for r in rows] if rows is not None else flat[ncol :: ncol + 1]
         hint = _decimal_comma_hint(header, text.split("\n", 1)[0], True)
-        if hint and "t" in header:  # unless every row's time is two whole numbers: a decimal comma
+        if hint:  # unless every row's time is two whole numbers: a decimal comma
             k = header.index("t")
             pairs = ((r[k], r[k + 1]) for r in rows) if rows is not None else zip(flat[k :: ncol + 1],
                                                                                   flat[k + 1 :: ncol + 1])
